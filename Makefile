@@ -1,0 +1,37 @@
+# `make train` and `make test` create .venv on first use and install hybridq into it
+# with constraints.txt (which pins the CPU torch wheel on this machine).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: train test lint format bench clean venv
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+train: $(STAMP)
+	$(PY) -m hybridq.train $(ARGS)
+
+test: $(STAMP)
+	$(PY) -m ruff check hybridq tests
+	$(PY) -m ruff format --check hybridq tests
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check hybridq tests
+
+format: $(STAMP)
+	$(PY) -m ruff format hybridq tests
+	$(PY) -m ruff check --fix hybridq tests
+
+bench: $(STAMP)
+	$(PY) -m hybridq.bench $(ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

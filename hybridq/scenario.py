@@ -1,0 +1,527 @@
+"""Scenarios: a static grid, a start, a goal, movers and regions; and the map loaders.
+
+A `Scenario` is what the rest of hybridq consumes. It is built from a map file (the plain-text
+format of SPEC 2, or a Moving AI `.map` plus a `.scen` line) and the movers/regions listed in the
+env config. Every validation error is a `MapError` whose message names the file and the problem.
+
+Coordinates are `(row, col)`, row 0 at the top; outside the grid counts as wall.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MAPS_DIR = Path(__file__).parent / "maps"
+MAX_MAP_BYTES = 4 * 1024 * 1024  # a 2000x2000 grid; larger files are refused before parsing
+MAX_SIDE = 2048
+
+# Headings (SPEC 3): 0 east, 1 north, 2 west, 3 south; (d_row, d_col) per heading.
+HEADING_DELTAS: tuple[tuple[int, int], ...] = ((0, 1), (-1, 0), (0, -1), (1, 0))
+HEADING_NAMES = ("east", "north", "west", "south")
+
+PLAIN_FREE = ".SG"
+PLAIN_CHARS = ".#SG"
+MOVINGAI_FREE = ".GS"
+MOVINGAI_BLOCKED = "@OTW"
+
+
+class MapError(ValueError):
+    """A map, scenario line, mover or region that cannot be used; the message names the source."""
+
+
+Cell = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Mover:
+    """A dynamic obstacle patrolling a straight segment (SPEC 2).
+
+    `axis` is "h" (moves along the row, changing column) or "v" (changes row). `lo`..`hi` is the
+    inclusive patrol range of the moving coordinate (column for "h", row for "v"); `fixed` is the
+    other coordinate. `start`/`direction` are used when `mover_phase: fixed`.
+    """
+
+    axis: str
+    fixed: int
+    lo: int
+    hi: int
+    start: int
+    direction: int
+
+    def cell(self, along: int) -> Cell:
+        return (self.fixed, along) if self.axis == "h" else (along, self.fixed)
+
+    @property
+    def start_cell(self) -> Cell:
+        return self.cell(self.start)
+
+    @property
+    def patrol_cells(self) -> list[Cell]:
+        return [self.cell(t) for t in range(self.lo, self.hi + 1)]
+
+    @property
+    def delta(self) -> Cell:
+        """(d_row, d_col) of one step in direction +1."""
+        return (0, 1) if self.axis == "h" else (1, 0)
+
+
+def advance_mover(along: int, direction: int, lo: int, hi: int) -> tuple[int, int]:
+    """One tick of a mover: step; if blocked, reverse and step the other way; else stay (SPEC 2).
+
+    The patrol range `lo..hi` is all free cells, so "blocked" means leaving the range.
+    Returns the new (along, direction).
+    """
+    nxt = along + direction
+    if lo <= nxt <= hi:
+        return nxt, direction
+    direction = -direction
+    nxt = along + direction
+    if lo <= nxt <= hi:
+        return nxt, direction
+    return along, direction
+
+
+@dataclass(frozen=True)
+class Region:
+    """A rectangle (inclusive rows/cols) with the action the `regions` agent takes there."""
+
+    rows: tuple[int, int]
+    cols: tuple[int, int]
+    action: str
+
+    def contains(self, cell: Cell) -> bool:
+        r, c = cell
+        return self.rows[0] <= r <= self.rows[1] and self.cols[0] <= c <= self.cols[1]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One world: `blocked[r, c]` is True for static obstacles; one start, one goal."""
+
+    name: str
+    blocked: np.ndarray  # bool [H, W]
+    start: Cell
+    goal: Cell
+    movers: tuple[Mover, ...] = ()
+    regions: tuple[Region, ...] = ()
+    start_heading: int = 0
+    source: str = ""
+    description: str = ""
+    extra: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def height(self) -> int:
+        return int(self.blocked.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.blocked.shape[1])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, self.width
+
+    def in_bounds(self, cell: Cell) -> bool:
+        return 0 <= cell[0] < self.height and 0 <= cell[1] < self.width
+
+    def is_free(self, cell: Cell) -> bool:
+        return self.in_bounds(cell) and not bool(self.blocked[cell])
+
+    @property
+    def occupied(self) -> int:
+        """Static obstacle cells plus the goal: the report's "occupied space" (SPEC 6)."""
+        return int(self.blocked.sum()) + 1
+
+    def render(self, path: list[Cell] | None = None) -> str:
+        """The grid as text: `#` obstacles, `S`/`G`, `*` path cells, `m` mover patrols."""
+        rows = [["#" if b else "." for b in row] for row in self.blocked]
+        for mv in self.movers:
+            for r, c in mv.patrol_cells:
+                rows[r][c] = "m"
+        for r, c in path or []:
+            rows[r][c] = "*"
+        rows[self.start[0]][self.start[1]] = "S"
+        rows[self.goal[0]][self.goal[1]] = "G"
+        return "\n".join("".join(r) for r in rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading map files
+
+
+def _read_text(path: Path) -> str:
+    if not path.is_file():
+        raise MapError(f"{path}: map file not found")
+    size = path.stat().st_size
+    if size == 0:
+        raise MapError(f"{path}: map file is empty")
+    if size > MAX_MAP_BYTES:
+        raise MapError(f"{path}: map file is {size} bytes, over the {MAX_MAP_BYTES}-byte limit")
+    data = path.read_bytes()
+    if b"\x00" in data:
+        raise MapError(f"{path}: not a text map (binary data)")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MapError(f"{path}: not a UTF-8 text map ({exc.reason} at byte {exc.start})") from None
+
+
+def resolve_map_path(name_or_path: str | os.PathLike) -> Path:
+    """A shipped map name (`static35`) or a path to a map file."""
+    p = Path(name_or_path)
+    if p.suffix == "" and not p.exists():
+        shipped = MAPS_DIR / f"{p.name}.map"
+        if shipped.is_file():
+            return shipped
+        names = ", ".join(shipped_maps())
+        raise MapError(f"{name_or_path}: no such map file or shipped map (shipped: {names})")
+    return p
+
+
+def shipped_maps() -> list[str]:
+    return sorted(p.stem for p in MAPS_DIR.glob("*.map"))
+
+
+def is_movingai(text: str) -> bool:
+    return text.lstrip().startswith("type ")
+
+
+def parse_plain_map(text: str, source: str = "<text>") -> tuple[np.ndarray, Cell, Cell, str]:
+    """Plain map: `.` free, `#` obstacle, `S` start, `G` goal; lines starting `;` are comments.
+
+    Returns (blocked, start, goal, description) where description is the header comment text.
+    """
+    comments: list[str] = []
+    rows: list[tuple[int, str]] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.rstrip("\r\n").rstrip()
+        if line.startswith(";"):
+            if not rows:
+                comments.append(line[1:].strip() if len(line) > 1 else "")
+            continue
+        if not line:
+            if rows:
+                # a blank line ends the grid; anything after it must be blank or a comment
+                rows.append((lineno, ""))
+            continue
+        rows.append((lineno, line))
+    while rows and rows[-1][1] == "":
+        rows.pop()
+    if not rows:
+        raise MapError(f"{source}: map has no grid rows")
+    for lineno, line in rows:
+        if line == "":
+            raise MapError(f"{source}:{lineno}: blank line inside the grid")
+    width = len(rows[0][1])
+    if len(rows) > MAX_SIDE or width > MAX_SIDE:
+        raise MapError(f"{source}: grid {len(rows)}x{width} exceeds {MAX_SIDE} per side")
+    blocked = np.zeros((len(rows), width), dtype=bool)
+    starts: list[Cell] = []
+    goals: list[Cell] = []
+    for r, (lineno, line) in enumerate(rows):
+        if len(line) != width:
+            raise MapError(
+                f"{source}:{lineno}: ragged row: {len(line)} characters, expected {width}"
+            )
+        for c, ch in enumerate(line):
+            if ch not in PLAIN_CHARS:
+                raise MapError(
+                    f"{source}:{lineno}: unknown character {ch!r} at column {c} "
+                    f"(allowed: {PLAIN_CHARS!r})"
+                )
+            if ch == "#":
+                blocked[r, c] = True
+            elif ch == "S":
+                starts.append((r, c))
+            elif ch == "G":
+                goals.append((r, c))
+    start = _exactly_one(starts, "S", "start", source)
+    goal = _exactly_one(goals, "G", "goal", source)
+    return blocked, start, goal, "\n".join(comments).strip()
+
+
+def _exactly_one(cells: list[Cell], ch: str, what: str, source: str) -> Cell:
+    if not cells:
+        raise MapError(f"{source}: no {what} cell ({ch!r}) in the map")
+    if len(cells) > 1:
+        where = ", ".join(map(str, cells[:4]))
+        raise MapError(f"{source}: {len(cells)} {what} cells ({ch!r}) at {where}; expected one")
+    return cells[0]
+
+
+def parse_movingai_map(text: str, source: str = "<text>") -> np.ndarray:
+    """Moving AI `.map`: header `type octile`, `height H`, `width W`, `map`, then H rows."""
+    lines = text.splitlines()
+    header: dict[str, str] = {}
+    i = 0
+    while i < len(lines) and lines[i].strip().lower() != "map":
+        parts = lines[i].split()
+        if len(parts) == 2:
+            header[parts[0].lower()] = parts[1]
+        elif lines[i].strip():
+            raise MapError(f"{source}:{i + 1}: bad Moving AI header line {lines[i].strip()!r}")
+        i += 1
+    if i == len(lines):
+        raise MapError(f"{source}: Moving AI map has no 'map' line")
+    for key in ("type", "height", "width"):
+        if key not in header:
+            raise MapError(f"{source}: Moving AI header lacks '{key}'")
+    try:
+        height, width = int(header["height"]), int(header["width"])
+    except ValueError:
+        raise MapError(f"{source}: Moving AI height/width are not integers") from None
+    if not (0 < height <= MAX_SIDE and 0 < width <= MAX_SIDE):
+        raise MapError(f"{source}: Moving AI size {height}x{width} out of range 1..{MAX_SIDE}")
+    grid_lines = [ln.rstrip("\r\n") for ln in lines[i + 1 :]]
+    while grid_lines and not grid_lines[-1].strip():
+        grid_lines.pop()
+    if len(grid_lines) != height:
+        raise MapError(f"{source}: Moving AI map has {len(grid_lines)} rows, header says {height}")
+    blocked = np.zeros((height, width), dtype=bool)
+    for r, line in enumerate(grid_lines):
+        lineno = i + 2 + r
+        if len(line) != width:
+            raise MapError(
+                f"{source}:{lineno}: ragged row: {len(line)} characters, expected {width}"
+            )
+        for c, ch in enumerate(line):
+            if ch in MOVINGAI_BLOCKED:
+                blocked[r, c] = True
+            elif ch not in MOVINGAI_FREE:
+                raise MapError(f"{source}:{lineno}: unknown character {ch!r} at column {c}")
+    return blocked
+
+
+@dataclass(frozen=True)
+class ScenLine:
+    """One line of a Moving AI `.scen` file (coordinates converted to (row, col))."""
+
+    bucket: int
+    map_name: str
+    width: int
+    height: int
+    start: Cell
+    goal: Cell
+    optimal_length: float
+
+
+def read_scen(path: str | os.PathLike) -> list[ScenLine]:
+    """Parse a Moving AI `.scen` file: `version 1`, then tab-separated lines (x = col, y = row)."""
+    p = Path(path)
+    text = _read_text(p)
+    lines = text.splitlines()
+    if not lines or not lines[0].lower().startswith("version"):
+        raise MapError(f"{p}: not a Moving AI .scen file (first line must be 'version 1')")
+    out: list[ScenLine] = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        parts = line.split("\t") if "\t" in line else line.split()
+        if len(parts) != 9:
+            raise MapError(f"{p}:{lineno}: expected 9 fields, found {len(parts)}")
+        try:
+            b, w, h, sx, sy, gx, gy = (int(parts[k]) for k in (0, 2, 3, 4, 5, 6, 7))
+            opt = float(parts[8])
+        except ValueError:
+            raise MapError(f"{p}:{lineno}: non-numeric field") from None
+        out.append(ScenLine(b, parts[1], w, h, (sy, sx), (gy, gx), opt))
+    if not out:
+        raise MapError(f"{p}: .scen file has no scenario lines")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Building scenarios
+
+
+def _build_mover(spec: dict, blocked: np.ndarray, source: str, k: int) -> Mover:
+    """A mover from its config: `cell: [r, c]`, `axis: h|v`, `direction: 1|-1`, `patrol: [lo, hi]`.
+
+    Without `patrol`, the mover patrols the maximal free run along its axis through its cell.
+    """
+    where = f"{source}: mover {k}"
+    h, w = blocked.shape
+    try:
+        r, c = (int(v) for v in spec["cell"])
+    except (KeyError, TypeError, ValueError):
+        raise MapError(f"{where}: 'cell' must be [row, col]") from None
+    axis = str(spec.get("axis", "h"))
+    if axis not in ("h", "v"):
+        raise MapError(f"{where}: axis must be 'h' or 'v', not {axis!r}")
+    direction = int(spec.get("direction", 1))
+    if direction not in (1, -1):
+        raise MapError(f"{where}: direction must be 1 or -1, not {direction}")
+    if not (0 <= r < h and 0 <= c < w):
+        raise MapError(f"{where}: cell {(r, c)} is outside the {h}x{w} grid")
+    if blocked[r, c]:
+        raise MapError(f"{where}: cell {(r, c)} is on a static obstacle")
+    fixed, along, n = (r, c, w) if axis == "h" else (c, r, h)
+
+    def free(t: int) -> bool:
+        return 0 <= t < n and not (blocked[fixed, t] if axis == "h" else blocked[t, fixed])
+
+    patrol = spec.get("patrol")
+    if patrol is None:
+        lo = along
+        while free(lo - 1):
+            lo -= 1
+        hi = along
+        while free(hi + 1):
+            hi += 1
+    else:
+        try:
+            lo, hi = (int(v) for v in patrol)
+        except (TypeError, ValueError):
+            raise MapError(f"{where}: 'patrol' must be [lo, hi]") from None
+        if lo > hi:
+            lo, hi = hi, lo
+        if not (lo <= along <= hi):
+            raise MapError(f"{where}: cell {(r, c)} is outside its patrol [{lo}, {hi}]")
+        for t in range(lo, hi + 1):
+            if not free(t):
+                cell = (fixed, t) if axis == "h" else (t, fixed)
+                raise MapError(f"{where}: patrol crosses a wall or obstacle at {cell}")
+    if lo == hi:
+        raise MapError(f"{where}: at {(r, c)} it can never move (no free cell along axis {axis})")
+    return Mover(axis=axis, fixed=fixed, lo=lo, hi=hi, start=along, direction=direction)
+
+
+ACTION_NAMES_ABSOLUTE = ("up", "down", "left", "right", "turn_left", "turn_right")
+
+
+def _build_region(spec: dict, shape: tuple[int, int], source: str, k: int) -> Region:
+    where = f"{source}: region {k}"
+    try:
+        rows = tuple(int(v) for v in spec["rows"])
+        cols = tuple(int(v) for v in spec["cols"])
+    except (KeyError, TypeError, ValueError):
+        raise MapError(f"{where}: needs 'rows: [r0, r1]' and 'cols: [c0, c1]'") from None
+    if len(rows) != 2 or len(cols) != 2 or rows[0] > rows[1] or cols[0] > cols[1]:
+        raise MapError(f"{where}: rows/cols must be [first, last] with first <= last")
+    if rows[0] < 0 or cols[0] < 0 or rows[1] >= shape[0] or cols[1] >= shape[1]:
+        raise MapError(f"{where}: rectangle {rows}x{cols} leaves the {shape[0]}x{shape[1]} grid")
+    action = str(spec.get("action", ""))
+    if action not in ACTION_NAMES_ABSOLUTE:
+        raise MapError(f"{where}: action must be one of {ACTION_NAMES_ABSOLUTE}, not {action!r}")
+    return Region(rows=rows, cols=cols, action=action)  # type: ignore[arg-type]
+
+
+def make_scenario(
+    blocked: np.ndarray,
+    start: Cell,
+    goal: Cell,
+    *,
+    name: str = "scenario",
+    movers: list[dict] | tuple = (),
+    regions: list[dict] | tuple = (),
+    start_heading: int = 0,
+    source: str = "<scenario>",
+    description: str = "",
+) -> Scenario:
+    """Validate and assemble a Scenario; raises MapError naming `source` on any problem."""
+    blocked = np.asarray(blocked, dtype=bool)
+    h, w = blocked.shape
+    for what, cell in (("start", start), ("goal", goal)):
+        r, c = cell
+        if not (0 <= r < h and 0 <= c < w):
+            raise MapError(f"{source}: {what} {cell} is outside the {h}x{w} grid")
+        if blocked[r, c]:
+            raise MapError(f"{source}: {what} {cell} is on an obstacle")
+    if tuple(start) == tuple(goal):
+        raise MapError(f"{source}: start and goal are the same cell {tuple(start)}")
+    if int(start_heading) not in range(4):
+        raise MapError(f"{source}: start_heading must be 0..3, not {start_heading}")
+    built = tuple(_build_mover(dict(m), blocked, source, k) for k, m in enumerate(movers))
+    for k, mv in enumerate(built):
+        if tuple(start) in mv.patrol_cells:
+            raise MapError(f"{source}: mover {k} patrol covers the start cell {tuple(start)}")
+    regs = tuple(_build_region(dict(g), (h, w), source, k) for k, g in enumerate(regions))
+    return Scenario(
+        name=name,
+        blocked=blocked,
+        start=(int(start[0]), int(start[1])),
+        goal=(int(goal[0]), int(goal[1])),
+        movers=built,
+        regions=regs,
+        start_heading=int(start_heading),
+        source=source,
+        description=description,
+    )
+
+
+def load_scenario(
+    map_path: str | os.PathLike,
+    *,
+    movers: list[dict] | tuple = (),
+    regions: list[dict] | tuple = (),
+    start_heading: int = 0,
+    name: str | None = None,
+) -> Scenario:
+    """Load a plain-text map (or a shipped map by name) into a Scenario."""
+    path = resolve_map_path(map_path)
+    text = _read_text(path)
+    if is_movingai(text):
+        raise MapError(f"{path}: Moving AI map: use load_movingai_scenarios with a .scen file")
+    blocked, start, goal, desc = parse_plain_map(text, str(path))
+    return make_scenario(
+        blocked,
+        start,
+        goal,
+        name=name or path.stem,
+        movers=movers,
+        regions=regions,
+        start_heading=start_heading,
+        source=str(path),
+        description=desc,
+    )
+
+
+def load_movingai_scenarios(
+    map_path: str | os.PathLike,
+    scen_path: str | os.PathLike | None = None,
+    lines: list[int] | None = None,
+    *,
+    starts_goals: list[tuple[Cell, Cell]] | None = None,
+    movers: list[dict] | tuple = (),
+    start_heading: int = 0,
+) -> list[Scenario]:
+    """One Scenario per selected `.scen` line (0-based indices into its scenario lines).
+
+    `starts_goals` gives explicit (start, goal) pairs instead of a `.scen` file.
+    """
+    path = Path(map_path)
+    blocked = parse_movingai_map(_read_text(path), str(path))
+    pairs: list[tuple[Cell, Cell, str]] = []
+    if scen_path is not None:
+        scen = read_scen(scen_path)
+        chosen = range(len(scen)) if lines is None else lines
+        for i in chosen:
+            if not 0 <= int(i) < len(scen):
+                raise MapError(f"{scen_path}: line index {i} out of range 0..{len(scen) - 1}")
+            sl = scen[int(i)]
+            if (sl.height, sl.width) != blocked.shape:
+                raise MapError(
+                    f"{scen_path}: scenario is for a {sl.height}x{sl.width} map, "
+                    f"{path} is {blocked.shape[0]}x{blocked.shape[1]}"
+                )
+            pairs.append((sl.start, sl.goal, f"{path.stem}#{i}"))
+    for k, (s, g) in enumerate(starts_goals or []):
+        pairs.append(((int(s[0]), int(s[1])), (int(g[0]), int(g[1])), f"{path.stem}@{k}"))
+    if not pairs:
+        raise MapError(f"{path}: no start/goal given (pass a .scen file or start and goal)")
+    return [
+        make_scenario(
+            blocked,
+            s,
+            g,
+            name=nm,
+            movers=movers,
+            start_heading=start_heading,
+            source=str(path),
+        )
+        for s, g, nm in pairs
+    ]
