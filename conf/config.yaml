@@ -1,0 +1,30 @@
+# hybridq primary config: `python -m hybridq.train env=dynamic35 agent=hybrid`.
+# Schema: hybridq/config.py (dataclass `Config`, stored as `config_schema`). Every key below, and
+# every key of the env/agent/experiment files, is checked against it at compose time: a wrong key
+# or a wrong type fails before any work starts. Report runs: `experiment=report_static35_q` etc.
+defaults:
+  - config_schema        # the structured schema first: everything below merges into it
+  - env: dynamic35       # conf/env/*.yaml: map, start/goal, movers, regions
+  - agent: hybrid        # conf/agent/*.yaml: q | hybrid | regions
+  - _self_               # this file's values (before experiment, so experiments can override them)
+  - experiment: null     # conf/experiment/*.yaml (`# @package _global_`): last word on everything
+
+seed: 0                  # RNG seed: same seed, same results (SPEC 7)
+num_envs: 256            # envs stepped together as one batch
+num_threads: 2           # torch.set_num_threads for the training loop
+device: cpu              # torch device; the tables are small, CPU is the target
+log_every: 100           # episodes between logging points (TensorBoard, q_delta)
+checkpoint_every: 1000   # episodes between checkpoints
+eval_episodes: 200       # greedy evaluation episodes after training
+resume: null             # a run folder to continue from (its checkpoint and config)
+progress_bar: true       # tqdm bar on the terminal
+objective: success_rate  # the eval metric main() returns (for Hydra sweepers)
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}       # one run folder per single run
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}      # one folder per multirun...
+    subdir: ${hydra.job.num}                           # ...with one subfolder per job
+  job:
+    chdir: false         # stay in the launch directory; run files go to the run folder

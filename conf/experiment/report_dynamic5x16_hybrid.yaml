@@ -1,0 +1,29 @@
+# @package _global_
+# Report table 4.6: Part B.3, modified (hybrid) Q-learning on the 5x16 dynamic grid (section
+# 4.3.7).
+# Values written out in full (not taken from conf/agent defaults) so that this file stays
+# the report's setting if a default changes; tests/test_config.py checks them against the
+# table. Epsilon: eps(n) = eps_start * (eps_end/eps_start)^(n/episodes) (report eq. 3.1).
+# Run: python -m hybridq.train experiment=report_dynamic5x16_hybrid
+defaults:
+  - override /env: dynamic5x16
+  - override /agent: hybrid
+  - _self_
+
+agent:
+  name: hybrid
+  # report Part 2 state (3.7.4)
+  features: [heading, sensors, prev_sensors, goal_direction, progress]
+  actions: relative5      # SPEC 4
+  turn_moves: true        # report 3.7.3: "the orientation changes as it moves"
+  # preferred 0, default -(H*W)+occupied, obstacle -(H*W), goal 0 (table 4.6)
+  reward: area
+  alpha: 0.1              # table 4.6: learning rate 0.1
+  gamma: 1.0              # the report has no discount
+  eps_start: 0.8          # table 4.6: initial epsilon 0.8
+  eps_end: 0.05           # the report names no final epsilon here: 0.05 (SPEC 7)
+  episodes: 10000         # table 4.6: N = 10000
+  danger_threshold: 1     # Algorithm 3: s(ps) >= 1 -> Q-table
+  free_space: nearest_node  # report 3.7.6: action of the nearest path node (Euclidean)
+  learn_guided: false     # Algorithm 3: guided ticks get reward 0, no update
+  progress_bins: 4        # the report names no bin count for "distance completed"

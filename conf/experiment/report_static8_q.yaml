@@ -1,0 +1,22 @@
+# @package _global_
+# Report table 4.2: Part B.1, simple Q-learning on the 8x8 static grid (section 4.3.1-4.3.3).
+# Values written out in full (not taken from conf/agent defaults) so that this file stays
+# the report's setting if a default changes; tests/test_config.py checks them against the
+# table. Epsilon: eps(n) = eps_start * (eps_end/eps_start)^(n/episodes) (report eq. 3.1).
+# Run: python -m hybridq.train experiment=report_static8_q
+defaults:
+  - override /env: static8
+  - override /agent: q
+  - _self_
+
+agent:
+  name: q
+  features: [position, heading, sensors]  # the report names none for simple Q: SPEC 5
+  actions: relative5      # SPEC 4
+  turn_moves: true        # report 3.7.3: "the orientation changes as it moves"
+  reward: unit            # default -1, obstacle -10, goal +20 (table 4.2)
+  alpha: 0.1              # table 4.2: learning rate 0.1
+  gamma: 1.0              # the report has no discount
+  eps_start: 1.0          # table 4.2: initial epsilon 1
+  eps_end: 0.05           # the report names no final epsilon here: 0.05 (SPEC 7)
+  episodes: 10000         # table 4.2: N = 10000

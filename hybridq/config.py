@@ -1,0 +1,281 @@
+"""Structured-config schemas for hybridq, registered in Hydra's ConfigStore.
+
+Pattern (Hydra 1.3, "structured config as schema in the defaults list"): `conf/config.yaml`
+lists `config_schema` first in its defaults list, so the dataclass `Config` below is the base the
+YAML files merge into. `Config.env` is typed `EnvConfig` and `Config.agent` is typed `AgentConfig`,
+so whatever `conf/env/*.yaml`, `conf/agent/*.yaml`, `conf/experiment/*.yaml` or the command line
+put there is checked against the dataclasses: an unknown key or a value of the wrong type fails at
+compose time with OmegaConf's own message (wrapped by Hydra), before any work starts. The group
+schemas `env/env_schema` and `agent/agent_schema` are also registered, so a group file may name
+its schema in its own defaults list (`defaults: [agent_schema, _self_]`, as `conf/agent/*` do).
+
+Types cannot check enumerated strings (`agent.reward: foo`), so `validate(cfg)` does that and
+raises `ConfigError` with a one-line message naming the key and the allowed values.
+
+`register_configs()` runs at import: the entry point must import this module before its
+`@hydra.main` function is called (otherwise `config_schema` is unknown to the defaults list).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+# Enumerated values (SPEC 2-7). Single source of truth for validate() and for other modules.
+AGENT_NAMES = ("q", "hybrid", "regions")
+FEATURE_NAMES = (
+    "position",
+    "heading",
+    "sensors",
+    "prev_sensors",
+    "goal_direction",
+    "progress",
+    "path_heading",
+)
+ACTION_SETS = ("relative5", "absolute6")
+REWARD_SCHEMES = ("unit", "area", "unit_guided")
+FREE_SPACE_RULES = ("nearest_node", "rejoin")
+MOVER_PHASES = ("random", "fixed")
+MOVER_AXES = ("h", "v")
+MOVER_DIRECTIONS = (1, -1)
+REGION_ACTIONS = ("up", "down", "left", "right", "turn_left", "turn_right")  # absolute6 names
+
+# eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
+EPS_START_DEFAULT = 1.0
+EPS_START_HYBRID_DYNAMIC = 0.8
+
+
+class ConfigError(ValueError):
+    """A config value that has the right type but is not allowed; the message names the key."""
+
+
+# --------------------------------------------------------------------------------------------
+# Schemas
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MoverConfig:
+    cell: list[int] = MISSING  # [row, col] of the mover's configured start
+    axis: str = "h"  # h: moves along the row (changes column) | v: changes row
+    direction: int = 1  # +1 | -1: initial direction (used by mover_phase: fixed)
+    patrol: list[int] | None = None  # [lo, hi] of the moving coordinate; None: maximal free run
+
+
+@dataclass
+class RegionConfig:
+    rows: list[int] = MISSING  # [first, last] row, inclusive
+    cols: list[int] = MISSING  # [first, last] column, inclusive
+    action: str = MISSING  # absolute6 action taken there: up | down | left | right | ...
+
+
+@dataclass
+class EnvConfig:
+    name: str = MISSING  # short name, used in logs and run folders
+    map: str = MISSING  # a shipped map name or a path (plain text or Moving AI .map)
+    scen: str | None = None  # Moving AI .scen file (start/goal pairs)
+    scen_lines: list[int] = field(default_factory=lambda: [0])  # which .scen lines to use
+    start: list[int] | None = None  # [row, col]; None: the map's S
+    goal: list[int] | None = None  # [row, col]; None: the map's G
+    movers: list[MoverConfig] = field(default_factory=list)
+    regions: list[RegionConfig] = field(default_factory=list)
+    start_heading: int = 0  # 0 east, 1 north, 2 west, 3 south
+    max_steps: int | None = None  # None: 4*H*W
+    collision_ends_episode: bool = True
+    mover_phase: str = "random"  # random | fixed
+
+
+@dataclass
+class AgentConfig:
+    name: str = MISSING  # q | hybrid | regions
+    features: list[str] = MISSING  # from FEATURE_NAMES
+    actions: str = "relative5"  # relative5 | absolute6
+    turn_moves: bool = True
+    reward: str = "unit"  # unit | area | unit_guided
+    alpha: float = 0.1
+    gamma: float = 1.0
+    eps_start: float | None = None  # None: 1.0, except 0.8 for hybrid on maps with movers
+    eps_end: float = 0.05
+    episodes: int = 10000
+    danger_threshold: int = 1  # hybrid: max(sensors) >= this -> Q-table (regions uses 2)
+    free_space: str = "rejoin"  # hybrid: nearest_node (report) | rejoin
+    learn_guided: bool = False
+    progress_bins: int = 4
+
+
+@dataclass
+class Config:
+    env: EnvConfig = MISSING
+    agent: AgentConfig = MISSING
+    seed: int = 0
+    num_envs: int = 256
+    num_threads: int = 2
+    device: str = "cpu"
+    log_every: int = 100  # episodes between logging points (TensorBoard, q_delta)
+    checkpoint_every: int = 1000  # episodes between checkpoints
+    eval_episodes: int = 200
+    resume: str | None = None  # a run folder to continue from
+    progress_bar: bool = True
+    objective: str = "success_rate"  # what main() returns for sweepers
+
+
+def register_configs() -> None:
+    """Store the schemas in Hydra's ConfigStore (idempotent; runs at import)."""
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=Config)
+    cs.store(group="env", name="env_schema", node=EnvConfig)
+    cs.store(group="agent", name="agent_schema", node=AgentConfig)
+
+
+register_configs()
+
+
+def compose_config(overrides: Sequence[str] = ()) -> DictConfig:
+    """Compose `conf/config.yaml` with command-line style overrides, outside a Hydra app.
+
+    For tests, notebooks and tools. Fails with Hydra's error on an unknown key or wrong type.
+    Must not be called while another Hydra instance is initialized (e.g. inside `@hydra.main`).
+    """
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation of values the types cannot check
+# --------------------------------------------------------------------------------------------
+
+
+def _get(cfg: Any, key: str) -> Any:
+    return cfg.get(key) if isinstance(cfg, dict | DictConfig) else getattr(cfg, key)
+
+
+def _choice(key: str, value: Any, allowed: Iterable[Any]) -> None:
+    allowed = tuple(allowed)
+    if value not in allowed:
+        names = ", ".join(str(a) for a in allowed)
+        raise ConfigError(f"{key}: {value!r} is not allowed; choose one of: {names}")
+
+
+def _pair(key: str, value: Any) -> None:
+    if value is not None and len(value) != 2:
+        raise ConfigError(f"{key}: expected a pair [a, b], got {list(value)}")
+
+
+def _at_least(key: str, value: Any, low: float) -> None:
+    if value is not None and value < low:
+        raise ConfigError(f"{key}: {value} is not allowed; must be >= {low}")
+
+
+def _in_range(key: str, value: Any, low: float, high: float, low_open: bool = False) -> None:
+    ok = (low < value if low_open else low <= value) and value <= high
+    if not ok:
+        bracket = "(" if low_open else "["
+        raise ConfigError(f"{key}: {value} is not allowed; must be in {bracket}{low}, {high}]")
+
+
+def validate_env(env: Any, prefix: str = "env") -> None:
+    """Check the enumerated and ranged values of an env config (mapping or dataclass)."""
+    _choice(f"{prefix}.mover_phase", _get(env, "mover_phase"), MOVER_PHASES)
+    _choice(f"{prefix}.start_heading", _get(env, "start_heading"), range(4))
+    _pair(f"{prefix}.start", _get(env, "start"))
+    _pair(f"{prefix}.goal", _get(env, "goal"))
+    _at_least(f"{prefix}.max_steps", _get(env, "max_steps"), 1)
+    if len(_get(env, "scen_lines")) == 0:
+        raise ConfigError(f"{prefix}.scen_lines: must list at least one line index")
+    for k, mv in enumerate(_get(env, "movers")):
+        where = f"{prefix}.movers[{k}]"
+        _choice(f"{where}.axis", _get(mv, "axis"), MOVER_AXES)
+        _choice(f"{where}.direction", _get(mv, "direction"), MOVER_DIRECTIONS)
+        _pair(f"{where}.cell", _get(mv, "cell"))
+        _pair(f"{where}.patrol", _get(mv, "patrol"))
+    for k, rg in enumerate(_get(env, "regions")):
+        where = f"{prefix}.regions[{k}]"
+        _choice(f"{where}.action", _get(rg, "action"), REGION_ACTIONS)
+        _pair(f"{where}.rows", _get(rg, "rows"))
+        _pair(f"{where}.cols", _get(rg, "cols"))
+
+
+def validate_agent(agent: Any, prefix: str = "agent") -> None:
+    """Check the enumerated and ranged values of an agent config (mapping or dataclass)."""
+    _choice(f"{prefix}.name", _get(agent, "name"), AGENT_NAMES)
+    _choice(f"{prefix}.actions", _get(agent, "actions"), ACTION_SETS)
+    _choice(f"{prefix}.reward", _get(agent, "reward"), REWARD_SCHEMES)
+    _choice(f"{prefix}.free_space", _get(agent, "free_space"), FREE_SPACE_RULES)
+    features = list(_get(agent, "features"))
+    if not features:
+        names = ", ".join(FEATURE_NAMES)
+        raise ConfigError(f"{prefix}.features: must list at least one of: {names}")
+    for k, name in enumerate(features):
+        _choice(f"{prefix}.features[{k}]", name, FEATURE_NAMES)
+    duplicates = sorted({f for f in features if features.count(f) > 1})
+    if duplicates:
+        raise ConfigError(f"{prefix}.features: duplicated feature(s): {', '.join(duplicates)}")
+    _in_range(f"{prefix}.alpha", _get(agent, "alpha"), 0.0, 1.0, low_open=True)
+    _in_range(f"{prefix}.gamma", _get(agent, "gamma"), 0.0, 1.0)
+    eps_start = _get(agent, "eps_start")
+    if eps_start is not None:
+        _in_range(f"{prefix}.eps_start", eps_start, 0.0, 1.0, low_open=True)
+    _in_range(f"{prefix}.eps_end", _get(agent, "eps_end"), 0.0, 1.0)
+    _at_least(f"{prefix}.episodes", _get(agent, "episodes"), 1)
+    _choice(f"{prefix}.danger_threshold", _get(agent, "danger_threshold"), range(5))
+    _at_least(f"{prefix}.progress_bins", _get(agent, "progress_bins"), 1)
+
+
+def _check_keys(node: Any, schema: type, prefix: str) -> None:
+    """Reject keys the schema does not have: Hydra lets `+key=value` add them past the schema."""
+    if not isinstance(node, dict | DictConfig):
+        return
+    known = [f.name for f in fields(schema)]
+    for key in node.keys():
+        if key not in known and not (prefix == "" and key == "hydra"):
+            where = f"{prefix}{key}"
+            raise ConfigError(f"{where}: unknown key; {schema.__name__} has: {', '.join(known)}")
+
+
+def check_keys(cfg: Any) -> None:
+    """Raise `ConfigError` for any key outside the `Config` schema (e.g. added by `+agent.x=1`)."""
+    _check_keys(cfg, Config, "")
+    env, agent = _get(cfg, "env"), _get(cfg, "agent")
+    _check_keys(env, EnvConfig, "env.")
+    _check_keys(agent, AgentConfig, "agent.")
+    for group, schema in (("movers", MoverConfig), ("regions", RegionConfig)):
+        for k, item in enumerate(_get(env, group) or ()):
+            _check_keys(item, schema, f"env.{group}[{k}].")
+
+
+def validate(cfg: Any) -> None:
+    """Check what the schema's types cannot: enumerated strings, ranges, pairs, added keys.
+
+    Raises `ConfigError` with a one-line message naming the key (e.g. `agent.reward`) and the
+    allowed values. Accepts a composed `DictConfig` (or any object with `env` and `agent`).
+    """
+    check_keys(cfg)
+    env, agent = _get(cfg, "env"), _get(cfg, "agent")
+    validate_env(env)
+    validate_agent(agent)
+    if _get(agent, "name") == "regions" and len(_get(env, "regions")) == 0:
+        raise ConfigError(
+            f"agent.name: 'regions' needs env.regions, but env {_get(env, 'name')!r} lists none"
+        )
+    for key in ("num_envs", "num_threads", "log_every", "checkpoint_every"):
+        _at_least(key, _get(cfg, key), 1)
+    _at_least("eval_episodes", _get(cfg, "eval_episodes"), 0)
+
+
+def resolved_eps_start(agent_cfg: Any, has_movers: bool) -> float:
+    """`agent.eps_start`, or its default when None: 1.0, but 0.8 for the hybrid on a map with
+    movers (SPEC 7, report tables 4.6-4.7)."""
+    eps_start = _get(agent_cfg, "eps_start")
+    if eps_start is not None:
+        return float(eps_start)
+    if _get(agent_cfg, "name") == "hybrid" and has_movers:
+        return EPS_START_HYBRID_DYNAMIC
+    return EPS_START_DEFAULT

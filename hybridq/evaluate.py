@@ -1,0 +1,145 @@
+"""Greedy evaluation (epsilon 0; the hybrid still follows its guidance) against optimal steps.
+
+`python -m hybridq.evaluate RUN_DIR [--episodes N] [--seed S]` re-evaluates a saved run and
+rewrites its `eval.json` (keeping the training fields).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from hybridq.components import build
+from hybridq.outcomes import COLLISION, SUCCESS, TIMEOUT
+from hybridq.planning import optimal_steps, optimal_steps_batch
+from hybridq.qtable import QTable
+from hybridq.records import EVAL_JSON, CheckpointError, load_checkpoint, write_json
+from hybridq.rewards import compute_rewards
+
+EVAL_SEED_OFFSET = 1_000_003  # evaluation draws mover phases from its own stream
+
+
+def evaluate(
+    cfg: DictConfig,
+    table: QTable,
+    *,
+    episodes: int | None = None,
+    seed: int | None = None,
+    record_env: int | None = None,
+) -> dict:
+    """Run one greedy episode in each of `episodes` envs; returns the eval.json metrics.
+
+    With `record_env`, the result also holds that env's route: per tick its cell, heading,
+    sensors, movers and which branch chose the action (for plots and animations).
+    """
+    n = int(episodes or cfg.eval_episodes)
+    seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
+    parts = build(cfg, num_envs=n, seed=seed, table=table)
+    world, agent = parts.world, parts.agent
+    obs = world.reset()
+    along0, dir0 = world.state.mover_along.clone(), world.state.mover_dir.clone()
+    generator = torch.Generator().manual_seed(seed)
+
+    finished = torch.zeros(n, dtype=torch.bool)
+    steps = torch.zeros(n, dtype=torch.int64)
+    outcome = torch.zeros(n, dtype=torch.int64)
+    returns = torch.zeros(n)
+    route: list[dict] = []
+    while not bool(finished.all()):
+        states = agent.encode(obs)
+        decision = agent.act(obs, states, 0.0, generator)
+        if record_env is not None and not bool(finished[record_env]):
+            snap = world.snapshot(record_env)
+            snap["action"] = int(decision.actions[record_env])
+            snap["guided"] = bool(decision.guided[record_env])
+            snap["on_path"] = bool(world.on_path[world.frame_offset[record_env] + obs.cell[record_env]])
+            route.append(snap)
+        res = world.step(decision.actions)
+        r = compute_rewards(
+            parts.rewards, world.scenario_of_env, res.outcome, res.collided, decision.guided_reward
+        )
+        returns += torch.where(finished, 0.0, r)
+        newly = res.done & ~finished
+        steps = torch.where(newly, res.episode_steps, steps)
+        outcome = torch.where(newly, res.outcome, outcome)
+        finished |= res.done
+        obs = res.obs
+        if record_env is not None and bool(newly[record_env]):
+            route.append({**world.snapshot(record_env), "end": int(res.outcome[record_env])})
+
+    optimal = np.full(n, -1, dtype=np.int64)
+    for i, scen in enumerate(parts.scenarios):
+        envs = (world.scenario_of_env == i).nonzero().squeeze(1)
+        if scen.movers:
+            m = len(scen.movers)
+            optimal[envs.numpy()] = np.asarray(
+                optimal_steps_batch(
+                    scen,
+                    along0[envs, :m].numpy(),
+                    dir0[envs, :m].numpy(),
+                    max_steps=int(world.max_steps[i]),
+                )
+            )
+        else:
+            best = optimal_steps(scen)
+            optimal[envs.numpy()] = -1 if best is None else best
+    success = (outcome == SUCCESS).numpy()
+    st = steps.numpy()
+    ok = success & (optimal > 0)
+    result = {
+        "eval_episodes": n,
+        "eval_seed": seed,
+        "success_rate": float(success.mean()),
+        "collision_rate": float((outcome == COLLISION).float().mean()),
+        "timeout_rate": float((outcome == TIMEOUT).float().mean()),
+        "mean_steps": float(st[success].mean()) if success.any() else None,
+        "mean_return": float(returns.mean()),
+        "optimal_steps": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
+        "optimal_steps_per_episode": optimal.tolist(),
+        "steps_per_episode": st.tolist(),
+        "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
+    }
+    if record_env is not None:
+        result["route"] = route
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m hybridq.evaluate",
+        description="Greedy evaluation of a saved run; rewrites RUN_DIR/eval.json.",
+    )
+    parser.add_argument("run_dir", type=Path, help="a run folder containing q_table.pt")
+    parser.add_argument("--episodes", type=int, default=None, help="greedy episodes (default: config)")
+    parser.add_argument("--seed", type=int, default=None, help="mover-phase seed for evaluation")
+    args = parser.parse_args(argv)
+    try:
+        ckpt = load_checkpoint(args.run_dir)
+        cfg = OmegaConf.create(ckpt["config"])
+        table = QTable(*ckpt["q_table"].shape)
+        table.values.copy_(ckpt["q_table"])
+        result = evaluate(cfg, table, episodes=args.episodes, seed=args.seed)
+    except (CheckpointError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    path = args.run_dir / EVAL_JSON
+    previous = json.loads(path.read_text()) if path.exists() else {}
+    keep = {k: previous[k] for k in ("train_seconds", "env_steps", "episodes") if k in previous}
+    write_json(path, {**keep, **result})
+    print(
+        f"success {result['success_rate']:.1%}  collision {result['collision_rate']:.1%}  "
+        f"timeout {result['timeout_rate']:.1%}  mean steps {result['mean_steps']}  "
+        f"optimal {result['optimal_steps']}  ratio {result['optimality_ratio']}"
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""Optimal step counts: 4-connected BFS on static maps, a (cell, time) wavefront with movers.
+
+The evaluation divides an agent's steps by these numbers (SPEC 8). With `turn_moves: true` every
+move to a 4-neighbour costs one tick, so on a static map the optimum is the BFS distance. With
+movers the optimum depends on the episode's mover phases: the wavefront below knows the movers'
+deterministic motion (`scenario.advance_mover`) and applies the tick rules of SPEC 2 exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from hybridq.scenario import HEADING_DELTAS, Cell, Scenario
+
+
+def bfs_distances(blocked: np.ndarray, sources: Iterable[Cell]) -> np.ndarray:
+    """4-connected multi-source BFS: int32 `[H, W]` steps to the nearest source, -1 unreachable.
+
+    Sources outside the grid or on obstacles raise ValueError; an obstacle cell is always -1.
+    """
+    blocked = np.asarray(blocked, dtype=bool)
+    h, w = blocked.shape
+    pw = w + 2
+    # padded flat lists: a blocked border replaces the bounds checks
+    free = np.pad(~blocked, 1, constant_values=False).ravel().tolist()
+    dist = [-1] * len(free)
+    queue: deque[int] = deque()
+    for cell in sources:
+        r, c = int(cell[0]), int(cell[1])
+        if not (0 <= r < h and 0 <= c < w):
+            raise ValueError(f"BFS source {(r, c)} is outside the {h}x{w} grid")
+        if blocked[r, c]:
+            raise ValueError(f"BFS source {(r, c)} is on an obstacle")
+        i = (r + 1) * pw + c + 1
+        if dist[i] < 0:
+            dist[i] = 0
+            queue.append(i)
+    offsets = [dr * pw + dc for dr, dc in HEADING_DELTAS]
+    while queue:
+        i = queue.popleft()
+        d = dist[i] + 1
+        for o in offsets:
+            j = i + o
+            if free[j] and dist[j] < 0:
+                dist[j] = d
+                queue.append(j)
+    return np.asarray(dist, dtype=np.int32).reshape(h + 2, pw)[1:-1, 1:-1].copy()
+
+
+def _default_max_steps(scenario: Scenario, max_steps: int | None) -> int:
+    if max_steps is None:
+        return 4 * scenario.height * scenario.width
+    if max_steps < 0:
+        raise ValueError(f"max_steps must be >= 0, not {max_steps}")
+    return int(max_steps)
+
+
+def _check_phases(scenario: Scenario, along: np.ndarray, direction: np.ndarray) -> None:
+    m = len(scenario.movers)
+    if along.ndim != 2 or along.shape != direction.shape or along.shape[1] != m:
+        raise ValueError(
+            f"along/direction must both have shape [B, {m}] (one column per mover), "
+            f"got {along.shape} and {direction.shape}"
+        )
+    if m == 0:
+        return
+    lo = np.array([mv.lo for mv in scenario.movers])
+    hi = np.array([mv.hi for mv in scenario.movers])
+    bad = (along < lo) | (along > hi)
+    if bad.any():
+        b, k = np.argwhere(bad)[0]
+        raise ValueError(
+            f"mover {k} of episode {b}: along={along[b, k]} outside its patrol [{lo[k]}, {hi[k]}]"
+        )
+    if not np.isin(direction, (-1, 1)).all():
+        raise ValueError("mover directions must be +1 or -1")
+
+
+def optimal_steps_batch(
+    scenario: Scenario,
+    along: np.ndarray | Sequence,
+    direction: np.ndarray | Sequence,
+    max_steps: int | None = None,
+) -> np.ndarray:
+    """Fewest ticks from start to goal for B episodes at once: int64 `[B]`, -1 if unreachable.
+
+    `along`/`direction` are int arrays `[B, M]`: each mover's position along its axis and its
+    direction at t=0 (the episode's phases). Episodes finishing later than `max_steps` (default
+    `4*H*W`) count as unreachable. Runs one wavefront of bool grids `[B, H, W]`: `reach[b]` holds
+    the cells the agent can occupy at tick t without having collided. Each tick dilates it by one
+    4-step (plus waiting), advances the movers and removes the cells SPEC 2 calls collisions.
+    """
+    along = np.asarray(along, dtype=np.int64)
+    direction = np.asarray(direction, dtype=np.int64)
+    if along.ndim == 1 and len(scenario.movers) == 0:
+        along = along.reshape(-1, 0)
+        direction = direction.reshape(-1, 0)
+    _check_phases(scenario, along, direction)
+    limit = _default_max_steps(scenario, max_steps)
+    batch = along.shape[0]
+    result = np.full(batch, -1, dtype=np.int64)
+    if batch == 0:
+        return result
+
+    # The static distance is a lower bound and tells at once whether the goal is reachable at all.
+    static = int(bfs_distances(scenario.blocked, [scenario.start])[scenario.goal])
+    if static < 0 or static > limit:
+        return result
+    if not scenario.movers:
+        result[:] = static
+        return result
+    return _wavefront(scenario, along, direction, limit, result)
+
+
+def _wavefront(
+    scenario: Scenario,
+    along: np.ndarray,
+    direction: np.ndarray,
+    limit: int,
+    result: np.ndarray,
+) -> np.ndarray:
+    h, w = scenario.shape
+    hw = h * w
+    movers = scenario.movers
+    lo = np.array([mv.lo for mv in movers], dtype=np.int64)
+    hi = np.array([mv.hi for mv in movers], dtype=np.int64)
+    is_h = np.array([mv.axis == "h" for mv in movers])
+    fixed = np.array([mv.fixed for mv in movers], dtype=np.int64)
+    # flat cell of mover k at position a: fixed*w + a (axis h) or a*w + fixed (axis v)
+    base = np.where(is_h, fixed * w, fixed)
+    stride = np.where(is_h, 1, w)
+    free = ~scenario.blocked
+    goal = scenario.goal[0] * w + scenario.goal[1]
+
+    # After the first tick every mover cycles with period 2*(hi-lo) (its t=0 state may be a
+    # transient one: at an end, facing outward). So the transfer from tick t to t+1 repeats every
+    # `period` ticks for t >= 1, and if the wavefront at 1 + (k+1)*period is a subset of the one at
+    # 1 + k*period it can only shrink from then on: the goal will never be reached.
+    period = math.lcm(*(max(2 * int(b - a), 1) for a, b in zip(lo, hi, strict=True)))
+
+    active = np.arange(along.shape[0])  # episode ids still searching
+    reach = np.zeros((len(active), h, w), dtype=bool)
+    reach[:, scenario.start[0], scenario.start[1]] = True
+    checkpoint: np.ndarray | None = None
+    old_cells = base + along * stride  # [B, M] flat mover cells at tick t
+
+    for t in range(limit):
+        # movers advance (vectorised advance_mover)
+        step = along + direction
+        ok = (step >= lo) & (step <= hi)
+        direction = np.where(ok, direction, -direction)
+        step = along + direction
+        ok = (step >= lo) & (step <= hi)
+        along = np.where(ok, step, along)
+        new_cells = base + along * stride
+
+        n = len(active)
+        rows = np.repeat(np.arange(n), len(movers)) * hw
+        occupied = np.zeros(n * hw, dtype=bool)
+        occupied[rows + new_cells.ravel()] = True
+        allowed = free & ~occupied.reshape(n, h, w)
+
+        # the candidate cells: stay, or one step along each heading, minus swaps with a mover
+        moved = new_cells - old_cells  # +-1 (axis h) or +-w (axis v), or 0 when it stayed
+        nxt = reach.copy()
+        for dr, dc in HEADING_DELTAS:
+            shifted = np.zeros_like(reach)
+            shifted[:, max(dr, 0) : h + min(dr, 0), max(dc, 0) : w + min(dc, 0)] = reach[
+                :, max(-dr, 0) : h + min(-dr, 0), max(-dc, 0) : w + min(-dc, 0)
+            ]
+            # stepping by (dr, dc) into y swaps with a mover going from y to y - (dr, dc)
+            swapping = moved == -(dr * w + dc)
+            if swapping.any():
+                swap = np.zeros(n * hw, dtype=bool)
+                swap[(rows.reshape(n, -1) + old_cells)[swapping]] = True
+                shifted &= ~swap.reshape(n, h, w)
+            nxt |= shifted
+        reach = nxt & allowed
+        old_cells = new_cells
+
+        done = reach.reshape(n, hw)[:, goal]
+        dead = ~reach.reshape(n, hw).any(axis=1)
+        if t % period == 0:  # reach now holds tick t + 1 = 1 + k * period
+            if checkpoint is not None:
+                dead |= ~(reach & ~checkpoint).reshape(n, hw).any(axis=1)
+            checkpoint = reach.copy()
+        if done.any():
+            result[active[done]] = t + 1
+        finished = done | dead
+        if finished.all():
+            break
+        if finished.any():
+            keep = ~finished
+            active, reach, along, direction = (
+                active[keep],
+                reach[keep],
+                along[keep],
+                direction[keep],
+            )
+            old_cells = old_cells[keep]
+            if checkpoint is not None:
+                checkpoint = checkpoint[keep]
+    return result
+
+
+def optimal_steps(
+    scenario: Scenario,
+    mover_state: Sequence[tuple[int, int]] | None = None,
+    max_steps: int | None = None,
+) -> int | None:
+    """Fewest ticks from start to goal, or None if not reachable within `max_steps`.
+
+    Without movers this is the 4-connected BFS distance. With movers it is a search over
+    (cell, time) that knows the movers' motion, allows waiting and obeys SPEC 2's collision rules
+    (see `optimal_steps_batch`). `mover_state` is one `(along, direction)` per mover at t=0;
+    by default each mover's configured `start` and `direction`.
+    """
+    if mover_state is None:
+        mover_state = [(mv.start, mv.direction) for mv in scenario.movers]
+    if len(mover_state) != len(scenario.movers):
+        raise ValueError(
+            f"mover_state has {len(mover_state)} entries, the scenario has "
+            f"{len(scenario.movers)} movers"
+        )
+    along = np.array([[int(a) for a, _ in mover_state]], dtype=np.int64).reshape(1, -1)
+    direction = np.array([[int(d) for _, d in mover_state]], dtype=np.int64).reshape(1, -1)
+    steps = int(optimal_steps_batch(scenario, along, direction, max_steps)[0])
+    return None if steps < 0 else steps
