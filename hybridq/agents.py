@@ -46,12 +46,16 @@ class Agent:
         table: QTable,
         *,
         danger_threshold: int = 1,
+        danger_source: str = "any",
         learn_guided: bool = False,
     ) -> None:
         self.world = world
         self.encoder = encoder
         self.table = table
         self.danger_threshold = int(danger_threshold)
+        if danger_source not in ("any", "movers"):
+            raise ValueError(f"danger_source must be 'any' or 'movers', not {danger_source!r}")
+        self.danger_source = danger_source
         self.learn_guided = bool(learn_guided)
 
     def encode(self, obs: Observation) -> torch.Tensor:
@@ -76,6 +80,7 @@ class HybridAgent(Agent):
     elsewhere it follows the direction field (on the path: toward the next node; off it: the
     free-space rule baked into the field). Guided ticks do not learn unless `learn_guided`.
     Cells where the field has no heading (cut off from the path) fall back to the table.
+    With `danger_source="movers"` only readings the static map does not explain count.
     """
 
     name = "hybrid"
@@ -84,7 +89,8 @@ class HybridAgent(Agent):
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
         world = self.world
         wanted = world.wanted_heading[world.frame_offset + obs.cell].long()
-        danger = obs.sensors.amax(1) >= self.danger_threshold
+        readings = obs.sensors if self.danger_source == "any" else world.mover_danger(obs)
+        danger = readings.amax(1) >= self.danger_threshold
         guided = ~danger & (wanted >= 0)
         if world.actions == "relative5":
             toward = _RELATIVE_TOWARD[(wanted - obs.heading) % 4]

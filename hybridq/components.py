@@ -77,6 +77,7 @@ def build(
         encoder,
         table,
         danger_threshold=cfg.agent.danger_threshold,
+        danger_source=cfg.agent.get("danger_source", "any"),
         learn_guided=cfg.agent.learn_guided,
     )
     shapes = [(s.height, s.width, s.occupied) for s in scenarios]

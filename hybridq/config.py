@@ -43,6 +43,7 @@ FEATURE_NAMES = (
 ACTION_SETS = ("relative5", "absolute6")
 REWARD_SCHEMES = ("unit", "area", "unit_guided")
 FREE_SPACE_RULES = ("nearest_node", "rejoin")
+DANGER_SOURCES = ("any", "movers")
 MOVER_PHASES = ("random", "fixed")
 MOVER_AXES = ("h", "v")
 MOVER_DIRECTIONS = (1, -1)
@@ -106,6 +107,9 @@ class AgentConfig:
     eps_end: float = 0.05
     episodes: int = 10000
     danger_threshold: int = 1  # hybrid: max(sensors) >= this -> Q-table (regions uses 2)
+    # which readings count as danger: any (the report) | movers (readings the known static map
+    # does not explain, i.e. a mover is the first thing a ray hits)
+    danger_source: str = "any"
     free_space: str = "rejoin"  # hybrid: nearest_node (report) | rejoin
     learn_guided: bool = False
     progress_bins: int = 4
@@ -209,6 +213,7 @@ def validate_agent(agent: Any, prefix: str = "agent") -> None:
     _choice(f"{prefix}.actions", _get(agent, "actions"), ACTION_SETS)
     _choice(f"{prefix}.reward", _get(agent, "reward"), REWARD_SCHEMES)
     _choice(f"{prefix}.free_space", _get(agent, "free_space"), FREE_SPACE_RULES)
+    _choice(f"{prefix}.danger_source", _get(agent, "danger_source"), DANGER_SOURCES)
     features = list(_get(agent, "features"))
     if not features:
         names = ", ".join(FEATURE_NAMES)

@@ -58,7 +58,9 @@ def evaluate(
             snap = world.snapshot(record_env)
             snap["action"] = int(decision.actions[record_env])
             snap["guided"] = bool(decision.guided[record_env])
-            snap["on_path"] = bool(world.on_path[world.frame_offset[record_env] + obs.cell[record_env]])
+            snap["on_path"] = bool(
+                world.on_path[world.frame_offset[record_env] + obs.cell[record_env]]
+            )
             route.append(snap)
         res = world.step(decision.actions)
         r = compute_rewards(
@@ -116,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         description="Greedy evaluation of a saved run; rewrites RUN_DIR/eval.json.",
     )
     parser.add_argument("run_dir", type=Path, help="a run folder containing q_table.pt")
-    parser.add_argument("--episodes", type=int, default=None, help="greedy episodes (default: config)")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="greedy episodes (default: config)"
+    )
     parser.add_argument("--seed", type=int, default=None, help="mover-phase seed for evaluation")
     args = parser.parse_args(argv)
     try:

@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.plan",
         description=(
-            "Plan an A* path on a grid map and print it as text (or draw it as a PNG). "
+            "Plan an A* path on a grid map and print it as text (or draw it as a PNG).\n"
             "Coordinates are row,col with row 0 at the top."
         ),
         epilog=(

@@ -132,7 +132,9 @@ class TensorBoardLog:
             self.writer.add_scalar(k, v, step)
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
-        clean = {k: v if isinstance(v, int | float | str | bool) else str(v) for k, v in hparams.items()}
+        clean = {
+            k: v if isinstance(v, int | float | str | bool) else str(v) for k, v in hparams.items()
+        }
         self.writer.add_hparams(clean, {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
 
     def close(self) -> None:

@@ -98,7 +98,7 @@ class Region:
         return self.rows[0] <= r <= self.rows[1] and self.cols[0] <= c <= self.cols[1]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq on an ndarray field would raise; compare by identity
 class Scenario:
     """One world: `blocked[r, c]` is True for static obstacles; one start, one goal."""
 

@@ -255,7 +255,9 @@ def main(cfg: DictConfig) -> float:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
-        print(f"interrupted; resume with: python -m hybridq.train resume={run_dir}", file=sys.stderr)
+        print(
+            f"interrupted; resume with: python -m hybridq.train resume={run_dir}", file=sys.stderr
+        )
         sys.exit(130)
     for line in summary_lines(result, run_dir):
         print(line)

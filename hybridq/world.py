@@ -204,6 +204,17 @@ class World:
         self.on_path = self.frame([f.on_path for f in self.fields], fill=False)
         self.wanted_heading = self.frame([f.heading(free_space) for f in self.fields], fill=-1)
 
+        # Readings the static map alone explains, per (frame cell, heading): [S * F * 4, 3].
+        cells = torch.arange(S * F) % F
+        offsets = torch.arange(S * F) // F * F
+        self.static_sensors = torch.stack(
+            [
+                self.sense(cells, torch.full_like(cells, h), torch.empty(S * F, 0), offsets)
+                for h in range(4)
+            ],
+            dim=1,
+        ).reshape(S * F * 4, 3)
+
         self.start_cell = torch.tensor([self._cell(*s.start) for s in self.scenarios])
         self.goal_cell = torch.tensor([self._cell(*s.goal) for s in self.scenarios])
         self.start_heading = torch.tensor([s.start_heading for s in self.scenarios])
@@ -272,7 +283,8 @@ class World:
     ) -> torch.Tensor:
         """Readings `[B, 3]` at (cell, heading) against static obstacles and mover cells."""
         offset = self.frame_offset if frame_offset is None else frame_offset
-        ray = cell.unsqueeze(1) + self._rays[heading]  # [B, 9]
+        # clamp: rays from frame-border cells (only in the static table) would leave the frame
+        ray = (cell.unsqueeze(1) + self._rays[heading]).clamp(0, self.frame_size - 1)
         hit = self.blocked[offset.unsqueeze(1) + ray]
         if movers.shape[1]:
             hit = hit | (ray.unsqueeze(2) == movers.unsqueeze(1)).any(2)
@@ -418,6 +430,11 @@ class World:
             else:
                 raise KeyError(f"unknown feature {name!r}")
         return out
+
+    def mover_danger(self, obs: Observation) -> torch.Tensor:
+        """Readings `[B, 3]` where a mover is the first thing the ray hits (0 elsewhere)."""
+        static = self.static_sensors[(self.frame_offset + obs.cell) * 4 + obs.heading]
+        return torch.where(obs.sensors > static, obs.sensors, 0)
 
     def relative_wanted_heading(self, obs: Observation) -> torch.Tensor:
         """Direction field's heading relative to the robot: 0 ahead, 1 left, 2 behind, 3 right."""

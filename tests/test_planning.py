@@ -546,6 +546,37 @@ def test_field_on_shipped_maps(name: str):
     assert optimal_steps(scenario) == len(direction_field(scenario).path) - 1
 
 
+ENV_CONFIGS = sorted((REPO / "conf/env").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("config", ENV_CONFIGS or [None], ids=lambda p: p.stem if p else "none")
+def test_optimal_steps_on_configured_envs(config: Path | None):
+    """The env configs' movers on the shipped maps: batch == brute force on a few phases."""
+    yaml = pytest.importorskip("yaml")
+    if config is None:
+        pytest.skip("conf/env/*.yaml not written yet")
+    cfg = yaml.safe_load(config.read_text())
+    if cfg.get("map") not in SHIPPED:
+        pytest.skip(f"{config.name}: not a shipped map")
+    try:
+        scenario = load_scenario(cfg["map"], movers=cfg.get("movers") or [])
+    except MapError as exc:
+        pytest.skip(f"{config.name} does not load: {exc}")
+    rng = np.random.default_rng(0)
+    m = len(scenario.movers)
+    along = np.array([rng.integers(mv.lo, mv.hi + 1, 50) for mv in scenario.movers]).T
+    along = along.reshape(50, m)
+    direction = rng.choice([-1, 1], size=(50, m))
+    steps = optimal_steps_batch(scenario, along, direction)
+    static = len(direction_field(scenario).path) - 1
+    assert (steps >= static).all()
+    max_steps = 4 * scenario.height * scenario.width
+    for b in range(3):
+        phases = list(zip(along[b].tolist(), direction[b].tolist(), strict=True))
+        expected = brute_force_steps(scenario, phases, max_steps)
+        assert steps[b] == (-1 if expected is None else expected)
+
+
 def test_stack_fields_pads():
     small = direction_field(make_scenario(np.zeros((2, 3), dtype=bool), (0, 0), (1, 2)))
     large = direction_field(make_scenario(np.zeros((3, 4), dtype=bool), (2, 0), (0, 3)))

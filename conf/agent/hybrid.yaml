@@ -24,6 +24,12 @@ eps_start: null          # null: 1.0, or 0.8 when the env has movers (SPEC 7)
 eps_end: 0.05            # the report names no final epsilon for Part 2: 0.05 (SPEC 7)
 episodes: 10000          # episodes of the epsilon decay and of training (report: N = 10000)
 danger_threshold: 1      # max(sensors) >= this -> act from the Q-table (Algorithm 3: s(ps) >= 1)
+# Which readings count as danger. The report: any (walls and machines too). Default: movers, i.e.
+# only readings the known static map does not explain (a mover is the first thing a ray hits).
+# Measured on dynamic35 (10000 episodes, seed 0, 100 greedy episodes): any -> 0% success (the
+# table, position-free, steers the whole route through the narrow aisles and learns to shuttle
+# back into guided cells); movers -> 100% success, 0% collisions, 70.5 steps vs 64.9 optimal.
+danger_source: movers
 # Free-space rule: the report's is nearest_node (action of the nearest path node, Euclidean);
 # rejoin takes a shortest route back to the nearest path node. This default may change after
 # measurement (SPEC 9); the report's rule stays runnable via experiment=report_*_hybrid.

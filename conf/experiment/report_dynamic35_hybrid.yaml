@@ -24,6 +24,7 @@ agent:
   eps_end: 0.05           # the report names no final epsilon here: 0.05 (SPEC 7)
   episodes: 10000         # table 4.7: N = 10000
   danger_threshold: 1     # Algorithm 3: s(ps) >= 1 -> Q-table
+  danger_source: any      # Algorithm 3: every reading counts (walls, machines, movers)
   free_space: nearest_node  # report 3.7.6: action of the nearest path node (Euclidean)
   learn_guided: false     # Algorithm 3: guided ticks get reward 0, no update
   progress_bins: 4        # the report names no bin count for "distance completed"

@@ -90,9 +90,11 @@ def optimal_steps_batch(
 
     `along`/`direction` are int arrays `[B, M]`: each mover's position along its axis and its
     direction at t=0 (the episode's phases). Episodes finishing later than `max_steps` (default
-    `4*H*W`) count as unreachable. Runs one wavefront of bool grids `[B, H, W]`: `reach[b]` holds
-    the cells the agent can occupy at tick t without having collided. Each tick dilates it by one
-    4-step (plus waiting), advances the movers and removes the cells SPEC 2 calls collisions.
+    `4*H*W`) count as unreachable. Runs one wavefront of bool grids over all episodes: `reach[b]`
+    holds the cells the agent can occupy at tick t without having collided. Each tick dilates it
+    by one 4-step (plus waiting), advances the movers and removes the cells SPEC 2 calls
+    collisions. About 20 ms for 200 episodes on a 35x35 map with 6 movers; episodes the movers
+    make unreachable forever may run all `max_steps` ticks (about 0.3 ms per tick for 200).
     """
     along = np.asarray(along, dtype=np.int64)
     direction = np.asarray(direction, dtype=np.int64)
@@ -124,17 +126,23 @@ def _wavefront(
     result: np.ndarray,
 ) -> np.ndarray:
     h, w = scenario.shape
-    hw = h * w
+    # Cells live in the grid padded by a blocked border, flattened: a 4-step is a flat offset and
+    # the border (blocked in `free`) absorbs steps that would leave the grid or wrap a row.
+    pw = w + 2
+    size = (h + 2) * pw
+    offsets = np.array([dr * pw + dc for dr, dc in HEADING_DELTAS])
+    free = np.pad(~scenario.blocked, 1, constant_values=False).ravel()
+    goal = (scenario.goal[0] + 1) * pw + scenario.goal[1] + 1
+    start = (scenario.start[0] + 1) * pw + scenario.start[1] + 1
+
     movers = scenario.movers
     lo = np.array([mv.lo for mv in movers], dtype=np.int64)
     hi = np.array([mv.hi for mv in movers], dtype=np.int64)
     is_h = np.array([mv.axis == "h" for mv in movers])
     fixed = np.array([mv.fixed for mv in movers], dtype=np.int64)
-    # flat cell of mover k at position a: fixed*w + a (axis h) or a*w + fixed (axis v)
-    base = np.where(is_h, fixed * w, fixed)
-    stride = np.where(is_h, 1, w)
-    free = ~scenario.blocked
-    goal = scenario.goal[0] * w + scenario.goal[1]
+    # padded flat cell of mover k at position a along its axis
+    base = np.where(is_h, (fixed + 1) * pw + 1, pw + fixed + 1)
+    stride = np.where(is_h, 1, pw)
 
     # After the first tick every mover cycles with period 2*(hi-lo) (its t=0 state may be a
     # transient one: at an end, facing outward). So the transfer from tick t to t+1 repeats every
@@ -143,8 +151,8 @@ def _wavefront(
     period = math.lcm(*(max(2 * int(b - a), 1) for a, b in zip(lo, hi, strict=True)))
 
     active = np.arange(along.shape[0])  # episode ids still searching
-    reach = np.zeros((len(active), h, w), dtype=bool)
-    reach[:, scenario.start[0], scenario.start[1]] = True
+    reach = np.zeros((len(active), size), dtype=bool)
+    reach[:, start] = True
     checkpoint: np.ndarray | None = None
     old_cells = base + along * stride  # [B, M] flat mover cells at tick t
 
@@ -157,36 +165,42 @@ def _wavefront(
         ok = (step >= lo) & (step <= hi)
         along = np.where(ok, step, along)
         new_cells = base + along * stride
-
         n = len(active)
-        rows = np.repeat(np.arange(n), len(movers)) * hw
-        occupied = np.zeros(n * hw, dtype=bool)
-        occupied[rows + new_cells.ravel()] = True
-        allowed = free & ~occupied.reshape(n, h, w)
+        row_start = (np.arange(n) * size)[:, None]  # [n, 1] offset of each episode's row
 
-        # the candidate cells: stay, or one step along each heading, minus swaps with a mover
-        moved = new_cells - old_cells  # +-1 (axis h) or +-w (axis v), or 0 when it stayed
+        # dilate: stay, or one step along each heading
         nxt = reach.copy()
-        for dr, dc in HEADING_DELTAS:
-            shifted = np.zeros_like(reach)
-            shifted[:, max(dr, 0) : h + min(dr, 0), max(dc, 0) : w + min(dc, 0)] = reach[
-                :, max(-dr, 0) : h + min(-dr, 0), max(-dc, 0) : w + min(-dc, 0)
-            ]
-            # stepping by (dr, dc) into y swaps with a mover going from y to y - (dr, dc)
-            swapping = moved == -(dr * w + dc)
-            if swapping.any():
-                swap = np.zeros(n * hw, dtype=bool)
-                swap[(rows.reshape(n, -1) + old_cells)[swapping]] = True
-                shifted &= ~swap.reshape(n, h, w)
-            nxt |= shifted
-        reach = nxt & allowed
+        for o in offsets:
+            if o > 0:
+                nxt[:, o:] |= reach[:, :-o]
+            else:
+                nxt[:, :o] |= reach[:, -o:]
+
+        # Swaps are collisions: a mover going y -> x forbids the agent's step x -> y. Only the
+        # movers' old cells y are affected, so recompute reach there from the allowed neighbours.
+        swapped = new_cells != old_cells
+        if swapped.any():
+            flat = reach.reshape(-1)
+            y = (row_start + old_cells)[swapped]
+            x = (row_start + new_cells)[swapped]
+            cells, inverse = np.unique(y, return_inverse=True)
+            # the agent enters y from z_k = y - offsets[k]; banned where z_k is the mover's new cell
+            banned = np.zeros((len(cells), 4), dtype=bool)
+            banned[inverse, np.argmax(offsets == (y - x)[:, None], axis=1)] = True
+            value = flat[cells] | (flat[cells[:, None] - offsets] & ~banned).any(axis=1)
+            nxt.reshape(-1)[cells] = value
+
+        # collisions: walls/obstacles, and the movers' new cells
+        nxt &= free
+        nxt.reshape(-1)[(row_start + new_cells).ravel()] = False
+        reach = nxt
         old_cells = new_cells
 
-        done = reach.reshape(n, hw)[:, goal]
-        dead = ~reach.reshape(n, hw).any(axis=1)
+        done = reach[:, goal]
+        dead = ~reach.any(axis=1)
         if t % period == 0:  # reach now holds tick t + 1 = 1 + k * period
             if checkpoint is not None:
-                dead |= ~(reach & ~checkpoint).reshape(n, hw).any(axis=1)
+                dead |= ~(reach & ~checkpoint).any(axis=1)
             checkpoint = reach.copy()
         if done.any():
             result[active[done]] = t + 1
