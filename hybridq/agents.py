@@ -22,7 +22,7 @@ AGENTS = ("q", "hybrid", "regions")
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])
-# absolute6 action that moves along an absolute heading: east right, north up, west left, south down.
+# absolute6 action moving along an absolute heading: east right, north up, west left, south down.
 _ABSOLUTE_TOWARD = torch.tensor([3, 0, 2, 1])
 
 

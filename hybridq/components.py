@@ -1,4 +1,4 @@
-"""Builds a run's parts from its config: scenarios, world, state encoder, Q-table, agent, rewards."""
+"""Builds a run's parts from its config: scenarios, world, encoder, Q-table, agent, rewards."""
 
 from __future__ import annotations
 

@@ -62,7 +62,9 @@ def load_checkpoint(path: Path) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many types for truncated/corrupt files
-        raise CheckpointError(f"{path}: corrupt or truncated checkpoint ({type(exc).__name__})")
+        raise CheckpointError(
+            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__})"
+        ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a hybridq checkpoint (format {CHECKPOINT_FORMAT})")
     return payload
