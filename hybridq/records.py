@@ -22,6 +22,8 @@ from hybridq.outcomes import OUTCOME_NAMES
 CHECKPOINT = "q_table.pt"
 EPISODES_CSV = "episodes.csv"
 EVAL_JSON = "eval.json"
+CURVES_CSV = "curves.csv"  # the TensorBoard scalars, one row per logging point
+ROUTE_JSON = "route.json"  # one greedy evaluation episode, tick by tick (env 0)
 CHECKPOINT_FORMAT = 1
 
 
@@ -107,6 +109,46 @@ class EpisodeLog:
 
     def close(self) -> None:
         self._file.close()
+
+
+class CurveLog:
+    """`curves.csv`: the logged scalars per logging point (x: episodes completed)."""
+
+    def __init__(self, path: Path, resume_at: int | None = None) -> None:
+        self.path = Path(path)
+        self._fields: list[str] | None = None
+        if resume_at is not None and self.path.exists():
+            with self.path.open(newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["episodes"]) <= resume_at]
+            self.path.unlink()
+            self._file = self.path.open("a", newline="")
+            for r in rows:
+                self.write(int(r.pop("episodes")), {k: float(v) for k, v in r.items()})
+        else:
+            self._file = self.path.open("w", newline="")
+
+    def write(self, episodes: int, values: dict[str, float]) -> None:
+        if self._fields is None:
+            self._fields = list(values)
+            self._writer = csv.writer(self._file)
+            if self._file.tell() == 0:
+                self._writer.writerow(["episodes", *self._fields])
+        self._writer.writerow([episodes, *(f"{values[k]:.6g}" for k in self._fields)])
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_curves(path: Path) -> dict[str, list[float]]:
+    """`curves.csv` as columns (floats; `episodes` as ints)."""
+    with Path(path).open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {k: [int(r[k]) if k == "episodes" else float(r[k]) for r in rows] for k in rows[0]}
 
 
 def read_episodes(path: Path) -> dict[str, list]:

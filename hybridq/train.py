@@ -29,9 +29,12 @@ from hybridq.planning import GoalUnreachable
 from hybridq.qtable import TableTooLarge, epsilon_at
 from hybridq.records import (
     CHECKPOINT,
+    CURVES_CSV,
     EPISODES_CSV,
     EVAL_JSON,
+    ROUTE_JSON,
     CheckpointError,
+    CurveLog,
     EpisodeLog,
     TensorBoardLog,
     load_checkpoint,
@@ -105,6 +108,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         )
 
     episodes = EpisodeLog(run_dir / EPISODES_CSV, keep_rows=done_count if cfg.resume else None)
+    curves = CurveLog(run_dir / CURVES_CSV, resume_at=done_count if cfg.resume else None)
     tb = TensorBoardLog(run_dir, purge_step=done_count if cfg.resume else None)
     window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
     bar = tqdm(
@@ -154,26 +158,27 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 sps = (env_steps - steps_at_log) / max(now - t_log, 1e-9)
                 q_delta = (table.values - q_before).abs().mean().item()
                 q_before = table.values.clone()
-                tb.scalars(
-                    done_count,
-                    {
-                        "train/episode_return": window["return"] / n,
-                        "train/episode_length": window["steps"] / n,
-                        "train/success_rate": window["success"] / n,
-                        "train/collision_rate": window["collision"] / n,
-                        "train/q_delta": q_delta,
-                        "train/epsilon": float(epsilon),
-                        "perf/env_steps_per_s": sps,
-                    },
-                )
+                point = {
+                    "train/episode_return": window["return"] / n,
+                    "train/episode_length": window["steps"] / n,
+                    "train/success_rate": window["success"] / n,
+                    "train/collision_rate": window["collision"] / n,
+                    "train/q_delta": q_delta,
+                    "train/epsilon": float(epsilon),
+                    "perf/env_steps_per_s": sps,
+                }
+                tb.scalars(done_count, point)
+                curves.write(done_count, point)
                 bar.set_postfix(success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}")
                 window = dict.fromkeys(window, 0)
                 t_log, steps_at_log = now, env_steps
             if done_count // cfg.checkpoint_every > previous // cfg.checkpoint_every:
                 episodes.flush()
+                curves.flush()
                 checkpoint()
     except KeyboardInterrupt:
         episodes.flush()
+        curves.flush()
         checkpoint()
         tb.close()
         bar.close()
@@ -183,9 +188,11 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     train_seconds += time.perf_counter() - t_start
     t_start = time.perf_counter()  # checkpoint() adds the time since t_start
     episodes.close()
+    curves.close()
     checkpoint()
 
-    result = evaluate(cfg, table)
+    result = evaluate(cfg, table, record_env=0)
+    write_json(run_dir / ROUTE_JSON, result.pop("route"))
     result.update(
         {
             "train_seconds": train_seconds,
