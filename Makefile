@@ -7,10 +7,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: train test lint format bench clean venv
 
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml constraints.txt Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,joblib,submitit]'
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -59,7 +59,32 @@ class Agent:
         self.learn_guided = bool(learn_guided)
 
     def encode(self, obs: Observation) -> torch.Tensor:
-        return self.encoder.encode(self.world.features(obs, self.encoder.features))
+        """State indices `[B]` of an observation: `encoder.encode(world.features(obs, ...))`.
+
+        Computed as one gather of a per-(frame cell, heading) table holding the weighted sum of
+        the cell and heading features, plus the weighted sensor codes (`_state_table`).
+        """
+        fast = self._fast_encoder()
+        if fast is None:
+            return self.encoder.encode(self.world.features(obs, self.encoder.features))
+        table, m_sensors, m_prev = fast
+        key, code, prev = self.world.obs_codes(obs)
+        idx = table.index_select(0, key)
+        if m_sensors:
+            idx.add_(code, alpha=m_sensors)
+        if m_prev:
+            idx.add_(prev, alpha=m_prev)
+        return idx
+
+    def _fast_encoder(self) -> tuple[torch.Tensor, int, int] | None:
+        """(table, sensors multiplier, prev_sensors multiplier), built once per encoder."""
+        enc = self.encoder
+        cached = self.__dict__.get("_fast_enc")
+        if cached is not None and cached[0] is enc:
+            return cached[1]
+        fast = _state_table(self.world, enc) if type(enc) is StateEncoder else None
+        self._fast_enc = (enc, fast)
+        return fast
 
     def act(
         self,
@@ -85,19 +110,35 @@ class HybridAgent(Agent):
 
     name = "hybrid"
 
-    def act(self, obs, states, epsilon, generator) -> Decision:
-        greedy = self.table.epsilon_greedy(states, epsilon, generator)
-        world = self.world
-        wanted = world.wanted_heading[world.frame_offset + obs.cell].long()
-        readings = obs.sensors if self.danger_source == "any" else world.mover_danger(obs)
-        danger = readings.amax(1) >= self.danger_threshold
-        guided = ~danger & (wanted >= 0)
+    def __init__(self, world: World, encoder: StateEncoder, table: QTable, **kw) -> None:
+        super().__init__(world, encoder, table, **kw)
+        # Baked guidance. Per key (frame cell, heading): 64 * t + static code, t = 0 where the
+        # field has no heading, else 1 + the action toward it. Per (sensor code, that value):
+        # the guided action, or -1 where the agent is in danger or has no guidance.
+        wanted = world.wanted_heading.long().repeat_interleave(4)
+        heading = torch.arange(wanted.numel()) % 4
         if world.actions == "relative5":
-            toward = _RELATIVE_TOWARD[(wanted - obs.heading) % 4]
+            toward = _RELATIVE_TOWARD[(wanted - heading) % 4]
         else:
             toward = _ABSOLUTE_TOWARD[wanted.clamp_min(0)]
-        actions = torch.where(guided, toward, greedy)
-        learn = ~guided | self.learn_guided
+        t = torch.where(wanted >= 0, toward + 1, 0)
+        self._guide_key = t * 64 + _pack3(world.static_sensors)
+        code = torch.arange(64).repeat_interleave(5 * 64)  # index = value + 320 * code
+        value = torch.arange(5 * 64).repeat(64)
+        readings, static = _unpack3(code), _unpack3(value % 64)
+        if self.danger_source == "movers":
+            readings = torch.where(readings > static, readings, 0)
+        danger = readings.amax(1) >= self.danger_threshold
+        self._guide_lut = torch.where(~danger & (value >= 64), value // 64 - 1, -1)
+
+    def act(self, obs, states, epsilon, generator) -> Decision:
+        greedy = self.table.epsilon_greedy(states, epsilon, generator)
+        key, code, _ = self.world.obs_codes(obs)
+        value = self._guide_key.index_select(0, key).add_(code, alpha=320)
+        guide = self._guide_lut.index_select(0, value)
+        guided = guide >= 0
+        actions = torch.where(guided, guide, greedy)
+        learn = torch.ones_like(guided) if self.learn_guided else ~guided
         return Decision(actions, guided, learn, guided)
 
 
@@ -125,15 +166,64 @@ class RegionsAgent(Agent):
             grid[s.blocked] = -1
             grids.append(grid)
         self.region_action = world.frame(grids, fill=-1)
+        # Baked: per key (frame cell, heading) the region action + 1 (0: none); per (sensor
+        # code, that value) the region action, or -1 in danger or outside every region.
+        self._region_key = (self.region_action + 1).repeat_interleave(4)
+        code = torch.arange(64).repeat_interleave(8)  # index = value + 8 * code
+        value = torch.arange(8).repeat(64)
+        danger = _unpack3(code).amax(1) >= self.danger_threshold
+        self._region_lut = torch.where(~danger & (value > 0), value - 1, -1)
 
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
-        region = self.region_action[self.world.frame_offset + obs.cell]
-        danger = obs.sensors.amax(1) >= self.danger_threshold
-        guided = ~danger & (region >= 0)
+        key, code, _ = self.world.obs_codes(obs)
+        region = self._region_lut.index_select(
+            0, self._region_key.index_select(0, key).add_(code, alpha=8)
+        )
+        guided = region >= 0
         actions = torch.where(guided, region, greedy)
         # Algorithm 2 observes the real reward on region ticks too.
         return Decision(actions, guided, torch.ones_like(guided), torch.zeros_like(guided))
+
+
+def _pack3(readings: torch.Tensor) -> torch.Tensor:
+    return readings[:, 0] * 16 + readings[:, 1] * 4 + readings[:, 2]
+
+
+def _unpack3(code: torch.Tensor) -> torch.Tensor:
+    return torch.stack((code // 16, code // 4 % 4, code % 4), dim=1)
+
+
+def _state_table(world: World, encoder: StateEncoder) -> tuple[torch.Tensor, int, int] | None:
+    """Bake an encoder for the world: `encode(obs) = table[key] + ms * sensors + mp * prev`.
+
+    `table[key]` (key = frame offset * 4 + cell * 4 + heading, all frame cells and headings) is
+    the sum over the cell and heading features of value * multiplier, so the state index is
+    exactly `encoder.encode(world.features(obs, encoder.features))`. None when a feature is
+    unknown or a multiplier exceeds int64 (the generic path then raises as it would).
+    """
+    if encoder.num_states - 1 > 2**63 - 1:
+        return None
+    size = len(world.scenarios) * world.frame_size  # every frame cell of every scenario...
+    at = torch.arange(size).repeat_interleave(4)
+    heading = torch.arange(4).repeat(size)  # ...in every heading: the key order
+    none = torch.zeros(size * 4, 3, dtype=torch.int64)
+    obs = Observation(at % world.frame_size, heading, none, none)
+    cell_features = [f for f in encoder.features if f not in ("sensors", "prev_sensors")]
+    try:
+        values = world.features_at(at, obs, cell_features)
+    except KeyError:
+        return None
+    table = torch.zeros(size * 4, dtype=torch.int64)
+    m_sensors = m_prev = 0
+    for f, m in zip(encoder.features, encoder.multipliers, strict=True):
+        if f == "sensors":
+            m_sensors = m
+        elif f == "prev_sensors":
+            m_prev = m
+        else:
+            table += values[f].long() * m
+    return table, m_sensors, m_prev
 
 
 def make_agent(name: str, world: World, encoder: StateEncoder, table: QTable, **kw) -> Agent:

@@ -270,9 +270,13 @@ def validate(cfg: Any) -> None:
         raise ConfigError(
             f"agent.name: 'regions' needs env.regions, but env {_get(env, 'name')!r} lists none"
         )
-    for key in ("num_envs", "num_threads", "log_every", "checkpoint_every"):
+    if _get(agent, "name") == "regions" and _get(agent, "actions") != "absolute6":
+        raise ConfigError(
+            f"agent.actions: 'regions' takes its regions' up/down/left/right actions, so it "
+            f"needs absolute6, not {_get(agent, 'actions')!r}"
+        )
+    for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
         _at_least(key, _get(cfg, key), 1)
-    _at_least("eval_episodes", _get(cfg, "eval_episodes"), 0)
 
 
 def resolved_eps_start(agent_cfg: Any, has_movers: bool) -> float:

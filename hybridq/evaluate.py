@@ -14,13 +14,23 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.components import build
+from hybridq.config import ConfigError, validate
 from hybridq.outcomes import COLLISION, SUCCESS, TIMEOUT
-from hybridq.planning import optimal_steps, optimal_steps_batch
-from hybridq.qtable import QTable
-from hybridq.records import EVAL_JSON, CheckpointError, load_checkpoint, write_json
+from hybridq.planning import GoalUnreachable, optimal_steps, optimal_steps_batch
+from hybridq.qtable import QTable, TableTooLarge
+from hybridq.records import (
+    EVAL_JSON,
+    CheckpointError,
+    check_checkpoint_fits,
+    load_checkpoint,
+    scenario_fingerprint,
+    write_json,
+)
 from hybridq.rewards import compute_rewards
+from hybridq.scenario import MapError
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation draws mover phases from its own stream
 
@@ -112,6 +122,44 @@ def evaluate(
     return result
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not allowed; must be >= 1")
+    return value
+
+
+def load_run(run_dir: Path) -> tuple[DictConfig, QTable]:
+    """The config and Q-table of a run folder, checked against what the config builds now.
+
+    Raises `CheckpointError` for a missing, corrupt or mismatched checkpoint (another encoder,
+    action set or map than its config now gives), and the config/map errors of `build`.
+    """
+    ckpt = load_checkpoint(run_dir)
+    try:
+        cfg = OmegaConf.create(ckpt["config"])
+        validate(cfg)
+    except (ValueError, KeyError, TypeError, OmegaConfBaseException) as exc:
+        raise CheckpointError(f"{run_dir}: checkpoint's config is unusable ({exc})") from None
+    values = ckpt["q_table"]
+    table = QTable(*values.shape)
+    table.values.copy_(values)
+    parts = build(cfg, num_envs=1, table=table)
+    check_checkpoint_fits(
+        ckpt,
+        parts.encoder,
+        scenario_fingerprint(parts.scenarios),
+        parts.world.num_actions,
+        run_dir,
+    )
+    if not bool(torch.isfinite(table.values).all()):
+        raise CheckpointError(f"{run_dir}: checkpoint's Q-table holds inf or NaN values")
+    return cfg, table
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.evaluate",
@@ -119,21 +167,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("run_dir", type=Path, help="a run folder containing q_table.pt")
     parser.add_argument(
-        "--episodes", type=int, default=None, help="greedy episodes (default: config)"
+        "--episodes", type=_positive_int, default=None, help="greedy episodes (default: config)"
     )
     parser.add_argument("--seed", type=int, default=None, help="mover-phase seed for evaluation")
     args = parser.parse_args(argv)
     try:
-        ckpt = load_checkpoint(args.run_dir)
-        cfg = OmegaConf.create(ckpt["config"])
-        table = QTable(*ckpt["q_table"].shape)
-        table.values.copy_(ckpt["q_table"])
+        cfg, table = load_run(args.run_dir)
         result = evaluate(cfg, table, episodes=args.episodes, seed=args.seed)
-    except (CheckpointError, ValueError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (CheckpointError, MapError, ConfigError, GoalUnreachable, TableTooLarge) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     path = args.run_dir / EVAL_JSON
-    previous = json.loads(path.read_text()) if path.exists() else {}
+    try:
+        previous = json.loads(path.read_text()) if path.exists() else {}
+    except (OSError, ValueError):
+        previous = {}  # unreadable: rewritten whole below
+    if not isinstance(previous, dict):
+        previous = {}
     keep = {k: previous[k] for k in ("train_seconds", "env_steps", "episodes") if k in previous}
     write_json(path, {**keep, **result})
     print(

@@ -140,7 +140,8 @@ class QTable:
     # -- action selection --------------------------------------------------------------------
     def greedy(self, states: torch.Tensor) -> torch.Tensor:
         """`argmax_a Q[s, a]` per env, int64 `[B]`; ties go to the lowest action index."""
-        return self.values.index_select(0, states).argmax(dim=1)  # argmax: first maximum
+        # max(dim).indices: the first maximum, like argmax, and faster on CPU for few columns
+        return self.values.index_select(0, states).max(dim=1).indices
 
     def epsilon_greedy(
         self, states: torch.Tensor, epsilon: float | torch.Tensor, generator: torch.Generator
@@ -158,6 +159,8 @@ class QTable:
         # Fixed draw count per call: the generator stream never depends on epsilon or the data.
         u = torch.rand(b, generator=generator, dtype=torch.float32)
         r = torch.randint(0, self.num_actions, (b,), generator=generator)
+        if not isinstance(epsilon, torch.Tensor) and epsilon >= 1.0:
+            return r  # u < 1 always: the table is not read
         return torch.where(u < epsilon, r, self.greedy(states))
 
     # -- learning ----------------------------------------------------------------------------
@@ -193,23 +196,33 @@ class QTable:
         # index_select / index_copy_ / index_fill_ rather than advanced indexing: same result,
         # less per-call overhead on the small [B] index tensors of every tick.
         boot = self.values.index_select(0, next_states).amax(dim=1)  # pre-update table
-        target = rewards.to(self.dtype) + gamma * boot.masked_fill(terminated, 0.0)
-        idx = states * self.num_actions + actions
+        boot.masked_fill_(terminated, 0.0)
+        if gamma != 1.0:  # 1.0 * x == x exactly: skip the multiply
+            boot.mul_(gamma)
+        target = boot.add_(rewards.to(self.dtype))  # = rewards + gamma * boot, in this dtype
+        idx = torch.add(actions, states, alpha=self.num_actions)
         if learn_mask is not None:
             idx = torch.where(learn_mask, idx, self._trash)
         # Sums and counts per flat (s, a); CPU index_add_ on a 1-D tensor adds serially in index
         # order, so the sums (and hence results) are deterministic.
         sums.index_add_(0, idx, target)
-        counts.index_add_(0, idx, torch.ones_like(target))
-        mean_target = sums.index_select(0, idx) / counts.index_select(0, idx)
+        counts.index_add_(0, idx, self._ones(target.shape[0]))
+        mean_target = sums.index_select(0, idx).div_(counts.index_select(0, idx))
         old = flat.index_select(0, idx)
-        # Written out (not lerp) so a plain reference of the formula reproduces it exactly.
-        new = old + alpha * (mean_target - old)
+        # Written out (not lerp) so a plain reference of the formula reproduces it exactly:
+        # new = old + alpha * (mean_target - old), each step rounded in this dtype.
+        new = mean_target.sub_(old).mul_(alpha).add_(old)
         # Duplicate indices write identical values, so the order of the writes cannot matter.
         flat.index_copy_(0, idx, new)
         # Leave the accumulators all-zero again, touching only the entries used: O(B).
         sums.index_fill_(0, idx, 0.0)
         counts.index_fill_(0, idx, 0.0)
+
+    def _ones(self, n: int) -> torch.Tensor:
+        ones = self.__dict__.get("_ones_cache")
+        if ones is None or ones.shape[0] != n:
+            ones = self._ones_cache = torch.ones(n, dtype=self.dtype)
+        return ones
 
     # -- persistence and monitoring ----------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:

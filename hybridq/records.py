@@ -10,14 +10,20 @@ import csv
 import hashlib
 import io
 import json
+import logging
 import os
+import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
 from hybridq.outcomes import OUTCOME_NAMES
+
+_log = logging.getLogger("hybridq.records")
 
 CHECKPOINT = "q_table.pt"
 EPISODES_CSV = "episodes.csv"
@@ -25,24 +31,86 @@ EVAL_JSON = "eval.json"
 CURVES_CSV = "curves.csv"  # the TensorBoard scalars, one row per logging point
 ROUTE_JSON = "route.json"  # one greedy evaluation episode, tick by tick (env 0)
 CHECKPOINT_FORMAT = 1
+TEMP_SUFFIX = ".tmp"
+TENSORBOARD_DIR = "tb"
+# Everything train() writes into a run folder.
+RUN_RECORDS = (EPISODES_CSV, CURVES_CSV, TENSORBOARD_DIR, CHECKPOINT, EVAL_JSON, ROUTE_JSON)
+# What every checkpoint holds (older or foreign files lacking one are refused by load_checkpoint).
+CHECKPOINT_KEYS = ("q_table", "encoder", "config", "fingerprint", "episodes_done")
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable, or does not fit the run."""
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_current_umask()  # what open() would give; mkstemp makes 0600 files
+
+
+@contextmanager
+def atomic_open(path: Path) -> Iterator[BinaryIO]:
+    """A binary file to write that replaces `path` only when the `with` block completes.
+
+    The data goes to a temporary file in `path`'s folder, is fsynced and renamed over `path`:
+    a reader (or a run killed at any instant, even with SIGKILL) sees the old file or the new
+    one, never a mix. An exception in the block leaves `path` untouched and no temporary file
+    (a SIGKILL may leave one: `remove_stale_temp_files` cleans it up on the next resume).
+    """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            os.fchmod(f.fileno(), _FILE_MODE)
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    try:  # make the rename itself durable; not every filesystem allows fsync on a folder
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError:
+        pass
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Replace `path` with `data` atomically (see `atomic_open`)."""
+    with atomic_open(path) as f:
+        f.write(data)
+
+
+def clear_records(run_dir: Path) -> list[str]:
+    """Delete the records of `RUN_RECORDS` from `run_dir` (a fresh run replacing an old one, so
+    that no folder mixes two runs); returns the names removed."""
+    removed = []
+    for name in RUN_RECORDS:
+        p = Path(run_dir) / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+        else:
+            continue
+        removed.append(name)
+    return removed
+
+
+def remove_stale_temp_files(run_dir: Path) -> list[Path]:
+    """Delete temporary files a killed `atomic_write_bytes` left in `run_dir`; returns them."""
+    stale = sorted(Path(run_dir).glob(f".*{TEMP_SUFFIX}"))
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -50,26 +118,79 @@ def write_json(path: Path, obj: Any) -> None:
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
-    buf = io.BytesIO()
-    torch.save({"format": CHECKPOINT_FORMAT, **payload}, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    """`torch.save` the payload (plus the format number) atomically, streamed to disk."""
+    with atomic_open(path) as f:
+        torch.save({"format": CHECKPOINT_FORMAT, **payload}, f)
 
 
 def load_checkpoint(path: Path) -> dict:
+    """The checkpoint of a run folder (or a checkpoint file); `CheckpointError` if it is missing,
+    unreadable (corrupt, truncated, not a torch file) or lacks what a hybridq checkpoint holds.
+
+    Loaded with `weights_only=True`: a checkpoint is tensors and plain containers, so a foreign
+    pickle cannot run code here.
+    """
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no checkpoint (expected {CHECKPOINT} in the run folder)")
+        if not path.is_file():
+            raise CheckpointError(
+                f"{path.parent}: no checkpoint in this run folder (expected {CHECKPOINT}; a run "
+                "writes its first one after checkpoint_every episodes)"
+            )
+    elif not path.exists():
+        raise CheckpointError(f"{path}: no such run folder or checkpoint file")
+    elif not path.is_file():
+        raise CheckpointError(f"{path}: not a run folder or checkpoint file")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for truncated/corrupt files
         raise CheckpointError(
-            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__})"
+            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}); "
+            "delete it to start afresh"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a hybridq checkpoint (format {CHECKPOINT_FORMAT})")
+    missing = [k for k in CHECKPOINT_KEYS if k not in payload]
+    if missing:
+        raise CheckpointError(f"{path}: incomplete checkpoint (lacks {', '.join(missing)})")
+    q = payload["q_table"]
+    if not (isinstance(q, torch.Tensor) and q.dim() == 2 and q.is_floating_point()):
+        raise CheckpointError(f"{path}: checkpoint's q_table is not a 2-D float tensor")
     return payload
+
+
+def check_checkpoint_fits(
+    ckpt: dict, encoder, fingerprint: str, num_actions: int, where: str | Path
+) -> None:
+    """Raise `CheckpointError` unless `ckpt` was made for this state encoder, action set and map.
+
+    `encoder` is a `hybridq.encoding.StateEncoder` (compared through its `describe()`),
+    `fingerprint` the `scenario_fingerprint` of the scenarios the run builds now.
+    """
+    saved = ckpt["encoder"]
+    now = encoder.describe()
+    if not isinstance(saved, dict) or (
+        list(saved.get("features", ())),
+        list(saved.get("radices", ())),
+    ) != (now["features"], now["radices"]):
+        have = saved.get("features") if isinstance(saved, dict) else saved
+        raise CheckpointError(
+            f"{where}: checkpoint has another state encoder (features {have}, radices "
+            f"{saved.get('radices') if isinstance(saved, dict) else '?'}; this config: features "
+            f"{now['features']}, radices {now['radices']})"
+        )
+    shape = tuple(ckpt["q_table"].shape)
+    if shape != (now["num_states"], num_actions):
+        raise CheckpointError(
+            f"{where}: checkpoint's Q-table is {shape[0]} x {shape[1]}, this config needs "
+            f"{now['num_states']} x {num_actions} (states x actions)"
+        )
+    if ckpt["fingerprint"] != fingerprint:
+        raise CheckpointError(
+            f"{where}: checkpoint was trained on another map (start, goal, obstacles or movers "
+            "differ; was the map file or env config changed?)"
+        )
 
 
 def scenario_fingerprint(scenarios) -> str:
@@ -81,6 +202,19 @@ def scenario_fingerprint(scenarios) -> str:
     return h.hexdigest()[:16]
 
 
+def _csv_bytes(rows) -> bytes:
+    buf = io.StringIO(newline="")
+    csv.writer(buf).writerows(rows)
+    return buf.getvalue().encode()
+
+
+def _int_or_none(row: list[str]) -> int | None:
+    try:
+        return int(row[0])
+    except (IndexError, ValueError):
+        return None
+
+
 class EpisodeLog:
     """`episodes.csv`: one row per completed episode (index, return, steps, outcome)."""
 
@@ -90,10 +224,15 @@ class EpisodeLog:
         self.path = Path(path)
         if keep_rows is not None and self.path.exists():
             # Resuming: drop rows written after the checkpoint we continue from.
+            # (a killed run may have left a partial last line: it is past keep_rows, so dropped)
             with self.path.open(newline="") as f:
                 rows = list(csv.reader(f))[: keep_rows + 1]
-            with self.path.open("w", newline="") as f:
-                csv.writer(f).writerows(rows)
+            if len(rows) < keep_rows + 1:
+                _log.warning(
+                    "%s: %d episode rows, but the checkpoint is at episode %d; the file misses "
+                    "rows", self.path, max(len(rows) - 1, 0), keep_rows,
+                )  # fmt: skip
+            atomic_write_bytes(self.path, _csv_bytes(rows))
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._file = self.path.open("a", newline="")
         self._writer = csv.writer(self._file)
@@ -105,7 +244,8 @@ class EpisodeLog:
             self._writer.writerow((first_index + k, f"{r:.6g}", n, OUTCOME_NAMES[o]))
 
     def flush(self) -> None:
-        self._file.flush()
+        if not self._file.closed:
+            self._file.flush()
 
     def close(self) -> None:
         self._file.close()
@@ -118,12 +258,19 @@ class CurveLog:
         self.path = Path(path)
         self._fields: list[str] | None = None
         if resume_at is not None and self.path.exists():
+            # Resuming: keep the header and the complete rows up to the checkpoint's episode.
             with self.path.open(newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["episodes"]) <= resume_at]
-            self.path.unlink()
+                header, *rows = list(csv.reader(f)) or [[]]
+            keep = [
+                r
+                for r in rows
+                if len(r) == len(header) and (n := _int_or_none(r)) is not None and n <= resume_at
+            ]
+            atomic_write_bytes(self.path, _csv_bytes([header, *keep] if header else []))
             self._file = self.path.open("a", newline="")
-            for r in rows:
-                self.write(int(r.pop("episodes")), {k: float(v) for k, v in r.items()})
+            if header:
+                self._fields = header[1:]
+                self._writer = csv.writer(self._file)
         else:
             self._file = self.path.open("w", newline="")
 
@@ -136,7 +283,8 @@ class CurveLog:
         self._writer.writerow([episodes, *(f"{values[k]:.6g}" for k in self._fields)])
 
     def flush(self) -> None:
-        self._file.flush()
+        if not self._file.closed:
+            self._file.flush()
 
     def close(self) -> None:
         self._file.close()
@@ -169,7 +317,7 @@ class TensorBoardLog:
     def __init__(self, run_dir: Path, purge_step: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(str(Path(run_dir) / "tb"), purge_step=purge_step)
+        self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD_DIR), purge_step=purge_step)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         for k, v in values.items():
@@ -180,6 +328,9 @@ class TensorBoardLog:
             k: v if isinstance(v, int | float | str | bool) else str(v) for k, v in hparams.items()
         }
         self.writer.add_hparams(clean, {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
+
+    def flush(self) -> None:
+        self.writer.flush()
 
     def close(self) -> None:
         self.writer.flush()

@@ -154,14 +154,23 @@ class Scenario:
 
 
 def _read_text(path: Path) -> str:
-    if not path.is_file():
+    path = Path(path)
+    if not path.exists():
         raise MapError(f"{path}: map file not found")
-    size = path.stat().st_size
-    if size == 0:
-        raise MapError(f"{path}: map file is empty")
-    if size > MAX_MAP_BYTES:
-        raise MapError(f"{path}: map file is {size} bytes, over the {MAX_MAP_BYTES}-byte limit")
-    data = path.read_bytes()
+    if not path.is_file():
+        raise MapError(f"{path}: not a regular file")
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            raise MapError(f"{path}: map file is empty")
+        if size > MAX_MAP_BYTES:
+            raise MapError(f"{path}: map file is {size} bytes, over the {MAX_MAP_BYTES}-byte limit")
+        with path.open("rb") as f:
+            data = f.read(MAX_MAP_BYTES + 1)  # the file may grow after stat
+    except OSError as exc:
+        raise MapError(f"{path}: cannot read the map file ({exc.strerror or exc})") from None
+    if len(data) > MAX_MAP_BYTES:
+        raise MapError(f"{path}: map file is over the {MAX_MAP_BYTES}-byte limit")
     if b"\x00" in data:
         raise MapError(f"{path}: not a text map (binary data)")
     try:

@@ -4,25 +4,46 @@
 Records go to the Hydra run folder: TensorBoard events under `tb/`, `episodes.csv`, the
 checkpoint `q_table.pt` and, after a greedy evaluation, `eval.json`. `resume=RUN_DIR`
 continues a run from its last checkpoint. See `--help` for the config groups.
+
+Reliability (see the README's "When things go wrong"):
+- Bad input (a map, a config value, an override, a checkpoint) ends with one `error:` line on
+  stderr and exit code 2, before the run folder gets any record: records are created only after
+  the config is validated and every part (maps, planner, Q-table) is built.
+- A checkpoint (Q-table, world state, both RNG states, counters) is written atomically every
+  `checkpoint_every` episodes, so a run killed at any instant (even SIGKILL) can be resumed and
+  ends exactly as an uninterrupted run with the same seed would have.
+- Ctrl-C (SIGINT) or SIGTERM stops at the next tick boundary, writes a checkpoint, flushes the
+  records and exits with 130 (143 for SIGTERM); a second Ctrl-C stops at once, keeping the last
+  periodic checkpoint.
+- A Q-value that becomes inf or NaN stops training (exit 3) with the state, action, tick and
+  episode where it happened; the last checkpoint (all finite) is kept.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
+from typing import Any
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import HydraException, MissingConfigException, OverrideParseException
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 from tqdm import tqdm
 
-from hybridq.components import build
-from hybridq.config import ConfigError, validate
-from hybridq.encoding import StateEncoder
+from hybridq.components import Components, build
+from hybridq.config import CONF_DIR, ConfigError, validate
 from hybridq.evaluate import evaluate
 from hybridq.outcomes import COLLISION, SUCCESS
 from hybridq.planning import GoalUnreachable
@@ -37,7 +58,10 @@ from hybridq.records import (
     CurveLog,
     EpisodeLog,
     TensorBoardLog,
+    check_checkpoint_fits,
+    clear_records,
     load_checkpoint,
+    remove_stale_temp_files,
     save_checkpoint,
     scenario_fingerprint,
     write_json,
@@ -47,156 +71,383 @@ from hybridq.scenario import MapError
 
 log = logging.getLogger("hybridq.train")
 USER_ERRORS = (MapError, ConfigError, GoalUnreachable, CheckpointError, TableTooLarge)
+EXIT_USER_ERROR = 2
+EXIT_NON_FINITE = 3
+# What a resumed run must share with its checkpoint to continue it exactly (the other keys, e.g.
+# log_every, eval_episodes, progress_bar, num_threads, may change on resume).
+RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
+
+
+class NonFiniteQ(FloatingPointError):
+    """A Q-value became inf or NaN; the message names the state, action, tick and episode."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM: training stopped at a tick boundary after writing a checkpoint."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def one_line(text: object) -> str:
+    """`text` with its lines joined by "; " (messages end up on one terminal line)."""
+    return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
+
+# --------------------------------------------------------------------------------------------
+# The tick, shared by train() and hybridq.soak
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Finished:
+    """The episodes that ended on one tick, in env order."""
+
+    returns: list[float]
+    steps: list[int]
+    outcomes: list[int]
+
+
+class TrainLoop:
+    """One training tick over all envs: act, step, reward, update, finite check, bookkeeping.
+
+    Holds everything a checkpoint must capture to continue exactly: the world state and RNG,
+    the agent RNG, the running episode returns and the counters (`state_dict`).
+    """
+
+    def __init__(self, cfg: DictConfig, parts: Components) -> None:
+        self.parts = parts
+        self.world, self.agent, self.table = parts.world, parts.agent, parts.table
+        self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
+        self.generator = torch.Generator().manual_seed(int(cfg.seed))
+        self.obs = self.world.reset()
+        self.states = self.agent.encode(self.obs)
+        self.episode_return = torch.zeros(self.world.num_envs)
+        self.ticks = 0
+        self.env_steps = 0
+        self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
+
+    def tick(self, epsilon: float) -> Finished | None:
+        world, agent, table = self.world, self.agent, self.table
+        decision = agent.act(self.obs, self.states, epsilon, self.generator)
+        res = world.step(decision.actions)
+        reward = compute_rewards(
+            self.parts.rewards, world.scenario_of_env, res.outcome, res.collided,
+            decision.guided_reward,
+        )  # fmt: skip
+        next_states = agent.encode(res.next_obs)
+        table.update(
+            self.states, decision.actions, reward, next_states, res.terminated, decision.learn,
+            self.alpha, self.gamma,
+        )  # fmt: skip
+        # Finite check of the table rows of this tick's states (they hold the entries it wrote):
+        # one gather, one sum, one sync, ~5 us on 256 envs against a ~500 us tick (dynamic35).
+        rows = table.values.index_select(0, self.states)
+        if not math.isfinite(float(rows.sum())):
+            self._non_finite(rows, decision.actions, reward, res.episode_steps)
+        self.episode_return += reward
+        self.env_steps += world.num_envs
+        self.ticks += 1
+        self.obs = res.obs
+        done = res.done
+        if not bool(done.any()):
+            self.states = next_states
+            return None
+        self.states = agent.encode(self.obs)
+        ended = done.nonzero().squeeze(1)
+        finished = Finished(
+            self.episode_return[ended].tolist(),
+            res.episode_steps[ended].tolist(),
+            res.outcome[ended].tolist(),
+        )
+        self.episode_return[done] = 0.0
+        self.episodes_ended += len(finished.returns)
+        return finished
+
+    def _non_finite(self, rows, actions, reward, episode_steps) -> None:
+        """Raise `NonFiniteQ` naming the first env whose state's Q-values went inf/NaN."""
+        where = f"on training tick {self.ticks + 1}"
+        bad = ~torch.isfinite(rows)
+        if not bool(bad.any()):  # all finite, but their float32 sum overflowed: diverging
+            raise NonFiniteQ(
+                f"Q-values of magnitude {float(rows.abs().max()):g} {where} "
+                f"({self.episodes_ended} episodes completed): the table diverges; check "
+                "agent.alpha, agent.gamma and the reward scheme"
+            )
+        env = int(bad.any(1).nonzero()[0, 0])
+        state, action = int(self.states[env]), int(actions[env])
+        if not bool(bad[env, action]):  # another action of that state (not written now)
+            action = int(bad[env].nonzero()[0, 0])
+        described = ", ".join(f"{k}={v}" for k, v in self.parts.encoder.decode(state).items())
+        names = self.world.action_names
+        action_name = names[action] if action < len(names) else "?"
+        raise NonFiniteQ(
+            f"Q-value became {float(rows[env, action])} at state {state} ({described}), action "
+            f"{action} ({action_name}) {where} (env {env}, step {int(episode_steps[env])} of "
+            f"its episode, {self.episodes_ended} episodes completed; reward "
+            f"{float(reward[env]):g}); check agent.alpha, agent.gamma and the reward scheme"
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "world_state": self.world.state.clone().__dict__,
+            "world_rng": self.world.generator.get_state(),
+            "agent_rng": self.generator.get_state(),
+            "episode_return": self.episode_return.clone(),
+            "env_steps": self.env_steps,
+            "ticks": self.ticks,
+        }
+
+    def load_state_dict(self, ckpt: dict[str, Any], where: str | Path) -> None:
+        try:
+            state = type(self.world.state)(**ckpt["world_state"])
+            ret = ckpt["episode_return"]
+            want = (self.world.num_envs,)
+            if tuple(state.cell.shape) != want or tuple(ret.shape) != want:
+                raise ValueError(f"{tuple(state.cell.shape)} envs, this config has {want}")
+            self.world.generator.set_state(ckpt["world_rng"])
+            self.generator.set_state(ckpt["agent_rng"])
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise CheckpointError(
+                f"{where}: checkpoint's world state does not fit this run ({one_line(exc)})"
+            ) from None
+        self.world.state = state
+        self.episode_return = ret.clone()
+        self.env_steps = int(ckpt["env_steps"])
+        self.ticks = int(ckpt.get("ticks", self.env_steps // self.world.num_envs))
+        self.episodes_ended = int(ckpt["episodes_done"])
+        self.obs = self.world.observation()
+        self.states = self.agent.encode(self.obs)
+
+
+# --------------------------------------------------------------------------------------------
+# Signals
+# --------------------------------------------------------------------------------------------
+
+
+class _StopFlag:
+    """Signal handler: the first SIGINT/SIGTERM asks the loop to stop at the next tick boundary;
+    a second SIGINT interrupts at once."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self, signum: int, frame: object) -> None:
+        if self.signum is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[_StopFlag]:
+    """Install `_StopFlag` for SIGINT and SIGTERM (main thread only), restore on exit."""
+    flag = _StopFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = {s: signal.signal(s, flag) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------
+
+
+def _diff(a: Any, b: Any, prefix: str) -> list[str]:
+    """Keys where two plain configs differ, as `key: a vs b`."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in list(a) + [k for k in b if k not in a]:
+            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            d
+            for k, (x, y) in enumerate(zip(a, b, strict=True))
+            for d in _diff(x, y, f"{prefix}[{k}]")
+        ]
+    return [] if a == b else [f"{prefix}: {a!r} in the checkpoint, {b!r} here"]
+
+
+def check_same_run(saved: dict, cfg: DictConfig, where: str | Path) -> None:
+    """Raise `CheckpointError` if `cfg` differs from the checkpoint's config in `RUN_IDENTITY`."""
+    now = OmegaConf.to_container(cfg, resolve=True)
+    diffs = [d for key in RUN_IDENTITY for d in _diff(saved.get(key), now.get(key), key)]
+    if diffs:
+        more = f" (and {len(diffs) - 3} more)" if len(diffs) > 3 else ""
+        raise CheckpointError(
+            f"{where}: checkpoint is from another run config: {'; '.join(diffs[:3])}{more}; "
+            f"`python -m hybridq.train resume={where}` alone continues the run as it was started"
+        )
+
+
+def _build(cfg: DictConfig) -> Components:
+    try:
+        return build(cfg)
+    except GoalUnreachable as exc:
+        raise GoalUnreachable(f"env {cfg.env.name} (map {cfg.env.map}): {exc}") from None
 
 
 def train(cfg: DictConfig, run_dir: Path) -> dict:
-    """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics."""
+    """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics.
+
+    With `cfg.resume` (a run folder), continue from its checkpoint; `cfg` must match the
+    checkpoint's config in `RUN_IDENTITY`. Raises one of `USER_ERRORS` for bad input before
+    anything is written to `run_dir`, `NonFiniteQ` if a Q-value becomes inf/NaN, and
+    `KeyboardInterrupt` (`Interrupted` after a clean stop with a checkpoint) on Ctrl-C.
+    """
     validate(cfg)
+    ckpt = load_checkpoint(Path(cfg.resume)) if cfg.resume else None
     torch.set_num_threads(int(cfg.num_threads))
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    parts = build(cfg)
-    world, agent, table = parts.world, parts.agent, parts.table
+    parts = _build(cfg)
+    world, table = parts.world, parts.table
     a = cfg.agent
     total, B = int(a.episodes), world.num_envs
-    generator = torch.Generator().manual_seed(int(cfg.seed))
     fingerprint = scenario_fingerprint(parts.scenarios)
+    loop = TrainLoop(cfg, parts)
+    done_count, train_seconds = 0, 0.0
+    window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
+    q_before = table.values.clone()
+    if ckpt is not None:
+        where = Path(cfg.resume)
+        check_checkpoint_fits(ckpt, parts.encoder, fingerprint, world.num_actions, where)
+        check_same_run(ckpt["config"], cfg, where)
+        loop.load_state_dict(ckpt, where)
+        table.values.copy_(ckpt["q_table"])
+        q_before = ckpt.get("q_before", q_before)
+        done_count = int(ckpt["episodes_done"])
+        train_seconds = float(ckpt.get("train_seconds", 0.0))
+        window.update(ckpt.get("window", {}))
+        log.info("resumed from %s at episode %d", cfg.resume, done_count)
     log.info(
         "%s on %s: %d envs, %d states x %d actions, Q-table %.1f MiB",
         a.name, cfg.env.name, B, parts.encoder.num_states, world.num_actions,
         table.nbytes / 2**20,
     )  # fmt: skip
 
-    obs = world.reset()
-    episode_return = torch.zeros(B)
-    done_count, env_steps, train_seconds = 0, 0, 0.0
-    q_before = table.values.clone()
-    if cfg.resume:
-        ckpt = load_checkpoint(Path(cfg.resume))
-        if StateEncoder.from_description(ckpt["encoder"]) != parts.encoder:
-            raise CheckpointError(f"{cfg.resume}: checkpoint has another state encoder")
-        if ckpt["fingerprint"] != fingerprint:
-            raise CheckpointError(f"{cfg.resume}: checkpoint was trained on another map")
-        table.values.copy_(ckpt["q_table"])
-        q_before = ckpt["q_before"]
-        world.state = type(world.state)(**ckpt["world_state"])
-        world.generator.set_state(ckpt["world_rng"])
-        generator.set_state(ckpt["agent_rng"])
-        episode_return = ckpt["episode_return"]
-        done_count, env_steps = ckpt["episodes_done"], ckpt["env_steps"]
-        train_seconds = ckpt["train_seconds"]
-        obs = world.observation()
-        log.info("resumed from %s at episode %d", cfg.resume, done_count)
+    # Everything is validated and built: from here on the run folder gets records.
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for stale in remove_stale_temp_files(run_dir):
+        log.info("removed %s (left by a killed checkpoint write)", stale.name)
+    resuming = ckpt is not None
+    if not resuming:
+        replaced = clear_records(run_dir)
+        if replaced:
+            log.warning("%s: replaced the records of an earlier run: %s", run_dir, replaced)
+    episodes = EpisodeLog(run_dir / EPISODES_CSV, keep_rows=done_count if resuming else None)
+    curves = CurveLog(run_dir / CURVES_CSV, resume_at=done_count if resuming else None)
+    # purge_step: hide TensorBoard points a killed run logged after its checkpoint
+    tb = TensorBoardLog(run_dir, purge_step=done_count + 1 if resuming else None)
 
     def checkpoint() -> None:
+        if not bool(torch.isfinite(table.values).all()):  # never replace a good checkpoint
+            raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {done_count}")
+        episodes.flush()
+        curves.flush()
+        tb.flush()
         save_checkpoint(
             run_dir / CHECKPOINT,
             {
-                "q_table": table.values.clone(),
+                "q_table": table.values,
                 "encoder": parts.encoder.describe(),
                 "config": OmegaConf.to_container(cfg, resolve=True),
                 "fingerprint": fingerprint,
                 "episodes_done": done_count,
-                "env_steps": env_steps,
                 "train_seconds": train_seconds + time.perf_counter() - t_start,
-                "world_state": world.state.clone().__dict__,
-                "world_rng": world.generator.get_state(),
-                "agent_rng": generator.get_state(),
-                "episode_return": episode_return.clone(),
-                "q_before": q_before.clone(),
+                "q_before": q_before,
+                "window": dict(window),
+                **loop.state_dict(),
             },
         )
 
-    episodes = EpisodeLog(run_dir / EPISODES_CSV, keep_rows=done_count if cfg.resume else None)
-    curves = CurveLog(run_dir / CURVES_CSV, resume_at=done_count if cfg.resume else None)
-    tb = TensorBoardLog(run_dir, purge_step=done_count if cfg.resume else None)
-    window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
     bar = tqdm(
         total=total, initial=done_count, unit="ep", disable=not cfg.progress_bar, dynamic_ncols=True
     )
-    states = agent.encode(obs)
+    # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
+    eps_start, eps_end = float(parts.eps_start), float(a.eps_end)
+    log_every, ckpt_every = int(cfg.log_every), int(cfg.checkpoint_every)
     t_start = t_log = time.perf_counter()
-    steps_at_log = env_steps
-    try:
-        while done_count < total:
-            epsilon = epsilon_at(done_count, parts.eps_start, a.eps_end, total)
-            decision = agent.act(obs, states, epsilon, generator)
-            res = world.step(decision.actions)
-            reward = compute_rewards(
-                parts.rewards, world.scenario_of_env, res.outcome, res.collided,
-                decision.guided_reward,
-            )  # fmt: skip
-            next_states = agent.encode(res.next_obs)
-            table.update(
-                states, decision.actions, reward, next_states, res.terminated, decision.learn,
-                a.alpha, a.gamma,
-            )  # fmt: skip
-            episode_return += reward
-            env_steps += B
-            obs = res.obs
-            done = res.done
-            if not bool(done.any()):
-                states = next_states
-                continue
-            states = agent.encode(obs)
-            ended = done.nonzero().squeeze(1)[: total - done_count]
-            rets, lens = episode_return[ended].tolist(), res.episode_steps[ended].tolist()
-            outs = res.outcome[ended].tolist()
-            episode_return[done] = 0.0
-            episodes.write(done_count, rets, lens, outs)
-            window["return"] += sum(rets)
-            window["steps"] += sum(lens)
-            window["n"] += len(rets)
-            window["success"] += outs.count(SUCCESS)
-            window["collision"] += outs.count(COLLISION)
-            previous, done_count = done_count, done_count + len(rets)
-            bar.update(len(rets))
+    steps_at_log = loop.env_steps
+    with stop_on_signals() as stop:
+        try:
+            while done_count < total:
+                if stop.signum is not None:
+                    raise Interrupted(stop.signum)
+                epsilon = epsilon_at(done_count, eps_start, eps_end, total)
+                finished = loop.tick(epsilon)
+                if finished is None:
+                    continue
+                k = min(len(finished.returns), total - done_count)
+                rets, lens, outs = finished.returns[:k], finished.steps[:k], finished.outcomes[:k]
+                episodes.write(done_count, rets, lens, outs)
+                window["return"] += sum(rets)
+                window["steps"] += sum(lens)
+                window["n"] += len(rets)
+                window["success"] += outs.count(SUCCESS)
+                window["collision"] += outs.count(COLLISION)
+                previous, done_count = done_count, done_count + len(rets)
+                bar.update(len(rets))
 
-            if done_count // cfg.log_every > previous // cfg.log_every or done_count >= total:
-                now = time.perf_counter()
-                n = window["n"]
-                sps = (env_steps - steps_at_log) / max(now - t_log, 1e-9)
-                q_delta = (table.values - q_before).abs().mean().item()
-                q_before = table.values.clone()
-                point = {
-                    "train/episode_return": window["return"] / n,
-                    "train/episode_length": window["steps"] / n,
-                    "train/success_rate": window["success"] / n,
-                    "train/collision_rate": window["collision"] / n,
-                    "train/q_delta": q_delta,
-                    "train/epsilon": float(epsilon),
-                    "perf/env_steps_per_s": sps,
-                }
-                tb.scalars(done_count, point)
-                curves.write(done_count, point)
-                bar.set_postfix(success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}")
-                window = dict.fromkeys(window, 0)
-                t_log, steps_at_log = now, env_steps
-            if done_count // cfg.checkpoint_every > previous // cfg.checkpoint_every:
-                episodes.flush()
-                curves.flush()
-                checkpoint()
-    except KeyboardInterrupt:
-        episodes.flush()
-        curves.flush()
-        checkpoint()
-        tb.close()
+                if done_count // log_every > previous // log_every or done_count >= total:
+                    now = time.perf_counter()
+                    n = window["n"]
+                    sps = (loop.env_steps - steps_at_log) / max(now - t_log, 1e-9)
+                    q_delta = (table.values - q_before).abs().mean().item()
+                    q_before = table.values.clone()
+                    point = {
+                        "train/episode_return": window["return"] / n,
+                        "train/episode_length": window["steps"] / n,
+                        "train/success_rate": window["success"] / n,
+                        "train/collision_rate": window["collision"] / n,
+                        "train/q_delta": q_delta,
+                        "train/epsilon": float(epsilon),
+                        "perf/env_steps_per_s": sps,
+                    }
+                    tb.scalars(done_count, point)
+                    curves.write(done_count, point)
+                    bar.set_postfix(success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}")
+                    window = dict.fromkeys(window, 0)
+                    t_log, steps_at_log = now, loop.env_steps
+                if done_count // ckpt_every > previous // ckpt_every:
+                    checkpoint()
+        except Interrupted:
+            checkpoint()
+            tb.close()
+            bar.close()
+            log.warning("interrupted at episode %d; checkpoint written to %s", done_count, run_dir)
+            raise
+        except (KeyboardInterrupt, NonFiniteQ):
+            # mid-tick: the state is not consistent, so the last periodic checkpoint stays
+            episodes.flush()
+            curves.flush()
+            tb.close()
+            bar.close()
+            raise
         bar.close()
-        log.warning("interrupted at episode %d; checkpoint written to %s", done_count, run_dir)
-        raise
-    bar.close()
-    train_seconds += time.perf_counter() - t_start
-    t_start = time.perf_counter()  # checkpoint() adds the time since t_start
-    episodes.close()
-    curves.close()
-    checkpoint()
+        train_seconds += time.perf_counter() - t_start
+        t_start = time.perf_counter()  # checkpoint() adds the time since t_start
+        checkpoint()
+        episodes.close()
+        curves.close()
+        late_signal = stop.signum
+    if late_signal is not None:  # arrived during the last tick: training is complete
+        tb.close()
+        log.warning("interrupted after training; checkpoint written to %s", run_dir)
+        raise Interrupted(late_signal)
 
     result = evaluate(cfg, table, record_env=0)
     write_json(run_dir / ROUTE_JSON, result.pop("route"))
     result.update(
         {
             "train_seconds": train_seconds,
-            "env_steps": env_steps,
+            "env_steps": loop.env_steps,
             "episodes": done_count,
             "agent": a.name,
             "env": cfg.env.name,
@@ -253,23 +504,126 @@ def objective(result: dict, name: str) -> float:
     return math.nan if value is None else float(value)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def _override_key(override: str) -> str:
+    key = override.split("=", 1)[0].lstrip("+~")
+    return key.split("@", 1)[0]
+
+
+def resumed_config(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
+    """The config of `resume=RUN_DIR` on the command line: the checkpoint's config, with the
+    keys this command line overrides taken from `cfg` (so `resume=RUN_DIR` alone continues the
+    run as it was started; an override of a `RUN_IDENTITY` key that disagrees with the
+    checkpoint is then refused by `train`)."""
+    saved = load_checkpoint(Path(cfg.resume))["config"]
+    keys = [_override_key(o) for o in overrides]
+    if any(k.split(".")[0] == "experiment" for k in keys):
+        return cfg  # an experiment sets many keys: take the command line as composed
+    try:
+        merged = OmegaConf.merge(cfg, {k: v for k, v in saved.items() if k != "resume"})
+        for key in keys:
+            if key != "resume":
+                OmegaConf.update(merged, key, OmegaConf.select(cfg, key), merge=False)
+    except OmegaConfBaseException:
+        return cfg  # an older or foreign config: let train() report what differs
+    merged.resume = cfg.resume
+    return merged
+
+
+def _fail(exc: BaseException, code: int) -> None:
+    """Print `error: ...` (one line) to stderr, record it in the run's log file, exit `code`."""
+    message = one_line(exc)
+    record = log.makeRecord(log.name, logging.ERROR, __file__, 0, message, None, None)
+    for handler in logging.getLogger().handlers:  # the file only: stderr gets the line below
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(code)
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> float:
+    try:
+        return _main(cfg)
+    except Exception as exc:
+        exc.raised_in_task = True  # cli() keeps the traceback of errors in the task (bugs)
+        raise
+
+
+def _main(cfg: DictConfig) -> float:
     run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
     try:
+        if cfg.resume:
+            cfg = resumed_config(cfg, HydraConfig.get().overrides.task)
         result = train(cfg, run_dir)
     except USER_ERRORS as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print(
-            f"interrupted; resume with: python -m hybridq.train resume={run_dir}", file=sys.stderr
-        )
-        sys.exit(130)
+        _fail(exc, EXIT_USER_ERROR)
+    except NonFiniteQ as exc:
+        _fail(exc, EXIT_NON_FINITE)
+    except KeyboardInterrupt as exc:
+        signum = getattr(exc, "signum", signal.SIGINT)
+        if (run_dir / CHECKPOINT).is_file():
+            hint = f"resume with: python -m hybridq.train resume={run_dir}"
+        else:
+            hint = "no checkpoint was written yet; start the run again"
+        print(f"interrupted ({signal.Signals(signum).name}); {hint}", file=sys.stderr)
+        sys.exit(128 + signum)
     for line in summary_lines(result, run_dir):
         print(line)
     return objective(result, cfg.objective)
 
 
+def hydra_error_line(exc: BaseException) -> str:
+    """One line for an error Hydra raised while composing the config."""
+    if isinstance(exc, MissingConfigException) and exc.options is not None:
+        head = str(exc).splitlines()[0].removeprefix("In 'config': ")
+        group = (exc.missing_cfg_file or "").rsplit("/", 1)[0]
+        options = [o for o in exc.options if not o.endswith("_schema")]
+        return f"{head} (available {group} options: {', '.join(options)})"
+    if isinstance(exc, OverrideParseException):
+        return f"cannot parse override {exc.override!r}: {one_line(exc.message)}"
+    if isinstance(exc, MissingConfigException):
+        return one_line(exc)
+    head = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    cause = exc.__cause__ if isinstance(exc.__cause__, OmegaConfBaseException) else None
+    if cause is None and isinstance(exc, OmegaConfBaseException):
+        cause, head = exc, ""
+    if cause is None:
+        return one_line(exc)
+    msg = (getattr(cause, "msg", None) or str(cause)).splitlines()[0]
+    line = f"{head.rstrip('.')}: {msg}" if head else msg
+    schema = getattr(cause, "object_type", None)
+    if isinstance(cause, ConfigKeyError | ConfigAttributeError) and is_dataclass(schema):
+        line += f" (keys of {schema.__name__}: {', '.join(f.name for f in fields(schema))})"
+    return line
+
+
+def cli() -> None:
+    """`python -m hybridq.train`: `main()`, with Hydra's composition errors (unknown config group
+    option, wrong override key or type, bad override syntax) as one `error:` line and exit 2.
+
+    Hydra prints such errors over several lines; with `HYDRA_FULL_ERROR=1` it raises them
+    instead, which is what this sets (unless the user set it: then Hydra's full report stays).
+    Errors raised after the task started (bugs) keep their traceback.
+    """
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        main()
+        return
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        main()
+    except (HydraException, OmegaConfBaseException) as exc:
+        if getattr(exc, "raised_in_task", False):
+            raise
+        print(f"error: {hydra_error_line(exc)}", file=sys.stderr)
+        sys.exit(EXIT_USER_ERROR)
+    finally:
+        os.environ.pop("HYDRA_FULL_ERROR", None)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

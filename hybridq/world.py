@@ -51,6 +51,62 @@ ACTION_SETS: dict[str, tuple[str, ...]] = {
 _SECTOR_OF_OCTANT = (3, 2, 1, 0, 7, 6, 5, 4)
 # Sensor rays relative to heading h: forward = h; forward-left = h and h+1; forward-right = h, h-1.
 _RAY_WEIGHTS = (3, 2, 1)  # reading for a hit at distance 1, 2, 3
+# Frames up to this many cells use unclamped mover offsets (tables of 84 entries per cell).
+_REGION_MAX_FRAME = 1 << 15
+
+
+def _pack(readings: torch.Tensor) -> torch.Tensor:
+    """`[B, 3]` readings -> `[B]` codes `forward * 16 + left * 4 + right` (int64)."""
+    r = readings if readings.dtype == torch.int64 else readings.long()
+    return torch.add(r[:, 2], r[:, 1], alpha=4).add_(r[:, 0], alpha=16)
+
+
+def _version(t: torch.Tensor) -> int | None:
+    """A tensor's in-place modification counter (None for inference tensors, which have none)."""
+    try:
+        return t._version
+    except RuntimeError:
+        return None
+
+
+def _versions(obs) -> tuple | None:
+    try:
+        return (
+            obs.cell._version,
+            obs.heading._version,
+            obs.sensors._version,
+            obs.prev_sensors._version,
+        )
+    except RuntimeError:  # inference tensors have no version counter
+        return None
+
+
+def _attach_codes(obs, key: torch.Tensor, code: torch.Tensor, prev: torch.Tensor) -> None:
+    """Cache an observation's key and sensor codes on it (checked against its tensors' ids and
+    versions before use, so a modified observation is recomputed)."""
+    versions = _versions(obs)
+    if versions is not None:
+        obs._codes = (
+            obs.cell,
+            obs.heading,
+            obs.sensors,
+            obs.prev_sensors,
+            versions,
+            key,
+            code,
+            prev,
+        )
+
+
+def _or_columns(x: torch.Tensor) -> torch.Tensor:
+    """Bitwise OR over the columns of `[n, m]` (m >= 1): a halving tree, log2(m) ops."""
+    while x.shape[1] > 1:
+        half = x.shape[1] // 2
+        y = torch.bitwise_or(x[:, :half], x[:, half : 2 * half])
+        if x.shape[1] % 2:
+            y[:, :1].bitwise_or_(x[:, 2 * half :])
+        x = y
+    return x[:, 0]
 
 
 def action_tables(actions: str, turn_moves: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -246,6 +302,244 @@ class World:
         self.env_max_steps = self.max_steps[scen]
         self.env_goal = self.goal_cell[scen]
         self.state: WorldState | None = None
+        self._bake()
+
+    # -- tables of the fast tick (built once) -----------------------------------------------------
+
+    def _bake(self) -> None:
+        """Lookup tables that turn most of a tick into a few flat gathers (see `step`).
+
+        - key = `frame_offset * 4 + cell * 4 + heading` indexes per-(frame cell, heading)
+          tables: `static_sensors`, the static hit masks, the agents' guidance, the encoder's
+          cell features;
+        - `_kind[frame cell]`: 0 free, 1 blocked (walls, obstacles, the frame border), 2 goal;
+        - `_lut_*[status]`, status = kind + 3 * mover_hit + 6 * time_up: the tick's collided /
+          terminated / truncated / done flags and outcome code, one gather each;
+        - sensing as 9-bit hit masks (bit 3 * k + d - 1: sensor k at distance d): the static
+          mask of the pose OR the bits of the movers, then mask -> code -> readings (gathers);
+        - movers: one code per (env, mover) = its patrol slot + 4 * (along - lo) + dir + 1, with
+          per-code tables of the next code, along, direction and a *located cell* `cellx`
+          (below): a mover tick is one gather; the collision and sensing tests of all movers
+          are one gather each from `_hit_lut` / `_sense_lut`.
+        """
+        S, F, M = len(self.scenarios), self.frame_size, self.num_movers
+        Wf = self.frame_width
+        scen = self.scenario_of_env.numpy()
+        self._key_base = self.frame_offset * 4
+        kind = self.blocked.to(torch.int64)
+        kind[torch.arange(S) * F + self.goal_cell] = 2
+        self._kind = kind
+        flags = []
+        for status in range(12):
+            cell_kind, mover_hit, time_up = status % 3, (status // 3) % 2, status // 6
+            collided = cell_kind == 1 or bool(mover_hit)
+            success = cell_kind == 2 and not mover_hit
+            terminated = success or (collided and self.collision_ends_episode)
+            truncated = not terminated and bool(time_up)
+            if success:
+                outcome = SUCCESS
+            elif collided and terminated:
+                outcome = COLLISION
+            else:
+                outcome = TIMEOUT if truncated else RUNNING
+            flags.append((collided, terminated, truncated, terminated or truncated, outcome))
+        lut = torch.tensor(flags, dtype=torch.int64).t()
+        self._lut_collided, self._lut_terminated, self._lut_truncated, self._lut_done = (
+            lut[k].bool().contiguous() for k in range(4)
+        )
+        self._lut_outcome = lut[4].contiguous()
+
+        # Static sensing: per key the 9-bit mask of blocked ray cells (rays clamped to the frame
+        # like `sense`), and mask -> code -> readings.
+        codes = torch.zeros(512, dtype=torch.int64)
+        for mask in range(512):
+            for k in range(3):
+                bits = (mask >> (3 * k)) & 7
+                if bits:  # the nearest hit (lowest set bit, distance d) reads 4 - d
+                    codes[mask] += (4 - (bits & -bits).bit_length()) * (16, 4, 1)[k]
+        self._mask_code = codes
+        c = torch.arange(64)
+        self._code_readings = torch.stack((c // 16, c // 4 % 4, c % 4), dim=1)
+        cells = torch.arange(S * F)
+        rays = (cells % F).view(-1, 1, 1) + self._rays.unsqueeze(0)  # [S * F, 4, 9]
+        hit = self.blocked[(cells - cells % F).view(-1, 1, 1) + rays.clamp(0, F - 1)]
+        self._static_mask = (hit.long() << torch.arange(9)).sum(2).view(-1)  # [S * F * 4]
+        self._static_code = self._mask_code.index_select(0, self._static_mask)
+        if not torch.equal(self._code_readings[self._static_code], self.static_sensors):
+            raise AssertionError("static sensing tables disagree")  # a bug, never user input
+
+        scen_t = self.scenario_of_env
+        self._env_start_cell = self.start_cell[scen_t]
+        self._env_start_heading = self.start_heading[scen_t]
+        self._env_start_key = self._key_base + self._env_start_cell * 4 + self._env_start_heading
+        self._env_start_mask = self._static_mask.index_select(0, self._env_start_key)
+        self._env_start_code = self._static_code.index_select(0, self._env_start_key)
+        self._one_scenario = S == 1  # frame offsets all zero: skip adding them
+        self._max_steps_one = int(self.max_steps[0])
+        self._start_cell_one = self._env_start_cell[:1]
+        self._start_mask_one = int(self._env_start_mask[0])
+        self._start_code_one = self._env_start_code[:1]
+        self._mc = None  # cached mover codes of the state: see _mover_codes
+        self._sc = None  # cached sensor code of the state: see _state_sensor_code
+        if not M:
+            return
+
+        # Movers. A mover code's located cell is cellx = region * R + C + cell, with region 0
+        # for padding movers and 1 + (direction of its last step: 0 E, 1 N, 2 W, 3 S, 4 none)
+        # otherwise. For a robot cell c, v = cellx - c lands in block `region` of width R at
+        # C + (mover cell - c), so one gather of a table over [context, region, offset] answers
+        # a per-mover question: with context = the robot's move, "does it collide with this
+        # mover (the mover takes the candidate cell, or they swap)?"; with context = the new
+        # heading (and c the new cell), "which ray cells does it block?". Small frames use
+        # R = 2F (every offset fits, no clamping); large ones clamp offsets to the sensor
+        # window and keep region * R + C in a second table.
+        self._m_clamp = None if F <= _REGION_MAX_FRAME else 3 * Wf + SENSOR_RANGE + 1
+        if self._m_clamp is None:
+            R, C = 2 * F, F
+        else:
+            R, C = 2 * self._m_clamp + 1, self._m_clamp
+        slot_lo = np.zeros((S, M), dtype=np.int64)
+        slot_hi = np.zeros((S, M), dtype=np.int64)
+        base = np.full((S, M), -1, dtype=np.int64)
+        stride = np.zeros((S, M), dtype=np.int64)
+        for i, sc in enumerate(self.scenarios):
+            for m, mv in enumerate(sc.movers):
+                slot_lo[i, m], slot_hi[i, m] = mv.lo, mv.hi
+                base[i, m] = self._cell(*mv.cell(0))
+                stride[i, m] = 1 if mv.axis == "h" else Wf
+        sizes = 4 * (slot_hi - slot_lo + 1)
+        first = np.concatenate([[0], np.cumsum(sizes.reshape(-1))[:-1]]).reshape(S, M)
+        n_codes = int(sizes.sum())
+        nxt = np.zeros(n_codes, dtype=np.int64)
+        cell = np.zeros(n_codes, dtype=np.int64)
+        region = np.zeros(n_codes, dtype=np.int64)
+        along = np.zeros(n_codes, dtype=np.int64)
+        dirs = np.ones(n_codes, dtype=np.int64)
+        step_of = {1: 0, -Wf: 1, -1: 2, Wf: 3, 0: 4}  # frame offset of a step -> direction
+        for i in range(S):
+            for m in range(M):
+                a_lo, a_hi = int(slot_lo[i, m]), int(slot_hi[i, m])
+                for a in range(a_lo, a_hi + 1):
+                    for d in (-1, 1):
+                        k = first[i, m] + 4 * (a - a_lo) + d + 1
+                        # the mover rule: step; if leaving the patrol, reverse and step; if
+                        # leaving it again (a one-cell patrol: padding), stay
+                        d2 = -d if not a_lo <= a + d <= a_hi else d
+                        a2 = a + d2 if a_lo <= a + d2 <= a_hi else a
+                        nxt[k] = first[i, m] + 4 * (a2 - a_lo) + d2 + 1
+                        along[k], dirs[k] = a, d
+                        if base[i, m] >= 0:  # a code reached by a step in direction d
+                            cell[k] = base[i, m] + a * stride[i, m]
+                            region[k] = 1 + step_of[d * int(stride[i, m])]
+        if self._m_clamp is None:
+            self._m_cellx = torch.as_tensor(region * R + C + cell)
+        else:
+            self._m_cellx = torch.as_tensor(cell)
+            self._m_region = torch.as_tensor(region * R + C)
+        self._m_next = torch.as_tensor(nxt)
+        self._m_along = torch.as_tensor(along)
+        self._m_dir = torch.as_tensor(dirs)
+        slot = torch.as_tensor(first[scen])  # [B, M] first code of each env's mover slots
+        self._m_code_base = slot - 4 * self.mover_lo + 1  # code = base + 4 * along + dir
+        self._m_fixed_code = self._m_code_base + 4 * self._mover_start + self._mover_start_dir
+        span = self.mover_hi - self.mover_lo + 1
+        if S == 1:  # every env alike: broadcast rows instead of per-env gathers at resets
+            slot, span = slot[:1], span[:1]
+        self._m_slot, self._m_span, self._m_span_max = slot, span.to(torch.float32), span - 1
+
+        # Collision table over [robot move (E, N, W, S, none), region, offset].
+        moves = [dr * Wf + dc for dr, dc in HEADING_DELTAS] + [0]
+        hit = torch.zeros(5, 6, R, dtype=torch.bool)
+        for o, off in enumerate(moves):
+            for r in range(1, 6):
+                hit[o, r, C + off] = True  # the mover's new cell is the candidate cell
+                if off and moves[r - 1] == -off:
+                    hit[o, r, C] = True  # it steps onto the robot's cell from the candidate
+        self._hit_lut = hit.view(-1)
+        move_of = torch.where(self._move_offset == 0, 4, 0)
+        for o, off in enumerate(moves[:4]):
+            move_of = torch.where(self._move_offset == off, o, move_of)
+        self._ha_hit_ctx = move_of * (6 * R)  # per (heading, action)
+        # Sensing table over [heading, region, offset]: the ray bits of a mover there.
+        sense = torch.zeros(4, 6, R, dtype=torch.int64)
+        for h in range(4):
+            for b in range(9):
+                sense[h, 1:, C + int(self._rays[h, b])] = 1 << b
+        self._sense_lut = sense.view(-1)
+        self._sense_ctx = torch.arange(4) * (6 * R)  # per heading
+        self._env_start_context = self._sense_ctx[self._env_start_heading]
+        self._start_context_one = self._env_start_context[:1]
+
+    def _mover_codes(self, st: WorldState) -> torch.Tensor:
+        """Flat mover codes `[B * M]` of `st`, cached while its tensors are unchanged."""
+        c = self._mc
+        if (
+            c is not None
+            and c[0] is st.mover_along
+            and c[1] is st.mover_dir
+            and c[2] == (_version(st.mover_along), _version(st.mover_dir))
+            and c[2][0] is not None
+        ):
+            return c[3]
+        return torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir).view(-1)
+
+    def _mover_located(self, mcode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Located cells `[n, M]` of flat mover codes (and, for large frames, their blocks)."""
+        M = self.num_movers
+        cx = self._m_cellx.index_select(0, mcode).view(-1, M)
+        if self._m_clamp is None:
+            return cx, None
+        return cx, self._m_region.index_select(0, mcode).view(-1, M)
+
+    def _mover_lut_index(
+        self,
+        located: tuple[torch.Tensor, torch.Tensor | None],
+        cell: torch.Tensor,
+        context: torch.Tensor,
+    ) -> torch.Tensor:
+        """`[n, M]` indices `context + region * R + C + (mover cell - cell)` into the mover
+        tables; `cell` and `context` are `[n]` (or broadcastable)."""
+        cx, region = located
+        if region is None:
+            return torch.sub(cx, torch.sub(cell, context).unsqueeze(-1))
+        d1 = self._m_clamp
+        v = torch.sub(cx, cell.unsqueeze(-1)).clamp_(-d1, d1)
+        return v.add_(region).add_(context.unsqueeze(-1))
+
+    def _state_sensor_code(self, st: WorldState) -> torch.Tensor:
+        """Packed code of `st.sensors`, cached while the tensor is unchanged."""
+        c = self._sc
+        if c is not None and c[0] is st.sensors and c[1] == _version(st.sensors) is not None:
+            return c[2]
+        return _pack(st.sensors)
+
+    def _sense_code(self, mask: torch.Tensor, mover_index: torch.Tensor) -> torch.Tensor:
+        """Sensor codes `[n]` from fresh static hit masks `[n]` (modified) and the movers'
+        sensing-table indices `[n, M]`."""
+        bits = self._sense_lut.index_select(0, mover_index.view(-1)).view(mover_index.shape)
+        return self._mask_code.index_select(0, mask.bitwise_or_(_or_columns(bits)))
+
+    def obs_codes(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(key, sensor code, previous-sensor code) `[B]` of an observation.
+
+        key = `frame_offset * 4 + cell * 4 + heading` indexes per-(frame cell, heading) tables;
+        codes are `forward * 16 + left * 4 + right`. Observations made by `step` carry them; for
+        any other (or since modified) observation they are computed here.
+        """
+        f = obs.__dict__.get("_codes")
+        if (
+            f is not None
+            and f[0] is obs.cell
+            and f[1] is obs.heading
+            and f[2] is obs.sensors
+            and f[3] is obs.prev_sensors
+            and f[4] == _versions(obs)
+        ):
+            return f[5], f[6], f[7]
+        key = torch.add(self._key_base, obs.cell, alpha=4).add_(obs.heading)
+        codes = (key, _pack(obs.sensors), _pack(obs.prev_sensors))
+        _attach_codes(obs, *codes)
+        return codes
 
     # -- frame helpers ---------------------------------------------------------------------------
 
@@ -335,63 +629,119 @@ class World:
         return Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
 
     def step(self, actions: torch.Tensor) -> StepResult:
-        """Advance every env one tick (SPEC 2) and auto-reset the ones that finished."""
+        """Advance every env one tick (SPEC 2) and auto-reset the ones that finished.
+
+        About 40 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
+        gathers from the tables of `_bake` and elementwise ops on `[B]` / `[B, M]` tensors.
+        """
         st = self.state
         if st is None:
             raise RuntimeError("call reset() before step()")
-        idx = st.heading * self.num_actions + actions
-        new_heading = self._new_heading[idx]
-        candidate = st.cell + self._move_offset[idx]
+        B, M = self.num_envs, self.num_movers
+        one = self._one_scenario
+        cell, heading = st.cell, st.heading
+        ha = torch.add(actions, heading, alpha=self.num_actions)
+        new_heading = self._new_heading.index_select(0, ha)
+        candidate = self._move_offset.index_select(0, ha).add_(cell)
+        steps = st.steps + 1
+        status = self._kind.index_select(
+            0, candidate if one else torch.add(candidate, self.frame_offset)
+        )
+        status.add_(steps >= (self._max_steps_one if one else self.env_max_steps), alpha=6)
+        if M:
+            # Movers advance: one gather. Then one gather answers, per mover, whether the
+            # robot's move collides with it (candidate cell taken, or a swap).
+            mcode = self._m_next.index_select(0, self._mover_codes(st))
+            located = self._mover_located(mcode)
+            index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
+            hit = self._hit_lut.index_select(0, index.view(-1)).view(B, M).any(1)
+            status.add_(hit, alpha=3)
+        collided = self._lut_collided.index_select(0, status)
+        terminated = self._lut_terminated.index_select(0, status)
+        truncated = self._lut_truncated.index_select(0, status)
+        outcome = self._lut_outcome.index_select(0, status)
+        done = self._lut_done.index_select(0, status)
 
-        # Movers advance: step; if leaving the patrol, reverse and step; if blocked again, stay.
-        if self.num_movers:
-            old_movers = self.mover_cells(st)
-            lo, hi = self.mover_lo, self.mover_hi
-            nxt = st.mover_along + st.mover_dir
-            out = (nxt < lo) | (nxt > hi)
-            st.mover_dir = torch.where(out, -st.mover_dir, st.mover_dir)
-            nxt = st.mover_along + st.mover_dir
-            stuck = (nxt < lo) | (nxt > hi)
-            st.mover_along = torch.where(stuck, st.mover_along, nxt)
-            new_movers = self.mover_cells(st)
-            cand = candidate.unsqueeze(1)
-            collided = (
-                self.blocked[self.frame_offset + candidate]
-                | (new_movers == cand).any(1)
-                | ((old_movers == cand) & (new_movers == st.cell.unsqueeze(1))).any(1)
+        # The robot never enters an obstacle: a collision leaves it on its cell. Readings at
+        # the new pose against the movers' new cells.
+        new_cell = torch.where(collided, cell, candidate)
+        if one:
+            key = torch.add(new_heading, new_cell, alpha=4)
+        else:
+            key = torch.add(self._key_base, new_cell, alpha=4).add_(new_heading)
+        if M:
+            context = self._sense_ctx.index_select(0, new_heading)
+            mask = self._static_mask.index_select(0, key)
+            scode = self._sense_code(mask, self._mover_lut_index(located, new_cell, context))
+        else:
+            scode = self._static_code.index_select(0, key)
+        sensors = self._code_readings.index_select(0, scode)
+        prev, prev_code = st.sensors, self._state_sensor_code(st)
+        next_obs = Observation(new_cell, new_heading, sensors, prev)
+        _attach_codes(next_obs, key, scode, prev_code)
+
+        envs = done.nonzero().squeeze(1)
+        n = envs.shape[0]
+        if n:
+            # Auto-reset (SPEC 2) into new tensors, so next_obs keeps the pre-reset values.
+            if M:
+                if self.mover_phase == "random":
+                    # the draws and arithmetic of `_reset_envs`, straight to mover codes
+                    u = torch.rand(n, M, generator=self.generator)
+                    up = torch.rand(n, M, generator=self.generator) >= 0.5  # direction +1
+                    if one:
+                        span, span_max, slot = self._m_span, self._m_span_max, self._m_slot
+                    else:
+                        span = self._m_span.index_select(0, envs)
+                        span_max = self._m_span_max.index_select(0, envs)
+                        slot = self._m_slot.index_select(0, envs)
+                    t = torch.mul(u, span).long()
+                    fresh = torch.minimum(t, span_max, out=t).mul_(4).add_(slot).add_(up, alpha=2)
+                else:
+                    fresh = self._m_fixed_code.index_select(0, envs)
+                mcode.view(B, M).index_copy_(0, envs, fresh)
+                fresh = fresh.view(-1)
+                if one:
+                    cell0, context0 = self._start_cell_one, self._start_context_one
+                    mask = torch.full((n,), self._start_mask_one, dtype=torch.int64)
+                else:
+                    cell0 = self._env_start_cell.index_select(0, envs)
+                    context0 = self._env_start_context.index_select(0, envs)
+                    mask = self._env_start_mask.index_select(0, envs)
+                index = self._mover_lut_index(self._mover_located(fresh), cell0, context0)
+                reset_code = self._sense_code(mask, index)
+            elif one:
+                reset_code = self._start_code_one.expand(n)
+            else:
+                reset_code = self._env_start_code.index_select(0, envs)
+            obs_code = scode.index_copy(0, envs, reset_code)
+            obs = Observation(
+                torch.where(done, self._env_start_cell, new_cell),
+                torch.where(done, self._env_start_heading, new_heading),
+                self._code_readings.index_select(0, obs_code),
+                prev.masked_fill(done.unsqueeze(1), 0),
             )
+            _attach_codes(
+                obs,
+                torch.where(done, self._env_start_key, key),
+                obs_code,
+                prev_code.masked_fill(done, 0),
+            )
+            st.steps = steps.masked_fill(done, 0)
         else:
-            new_movers = torch.empty(self.num_envs, 0, dtype=torch.int64)
-            collided = self.blocked[self.frame_offset + candidate]
-        success = ~collided & (candidate == self.env_goal)
-        st.steps += 1
-        episode_steps = st.steps.clone()
-        if self.collision_ends_episode:
-            terminated = collided | success
-        else:
-            terminated = success
-        truncated = ~terminated & (st.steps >= self.env_max_steps)
-
-        # The robot never enters an obstacle: a collision leaves it on its cell.
-        st.cell = torch.where(collided, st.cell, candidate)
-        st.heading = new_heading
-        st.prev_sensors = st.sensors
-        st.sensors = self.sense(st.cell, st.heading, new_movers)
-        next_obs = Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
-
-        outcome = torch.full_like(st.steps, RUNNING)
-        outcome = torch.where(truncated, TIMEOUT, outcome)
-        outcome = torch.where(collided & terminated, COLLISION, outcome)
-        outcome = torch.where(success, SUCCESS, outcome)
-
-        done = terminated | truncated
-        if bool(done.any()):
-            # Copy before resetting so next_obs keeps the pre-reset values.
-            st.cell, st.heading = st.cell.clone(), st.heading.clone()
-            st.sensors, st.prev_sensors = st.sensors.clone(), st.prev_sensors.clone()
-            self._reset_envs(done.nonzero().squeeze(1))
-        obs = self.observation()
-        return StepResult(obs, next_obs, terminated, truncated, outcome, collided, episode_steps)
+            obs, obs_code = Observation(new_cell, new_heading, sensors, prev), scode
+            obs.__dict__.update(_codes=next_obs.__dict__.get("_codes"))
+            st.steps = steps
+        st.cell, st.heading, st.sensors, st.prev_sensors = (
+            obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
+        )  # fmt: skip
+        self._sc = (st.sensors, _version(st.sensors), obs_code)
+        if M:
+            st.mover_along = self._m_along.index_select(0, mcode).view(B, M)
+            st.mover_dir = self._m_dir.index_select(0, mcode).view(B, M)
+            versions = (_version(st.mover_along), _version(st.mover_dir))
+            self._mc = (st.mover_along, st.mover_dir, versions, mcode)
+        return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
 
     # -- features --------------------------------------------------------------------------------
 
@@ -408,8 +758,13 @@ class World:
 
     def features(self, obs: Observation, names: Sequence[str]) -> dict[str, torch.Tensor]:
         """The named integer features of SPEC 5 for each env."""
+        return self.features_at(self.frame_offset + obs.cell, obs, names)
+
+    def features_at(
+        self, at: torch.Tensor, obs: Observation, names: Sequence[str]
+    ) -> dict[str, torch.Tensor]:
+        """`features` with the flat frame index `at` (scenario offset + cell) given."""
         out: dict[str, torch.Tensor] = {}
-        at = self.frame_offset + obs.cell
         for name in names:
             if name == "position":
                 out[name] = self.position[at]
@@ -426,7 +781,8 @@ class World:
             elif name == "progress":
                 out[name] = self.progress[at]
             elif name == "path_heading":
-                out[name] = self.relative_wanted_heading(obs)
+                wanted = self.wanted_heading[at].long()
+                out[name] = torch.where(wanted >= 0, (wanted - obs.heading) % 4, 0)
             else:
                 raise KeyError(f"unknown feature {name!r}")
         return out

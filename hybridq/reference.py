@@ -1,0 +1,501 @@
+"""A plain-Python reference of the training tick: one env at a time, no tensors (SPEC 2-7).
+
+Two jobs:
+- the *speed baseline* of `hybridq.bench`: the per-env loop the report's own code runs (one
+  robot, one decision, one table update per step), written plainly;
+- an *independent check* of the batched code: `tests/test_reference.py` steps B of these envs
+  next to the batched `World` + agent + `QTable` with the same actions and uniform draws and
+  asserts that both agree exactly, tick by tick, for thousands of ticks.
+
+It shares no tick code with `world.py`, `agents.py`, `encoding.py`, `rewards.py` or
+`qtable.py`: only the scenario (`scenario.py`) and the direction field of its A* path
+(`planning/`, built once per scenario, like the world does) are common ground.
+
+Random numbers are injected, never drawn here. Per tick each env consumes one epsilon-greedy
+pair `(u, r)` (u uniform in [0, 1) as float32, r an action index: SPEC 7 draws both for every
+env on every tick, whatever branch the agent takes), and every reset with random mover phases
+consumes per mover `(u_along, u_flip)`. `RefBatch.tick` takes them as lists, so they can come
+from a replay of the batched run's torch generators (the test) or from `random` (the bench).
+
+Float32. The batched table is float32, so the reference rounds every arithmetic result of the
+update to float32 (`f32`) in the same order as `QTable.update`: `target = r + f32(gamma) * boot`
+(boot dropped on terminated), duplicate `(s, a)` targets summed in env order and divided by
+their count, then `Q += f32(alpha) * (mean - Q)`. Comparisons with epsilon use `f32(epsilon)`,
+as torch does when it compares a float32 tensor with a Python float.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from hybridq.planning import direction_field
+from hybridq.scenario import ACTION_NAMES_ABSOLUTE, Scenario
+
+_F32 = struct.Struct("<f")
+
+# SPEC 3: heading 0 east, 1 north, 2 west, 3 south as (d_row, d_col); turning left adds 1.
+STEP = ((0, 1), (-1, 0), (0, -1), (1, 0))
+SENSOR_RANGE = 3
+# SPEC 3 goal sectors, report numbering, for the octant k = round(angle / 45 degrees) mod 8 with
+# the angle counter-clockwise from east: E -> 3, NE -> 2, N -> 1, NW -> 0, W -> 7, SW -> 6, ...
+GOAL_SECTOR = (3, 2, 1, 0, 7, 6, 5, 4)
+FEATURE_NAMES = (
+    "position",
+    "heading",
+    "sensors",
+    "prev_sensors",
+    "goal_direction",
+    "progress",
+    "path_heading",
+)
+
+
+def f32(x: float) -> float:
+    """`x` rounded to the nearest float32 (as a Python float)."""
+    return _F32.unpack(_F32.pack(x))[0]
+
+
+def reward_values(scheme: str, scenario: Scenario) -> dict[str, float]:
+    """SPEC 6: the step / collision / goal / guided rewards of a scheme on a map."""
+    area = scenario.height * scenario.width
+    occupied = int(scenario.blocked.sum()) + 1  # static obstacles plus the goal
+    if scheme == "unit":
+        return {"step": -1.0, "collision": -10.0, "goal": 20.0, "guided": -1.0}
+    if scheme == "area":
+        return {
+            "step": float(occupied - area),
+            "collision": float(-area),
+            "goal": 0.0,
+            "guided": 0.0,
+        }
+    if scheme == "unit_guided":
+        return {"step": -1.0, "collision": -10.0, "goal": 0.0, "guided": 0.0}
+    raise ValueError(f"unknown reward scheme {scheme!r}")
+
+
+@dataclass
+class RefConfig:
+    """The world and agent options a reference env follows (names as in the configs)."""
+
+    agent: str = "hybrid"  # q | hybrid | regions
+    features: Sequence[str] = ("heading", "sensors", "prev_sensors", "goal_direction", "progress")
+    actions: str = "relative5"  # relative5 | absolute6
+    turn_moves: bool = True
+    reward: str = "area"
+    alpha: float = 0.1
+    gamma: float = 1.0
+    danger_threshold: int = 1
+    danger_source: str = "any"  # any | movers
+    learn_guided: bool = False
+    free_space: str = "rejoin"  # rejoin | nearest_node
+    progress_bins: int = 4
+    max_steps: int | None = None  # None: 4 * H * W
+    collision_ends_episode: bool = True
+    mover_phase: str = "random"  # random | fixed
+    # the position feature is row * grid_width + col over the largest map of the run
+    grid_height: int | None = None
+    grid_width: int | None = None
+
+    @property
+    def num_actions(self) -> int:
+        return 5 if self.actions == "relative5" else 6
+
+
+class RefMap:
+    """What a reference env knows about its scenario, as plain lists (built once)."""
+
+    def __init__(self, scenario: Scenario, cfg: RefConfig) -> None:
+        self.h, self.w = scenario.height, scenario.width
+        self.blocked = scenario.blocked.tolist()
+        self.start, self.goal = scenario.start, scenario.goal
+        self.start_heading = scenario.start_heading
+        self.movers = [(m.axis, m.fixed, m.lo, m.hi, m.start, m.direction) for m in scenario.movers]
+        self.max_steps = cfg.max_steps or 4 * self.h * self.w
+        self.rewards = reward_values(cfg.reward, scenario)
+        self.grid_height = cfg.grid_height or self.h
+        self.grid_width = cfg.grid_width or self.w
+        # The A* path baked per scenario (SPEC 7): wanted heading per cell under the free-space
+        # rule (-1: none), and the progress bucket of the nearest path node.
+        fld = direction_field(scenario)
+        self.wanted = fld.heading(cfg.free_space).tolist()
+        bins = cfg.progress_bins
+        self.progress = [
+            [min(int(f32(float(p) * bins)), bins - 1) for p in row] for row in fld.progress
+        ]
+        # Region actions: the first listed region containing the cell (-1: none, or blocked).
+        self.region = [[-1] * self.w for _ in range(self.h)]
+        for r in range(self.h):
+            for c in range(self.w):
+                if self.blocked[r][c]:
+                    continue
+                for reg in scenario.regions:
+                    if reg.contains((r, c)):
+                        self.region[r][c] = ACTION_NAMES_ABSOLUTE.index(reg.action)
+                        break
+
+    def wall(self, r: int, c: int) -> bool:
+        """Outside the grid counts as wall (SPEC 2)."""
+        return not (0 <= r < self.h and 0 <= c < self.w) or self.blocked[r][c]
+
+    def goal_direction(self, r: int, c: int) -> int:
+        """Sector of the vector from (r, c) to the goal (SPEC 3), rows growing downwards."""
+        angle = math.atan2(-(self.goal[0] - r), self.goal[1] - c)
+        return GOAL_SECTOR[round(angle / (math.pi / 4)) % 8]
+
+
+def action_effect(actions: str, turn_moves: bool, heading: int, a: int) -> tuple[int | None, int]:
+    """(heading of the one-cell move or None, new heading) of action `a` (SPEC 4)."""
+    left, right = (heading + 1) % 4, (heading + 3) % 4
+    if actions == "relative5":
+        if a == 0:  # forward
+            return heading, heading
+        if a == 1:  # backward, heading kept
+            return (heading + 2) % 4, heading
+        if a == 2:  # turn_left
+            return (left if turn_moves else None), left
+        if a == 3:  # turn_right
+            return (right if turn_moves else None), right
+        return None, heading  # wait
+    if a < 4:  # up, down, left, right: move that way and face it
+        facing = (1, 3, 2, 0)[a]
+        return facing, facing
+    return None, (left if a == 4 else right)  # turn in place
+
+
+def toward_action(actions: str, heading: int, wanted: int) -> int:
+    """The action that moves the robot along the wanted heading (SPEC 7)."""
+    if actions == "relative5":
+        # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right
+        return (0, 2, 1, 3)[(wanted - heading) % 4]
+    return (3, 0, 2, 1)[wanted]  # east -> right, north -> up, west -> left, south -> down
+
+
+def argmax_first(row: Sequence[float]) -> int:
+    best, value = 0, row[0]
+    for a in range(1, len(row)):
+        if row[a] > value:
+            best, value = a, row[a]
+    return best
+
+
+@dataclass
+class Transition:
+    """What one env did in one tick (before its auto-reset)."""
+
+    action: int
+    guided: bool
+    learn: bool
+    state: int
+    reward: float
+    next_state: int
+    cell: tuple[int, int]
+    heading: int
+    sensors: tuple[int, int, int]
+    prev_sensors: tuple[int, int, int]
+    outcome: int
+    terminated: bool
+    truncated: bool
+    collided: bool
+    episode_steps: int
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+class RefEnv:
+    """One env and its robot: world step, sensors, state index and the agent's decision."""
+
+    def __init__(self, refmap: RefMap, cfg: RefConfig) -> None:
+        self.map = refmap
+        self.cfg = cfg
+        self.num_actions = cfg.num_actions
+        radix = {
+            "position": refmap.grid_height * refmap.grid_width,
+            "heading": 4,
+            "sensors": 64,
+            "prev_sensors": 64,
+            "goal_direction": 8,
+            "progress": cfg.progress_bins,
+            "path_heading": 4,
+        }
+        for f in cfg.features:
+            if f not in radix:
+                raise ValueError(f"unknown state feature {f!r}")
+        self.features = tuple(cfg.features)
+        self.radices = tuple(radix[f] for f in self.features)
+        self.cell = refmap.start
+        self.heading = refmap.start_heading
+        self.steps = 0
+        self.phase: list[list[int]] = []  # [along, direction] per mover
+        self.sensors = (0, 0, 0)
+        self.prev = (0, 0, 0)
+        self.s = 0  # state index of the current observation (kept by RefBatch)
+
+    # -- world ---------------------------------------------------------------------------------
+    def reset(self, phase_draws: Sequence[tuple[float, float]] | None = None) -> None:
+        """Back to the start; movers on a random cell of their patrol with a random direction
+        (one `(u_along, u_flip)` pair per mover) or, with `mover_phase: fixed`, as configured."""
+        m = self.map
+        self.cell, self.heading, self.steps = m.start, m.start_heading, 0
+        self.prev = (0, 0, 0)
+        self.phase = []
+        for k, (_, _, lo, hi, start, direction) in enumerate(m.movers):
+            if self.cfg.mover_phase == "fixed":
+                self.phase.append([start, direction])
+                continue
+            u_along, u_flip = phase_draws[k]
+            n = hi - lo + 1
+            along = lo + min(int(f32(u_along * n)), n - 1)
+            self.phase.append([along, -1 if u_flip < 0.5 else 1])
+        self.sensors = self.sense(self.cell, self.heading, self.mover_cells())
+
+    def mover_cells(self) -> list[tuple[int, int]]:
+        out = []
+        for (axis, fixed, _, _, _, _), (along, _) in zip(self.map.movers, self.phase, strict=True):
+            out.append((fixed, along) if axis == "h" else (along, fixed))
+        return out
+
+    def mover_free(self, k: int, along: int) -> bool:
+        """Whether mover k may stand at `along`: inside its patrol and not a wall."""
+        axis, fixed, lo, hi, _, _ = self.map.movers[k]
+        if not lo <= along <= hi:
+            return False
+        return not (self.map.wall(fixed, along) if axis == "h" else self.map.wall(along, fixed))
+
+    def advance_movers(self) -> None:
+        """One cell per tick; at a blocked next cell reverse and step that way; else stay."""
+        for k, ph in enumerate(self.phase):
+            along, d = ph
+            if not self.mover_free(k, along + d):
+                d = -d
+                if not self.mover_free(k, along + d):
+                    ph[1] = d
+                    continue
+            ph[0], ph[1] = along + d, d
+
+    def sense(
+        self, cell: tuple[int, int], heading: int, movers: Sequence[tuple[int, int]]
+    ) -> tuple[int, int, int]:
+        """Forward, forward-left, forward-right readings: 4 - distance of the first blocked
+        cell within range 3 (wall, obstacle, edge or mover), 0 if none (SPEC 3)."""
+        r, c = cell
+        fr, fc = STEP[heading]
+        lr, lc = STEP[(heading + 1) % 4]
+        rr, rc = STEP[(heading + 3) % 4]
+        out = []
+        for dr, dc in ((fr, fc), (fr + lr, fc + lc), (fr + rr, fc + rc)):
+            reading = 0
+            for d in range(1, SENSOR_RANGE + 1):
+                p = (r + d * dr, c + d * dc)
+                if self.map.wall(*p) or p in movers:
+                    reading = 4 - d
+                    break
+            out.append(reading)
+        return out[0], out[1], out[2]
+
+    def step(self, action: int) -> dict:
+        """One tick of SPEC 2 (no auto-reset: `RefBatch` resets with the tick's draws)."""
+        m, cfg = self.map, self.cfg
+        move, new_heading = action_effect(cfg.actions, cfg.turn_moves, self.heading, action)
+        r, c = self.cell
+        cand = self.cell if move is None else (r + STEP[move][0], c + STEP[move][1])
+        old = self.mover_cells()
+        self.advance_movers()
+        new = self.mover_cells()
+        swapped = any(o == cand and n == self.cell for o, n in zip(old, new, strict=True))
+        collided = m.wall(*cand) or cand in new or swapped
+        success = not collided and cand == m.goal
+        self.steps += 1
+        terminated = success or (collided and cfg.collision_ends_episode)
+        truncated = not terminated and self.steps >= m.max_steps
+        if not collided:  # the robot never enters an obstacle
+            self.cell = cand
+        self.heading = new_heading
+        self.prev, self.sensors = self.sensors, self.sense(self.cell, self.heading, new)
+        if success:
+            outcome = SUCCESS
+        elif collided and terminated:
+            outcome = COLLISION
+        elif truncated:
+            outcome = TIMEOUT
+        else:
+            outcome = RUNNING
+        return {
+            "outcome": outcome,
+            "terminated": terminated,
+            "truncated": truncated,
+            "collided": collided,
+            "episode_steps": self.steps,
+        }
+
+    # -- observation -> state ------------------------------------------------------------------
+    def feature(self, name: str) -> int:
+        r, c = self.cell
+        m = self.map
+        if name == "position":
+            return r * m.grid_width + c
+        if name == "heading":
+            return self.heading
+        if name == "sensors":
+            s = self.sensors
+            return s[0] * 16 + s[1] * 4 + s[2]
+        if name == "prev_sensors":
+            s = self.prev
+            return s[0] * 16 + s[1] * 4 + s[2]
+        if name == "goal_direction":
+            return m.goal_direction(r, c)
+        if name == "progress":
+            return m.progress[r][c]
+        # path_heading: the wanted heading relative to the robot (0 ahead, 1 left, 2 behind,
+        # 3 right), 0 where the field has none
+        w = m.wanted[r][c]
+        return (w - self.heading) % 4 if w >= 0 else 0
+
+    def state(self) -> int:
+        """Mixed-radix index of the current observation, first feature most significant."""
+        index = 0
+        for name, radix in zip(self.features, self.radices, strict=True):
+            index = index * radix + self.feature(name)
+        return index
+
+    # -- agent ---------------------------------------------------------------------------------
+    def decide(
+        self, row: Callable[[], Sequence[float]], u: float, r: int, eps32: float
+    ) -> tuple[int, bool, bool]:
+        """(action, guided, learn) of the configured agent (SPEC 7).
+
+        `row()` gives Q[state]; `(u, r)` is this tick's epsilon-greedy draw: the table action
+        is `r` when `u < eps32`, else the first maximum of the row.
+        """
+        cfg = self.cfg
+        rr, cc = self.cell
+        if cfg.agent == "regions":
+            region = self.map.region[rr][cc]
+            if max(self.sensors) < cfg.danger_threshold and region >= 0:
+                return region, True, True  # region ticks learn too (Algorithm 2)
+        elif cfg.agent == "hybrid":
+            readings = self.sensors
+            if cfg.danger_source == "movers":
+                # only readings the static map does not explain: a mover is the first thing hit
+                static = self.sense(self.cell, self.heading, ())
+                readings = tuple(s if s > t else 0 for s, t in zip(readings, static, strict=True))
+            wanted = self.map.wanted[rr][cc]
+            if max(readings) < cfg.danger_threshold and wanted >= 0:
+                return toward_action(cfg.actions, self.heading, wanted), True, cfg.learn_guided
+        return (r if u < eps32 else argmax_first(row())), False, True
+
+
+@dataclass
+class RefBatch:
+    """B reference envs sharing one Q-table: one training tick as in `train.py`'s loop.
+
+    `q` maps a state index to its list of action values (missing states are all zero). Every
+    env acts and steps on its own; the tick's Q update is then applied jointly, averaging the
+    targets of envs that share a `(state, action)` like the batched update (SPEC 7).
+    `written` holds the `(state, action) -> value` entries the last tick's update wrote.
+    """
+
+    envs: list[RefEnv]
+    q: dict[int, list[float]] = field(default_factory=dict)
+    written: dict[tuple[int, int], float] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, scenarios: Sequence[Scenario], num_envs: int, cfg: RefConfig) -> RefBatch:
+        """Env i runs scenario i mod len(scenarios) (the world's default assignment)."""
+        maps = [RefMap(s, cfg) for s in scenarios]
+        return cls([RefEnv(maps[i % len(maps)], cfg) for i in range(num_envs)])
+
+    @property
+    def num_movers(self) -> int:
+        return max(len(env.map.movers) for env in self.envs)
+
+    def row(self, state: int) -> list[float]:
+        return self.q.get(state) or [0.0] * self.envs[0].num_actions
+
+    def reset(self, phase_draws: PhaseDraws | None = None) -> None:
+        """Reset every env; with random mover phases `phase_draws(n)` gives n envs' draws."""
+        self._reset(self.envs, phase_draws)
+
+    def _reset(self, envs: Sequence[RefEnv], phase_draws: PhaseDraws | None) -> None:
+        cfg = self.envs[0].cfg
+        draws = None
+        if envs and cfg.mover_phase == "random" and self.num_movers:
+            draws = phase_draws(len(envs))  # one call per tick, like the batched reset
+        for j, env in enumerate(envs):
+            env.reset(draws[j] if draws is not None else None)
+            env.s = env.state()
+
+    def tick(
+        self,
+        epsilon: float,
+        act_draws: Sequence[tuple[float, int]],
+        phase_draws: PhaseDraws | None = None,
+    ) -> list[Transition]:
+        """Decide, step, reward, learn (jointly), auto-reset; one `Transition` per env."""
+        eps32 = f32(epsilon)
+        out: list[Transition] = []
+        for env, (u, r) in zip(self.envs, act_draws, strict=True):
+            s = env.s
+            action, guided, learn = env.decide(lambda s=s: self.row(s), u, r, eps32)
+            res = env.step(action)
+            rw = env.map.rewards
+            if guided and env.cfg.agent == "hybrid":  # guided ticks earn `guided` (SPEC 7)
+                reward = rw["guided"]
+            elif res["outcome"] == SUCCESS:
+                reward = rw["goal"]
+            elif res["collided"] or res["outcome"] == COLLISION:
+                reward = rw["collision"]
+            else:
+                reward = rw["step"]
+            env.s = env.state()
+            out.append(
+                Transition(
+                    action,
+                    guided,
+                    learn,
+                    s,
+                    reward,
+                    env.s,
+                    env.cell,
+                    env.heading,
+                    env.sensors,
+                    env.prev,
+                    res["outcome"],
+                    res["terminated"],
+                    res["truncated"],
+                    res["collided"],
+                    res["episode_steps"],
+                )  # fmt: skip
+            )
+        self.written = self.learn(out)
+        self._reset([env for env, t in zip(self.envs, out, strict=True) if t.done], phase_draws)
+        return out
+
+    def learn(self, transitions: Sequence[Transition]) -> dict[tuple[int, int], float]:
+        """The tick's Q update; returns the new value of every `(state, action)` it wrote."""
+        cfg = self.envs[0].cfg
+        gamma32, alpha32 = f32(cfg.gamma), f32(cfg.alpha)
+        sums: dict[tuple[int, int], list] = {}
+        for t in transitions:  # targets from the table before this tick's update
+            if not t.learn:
+                continue
+            boot = 0.0 if t.terminated else f32(gamma32 * max(self.row(t.next_state)))
+            target = f32(t.reward + boot)
+            acc = sums.setdefault((t.state, t.action), [0.0, 0])
+            acc[0] = f32(acc[0] + target)  # summed in env order, like the batched update
+            acc[1] += 1
+        written = {}
+        for (s, a), (total, count) in sums.items():
+            row = self.q.setdefault(s, [0.0] * self.envs[0].num_actions)
+            mean = f32(total / count)
+            row[a] = f32(row[a] + f32(alpha32 * f32(mean - row[a])))
+            written[(s, a)] = row[a]
+        return written
+
+
+PhaseDraws = Callable[[int], Sequence[Sequence[tuple[float, float]]]]

@@ -1,0 +1,268 @@
+"""The batched tick (World + agent + rewards + QTable, as in train.py's loop) against the
+plain-Python per-env reference (`hybridq/reference.py`), tick by tick.
+
+Both sides get the same random numbers: before each batched call the harness saves the torch
+generator's state and replays the same draws on a copy (`rand(B)` then `randint(B)` for the
+agent's epsilon-greedy, SPEC 7; `rand(n, M)` twice for the mover phases of the n envs that
+reset in a tick, SPEC 2), and hands them to the reference as plain floats. The copy must end in
+the same generator state as the batched run, so the batched code drew exactly those numbers.
+
+Asserted identical per env per tick: action, guided and learn flags, reward, the successor's
+cell, heading, readings and previous readings, outcome, terminated/truncated/collided, episode
+steps, the state index of the successor and of the observation after the auto-reset, the mover
+phases, and every Q-table entry the tick's (jointly averaged) update wrote; at the end the whole
+table.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hybridq.components import build
+from hybridq.config import compose_config
+from hybridq.qtable import epsilon_at
+from hybridq.reference import RefBatch, RefConfig, f32
+from hybridq.rewards import compute_rewards
+from hybridq.world import PAD
+
+
+def ref_config(cfg) -> RefConfig:
+    a, e = cfg.agent, cfg.env
+    return RefConfig(
+        agent=a.name,
+        features=tuple(a.features),
+        actions=a.actions,
+        turn_moves=a.turn_moves,
+        reward=a.reward,
+        alpha=a.alpha,
+        gamma=a.gamma,
+        danger_threshold=a.danger_threshold,
+        danger_source=a.get("danger_source", "any"),
+        learn_guided=a.learn_guided,
+        free_space=a.free_space,
+        progress_bins=a.progress_bins,
+        max_steps=e.max_steps,
+        collision_ends_episode=e.collision_ends_episode,
+        mover_phase=e.mover_phase,
+    )
+
+
+class Replay:
+    """Draws the same numbers as a torch generator from a saved state."""
+
+    def __init__(self, generator: torch.Generator) -> None:
+        self.source = generator
+        self.copy = torch.Generator()
+
+    def save(self) -> None:
+        self.copy.set_state(self.source.get_state())
+
+    def check(self) -> None:
+        assert torch.equal(self.copy.get_state(), self.source.get_state()), "draw count differs"
+
+    def act(self, b: int, num_actions: int) -> list[tuple[float, int]]:
+        u = torch.rand(b, generator=self.copy, dtype=torch.float32).tolist()
+        r = torch.randint(0, num_actions, (b,), generator=self.copy).tolist()
+        return list(zip(u, r, strict=True))
+
+    def phases(self, m: int):
+        def draw(n: int):
+            u_along = torch.rand(n, m, generator=self.copy).tolist()
+            u_flip = torch.rand(n, m, generator=self.copy).tolist()
+            return [list(zip(a, f, strict=True)) for a, f in zip(u_along, u_flip, strict=True)]
+
+        return draw
+
+
+def scenario_cells(world, cell: torch.Tensor) -> list[tuple[int, int]]:
+    r = (cell // world.frame_width - PAD).tolist()
+    c = (cell % world.frame_width - PAD).tolist()
+    return list(zip(r, c, strict=True))
+
+
+def readings(x: torch.Tensor) -> list[tuple[int, int, int]]:
+    return [tuple(v) for v in x.tolist()]
+
+
+def check_obs(world, obs, states, ref: RefBatch, when: str) -> None:
+    cells = scenario_cells(world, obs.cell)
+    heads, sens, prev = obs.heading.tolist(), readings(obs.sensors), readings(obs.prev_sensors)
+    st = world.state
+    along, direction = st.mover_along.tolist(), st.mover_dir.tolist()
+    s = states.tolist()
+    for i, env in enumerate(ref.envs):
+        got = (cells[i], heads[i], sens[i], prev[i], s[i])
+        assert got == (env.cell, env.heading, env.sensors, env.prev, env.s), (when, i)
+        assert [[a, d] for a, d in zip(along[i], direction[i], strict=True)] == env.phase, (
+            when,
+            i,
+        )
+
+
+def check_table(table, ref: RefBatch) -> None:
+    values = table.values
+    nonzero = values.nonzero().tolist()
+    ref_nonzero = {
+        (s, a) for s, row in ref.q.items() for a, v in enumerate(row) if v != 0.0
+    }  # fmt: skip
+    assert {(s, a) for s, a in nonzero} == ref_nonzero
+    if ref.q:
+        states = list(ref.q)
+        assert values[states].tolist() == [ref.q[s] for s in states]
+
+
+def run_pair(overrides: list[str], num_envs: int, ticks: int) -> dict:
+    cfg = compose_config([*overrides, f"num_envs={num_envs}"])
+    parts = build(cfg)
+    world, agent, table = parts.world, parts.agent, parts.table
+    a = cfg.agent
+    total = int(a.episodes)
+    generator = torch.Generator().manual_seed(int(cfg.seed))
+    act_replay, world_replay = Replay(generator), Replay(world.generator)
+    phases = world_replay.phases(world.num_movers)
+
+    rcfg = ref_config(cfg)
+    rcfg.grid_height, rcfg.grid_width = world.height, world.width
+    ref = RefBatch.build(parts.scenarios, num_envs, rcfg)
+
+    world_replay.save()
+    obs = world.reset()
+    ref.reset(phases)
+    world_replay.check()
+    states = agent.encode(obs)
+    check_obs(world, obs, states, ref, "reset")
+
+    done_count, stats = 0, {"guided": 0, "table": 0, "done": 0, "written": 0, "dup": 0}
+    for tick in range(ticks):
+        epsilon = epsilon_at(done_count, parts.eps_start, a.eps_end, total)
+        act_replay.save()
+        decision = agent.act(obs, states, epsilon, generator)
+        draws = act_replay.act(num_envs, world.num_actions)
+        act_replay.check()
+
+        world_replay.save()
+        res = world.step(decision.actions)
+        reward = compute_rewards(
+            parts.rewards, world.scenario_of_env, res.outcome, res.collided,
+            decision.guided_reward,
+        )  # fmt: skip
+        next_states = agent.encode(res.next_obs)
+        table.update(
+            states, decision.actions, reward, next_states, res.terminated, decision.learn,
+            a.alpha, a.gamma,
+        )  # fmt: skip
+        trans = ref.tick(epsilon, draws, phases)
+        world_replay.check()
+
+        nxt = res.next_obs
+        got = zip(
+            decision.actions.tolist(), decision.guided.tolist(), decision.learn.tolist(),
+            reward.tolist(), scenario_cells(world, nxt.cell), nxt.heading.tolist(),
+            readings(nxt.sensors), readings(nxt.prev_sensors), res.outcome.tolist(),
+            res.terminated.tolist(), res.truncated.tolist(), res.collided.tolist(),
+            res.episode_steps.tolist(), next_states.tolist(),
+            strict=True,
+        )  # fmt: skip
+        for i, (g, t) in enumerate(zip(got, trans, strict=True)):
+            expect = (
+                t.action, t.guided, t.learn, t.reward, t.cell, t.heading, t.sensors,
+                t.prev_sensors, t.outcome, t.terminated, t.truncated, t.collided,
+                t.episode_steps, t.next_state,
+            )  # fmt: skip
+            assert g == expect, (tick, i, overrides)
+        if ref.written:
+            keys = list(ref.written)
+            s_idx = torch.tensor([k[0] for k in keys])
+            a_idx = torch.tensor([k[1] for k in keys])
+            assert table.values[s_idx, a_idx].tolist() == list(ref.written.values()), tick
+
+        obs = res.obs
+        done = res.done
+        n_done = int(done.sum())
+        states = agent.encode(obs) if n_done else next_states
+        check_obs(world, obs, states, ref, f"tick {tick}")
+        done_count += n_done
+        learners = [(t.state, t.action) for t in trans if t.learn]
+        stats["guided"] += sum(t.guided for t in trans)
+        stats["table"] += sum(not t.guided for t in trans)
+        stats["done"] += n_done
+        stats["written"] += len(ref.written)
+        stats["dup"] += len(learners) - len(set(learners))
+        if tick == ticks // 2:
+            check_table(table, ref)
+    check_table(table, ref)
+    stats["episodes"] = done_count
+    return stats
+
+
+# (overrides, envs, ticks): every agent, static and dynamic shipped maps, several options.
+# Short epsilon schedules (agent.episodes) so that most decisions are greedy on a table the run
+# has already changed.
+CASES = {
+    "static8-q": (["env=static8", "agent=q", "agent.episodes=150"], 16, 900),
+    "static35-hybrid": (["env=static35", "agent=hybrid", "agent.episodes=50"], 16, 400),
+    "static35-hybrid-any": (
+        ["env=static35", "agent=hybrid", "agent.danger_source=any", "agent.episodes=60"],
+        24,
+        800,
+    ),
+    "dynamic35-hybrid": (["env=dynamic35", "agent=hybrid", "agent.episodes=80"], 32, 900),
+    "dynamic35-q": (["env=dynamic35", "agent=q", "agent.episodes=100"], 16, 600),
+    "dynamic5x16-hybrid-variants": (
+        [
+            "env=dynamic5x16", "agent=hybrid", "agent.danger_source=any",
+            "agent.free_space=nearest_node", "agent.learn_guided=true", "agent.reward=unit",
+            "agent.episodes=150",
+        ],  # fmt: skip
+        32,
+        800,
+    ),
+    "dynamic5x16-hybrid-absolute6": (
+        [
+            "env=dynamic5x16", "agent=hybrid", "agent.actions=absolute6", "agent.gamma=0.9",
+            "agent.features=[position,heading,sensors,path_heading]", "agent.episodes=150",
+        ],  # fmt: skip
+        16,
+        600,
+    ),
+    "dynamic5x16-q-options": (
+        [
+            "env=dynamic5x16", "agent=q", "agent.turn_moves=false",
+            "env.collision_ends_episode=false", "env.max_steps=40", "agent.episodes=100",
+            "agent.alpha=0.3",
+        ],  # fmt: skip
+        16,
+        600,
+    ),
+    "dynamic35-q-fixed-phase": (
+        ["env=dynamic35", "agent=q", "env.mover_phase=fixed", "agent.episodes=100"],
+        8,
+        500,
+    ),
+    "corridor20-regions": (["env=corridor20", "agent=regions", "agent.episodes=100"], 24, 900),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_batched_tick_matches_reference(case):
+    overrides, envs, ticks = CASES[case]
+    stats = run_pair(overrides, envs, ticks)
+    assert stats["episodes"] > 0
+    if case == "static35-hybrid":  # danger_source=movers on a static map: always guided
+        assert stats["table"] == 0 and stats["written"] == 0
+        return
+    assert stats["written"] > 0 and stats["table"] > 0
+    if "hybrid" in case or "regions" in case:
+        assert stats["guided"] > 0  # both branches exercised
+
+
+def test_duplicate_targets_are_averaged_like_the_batched_update():
+    """Many envs in one state: the tick's duplicates (s, a) are averaged, not last-write-wins."""
+    stats = run_pair(["env=static8", "agent=q", "agent.episodes=50"], 64, 60)
+    assert stats["dup"] > 0
+
+
+def test_f32_rounds_like_torch():
+    x = torch.tensor([0.1, 1 / 3, 1e-8, 123456.789], dtype=torch.float64)
+    assert [f32(v) for v in x.tolist()] == x.float().tolist()

@@ -1,0 +1,259 @@
+"""Results people can look at: run plots, the route GIF, the q-vs-hybrid comparison, the notebook.
+
+Short real runs (a few hundred episodes) into tmp folders; the notebook runs with its smallest
+settings injected in a cell after its parameter cell.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from hybridq import animate, compare, plot
+from hybridq.config import compose_config
+from hybridq.train import train
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOK = REPO / "notebooks" / "reproduce_report.ipynb"
+SMALL = ["agent.episodes=200", "num_envs=32", "eval_episodes=16", "progress_bar=false"]
+SERIES_PLOTS = ("reward", "steps", "q_change", "epsilon", "outcomes")
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """Two short real runs: q on static8, hybrid on dynamic5x16 (movers, guided ticks)."""
+    base = tmp_path_factory.mktemp("runs")
+    out = {}
+    for env, agent in (("static8", "q"), ("dynamic5x16", "hybrid")):
+        cfg = compose_config([f"env={env}", f"agent={agent}", *SMALL])
+        out[f"{env}_{agent}"] = run_dir = base / f"{env}_{agent}"
+        train(cfg, run_dir)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# plot
+
+
+@pytest.mark.parametrize("name", ["static8_q", "dynamic5x16_hybrid"])
+def test_run_plots_written_with_expected_size(runs, name):
+    run_dir = runs[name]
+    paths = plot.write_run_plots(run_dir)
+    assert [p.stem for p in paths] == [*SERIES_PLOTS, "route"]
+    for stem in SERIES_PLOTS:
+        png = run_dir / "plots" / f"{stem}.png"
+        assert png.is_file()
+        with Image.open(png) as im:
+            assert im.format == "PNG"
+            assert im.size == plot.PLOT_SIZE_PX
+    cfg = plot.run_config(run_dir)
+    scenario, _ = plot.run_scenario(cfg)
+    w, h = plot.route_figsize(scenario)
+    with Image.open(run_dir / "plots" / "route.png") as im:
+        assert im.size == (round(w * plot.DPI), round(h * plot.DPI))
+
+
+def test_route_frames_rebuild_the_episode(runs):
+    run_dir = runs["dynamic5x16_hybrid"]
+    cfg = plot.run_config(run_dir)
+    scenario, path = plot.run_scenario(cfg)
+    assert path[0] == scenario.start and path[-1] == scenario.goal
+    route = json.loads((run_dir / "route.json").read_text())
+    frames = plot.route_frames(route, scenario, cfg)
+    assert len(frames) == len(route)  # the ticks, then the end pose instead of the reset pose
+    for entry, frame in zip(route[:-1], frames[:-1], strict=True):
+        # our ray geometry reproduces the world's readings
+        assert plot.read_sensors(scenario, frame["cell"], frame["heading"], frame["movers"]) == (
+            tuple(entry["sensors"])
+        )
+        assert frame["branch"] in plot.BRANCH_STYLE
+    end = frames[-1]
+    assert end["end"] in ("success", "collision", "timeout")
+    if end["end"] == "success":
+        assert end["cell"] == scenario.goal
+    for prev, cur in zip(frames, frames[1:], strict=False):
+        assert abs(prev["cell"][0] - cur["cell"][0]) + abs(prev["cell"][1] - cur["cell"][1]) <= 1
+
+
+def test_branch_of():
+    assert plot.branch_of({"guided": False, "on_path": True}, "hybrid") == "q_table"
+    assert plot.branch_of({"guided": True, "on_path": True}, "hybrid") == "astar"
+    assert plot.branch_of({"guided": True, "on_path": False}, "hybrid") == "free_space"
+    assert plot.branch_of({"guided": True, "on_path": False}, "regions") == "region"
+
+
+def test_moving_average():
+    x = np.arange(10.0)
+    assert np.allclose(plot.moving_average(x, 3), [1, 2, 3, 4, 5, 6, 7, 8])
+    assert np.allclose(plot.moving_average(x, 1), x)
+    assert plot.moving_average(x, 20).size == 0
+    assert plot.ma_window(10000) == 200 and plot.ma_window(500) == 50 and plot.ma_window(3) == 1
+
+
+def test_plot_cli(runs, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        plot.main(["--help"])
+    assert exc.value.code == 0
+    capsys.readouterr()
+    assert plot.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert plot.main([str(tmp_path / "missing")]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+# ---------------------------------------------------------------------------------------------
+# animate
+
+
+def test_gif_has_frames(runs, tmp_path):
+    out = animate.write_route_gif(runs["dynamic5x16_hybrid"], tmp_path / "route.gif", fps=8)
+    with Image.open(out) as im:
+        assert im.format == "GIF"
+        assert im.n_frames > 1
+
+
+def test_animate_cli_fresh_episode(runs, tmp_path, capsys):
+    out = tmp_path / "fresh.gif"
+    rc = animate.main(
+        [str(runs["static8_q"]), "--out", str(out), "--episodes-seed", "7", "--max-frames", "20"]
+    )
+    assert rc == 0 and out.is_file()
+    with Image.open(out) as im:
+        assert im.n_frames > 1
+    capsys.readouterr()
+    assert animate.main([str(tmp_path)]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+# ---------------------------------------------------------------------------------------------
+# compare
+
+
+def test_settle_episode():
+    w = 10
+    assert compare.settle_episode([5.0] * 100, window=w) == w  # flat from the start
+    step = [0.0] * 50 + [10.0] * 50
+    assert compare.settle_episode(step, window=w) == 50 + w  # the first window all past the step
+    rng = np.random.default_rng(0)
+    noisy = rng.normal(0, 1, 2000)  # no trend: the noise term keeps it from settling late
+    assert compare.settle_episode(noisy, window=100) < 1500
+    ramp = np.linspace(0, 1, 1000)  # never stops moving: settles only near the end
+    assert compare.settle_episode(ramp, window=10) > 900
+
+
+def test_q_settle_and_tail():
+    eps = [100, 200, 300, 400, 500]
+    assert compare.q_settle_episode(eps, [0, 0, 0, 0, 0]) == 100
+    assert compare.q_settle_episode(eps, [1.0, 0.5, 0.05, 0.01, 0.0]) == 300
+    assert compare.q_settle_episode(eps, [0.1, 1.0, 0.5, 0.4, 0.3]) == 500  # never settles
+    assert compare.q_tail_ratio([0, 0, 0]) == 0.0
+    assert math.isclose(compare.q_tail_ratio([1.0] * 9 + [0.5], fraction=0.1), 0.5)
+
+
+def test_compare_table_matches_eval_json(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    maps, agents = ["static8", "dynamic5x16"], ["q", "hybrid"]
+    rc = compare.main(
+        [
+            "--maps", ",".join(maps), "--agents", ",".join(agents), "--seeds", "0",
+            "--episodes", "150", "--num-envs", "32", "--out", str(out), "eval_episodes=16",
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "[1/4] static8 q seed 0" in printed
+    with (out / "comparison.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["env"], r["agent"]) for r in rows] == [(m, a) for m in maps for a in agents]
+    md = (out / "comparison.md").read_text()
+    for r in rows:
+        result = json.loads((out / r["env"] / r["agent"] / "seed0" / "eval.json").read_text())
+        for key in (
+            "train_seconds",
+            "env_steps",
+            "success_rate",
+            "collision_rate",
+            "mean_steps",
+            "optimal_steps",
+            "optimality_ratio",
+        ):
+            if result[key] is None:
+                assert r[f"{key}_mean"] == ""
+            else:
+                assert float(r[f"{key}_mean"]) == pytest.approx(result[key], rel=1e-12)
+        assert f"| {r['env']} | {r['agent']} | {result['train_seconds']:.1f} |" in md
+    for m in maps:
+        assert (out / f"compare_{m}.png").is_file()
+        assert f"| {m} | " in md.split("## The report's claims")[1]
+    assert "984.11" in md and "296.23" in md
+    assert "static35 with both q and hybrid is not in this comparison" in md
+    runs_rows = list(csv.DictReader((out / "runs.csv").open(newline="")))
+    assert len(runs_rows) == 4
+
+
+def test_compare_claims_from_numbers():
+    def row(agent, seconds, settle, q_settle, success=1.0):
+        r = {"env": "static35", "agent": agent, "q_delta_zero": False}
+        for key, v in (
+            ("train_seconds", seconds),
+            ("settle_return", settle),
+            ("settle_steps", settle),
+            ("q_settle", q_settle),
+            ("success_rate", success),
+        ):
+            r[f"{key}_mean"], r[f"{key}_std"] = v, 1.0
+        return r
+
+    (c,) = compare.claims([row("q", 30.0, 5000, 8000), row("hybrid", 10.0, 4999.5, 9000)])
+    assert c["faster"] == "holds" and math.isclose(c["time_ratio"], 3.0)
+    assert c["settle_return"] == "holds (spreads overlap)"
+    assert c["q_flatter"] == "fails"
+
+
+def test_compare_cli_errors(tmp_path, capsys):
+    assert compare.main(["--maps", "nowhere", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: unknown env 'nowhere'") and err.count("\n") == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# notebook
+
+
+@pytest.mark.slow
+def test_notebook_runs_with_smallest_settings(tmp_path):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    first = nb.cells[0]
+    assert first.cell_type == "code" and "EPISODES =" in first.source
+    assert "parameters" in first.metadata.get("tags", [])
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")  # saved clean
+    inject = nbformat.v4.new_code_cell(
+        f"EPISODES = 100\nNUM_ENVS = 32\nEVAL_EPISODES = 8\nOUT = {str(tmp_path / 'nb')!r}\n"
+    )
+    inject.metadata["tags"] = ["injected-parameters"]
+    nb.cells.insert(1, inject)
+    t = time.perf_counter()
+    client = nbclient.NotebookClient(
+        nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
+    )
+    client.execute()
+    assert time.perf_counter() - t < 300
+    images = sum(
+        1
+        for c in nb.cells
+        if c.cell_type == "code"
+        for o in c.get("outputs", [])
+        if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {})
+    )
+    assert images >= 10
+    assert (tmp_path / "nb" / "comparison" / "comparison.md").is_file()

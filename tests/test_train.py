@@ -1,0 +1,575 @@
+"""The trainer (issue "The trainer", item 8): `train(cfg, run_dir)`, its records, the CLIs.
+
+- the hybrid on a map where no sensor ever fires along the A* path walks it exactly and never
+  touches the table; `q` on a tiny map converges to the BFS optimum;
+- every record of a run (TensorBoard scalars and hparams, episodes.csv, curves.csv, the
+  checkpoint, eval.json), cross-checked against each other;
+- determinism per seed; `python -m hybridq.evaluate` and `python -m hybridq.train` as
+  subprocesses; every env x agent pair of SPEC 9; resuming (mid-run checkpoint, finished run,
+  extended run, refused checkpoints).
+Runs are kept tiny (`num_envs` 16-64, a few hundred episodes, `progress_bar=false`).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+import hybridq.train as train_module
+from hybridq.config import compose_config
+from hybridq.encoding import StateEncoder
+from hybridq.evaluate import main as evaluate_main
+from hybridq.planning import optimal_steps
+from hybridq.qtable import epsilon_at
+from hybridq.records import (
+    CheckpointError,
+    load_checkpoint,
+    read_curves,
+    read_episodes,
+)
+from hybridq.scenario import load_scenario
+from hybridq.train import train
+from hybridq.world import World
+
+REPO = Path(__file__).resolve().parents[1]
+SCALARS = (
+    "train/episode_return",
+    "train/episode_length",
+    "train/success_rate",
+    "train/collision_rate",
+    "train/q_delta",
+    "train/epsilon",
+    "perf/env_steps_per_s",
+)
+EVAL_KEYS = (
+    "success_rate",
+    "collision_rate",
+    "timeout_rate",
+    "mean_steps",
+    "optimal_steps",
+    "optimality_ratio",
+    "train_seconds",
+    "env_steps",
+    "episodes",
+)
+OUTCOMES = {"success", "collision", "timeout"}
+
+# 13x13 open map, S (9, 3), G (3, 9): every shortest route stays in rows/cols 3..9, so no
+# sensor ray (range 3) ever reaches the border wall along the A* path: all readings stay 0.
+OPEN13 = "\n".join(
+    "".join("S" if (r, c) == (9, 3) else "G" if (r, c) == (3, 9) else "." for c in range(13))
+    for r in range(13)
+)
+# 3x5 map with a wall: from (0, 0) to (0, 3) the robot must go round: 7 steps (Manhattan 3).
+TINY = "S.#G.\n..#..\n.....\n"
+
+
+def cfg_of(*overrides: str):
+    return compose_config(["progress_bar=false", *overrides])
+
+
+def write_map(folder: Path, name: str, text: str) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    path.write_text(text + ("" if text.endswith("\n") else "\n"))
+    return path
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def without(d: dict, *keys: str) -> dict:
+    return {k: v for k, v in d.items() if k not in keys}
+
+
+def csv_rows(path: Path) -> list[list[str]]:
+    with Path(path).open(newline="") as f:
+        return list(csv.reader(f))
+
+
+def tb_scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(Path(run_dir) / "tb"))
+    acc.Reload()
+    return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+
+
+def tb_hparams(run_dir: Path) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    acc = EventAccumulator(str(Path(run_dir) / "tb"))
+    acc.Reload()
+    content = acc.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
+    out = {}
+    for k, v in start.session_start_info.hparams.items():
+        kind = v.WhichOneof("kind")
+        out[k] = getattr(v, kind)
+    return out
+
+
+def run_clis(*commands: list[str], cwd: Path) -> list[subprocess.CompletedProcess]:
+    """Run `python ARGS...` commands concurrently (most of their time is imports)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("HYDRA_FULL_ERROR", None)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, *args],
+            cwd=cwd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for args in commands
+    ]
+    done = []
+    for proc, args in zip(procs, commands, strict=True):
+        out, err = proc.communicate(timeout=300)
+        done.append(subprocess.CompletedProcess(args, proc.returncode, out, err))
+    return done
+
+
+# ------------------------------------------------------------------------------------------------
+# shared runs (module scope: trained once)
+
+SMALL_DYNAMIC = (
+    "env=dynamic5x16",
+    "agent=hybrid",
+    "agent.episodes=300",
+    "num_envs=32",
+    "log_every=100",
+    "checkpoint_every=100",
+    "eval_episodes=16",
+)
+
+
+@pytest.fixture(scope="module")
+def dynamic_run(tmp_path_factory) -> tuple[Path, dict, object]:
+    """A short hybrid run on dynamic5x16 (movers: non-trivial episodes and a learning table)."""
+    run_dir = tmp_path_factory.mktemp("dynamic_run")
+    cfg = cfg_of(*SMALL_DYNAMIC)
+    result = train(cfg, run_dir)
+    return run_dir, result, cfg
+
+
+def copy_run(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+# ------------------------------------------------------------------------------------------------
+# the hybrid follows the path and never learns where nothing is near it; q converges
+
+
+@pytest.mark.parametrize(
+    ("env", "danger_source", "optimum"),
+    [
+        ("open13", "any", 12),  # the report's rule: nothing ever reads >= 1 along this path
+        ("static8", "movers", 18),  # static walls do not count: every tick guided
+    ],
+)
+def test_hybrid_follows_path_and_never_updates_table(tmp_path, env, danger_source, optimum):
+    overrides = ["env=static8", "agent=hybrid", f"agent.danger_source={danger_source}"]
+    if env == "open13":
+        overrides.append(f"env.map={write_map(tmp_path / 'maps', 'open13.map', OPEN13)}")
+    run = tmp_path / "run"
+    cfg = cfg_of(*overrides, "agent.episodes=200", "num_envs=16", "eval_episodes=4")
+    result = train(cfg, run)
+    scen = load_scenario(cfg.env.map)
+    assert optimal_steps(scen) == optimum
+    assert result["success_rate"] == 1.0
+    assert result["mean_steps"] == result["optimal_steps"] == optimum
+    assert result["optimality_ratio"] == 1.0
+    ckpt = load_checkpoint(run)
+    assert not ckpt["q_table"].any(), "guided ticks must not update the table"
+    eps = read_episodes(run / "episodes.csv")
+    assert set(eps["outcome"]) == {"success"} and set(eps["steps"]) == {optimum}
+    assert set(read_curves(run / "curves.csv")["train/q_delta"]) == {0.0}
+    # and the greedy route is the A* path itself, every tick guided (the last entry, `end`, is
+    # recorded after the auto-reset: see hybridq/plot.py)
+    route = read_json(run / "route.json")
+    ticks = [s for s in route if "end" not in s]
+    assert [tuple(s["cell"]) for s in ticks] == World([scen], 1).fields[0].path[:-1]
+    assert all(s["guided"] and s["on_path"] for s in ticks)
+    assert route[-1]["end"] == 1  # SUCCESS
+
+
+def test_q_converges_to_bfs_optimum_on_tiny_map(tmp_path):
+    path = write_map(tmp_path / "maps", "tiny.map", TINY)
+    assert optimal_steps(load_scenario(path)) == 7
+    cfg = cfg_of(
+        "env=static8",
+        f"env.map={path}",
+        "agent=q",
+        "agent.episodes=1000",
+        "num_envs=32",
+        "eval_episodes=4",
+    )
+    result = train(cfg, tmp_path / "run")
+    assert result["success_rate"] == 1.0
+    assert result["mean_steps"] == result["optimal_steps"] == 7.0
+    assert result["optimality_ratio"] == 1.0
+    # the learning shows in the records: late episodes succeed far more than early ones
+    eps = read_episodes(tmp_path / "run" / "episodes.csv")
+    early = eps["outcome"][:100].count("success")
+    late = eps["outcome"][-100:].count("success")
+    assert late > early and late >= 80
+
+
+# ------------------------------------------------------------------------------------------------
+# the records of a run
+
+
+def test_run_writes_every_record(dynamic_run):
+    run, result, cfg = dynamic_run
+    n = int(cfg.agent.episodes)
+    eps_start = 0.8  # hybrid on a map with movers (SPEC 7)
+
+    # eval.json: the keys of SPEC 8, equal to what train() returned
+    ev = read_json(run / "eval.json")
+    for key in EVAL_KEYS:
+        assert key in ev, key
+    assert ev == json.loads(json.dumps(result))
+    assert ev["episodes"] == n
+    assert math.isclose(ev["success_rate"] + ev["collision_rate"] + ev["timeout_rate"], 1.0)
+    assert ev["env_steps"] > 0 and ev["env_steps"] % cfg.num_envs == 0
+    assert ev["train_seconds"] > 0
+    assert ev["eval_episodes"] == 16 == len(ev["steps_per_episode"])
+    assert ev["optimal_steps"] >= 15  # the corridor is 15 steps long; movers can only add
+
+    # episodes.csv: exactly N rows, indices 0..N-1, outcome names
+    rows = csv_rows(run / "episodes.csv")
+    assert rows[0] == ["episode", "return", "steps", "outcome"]
+    assert len(rows) == n + 1
+    eps = read_episodes(run / "episodes.csv")
+    assert eps["episode"] == list(range(n))
+    assert set(eps["outcome"]) <= OUTCOMES
+    assert all(s >= 1 for s in eps["steps"])
+
+    # curves.csv: one row per logging point, each the mean over its window of episodes.csv
+    curves = read_curves(run / "curves.csv")
+    assert list(curves) == ["episodes", *SCALARS]
+    xs = curves["episodes"]
+    assert xs == sorted(xs) and xs[-1] == n
+    assert all(b // 100 > a // 100 for a, b in zip([0, *xs[:-1]], xs, strict=True))
+    lo = 0
+    for k, x in enumerate(xs):
+        window = slice(lo, x)
+        m = x - lo
+        assert curves["train/episode_return"][k] == pytest.approx(
+            sum(eps["return"][window]) / m, rel=1e-5
+        )
+        assert curves["train/episode_length"][k] == pytest.approx(
+            sum(eps["steps"][window]) / m, rel=1e-5
+        )
+        assert curves["train/success_rate"][k] == pytest.approx(
+            eps["outcome"][window].count("success") / m, rel=1e-5
+        )
+        assert curves["train/collision_rate"][k] == pytest.approx(
+            eps["outcome"][window].count("collision") / m, rel=1e-5
+        )
+        # epsilon of the window's last tick: decayed from the previous point, not past this one
+        eps_k = curves["train/epsilon"][k]
+        hi = epsilon_at(lo, eps_start, cfg.agent.eps_end, n)
+        low = epsilon_at(x, eps_start, cfg.agent.eps_end, n)
+        assert low * (1 - 1e-5) <= eps_k <= hi * (1 + 1e-5)
+        assert curves["train/q_delta"][k] >= 0
+        assert curves["perf/env_steps_per_s"][k] > 0
+        lo = x
+    assert max(curves["train/q_delta"]) > 0  # the hybrid learned near the movers
+
+    # TensorBoard: the same scalars at the same steps, plus the hparams
+    tb = tb_scalars(run)
+    for tag in SCALARS:
+        assert [s for s, _ in tb[tag]] == xs, tag
+        assert [v for _, v in tb[tag]] == pytest.approx(curves[tag], rel=1e-5), tag
+    hp = tb_hparams(run)
+    assert hp["env"] == "dynamic5x16" and hp["agent"] == "hybrid"
+    assert hp["episodes"] == n and hp["num_envs"] == cfg.num_envs and hp["seed"] == 0
+    assert hp["alpha"] == pytest.approx(0.1) and hp["eps_start"] == pytest.approx(eps_start)
+    assert hp["reward"] == "area" and hp["features"] == ",".join(cfg.agent.features)
+    assert tb["hparam/success_rate"][-1][1] == pytest.approx(ev["success_rate"])
+
+    # q_table.pt: the table, the encoder description and the config
+    ckpt = load_checkpoint(run)
+    world = World([load_scenario("dynamic5x16", movers=OmegaConf.to_container(cfg.env.movers))], 1)
+    encoder = StateEncoder(list(cfg.agent.features), world.feature_radices())
+    assert StateEncoder.from_description(ckpt["encoder"]) == encoder
+    assert ckpt["encoder"] == encoder.describe()
+    assert ckpt["config"] == OmegaConf.to_container(cfg, resolve=True)
+    assert tuple(ckpt["q_table"].shape) == (encoder.num_states, 5)
+    assert ckpt["episodes_done"] == n and ckpt["env_steps"] == ev["env_steps"]
+    assert torch.isfinite(ckpt["q_table"]).all() and ckpt["q_table"].any()
+
+    # route.json: env 0's greedy episode, tick by tick, from the start
+    route = read_json(run / "route.json")
+    assert tuple(route[0]["cell"]) == (2, 0)
+    assert "end" in route[-1]
+
+
+# ------------------------------------------------------------------------------------------------
+# determinism
+
+
+def test_same_seed_same_results_different_seed_differs(tmp_path, dynamic_run):
+    first, _, _ = dynamic_run
+    again = tmp_path / "again"
+    train(cfg_of(*SMALL_DYNAMIC), again)
+    assert without(read_json(again / "eval.json"), "train_seconds") == without(
+        read_json(first / "eval.json"), "train_seconds"
+    )
+    assert torch.equal(load_checkpoint(again)["q_table"], load_checkpoint(first)["q_table"])
+    assert csv_rows(again / "episodes.csv") == csv_rows(first / "episodes.csv")
+
+    other = tmp_path / "other"
+    train(cfg_of(*SMALL_DYNAMIC, "seed=1"), other)
+    assert not torch.equal(load_checkpoint(other)["q_table"], load_checkpoint(first)["q_table"])
+    assert csv_rows(other / "episodes.csv") != csv_rows(first / "episodes.csv")
+    assert read_json(other / "eval.json")["seed"] == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# python -m hybridq.evaluate
+
+
+def test_evaluate_cli_reproduces_eval_json_and_refuses_folder_without_checkpoint(
+    tmp_path, dynamic_run
+):
+    run = copy_run(dynamic_run[0], tmp_path / "run")
+    before = read_json(run / "eval.json")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    ok, bad = run_clis(
+        ["-m", "hybridq.evaluate", str(run)], ["-m", "hybridq.evaluate", str(empty)], cwd=tmp_path
+    )
+    assert ok.returncode == 0, ok.stderr
+    assert "success" in ok.stdout and str(run / "eval.json") in ok.stdout
+    after = read_json(run / "eval.json")
+    for key in (
+        "success_rate",
+        "collision_rate",
+        "timeout_rate",
+        "mean_steps",
+        "optimal_steps",
+        "optimality_ratio",
+        "steps_per_episode",
+        "train_seconds",
+        "env_steps",
+        "episodes",
+    ):
+        assert after[key] == before[key], key
+
+    assert bad.returncode != 0
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), bad.stderr
+    assert "q_table.pt" in lines[0]
+    assert not (empty / "eval.json").exists()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hybridq.evaluate.main rewrites eval.json keeping only train_seconds, env_steps and "
+    "episodes of the training fields: agent, env and seed (written by train) are dropped, so "
+    "hybridq.compare.run_metrics(run) then fails with KeyError 'env'",
+)
+def test_evaluate_cli_keeps_every_training_field_of_eval_json(tmp_path, dynamic_run):
+    run = copy_run(dynamic_run[0], tmp_path / "run")
+    before = read_json(run / "eval.json")
+    assert evaluate_main([str(run)]) == 0
+    after = read_json(run / "eval.json")
+    missing = sorted(set(before) - set(after))
+    assert missing == [], f"re-evaluation dropped {missing}"
+
+
+def test_evaluate_main_corrupt_checkpoint(tmp_path, capsys):
+    (tmp_path / "q_table.pt").write_bytes(b"not a checkpoint")
+    assert evaluate_main([str(tmp_path)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "corrupt" in err[0]
+
+
+# ------------------------------------------------------------------------------------------------
+# python -m hybridq.train
+
+
+def test_train_cli_runs_and_prints_summary_wrong_key_fails_before_training(tmp_path):
+    run, bad_run = tmp_path / "run", tmp_path / "bad"
+    ok, bad = run_clis(
+        [
+            "-m",
+            "hybridq.train",
+            "env=static8",
+            "agent=hybrid",
+            "agent.episodes=300",
+            "eval_episodes=10",
+            f"hydra.run.dir={run}",
+            "progress_bar=false",
+        ],
+        ["-m", "hybridq.train", "env=static8", "agent.alpah=1", f"hydra.run.dir={bad_run}"],
+        cwd=tmp_path,
+    )
+    assert ok.returncode == 0, ok.stderr
+    out = ok.stdout
+    assert "trained hybrid on static8: 300 episodes" in out
+    assert "greedy eval over 10 episodes: success 100.0%" in out
+    assert "mean steps 18.0 vs optimal 18.0 (ratio 1.000)" in out
+    assert f"records in {run}" in out
+    for name in ("q_table.pt", "episodes.csv", "curves.csv", "eval.json", "tb"):
+        assert (run / name).exists(), name
+    assert read_json(run / "eval.json")["episodes"] == 300
+
+    assert bad.returncode != 0
+    assert "alpah" in bad.stderr
+    assert "trained" not in bad.stdout
+    for name in ("q_table.pt", "episodes.csv", "curves.csv", "eval.json", "tb"):
+        assert not (bad_run / name).exists(), name
+    assert not (tmp_path / "outputs").exists()  # hydra.run.dir was honoured
+
+
+# ------------------------------------------------------------------------------------------------
+# every env x agent pair of SPEC 9
+
+PAIRS = [
+    ("corridor20", "regions"),
+    ("static8", "q"),
+    ("static8", "hybrid"),
+    ("static35", "q"),
+    ("static35", "hybrid"),
+    ("dynamic5x16", "q"),
+    ("dynamic5x16", "hybrid"),
+    ("dynamic35", "q"),
+    ("dynamic35", "hybrid"),
+]
+
+
+@pytest.mark.parametrize(("env", "agent"), PAIRS, ids=[f"{e}-{a}" for e, a in PAIRS])
+def test_every_spec9_pair_trains(tmp_path, env, agent):
+    # env.max_steps caps the greedy evaluation of untrained tables (4*H*W = 4900 on 35x35)
+    cfg = cfg_of(
+        f"env={env}",
+        f"agent={agent}",
+        "agent.episodes=200",
+        "num_envs=64",
+        "eval_episodes=8",
+        "env.max_steps=300",
+    )
+    run = tmp_path / "run"
+    result = train(cfg, run)
+    assert result["episodes"] == 200 and result["agent"] == agent and result["env"] == env
+    assert len(read_episodes(run / "episodes.csv")["episode"]) == 200
+    assert result["optimal_steps"] is not None and result["optimal_steps"] > 0
+    ckpt = load_checkpoint(run)
+    assert torch.isfinite(ckpt["q_table"]).all()
+    if agent != "hybrid" or env.startswith("dynamic"):
+        assert ckpt["q_table"].any()  # these learn from the first episodes
+    del ckpt
+    (run / "q_table.pt").unlink()  # corridor20's table is ~300 MB on disk
+
+
+# ------------------------------------------------------------------------------------------------
+# resume
+
+RESUME = (
+    "env=dynamic5x16",
+    "agent=q",
+    "agent.episodes=600",
+    "num_envs=32",
+    "log_every=100",
+    "checkpoint_every=200",
+    "eval_episodes=8",
+)
+
+
+def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
+    """A run killed after its first checkpoint and resumed ends as if never interrupted."""
+    full = tmp_path / "full"
+    first: list[Path] = []
+    real_save = train_module.save_checkpoint
+
+    def save_and_keep_first(path, payload):
+        real_save(path, payload)
+        if not first:
+            keep = tmp_path / "first_checkpoint.pt"
+            shutil.copy(path, keep)
+            first.append(keep)
+
+    monkeypatch.setattr(train_module, "save_checkpoint", save_and_keep_first)
+    train(cfg_of(*RESUME), full)
+    monkeypatch.undo()
+    ckpt0 = load_checkpoint(first[0])
+    assert 200 <= ckpt0["episodes_done"] < 600
+
+    # The crashed run's folder: records written past the checkpoint, the checkpoint itself.
+    crashed = copy_run(full, tmp_path / "crashed")
+    shutil.copy(first[0], crashed / "q_table.pt")
+    (crashed / "eval.json").unlink()
+    train(cfg_of(*RESUME, f"resume={crashed}"), crashed)
+
+    a, b = load_checkpoint(full), load_checkpoint(crashed)
+    assert torch.equal(a["q_table"], b["q_table"])
+    assert a["env_steps"] == b["env_steps"] and a["episodes_done"] == b["episodes_done"] == 600
+    assert without(read_json(full / "eval.json"), "train_seconds") == without(
+        read_json(crashed / "eval.json"), "train_seconds"
+    )
+    assert csv_rows(full / "episodes.csv") == csv_rows(crashed / "episodes.csv")
+    ca, cb = read_curves(full / "curves.csv"), read_curves(crashed / "curves.csv")
+    assert without(ca, "perf/env_steps_per_s") == without(cb, "perf/env_steps_per_s")
+    # TensorBoard: the steps past the checkpoint were purged, not duplicated
+    ta, tb = tb_scalars(full), tb_scalars(crashed)
+    for tag in SCALARS:
+        assert [s for s, _ in tb[tag]] == [s for s, _ in ta[tag]], tag
+        if tag != "perf/env_steps_per_s":
+            assert [v for _, v in tb[tag]] == [v for _, v in ta[tag]], tag
+
+
+def test_resume_finished_run_changes_nothing(tmp_path, dynamic_run):
+    src = dynamic_run[0]
+    run = copy_run(src, tmp_path / "run")
+    train(cfg_of(*SMALL_DYNAMIC, f"resume={run}"), run)
+    assert torch.equal(load_checkpoint(run)["q_table"], load_checkpoint(src)["q_table"])
+    assert csv_rows(run / "episodes.csv") == csv_rows(src / "episodes.csv")
+    assert read_curves(run / "curves.csv") == read_curves(src / "curves.csv")
+    assert without(read_json(run / "eval.json"), "train_seconds") == without(
+        read_json(src / "eval.json"), "train_seconds"
+    )
+
+
+def test_resume_with_other_episodes_is_refused(tmp_path, dynamic_run):
+    """Raising `agent.episodes` on resume cannot continue the run exactly (epsilon decays over
+    `agent.episodes`), so the trainer refuses it (RUN_IDENTITY) and leaves the records alone."""
+    run = copy_run(dynamic_run[0], tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(CheckpointError, match="agent.episodes"):
+        train(cfg_of(*SMALL_DYNAMIC, "agent.episodes=600", f"resume={run}"), run)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+
+
+def test_resume_refuses_another_map_or_encoder(tmp_path, dynamic_run):
+    run = copy_run(dynamic_run[0], tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    # hybrid features are position-free: the encoder fits, the map does not
+    with pytest.raises(CheckpointError, match="another map"):
+        train(cfg_of(*SMALL_DYNAMIC, "env=static8", f"resume={run}"), run)
+    with pytest.raises(CheckpointError, match="another state encoder"):
+        train(cfg_of(*SMALL_DYNAMIC, "agent.features=[heading,sensors]", f"resume={run}"), run)
+    after = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    assert after == before  # a refused resume leaves the run's records alone
+
+
+def test_resume_without_checkpoint_is_a_checkpoint_error(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        train(cfg_of("env=static8", "agent=q", f"resume={tmp_path}"), tmp_path)
