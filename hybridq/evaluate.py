@@ -177,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, MapError, ConfigError, GoalUnreachable, TableTooLarge) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    path = args.run_dir / EVAL_JSON
+    run_dir = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent  # or a .pt file
+    path = run_dir / EVAL_JSON
     try:
         previous = json.loads(path.read_text()) if path.exists() else {}
     except (OSError, ValueError):

@@ -6,6 +6,9 @@ envs that must not learn are redirected there, so the update needs no data-depen
 shapes. The update also keeps two scratch accumulators (sum of targets, count) of the same flat
 size, allocated on the first `update` and always left all-zero between calls; so a learning table
 takes 3x `table_bytes` (`footprint_bytes`), and `check_table_fits` checks that before allocating.
+The two accumulators are the real and imaginary parts of one complex tensor, so one `index_add_`
+of `target + 1j` sums targets and counts (complex addition adds the parts separately, in the
+table's float dtype) and one gather reads both back.
 """
 
 from __future__ import annotations
@@ -129,6 +132,7 @@ class QTable:
         self._trash = n * a  # flat index of the scratch slot masked-out envs write to
         self._storage = torch.zeros(n * a + 1, dtype=dtype)
         self.values = self._storage[: n * a].view(n, a)
+        self._acc: torch.Tensor | None = None  # complex: sums (real) and counts (imag)
         self._sum: torch.Tensor | None = None
         self._count: torch.Tensor | None = None
 
@@ -140,8 +144,8 @@ class QTable:
     # -- action selection --------------------------------------------------------------------
     def greedy(self, states: torch.Tensor) -> torch.Tensor:
         """`argmax_a Q[s, a]` per env, int64 `[B]`; ties go to the lowest action index."""
-        # max(dim).indices: the first maximum, like argmax, and faster on CPU for few columns
-        return self.values.index_select(0, states).max(dim=1).indices
+        # argmax, not max(dim=1).indices: with 2 threads the latter took 7 ms per call here
+        return self.values.index_select(0, states).argmax(dim=1)  # argmax: first maximum
 
     def epsilon_greedy(
         self, states: torch.Tensor, epsilon: float | torch.Tensor, generator: torch.Generator
@@ -164,12 +168,12 @@ class QTable:
         return torch.where(u < epsilon, r, self.greedy(states))
 
     # -- learning ----------------------------------------------------------------------------
-    def _scratch(self) -> tuple[torch.Tensor, torch.Tensor]:
-        if self._sum is None or self._count is None:
-            size = self._storage.numel()
-            self._sum = torch.zeros(size, dtype=self.dtype)
-            self._count = torch.zeros(size, dtype=self.dtype)
-        return self._sum, self._count
+    def _scratch(self) -> torch.Tensor:
+        if self._acc is None:
+            ctype = torch.complex64 if self.dtype == torch.float32 else torch.complex128
+            self._acc = torch.zeros(self._storage.numel(), dtype=ctype)
+            self._sum, self._count = self._acc.real, self._acc.imag
+        return self._acc
 
     @torch.no_grad()
     def update(
@@ -192,22 +196,24 @@ class QTable:
         indices, also for masked envs. Cost O(B), fixed shapes, deterministic.
         """
         flat = self._storage
-        sums, counts = self._scratch()
+        acc = self._scratch()
         # index_select / index_copy_ / index_fill_ rather than advanced indexing: same result,
         # less per-call overhead on the small [B] index tensors of every tick.
         boot = self.values.index_select(0, next_states).amax(dim=1)  # pre-update table
         boot.masked_fill_(terminated, 0.0)
         if gamma != 1.0:  # 1.0 * x == x exactly: skip the multiply
             boot.mul_(gamma)
-        target = boot.add_(rewards.to(self.dtype))  # = rewards + gamma * boot, in this dtype
+        if rewards.dtype != self.dtype:
+            rewards = rewards.to(self.dtype)
+        target = boot.add_(rewards)  # = rewards + gamma * boot, in this dtype
         idx = torch.add(actions, states, alpha=self.num_actions)
         if learn_mask is not None:
             idx = torch.where(learn_mask, idx, self._trash)
         # Sums and counts per flat (s, a); CPU index_add_ on a 1-D tensor adds serially in index
         # order, so the sums (and hence results) are deterministic.
-        sums.index_add_(0, idx, target)
-        counts.index_add_(0, idx, self._ones(target.shape[0]))
-        mean_target = sums.index_select(0, idx).div_(counts.index_select(0, idx))
+        acc.index_add_(0, idx, torch.complex(target, self._ones(target.shape[0])))
+        pair = acc.index_select(0, idx)
+        mean_target = torch.div(pair.real, pair.imag)
         old = flat.index_select(0, idx)
         # Written out (not lerp) so a plain reference of the formula reproduces it exactly:
         # new = old + alpha * (mean_target - old), each step rounded in this dtype.
@@ -215,8 +221,7 @@ class QTable:
         # Duplicate indices write identical values, so the order of the writes cannot matter.
         flat.index_copy_(0, idx, new)
         # Leave the accumulators all-zero again, touching only the entries used: O(B).
-        sums.index_fill_(0, idx, 0.0)
-        counts.index_fill_(0, idx, 0.0)
+        acc.index_fill_(0, idx, 0)
 
     def _ones(self, n: int) -> torch.Tensor:
         ones = self.__dict__.get("_ones_cache")

@@ -146,8 +146,8 @@ def load_checkpoint(path: Path) -> dict:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for truncated/corrupt files
         raise CheckpointError(
-            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}); "
-            "delete it to start afresh"
+            f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}); it cannot be "
+            "resumed or evaluated: start the run again"
         ) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a hybridq checkpoint (format {CHECKPOINT_FORMAT})")

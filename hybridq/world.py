@@ -98,15 +98,14 @@ def _attach_codes(obs, key: torch.Tensor, code: torch.Tensor, prev: torch.Tensor
         )
 
 
-def _or_columns(x: torch.Tensor) -> torch.Tensor:
-    """Bitwise OR over the columns of `[n, m]` (m >= 1): a halving tree, log2(m) ops."""
-    while x.shape[1] > 1:
-        half = x.shape[1] // 2
-        y = torch.bitwise_or(x[:, :half], x[:, half : 2 * half])
-        if x.shape[1] % 2:
-            y[:, :1].bitwise_or_(x[:, 2 * half :])
-        x = y
-    return x[:, 0]
+def _or_rows_into(out: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """`out |= rows[0] | rows[1] | ...` for a contiguous int64 `[m, n]` and `out` `[n]`.
+
+    torch has no bitwise-OR reduction; numpy's (on the same memory, no copy) is one call.
+    """
+    o = out.numpy()
+    np.bitwise_or(o, np.bitwise_or.reduce(rows.numpy(), axis=0), out=o)
+    return out
 
 
 def action_tables(actions: str, turn_moves: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -437,6 +436,8 @@ class World:
             self._m_cellx = torch.as_tensor(cell)
             self._m_region = torch.as_tensor(region * R + C)
         self._m_next = torch.as_tensor(nxt)
+        B = self.num_envs  # mover-major index m * B + b of the env-major position b * M + m
+        self._m_env_major = (torch.arange(B).unsqueeze(1) + torch.arange(M) * B).reshape(-1)
         self._m_along = torch.as_tensor(along)
         self._m_dir = torch.as_tensor(dirs)
         slot = torch.as_tensor(first[scen])  # [B, M] first code of each env's mover slots
@@ -471,7 +472,8 @@ class World:
         self._start_context_one = self._env_start_context[:1]
 
     def _mover_codes(self, st: WorldState) -> torch.Tensor:
-        """Flat mover codes `[B * M]` of `st`, cached while its tensors are unchanged."""
+        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b),
+        cached while its tensors are unchanged."""
         c = self._mc
         if (
             c is not None
@@ -481,15 +483,16 @@ class World:
             and c[2][0] is not None
         ):
             return c[3]
-        return torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir).view(-1)
+        code = torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir)
+        return code.t().reshape(-1)
 
     def _mover_located(self, mcode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Located cells `[n, M]` of flat mover codes (and, for large frames, their blocks)."""
+        """Located cells `[M, n]` of mover-major codes (and, for large frames, their blocks)."""
         M = self.num_movers
-        cx = self._m_cellx.index_select(0, mcode).view(-1, M)
+        cx = self._m_cellx.index_select(0, mcode).view(M, -1)
         if self._m_clamp is None:
             return cx, None
-        return cx, self._m_region.index_select(0, mcode).view(-1, M)
+        return cx, self._m_region.index_select(0, mcode).view(M, -1)
 
     def _mover_lut_index(
         self,
@@ -497,14 +500,13 @@ class World:
         cell: torch.Tensor,
         context: torch.Tensor,
     ) -> torch.Tensor:
-        """`[n, M]` indices `context + region * R + C + (mover cell - cell)` into the mover
+        """`[M, n]` indices `context + region * R + C + (mover cell - cell)` into the mover
         tables; `cell` and `context` are `[n]` (or broadcastable)."""
         cx, region = located
         if region is None:
-            return torch.sub(cx, torch.sub(cell, context).unsqueeze(-1))
+            return torch.sub(cx, torch.sub(cell, context))
         d1 = self._m_clamp
-        v = torch.sub(cx, cell.unsqueeze(-1)).clamp_(-d1, d1)
-        return v.add_(region).add_(context.unsqueeze(-1))
+        return torch.sub(cx, cell).clamp_(-d1, d1).add_(region).add_(context)
 
     def _state_sensor_code(self, st: WorldState) -> torch.Tensor:
         """Packed code of `st.sensors`, cached while the tensor is unchanged."""
@@ -515,9 +517,9 @@ class World:
 
     def _sense_code(self, mask: torch.Tensor, mover_index: torch.Tensor) -> torch.Tensor:
         """Sensor codes `[n]` from fresh static hit masks `[n]` (modified) and the movers'
-        sensing-table indices `[n, M]`."""
+        sensing-table indices `[M, n]`."""
         bits = self._sense_lut.index_select(0, mover_index.view(-1)).view(mover_index.shape)
-        return self._mask_code.index_select(0, mask.bitwise_or_(_or_columns(bits)))
+        return self._mask_code.index_select(0, _or_rows_into(mask, bits))
 
     def obs_codes(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(key, sensor code, previous-sensor code) `[B]` of an observation.
@@ -654,7 +656,7 @@ class World:
             mcode = self._m_next.index_select(0, self._mover_codes(st))
             located = self._mover_located(mcode)
             index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
-            hit = self._hit_lut.index_select(0, index.view(-1)).view(B, M).any(1)
+            hit = self._hit_lut.index_select(0, index.view(-1)).view(M, B).any(0)
             status.add_(hit, alpha=3)
         collided = self._lut_collided.index_select(0, status)
         terminated = self._lut_terminated.index_select(0, status)
@@ -696,11 +698,12 @@ class World:
                         span_max = self._m_span_max.index_select(0, envs)
                         slot = self._m_slot.index_select(0, envs)
                     t = torch.mul(u, span).long()
-                    fresh = torch.minimum(t, span_max, out=t).mul_(4).add_(slot).add_(up, alpha=2)
+                    t = torch.minimum(t, span_max, out=t)
+                    fresh = torch.add(slot, t, alpha=4).add_(up, alpha=2)
                 else:
                     fresh = self._m_fixed_code.index_select(0, envs)
-                mcode.view(B, M).index_copy_(0, envs, fresh)
-                fresh = fresh.view(-1)
+                mcode.view(M, B).index_copy_(1, envs, fresh.t())
+                fresh = fresh.t().reshape(-1)  # mover-major
                 if one:
                     cell0, context0 = self._start_cell_one, self._start_context_one
                     mask = torch.full((n,), self._start_mask_one, dtype=torch.int64)
@@ -737,8 +740,9 @@ class World:
         )  # fmt: skip
         self._sc = (st.sensors, _version(st.sensors), obs_code)
         if M:
-            st.mover_along = self._m_along.index_select(0, mcode).view(B, M)
-            st.mover_dir = self._m_dir.index_select(0, mcode).view(B, M)
+            env_major = mcode.index_select(0, self._m_env_major)
+            st.mover_along = self._m_along.index_select(0, env_major).view(B, M)
+            st.mover_dir = self._m_dir.index_select(0, env_major).view(B, M)
             versions = (_version(st.mover_along), _version(st.mover_dir))
             self._mc = (st.mover_along, st.mover_dir, versions, mcode)
         return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)

@@ -1,0 +1,449 @@
+"""Throughput benchmark: `python -m hybridq.bench [--json] [--quick] [options]`.
+
+Measures, in one process:
+- per shipped env, at batch sizes B and torch thread counts T: env-only ticks/s (`World.step`
+  with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
+  bookkeeping: `hybridq.train.TrainLoop.tick`, the loop `train` runs); env-steps/s = ticks/s x B;
+- the plain-Python per-env reference (`hybridq.reference`) on the same env and agent, env-only
+  and full, and the ratio batched / reference;
+- the wall time of `train` (default config, progress bar off, a temporary run folder) for
+  10000 episodes on static35 with `q` and with `hybrid`;
+- Q-table bytes per env/agent and the peak resident memory of the process.
+
+Rates are wall-clock: each is the best of a few short timing windows, which keeps bursts of
+load from other processes out of the number; the load average is printed next to the machine.
+`--soak ...` hands the remaining arguments to `hybridq.soak.main` (the soak test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import platform
+import random
+import resource
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hybridq.components import build, build_world
+from hybridq.config import compose_config
+from hybridq.envs import scenario_from_env_config
+from hybridq.reference import RefBatch, RefConfig
+
+SHIPPED_ENVS = ("static8", "static35", "dynamic5x16", "dynamic35", "corridor20")
+DEFAULT_AGENT = {"corridor20": "regions"}  # the rest: hybrid
+BATCH_SIZES = (1, 64, 256, 1024, 4096)
+THREADS = (1, 2)
+EPSILON = 0.2  # a mid-schedule epsilon for the full tick (the cost barely depends on it)
+REF_ENVS = 32  # reference envs per tick (the joint update needs a batch, as in training)
+
+
+# ------------------------------------------------------------------------------------------------
+# machine
+
+
+def machine_info() -> dict:
+    model, physical = platform.processor() or "unknown", None
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        for line in text.splitlines():
+            key, _, value = line.partition(":")
+            key, value = key.strip(), value.strip()
+            if key == "model name" and model in ("unknown", "", platform.processor()):
+                model = value
+            elif key == "cpu cores" and physical is None:
+                physical = int(value)
+    except OSError:
+        pass
+    return {
+        "cpu": model,
+        "cores": physical or os.cpu_count(),
+        "logical_cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# timing
+
+
+def best_rate(fn: Callable[[], int], seconds: float, repeats: int) -> dict:
+    """Run `fn` (returns work units done) in `repeats` windows of about `seconds` each.
+
+    Returns the best and median units per wall second, and CPU seconds per wall second (1.0
+    per busy thread; lower means the process waited for a CPU).
+    """
+    fn()  # warm-up
+    rates, cpu = [], []
+    for _ in range(repeats):
+        units, t0, c0 = 0, time.perf_counter(), time.process_time()
+        while True:
+            units += fn()
+            dt = time.perf_counter() - t0
+            if dt >= seconds:
+                break
+        rates.append(units / dt)
+        cpu.append((time.process_time() - c0) / dt)
+    return {
+        "best": max(rates),
+        "median": float(np.median(rates)),
+        "cpu_per_wall": float(np.median(cpu)),
+    }
+
+
+def _config(env: str, agent: str, num_envs: int, extra: Sequence[str] = ()):
+    return compose_config([f"env={env}", f"agent={agent}", f"num_envs={num_envs}", *extra])
+
+
+def env_only_tick(env: str, agent: str, num_envs: int, ticks: int) -> Callable[[], int]:
+    """`ticks` world steps per call with random actions drawn up front."""
+    cfg = _config(env, agent, num_envs)
+    world = build_world(cfg, scenario_from_env_config(cfg.env), num_envs, 0, None)
+    world.reset()
+    g = torch.Generator().manual_seed(0)
+    actions = [torch.randint(0, world.num_actions, (num_envs,), generator=g) for _ in range(64)]
+    k = [0]
+
+    def run() -> int:
+        for _ in range(ticks):
+            world.step(actions[k[0] % 64])
+            k[0] += 1
+        return ticks
+
+    return run
+
+
+def train_tick(env: str, agent: str, num_envs: int, ticks: int) -> tuple[Callable[[], int], int]:
+    """`ticks` full training ticks per call; also returns the Q-table bytes."""
+    cfg = _config(env, agent, num_envs)
+    parts = build(cfg)
+    try:
+        from hybridq.train import TrainLoop
+    except ImportError:  # pragma: no cover - the loop as train.py runs it (older trainers)
+        TrainLoop = None
+    if TrainLoop is not None:
+        loop = TrainLoop(cfg, parts)
+
+        def run() -> int:
+            for _ in range(ticks):
+                loop.tick(EPSILON)
+            return ticks
+
+        return run, parts.table.nbytes
+    from hybridq.rewards import compute_rewards  # pragma: no cover
+
+    world, ag, table = parts.world, parts.agent, parts.table  # pragma: no cover
+    gen = torch.Generator().manual_seed(0)  # pragma: no cover
+    state = {"obs": world.reset()}  # pragma: no cover
+    state["s"] = ag.encode(state["obs"])  # pragma: no cover
+    alpha, gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)  # pragma: no cover
+
+    def run_replica() -> int:  # pragma: no cover
+        for _ in range(ticks):
+            d = ag.act(state["obs"], state["s"], EPSILON, gen)
+            res = world.step(d.actions)
+            r = compute_rewards(
+                parts.rewards, world.scenario_of_env, res.outcome, res.collided, d.guided_reward
+            )
+            ns = ag.encode(res.next_obs)
+            table.update(state["s"], d.actions, r, ns, res.terminated, d.learn, alpha, gamma)
+            state["obs"] = res.obs
+            state["s"] = ag.encode(res.obs) if bool(res.done.any()) else ns
+        return ticks
+
+    return run_replica, parts.table.nbytes  # pragma: no cover
+
+
+def ref_config(cfg) -> RefConfig:
+    a, e = cfg.agent, cfg.env
+    return RefConfig(
+        agent=a.name,
+        features=tuple(a.features),
+        actions=a.actions,
+        turn_moves=a.turn_moves,
+        reward=a.reward,
+        alpha=a.alpha,
+        gamma=a.gamma,
+        danger_threshold=a.danger_threshold,
+        danger_source=a.get("danger_source", "any"),
+        learn_guided=a.learn_guided,
+        free_space=a.free_space,
+        progress_bins=a.progress_bins,
+        max_steps=e.max_steps,
+        collision_ends_episode=e.collision_ends_episode,
+        mover_phase=e.mover_phase,
+    )
+
+
+def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
+    """Reference env-steps per call: `REF_ENVS` envs, one tick (full) or one step each."""
+    cfg = _config(env, agent, REF_ENVS)
+    ref = RefBatch.build(scenario_from_env_config(cfg.env), REF_ENVS, ref_config(cfg))
+    rnd = random.Random(0)
+    movers = ref.num_movers
+    num_actions = ref.envs[0].num_actions
+
+    def phases(n: int) -> list[list[tuple[float, float]]]:
+        return [[(rnd.random(), rnd.random()) for _ in range(movers)] for _ in range(n)]
+
+    ref.reset(phases)
+    if full:
+
+        def run() -> int:
+            draws = [(rnd.random(), rnd.randrange(num_actions)) for _ in range(REF_ENVS)]
+            ref.tick(EPSILON, draws, phases)
+            return REF_ENVS
+
+        return run
+
+    def run_env() -> int:
+        for one in ref.envs:
+            res = one.step(rnd.randrange(num_actions))
+            if res["terminated"] or res["truncated"]:
+                one.reset(phases(1)[0] if movers else None)
+        return REF_ENVS
+
+    return run_env
+
+
+def train_run(env: str, agent: str, episodes: int) -> dict:
+    """`train` with the default config (progress bar off) into a temporary folder."""
+    from hybridq.train import train
+
+    cfg = compose_config(
+        [f"env={env}", f"agent={agent}", f"agent.episodes={episodes}", "progress_bar=false"]
+    )
+    threads = torch.get_num_threads()
+    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as run_dir:
+        t0 = time.perf_counter()
+        result = train(cfg, Path(run_dir))
+        wall = time.perf_counter() - t0
+    torch.set_num_threads(threads)
+    return {
+        "env": env,
+        "agent": agent,
+        "episodes": int(result["episodes"]),
+        "num_envs": int(cfg.num_envs),
+        "num_threads": int(cfg.num_threads),
+        "wall_seconds": wall,
+        "train_seconds": float(result["train_seconds"]),
+        "env_steps": int(result["env_steps"]),
+        "success_rate": float(result["success_rate"]),
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# the benchmark
+
+
+def run(args: argparse.Namespace) -> dict:
+    t_start = time.perf_counter()
+    machine = machine_info()
+    threads_before = torch.get_num_threads()
+    seconds, repeats = (0.1, 2) if args.quick else (args.seconds, args.repeats)
+    results, reference, memory = [], [], {}
+    for env in args.envs:
+        agents = args.agents or [DEFAULT_AGENT.get(env, "hybrid")]
+        for agent in agents:
+            torch.set_num_threads(1)
+            ref_env = best_rate(reference_ticks(env, agent, full=False), seconds, repeats)
+            ref_full = best_rate(reference_ticks(env, agent, full=True), seconds, repeats)
+            reference.append(
+                {
+                    "env": env,
+                    "agent": agent,
+                    "env_only_steps_per_s": ref_env["best"],
+                    "train_steps_per_s": ref_full["best"],
+                }
+            )
+            for b in args.batch_sizes:
+                ticks = max(1, min(200, 4096 // b))  # per call: calls stay ~0.1-10 ms
+                env_fn = env_only_tick(env, agent, b, ticks)
+                full_fn, qbytes = train_tick(env, agent, b, ticks)
+                memory[f"{env}/{agent}"] = qbytes
+                for t in args.threads:
+                    torch.set_num_threads(t)
+                    e = best_rate(env_fn, seconds, repeats)
+                    f = best_rate(full_fn, seconds, repeats)
+                    results.append(
+                        {
+                            "env": env,
+                            "agent": agent,
+                            "num_envs": b,
+                            "threads": t,
+                            "env_ticks_per_s": e["best"],
+                            "env_steps_per_s": e["best"] * b,
+                            "train_ticks_per_s": f["best"],
+                            "train_steps_per_s": f["best"] * b,
+                            "train_ticks_per_s_median": f["median"],
+                            "cpu_per_wall": f["cpu_per_wall"],
+                            "env_vs_reference": e["best"] * b / ref_env["best"],
+                            "train_vs_reference": f["best"] * b / ref_full["best"],
+                        }
+                    )
+                    if args.progress:
+                        r = results[-1]
+                        print(
+                            f"  {env} {agent} B={b} T={t}: {r['train_steps_per_s']:,.0f} "
+                            "train env-steps/s",
+                            file=sys.stderr,
+                            flush=True,
+                        )
+    torch.set_num_threads(threads_before)
+    train_runs = []
+    if args.episodes > 0:
+        for agent in ("q", "hybrid"):
+            train_runs.append(train_run("static35", agent, args.episodes))
+    torch.set_num_threads(threads_before)
+    machine["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    return {
+        "machine": machine,
+        "settings": {
+            "envs": list(args.envs),
+            "agents": args.agents or "default per env",
+            "batch_sizes": list(args.batch_sizes),
+            "threads": list(args.threads),
+            "window_seconds": seconds,
+            "windows": repeats,
+            "epsilon": EPSILON,
+            "reference_envs": REF_ENVS,
+            "rate": "best window, wall clock",
+        },
+        "results": results,
+        "reference": reference,
+        "train_runs": train_runs,
+        "memory": {
+            "q_table_bytes": memory,
+            "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        },
+        "seconds": time.perf_counter() - t_start,
+    }
+
+
+def _si(x: float) -> str:
+    if not math.isfinite(x):
+        return "n/a"
+    for unit, div in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
+        if abs(x) >= div:
+            return f"{x / div:.2f}{unit}"
+    return f"{x:.0f}"
+
+
+def format_report(doc: dict) -> str:
+    m = doc["machine"]
+    lines = [
+        f"machine: {m['cpu']}, {m['cores']} cores ({m['logical_cpus']} logical CPUs); "
+        f"python {m['python']}, torch {m['torch']}, numpy {m['numpy']}",
+        f"load average {m['load_average'][0]:.2f} at start, "
+        f"{m.get('load_average_end', [float('nan')])[0]:.2f} at end; rates: best of "
+        f"{doc['settings']['windows']} windows of {doc['settings']['window_seconds']} s",
+        "",
+        f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env ticks/s':>13}{'env steps/s':>13}"
+        f"{'train ticks/s':>15}{'train steps/s':>15}{'x ref env':>11}{'x ref train':>12}",
+    ]
+    for r in doc["results"]:
+        lines.append(
+            f"{r['env']:<12}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
+            f"{_si(r['env_ticks_per_s']):>13}{_si(r['env_steps_per_s']):>13}"
+            f"{_si(r['train_ticks_per_s']):>15}{_si(r['train_steps_per_s']):>15}"
+            f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
+        )
+    lines += ["", "reference (plain Python, one env at a time; env-steps/s = per-env ticks/s):"]
+    for r in doc["reference"]:
+        lines.append(
+            f"  {r['env']:<12}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
+            f"   full tick {_si(r['train_steps_per_s']):>8}/s"
+        )
+    if doc["train_runs"]:
+        lines += ["", "train (default config, progress bar off):"]
+        for r in doc["train_runs"]:
+            lines.append(
+                f"  {r['env']} {r['agent']:<7} {r['episodes']} episodes: wall "
+                f"{r['wall_seconds']:.2f} s (training loop {r['train_seconds']:.2f} s, "
+                f"{r['env_steps']:,} env-steps, {r['num_envs']} envs, "
+                f"{r['num_threads']} threads), eval success {r['success_rate']:.0%}"
+            )
+    mem = doc["memory"]
+    lines += ["", "memory:"]
+    for k, v in mem["q_table_bytes"].items():
+        lines.append(f"  Q-table {k}: {v / 2**20:.1f} MiB (update scratch: 2x that)")
+    lines.append(f"  peak RSS of this process: {mem['peak_rss_bytes'] / 2**20:.0f} MiB")
+    lines.append(f"total bench time {doc['seconds']:.0f} s")
+    return "\n".join(lines)
+
+
+def _int_list(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def _str_list(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m hybridq.bench",
+        description="Throughput of the batched tick against the per-env reference.",
+    )
+    p.add_argument("--json", action="store_true", help="print a JSON document instead")
+    p.add_argument(
+        "--quick", action="store_true", help="a smoke run: 2 envs, B 1 and 1024, 1 thread"
+    )
+    p.add_argument("--envs", type=_str_list, default=None, help="comma list of env configs")
+    p.add_argument("--agents", type=_str_list, default=None, help="comma list (default: per env)")
+    p.add_argument("--batch-sizes", type=_int_list, default=None, help="comma list of B")
+    p.add_argument("--threads", type=_int_list, default=None, help="comma list of torch threads")
+    p.add_argument("--seconds", type=float, default=0.2, help="timing window (s)")
+    p.add_argument("--repeats", type=int, default=3, help="timing windows per rate")
+    p.add_argument(
+        "--episodes", type=int, default=None, help="static35 train runs (0: skip; def. 10000)"
+    )
+    p.add_argument("--progress", action="store_true", help="progress lines on stderr")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.envs = args.envs or ["static35", "dynamic35"]
+        args.batch_sizes = args.batch_sizes or [1, 1024]
+        args.threads = args.threads or [1]
+        args.episodes = 1000 if args.episodes is None else args.episodes
+    args.envs = args.envs or list(SHIPPED_ENVS)
+    args.batch_sizes = args.batch_sizes or list(BATCH_SIZES)
+    args.threads = args.threads or list(THREADS)
+    args.episodes = 10000 if args.episodes is None else args.episodes
+    if any(b < 1 for b in args.batch_sizes) or any(t < 1 for t in args.threads):
+        p.error("batch sizes and thread counts must be positive")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--soak" in argv:
+        argv.remove("--soak")
+        try:
+            soak = importlib.import_module("hybridq.soak")
+        except ModuleNotFoundError as exc:
+            if exc.name != "hybridq.soak":
+                raise
+            print("error: --soak needs hybridq/soak.py, which is not installed", file=sys.stderr)
+            return 2
+        return soak.main(argv)
+    args = parse_args(argv)
+    doc = run(args)
+    print(json.dumps(doc, indent=2) if args.json else format_report(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
