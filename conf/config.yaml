@@ -11,13 +11,14 @@ defaults:
 
 seed: 0                  # RNG seed: same seed, same results (SPEC 7)
 num_envs: 256            # envs stepped together as one batch
-num_threads: 2           # torch.set_num_threads for the training loop
+num_threads: 1           # torch.set_num_threads; 1: the bench found 2 no faster at B<=1024 here, slower at 4096
 device: cpu              # torch device; the tables are small, CPU is the target
 log_every: 100           # episodes between logging points (TensorBoard, q_delta)
 checkpoint_every: 1000   # episodes between checkpoints
 eval_episodes: 200       # greedy evaluation episodes after training
 resume: null             # a run folder to continue from (its checkpoint and config)
 progress_bar: true       # tqdm bar on the terminal
+plots: true              # write plots/ (reward, steps, Q-change, epsilon, outcomes, route) at the end
 objective: success_rate  # the eval metric main() returns (for Hydra sweepers)
 
 hydra:

@@ -86,7 +86,9 @@ def best_rate(fn: Callable[[], int], seconds: float, repeats: int) -> dict:
     Returns the best and median units per wall second, and CPU seconds per wall second (1.0
     per busy thread; lower means the process waited for a CPU).
     """
-    fn()  # warm-up
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < min(seconds, 0.1):  # warm-up: caches, allocator, pools
+        fn()
     rates, cpu = [], []
     for _ in range(repeats):
         units, t0, c0 = 0, time.perf_counter(), time.process_time()
@@ -259,8 +261,10 @@ def run(args: argparse.Namespace) -> dict:
         agents = args.agents or [DEFAULT_AGENT.get(env, "hybrid")]
         for agent in agents:
             torch.set_num_threads(1)
-            ref_env = best_rate(reference_ticks(env, agent, full=False), seconds, repeats)
-            ref_full = best_rate(reference_ticks(env, agent, full=True), seconds, repeats)
+            # the reference is cheap to time: more windows, so one slow window cannot skew it
+            ref_repeats = max(repeats, 5)
+            ref_env = best_rate(reference_ticks(env, agent, full=False), seconds, ref_repeats)
+            ref_full = best_rate(reference_ticks(env, agent, full=True), seconds, ref_repeats)
             reference.append(
                 {
                     "env": env,

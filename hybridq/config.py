@@ -121,13 +121,14 @@ class Config:
     agent: AgentConfig = MISSING
     seed: int = 0
     num_envs: int = 256
-    num_threads: int = 2
+    num_threads: int = 1
     device: str = "cpu"
     log_every: int = 100  # episodes between logging points (TensorBoard, q_delta)
     checkpoint_every: int = 1000  # episodes between checkpoints
     eval_episodes: int = 200
     resume: str | None = None  # a run folder to continue from
     progress_bar: bool = True
+    plots: bool = True  # write plots/ (curves, route picture) at the end of training
     objective: str = "success_rate"  # what main() returns for sweepers
 
 

@@ -30,7 +30,7 @@ from hybridq.records import (
     write_json,
 )
 from hybridq.rewards import compute_rewards
-from hybridq.scenario import MapError
+from hybridq.scenario import MapError, advance_mover
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation draws mover phases from its own stream
 
@@ -60,6 +60,7 @@ def evaluate(
     steps = torch.zeros(n, dtype=torch.int64)
     outcome = torch.zeros(n, dtype=torch.int64)
     returns = torch.zeros(n)
+    hit = torch.zeros(n, dtype=torch.bool)  # any collision, also where collisions do not end it
     route: list[dict] = []
     while not bool(finished.all()):
         states = agent.encode(obs)
@@ -77,13 +78,14 @@ def evaluate(
             parts.rewards, world.scenario_of_env, res.outcome, res.collided, decision.guided_reward
         )
         returns += torch.where(finished, 0.0, r)
+        hit |= res.collided & ~finished
         newly = res.done & ~finished
         steps = torch.where(newly, res.episode_steps, steps)
         outcome = torch.where(newly, res.outcome, outcome)
         finished |= res.done
         obs = res.obs
         if record_env is not None and bool(newly[record_env]):
-            route.append({**world.snapshot(record_env), "end": int(res.outcome[record_env])})
+            route.append(_final_pose(parts.scenarios, world, res, record_env, route[-1]))
 
     optimal = np.full(n, -1, dtype=np.int64)
     for i, scen in enumerate(parts.scenarios):
@@ -108,7 +110,8 @@ def evaluate(
         "eval_episodes": n,
         "eval_seed": seed,
         "success_rate": float(success.mean()),
-        "collision_rate": float((outcome == COLLISION).float().mean()),
+        # episodes with a collision: the ones it ended, or (collision_ends_episode false) any hit
+        "collision_rate": float(((outcome == COLLISION) | hit).float().mean()),
         "timeout_rate": float((outcome == TIMEOUT).float().mean()),
         "mean_steps": float(st[success].mean()) if success.any() else None,
         "mean_return": float(returns.mean()),
@@ -120,6 +123,28 @@ def evaluate(
     if record_env is not None:
         result["route"] = route
     return result
+
+
+def _final_pose(scenarios, world, res, env: int, last: dict) -> dict:
+    """The pose an episode ended in (before the auto-reset), with the outcome as `end`."""
+    obs = res.next_obs
+    r, c = world.row_col(obs.cell[env : env + 1])
+    scen = scenarios[int(world.scenario_of_env[env])]
+    movers, dirs = [], []
+    for mv, (mr, mc), d in zip(scen.movers, last["movers"], last["mover_dir"], strict=True):
+        along, d = advance_mover(mc if mv.axis == "h" else mr, int(d), mv.lo, mv.hi)
+        movers.append(mv.cell(along))
+        dirs.append(d)
+    return {
+        "cell": (int(r), int(c)),
+        "heading": int(obs.heading[env]),
+        "sensors": tuple(int(v) for v in obs.sensors[env]),
+        "prev_sensors": tuple(int(v) for v in obs.prev_sensors[env]),
+        "steps": int(res.episode_steps[env]),
+        "movers": movers,
+        "mover_dir": dirs,
+        "end": int(res.outcome[env]),
+    }
 
 
 def _positive_int(text: str) -> int:
@@ -185,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         previous = {}  # unreadable: rewritten whole below
     if not isinstance(previous, dict):
         previous = {}
-    keep = {k: previous[k] for k in ("train_seconds", "env_steps", "episodes") if k in previous}
+    keep = {k: v for k, v in previous.items() if k not in result}  # the training fields
     write_json(path, {**keep, **result})
     print(
         f"success {result['success_rate']:.1%}  collision {result['collision_rate']:.1%}  "

@@ -196,10 +196,10 @@ def read_sensors(
 def route_frames(route: list[dict], scenario: Scenario, cfg: DictConfig) -> list[dict]:
     """The route's ticks plus the pose the episode ended in.
 
-    `route.json`'s last entry (`end`) is recorded after the world's auto-reset, so it holds the
-    next episode's start. The final pose is rebuilt here from the last tick's action: the robot
-    on its candidate cell (the goal on success), or on its cell with `collision_at` the cell it
-    hit; the movers advanced one tick. Every returned frame has cell, heading, sensors, movers
+    `route.json`'s last entry (`end`) holds the final pose and the outcome; only the outcome is
+    read here, and the final pose is rebuilt from the last tick's action: the robot on its
+    candidate cell (the goal on success), or on its cell with `collision_at` the cell it hit;
+    the movers advanced one tick. Every returned frame has cell, heading, sensors, movers
     (lists of [row, col]) and `step`; the tick frames also `action` and `branch`, the last `end`
     (an outcome name).
     """

@@ -117,10 +117,36 @@ def write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+SPARSE_KEYS = ("q_table", "q_before")  # tables stored as (flat index, value) when mostly zero
+
+
+def _pack(table: torch.Tensor) -> torch.Tensor | dict:
+    """A mostly-zero table as its nonzero entries: a 6.5M-state corridor table is 157 MB dense
+    but a few MB sparse, and it is written every `checkpoint_every` episodes."""
+    flat = table.reshape(-1)
+    index = flat.nonzero().squeeze(1)
+    if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
+        return table
+    return {"shape": list(table.shape), "index": index, "values": flat[index].clone()}
+
+
+def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
+    if isinstance(stored, torch.Tensor):
+        return stored
+    try:
+        shape, index, values = stored["shape"], stored["index"], stored["values"]
+        table = torch.zeros(int(shape[0]) * int(shape[1]), dtype=values.dtype)
+        table[index] = values
+        return table.view(int(shape[0]), int(shape[1]))
+    except (KeyError, TypeError, IndexError, RuntimeError, ValueError, AttributeError):
+        raise CheckpointError(f"{path}: checkpoint's {key} is damaged") from None
+
+
 def save_checkpoint(path: Path, payload: dict) -> None:
     """`torch.save` the payload (plus the format number) atomically, streamed to disk."""
+    packed = {k: _pack(v) if k in SPARSE_KEYS else v for k, v in payload.items()}
     with atomic_open(path) as f:
-        torch.save({"format": CHECKPOINT_FORMAT, **payload}, f)
+        torch.save({"format": CHECKPOINT_FORMAT, **packed}, f)
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -154,6 +180,9 @@ def load_checkpoint(path: Path) -> dict:
     missing = [k for k in CHECKPOINT_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{path}: incomplete checkpoint (lacks {', '.join(missing)})")
+    for key in SPARSE_KEYS:
+        if key in payload:
+            payload[key] = _unpack(payload[key], path, key)
     q = payload["q_table"]
     if not (isinstance(q, torch.Tensor) and q.dim() == 2 and q.is_floating_point()):
         raise CheckpointError(f"{path}: checkpoint's q_table is not a 2-D float tensor")

@@ -1,8 +1,8 @@
 """A plain-Python reference of the training tick: one env at a time, no tensors (SPEC 2-7).
 
 Two jobs:
-- the *speed baseline* of `hybridq.bench`: the per-env loop the report's own code runs (one
-  robot, one decision, one table update per step), written plainly;
+- the *speed baseline* of `hybridq.bench`: the report's per-env loop style (one robot, one
+  decision, one table update per step), written plainly in Python;
 - an *independent check* of the batched code: `tests/test_reference.py` steps B of these envs
   next to the batched `World` + agent + `QTable` with the same actions and uniform draws and
   asserts that both agree exactly, tick by tick, for thousands of ticks.
@@ -43,15 +43,8 @@ SENSOR_RANGE = 3
 # SPEC 3 goal sectors, report numbering, for the octant k = round(angle / 45 degrees) mod 8 with
 # the angle counter-clockwise from east: E -> 3, NE -> 2, N -> 1, NW -> 0, W -> 7, SW -> 6, ...
 GOAL_SECTOR = (3, 2, 1, 0, 7, 6, 5, 4)
-FEATURE_NAMES = (
-    "position",
-    "heading",
-    "sensors",
-    "prev_sensors",
-    "goal_direction",
-    "progress",
-    "path_heading",
-)
+# Per tick: how many envs reset -> per env, per mover, (u_along, u_flip) uniform draws.
+PhaseDraws = Callable[[int], Sequence[Sequence[tuple[float, float]]]]
 
 
 def f32(x: float) -> float:
@@ -455,22 +448,18 @@ class RefBatch:
             env.s = env.state()
             out.append(
                 Transition(
-                    action,
-                    guided,
-                    learn,
-                    s,
-                    reward,
-                    env.s,
-                    env.cell,
-                    env.heading,
-                    env.sensors,
-                    env.prev,
-                    res["outcome"],
-                    res["terminated"],
-                    res["truncated"],
-                    res["collided"],
-                    res["episode_steps"],
-                )  # fmt: skip
+                    action=action,
+                    guided=guided,
+                    learn=learn,
+                    state=s,
+                    reward=reward,
+                    next_state=env.s,
+                    cell=env.cell,
+                    heading=env.heading,
+                    sensors=env.sensors,
+                    prev_sensors=env.prev,
+                    **res,
+                )
             )
         self.written = self.learn(out)
         self._reset([env for env, t in zip(self.envs, out, strict=True) if t.done], phase_draws)
@@ -496,6 +485,3 @@ class RefBatch:
             row[a] = f32(row[a] + f32(alpha32 * f32(mean - row[a])))
             written[(s, a)] = row[a]
         return written
-
-
-PhaseDraws = Callable[[int], Sequence[Sequence[tuple[float, float]]]]

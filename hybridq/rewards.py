@@ -99,7 +99,9 @@ def compute_rewards(
     col = torch.where(collided | (outcome == COLLISION), COLLISION_COL, STEP_COL)
     col = torch.where(outcome == SUCCESS, GOAL_COL, col)
     col = torch.where(guided, GUIDED_COL, col)
-    return table[scenario_index, col]  # one gather
+    # one flat gather; 2-D advanced indexing stalled for ~7 ms with 2 threads at B=4096
+    flat = torch.add(col, scenario_index, alpha=table.shape[1])
+    return table.reshape(-1).index_select(0, flat)
 
 
 __all__ = [

@@ -161,7 +161,7 @@ class TrainLoop:
             res.episode_steps[ended].tolist(),
             res.outcome[ended].tolist(),
         )
-        self.episode_return[done] = 0.0
+        self.episode_return.masked_fill_(done, 0.0)
         self.episodes_ended += len(finished.returns)
         return finished
 
@@ -314,6 +314,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     done_count, train_seconds = 0, 0.0
     window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
     q_before = table.values.clone()
+    q_diff = torch.empty_like(q_before)  # reused at every logging point
     if ckpt is not None:
         where = Path(cfg.resume)
         check_checkpoint_fits(ckpt, parts.encoder, fingerprint, world.num_actions, where)
@@ -347,7 +348,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     tb = TensorBoardLog(run_dir, purge_step=done_count + 1 if resuming else None)
 
     def checkpoint() -> None:
-        if not bool(torch.isfinite(table.values).all()):  # never replace a good checkpoint
+        # never replace a good checkpoint; a float64 sum of float32s overflows only on inf/nan
+        if not math.isfinite(float(table.values.sum(dtype=torch.float64))):
             raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {done_count}")
         episodes.flush()
         curves.flush()
@@ -399,8 +401,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     now = time.perf_counter()
                     n = window["n"]
                     sps = (loop.env_steps - steps_at_log) / max(now - t_log, 1e-9)
-                    q_delta = (table.values - q_before).abs().mean().item()
-                    q_before = table.values.clone()
+                    torch.sub(table.values, q_before, out=q_diff)
+                    q_delta = float(q_diff.abs_().mean())
+                    q_before.copy_(table.values)
                     point = {
                         "train/episode_return": window["return"] / n,
                         "train/episode_length": window["steps"] / n,
@@ -468,6 +471,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             "num_envs": B,
             "reward": a.reward,
             "features": ",".join(a.features),
+            "danger_source": a.danger_source,
+            "free_space": a.free_space,
         },
         {
             k: result[k] if result[k] is not None else math.nan
@@ -475,6 +480,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         },
     )
     tb.close()
+    if cfg.plots:
+        from hybridq.plot import write_run_plots  # matplotlib is imported only here
+
+        try:
+            write_run_plots(run_dir)
+        except Exception as exc:  # pictures must never fail a run whose records are written
+            log.warning("plots not written: %s", exc)
     return result
 
 

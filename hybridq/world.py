@@ -51,7 +51,8 @@ ACTION_SETS: dict[str, tuple[str, ...]] = {
 _SECTOR_OF_OCTANT = (3, 2, 1, 0, 7, 6, 5, 4)
 # Sensor rays relative to heading h: forward = h; forward-left = h and h+1; forward-right = h, h-1.
 _RAY_WEIGHTS = (3, 2, 1)  # reading for a hit at distance 1, 2, 3
-# Frames up to this many cells use unclamped mover offsets (tables of 84 entries per cell).
+# Frames up to this many cells use unclamped mover offsets (mover tables: 108 entries per cell);
+# larger frames clamp the offsets to the sensor window (two more ops per tick).
 _REGION_MAX_FRAME = 1 << 15
 
 
@@ -99,7 +100,7 @@ def _attach_codes(obs, key: torch.Tensor, code: torch.Tensor, prev: torch.Tensor
 
 
 def _or_rows_into(out: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """`out |= rows[0] | rows[1] | ...` for a contiguous int64 `[m, n]` and `out` `[n]`.
+    """`out |= rows[0] | rows[1] | ...` for a contiguous integer `[m, n]` and int64 `out` `[n]`.
 
     torch has no bitwise-OR reduction; numpy's (on the same memory, no copy) is one call.
     """
@@ -430,14 +431,17 @@ class World:
                         if base[i, m] >= 0:  # a code reached by a step in direction d
                             cell[k] = base[i, m] + a * stride[i, m]
                             region[k] = 1 + step_of[d * int(stride[i, m])]
+        # int32: the per-mover tensors of a tick are the largest ([M * B]); half the bytes
+        i32 = torch.int32
         if self._m_clamp is None:
-            self._m_cellx = torch.as_tensor(region * R + C + cell)
+            self._m_cellx = torch.as_tensor(region * R + C + cell).to(i32)
         else:
-            self._m_cellx = torch.as_tensor(cell)
-            self._m_region = torch.as_tensor(region * R + C)
-        self._m_next = torch.as_tensor(nxt)
+            self._m_cellx = torch.as_tensor(cell).to(i32)
+            self._m_region = torch.as_tensor(region * R + C).to(i32)
+        self._m_next = torch.as_tensor(nxt).to(i32)
         B = self.num_envs  # mover-major index m * B + b of the env-major position b * M + m
         self._m_env_major = (torch.arange(B).unsqueeze(1) + torch.arange(M) * B).reshape(-1)
+        self._m_env_major = self._m_env_major.to(i32)
         self._m_along = torch.as_tensor(along)
         self._m_dir = torch.as_tensor(dirs)
         slot = torch.as_tensor(first[scen])  # [B, M] first code of each env's mover slots
@@ -462,7 +466,7 @@ class World:
             move_of = torch.where(self._move_offset == off, o, move_of)
         self._ha_hit_ctx = move_of * (6 * R)  # per (heading, action)
         # Sensing table over [heading, region, offset]: the ray bits of a mover there.
-        sense = torch.zeros(4, 6, R, dtype=torch.int64)
+        sense = torch.zeros(4, 6, R, dtype=torch.int32)
         for h in range(4):
             for b in range(9):
                 sense[h, 1:, C + int(self._rays[h, b])] = 1 << b
@@ -484,7 +488,7 @@ class World:
         ):
             return c[3]
         code = torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir)
-        return code.t().reshape(-1)
+        return code.t().reshape(-1).to(torch.int32)
 
     def _mover_located(self, mcode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Located cells `[M, n]` of mover-major codes (and, for large frames, their blocks)."""
@@ -504,9 +508,10 @@ class World:
         tables; `cell` and `context` are `[n]` (or broadcastable)."""
         cx, region = located
         if region is None:
-            return torch.sub(cx, torch.sub(cell, context))
+            return torch.sub(cx, torch.sub(cell, context).to(torch.int32))
         d1 = self._m_clamp
-        return torch.sub(cx, cell).clamp_(-d1, d1).add_(region).add_(context)
+        v = torch.sub(cx, cell.to(torch.int32)).clamp_(-d1, d1)
+        return v.add_(region).add_(context.to(torch.int32))
 
     def _state_sensor_code(self, st: WorldState) -> torch.Tensor:
         """Packed code of `st.sensors`, cached while the tensor is unchanged."""
@@ -656,7 +661,8 @@ class World:
             mcode = self._m_next.index_select(0, self._mover_codes(st))
             located = self._mover_located(mcode)
             index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
-            hit = self._hit_lut.index_select(0, index.view(-1)).view(M, B).any(0)
+            # amax over bools = any, and ~4x faster than any(0) here
+            hit = self._hit_lut.index_select(0, index.view(-1)).view(M, B).amax(0)
             status.add_(hit, alpha=3)
         collided = self._lut_collided.index_select(0, status)
         terminated = self._lut_terminated.index_select(0, status)
@@ -702,6 +708,7 @@ class World:
                     fresh = torch.add(slot, t, alpha=4).add_(up, alpha=2)
                 else:
                     fresh = self._m_fixed_code.index_select(0, envs)
+                fresh = fresh.to(torch.int32)
                 mcode.view(M, B).index_copy_(1, envs, fresh.t())
                 fresh = fresh.t().reshape(-1)  # mover-major
                 if one:
@@ -718,18 +725,14 @@ class World:
             else:
                 reset_code = self._env_start_code.index_select(0, envs)
             obs_code = scode.index_copy(0, envs, reset_code)
+            obs_prev_code = prev_code.masked_fill(done, 0)  # zeros after a reset
             obs = Observation(
                 torch.where(done, self._env_start_cell, new_cell),
                 torch.where(done, self._env_start_heading, new_heading),
                 self._code_readings.index_select(0, obs_code),
-                prev.masked_fill(done.unsqueeze(1), 0),
+                self._code_readings.index_select(0, obs_prev_code),
             )
-            _attach_codes(
-                obs,
-                torch.where(done, self._env_start_key, key),
-                obs_code,
-                prev_code.masked_fill(done, 0),
-            )
+            _attach_codes(obs, torch.where(done, self._env_start_key, key), obs_code, obs_prev_code)
             st.steps = steps.masked_fill(done, 0)
         else:
             obs, obs_code = Observation(new_cell, new_heading, sensors, prev), scode

@@ -262,7 +262,7 @@ def test_default_composition_on_stub_conf(stub_conf):
     assert OmegaConf.get_type(cfg) is Config
     assert OmegaConf.get_type(cfg.env) is hc.EnvConfig
     assert OmegaConf.get_type(cfg.env.movers[0]) is hc.MoverConfig
-    assert (cfg.seed, cfg.num_envs, cfg.num_threads, cfg.device) == (0, 256, 2, "cpu")
+    assert (cfg.seed, cfg.num_envs, cfg.num_threads, cfg.device) == (0, 256, 1, "cpu")
     assert (cfg.log_every, cfg.checkpoint_every, cfg.eval_episodes) == (100, 1000, 200)
     assert cfg.resume is None and cfg.progress_bar is True and cfg.objective == "success_rate"
     validate(cfg)

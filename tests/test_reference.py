@@ -211,27 +211,39 @@ CASES = {
     "dynamic35-q": (["env=dynamic35", "agent=q", "agent.episodes=100"], 16, 600),
     "dynamic5x16-hybrid-variants": (
         [
-            "env=dynamic5x16", "agent=hybrid", "agent.danger_source=any",
-            "agent.free_space=nearest_node", "agent.learn_guided=true", "agent.reward=unit",
+            "env=dynamic5x16",
+            "agent=hybrid",
+            "agent.danger_source=any",
+            "agent.free_space=nearest_node",
+            "agent.learn_guided=true",
+            "agent.reward=unit",
             "agent.episodes=150",
-        ],  # fmt: skip
+        ],
         32,
         800,
     ),
     "dynamic5x16-hybrid-absolute6": (
         [
-            "env=dynamic5x16", "agent=hybrid", "agent.actions=absolute6", "agent.gamma=0.9",
-            "agent.features=[position,heading,sensors,path_heading]", "agent.episodes=150",
-        ],  # fmt: skip
+            "env=dynamic5x16",
+            "agent=hybrid",
+            "agent.actions=absolute6",
+            "agent.gamma=0.9",
+            "agent.features=[position,heading,sensors,path_heading]",
+            "agent.episodes=150",
+        ],
         16,
         600,
     ),
     "dynamic5x16-q-options": (
         [
-            "env=dynamic5x16", "agent=q", "agent.turn_moves=false",
-            "env.collision_ends_episode=false", "env.max_steps=40", "agent.episodes=100",
+            "env=dynamic5x16",
+            "agent=q",
+            "agent.turn_moves=false",
+            "env.collision_ends_episode=false",
+            "env.max_steps=40",
+            "agent.episodes=100",
             "agent.alpha=0.3",
-        ],  # fmt: skip
+        ],
         16,
         600,
     ),
@@ -255,6 +267,15 @@ def test_batched_tick_matches_reference(case):
     assert stats["written"] > 0 and stats["table"] > 0
     if "hybrid" in case or "regions" in case:
         assert stats["guided"] > 0  # both branches exercised
+
+
+def test_large_frame_mover_path_matches_reference(monkeypatch):
+    """Frames over `_REGION_MAX_FRAME` cells clamp mover offsets: same results."""
+    import hybridq.world
+
+    monkeypatch.setattr(hybridq.world, "_REGION_MAX_FRAME", 0)
+    stats = run_pair(["env=dynamic5x16", "agent=hybrid", "agent.episodes=100"], 16, 400)
+    assert stats["episodes"] > 0 and stats["written"] > 0
 
 
 def test_duplicate_targets_are_averaged_like_the_batched_update():

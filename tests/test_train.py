@@ -380,12 +380,6 @@ def test_evaluate_cli_reproduces_eval_json_and_refuses_folder_without_checkpoint
     assert not (empty / "eval.json").exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hybridq.evaluate.main rewrites eval.json keeping only train_seconds, env_steps and "
-    "episodes of the training fields: agent, env and seed (written by train) are dropped, so "
-    "hybridq.compare.run_metrics(run) then fails with KeyError 'env'",
-)
 def test_evaluate_cli_keeps_every_training_field_of_eval_json(tmp_path, dynamic_run):
     run = copy_run(dynamic_run[0], tmp_path / "run")
     before = read_json(run / "eval.json")
