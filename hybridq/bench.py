@@ -37,7 +37,7 @@ import torch
 from hybridq.components import build, build_world
 from hybridq.config import compose_config
 from hybridq.envs import scenario_from_env_config
-from hybridq.reference import RefBatch, RefConfig
+from hybridq.reference import RefBatch, ref_config
 
 SHIPPED_ENVS = ("static8", "static35", "dynamic5x16", "dynamic35", "corridor20")
 DEFAULT_AGENT = {"corridor20": "regions"}  # the rest: hybrid
@@ -167,27 +167,6 @@ def train_tick(env: str, agent: str, num_envs: int, ticks: int) -> tuple[Callabl
         return ticks
 
     return run_replica, parts.table.nbytes  # pragma: no cover
-
-
-def ref_config(cfg) -> RefConfig:
-    a, e = cfg.agent, cfg.env
-    return RefConfig(
-        agent=a.name,
-        features=tuple(a.features),
-        actions=a.actions,
-        turn_moves=a.turn_moves,
-        reward=a.reward,
-        alpha=a.alpha,
-        gamma=a.gamma,
-        danger_threshold=a.danger_threshold,
-        danger_source=a.get("danger_source", "any"),
-        learn_guided=a.learn_guided,
-        free_space=a.free_space,
-        progress_bins=a.progress_bins,
-        max_steps=e.max_steps,
-        collision_ends_episode=e.collision_ends_episode,
-        mover_phase=e.mover_phase,
-    )
 
 
 def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:

@@ -27,19 +27,13 @@ from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
+from hybridq.encoding import FEATURES
+
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 # Enumerated values (SPEC 2-7). Single source of truth for validate() and for other modules.
 AGENT_NAMES = ("q", "hybrid", "regions")
-FEATURE_NAMES = (
-    "position",
-    "heading",
-    "sensors",
-    "prev_sensors",
-    "goal_direction",
-    "progress",
-    "path_heading",
-)
+FEATURE_NAMES = FEATURES  # hybridq.encoding owns the feature list
 ACTION_SETS = ("relative5", "absolute6")
 REWARD_SCHEMES = ("unit", "area", "unit_guided")
 FREE_SPACE_RULES = ("nearest_node", "rejoin")

@@ -485,3 +485,25 @@ class RefBatch:
             row[a] = f32(row[a] + f32(alpha32 * f32(mean - row[a])))
             written[(s, a)] = row[a]
         return written
+
+
+def ref_config(cfg) -> RefConfig:
+    """The reference settings of a composed hybridq config (its `agent` and `env` nodes)."""
+    a, e = cfg.agent, cfg.env
+    return RefConfig(
+        agent=a.name,
+        features=tuple(a.features),
+        actions=a.actions,
+        turn_moves=a.turn_moves,
+        reward=a.reward,
+        alpha=a.alpha,
+        gamma=a.gamma,
+        danger_threshold=a.danger_threshold,
+        danger_source=a.get("danger_source", "any"),
+        learn_guided=a.learn_guided,
+        free_space=a.free_space,
+        progress_bins=a.progress_bins,
+        max_steps=e.max_steps,
+        collision_ends_episode=e.collision_ends_episode,
+        mover_phase=e.mover_phase,
+    )

@@ -22,30 +22,9 @@ import torch
 from hybridq.components import build
 from hybridq.config import compose_config
 from hybridq.qtable import epsilon_at
-from hybridq.reference import RefBatch, RefConfig, f32
+from hybridq.reference import RefBatch, f32, ref_config
 from hybridq.rewards import compute_rewards
 from hybridq.world import PAD
-
-
-def ref_config(cfg) -> RefConfig:
-    a, e = cfg.agent, cfg.env
-    return RefConfig(
-        agent=a.name,
-        features=tuple(a.features),
-        actions=a.actions,
-        turn_moves=a.turn_moves,
-        reward=a.reward,
-        alpha=a.alpha,
-        gamma=a.gamma,
-        danger_threshold=a.danger_threshold,
-        danger_source=a.get("danger_source", "any"),
-        learn_guided=a.learn_guided,
-        free_space=a.free_space,
-        progress_bins=a.progress_bins,
-        max_steps=e.max_steps,
-        collision_ends_episode=e.collision_ends_episode,
-        mover_phase=e.mover_phase,
-    )
 
 
 class Replay:
