@@ -27,5 +27,30 @@ hydra:
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}      # one folder per multirun...
     subdir: ${hydra.job.num}                           # ...with one subfolder per job
+  help:
+    app_name: hybridq.train
+    header: |-
+      python -m hybridq.train [key=value ...] [-m for a sweep]
+
+      Trains a tabular Q-table for a robot on batched grid worlds (q, or the A*-guided hybrid,
+      or the corridor regions agent), evaluates it greedily and writes the records (tb/,
+      episodes.csv, curves.csv, q_table.pt, eval.json, plots/) into outputs/DATE/TIME/.
+      Examples:
+        python -m hybridq.train env=dynamic35 agent=hybrid
+        python -m hybridq.train env=static8 agent=q seed=3 agent.alpha=0.2 agent.episodes=5000
+        python -m hybridq.train experiment=report_static35_q
+        python -m hybridq.train resume=outputs/DATE/TIME
+        python -m hybridq.train -m env=static8,static35 agent=q,hybrid seed=0,1,2
+    footer: |-
+      Keys and types are checked against hybridq/config.py before any work starts.
+      See README.md for the envs, agents, records and what the errors mean.
+    template: |-
+      ${hydra.help.header}
+
+      == Config groups (group=option) ==
+      $APP_CONFIG_GROUPS
+      == Config (override any key: foo.bar=value) ==
+      $CONFIG
+      ${hydra.help.footer}
   job:
     chdir: false         # stay in the launch directory; run files go to the run folder
