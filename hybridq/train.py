@@ -370,7 +370,12 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         )
 
     bar = tqdm(
-        total=total, initial=done_count, unit="ep", disable=not cfg.progress_bar, dynamic_ncols=True
+        total=total,
+        initial=done_count,
+        unit="ep",
+        disable=not cfg.progress_bar,
+        dynamic_ncols=True,
+        mininterval=0.5,  # a log file (no tty) gets a line per refresh
     )
     # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
     eps_start, eps_end = float(parts.eps_start), float(a.eps_end)
@@ -415,7 +420,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                     }
                     tb.scalars(done_count, point)
                     curves.write(done_count, point)
-                    bar.set_postfix(success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}")
+                    bar.set_postfix(
+                        success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
+                    )
                     window = dict.fromkeys(window, 0)
                     t_log, steps_at_log = now, loop.env_steps
                 if done_count // ckpt_every > previous // ckpt_every:
