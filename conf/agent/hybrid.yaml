@@ -31,8 +31,10 @@ danger_threshold: 1      # max(sensors) >= this -> act from the Q-table (Algorit
 # back into guided cells); movers -> 100% success, 0% collisions, 70.5 steps vs 64.9 optimal.
 danger_source: movers
 # Free-space rule: the report's is nearest_node (action of the nearest path node, Euclidean);
-# rejoin takes a shortest route back to the nearest path node. This default may change after
-# measurement (SPEC 9); the report's rule stays runnable via experiment=report_*_hybrid.
+# rejoin takes a shortest route back to the nearest path node. Measured (seed 0, 200 greedy
+# episodes): dynamic35 both 100% (69.9 vs 70.2 steps); dynamic5x16 rejoin 4.5% success / 0%
+# collisions, nearest_node 9.5% / 6%. rejoin kept: it never steers into a wall. The report's
+# rule stays runnable via experiment=report_*_hybrid.
 free_space: rejoin
 learn_guided: false      # guided ticks do not update the table (Algorithm 3)
 progress_bins: 4         # buckets of the progress ("distance completed") feature
