@@ -26,9 +26,9 @@ episodes: 10000          # episodes of the epsilon decay and of training (report
 danger_threshold: 1      # max(sensors) >= this -> act from the Q-table (Algorithm 3: s(ps) >= 1)
 # Which readings count as danger. The report: any (walls and machines too). Default: movers, i.e.
 # only readings the known static map does not explain (a mover is the first thing a ray hits).
-# Measured on dynamic35 (10000 episodes, seed 0, 100 greedy episodes): any -> 0% success (the
-# table, position-free, steers the whole route through the narrow aisles and learns to shuttle
-# back into guided cells); movers -> 100% success, 0% collisions, 70.5 steps vs 64.9 optimal.
+# Measured on dynamic35 (10000 episodes, seed 0, 200 greedy episodes): any -> 0% success, 100%
+# collisions (the position-free table steers the whole route through the narrow aisles and
+# learns to collide); movers -> 100% success, 0% collisions, 69.9 steps vs 64.8 optimal.
 danger_source: movers
 # Free-space rule: the report's is nearest_node (action of the nearest path node, Euclidean);
 # rejoin takes a shortest route back to the nearest path node. Measured (seed 0, 200 greedy
