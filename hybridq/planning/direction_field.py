@@ -11,13 +11,13 @@ All arrays are numpy `[H, W]` in scenario coordinates; `stack_fields` pads and s
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hybridq.planning.astar import astar
+from hybridq.planning.baselines import bfs_distances
 from hybridq.scenario import HEADING_DELTAS, Cell, Scenario
 
 if TYPE_CHECKING:
@@ -148,28 +148,18 @@ def _rejoin_headings(blocked: np.ndarray, path: list[Cell]) -> np.ndarray:
     pw = w + 2
     free = np.pad(~blocked, 1, constant_values=False).ravel().tolist()
     size = len(free)
-    dist = [-1] * size
+    padded = np.pad(bfs_distances(blocked, path), 1, constant_values=-1).ravel()
+    dist = padded.tolist()
     label = [-1] * size  # the path node a shortest route from this cell ends on
-    order: list[int] = []
-    queue: deque[int] = deque()
     for k, (r, c) in enumerate(path):
-        i = (r + 1) * pw + c + 1
-        dist[i], label[i] = 0, k
-        queue.append(i)
+        label[(r + 1) * pw + c + 1] = k
+    off_path = np.flatnonzero(padded > 0)
+    order = off_path[np.argsort(padded[off_path], kind="stable")].tolist()
     offsets = [dr * pw + dc for dr, dc in HEADING_DELTAS]
-    while queue:
-        i = queue.popleft()
-        d = dist[i] + 1
-        for o in offsets:
-            j = i + o
-            if free[j] and dist[j] < 0:
-                dist[j] = d
-                queue.append(j)
-                order.append(j)
 
     heading = [-1] * size
-    # BFS order visits cells by increasing distance, so every neighbour one step nearer already
-    # has its final label when the cell is decided.
+    # Cells by increasing distance: every neighbour one step nearer already has its final
+    # label when the cell is decided.
     for i in order:
         nearer = dist[i] - 1
         best_label, best_heading = -1, -1
