@@ -3,7 +3,8 @@
 Measures, in one process:
 - per shipped env, at batch sizes B and torch thread counts T: env-only ticks/s (`World.step`
   with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
-  bookkeeping: `hybridq.train.TrainLoop.tick`, the loop `train` runs); env-steps/s = ticks/s x B;
+  bookkeeping: `hybridq.train.TrainLoop.tick`, the loop `train` runs), the latter with both tick
+  backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
 - the plain-Python per-env reference (`hybridq.reference`) on the same env and agent, env-only
   and full, and the ratio batched / reference;
 - the wall time of `train` (default config, progress bar off, a temporary run folder) for
@@ -128,45 +129,23 @@ def env_only_tick(env: str, agent: str, num_envs: int, ticks: int) -> Callable[[
     return run
 
 
-def train_tick(env: str, agent: str, num_envs: int, ticks: int) -> tuple[Callable[[], int], int]:
-    """`ticks` full training ticks per call; also returns the Q-table bytes."""
-    cfg = _config(env, agent, num_envs)
+def train_tick(
+    env: str, agent: str, num_envs: int, ticks: int, backend: str = "fused"
+) -> tuple[Callable[[], int], int]:
+    """`ticks` full training ticks per call (`TrainLoop.tick`, the loop `train` runs) with the
+    given tick backend; also returns the Q-table bytes."""
+    from hybridq.train import TrainLoop
+
+    cfg = _config(env, agent, num_envs, [f"backend={backend}"])
     parts = build(cfg)
-    try:
-        from hybridq.train import TrainLoop
-    except ImportError:  # pragma: no cover - the loop as train.py runs it (older trainers)
-        TrainLoop = None
-    if TrainLoop is not None:
-        loop = TrainLoop(cfg, parts)
+    loop = TrainLoop(cfg, parts)
 
-        def run() -> int:
-            for _ in range(ticks):
-                loop.tick(EPSILON)
-            return ticks
-
-        return run, parts.table.nbytes
-    from hybridq.rewards import compute_rewards  # pragma: no cover
-
-    world, ag, table = parts.world, parts.agent, parts.table  # pragma: no cover
-    gen = torch.Generator().manual_seed(0)  # pragma: no cover
-    state = {"obs": world.reset()}  # pragma: no cover
-    state["s"] = ag.encode(state["obs"])  # pragma: no cover
-    alpha, gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)  # pragma: no cover
-
-    def run_replica() -> int:  # pragma: no cover
+    def run() -> int:
         for _ in range(ticks):
-            d = ag.act(state["obs"], state["s"], EPSILON, gen)
-            res = world.step(d.actions)
-            r = compute_rewards(
-                parts.rewards, world.scenario_of_env, res.outcome, res.collided, d.guided_reward
-            )
-            ns = ag.encode(res.next_obs)
-            table.update(state["s"], d.actions, r, ns, res.terminated, d.learn, alpha, gamma)
-            state["obs"] = res.obs
-            state["s"] = ag.encode(res.obs) if bool(res.done.any()) else ns
+            loop.tick(EPSILON)
         return ticks
 
-    return run_replica, parts.table.nbytes  # pragma: no cover
+    return run, parts.table.nbytes
 
 
 def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
@@ -255,12 +234,14 @@ def run(args: argparse.Namespace) -> dict:
             for b in args.batch_sizes:
                 ticks = max(1, min(200, 4096 // b))  # per call: calls stay ~0.1-10 ms
                 env_fn = env_only_tick(env, agent, b, ticks)
-                full_fn, qbytes = train_tick(env, agent, b, ticks)
+                full_fn, qbytes = train_tick(env, agent, b, ticks, "fused")
+                torch_fn, _ = train_tick(env, agent, b, ticks, "torch")
                 memory[f"{env}/{agent}"] = qbytes
                 for t in args.threads:
                     torch.set_num_threads(t)
                     e = best_rate(env_fn, seconds, repeats)
                     f = best_rate(full_fn, seconds, repeats)
+                    ft = best_rate(torch_fn, seconds, repeats)
                     results.append(
                         {
                             "env": env,
@@ -273,8 +254,10 @@ def run(args: argparse.Namespace) -> dict:
                             "train_steps_per_s": f["best"] * b,
                             "train_ticks_per_s_median": f["median"],
                             "cpu_per_wall": f["cpu_per_wall"],
+                            "torch_train_steps_per_s": ft["best"] * b,
                             "env_vs_reference": e["best"] * b / ref_env["best"],
                             "train_vs_reference": f["best"] * b / ref_full["best"],
+                            "torch_train_vs_reference": ft["best"] * b / ref_full["best"],
                         }
                     )
                     if args.progress:
@@ -334,15 +317,21 @@ def format_report(doc: dict) -> str:
         f"{m.get('load_average_end', [float('nan')])[0]:.2f} at end; rates: best of "
         f"{doc['settings']['windows']} windows of {doc['settings']['window_seconds']} s",
         "",
+        "train = the full training tick (TrainLoop.tick) with backend=fused (the default);",
+        "torch train = the same tick with backend=torch; env = World.step alone (torch)",
+        "",
         f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env ticks/s':>13}{'env steps/s':>13}"
-        f"{'train ticks/s':>15}{'train steps/s':>15}{'x ref env':>11}{'x ref train':>12}",
+        f"{'train ticks/s':>15}{'train steps/s':>15}{'torch train':>13}"
+        f"{'x ref env':>11}{'x ref train':>12}{'x ref torch':>12}",
     ]
     for r in doc["results"]:
         lines.append(
             f"{r['env']:<12}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
             f"{_si(r['env_ticks_per_s']):>13}{_si(r['env_steps_per_s']):>13}"
             f"{_si(r['train_ticks_per_s']):>15}{_si(r['train_steps_per_s']):>15}"
+            f"{_si(r['torch_train_steps_per_s']):>13}"
             f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
+            f"{r['torch_train_vs_reference']:>11.1f}x"
         )
     lines += ["", "reference (plain Python, one env at a time; env-steps/s = per-env ticks/s):"]
     for r in doc["reference"]:

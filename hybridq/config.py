@@ -48,6 +48,9 @@ EPS_START_DEFAULT = 1.0
 EPS_START_HYBRID_DYNAMIC = 0.8
 
 
+BACKENDS = ("fused", "torch")
+
+
 class ConfigError(ValueError):
     """A config value that has the right type but is not allowed; the message names the key."""
 
@@ -116,6 +119,9 @@ class Config:
     seed: int = 0
     num_envs: int = 256
     num_threads: int = 1
+    # the training tick: fused (one compiled loop over envs, numba) | torch (tensor ops); the
+    # two give bit-identical runs (tests/test_fused.py)
+    backend: str = "fused"
     device: str = "cpu"
     log_every: int = 100  # episodes between logging points (TensorBoard, q_delta)
     checkpoint_every: int = 1000  # episodes between checkpoints
@@ -272,6 +278,8 @@ def validate(cfg: Any) -> None:
         )
     for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
         _at_least(key, _get(cfg, key), 1)
+    if _get(cfg, "backend") is not None:  # configs saved before the key existed lack it
+        _choice("backend", _get(cfg, "backend"), BACKENDS)
 
 
 def resolved_eps_start(agent_cfg: Any, has_movers: bool) -> float:

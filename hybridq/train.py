@@ -45,6 +45,7 @@ from tqdm import tqdm
 from hybridq.components import Components, build
 from hybridq.config import CONF_DIR, ConfigError, validate
 from hybridq.evaluate import evaluate
+from hybridq.fused import FusedTick, FusedUnavailable
 from hybridq.outcomes import COLLISION, SUCCESS
 from hybridq.planning import GoalUnreachable
 from hybridq.qtable import TableTooLarge, epsilon_at
@@ -124,11 +125,23 @@ class TrainLoop:
         self.obs = self.world.reset()
         self.states = self.agent.encode(self.obs)
         self.episode_return = torch.zeros(self.world.num_envs)
+        self.fused: FusedTick | None = None
+        if cfg.get("backend", "fused") == "fused":
+            try:
+                self.fused = FusedTick(
+                    self.world, self.agent, self.table, parts.rewards, self.alpha, self.gamma
+                )
+            except FusedUnavailable as exc:  # e.g. a subclassed agent: its own act() must run
+                log.warning("backend=fused: %s; using the torch tick (same results)", exc)
+            self._next_states = torch.empty_like(self.states)
         self.ticks = 0
         self.env_steps = 0
         self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
 
     def tick(self, epsilon: float) -> Finished | None:
+        """One tick of every env; the episodes that ended on it (None if none)."""
+        if self.fused is not None:
+            return self._fused_tick(epsilon)
         world, agent, table = self.world, self.agent, self.table
         decision = agent.act(self.obs, self.states, epsilon, self.generator)
         res = world.step(decision.actions)
@@ -162,6 +175,32 @@ class TrainLoop:
             res.outcome[ended].tolist(),
         )
         self.episode_return.masked_fill_(done, 0.0)
+        self.episodes_ended += len(finished.returns)
+        return finished
+
+    def _fused_tick(self, epsilon: float) -> Finished | None:
+        """`tick` as one compiled loop (fused.py): the same draws, updates and records."""
+        fused, B = self.fused, self.world.num_envs
+        # the agents' epsilon-greedy draws (QTable.epsilon_greedy), made here for the kernel
+        u = torch.rand(B, generator=self.generator, dtype=torch.float32)
+        r = torch.randint(0, self.table.num_actions, (B,), generator=self.generator)
+        ended, returns, bad = fused.tick(
+            epsilon, u, r, self.states, self._next_states, self.episode_return
+        )
+        if bad >= 0:
+            rows = self.table.values.index_select(0, self.states)
+            self._non_finite(rows, fused.actions, fused.reward, fused.episode_steps)
+        self.env_steps += B
+        self.ticks += 1
+        self.states, self._next_states = self._next_states, self.states
+        self.obs = self.world.observation()
+        if not len(ended):
+            return None
+        finished = Finished(
+            returns.tolist(),
+            fused.episode_steps.numpy()[ended].tolist(),
+            fused.outcome.numpy()[ended].tolist(),
+        )
         self.episodes_ended += len(finished.returns)
         return finished
 

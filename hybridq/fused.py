@@ -1,0 +1,434 @@
+"""The training tick as one compiled loop over envs (Numba): `backend=fused`, the default.
+
+The torch tick (`world.py` + `agents.py` + `rewards.py` + `qtable.py`) costs about 135 tensor
+calls whatever B, and at B <= 1024 their fixed dispatch cost is most of the tick. This module
+runs the same tick as two compiled loops over the envs on the same memory (numpy views of the
+world's state tensors and of the Q-table storage):
+
+1. `_train_tick`: per env, the agent's action (epsilon-greedy on the pre-update table, or the
+   baked guidance), the world step of SPEC 2 (movers advance, collision / success / timeout,
+   readings at the new pose), the reward, the Q target and the new state; then the batched
+   Q update with duplicate `(s, a)` targets averaged, exactly as `QTable.update` does it.
+2. `_reset_finished`: the envs that finished go back to their start, with the mover phases
+   drawn by torch from the world's generator (same draws, same order as `World.step`).
+
+Same semantics, same random stream, same float32 rounding order: `tests/test_fused.py` asserts
+that world states, Q-tables and episode records are bit-identical to the torch tick. Random
+numbers stay torch draws (`torch.rand(B)` and `torch.randint(A, (B,))` per tick), so a run's
+numbers do not depend on the backend.
+
+The tables come from the torch objects' own baked tables (`World._bake`, the agents' guidance
+tables, the encoder's state table), so there is one source of truth for them.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from hybridq.agents import Agent, HybridAgent, RegionsAgent
+from hybridq.outcomes import COLLISION, SUCCESS
+from hybridq.qtable import QTable
+from hybridq.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL
+from hybridq.world import World
+
+try:  # numba is a dependency; without it `backend=torch` still works
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+
+
+class FusedUnavailable(RuntimeError):
+    """The fused tick cannot run this setup (numba missing, or a custom encoder/agent)."""
+
+
+def _jit(fn):
+    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+
+
+class WorldTables(NamedTuple):
+    """Per-env and per-cell tables of a `World` (numpy views, built once)."""
+
+    kind: np.ndarray  # int64 [S * F]: 0 free, 1 blocked, 2 goal
+    new_heading: np.ndarray  # int64 [4 * A]: per (heading, action)
+    move_offset: np.ndarray  # int64 [4 * A]: frame offset of the move (0: none)
+    status_lut: np.ndarray  # int64 [5, 12]: collided, terminated, truncated, done, outcome
+    static_mask: np.ndarray  # int64 [S * F * 4]: 9-bit ray hits of the static map per key
+    mask_code: np.ndarray  # int64 [512]: hit mask -> sensor code
+    rays: np.ndarray  # int64 [4, 9]: ray cell offsets per heading
+    frame_offset: np.ndarray  # int64 [B]
+    max_steps: np.ndarray  # int64 [B]
+    start_cell: np.ndarray  # int64 [B]
+    start_heading: np.ndarray  # int64 [B]
+    start_mask: np.ndarray  # int64 [B]: static hit mask at the start pose
+    mover_base: np.ndarray  # int64 [B, M]: frame cell at along = 0 (-1: padding mover)
+    mover_stride: np.ndarray  # int64 [B, M]
+    mover_lo: np.ndarray  # int64 [B, M]
+    mover_hi: np.ndarray  # int64 [B, M]
+    mover_start: np.ndarray  # int64 [B, M]: fixed-phase start
+    mover_start_dir: np.ndarray  # int64 [B, M]
+    mover_span: np.ndarray  # float32 [B, M]: hi - lo + 1 (random phases: along = lo + u * span)
+
+
+class AgentTables(NamedTuple):
+    """The agent's guidance and the encoder's state table, per key (frame cell, heading)."""
+
+    state_table: np.ndarray  # int64 [S * F * 4]: cell and heading features, weighted
+    sensor_mul: int  # state multiplier of the sensor code
+    prev_mul: int  # ... and of the previous tick's sensor code
+    guide_key: np.ndarray  # int64 [S * F * 4] (empty: no guidance, plain q)
+    guide_mul: int  # guide index = guide_key[key] + guide_mul * sensor code
+    guide_lut: np.ndarray  # int64: guided action, -1 for the table
+    learn_guided: bool  # guided ticks update the table
+    reward_guided: bool  # guided ticks earn the `guided` reward column
+    rewards: np.ndarray  # float32 [S * 4]: reward table, flat
+    scenario: np.ndarray  # int64 [B]
+
+
+@_jit
+def _pack(s, b):
+    return s[b, 0] * 16 + s[b, 1] * 4 + s[b, 2]
+
+
+@_jit
+def _sense(w, b, cell, heading, along):
+    """Sensor code at (cell, heading) of env b: the static hits OR the movers' cells."""
+    mask = w.static_mask[(w.frame_offset[b] + cell) * 4 + heading]
+    for m in range(along.shape[1]):
+        base = w.mover_base[b, m]
+        if base < 0:
+            continue
+        mc = base + along[b, m] * w.mover_stride[b, m]
+        for k in range(9):
+            if cell + w.rays[heading, k] == mc:
+                mask |= 1 << k
+    return w.mask_code[mask]
+
+
+@_jit
+def _train_tick(
+    w, g, q, acc, num_actions, alpha, gamma, epsilon, u, r,
+    cell, heading, sensors, prev, steps, along, direction,
+    states, next_states, episode_return,
+    actions, reward, outcome, episode_steps, target, update_index,
+    done_envs, done_return,
+):  # fmt: skip
+    """One training tick of every env; returns (finished envs, first env with a non-finite
+    written Q-value or -1). Finished envs are left for `_reset_finished`."""
+    B = cell.shape[0]
+    A = num_actions
+    M = along.shape[1]
+    guided_agent = g.guide_key.shape[0] > 0
+    n_done = 0
+    for b in range(B):
+        # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
+        s = states[b]
+        code = _pack(sensors, b)
+        key = (w.frame_offset[b] + cell[b]) * 4 + heading[b]
+        guided = False
+        a = -1
+        if guided_agent:
+            a = g.guide_lut[g.guide_key[key] + g.guide_mul * code]
+            guided = a >= 0
+        if not guided:
+            if u[b] < epsilon:
+                a = r[b]
+            else:  # argmax: the first maximum
+                row = s * A
+                a, best = 0, q[row]
+                for k in range(1, A):
+                    if q[row + k] > best:
+                        a, best = k, q[row + k]
+        learn = g.learn_guided or not guided
+
+        # -- step (world.py, SPEC 2)
+        c, h = cell[b], heading[b]
+        ha = h * A + a
+        new_h = w.new_heading[ha]
+        cand = c + w.move_offset[ha]
+        n_steps = steps[b] + 1
+        status = w.kind[w.frame_offset[b] + cand]
+        if n_steps >= w.max_steps[b]:
+            status += 6
+        hit = False
+        for m in range(M):
+            lo, hi, d = w.mover_lo[b, m], w.mover_hi[b, m], direction[b, m]
+            old = along[b, m]
+            if not lo <= old + d <= hi:
+                d = -d  # leaving the patrol: reverse; a one-cell patrol stays
+            new = old + d if lo <= old + d <= hi else old
+            along[b, m], direction[b, m] = new, d
+            base = w.mover_base[b, m]
+            if base >= 0:
+                stride = w.mover_stride[b, m]
+                old_cell, new_cell = base + old * stride, base + new * stride
+                # takes the candidate cell, or swaps cells with the robot
+                if new_cell == cand or (old_cell == cand and new_cell == c):
+                    hit = True
+        if hit:
+            status += 3
+        collided = w.status_lut[0, status] != 0
+        terminated = w.status_lut[1, status] != 0
+        done = w.status_lut[3, status] != 0
+        out = w.status_lut[4, status]
+        new_c = c if collided else cand
+        scode = _sense(w, b, new_c, new_h, along)
+
+        # -- reward (rewards.py) and Q target (qtable.py), against the pre-update table
+        col = STEP_COL
+        if collided or out == COLLISION:
+            col = COLLISION_COL
+        if out == SUCCESS:
+            col = GOAL_COL
+        if guided and g.reward_guided:
+            col = GUIDED_COL
+        rew = g.rewards[g.scenario[b] * 4 + col]
+        s2 = g.state_table[(w.frame_offset[b] + new_c) * 4 + new_h]
+        s2 += g.sensor_mul * scode + g.prev_mul * code
+        boot = q[s2 * A]
+        for k in range(1, A):
+            boot = max(boot, q[s2 * A + k])
+        if terminated:  # no bootstrap (qtable.py: masked to 0, then + reward)
+            target[b] = rew
+        elif gamma != 1:
+            target[b] = boot * gamma + rew
+        else:  # 1 * boot == boot: QTable.update skips the multiply too
+            target[b] = boot + rew
+        update_index[b] = s * A + a if learn else -1
+
+        # -- records and the env's new state (resets finish in _reset_finished)
+        actions[b], reward[b], outcome[b], episode_steps[b] = a, rew, out, n_steps
+        episode_return[b] += rew
+        if done:
+            done_envs[n_done] = b
+            done_return[n_done] = episode_return[b]
+            n_done += 1
+            episode_return[b] = 0
+        else:
+            cell[b], heading[b], steps[b] = new_c, new_h, n_steps
+            for k in range(3):
+                prev[b, k] = sensors[b, k]
+            sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
+            next_states[b] = s2
+
+    # -- the batched update: sums and counts per (s, a) in env order, then one write each
+    for b in range(B):
+        i = update_index[b]
+        if i >= 0:
+            acc[2 * i] += target[b]
+            acc[2 * i + 1] += 1
+    bad = -1
+    for b in range(B):
+        i = update_index[b]
+        if i >= 0 and acc[2 * i + 1] != 0:
+            old = q[i]
+            new = (acc[2 * i] / acc[2 * i + 1] - old) * alpha + old
+            q[i] = new
+            acc[2 * i] = 0
+            acc[2 * i + 1] = 0
+            if bad < 0 and not np.isfinite(new):
+                bad = b
+    return n_done, bad
+
+
+@_jit
+def _reset_finished(
+    w, g, n_done, done_envs, draw_u, draw_up, random_phase,
+    cell, heading, sensors, prev, steps, along, direction, next_states,
+):  # fmt: skip
+    """Put the finished envs at their start with fresh mover phases; their next state."""
+    M = along.shape[1]
+    for j in range(n_done):
+        b = done_envs[j]
+        for m in range(M):
+            if random_phase:
+                span = w.mover_span[b, m]
+                t = min(int(draw_u[j, m] * span), int(span) - 1)
+                along[b, m] = w.mover_lo[b, m] + t
+                direction[b, m] = 1 if draw_up[j, m] >= 0.5 else -1
+            else:
+                along[b, m], direction[b, m] = w.mover_start[b, m], w.mover_start_dir[b, m]
+        c, h = w.start_cell[b], w.start_heading[b]
+        cell[b], heading[b], steps[b] = c, h, 0
+        scode = _sense(w, b, c, h, along)
+        sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
+        prev[b, 0], prev[b, 1], prev[b, 2] = 0, 0, 0
+        next_states[b] = g.state_table[(w.frame_offset[b] + c) * 4 + h] + g.sensor_mul * scode
+
+
+def world_tables(world: World) -> WorldTables:
+    B, M = world.num_envs, world.num_movers
+    lut = torch.stack(
+        [
+            world._lut_collided.long(),
+            world._lut_terminated.long(),
+            world._lut_truncated.long(),
+            world._lut_done.long(),
+            world._lut_outcome,
+        ]
+    )
+    if M:
+        span = (world.mover_hi - world.mover_lo + 1).to(torch.float32)
+        start, start_dir = world._mover_start, world._mover_start_dir
+    else:
+        span = torch.zeros(B, 0, dtype=torch.float32)
+        start = start_dir = torch.zeros(B, 0, dtype=torch.int64)
+
+    def n(t: torch.Tensor) -> np.ndarray:
+        return np.ascontiguousarray(t.numpy())
+
+    return WorldTables(
+        kind=n(world._kind.long()),
+        new_heading=n(world._new_heading.long()),
+        move_offset=n(world._move_offset.long()),
+        status_lut=n(lut),
+        static_mask=n(world._static_mask.long()),
+        mask_code=n(world._mask_code.long()),
+        rays=n(world._rays.long()),
+        frame_offset=n(world.frame_offset.long()),
+        max_steps=n(world.env_max_steps.long()),
+        start_cell=n(world._env_start_cell.long()),
+        start_heading=n(world._env_start_heading.long()),
+        start_mask=n(world._env_start_mask.long()),
+        mover_base=n(world.mover_base.long().reshape(B, M)),
+        mover_stride=n(world.mover_stride.long().reshape(B, M)),
+        mover_lo=n(world.mover_lo.long().reshape(B, M)),
+        mover_hi=n(world.mover_hi.long().reshape(B, M)),
+        mover_start=n(start.long().reshape(B, M)),
+        mover_start_dir=n(start_dir.long().reshape(B, M)),
+        mover_span=n(span.reshape(B, M)),
+    )
+
+
+def agent_tables(agent: Agent, rewards: torch.Tensor) -> AgentTables:
+    fast = agent._fast_encoder()
+    if fast is None:
+        raise FusedUnavailable("the fused tick needs the standard state encoder")
+    table, m_sensors, m_prev = fast
+    if type(agent) is HybridAgent:
+        guide_key, guide_mul, guide_lut = agent._guide_key, 320, agent._guide_lut
+        learn_guided, reward_guided = agent.learn_guided, True
+    elif type(agent) is RegionsAgent:
+        guide_key, guide_mul, guide_lut = agent._region_key, 8, agent._region_lut
+        learn_guided, reward_guided = True, False  # Algorithm 2 learns on region ticks too
+    elif type(agent) is Agent:
+        guide_key = guide_lut = torch.zeros(0, dtype=torch.int64)
+        guide_mul, learn_guided, reward_guided = 0, True, False
+    else:
+        raise FusedUnavailable(f"the fused tick does not know agent {type(agent).__name__}")
+    return AgentTables(
+        state_table=np.ascontiguousarray(table.long().numpy()),
+        sensor_mul=int(m_sensors),
+        prev_mul=int(m_prev),
+        guide_key=np.ascontiguousarray(guide_key.long().numpy()),
+        guide_mul=int(guide_mul),
+        guide_lut=np.ascontiguousarray(guide_lut.long().numpy()),
+        learn_guided=bool(learn_guided),
+        reward_guided=bool(reward_guided),
+        rewards=np.ascontiguousarray(rewards.to(torch.float32).reshape(-1).numpy()),
+        scenario=np.ascontiguousarray(agent.world.scenario_of_env.long().numpy()),
+    )
+
+
+class FusedTick:
+    """The fused training tick of one world + agent + table, on their own memory.
+
+    `tick` reads and writes `world.state` in place (its tensors keep their identity), and the
+    Q-table storage in place. Outputs of the last tick are the `[B]` tensors `actions`,
+    `reward`, `outcome`, `episode_steps`.
+    """
+
+    def __init__(
+        self,
+        world: World,
+        agent: Agent,
+        table: QTable,
+        rewards: torch.Tensor,
+        alpha: float,
+        gamma: float,
+    ) -> None:
+        if numba is None:
+            raise FusedUnavailable("backend=fused needs numba (pip install numba)")
+        if table.num_actions != world.num_actions:
+            raise ValueError("table and world disagree on the number of actions")
+        self.world, self.agent, self.table = world, agent, table
+        self.alpha, self.gamma = float(alpha), float(gamma)
+        self.w = world_tables(world)
+        self.g = agent_tables(agent, rewards)
+        B = world.num_envs
+        dtype = table.dtype
+        self.np_dtype = np.float32 if dtype == torch.float32 else np.float64
+        self.actions = torch.zeros(B, dtype=torch.int64)
+        self.reward = torch.zeros(B, dtype=torch.float32)
+        self.outcome = torch.zeros(B, dtype=torch.int64)
+        self.episode_steps = torch.zeros(B, dtype=torch.int64)
+        self._target = np.zeros(B, dtype=self.np_dtype)
+        self._update_index = np.zeros(B, dtype=np.int64)
+        self._done_envs = np.zeros(B, dtype=np.int64)
+        self._done_return = np.zeros(B, dtype=np.float32)
+        self._views: tuple | None = None
+
+    def _state_views(self) -> tuple:
+        """numpy views of the world state tensors (rebuilt when a tensor was replaced)."""
+        st = self.world.state
+        tensors = (
+            st.cell, st.heading, st.sensors, st.prev_sensors, st.steps,
+            st.mover_along, st.mover_dir,
+        )  # fmt: skip
+        v = self._views
+        if v is None or any(a is not b for a, b in zip(v[0], tensors, strict=True)):
+            for t in tensors:
+                if t.dtype != torch.int64 or not t.is_contiguous():
+                    raise FusedUnavailable("the world state must be contiguous int64 tensors")
+            self._views = v = (tensors, tuple(t.numpy() for t in tensors))
+        return v[1]
+
+    def tick(
+        self,
+        epsilon: float,
+        u: torch.Tensor,
+        r: torch.Tensor,
+        states: torch.Tensor,
+        next_states: torch.Tensor,
+        episode_return: torch.Tensor,
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """One tick; `(finished envs, their returns, first env with a non-finite Q or -1)`.
+
+        `u`, `r` are the tick's epsilon-greedy draws; `next_states` receives every env's next
+        state (after the reset, for finished envs); `episode_return` is updated in place and
+        zeroed for the finished envs.
+        """
+        world, table = self.world, self.table
+        cell, heading, sensors, prev, steps, along, direction = self._state_views()
+        dt = self.np_dtype
+        acc = torch.view_as_real(table._scratch()).reshape(-1).numpy()
+        n_done, bad = _train_tick(
+            self.w, self.g, table._storage.numpy(), acc, table.num_actions,
+            dt(self.alpha), dt(self.gamma), np.float32(epsilon),
+            u.numpy(), r.numpy(),
+            cell, heading, sensors, prev, steps, along, direction,
+            states.numpy(), next_states.numpy(), episode_return.numpy(),
+            self.actions.numpy(), self.reward.numpy(), self.outcome.numpy(),
+            self.episode_steps.numpy(), self._target, self._update_index,
+            self._done_envs, self._done_return,
+        )  # fmt: skip
+        if n_done:
+            M = world.num_movers
+            random_phase = bool(M) and world.mover_phase == "random"
+            if random_phase:  # the draws of World.step's auto-reset, in the same order
+                draw_u = torch.rand(n_done, M, generator=world.generator).numpy()
+                draw_up = torch.rand(n_done, M, generator=world.generator).numpy()
+            else:
+                draw_u = draw_up = np.zeros((n_done, M), dtype=np.float32)
+            _reset_finished(
+                self.w, self.g, n_done, self._done_envs, draw_u, draw_up, random_phase,
+                cell, heading, sensors, prev, steps, along, direction, next_states.numpy(),
+            )  # fmt: skip
+        # in-place writes do not bump torch's version counters: drop the world's caches
+        world._mc = world._sc = None
+        return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
+
+
+__all__ = ["AgentTables", "FusedTick", "FusedUnavailable", "WorldTables", "world_tables"]

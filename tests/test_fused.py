@@ -1,0 +1,187 @@
+"""The fused tick (`hybridq/fused.py`, `backend=fused`) against the torch tick, bit for bit.
+
+Each case runs `TrainLoop` twice from the same config, once per backend, with a decaying
+epsilon (greedy decisions on a table the run has already changed), and asserts after every
+tick that the episodes that ended agree, and at checkpoints that the world state, both random
+generators, the encoded states, the running returns and the whole Q-table are identical.
+The torch tick itself is checked against the plain-Python reference in `test_reference.py`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from hybridq.components import build
+from hybridq.config import ConfigError, compose_config, validate
+from hybridq.fused import FusedTick, FusedUnavailable
+from hybridq.qtable import QTable
+from hybridq.train import TrainLoop
+
+MOVINGAI = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
+
+# (overrides, envs, ticks): every agent, static and dynamic maps, the options that change a tick.
+CASES = {
+    "static8-q": (["env=static8", "agent=q"], 16, 600),
+    "static35-hybrid-any": (["env=static35", "agent=hybrid", "agent.danger_source=any"], 64, 400),
+    "dynamic35-hybrid": (["env=dynamic35", "agent=hybrid"], 97, 500),
+    "dynamic35-q-no-end": (
+        ["env=dynamic35", "agent=q", "env.collision_ends_episode=false", "env.max_steps=150"],
+        32,
+        400,
+    ),
+    "dynamic35-hybrid-fixed": (
+        ["env=dynamic35", "agent=hybrid", "env.mover_phase=fixed", "agent.learn_guided=true"],
+        32,
+        400,
+    ),
+    "dynamic5x16-hybrid-gamma": (
+        ["env=dynamic5x16", "agent=hybrid", "agent.gamma=0.9", "agent.alpha=0.3"],
+        64,
+        600,
+    ),
+    "dynamic5x16-hybrid-absolute6": (
+        [
+            "env=dynamic5x16",
+            "agent=hybrid",
+            "agent.actions=absolute6",
+            "agent.free_space=nearest_node",
+            "agent.features=[position,heading,sensors,path_heading]",
+        ],
+        16,
+        600,
+    ),
+    "dynamic5x16-q-options": (
+        ["env=dynamic5x16", "agent=q", "agent.turn_moves=false", "env.max_steps=20"],
+        16,
+        600,
+    ),
+    "dynamic5x16-area": (["env=dynamic5x16", "agent=hybrid", "agent.reward=area"], 16, 400),
+    "corridor20-regions": (["env=corridor20", "agent=regions"], 24, 600),
+}
+
+
+def loop_of(overrides: list[str], envs: int, backend: str, table: QTable | None = None):
+    cfg = compose_config([*overrides, f"num_envs={envs}", f"backend={backend}"])
+    return TrainLoop(cfg, build(cfg, table=table))
+
+
+def assert_same(a: TrainLoop, b: TrainLoop, where: str) -> None:
+    for key, value in a.world.state.__dict__.items():
+        assert torch.equal(value, getattr(b.world.state, key)), (where, key)
+    assert torch.equal(a.world.generator.get_state(), b.world.generator.get_state()), where
+    assert torch.equal(a.generator.get_state(), b.generator.get_state()), where
+    assert torch.equal(a.states, b.states), where
+    assert torch.equal(a.episode_return, b.episode_return), where
+    assert torch.equal(a.table.values, b.table.values), where
+    assert (a.ticks, a.env_steps, a.episodes_ended) == (b.ticks, b.env_steps, b.episodes_ended)
+
+
+def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
+    """Tick both loops `ticks` times (epsilon 0.9 -> 0.05); returns counts to check coverage."""
+    seen = {"episodes": 0, "outcomes": set(), "writes": 0}
+    for t in range(ticks):
+        eps = 0.05 + 0.85 * max(0.0, 1 - 2 * t / ticks)  # the second half is nearly greedy
+        before = b.table.values.clone() if t % 50 == 0 else None
+        fa, fb = a.tick(eps), b.tick(eps)
+        assert (fa is None) == (fb is None), t
+        if fa is not None:
+            assert (fa.returns, fa.steps, fa.outcomes) == (fb.returns, fb.steps, fb.outcomes), t
+            seen["episodes"] += len(fa.returns)
+            seen["outcomes"].update(fa.outcomes)
+        if before is not None:
+            seen["writes"] += int((b.table.values != before).sum())
+        if t % 100 == 99:
+            assert_same(a, b, f"tick {t}")
+    assert_same(a, b, "end")
+    return seen
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_fused_tick_is_bit_identical_to_torch(case):
+    overrides, envs, ticks = CASES[case]
+    torch_loop, fused_loop = loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused")
+    assert torch_loop.fused is None and fused_loop.fused is not None
+    seen = run_both(torch_loop, fused_loop, ticks)
+    assert seen["episodes"] > 0
+    if case != "static35-hybrid-any":
+        assert seen["writes"] > 0  # the table really changes under both
+
+
+def test_fused_tick_with_several_scenarios():
+    """Moving AI map, four start/goal pairs trained together: per-env frame offsets."""
+    overrides = [
+        "env=movingai",
+        f"env.map={MOVINGAI / 'room-32-32-4.map'}",
+        f"env.scen={MOVINGAI / 'room-32-32-4-even-1.scen'}",
+        "env.scen_lines=[0,3,7,11]",
+        "env.movers=[{cell: [5, 2], axis: h, direction: 1, patrol: [1, 7]}]",
+        "agent=hybrid",
+        "agent.danger_source=any",
+    ]
+    seen = run_both(loop_of(overrides, 40, "torch"), loop_of(overrides, 40, "fused"), 500)
+    assert seen["episodes"] > 0 and seen["writes"] > 0
+
+
+def test_fused_tick_float64_table():
+    def table():
+        cfg = compose_config(["env=dynamic5x16", "agent=q", "num_envs=8"])
+        parts = build(cfg)
+        return QTable(parts.encoder.num_states, parts.world.num_actions, dtype=torch.float64)
+
+    a = loop_of(["env=dynamic5x16", "agent=q", "agent.gamma=0.95"], 8, "torch", table())
+    b = loop_of(["env=dynamic5x16", "agent=q", "agent.gamma=0.95"], 8, "fused", table())
+    assert b.table.dtype == torch.float64
+    run_both(a, b, 300)
+
+
+def test_fused_tick_continues_from_a_restored_state():
+    """A checkpoint's state loaded into a new loop (new tensors) continues exactly."""
+    overrides = ["env=dynamic35", "agent=hybrid"]
+    whole, first = loop_of(overrides, 32, "torch"), loop_of(overrides, 32, "fused")
+    for _ in range(150):
+        whole.tick(0.5)
+        first.tick(0.5)
+    ckpt = first.state_dict()
+    ckpt["episodes_done"] = first.episodes_ended
+    second = loop_of(overrides, 32, "fused", table=first.table)
+    second.load_state_dict(ckpt, "in-memory checkpoint")
+    run_both(whole, second, 150)
+
+
+def test_fused_tick_leaves_the_torch_world_consistent():
+    """After fused ticks, World.step (used by evaluation) sees the state the kernel wrote."""
+    overrides = ["env=dynamic35", "agent=hybrid"]
+    a, b = loop_of(overrides, 16, "torch"), loop_of(overrides, 16, "fused")
+    for _ in range(40):
+        a.tick(0.3)
+        b.tick(0.3)
+    actions = torch.randint(0, a.world.num_actions, (16,), generator=torch.Generator())
+    ra, rb = a.world.step(actions), b.world.step(actions)
+    for key in ("cell", "heading", "sensors", "prev_sensors"):
+        assert torch.equal(getattr(ra.obs, key), getattr(rb.obs, key)), key
+    assert torch.equal(ra.outcome, rb.outcome)
+
+
+def test_unknown_agent_class_falls_back_to_torch(caplog):
+    from hybridq.agents import HybridAgent
+
+    class MyHybrid(HybridAgent):  # a user's extension: its act() must be the one that runs
+        pass
+
+    cfg = compose_config(["env=static8", "agent=hybrid", "num_envs=4"])
+    parts = build(cfg)
+    parts.agent = MyHybrid(parts.world, parts.encoder, parts.table)
+    with pytest.raises(FusedUnavailable, match="MyHybrid"):
+        FusedTick(parts.world, parts.agent, parts.table, parts.rewards, 0.1, 1.0)
+    loop = TrainLoop(cfg, parts)
+    assert loop.fused is None and "using the torch tick" in caplog.text
+    loop.tick(0.5)
+
+
+def test_backend_is_validated():
+    cfg = compose_config(["backend=gpu"])
+    with pytest.raises(ConfigError, match="backend: 'gpu' is not allowed; choose one of: fused"):
+        validate(cfg)
