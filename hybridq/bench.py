@@ -318,7 +318,7 @@ def format_report(doc: dict) -> str:
         f"{doc['settings']['windows']} windows of {doc['settings']['window_seconds']} s",
         "",
         "train = the full training tick (TrainLoop.tick) with backend=fused (the default);",
-        "torch train = the same tick with backend=torch; env = World.step alone (torch)",
+        "torch train = the same tick with backend=torch; env = World.step alone (fused)",
         "",
         f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env ticks/s':>13}{'env steps/s':>13}"
         f"{'train ticks/s':>15}{'train steps/s':>15}{'torch train':>13}"

@@ -43,6 +43,7 @@ def build_world(
         progress_bins=agent.progress_bins,
         free_space=agent.free_space,
         seed=seed,
+        backend=cfg.get("backend", "torch"),
     )
 
 

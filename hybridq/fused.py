@@ -32,7 +32,7 @@ from hybridq.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.outcomes import COLLISION, SUCCESS
 from hybridq.qtable import QTable
 from hybridq.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL
-from hybridq.world import World
+from hybridq.world import Observation, StepResult, World
 
 try:  # numba is a dependency; without it `backend=torch` still works
     import numba
@@ -108,6 +108,40 @@ def _sense(w, b, cell, heading, along):
 
 
 @_jit
+def _step_env(w, A, b, a, c, h, steps, along, direction):
+    """SPEC 2 for env b taking action a at (cell c, heading h): the movers of row b advance
+    in place; returns (new cell, new heading, episode steps, status), where status = cell
+    kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing stays a separate call:
+    folded in here, this function was no longer inlined and the tick ran 3x slower.)"""
+    ha = h * A + a
+    new_h = w.new_heading[ha]
+    cand = c + w.move_offset[ha]
+    n_steps = steps + 1
+    status = w.kind[w.frame_offset[b] + cand]
+    if n_steps >= w.max_steps[b]:
+        status += 6
+    hit = False
+    for m in range(along.shape[1]):
+        lo, hi, d = w.mover_lo[b, m], w.mover_hi[b, m], direction[b, m]
+        old = along[b, m]
+        if not lo <= old + d <= hi:
+            d = -d  # leaving the patrol: reverse; a one-cell patrol stays
+        new = old + d if lo <= old + d <= hi else old
+        along[b, m], direction[b, m] = new, d
+        base = w.mover_base[b, m]
+        if base >= 0:
+            stride = w.mover_stride[b, m]
+            old_cell, new_cell = base + old * stride, base + new * stride
+            # takes the candidate cell, or swaps cells with the robot
+            if new_cell == cand or (old_cell == cand and new_cell == c):
+                hit = True
+    if hit:
+        status += 3
+    new_c = c if w.status_lut[0, status] != 0 else cand  # a collision leaves it on its cell
+    return new_c, new_h, n_steps, status
+
+
+@_jit
 def _train_tick(
     w, g, q, acc, num_actions, alpha, gamma, epsilon, u, r,
     cell, heading, sensors, prev, steps, along, direction,
@@ -119,7 +153,6 @@ def _train_tick(
     written Q-value or -1). Finished envs are left for `_reset_finished`."""
     B = cell.shape[0]
     A = num_actions
-    M = along.shape[1]
     guided_agent = g.guide_key.shape[0] > 0
     n_done = 0
     for b in range(B):
@@ -144,37 +177,14 @@ def _train_tick(
         learn = g.learn_guided or not guided
 
         # -- step (world.py, SPEC 2)
-        c, h = cell[b], heading[b]
-        ha = h * A + a
-        new_h = w.new_heading[ha]
-        cand = c + w.move_offset[ha]
-        n_steps = steps[b] + 1
-        status = w.kind[w.frame_offset[b] + cand]
-        if n_steps >= w.max_steps[b]:
-            status += 6
-        hit = False
-        for m in range(M):
-            lo, hi, d = w.mover_lo[b, m], w.mover_hi[b, m], direction[b, m]
-            old = along[b, m]
-            if not lo <= old + d <= hi:
-                d = -d  # leaving the patrol: reverse; a one-cell patrol stays
-            new = old + d if lo <= old + d <= hi else old
-            along[b, m], direction[b, m] = new, d
-            base = w.mover_base[b, m]
-            if base >= 0:
-                stride = w.mover_stride[b, m]
-                old_cell, new_cell = base + old * stride, base + new * stride
-                # takes the candidate cell, or swaps cells with the robot
-                if new_cell == cand or (old_cell == cand and new_cell == c):
-                    hit = True
-        if hit:
-            status += 3
+        new_c, new_h, n_steps, status = _step_env(
+            w, A, b, a, cell[b], heading[b], steps[b], along, direction
+        )
+        scode = _sense(w, b, new_c, new_h, along)
         collided = w.status_lut[0, status] != 0
         terminated = w.status_lut[1, status] != 0
         done = w.status_lut[3, status] != 0
         out = w.status_lut[4, status]
-        new_c = c if collided else cand
-        scode = _sense(w, b, new_c, new_h, along)
 
         # -- reward (rewards.py) and Q target (qtable.py), against the pre-update table
         col = STEP_COL
@@ -235,10 +245,12 @@ def _train_tick(
 
 @_jit
 def _reset_finished(
-    w, g, n_done, done_envs, draw_u, draw_up, random_phase,
-    cell, heading, sensors, prev, steps, along, direction, next_states,
+    w, n_done, done_envs, draw_u, draw_up, random_phase,
+    cell, heading, sensors, prev, steps, along, direction,
+    state_table, sensor_mul, next_states,
 ):  # fmt: skip
-    """Put the finished envs at their start with fresh mover phases; their next state."""
+    """Put the finished envs at their start with fresh mover phases (and, given a state
+    table, write their next state)."""
     M = along.shape[1]
     for j in range(n_done):
         b = done_envs[j]
@@ -255,7 +267,45 @@ def _reset_finished(
         scode = _sense(w, b, c, h, along)
         sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
         prev[b, 0], prev[b, 1], prev[b, 2] = 0, 0, 0
-        next_states[b] = g.state_table[(w.frame_offset[b] + c) * 4 + h] + g.sensor_mul * scode
+        if state_table.shape[0]:
+            next_states[b] = state_table[(w.frame_offset[b] + c) * 4 + h] + sensor_mul * scode
+
+
+@_jit
+def _world_step(
+    w, actions, cell, heading, sensors, steps, along, direction,
+    next_cell, next_heading, next_sensors, obs_cell, obs_heading, obs_sensors, obs_prev,
+    obs_steps, terminated, truncated, collided, outcome, episode_steps, done_envs,
+):  # fmt: skip
+    """`World.step` without the resets: reads the state, writes new arrays (`along` and
+    `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
+    Returns the number of finished envs, or -1 - b for the first env b with a bad action."""
+    B = cell.shape[0]
+    A = w.new_heading.shape[0] // 4
+    for b in range(B):
+        if not 0 <= actions[b] < A:
+            return -1 - b
+    n_done = 0
+    for b in range(B):
+        new_c, new_h, n_steps, status = _step_env(
+            w, A, b, actions[b], cell[b], heading[b], steps[b], along, direction
+        )
+        scode = _sense(w, b, new_c, new_h, along)
+        next_cell[b], next_heading[b], episode_steps[b] = new_c, new_h, n_steps
+        s0, s1, s2 = scode // 16, scode // 4 % 4, scode % 4
+        next_sensors[b, 0], next_sensors[b, 1], next_sensors[b, 2] = s0, s1, s2
+        collided[b] = w.status_lut[0, status] != 0
+        terminated[b] = w.status_lut[1, status] != 0
+        truncated[b] = w.status_lut[2, status] != 0
+        outcome[b] = w.status_lut[4, status]
+        obs_cell[b], obs_heading[b], obs_steps[b] = new_c, new_h, n_steps
+        obs_sensors[b, 0], obs_sensors[b, 1], obs_sensors[b, 2] = s0, s1, s2
+        for k in range(3):
+            obs_prev[b, k] = sensors[b, k]
+        if w.status_lut[3, status] != 0:
+            done_envs[n_done] = b
+            n_done += 1
+    return n_done
 
 
 def world_tables(world: World) -> WorldTables:
@@ -330,6 +380,91 @@ def agent_tables(agent: Agent, rewards: torch.Tensor) -> AgentTables:
         rewards=np.ascontiguousarray(rewards.to(torch.float32).reshape(-1).numpy()),
         scenario=np.ascontiguousarray(agent.world.scenario_of_env.long().numpy()),
     )
+
+
+def _phase_draws(world: World, n: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Mover phases for `n` resets: the draws of `World.step`'s auto-reset, in its order."""
+    M = world.num_movers
+    if M and world.mover_phase == "random":
+        u = torch.rand(n, M, generator=world.generator).numpy()
+        up = torch.rand(n, M, generator=world.generator).numpy()
+        return u, up, True
+    none = np.zeros((n, M), dtype=np.float32)
+    return none, none, False
+
+
+class WorldStep:
+    """`World.step` as compiled loops (`World(backend="fused")`): the same `StepResult`, with
+    new tensors for the new state as the torch step makes (earlier results stay valid)."""
+
+    def __init__(self, world: World) -> None:
+        if numba is None:
+            raise FusedUnavailable("backend=fused needs numba (pip install numba)")
+        self.world = world
+        self.w = world_tables(world)
+        self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
+        self._no_states = np.zeros(0, dtype=np.int64)
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        world, st = self.world, self.world.state
+        B = world.num_envs
+        if actions.dtype != torch.int64 or not actions.is_contiguous():
+            actions = actions.to(torch.int64).contiguous()
+        if tuple(actions.shape) != (B,):
+            raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
+        # New arrays for the new state (numpy-allocated: cheaper than torch.empty + .numpy())
+        e, i64 = np.empty, np.int64
+        along, direction = st.mover_along.numpy().copy(), st.mover_dir.numpy().copy()
+        next_cell, next_heading, next_sensors = e(B, i64), e(B, i64), e((B, 3), i64)
+        cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
+        steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
+        terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
+        n_done = _world_step(
+            self.w,
+            actions.numpy(),
+            st.cell.numpy(),
+            st.heading.numpy(),
+            st.sensors.numpy(),
+            st.steps.numpy(),
+            along,
+            direction,
+            next_cell,
+            next_heading,
+            next_sensors,
+            cell,
+            heading,
+            sensors,
+            prev,
+            steps,
+            terminated,
+            truncated,
+            collided,
+            outcome,
+            episode_steps,
+            self._done_envs,
+        )
+        if n_done < 0:
+            b = -1 - n_done
+            raise ValueError(
+                f"action {int(actions[b])} of env {b} is out of range 0..{world.num_actions - 1}"
+            )
+        if n_done:
+            _reset_finished(
+                self.w, n_done, self._done_envs, *_phase_draws(world, n_done),
+                cell, heading, sensors, prev, steps, along, direction,
+                self._no_states, 0, self._no_states,
+            )  # fmt: skip
+        t = torch.from_numpy
+        next_obs = Observation(t(next_cell), t(next_heading), t(next_sensors), st.sensors)
+        obs = Observation(t(cell), t(heading), t(sensors), t(prev))
+        st.cell, st.heading, st.sensors, st.prev_sensors = (
+            obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
+        )  # fmt: skip
+        st.steps, st.mover_along, st.mover_dir = t(steps), t(along), t(direction)
+        world._mc = world._sc = None  # the torch step's caches describe older tensors
+        return StepResult(
+            obs, next_obs, t(terminated), t(truncated), t(outcome), t(collided), t(episode_steps)
+        )
 
 
 class FusedTick:
@@ -415,20 +550,21 @@ class FusedTick:
             self._done_envs, self._done_return,
         )  # fmt: skip
         if n_done:
-            M = world.num_movers
-            random_phase = bool(M) and world.mover_phase == "random"
-            if random_phase:  # the draws of World.step's auto-reset, in the same order
-                draw_u = torch.rand(n_done, M, generator=world.generator).numpy()
-                draw_up = torch.rand(n_done, M, generator=world.generator).numpy()
-            else:
-                draw_u = draw_up = np.zeros((n_done, M), dtype=np.float32)
             _reset_finished(
-                self.w, self.g, n_done, self._done_envs, draw_u, draw_up, random_phase,
-                cell, heading, sensors, prev, steps, along, direction, next_states.numpy(),
+                self.w, n_done, self._done_envs, *_phase_draws(world, n_done),
+                cell, heading, sensors, prev, steps, along, direction,
+                self.g.state_table, self.g.sensor_mul, next_states.numpy(),
             )  # fmt: skip
         # in-place writes do not bump torch's version counters: drop the world's caches
         world._mc = world._sc = None
         return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
 
 
-__all__ = ["AgentTables", "FusedTick", "FusedUnavailable", "WorldTables", "world_tables"]
+__all__ = [
+    "AgentTables",
+    "FusedTick",
+    "FusedUnavailable",
+    "WorldStep",
+    "WorldTables",
+    "world_tables",
+]

@@ -192,6 +192,7 @@ class World:
         free_space: str = "rejoin",
         seed: int = 0,
         scenario_of_env: Sequence[int] | None = None,
+        backend: str = "torch",
     ) -> None:
         if not scenarios:
             raise ValueError("World needs at least one scenario")
@@ -199,6 +200,10 @@ class World:
             raise ValueError(f"mover_phase must be 'random' or 'fixed', not {mover_phase!r}")
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, not {num_envs}")
+        if backend not in ("torch", "fused"):
+            raise ValueError(f"backend must be 'torch' or 'fused', not {backend!r}")
+        self.backend = backend
+        self._fused_step = None  # fused.WorldStep, built on the first fused step
         self.scenarios = list(scenarios)
         self.num_envs = B = int(num_envs)
         self.actions = actions
@@ -640,10 +645,18 @@ class World:
 
         About 40 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
         gathers from the tables of `_bake` and elementwise ops on `[B]` / `[B, M]` tensors.
+        With `backend="fused"`, compiled loops over the envs (`fused.WorldStep`) give the same
+        result.
         """
         st = self.state
         if st is None:
             raise RuntimeError("call reset() before step()")
+        if self.backend == "fused":
+            if self._fused_step is None:
+                from hybridq.fused import WorldStep  # fused.py builds on this module
+
+                self._fused_step = WorldStep(self)
+            return self._fused_step.step(actions)
         B, M = self.num_envs, self.num_movers
         one = self._one_scenario
         cell, heading = st.cell, st.heading

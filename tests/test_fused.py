@@ -181,6 +181,61 @@ def test_unknown_agent_class_falls_back_to_torch(caplog):
     loop.tick(0.5)
 
 
+WORLD_CASES = [
+    ["env=dynamic35", "agent=hybrid"],
+    ["env=dynamic5x16", "agent=q", "agent.turn_moves=false", "env.max_steps=25"],
+    ["env=dynamic5x16", "agent=hybrid", "agent.actions=absolute6", "env.mover_phase=fixed"],
+    ["env=dynamic35", "agent=q", "env.collision_ends_episode=false", "env.max_steps=60"],
+    ["env=static8", "agent=q"],
+    ["env=corridor20", "agent=regions"],
+]
+
+
+@pytest.mark.parametrize("overrides", WORLD_CASES, ids=lambda o: "-".join(o))
+def test_fused_world_step_is_bit_identical_to_torch(overrides):
+    """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
+    worlds = {}
+    for backend in ("torch", "fused"):
+        cfg = compose_config([*overrides, "num_envs=48", f"backend={backend}"])
+        worlds[backend] = build(cfg).world
+        worlds[backend].reset()
+    a, b = worlds["torch"], worlds["fused"]
+    assert (a.backend, b.backend) == ("torch", "fused")
+    g = torch.Generator().manual_seed(1)
+    first = None
+    resets = 0
+    for t in range(400):
+        actions = torch.randint(0, a.num_actions, (48,), generator=g)
+        ra, rb = a.step(actions), b.step(actions)
+        for o in ("obs", "next_obs"):
+            for k in ("cell", "heading", "sensors", "prev_sensors"):
+                assert torch.equal(getattr(getattr(ra, o), k), getattr(getattr(rb, o), k)), t
+        for k in ("terminated", "truncated", "outcome", "collided", "episode_steps"):
+            assert torch.equal(getattr(ra, k), getattr(rb, k)), (t, k)
+        for k, v in a.state.__dict__.items():
+            assert torch.equal(v, getattr(b.state, k)), (t, k)
+        assert torch.equal(a.generator.get_state(), b.generator.get_state()), t
+        resets += int(ra.done.sum())
+        if first is None:
+            first = (rb, rb.obs.cell.clone(), rb.next_obs.sensors.clone())
+    assert resets > 0
+    # a result is a snapshot: later steps make new tensors, as the torch step does
+    assert torch.equal(first[0].obs.cell, first[1]) and torch.equal(
+        first[0].next_obs.sensors, first[2]
+    )
+
+
+def test_fused_world_step_rejects_out_of_range_actions():
+    cfg = compose_config(["env=static8", "agent=q", "num_envs=3", "backend=fused"])
+    world = build(cfg).world
+    world.reset()
+    before = world.state.clone()
+    with pytest.raises(ValueError, match="action 7 of env 1 is out of range 0..4"):
+        world.step(torch.tensor([0, 7, 1]))
+    for k, v in before.__dict__.items():  # nothing half-done
+        assert torch.equal(v, getattr(world.state, k)), k
+
+
 def test_backend_is_validated():
     cfg = compose_config(["backend=gpu"])
     with pytest.raises(ConfigError, match="backend: 'gpu' is not allowed; choose one of: fused"):

@@ -61,12 +61,13 @@ REPO = Path(__file__).resolve().parents[1]
 RECORDS = ("episodes.csv", "curves.csv", "tb", CHECKPOINT, "eval.json", "route.json")
 
 # The run the crash tests kill and resume: movers (so the world RNG matters), a small state
-# (small checkpoints), 16 envs, checkpoints every 100 of 1500 episodes (some 2-3 s of training).
+# (small checkpoints), 16 envs, checkpoints every 100 of CRASH_EPISODES episodes.
+CRASH_EPISODES = 12000  # the fused tick trains 1500 in well under a second: too fast to interrupt
 CRASH_RUN = (
     "env=dynamic5x16",
     "agent=hybrid",
     "agent.features=[heading,sensors,goal_direction,progress]",
-    "agent.episodes=1500",
+    f"agent.episodes={CRASH_EPISODES}",
     "num_envs=16",
     "num_threads=1",
     "checkpoint_every=100",
@@ -460,7 +461,7 @@ def test_sigkill_then_resume_ends_as_uninterrupted(tmp_path, reference_run):
     proc.communicate(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     ckpt = load_checkpoint(run)  # the last checkpoint is whole
-    assert 0 < ckpt["episodes_done"] < 1500, "killed too late: raise agent.episodes"
+    assert 0 < ckpt["episodes_done"] < CRASH_EPISODES, "killed too late: raise agent.episodes"
     # periodic: on the tick that completes a multiple of checkpoint_every (16 envs: up to 16
     # episodes end per tick)
     assert ckpt["episodes_done"] % 100 < 16
@@ -474,7 +475,7 @@ def test_sigkill_then_resume_ends_as_uninterrupted(tmp_path, reference_run):
     )
     out, err = resume.communicate(timeout=300)
     assert resume.returncode == 0, err
-    assert "trained hybrid on dynamic5x16: 1500 episodes" in out
+    assert f"trained hybrid on dynamic5x16: {CRASH_EPISODES} episodes" in out
     assert not list(run.glob(".*.tmp"))
     assert_same_as_uninterrupted(run, reference_run)
 
@@ -494,7 +495,7 @@ def test_sigint_checkpoints_flushes_and_exits_130(tmp_path, reference_run):
     assert "Traceback" not in err
     ckpt = load_checkpoint(run)
     done = ckpt["episodes_done"]
-    assert 0 < done < 1500, "interrupted too late: raise agent.episodes"
+    assert 0 < done < CRASH_EPISODES, "interrupted too late: raise agent.episodes"
     rows = (run / "episodes.csv").read_text().splitlines()
     assert len(rows) >= done + 1  # flushed up to the checkpoint
     with (run / "curves.csv").open(newline="") as f:
