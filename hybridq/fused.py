@@ -23,6 +23,7 @@ tables, the encoder's state table), so there is one source of truth for them.
 
 from __future__ import annotations
 
+import types
 from typing import NamedTuple
 
 import numpy as np
@@ -46,6 +47,35 @@ class FusedUnavailable(RuntimeError):
 
 def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+
+
+def _serial_and_parallel(fn) -> dict[bool, object]:
+    """`{False: serial, True: parallel}` compilations of `fn`, whose `prange` loops run on
+    `numba.get_num_threads()` threads in the parallel one. The parallel copy gets its own name:
+    numba's cache files are keyed by function name and signature, not by compile flags."""
+    if numba is None:
+        return {False: fn, True: fn}
+    twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel")
+    twin.__qualname__ = twin.__name__
+    return {
+        False: numba.njit(cache=True, nogil=True)(fn),
+        True: numba.njit(cache=True, nogil=True, parallel=True)(twin),
+    }
+
+
+prange = numba.prange if numba is not None else range
+
+
+def _parallel_threads() -> bool:
+    """Use the parallel kernels when torch is set to more than one thread (`num_threads`); the
+    numba thread count follows it. One thread: serial kernels, no thread pool at all."""
+    n = torch.get_num_threads()
+    if n <= 1 or numba is None:
+        return False
+    n = min(n, numba.config.NUMBA_NUM_THREADS)
+    if numba.get_num_threads() != n:
+        numba.set_num_threads(n)
+    return n > 1
 
 
 class WorldTables(NamedTuple):
@@ -141,21 +171,20 @@ def _step_env(w, A, b, a, c, h, steps, along, direction):
     return new_c, new_h, n_steps, status
 
 
-@_jit
 def _train_tick(
     w, g, q, acc, num_actions, alpha, gamma, epsilon, u, r,
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index,
-    done_envs, done_return,
+    done_flag, done_envs, done_return,
 ):  # fmt: skip
     """One training tick of every env; returns (finished envs, first env with a non-finite
     written Q-value or -1). Finished envs are left for `_reset_finished`."""
     B = cell.shape[0]
     A = num_actions
     guided_agent = g.guide_key.shape[0] > 0
-    n_done = 0
-    for b in range(B):
+    # Envs are independent until the update (which reads nothing they write): prange.
+    for b in prange(B):
         # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
         s = states[b]
         code = _pack(sensors, b)
@@ -211,18 +240,21 @@ def _train_tick(
         # -- records and the env's new state (resets finish in _reset_finished)
         actions[b], reward[b], outcome[b], episode_steps[b] = a, rew, out, n_steps
         episode_return[b] += rew
-        if done:
-            done_envs[n_done] = b
-            done_return[n_done] = episode_return[b]
-            n_done += 1
-            episode_return[b] = 0
-        else:
+        done_flag[b] = done
+        if not done:
             cell[b], heading[b], steps[b] = new_c, new_h, n_steps
             for k in range(3):
                 prev[b, k] = sensors[b, k]
             sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
             next_states[b] = s2
 
+    n_done = 0
+    for b in range(B):
+        if done_flag[b]:
+            done_envs[n_done] = b
+            done_return[n_done] = episode_return[b]
+            n_done += 1
+            episode_return[b] = 0
     # -- the batched update: sums and counts per (s, a) in env order, then one write each
     for b in range(B):
         i = update_index[b]
@@ -271,11 +303,10 @@ def _reset_finished(
             next_states[b] = state_table[(w.frame_offset[b] + c) * 4 + h] + sensor_mul * scode
 
 
-@_jit
 def _world_step(
     w, actions, cell, heading, sensors, steps, along, direction,
     next_cell, next_heading, next_sensors, obs_cell, obs_heading, obs_sensors, obs_prev,
-    obs_steps, terminated, truncated, collided, outcome, episode_steps, done_envs,
+    obs_steps, terminated, truncated, collided, outcome, episode_steps, done_flag, done_envs,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state, writes new arrays (`along` and
     `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
@@ -285,8 +316,7 @@ def _world_step(
     for b in range(B):
         if not 0 <= actions[b] < A:
             return -1 - b
-    n_done = 0
-    for b in range(B):
+    for b in prange(B):
         new_c, new_h, n_steps, status = _step_env(
             w, A, b, actions[b], cell[b], heading[b], steps[b], along, direction
         )
@@ -302,10 +332,17 @@ def _world_step(
         obs_sensors[b, 0], obs_sensors[b, 1], obs_sensors[b, 2] = s0, s1, s2
         for k in range(3):
             obs_prev[b, k] = sensors[b, k]
-        if w.status_lut[3, status] != 0:
+        done_flag[b] = w.status_lut[3, status] != 0
+    n_done = 0
+    for b in range(B):
+        if done_flag[b]:
             done_envs[n_done] = b
             n_done += 1
     return n_done
+
+
+_TRAIN_TICK = _serial_and_parallel(_train_tick)
+_WORLD_STEP = _serial_and_parallel(_world_step)
 
 
 def world_tables(world: World) -> WorldTables:
@@ -402,6 +439,7 @@ class WorldStep:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
         self.world = world
         self.w = world_tables(world)
+        self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)
         self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
 
@@ -419,30 +457,12 @@ class WorldStep:
         cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
         steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
         terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
-        n_done = _world_step(
-            self.w,
-            actions.numpy(),
-            st.cell.numpy(),
-            st.heading.numpy(),
-            st.sensors.numpy(),
-            st.steps.numpy(),
-            along,
-            direction,
-            next_cell,
-            next_heading,
-            next_sensors,
-            cell,
-            heading,
-            sensors,
-            prev,
-            steps,
-            terminated,
-            truncated,
-            collided,
-            outcome,
-            episode_steps,
-            self._done_envs,
-        )
+        n_done = _WORLD_STEP[_parallel_threads()](
+            self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
+            st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
+            cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
+            episode_steps, self._done_flag, self._done_envs,
+        )  # fmt: skip
         if n_done < 0:
             b = -1 - n_done
             raise ValueError(
@@ -501,6 +521,7 @@ class FusedTick:
         self.episode_steps = torch.zeros(B, dtype=torch.int64)
         self._target = np.zeros(B, dtype=self.np_dtype)
         self._update_index = np.zeros(B, dtype=np.int64)
+        self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
         self._views: tuple | None = None
@@ -539,7 +560,7 @@ class FusedTick:
         cell, heading, sensors, prev, steps, along, direction = self._state_views()
         dt = self.np_dtype
         acc = torch.view_as_real(table._scratch()).reshape(-1).numpy()
-        n_done, bad = _train_tick(
+        n_done, bad = _TRAIN_TICK[_parallel_threads()](
             self.w, self.g, table._storage.numpy(), acc, table.num_actions,
             dt(self.alpha), dt(self.gamma), np.float32(epsilon),
             u.numpy(), r.numpy(),
@@ -547,7 +568,7 @@ class FusedTick:
             states.numpy(), next_states.numpy(), episode_return.numpy(),
             self.actions.numpy(), self.reward.numpy(), self.outcome.numpy(),
             self.episode_steps.numpy(), self._target, self._update_index,
-            self._done_envs, self._done_return,
+            self._done_flag, self._done_envs, self._done_return,
         )  # fmt: skip
         if n_done:
             _reset_finished(

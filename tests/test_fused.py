@@ -110,6 +110,23 @@ def test_fused_tick_is_bit_identical_to_torch(case):
         assert seen["writes"] > 0  # the table really changes under both
 
 
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # num_threads=2: the fused tick runs its parallel kernels
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("case", ["dynamic35-hybrid", "corridor20-regions"])
+def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
+    from hybridq import fused
+
+    assert fused._parallel_threads() == (fused.numba.config.NUMBA_NUM_THREADS > 1)
+    overrides, envs, ticks = CASES[case]
+    run_both(loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused"), ticks)
+
+
 def test_fused_tick_with_several_scenarios():
     """Moving AI map, four start/goal pairs trained together: per-env frame offsets."""
     overrides = [
@@ -191,9 +208,22 @@ WORLD_CASES = [
 ]
 
 
-@pytest.mark.parametrize("overrides", WORLD_CASES, ids=lambda o: "-".join(o))
-def test_fused_world_step_is_bit_identical_to_torch(overrides):
+@pytest.mark.parametrize(
+    ("overrides", "threads"),
+    [(o, 1) for o in WORLD_CASES] + [(WORLD_CASES[0], 2)],  # 2: the parallel kernel
+    ids=lambda v: "-".join(v) if isinstance(v, list) else f"T{v}",
+)
+def test_fused_world_step_is_bit_identical_to_torch(overrides, threads):
     """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        check_world_steps(overrides)
+    finally:
+        torch.set_num_threads(before)
+
+
+def check_world_steps(overrides: list[str]) -> None:
     worlds = {}
     for backend in ("torch", "fused"):
         cfg = compose_config([*overrides, "num_envs=48", f"backend={backend}"])
