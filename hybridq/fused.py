@@ -525,6 +525,9 @@ class FusedTick:
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
         self._views: tuple | None = None
+        self._numpy_cache: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+        self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
+        self._r = torch.empty(B, dtype=torch.int64)
 
     def _state_views(self) -> tuple:
         """numpy views of the world state tensors (rebuilt when a tensor was replaced)."""
@@ -541,44 +544,60 @@ class FusedTick:
             self._views = v = (tensors, tuple(t.numpy() for t in tensors))
         return v[1]
 
+    def _numpy(self, t: torch.Tensor) -> np.ndarray:
+        """`t.numpy()`, cached per tensor (the loop passes the same few buffers every tick)."""
+        hit = self._numpy_cache.get(id(t))
+        if hit is None or hit[0] is not t:
+            if len(self._numpy_cache) > 32:  # tensors replaced over time: start afresh
+                self._numpy_cache.clear()
+            hit = self._numpy_cache[id(t)] = (t, t.numpy())
+        return hit[1]
+
     def tick(
         self,
         epsilon: float,
-        u: torch.Tensor,
-        r: torch.Tensor,
+        generator: torch.Generator,
         states: torch.Tensor,
         next_states: torch.Tensor,
         episode_return: torch.Tensor,
     ) -> tuple[np.ndarray, np.ndarray, int]:
         """One tick; `(finished envs, their returns, first env with a non-finite Q or -1)`.
 
-        `u`, `r` are the tick's epsilon-greedy draws; `next_states` receives every env's next
-        state (after the reset, for finished envs); `episode_return` is updated in place and
-        zeroed for the finished envs.
+        Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
+        does (`rand(B)` then `randint(A, (B,))`, whatever each env then does); `next_states`
+        receives every env's next state (after the reset, for finished envs); `episode_return`
+        is updated in place and zeroed for the finished envs.
         """
-        world, table = self.world, self.table
+        world, table, n = self.world, self.table, self._numpy
+        torch.rand(world.num_envs, generator=generator, out=self._u)
+        torch.randint(0, table.num_actions, (world.num_envs,), generator=generator, out=self._r)
         cell, heading, sensors, prev, steps, along, direction = self._state_views()
         dt = self.np_dtype
-        acc = torch.view_as_real(table._scratch()).reshape(-1).numpy()
         n_done, bad = _TRAIN_TICK[_parallel_threads()](
-            self.w, self.g, table._storage.numpy(), acc, table.num_actions,
-            dt(self.alpha), dt(self.gamma), np.float32(epsilon),
-            u.numpy(), r.numpy(),
+            self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
+            dt(self.alpha), dt(self.gamma), np.float32(epsilon), n(self._u), n(self._r),
             cell, heading, sensors, prev, steps, along, direction,
-            states.numpy(), next_states.numpy(), episode_return.numpy(),
-            self.actions.numpy(), self.reward.numpy(), self.outcome.numpy(),
-            self.episode_steps.numpy(), self._target, self._update_index,
-            self._done_flag, self._done_envs, self._done_return,
+            n(states), n(next_states), n(episode_return),
+            n(self.actions), n(self.reward), n(self.outcome), n(self.episode_steps),
+            self._target, self._update_index, self._done_flag, self._done_envs,
+            self._done_return,
         )  # fmt: skip
         if n_done:
             _reset_finished(
                 self.w, n_done, self._done_envs, *_phase_draws(world, n_done),
                 cell, heading, sensors, prev, steps, along, direction,
-                self.g.state_table, self.g.sensor_mul, next_states.numpy(),
+                self.g.state_table, self.g.sensor_mul, n(next_states),
             )  # fmt: skip
         # in-place writes do not bump torch's version counters: drop the world's caches
         world._mc = world._sc = None
         return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
+
+    def _acc_view(self) -> np.ndarray:
+        """The Q-table's update accumulator as interleaved (sum, count) pairs."""
+        acc = self.table._scratch()
+        if self.__dict__.get("_acc_of") is not acc:
+            self._acc_of, self._acc = acc, torch.view_as_real(acc).reshape(-1).numpy()
+        return self._acc
 
 
 __all__ = [

@@ -181,11 +181,8 @@ class TrainLoop:
     def _fused_tick(self, epsilon: float) -> Finished | None:
         """`tick` as one compiled loop (fused.py): the same draws, updates and records."""
         fused, B = self.fused, self.world.num_envs
-        # the agents' epsilon-greedy draws (QTable.epsilon_greedy), made here for the kernel
-        u = torch.rand(B, generator=self.generator, dtype=torch.float32)
-        r = torch.randint(0, self.table.num_actions, (B,), generator=self.generator)
         ended, returns, bad = fused.tick(
-            epsilon, u, r, self.states, self._next_states, self.episode_return
+            epsilon, self.generator, self.states, self._next_states, self.episode_return
         )
         if bad >= 0:
             rows = self.table.values.index_select(0, self.states)
