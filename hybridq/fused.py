@@ -1,24 +1,25 @@
-"""The training tick as one compiled loop over envs (Numba): `backend=fused`, the default.
+"""`backend=fused` (the default): the training tick and `World.step` as compiled loops (Numba).
 
 The torch tick (`world.py` + `agents.py` + `rewards.py` + `qtable.py`) costs about 135 tensor
-calls whatever B, and at B <= 1024 their fixed dispatch cost is most of the tick. This module
-runs the same tick as two compiled loops over the envs on the same memory (numpy views of the
-world's state tensors and of the Q-table storage):
+calls whatever B, and at B <= 1024 their fixed dispatch cost is most of the tick. Here the same
+tick runs as compiled loops over the envs, on the same memory (numpy views of the world's state
+tensors and of the Q-table storage) and with the tables those modules baked:
 
-1. `_train_tick`: per env, the agent's action (epsilon-greedy on the pre-update table, or the
-   baked guidance), the world step of SPEC 2 (movers advance, collision / success / timeout,
-   readings at the new pose), the reward, the Q target and the new state; then the batched
-   Q update with duplicate `(s, a)` targets averaged, exactly as `QTable.update` does it.
-2. `_reset_finished`: the envs that finished go back to their start, with the mover phases
-   drawn by torch from the world's generator (same draws, same order as `World.step`).
+- `FusedTick` (the training tick, `TrainLoop.tick`): `_train_tick` does, per env, the agent's
+  action (epsilon-greedy on the pre-update table, or the baked guidance), the world step of
+  SPEC 2 (`_step_env`, `_sense`), the reward, the Q target and the next state; then the batched
+  Q update with duplicate `(s, a)` targets averaged, in env order, as `QTable.update` does.
+  `_reset_finished` then puts the finished envs at their start, with the mover phases drawn by
+  torch from the world's generator (same draws, same order as `World.step`).
+- `WorldStep` (`World.step` of a world built with `backend="fused"`, e.g. for evaluation):
+  `_world_step` and `_reset_finished`, writing new tensors as the torch step does.
 
 Same semantics, same random stream, same float32 rounding order: `tests/test_fused.py` asserts
 that world states, Q-tables and episode records are bit-identical to the torch tick. Random
 numbers stay torch draws (`torch.rand(B)` and `torch.randint(A, (B,))` per tick), so a run's
-numbers do not depend on the backend.
-
-The tables come from the torch objects' own baked tables (`World._bake`, the agents' guidance
-tables, the encoder's state table), so there is one source of truth for them.
+numbers do not depend on the backend. With more than one torch thread (`num_threads`), the
+per-env loops run in parallel (`prange`; each env writes only its own entries, so the results
+do not depend on the thread count).
 """
 
 from __future__ import annotations
@@ -528,6 +529,28 @@ class FusedTick:
         self._numpy_cache: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
         self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
         self._r = torch.empty(B, dtype=torch.int64)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Compile (or load from Numba's cache) the kernels now, by running them on no envs, so
+        the compile time does not land in the first training tick (and in `train_seconds`)."""
+        n, table, st = self._numpy, self.table, self.world.state
+        dt = self.np_dtype
+        state = [t[:0] for t in self._state_views()]
+        none = [a[:0] for a in (n(self._u), n(self._r))]
+        out = [n(t)[:0] for t in (self.actions, self.reward, self.outcome, self.episode_steps)]
+        i64, f32 = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
+        _TRAIN_TICK[_parallel_threads()](
+            self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
+            dt(self.alpha), dt(self.gamma), np.float32(0.0), *none, *state,
+            i64, i64.copy(), f32, *out, self._target[:0], self._update_index[:0],
+            self._done_flag[:0], self._done_envs[:0], self._done_return[:0],
+        )  # fmt: skip
+        draws = np.zeros((0, st.mover_along.shape[1]), dtype=np.float32)
+        _reset_finished(
+            self.w, 0, self._done_envs, draws, draws, bool(self.world.num_movers), *state,
+            self.g.state_table, self.g.sensor_mul, i64,
+        )  # fmt: skip
 
     def _state_views(self) -> tuple:
         """numpy views of the world state tensors (rebuilt when a tensor was replaced)."""

@@ -75,7 +75,7 @@ USER_ERRORS = (MapError, ConfigError, GoalUnreachable, CheckpointError, TableToo
 EXIT_USER_ERROR = 2
 EXIT_NON_FINITE = 3
 # What a resumed run must share with its checkpoint to continue it exactly (the other keys, e.g.
-# log_every, eval_episodes, progress_bar, num_threads, may change on resume).
+# log_every, eval_episodes, progress_bar, num_threads, backend, may change on resume).
 RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
 
 
