@@ -52,6 +52,14 @@ REF_ENVS = 32  # reference envs per tick (the joint update needs a batch, as in 
 # machine
 
 
+def _numba_version() -> str:
+    try:
+        import numba
+    except ImportError:
+        return "not installed"
+    return numba.__version__
+
+
 def machine_info() -> dict:
     model, physical = platform.processor() or "unknown", None
     try:
@@ -72,6 +80,7 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "numpy": np.__version__,
+        "numba": _numba_version(),
         "platform": platform.platform(),
         "load_average": [round(x, 2) for x in os.getloadavg()],
     }
@@ -312,7 +321,8 @@ def format_report(doc: dict) -> str:
     m = doc["machine"]
     lines = [
         f"machine: {m['cpu']}, {m['cores']} cores ({m['logical_cpus']} logical CPUs); "
-        f"python {m['python']}, torch {m['torch']}, numpy {m['numpy']}",
+        f"python {m['python']}, torch {m['torch']}, numpy {m['numpy']}, "
+        f"numba {m.get('numba', 'n/a')}",
         f"load average {m['load_average'][0]:.2f} at start, "
         f"{m.get('load_average_end', [float('nan')])[0]:.2f} at end; rates: best of "
         f"{doc['settings']['windows']} windows of {doc['settings']['window_seconds']} s",
