@@ -91,8 +91,9 @@ def check_table(table, ref: RefBatch) -> None:
         assert values[states].tolist() == [ref.q[s] for s in states]
 
 
-def run_pair(overrides: list[str], num_envs: int, ticks: int) -> dict:
-    cfg = compose_config([*overrides, f"num_envs={num_envs}"])
+def run_pair(overrides: list[str], num_envs: int, ticks: int, backend: str = "torch") -> dict:
+    """Step the batched parts (with `World.step` of `backend`) next to the reference."""
+    cfg = compose_config([*overrides, f"num_envs={num_envs}", f"backend={backend}"])
     parts = build(cfg)
     world, agent, table = parts.world, parts.agent, parts.table
     a = cfg.agent
@@ -235,10 +236,13 @@ CASES = {
 }
 
 
+@pytest.mark.parametrize("backend", ["torch", "fused"])
 @pytest.mark.parametrize("case", list(CASES))
-def test_batched_tick_matches_reference(case):
+def test_batched_tick_matches_reference(case, backend):
+    """`World.step` of both backends (the fused training tick is checked against the torch one,
+    bit for bit, in test_fused.py)."""
     overrides, envs, ticks = CASES[case]
-    stats = run_pair(overrides, envs, ticks)
+    stats = run_pair(overrides, envs, ticks, backend)
     assert stats["episodes"] > 0
     if case == "static35-hybrid":  # danger_source=movers on a static map: always guided
         assert stats["table"] == 0 and stats["written"] == 0
