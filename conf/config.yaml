@@ -11,7 +11,7 @@ defaults:
 
 seed: 0                  # RNG seed: same seed, same results (SPEC 7)
 num_envs: 256            # envs stepped together as one batch
-num_threads: 1           # torch.set_num_threads, and the fused kernels run in parallel when > 1 (see README)
+num_threads: 1           # torch.set_num_threads; > 1: the fused kernels run in parallel at num_envs >= 1024
 backend: fused           # training tick: fused (one compiled loop over envs, numba) | torch; same numbers
 device: cpu              # torch device; the tables are small, CPU is the target
 log_every: 100           # episodes between logging points (TensorBoard, q_delta)

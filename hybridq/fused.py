@@ -67,11 +67,17 @@ def _serial_and_parallel(fn) -> dict[bool, object]:
 prange = numba.prange if numba is not None else range
 
 
-def _parallel_threads() -> bool:
-    """Use the parallel kernels when torch is set to more than one thread (`num_threads`); the
-    numba thread count follows it. One thread: serial kernels, no thread pool at all."""
+# Below this many envs the parallel kernels were slower than the serial ones on this 2-core
+# machine (thread wake-ups cost more than the split saves; break-even measured at 768-1024).
+PARALLEL_MIN_ENVS = 1024
+
+
+def _parallel_threads(num_envs: int) -> bool:
+    """Use the parallel kernels when torch is set to more than one thread (`num_threads`) and
+    the batch is large enough; the numba thread count follows torch's. Otherwise the serial
+    kernels run and no thread pool is started."""
     n = torch.get_num_threads()
-    if n <= 1 or numba is None:
+    if n <= 1 or num_envs < PARALLEL_MIN_ENVS or numba is None:
         return False
     n = min(n, numba.config.NUMBA_NUM_THREADS)
     if numba.get_num_threads() != n:
@@ -458,7 +464,7 @@ class WorldStep:
         cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
         steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
         terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
-        n_done = _WORLD_STEP[_parallel_threads()](
+        n_done = _WORLD_STEP[_parallel_threads(B)](
             self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
             st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
             cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
@@ -540,7 +546,7 @@ class FusedTick:
         none = [a[:0] for a in (n(self._u), n(self._r))]
         out = [n(t)[:0] for t in (self.actions, self.reward, self.outcome, self.episode_steps)]
         i64, f32 = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
-        _TRAIN_TICK[_parallel_threads()](
+        _TRAIN_TICK[_parallel_threads(self.world.num_envs)](
             self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
             dt(self.alpha), dt(self.gamma), np.float32(0.0), *none, *state,
             i64, i64.copy(), f32, *out, self._target[:0], self._update_index[:0],
@@ -596,7 +602,7 @@ class FusedTick:
         torch.randint(0, table.num_actions, (world.num_envs,), generator=generator, out=self._r)
         cell, heading, sensors, prev, steps, along, direction = self._state_views()
         dt = self.np_dtype
-        n_done, bad = _TRAIN_TICK[_parallel_threads()](
+        n_done, bad = _TRAIN_TICK[_parallel_threads(world.num_envs)](
             self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
             dt(self.alpha), dt(self.gamma), np.float32(epsilon), n(self._u), n(self._r),
             cell, heading, sensors, prev, steps, along, direction,

@@ -111,9 +111,13 @@ def test_fused_tick_is_bit_identical_to_torch(case):
 
 
 @pytest.fixture
-def two_threads():
+def two_threads(monkeypatch):
+    """num_threads=2, and the parallel kernels for any batch size (not only B >= 1024)."""
+    from hybridq import fused
+
+    monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)
     before = torch.get_num_threads()
-    torch.set_num_threads(2)  # num_threads=2: the fused tick runs its parallel kernels
+    torch.set_num_threads(2)
     yield
     torch.set_num_threads(before)
 
@@ -122,7 +126,7 @@ def two_threads():
 def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
     from hybridq import fused
 
-    assert fused._parallel_threads() == (fused.numba.config.NUMBA_NUM_THREADS > 1)
+    assert fused._parallel_threads(8) == (fused.numba.config.NUMBA_NUM_THREADS > 1)
     overrides, envs, ticks = CASES[case]
     run_both(loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused"), ticks)
 
@@ -213,8 +217,11 @@ WORLD_CASES = [
     [(o, 1) for o in WORLD_CASES] + [(WORLD_CASES[0], 2)],  # 2: the parallel kernel
     ids=lambda v: "-".join(v) if isinstance(v, list) else f"T{v}",
 )
-def test_fused_world_step_is_bit_identical_to_torch(overrides, threads):
+def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, monkeypatch):
     """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
+    from hybridq import fused
+
+    monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)  # threads=2: the parallel kernel
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
