@@ -94,7 +94,7 @@ class WorldTables(NamedTuple):
     status_lut: np.ndarray  # int64 [5, 12]: collided, terminated, truncated, done, outcome
     static_mask: np.ndarray  # int64 [S * F * 4]: 9-bit ray hits of the static map per key
     mask_code: np.ndarray  # int64 [512]: hit mask -> sensor code
-    rays: np.ndarray  # int64 [4, 9]: ray cell offsets per heading
+    ray_bits: np.ndarray  # int64 [4, 2 * reach + 1]: hit bits of a cell at offset d - reach
     frame_offset: np.ndarray  # int64 [B]
     max_steps: np.ndarray  # int64 [B]
     start_cell: np.ndarray  # int64 [B]
@@ -133,14 +133,14 @@ def _pack(s, b):
 def _sense(w, b, cell, heading, along):
     """Sensor code at (cell, heading) of env b: the static hits OR the movers' cells."""
     mask = w.static_mask[(w.frame_offset[b] + cell) * 4 + heading]
+    reach = w.ray_bits.shape[1] // 2
     for m in range(along.shape[1]):
         base = w.mover_base[b, m]
         if base < 0:
             continue
-        mc = base + along[b, m] * w.mover_stride[b, m]
-        for k in range(9):
-            if cell + w.rays[heading, k] == mc:
-                mask |= 1 << k
+        d = base + along[b, m] * w.mover_stride[b, m] - cell  # the mover's offset from the robot
+        if -reach <= d <= reach:
+            mask |= w.ray_bits[heading, d + reach]
     return w.mask_code[mask]
 
 
@@ -352,6 +352,17 @@ _TRAIN_TICK = _serial_and_parallel(_train_tick)
 _WORLD_STEP = _serial_and_parallel(_world_step)
 
 
+def _ray_bits(rays: np.ndarray) -> np.ndarray:
+    """Per heading, the 9-bit hit mask of a cell at each frame offset from the robot (bit k: ray
+    cell k of `World._rays`), so sensing a mover is one lookup instead of nine compares."""
+    reach = int(np.abs(rays).max())
+    bits = np.zeros((4, 2 * reach + 1), dtype=np.int64)
+    for h in range(4):
+        for k in range(9):
+            bits[h, rays[h, k] + reach] |= 1 << k
+    return bits
+
+
 def world_tables(world: World) -> WorldTables:
     B, M = world.num_envs, world.num_movers
     lut = torch.stack(
@@ -380,7 +391,7 @@ def world_tables(world: World) -> WorldTables:
         status_lut=n(lut),
         static_mask=n(world._static_mask.long()),
         mask_code=n(world._mask_code.long()),
-        rays=n(world._rays.long()),
+        ray_bits=_ray_bits(world._rays.numpy()),
         frame_offset=n(world.frame_offset.long()),
         max_steps=n(world.env_max_steps.long()),
         start_cell=n(world._env_start_cell.long()),
