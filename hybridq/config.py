@@ -28,6 +28,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
 from hybridq.encoding import FEATURES
+from hybridq.world import BACKENDS
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
@@ -46,9 +47,6 @@ REGION_ACTIONS = ("up", "down", "left", "right", "turn_left", "turn_right")  # a
 # eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
 EPS_START_DEFAULT = 1.0
 EPS_START_HYBRID_DYNAMIC = 0.8
-
-
-BACKENDS = ("fused", "torch")
 
 
 class ConfigError(ValueError):

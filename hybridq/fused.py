@@ -99,14 +99,12 @@ class WorldTables(NamedTuple):
     max_steps: np.ndarray  # int64 [B]
     start_cell: np.ndarray  # int64 [B]
     start_heading: np.ndarray  # int64 [B]
-    start_mask: np.ndarray  # int64 [B]: static hit mask at the start pose
     mover_base: np.ndarray  # int64 [B, M]: frame cell at along = 0 (-1: padding mover)
     mover_stride: np.ndarray  # int64 [B, M]
     mover_lo: np.ndarray  # int64 [B, M]
     mover_hi: np.ndarray  # int64 [B, M]
     mover_start: np.ndarray  # int64 [B, M]: fixed-phase start
     mover_start_dir: np.ndarray  # int64 [B, M]
-    mover_span: np.ndarray  # float32 [B, M]: hi - lo + 1 (random phases: along = lo + u * span)
 
 
 class AgentTables(NamedTuple):
@@ -294,9 +292,9 @@ def _reset_finished(
     for j in range(n_done):
         b = done_envs[j]
         for m in range(M):
-            if random_phase:
-                span = w.mover_span[b, m]
-                t = min(int(draw_u[j, m] * span), int(span) - 1)
+            if random_phase:  # as World.step: along = lo + min(int(u * span), span - 1)
+                span = w.mover_hi[b, m] - w.mover_lo[b, m] + 1
+                t = min(int(draw_u[j, m] * np.float32(span)), span - 1)
                 along[b, m] = w.mover_lo[b, m] + t
                 direction[b, m] = 1 if draw_up[j, m] >= 0.5 else -1
             else:
@@ -374,12 +372,6 @@ def world_tables(world: World) -> WorldTables:
             world._lut_outcome,
         ]
     )
-    if M:
-        span = (world.mover_hi - world.mover_lo + 1).to(torch.float32)
-        start, start_dir = world._mover_start, world._mover_start_dir
-    else:
-        span = torch.zeros(B, 0, dtype=torch.float32)
-        start = start_dir = torch.zeros(B, 0, dtype=torch.int64)
 
     def n(t: torch.Tensor) -> np.ndarray:
         return np.ascontiguousarray(t.numpy())
@@ -396,14 +388,12 @@ def world_tables(world: World) -> WorldTables:
         max_steps=n(world.env_max_steps.long()),
         start_cell=n(world._env_start_cell.long()),
         start_heading=n(world._env_start_heading.long()),
-        start_mask=n(world._env_start_mask.long()),
         mover_base=n(world.mover_base.long().reshape(B, M)),
         mover_stride=n(world.mover_stride.long().reshape(B, M)),
         mover_lo=n(world.mover_lo.long().reshape(B, M)),
         mover_hi=n(world.mover_hi.long().reshape(B, M)),
-        mover_start=n(start.long().reshape(B, M)),
-        mover_start_dir=n(start_dir.long().reshape(B, M)),
-        mover_span=n(span.reshape(B, M)),
+        mover_start=n(world._mover_start.long().reshape(B, M)),
+        mover_start_dir=n(world._mover_start_dir.long().reshape(B, M)),
     )
 
 
@@ -542,56 +532,58 @@ class FusedTick:
         self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
-        self._views: tuple | None = None
         self._numpy_cache: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
         self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
         self._r = torch.empty(B, dtype=torch.int64)
+        self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Compile (or load from Numba's cache) the kernels now, by running them on no envs, so
-        the compile time does not land in the first training tick (and in `train_seconds`)."""
-        n, table, st = self._numpy, self.table, self.world.state
-        dt = self.np_dtype
-        state = [t[:0] for t in self._state_views()]
-        none = [a[:0] for a in (n(self._u), n(self._r))]
-        out = [n(t)[:0] for t in (self.actions, self.reward, self.outcome, self.episode_steps)]
-        i64, f32 = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
-        _TRAIN_TICK[_parallel_threads(self.world.num_envs)](
-            self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
-            dt(self.alpha), dt(self.gamma), np.float32(0.0), *none, *state,
-            i64, i64.copy(), f32, *out, self._target[:0], self._update_index[:0],
-            self._done_flag[:0], self._done_envs[:0], self._done_return[:0],
-        )  # fmt: skip
-        draws = np.zeros((0, st.mover_along.shape[1]), dtype=np.float32)
-        _reset_finished(
-            self.w, 0, self._done_envs, draws, draws, bool(self.world.num_movers), *state,
-            self.g.state_table, self.g.sensor_mul, i64,
-        )  # fmt: skip
-
-    def _state_views(self) -> tuple:
-        """numpy views of the world state tensors (rebuilt when a tensor was replaced)."""
-        st = self.world.state
-        tensors = (
-            st.cell, st.heading, st.sensors, st.prev_sensors, st.steps,
-            st.mover_along, st.mover_dir,
-        )  # fmt: skip
-        v = self._views
-        if v is None or any(a is not b for a, b in zip(v[0], tensors, strict=True)):
-            for t in tensors:
-                if t.dtype != torch.int64 or not t.is_contiguous():
-                    raise FusedUnavailable("the world state must be contiguous int64 tensors")
-            self._views = v = (tensors, tuple(t.numpy() for t in tensors))
-        return v[1]
+        """Compile (or load from Numba's cache) the kernels for this run's argument types now,
+        so the compile time does not land in the first training tick (and in `train_seconds`)."""
+        B = self.world.num_envs
+        for kernel, args in (
+            (_TRAIN_TICK[_parallel_threads(B)], self._tick_args(0.0, self._r, self._r, self._u)),
+            (_reset_finished, self._reset_args(0, _phase_draws(self.world, 0), self._r)),
+        ):
+            kernel.compile(tuple(numba.typeof(a) for a in args))
 
     def _numpy(self, t: torch.Tensor) -> np.ndarray:
-        """`t.numpy()`, cached per tensor (the loop passes the same few buffers every tick)."""
+        """`t.numpy()`, cached per tensor (the loop passes the same few tensors every tick: the
+        world state, the state and return buffers, the outputs)."""
         hit = self._numpy_cache.get(id(t))
         if hit is None or hit[0] is not t:
+            if not t.is_contiguous():
+                raise FusedUnavailable("the fused tick needs contiguous tensors")
             if len(self._numpy_cache) > 32:  # tensors replaced over time: start afresh
                 self._numpy_cache.clear()
             hit = self._numpy_cache[id(t)] = (t, t.numpy())
         return hit[1]
+
+    def _state_views(self) -> tuple:
+        """numpy views of the world state (cell, heading, sensors, prev, steps, movers)."""
+        st, n = self.world.state, self._numpy
+        return (
+            n(st.cell), n(st.heading), n(st.sensors), n(st.prev_sensors), n(st.steps),
+            n(st.mover_along), n(st.mover_dir),
+        )  # fmt: skip
+
+    def _tick_args(self, epsilon, states, next_states, episode_return) -> tuple:
+        n, table = self._numpy, self.table
+        return (
+            self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
+            self._alpha, self._gamma, np.float32(epsilon), n(self._u), n(self._r),
+            *self._state_views(), n(states), n(next_states), n(episode_return),
+            n(self.actions), n(self.reward), n(self.outcome), n(self.episode_steps),
+            self._target, self._update_index, self._done_flag, self._done_envs,
+            self._done_return,
+        )  # fmt: skip
+
+    def _reset_args(self, n_done, draws, next_states) -> tuple:
+        return (
+            self.w, n_done, self._done_envs, *draws, *self._state_views(),
+            self.g.state_table, self.g.sensor_mul, self._numpy(next_states),
+        )  # fmt: skip
 
     def tick(
         self,
@@ -608,26 +600,15 @@ class FusedTick:
         receives every env's next state (after the reset, for finished envs); `episode_return`
         is updated in place and zeroed for the finished envs.
         """
-        world, table, n = self.world, self.table, self._numpy
-        torch.rand(world.num_envs, generator=generator, out=self._u)
-        torch.randint(0, table.num_actions, (world.num_envs,), generator=generator, out=self._r)
-        cell, heading, sensors, prev, steps, along, direction = self._state_views()
-        dt = self.np_dtype
-        n_done, bad = _TRAIN_TICK[_parallel_threads(world.num_envs)](
-            self.w, self.g, n(table._storage), self._acc_view(), table.num_actions,
-            dt(self.alpha), dt(self.gamma), np.float32(epsilon), n(self._u), n(self._r),
-            cell, heading, sensors, prev, steps, along, direction,
-            n(states), n(next_states), n(episode_return),
-            n(self.actions), n(self.reward), n(self.outcome), n(self.episode_steps),
-            self._target, self._update_index, self._done_flag, self._done_envs,
-            self._done_return,
-        )  # fmt: skip
+        world, B = self.world, self.world.num_envs
+        torch.rand(B, generator=generator, out=self._u)
+        torch.randint(0, self.table.num_actions, (B,), generator=generator, out=self._r)
+        n_done, bad = _TRAIN_TICK[_parallel_threads(B)](
+            *self._tick_args(epsilon, states, next_states, episode_return)
+        )
         if n_done:
-            _reset_finished(
-                self.w, n_done, self._done_envs, *_phase_draws(world, n_done),
-                cell, heading, sensors, prev, steps, along, direction,
-                self.g.state_table, self.g.sensor_mul, n(next_states),
-            )  # fmt: skip
+            draws = _phase_draws(world, n_done)
+            _reset_finished(*self._reset_args(n_done, draws, next_states))
         # in-place writes do not bump torch's version counters: drop the world's caches
         world._mc = world._sc = None
         return self._done_envs[:n_done], self._done_return[:n_done], int(bad)

@@ -39,6 +39,7 @@ from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from hybridq.planning import direction_field
 from hybridq.scenario import HEADING_DELTAS, Scenario
 
+BACKENDS = ("fused", "torch")  # World.step and the training tick: fused.py, or tensor ops here
 PAD = 3  # = sensor range: rays from any in-grid cell stay inside the frame
 SENSOR_RANGE = 3
 
@@ -200,8 +201,8 @@ class World:
             raise ValueError(f"mover_phase must be 'random' or 'fixed', not {mover_phase!r}")
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, not {num_envs}")
-        if backend not in ("torch", "fused"):
-            raise ValueError(f"backend must be 'torch' or 'fused', not {backend!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
         self.backend = backend
         self._fused_step = None  # fused.WorldStep, built on the first fused step
         self.scenarios = list(scenarios)
