@@ -79,6 +79,12 @@ def assert_same(a: TrainLoop, b: TrainLoop, where: str) -> None:
     assert (a.ticks, a.env_steps, a.episodes_ended) == (b.ticks, b.env_steps, b.episodes_ended)
 
 
+def tick_together(loops: list[TrainLoop], ticks: int, epsilon: float) -> None:
+    for _ in range(ticks):
+        for loop in loops:
+            loop.tick(epsilon)
+
+
 def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
     """Tick both loops `ticks` times (epsilon 0.9 -> 0.05); returns counts to check coverage."""
     seen = {"episodes": 0, "outcomes": set(), "writes": 0}
@@ -162,9 +168,7 @@ def test_fused_tick_continues_from_a_restored_state():
     """A checkpoint's state loaded into a new loop (new tensors) continues exactly."""
     overrides = ["env=dynamic35", "agent=hybrid"]
     whole, first = loop_of(overrides, 32, "torch"), loop_of(overrides, 32, "fused")
-    for _ in range(150):
-        whole.tick(0.5)
-        first.tick(0.5)
+    tick_together([whole, first], 150, 0.5)
     ckpt = first.state_dict()
     ckpt["episodes_done"] = first.episodes_ended
     second = loop_of(overrides, 32, "fused", table=first.table)
@@ -173,12 +177,15 @@ def test_fused_tick_continues_from_a_restored_state():
 
 
 def test_fused_tick_leaves_the_torch_world_consistent():
-    """After fused ticks, World.step (used by evaluation) sees the state the kernel wrote."""
+    """After fused ticks, the torch World.step sees the state the kernel wrote in place (its
+    caches of the state's codes are dropped)."""
     overrides = ["env=dynamic35", "agent=hybrid"]
     a, b = loop_of(overrides, 16, "torch"), loop_of(overrides, 16, "fused")
-    for _ in range(40):
-        a.tick(0.3)
-        b.tick(0.3)
+    b.world.backend = "torch"  # World.step of both loops' worlds: the torch step
+    for loop in (a, b):  # a torch step first, so that the torch world holds cached codes
+        res = loop.world.step(torch.zeros(16, dtype=torch.int64))
+        loop.obs, loop.states = res.obs, loop.agent.encode(res.obs)
+    tick_together([a, b], 40, 0.3)
     actions = torch.randint(0, a.world.num_actions, (16,), generator=torch.Generator())
     ra, rb = a.world.step(actions), b.world.step(actions)
     for key in ("cell", "heading", "sensors", "prev_sensors"):
