@@ -489,7 +489,7 @@ class WorldStep:
             obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
         )  # fmt: skip
         st.steps, st.mover_along, st.mover_dir = t(steps), t(along), t(direction)
-        world._mc = world._sc = None  # the torch step's caches describe older tensors
+        world.forget_cached_codes()  # the torch step's caches describe older tensors
         return StepResult(
             obs, next_obs, t(terminated), t(truncated), t(outcome), t(collided), t(episode_steps)
         )
@@ -609,8 +609,7 @@ class FusedTick:
         if n_done:
             draws = _phase_draws(world, n_done)
             _reset_finished(*self._reset_args(n_done, draws, next_states))
-        # in-place writes do not bump torch's version counters: drop the world's caches
-        world._mc = world._sc = None
+        world.forget_cached_codes()  # written in place: the torch step must not trust them
         return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
 
     def _acc_view(self) -> np.ndarray:

@@ -637,6 +637,12 @@ class World:
             st.cell[envs], st.heading[envs], movers, self.frame_offset[envs]
         )
 
+    def forget_cached_codes(self) -> None:
+        """Drop the step's caches of the state's mover and sensor codes: call after writing
+        `state` in place by other means (its tensors' version counters do not see numpy
+        writes, so the caches could not tell)."""
+        self._mc = self._sc = None
+
     def observation(self) -> Observation:
         st = self.state
         return Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
