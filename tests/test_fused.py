@@ -20,7 +20,7 @@ from hybridq.fused import FusedTick, FusedUnavailable
 from hybridq.qtable import QTable
 from hybridq.train import TrainLoop
 
-MOVINGAI = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
+MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
 # (overrides, envs, ticks): every agent, static and dynamic maps, the options that change a tick.
 CASES = {
@@ -137,9 +137,6 @@ def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
     run_both(loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused"), ticks)
 
 
-@pytest.mark.skipif(
-    not (MOVINGAI / "room-32-32-4.map").exists(), reason=f"Moving AI maps not found at {MOVINGAI}"
-)
 def test_fused_tick_with_several_scenarios():
     """Moving AI map, four start/goal pairs trained together: per-env frame offsets."""
     overrides = [

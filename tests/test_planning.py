@@ -38,8 +38,8 @@ from hybridq.scenario import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-MOVINGAI = Path(__file__).resolve().parents[2] / "shared/data/movingai"
-SCEN_FILES = sorted(MOVINGAI.glob("*.scen")) if MOVINGAI.is_dir() else []
+MOVINGAI = REPO / "hybridq" / "maps" / "movingai"
+SCEN_FILES = sorted(MOVINGAI.glob("*.scen"))
 STAY_OR_MOVE = ((0, 0), *HEADING_DELTAS)
 
 FAST = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -285,7 +285,6 @@ def test_corner_cutting_is_forbidden():
     assert astar(grid_from(["..", ".."]), (0, 0), (1, 1), connectivity=8) == [(0, 0), (1, 1)]
 
 
-@pytest.mark.skipif(not SCEN_FILES, reason=f"Moving AI benchmarks not found at {MOVINGAI}")
 @pytest.mark.parametrize("scen_path", SCEN_FILES, ids=lambda p: p.name)
 def test_movingai_optimal_lengths(scen_path: Path):
     grids: dict[str, np.ndarray] = {}
@@ -612,7 +611,6 @@ def run_plan(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.skipif(not SCEN_FILES, reason=f"Moving AI benchmarks not found at {MOVINGAI}")
 def test_plan_cli_movingai():
     scen = MOVINGAI / "maze-32-32-2-even-1.scen"
     line = read_scen(scen)[2]

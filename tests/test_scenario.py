@@ -28,10 +28,7 @@ from hybridq.scenario import (
     shipped_maps,
 )
 
-MOVINGAI_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
-needs_movingai = pytest.mark.skipif(
-    not MOVINGAI_DIR.is_dir(), reason=f"Moving AI samples not found at {MOVINGAI_DIR}"
-)
+MOVINGAI_DIR = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
 SHIPPED = {  # SPEC 9: env -> (size, number of movers, (horizontal, vertical))
     "corridor20": ((20, 20), 2, (1, 1)),
@@ -256,7 +253,6 @@ SCEN_LINES = {
 }
 
 
-@needs_movingai
 @pytest.mark.parametrize("stem", sorted(MOVINGAI_SIZES))
 def test_movingai_map_parses(stem):
     path = MOVINGAI_DIR / f"{stem}.map"
@@ -265,7 +261,6 @@ def test_movingai_map_parses(stem):
     assert 0 < int((~blocked).sum()) <= blocked.size
 
 
-@needs_movingai
 @pytest.mark.parametrize("scen_name", sorted(SCEN_LINES))
 def test_movingai_scen_on_free_cells(scen_name):
     scen_path = MOVINGAI_DIR / scen_name
@@ -281,7 +276,6 @@ def test_movingai_scen_on_free_cells(scen_name):
         assert bfs(blocked, sl.start)[sl.goal] >= sl.optimal_length - 1e-6
 
 
-@needs_movingai
 def test_movingai_scenarios_and_errors(tmp_path):
     map_path = MOVINGAI_DIR / "room-32-32-4.map"
     scen_path = MOVINGAI_DIR / "room-32-32-4-even-1.scen"
@@ -461,7 +455,6 @@ def test_env_config_from_dictconfig():
     assert len(scn.movers) == 6
 
 
-@needs_movingai
 def test_movingai_env_config():
     env = load_env_yaml("movingai")
     env.update(

@@ -2,7 +2,7 @@
 # Description: `map` is a Moving AI .map file (`type octile` header; `.` `G` `S` passable,
 #   `@` `O` `T` `W` blocked); each line of `scen_lines` (0-based, over the .scen's scenario
 #   lines) becomes one scenario, all trained together. Without a .scen file, give start and goal.
-#   Examples ship in ../shared/data/movingai (empty-8-8, maze-32-32-2, room-32-32-4, arena).
+#   Examples ship in hybridq/maps/movingai (empty-8-8, maze-32-32-2, room-32-32-4, arena).
 # Movers: none by default (any listed here apply to every scenario).
 # Termination: collision or goal -> terminated; max_steps (null: 4*H*W) -> truncated.
 # Run (map is required, `???`):
