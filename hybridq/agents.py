@@ -14,11 +14,15 @@ import numpy as np
 import torch
 
 from hybridq.encoding import StateEncoder
+from hybridq.planning.lane_safe import lane_safe_costs
 from hybridq.qtable import QTable
-from hybridq.scenario import ACTION_NAMES_ABSOLUTE
-from hybridq.world import Observation, World
+from hybridq.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
+from hybridq.world import PAD, Observation, World, action_tables
 
 AGENTS = ("q", "hybrid", "regions")
+# hybrid: a guided move into a cell no sensor covers, on a mover's lane: take it (the report),
+# let the table decide, or avoid it (the move of least lane-safe cost to go instead).
+BLIND_MOVES = ("take", "table", "avoid")
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])
@@ -48,6 +52,7 @@ class Agent:
         danger_threshold: int = 1,
         danger_source: str = "any",
         learn_guided: bool = False,
+        blind_moves: str = "take",
     ) -> None:
         self.world = world
         self.encoder = encoder
@@ -57,6 +62,9 @@ class Agent:
             raise ValueError(f"danger_source must be 'any' or 'movers', not {danger_source!r}")
         self.danger_source = danger_source
         self.learn_guided = bool(learn_guided)
+        if blind_moves not in BLIND_MOVES:
+            raise ValueError(f"blind_moves must be one of {BLIND_MOVES}, not {blind_moves!r}")
+        self.blind_moves = blind_moves
 
     def encode(self, obs: Observation) -> torch.Tensor:
         """State indices `[B]` of an observation: `encoder.encode(world.features(obs, ...))`.
@@ -122,6 +130,8 @@ class HybridAgent(Agent):
         else:
             toward = _ABSOLUTE_TOWARD[wanted.clamp_min(0)]
         t = torch.where(wanted >= 0, toward + 1, 0)
+        if self.blind_moves != "take":
+            t = self._guard_blind_moves(world, t, toward, heading)
         self._guide_key = t * 64 + _pack3(world.static_sensors)
         code = torch.arange(64).repeat_interleave(5 * 64)  # index = value + 320 * code
         value = torch.arange(5 * 64).repeat(64)
@@ -130,6 +140,65 @@ class HybridAgent(Agent):
             readings = torch.where(readings > static, readings, 0)
         danger = readings.amax(1) >= self.danger_threshold
         self._guide_lut = torch.where(~danger & (value >= 64), value // 64 - 1, -1)
+
+    def _guard_blind_moves(
+        self, world: World, t: torch.Tensor, toward: torch.Tensor, heading: torch.Tensor
+    ) -> torch.Tensor:
+        """Guide values `t` (per key: 1 + guided action, 0 none) without blind lane entries.
+
+        A guided move into a cell no sensor covers (a turn or a step back; the sensors look
+        ahead) that a mover can reach goes to the table (`table`); or (`avoid`), on every
+        scenario with movers, each key takes the move of least lane-safe cost to go
+        (`planning.lane_safe`), keeping the field's own move where it is among the best (so
+        the guidance is one consistent policy, with no loops between replaced and kept moves).
+        """
+        new_heading, move = action_tables(world.actions, world.turn_moves)
+        move_t = torch.as_tensor(move)
+        step = [dr * world.frame_width + dc for dr, dc in HEADING_DELTAS]
+        at = torch.arange(t.numel()) // 4  # the key's frame index
+        lanes = world.mover_lanes
+        m = move_t[heading, toward.clamp_min(0)]
+        target = (at + torch.tensor(step)[m.clamp_min(0)]).clamp(0, lanes.numel() - 1)
+        risky = (t > 0) & (m >= 0) & (m != heading) & lanes[target]
+        if self.blind_moves == "table":
+            return torch.where(risky, 0, t)
+        t = t.clone()
+        F, Hf, Wf = world.frame_size, world.frame_height, world.frame_width
+        lane_list = lanes.tolist()
+        for s, scen in enumerate(world.scenarios):
+            if not scen.movers:
+                continue
+            lane_grid = lanes[s * F : (s + 1) * F].view(Hf, Wf)
+            lane_grid = lane_grid[PAD : PAD + scen.height, PAD : PAD + scen.width].numpy()
+            # more than any detour (a route visits each cell once): blind only as a last resort
+            penalty = float(scen.height * scen.width)
+            cost = lane_safe_costs(scen.blocked, scen.goal, lane_grid, new_heading, move, penalty)
+            for r, c in zip(*np.nonzero(~scen.blocked), strict=True):
+                fi = s * F + (int(r) + PAD) * Wf + int(c) + PAD
+                for h in range(4):
+                    options = []
+                    for a in range(world.num_actions):
+                        mh = int(move[h, a])
+                        if mh < 0:
+                            continue
+                        nr, nc = r + HEADING_DELTAS[mh][0], c + HEADING_DELTAS[mh][1]
+                        if not (0 <= nr < scen.height and 0 <= nc < scen.width):
+                            continue
+                        if scen.blocked[nr, nc]:
+                            continue
+                        blind = mh != h and lane_list[fi + step[mh]]
+                        total = 1.0 + (penalty if blind else 0.0)
+                        total += cost[nr, nc, int(new_heading[h, a])]
+                        options.append((total, mh != h, a))  # ties: forward first
+                    if not options:
+                        continue
+                    best = min(options)
+                    k = fi * 4 + h
+                    own = int(t[k]) - 1
+                    keep = own >= 0 and any(o[2] == own and o[0] == best[0] for o in options)
+                    if not keep:
+                        t[k] = best[2] + 1 if np.isfinite(best[0]) else 0
+        return t
 
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)

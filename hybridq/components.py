@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
 from omegaconf import DictConfig
 
 from hybridq.agents import Agent, make_agent
@@ -12,7 +11,7 @@ from hybridq.config import resolved_eps_start
 from hybridq.encoding import StateEncoder
 from hybridq.envs import scenario_from_env_config
 from hybridq.qtable import QTable, check_table_fits
-from hybridq.rewards import reward_table
+from hybridq.rewards import Rewards, build_rewards
 from hybridq.scenario import Scenario
 from hybridq.world import World
 
@@ -24,7 +23,7 @@ class Components:
     encoder: StateEncoder
     table: QTable
     agent: Agent
-    rewards: torch.Tensor  # [S, 4] per scenario: step, collision, goal, guided
+    rewards: Rewards  # the reward scheme baked for these scenarios
     eps_start: float
 
 
@@ -80,9 +79,12 @@ def build(
         danger_threshold=cfg.agent.danger_threshold,
         danger_source=cfg.agent.get("danger_source", "any"),
         learn_guided=cfg.agent.learn_guided,
+        blind_moves=cfg.agent.get("blind_moves", "take"),
     )
     shapes = [(s.height, s.width, s.occupied) for s in scenarios]
-    rewards = reward_table(cfg.agent.reward, shapes)
+    rewards = build_rewards(
+        cfg.agent.reward, shapes, world.max_steps.tolist(), world.goal_distance, cfg.agent.gamma
+    )
     has_movers = any(s.movers for s in scenarios)
     eps_start = resolved_eps_start(cfg.agent, has_movers)
     return Components(scenarios, world, encoder, table, agent, rewards, eps_start)

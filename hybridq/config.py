@@ -36,9 +36,10 @@ CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 AGENT_NAMES = ("q", "hybrid", "regions")
 FEATURE_NAMES = FEATURES  # hybridq.encoding owns the feature list
 ACTION_SETS = ("relative5", "absolute6")
-REWARD_SCHEMES = ("unit", "area", "unit_guided")
+REWARD_SCHEMES = ("unit", "area", "unit_guided", "unit_safe", "shaped")
 FREE_SPACE_RULES = ("nearest_node", "rejoin")
 DANGER_SOURCES = ("any", "movers")
+BLIND_MOVES = ("take", "table", "avoid")
 MOVER_PHASES = ("random", "fixed")
 MOVER_AXES = ("h", "v")
 MOVER_DIRECTIONS = (1, -1)
@@ -95,7 +96,7 @@ class AgentConfig:
     features: list[str] = MISSING  # from FEATURE_NAMES
     actions: str = "relative5"  # relative5 | absolute6
     turn_moves: bool = True
-    reward: str = "unit"  # unit | area | unit_guided
+    reward: str = "unit"  # unit | area | unit_guided | unit_safe | shaped
     alpha: float = 0.1
     gamma: float = 1.0
     eps_start: float | None = None  # None: 1.0, except 0.8 for hybrid on maps with movers
@@ -107,6 +108,9 @@ class AgentConfig:
     danger_source: str = "any"
     free_space: str = "rejoin"  # hybrid: nearest_node (report) | rejoin
     learn_guided: bool = False
+    # hybrid: a guided turn or step back into a mover's lane (a cell no sensor covers): take
+    # it (the report) | table (the Q-table decides)
+    blind_moves: str = "take"
     progress_bins: int = 4
 
 
@@ -213,6 +217,8 @@ def validate_agent(agent: Any, prefix: str = "agent") -> None:
     _choice(f"{prefix}.reward", _get(agent, "reward"), REWARD_SCHEMES)
     _choice(f"{prefix}.free_space", _get(agent, "free_space"), FREE_SPACE_RULES)
     _choice(f"{prefix}.danger_source", _get(agent, "danger_source"), DANGER_SOURCES)
+    if _get(agent, "blind_moves") is not None:  # configs saved before the key existed lack it
+        _choice(f"{prefix}.blind_moves", _get(agent, "blind_moves"), BLIND_MOVES)
     features = list(_get(agent, "features"))
     if not features:
         names = ", ".join(FEATURE_NAMES)

@@ -27,6 +27,7 @@ from hybridq.scenario import (
     make_scenario,
     parse_plain_map,
     resolve_map_path,
+    resolve_scen_path,
 )
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -116,7 +117,7 @@ def _movingai(
 ) -> list[Scenario]:
     if (start is None) != (goal is None):
         raise MapError(f"{path}: env.start and env.goal must be given together for a Moving AI map")
-    scen = env["scen"]
+    scen = None if env["scen"] is None else resolve_scen_path(env["scen"])
     lines = [int(i) for i in (env["scen_lines"] or [])] if scen is not None else None
     if scen is not None and not lines:
         raise MapError(f"{scen}: env.scen_lines lists no line")

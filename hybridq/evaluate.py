@@ -29,7 +29,6 @@ from hybridq.records import (
     scenario_fingerprint,
     write_json,
 )
-from hybridq.rewards import compute_rewards
 from hybridq.scenario import MapError, advance_mover
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation draws mover phases from its own stream
@@ -74,9 +73,10 @@ def evaluate(
             )
             route.append(snap)
         res = world.step(decision.actions)
-        r = compute_rewards(
-            parts.rewards, world.scenario_of_env, res.outcome, res.collided, decision.guided_reward
-        )
+        r = parts.rewards(
+            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
+            world.frame_offset + obs.cell, world.frame_offset + res.next_obs.cell,
+        )  # fmt: skip
         returns += torch.where(finished, 0.0, r)
         hit |= res.collided & ~finished
         newly = res.done & ~finished
@@ -104,22 +104,36 @@ def evaluate(
             best = optimal_steps(scen)
             optimal[envs.numpy()] = -1 if best is None else best
     success = (outcome == SUCCESS).numpy()
+    collided = ((outcome == COLLISION) | hit).numpy()
     st = steps.numpy()
+    # steps, optimal steps and their ratio over the same episodes: the successful ones
     ok = success & (optimal > 0)
     result = {
         "eval_episodes": n,
         "eval_seed": seed,
         "success_rate": float(success.mean()),
         # episodes with a collision: the ones it ended, or (collision_ends_episode false) any hit
-        "collision_rate": float(((outcome == COLLISION) | hit).float().mean()),
+        "collision_rate": float(collided.mean()),
         "timeout_rate": float((outcome == TIMEOUT).float().mean()),
-        "mean_steps": float(st[success].mean()) if success.any() else None,
+        "mean_steps": float(st[ok].mean()) if ok.any() else None,
         "mean_return": float(returns.mean()),
-        "optimal_steps": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
+        "optimal_steps": float(optimal[ok].mean()) if ok.any() else None,
+        "optimal_steps_all": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
         "optimal_steps_per_episode": optimal.tolist(),
         "steps_per_episode": st.tolist(),
         "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
     }
+    if len(parts.scenarios) > 1:
+        scen = world.scenario_of_env.numpy()
+        result["per_scenario"] = [
+            {
+                "scenario": s.name,
+                "episodes": int((scen == i).sum()),
+                "success_rate": float(success[scen == i].mean()),
+                "collision_rate": float(collided[scen == i].mean()),
+            }
+            for i, s in enumerate(parts.scenarios)
+        ]
     if record_env is not None:
         result["route"] = route
     return result

@@ -33,7 +33,7 @@ import torch
 from hybridq.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.outcomes import COLLISION, SUCCESS
 from hybridq.qtable import QTable
-from hybridq.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL
+from hybridq.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL, Rewards
 from hybridq.world import Observation, StepResult, World
 
 try:  # numba is a dependency; without it `backend=torch` still works
@@ -119,6 +119,8 @@ class AgentTables(NamedTuple):
     learn_guided: bool  # guided ticks update the table
     reward_guided: bool  # guided ticks earn the `guided` reward column
     rewards: np.ndarray  # float32 [S * 4]: reward table, flat
+    potential: np.ndarray  # float32 [S * F]: shaping potential per frame cell (empty: none)
+    shaping_gamma: np.float32  # discount of the shaping term
     scenario: np.ndarray  # int64 [B]
 
 
@@ -229,6 +231,10 @@ def _train_tick(
         if guided and g.reward_guided:
             col = GUIDED_COL
         rew = g.rewards[g.scenario[b] * 4 + col]
+        if g.potential.shape[0] > 0 and not (collided or out == COLLISION):
+            # rewards.Rewards: + d(s) - gamma * d(s'), float32, in that order
+            off = w.frame_offset[b]
+            rew = rew + (g.potential[off + cell[b]] - g.shaping_gamma * g.potential[off + new_c])
         s2 = g.state_table[(w.frame_offset[b] + new_c) * 4 + new_h]
         s2 += g.sensor_mul * scode + g.prev_mul * code
         boot = q[s2 * A]
@@ -397,7 +403,7 @@ def world_tables(world: World) -> WorldTables:
     )
 
 
-def agent_tables(agent: Agent, rewards: torch.Tensor) -> AgentTables:
+def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
     fast = agent._fast_encoder()
     if fast is None:
         raise FusedUnavailable("the fused tick needs the standard state encoder")
@@ -421,8 +427,12 @@ def agent_tables(agent: Agent, rewards: torch.Tensor) -> AgentTables:
         guide_mul=int(guide_mul),
         guide_lut=np.ascontiguousarray(guide_lut.long().numpy()),
         learn_guided=bool(learn_guided),
-        reward_guided=bool(reward_guided),
-        rewards=np.ascontiguousarray(rewards.to(torch.float32).reshape(-1).numpy()),
+        reward_guided=bool(reward_guided) and rewards.guided_column,
+        rewards=np.ascontiguousarray(rewards.table.to(torch.float32).reshape(-1).numpy()),
+        potential=np.ascontiguousarray(
+            np.zeros(0, np.float32) if rewards.potential is None else rewards.potential.numpy()
+        ),
+        shaping_gamma=np.float32(rewards.gamma),
         scenario=np.ascontiguousarray(agent.world.scenario_of_env.long().numpy()),
     )
 
@@ -508,7 +518,7 @@ class FusedTick:
         world: World,
         agent: Agent,
         table: QTable,
-        rewards: torch.Tensor,
+        rewards: Rewards,
         alpha: float,
         gamma: float,
     ) -> None:

@@ -31,11 +31,15 @@ import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from hybridq.planning import direction_field
+from hybridq.planning.lane_safe import lane_safe_costs
 from hybridq.scenario import ACTION_NAMES_ABSOLUTE, Scenario
 
 _F32 = struct.Struct("<f")
+GUIDED_REWARD_SCHEMES = ("unit", "area", "unit_guided")  # the others charge guided ticks alike
 
 # SPEC 3: heading 0 east, 1 north, 2 west, 3 south as (d_row, d_col); turning left adds 1.
 STEP = ((0, 1), (-1, 0), (0, -1), (1, 0))
@@ -52,7 +56,7 @@ def f32(x: float) -> float:
     return _F32.unpack(_F32.pack(x))[0]
 
 
-def reward_values(scheme: str, scenario: Scenario) -> dict[str, float]:
+def reward_values(scheme: str, scenario: Scenario, max_steps: int) -> dict[str, float]:
     """SPEC 6: the step / collision / goal / guided rewards of a scheme on a map."""
     area = scenario.height * scenario.width
     occupied = int(scenario.blocked.sum()) + 1  # static obstacles plus the goal
@@ -67,7 +71,32 @@ def reward_values(scheme: str, scenario: Scenario) -> dict[str, float]:
         }
     if scheme == "unit_guided":
         return {"step": -1.0, "collision": -10.0, "goal": 0.0, "guided": 0.0}
+    if scheme in ("unit_safe", "shaped"):  # a crash costs more than any route
+        goal = 20.0 if scheme == "unit_safe" else -1.0  # shaped: the goal tick is a step
+        return {"step": -1.0, "collision": -float(max_steps + 1), "goal": goal, "guided": -1.0}
     raise ValueError(f"unknown reward scheme {scheme!r}")
+
+
+def goal_distances(scenario: Scenario) -> list[list[int]]:
+    """4-connected BFS steps to the goal per cell (0 on obstacles and cut-off cells)."""
+    h, w = scenario.height, scenario.width
+    blocked = scenario.blocked.tolist()
+    dist = [[0] * w for _ in range(h)]
+    seen = {scenario.goal}
+    frontier = [scenario.goal]
+    d = 0
+    while frontier:
+        d += 1
+        nxt = []
+        for r, c in frontier:
+            for dr, dc in STEP:
+                p = (r + dr, c + dc)
+                if 0 <= p[0] < h and 0 <= p[1] < w and not blocked[p[0]][p[1]] and p not in seen:
+                    seen.add(p)
+                    dist[p[0]][p[1]] = d
+                    nxt.append(p)
+        frontier = nxt
+    return dist
 
 
 @dataclass
@@ -83,6 +112,7 @@ class RefConfig:
     gamma: float = 1.0
     danger_threshold: int = 1
     danger_source: str = "any"  # any | movers
+    blind_moves: str = "take"  # take | table | avoid
     learn_guided: bool = False
     free_space: str = "rejoin"  # rejoin | nearest_node
     progress_bins: int = 4
@@ -108,7 +138,9 @@ class RefMap:
         self.start_heading = scenario.start_heading
         self.movers = [(m.axis, m.fixed, m.lo, m.hi, m.start, m.direction) for m in scenario.movers]
         self.max_steps = cfg.max_steps or 4 * self.h * self.w
-        self.rewards = reward_values(cfg.reward, scenario)
+        self.rewards = reward_values(cfg.reward, scenario, self.max_steps)
+        # shaped rewards: + d(s) - gamma * d(s') on every tick but a collision
+        self.goal_distance = goal_distances(scenario) if cfg.reward == "shaped" else None
         self.grid_height = cfg.grid_height or self.h
         self.grid_width = cfg.grid_width or self.w
         # The A* path baked per scenario (SPEC 7): wanted heading per cell under the free-space
@@ -119,6 +151,31 @@ class RefMap:
         self.progress = [
             [min(int(f32(float(p) * bins)), bins - 1) for p in row] for row in fld.progress
         ]
+        # Mover lanes (patrol cells) and, for `blind_moves: avoid`, the lane-safe cost to go
+        # per (cell, heading): planning.lane_safe, common ground like the direction field.
+        self.lanes = [[False] * self.w for _ in range(self.h)]
+        for mv in scenario.movers:
+            for lr, lc in mv.patrol_cells:
+                self.lanes[lr][lc] = True
+        self.lane_cost: dict = {}
+        if scenario.movers and cfg.blind_moves == "avoid":
+            n = cfg.num_actions
+            new_heading = [
+                [action_effect(cfg.actions, cfg.turn_moves, h, a)[1] for a in range(n)]
+                for h in range(4)
+            ]
+            move = [
+                [action_effect(cfg.actions, cfg.turn_moves, h, a)[0] for a in range(n)]
+                for h in range(4)
+            ]
+            cost = lane_safe_costs(
+                scenario.blocked, self.goal, np.array(self.lanes), np.array(new_heading),
+                np.array([[-1 if x is None else x for x in row] for row in move]),
+                float(self.h * self.w),
+            )  # fmt: skip
+            self.lane_cost = {
+                (rr, cc): cost[rr, cc].tolist() for rr in range(self.h) for cc in range(self.w)
+            }
         # Region actions: the first listed region containing the cell (-1: none, or blocked).
         self.region = [[-1] * self.w for _ in range(self.h)]
         for r in range(self.h):
@@ -378,9 +435,45 @@ class RefEnv:
                 static = self.sense(self.cell, self.heading, ())
                 readings = tuple(s if s > t else 0 for s, t in zip(readings, static, strict=True))
             wanted = self.map.wanted[rr][cc]
-            if max(readings) < cfg.danger_threshold and wanted >= 0:
-                return toward_action(cfg.actions, self.heading, wanted), True, cfg.learn_guided
+            guide = toward_action(cfg.actions, self.heading, wanted) if wanted >= 0 else None
+            if self.map.movers and cfg.blind_moves != "take":
+                guide = self.guard_blind_move(guide)
+            if max(readings) < cfg.danger_threshold and guide is not None:
+                return guide, True, cfg.learn_guided
         return (r if u < eps32 else argmax_first(row())), False, True
+
+    def guard_blind_move(self, guide: int | None) -> int | None:
+        """The hybrid's `blind_moves` rule: a guided move into a lane cell (a mover patrol)
+        that no sensor covers (a move other than forward) goes to the table (`table`), or
+        every pose takes the move of least lane-safe cost to go (`avoid`), its own kept on
+        ties, forward moves preferred among the others."""
+        cfg, m = self.cfg, self.map
+        (r, c), h = self.cell, self.heading
+
+        def blind(a: int) -> tuple[bool, tuple[int, int] | None, int]:
+            move, heading = action_effect(cfg.actions, cfg.turn_moves, h, a)
+            if move is None:
+                return False, None, heading
+            cell = (r + STEP[move][0], c + STEP[move][1])
+            inside = 0 <= cell[0] < m.h and 0 <= cell[1] < m.w
+            return move != h and inside and m.lanes[cell[0]][cell[1]], cell, heading
+
+        if cfg.blind_moves == "table":
+            return None if guide is not None and blind(guide)[0] else guide
+        options = []
+        for a in range(self.num_actions):
+            is_blind, cell, heading = blind(a)
+            if cell is None or m.wall(*cell):
+                continue
+            total = 1.0 + (m.h * m.w if is_blind else 0.0) + m.lane_cost[cell][heading]
+            move, _ = action_effect(cfg.actions, cfg.turn_moves, h, a)
+            options.append((total, move != h, a))
+        if not options:
+            return guide
+        best = min(options)
+        if guide is not None and any(o[2] == guide and o[0] == best[0] for o in options):
+            return guide
+        return best[2] if math.isfinite(best[0]) else None
 
 
 @dataclass
@@ -433,18 +526,23 @@ class RefBatch:
         eps32 = f32(epsilon)
         out: list[Transition] = []
         for env, (u, r) in zip(self.envs, act_draws, strict=True):
-            s = env.s
+            s, before = env.s, env.cell
             action, guided, learn = env.decide(lambda s=s: self.row(s), u, r, eps32)
             res = env.step(action)
             rw = env.map.rewards
-            if guided and env.cfg.agent == "hybrid":  # guided ticks earn `guided` (SPEC 7)
-                reward = rw["guided"]
+            crashed = res["collided"] or res["outcome"] == COLLISION
+            if guided and env.cfg.agent == "hybrid" and env.cfg.reward in GUIDED_REWARD_SCHEMES:
+                reward = rw["guided"]  # the report's guided ticks earn `guided` (SPEC 7)
             elif res["outcome"] == SUCCESS:
                 reward = rw["goal"]
-            elif res["collided"] or res["outcome"] == COLLISION:
+            elif crashed:
                 reward = rw["collision"]
             else:
                 reward = rw["step"]
+            dist = env.map.goal_distance
+            if dist is not None and not crashed:
+                d0, d1 = dist[before[0]][before[1]], dist[env.cell[0]][env.cell[1]]
+                reward = f32(reward + f32(d0 - f32(f32(env.cfg.gamma) * d1)))
             env.s = env.state()
             out.append(
                 Transition(
@@ -500,6 +598,7 @@ def ref_config(cfg) -> RefConfig:
         gamma=a.gamma,
         danger_threshold=a.danger_threshold,
         danger_source=a.get("danger_source", "any"),
+        blind_moves=a.get("blind_moves", "take"),
         learn_guided=a.learn_guided,
         free_space=a.free_space,
         progress_bins=a.progress_bins,

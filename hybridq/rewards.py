@@ -1,28 +1,50 @@
-"""Reward schemes (SPEC 6) and the batched per-tick reward lookup.
+"""Reward schemes (SPEC 6) and the batched per-tick reward.
 
 Every scenario gets one row of a `[S, 4]` float32 table whose columns are, in this order,
 `REWARD_COLUMNS = ("step", "collision", "goal", "guided")`; a tick picks one column per env and
-`compute_rewards` reads them all with a single gather.
+`Rewards.__call__` reads them all with a single gather.
+
+Schemes:
+- the report's: `unit` (step -1, collision -10, goal +20), `area` (step -(H*W) + occupied,
+  collision -(H*W), goal 0, guided 0) and `unit_guided` (step -1, collision -10, goal 0,
+  guided 0). Under all three a collision costs less than a long route, so crashing early is the
+  optimum of the problem they pose; they stay for the report's experiments.
+- `unit_safe`: step -1, collision -(max_steps + 1), goal +20. Reaching the goal beats crashing
+  on any route (a route costs at most max_steps); no map knowledge: plain `q`'s default.
+- `shaped`: `unit_safe`'s step and collision costs plus potential-based shaping on the BFS
+  distance d to the goal (Ng, Harada & Russell 1999): a step earns -1 + d(s) - gamma * d(s'),
+  so a step along a shortest route earns (1 - gamma) * (d(s) - 1) and a wait or detour costs
+  what it adds; the goal tick earns -1 + d(s) (d(goal) = 0). A collision earns -(max_steps + 1)
+  and no shaping term, so it never pays a distance bonus. The table then learns the *extra*
+  cost of an action (near a mover, say), which does not depend on where the robot is. The
+  hybrid's and regions' default.
 
 Which column a tick earns, highest priority first:
-  1. `guided` when the tick's action came from the A* guidance (SPEC 7: "guided ticks earn the
-     guided reward"), whatever the outcome;
+  1. `guided` when the tick's action came from the A* guidance and the scheme has a guided
+     reward (`unit`, `area`, `unit_guided`; SPEC 7: "guided ticks earn the guided reward"),
+     whatever the outcome;
   2. `goal` when the outcome is SUCCESS;
   3. `collision` when the outcome is COLLISION or the agent collided without the episode ending
      (`collision_ends_episode: false`);
   4. `step` otherwise (RUNNING and TIMEOUT).
+Then, under `shaped`, every tick but a collision adds its shaping term.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 
 from hybridq.outcomes import COLLISION, SUCCESS
 
-REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided")
+REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided", "unit_safe", "shaped")
+# Schemes with a reward of their own for guided ticks (the report's); the others charge a guided
+# tick like any other, so a guided move into a mover costs a collision.
+GUIDED_REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided")
+SHAPED_SCHEMES: tuple[str, ...] = ("shaped",)
 REWARD_COLUMNS: tuple[str, ...] = ("step", "collision", "goal", "guided")
 STEP_COL, COLLISION_COL, GOAL_COL, GUIDED_COL = range(4)
 
@@ -32,13 +54,17 @@ def _check_scheme(scheme: str) -> None:
         raise ValueError(f"unknown reward scheme {scheme!r}; allowed: {', '.join(REWARD_SCHEMES)}")
 
 
-def reward_values(scheme: str, height: int, width: int, occupied: int) -> dict[str, float]:
+def reward_values(
+    scheme: str, height: int, width: int, occupied: int, max_steps: int | None = None
+) -> dict[str, float]:
     """`{"step", "collision", "goal", "guided"}` rewards of `scheme` on an `height` x `width` map.
 
-    `occupied` = static obstacle cells plus the goal (used by `area` only). Under `unit` a guided
-    tick earns the step reward: the report's plain Q-learning has no guided ticks, and charging a
-    guided move like any other move keeps returns comparable to (minus) step counts when a hybrid
-    agent is run with `unit`.
+    `occupied` = static obstacle cells plus the goal (used by `area` only); `max_steps` (None:
+    4 * H * W, the world's default) sets the collision penalty of `unit_safe` and `shaped`.
+    Under `unit` a guided tick earns the step reward: the report's plain Q-learning has no
+    guided ticks, and charging a guided move like any other move keeps returns comparable to
+    (minus) step counts when a hybrid agent is run with `unit`. Under `shaped` the goal column
+    is a step's -1: the shaping term d(s) - gamma * d(goal) = d(s) pays back the distance.
     """
     _check_scheme(scheme)
     for name, v in (("height", height), ("width", width)):
@@ -47,6 +73,10 @@ def reward_values(scheme: str, height: int, width: int, occupied: int) -> dict[s
     area = int(height) * int(width)
     if int(occupied) != occupied or not 0 <= occupied <= area:
         raise ValueError(f"occupied must be an integer in 0..{area}, got {occupied!r}")
+    if max_steps is None:
+        max_steps = 4 * area
+    if int(max_steps) != max_steps or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     if scheme == "unit":
         return {"step": -1.0, "collision": -10.0, "goal": 20.0, "guided": -1.0}
     if scheme == "area":
@@ -56,7 +86,11 @@ def reward_values(scheme: str, height: int, width: int, occupied: int) -> dict[s
             "goal": 0.0,
             "guided": 0.0,
         }
-    return {"step": -1.0, "collision": -10.0, "goal": 0.0, "guided": 0.0}  # unit_guided
+    if scheme == "unit_guided":
+        return {"step": -1.0, "collision": -10.0, "goal": 0.0, "guided": 0.0}
+    crash = -float(int(max_steps) + 1)  # worse than any route, which ends by max_steps
+    goal = 20.0 if scheme == "unit_safe" else -1.0
+    return {"step": -1.0, "collision": crash, "goal": goal, "guided": -1.0}
 
 
 def _shape_and_occupied(item: Any) -> tuple[int, int, int]:
@@ -67,16 +101,22 @@ def _shape_and_occupied(item: Any) -> tuple[int, int, int]:
     return int(h), int(w), int(occ)
 
 
-def reward_table(scheme: str, scenarios: Iterable[Any]) -> torch.Tensor:
+def reward_table(
+    scheme: str, scenarios: Iterable[Any], max_steps: Sequence[int] | None = None
+) -> torch.Tensor:
     """float32 `[S, 4]` rewards, one row per scenario, columns in `REWARD_COLUMNS` order.
 
     Each scenario is a `(height, width, occupied)` tuple or an object with those attributes
-    (e.g. a `Scenario`).
+    (e.g. a `Scenario`); `max_steps` gives each scenario's episode limit (None: 4 * H * W).
     """
     _check_scheme(scheme)
     rows = []
-    for item in scenarios:
-        v = reward_values(scheme, *_shape_and_occupied(item))
+    items = list(scenarios)
+    limits = [None] * len(items) if max_steps is None else [int(m) for m in max_steps]
+    if len(limits) != len(items):
+        raise ValueError(f"{len(limits)} max_steps for {len(items)} scenarios")
+    for item, limit in zip(items, limits, strict=True):
+        v = reward_values(scheme, *_shape_and_occupied(item), max_steps=limit)
         rows.append([v[c] for c in REWARD_COLUMNS])
     if not rows:
         raise ValueError("reward_table needs at least one scenario")
@@ -90,11 +130,11 @@ def compute_rewards(
     collided: torch.Tensor,
     guided: torch.Tensor,
 ) -> torch.Tensor:
-    """Per-env rewards of one tick, float `[B]` (see the module docstring for the precedence).
+    """Per-env table rewards of one tick, float `[B]` (module docstring: the precedence).
 
     `table` from `reward_table`; `scenario_index` int `[B]` rows of it; `outcome` int `[B]` codes
     of `hybridq.outcomes`; `collided` bool `[B]` (also true for collisions that did not end the
-    episode); `guided` bool `[B]`.
+    episode); `guided` bool `[B]`: ticks that earn the `guided` column.
     """
     col = torch.where(collided | (outcome == COLLISION), COLLISION_COL, STEP_COL)
     col = torch.where(outcome == SUCCESS, GOAL_COL, col)
@@ -104,12 +144,73 @@ def compute_rewards(
     return table.reshape(-1).index_select(0, flat)
 
 
+@dataclass(frozen=True)
+class Rewards:
+    """A run's reward scheme, baked: what a tick earns, for both tick backends.
+
+    `table` float32 `[S, 4]` (`reward_table`); `potential` float32 `[S * F]` per frame cell, the
+    BFS distance to the goal (`World.goal_distance`) for shaped schemes, else None; `gamma` the
+    discount of the shaping term (the agent's); `guided_column` whether guided ticks earn the
+    `guided` column.
+    """
+
+    scheme: str
+    table: torch.Tensor
+    potential: torch.Tensor | None
+    gamma: float
+    guided_column: bool
+
+    def __call__(
+        self,
+        scenario_index: torch.Tensor,
+        outcome: torch.Tensor,
+        collided: torch.Tensor,
+        guided: torch.Tensor,
+        at: torch.Tensor,
+        next_at: torch.Tensor,
+    ) -> torch.Tensor:
+        """float32 `[B]` rewards of one tick: `at`/`next_at` are the flat frame indices (frame
+        offset + cell) of each env's cell before and after the tick (before any reset)."""
+        no = torch.zeros_like(guided)
+        r = compute_rewards(
+            self.table, scenario_index, outcome, collided, guided if self.guided_column else no
+        )
+        if self.potential is None:
+            return r
+        # float32 throughout, in this order: the fused kernel and the reference round alike
+        gamma = torch.tensor(self.gamma, dtype=torch.float32)
+        shaping = self.potential[at] - gamma * self.potential[next_at]
+        crashed = collided | (outcome == COLLISION)
+        return r + torch.where(crashed, torch.zeros_like(shaping), shaping)
+
+
+def build_rewards(
+    scheme: str, scenarios: Sequence[Any], max_steps: Sequence[int], potential: torch.Tensor,
+    gamma: float,
+) -> Rewards:  # fmt: skip
+    """`Rewards` of `scheme` for a world's scenarios (their `max_steps`, the world's
+    `goal_distance` as the potential) and the agent's discount `gamma`."""
+    table = reward_table(scheme, scenarios, max_steps)
+    shaped = scheme in SHAPED_SCHEMES
+    return Rewards(
+        scheme,
+        table,
+        potential.to(torch.float32) if shaped else None,
+        float(gamma),
+        scheme in GUIDED_REWARD_SCHEMES,
+    )
+
+
 __all__ = [
     "COLLISION_COL",
     "GOAL_COL",
     "GUIDED_COL",
+    "GUIDED_REWARD_SCHEMES",
     "REWARD_COLUMNS",
     "REWARD_SCHEMES",
+    "SHAPED_SCHEMES",
+    "Rewards",
+    "build_rewards",
     "STEP_COL",
     "compute_rewards",
     "reward_table",

@@ -180,10 +180,10 @@ def _read_text(path: Path) -> str:
 
 
 def resolve_map_path(name_or_path: str | os.PathLike) -> Path:
-    """A shipped map name (`static35`) or a path to a map file."""
+    """A shipped map name (`static35`, `movingai/room-32-32-4`) or a path to a map file."""
     p = Path(name_or_path)
     if p.suffix == "" and not p.exists():
-        shipped = MAPS_DIR / f"{p.name}.map"
+        shipped = MAPS_DIR / f"{p}.map"
         if shipped.is_file():
             return shipped
         names = ", ".join(shipped_maps())
@@ -191,8 +191,19 @@ def resolve_map_path(name_or_path: str | os.PathLike) -> Path:
     return p
 
 
+def resolve_scen_path(name_or_path: str | os.PathLike) -> Path:
+    """A `.scen` path, or one shipped beside the maps (`movingai/room-32-32-4-even-1.scen`)."""
+    p = Path(name_or_path)
+    if not p.exists() and not p.is_absolute() and (MAPS_DIR / p).is_file():
+        return MAPS_DIR / p
+    return p
+
+
 def shipped_maps() -> list[str]:
-    return sorted(p.stem for p in MAPS_DIR.glob("*.map"))
+    """Names `resolve_map_path` takes: `static35`, ..., `movingai/arena`, ..."""
+    return sorted(
+        p.relative_to(MAPS_DIR).with_suffix("").as_posix() for p in MAPS_DIR.rglob("*.map")
+    )
 
 
 def is_movingai(text: str) -> bool:

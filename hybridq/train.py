@@ -67,7 +67,6 @@ from hybridq.records import (
     scenario_fingerprint,
     write_json,
 )
-from hybridq.rewards import compute_rewards
 from hybridq.scenario import MapError
 
 log = logging.getLogger("hybridq.train")
@@ -145,9 +144,9 @@ class TrainLoop:
         world, agent, table = self.world, self.agent, self.table
         decision = agent.act(self.obs, self.states, epsilon, self.generator)
         res = world.step(decision.actions)
-        reward = compute_rewards(
-            self.parts.rewards, world.scenario_of_env, res.outcome, res.collided,
-            decision.guided_reward,
+        reward = self.parts.rewards(
+            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
+            world.frame_offset + self.obs.cell, world.frame_offset + res.next_obs.cell,
         )  # fmt: skip
         next_states = agent.encode(res.next_obs)
         table.update(
@@ -537,13 +536,19 @@ def summary_lines(result: dict, run_dir: Path) -> list[str]:
     def fmt(v, spec):
         return "n/a" if v is None else format(v, spec)
 
+    per_scenario = [
+        f"  {s['scenario']}: success {s['success_rate']:.1%}, collision {s['collision_rate']:.1%}"
+        f" ({s['episodes']} episodes)"
+        for s in result.get("per_scenario", [])
+    ]
     return [
         f"trained {result['agent']} on {result['env']}: {result['episodes']} episodes, "
         f"{result['env_steps']:,} env steps in {result['train_seconds']:.1f} s "
         f"({result['env_steps'] / max(result['train_seconds'], 1e-9):,.0f} steps/s)",
         f"greedy eval over {result['eval_episodes']} episodes: success {result['success_rate']:.1%}"
         f", collision {result['collision_rate']:.1%}, timeout {result['timeout_rate']:.1%}",
-        f"mean steps {fmt(result['mean_steps'], '.1f')} vs optimal "
+        *per_scenario,
+        f"successful episodes: mean steps {fmt(result['mean_steps'], '.1f')} vs optimal "
         f"{fmt(result['optimal_steps'], '.1f')} (ratio {fmt(result['optimality_ratio'], '.3f')})",
         f"records in {run_dir}",
     ]

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
-from hybridq.planning import direction_field
+from hybridq.planning import bfs_distances, direction_field
 from hybridq.scenario import HEADING_DELTAS, Scenario
 
 BACKENDS = ("fused", "torch")  # World.step and the training tick: fused.py, or tensor ops here
@@ -126,6 +126,15 @@ def action_tables(actions: str, turn_moves: bool = True) -> tuple[np.ndarray, np
             new_heading[h] = (1, 3, 2, 0, left, right)
             move[h] = (1, 3, 2, 0, -1, -1)
     return new_heading, move
+
+
+def _patrol_mask(scenario: Scenario) -> np.ndarray:
+    """bool `[H, W]`: the cells of the scenario's mover patrols."""
+    mask = np.zeros(scenario.shape, dtype=bool)
+    for mv in scenario.movers:
+        for r, c in mv.patrol_cells:
+            mask[r, c] = True
+    return mask
 
 
 def goal_sector(d_row: np.ndarray, d_col: np.ndarray) -> np.ndarray:
@@ -265,6 +274,14 @@ class World:
         )
         self.on_path = self.frame([f.on_path for f in self.fields], fill=False)
         self.wanted_heading = self.frame([f.heading(free_space) for f in self.fields], fill=-1)
+        # Cells a mover can occupy (its patrol), per scenario: where a move the sensors do not
+        # cover (a turn, a step back) may meet a mover.
+        self.mover_lanes = self.frame([_patrol_mask(s) for s in self.scenarios], fill=False)
+        # BFS steps to the goal (4-connected: the optimal steps on a static map, SPEC 4), float32
+        # for the shaped rewards' potential; 0 on obstacles and cells cut off from the goal.
+        self.goal_distance = self.frame(
+            [np.maximum(bfs_distances(s.blocked, [s.goal]), 0) for s in self.scenarios], fill=0
+        ).to(torch.float32)
 
         # Readings the static map alone explains, per (frame cell, heading): [S * F * 4, 3].
         cells = torch.arange(S * F) % F

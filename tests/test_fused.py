@@ -25,6 +25,29 @@ MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 # (overrides, envs, ticks): every agent, static and dynamic maps, the options that change a tick.
 CASES = {
     "static8-q": (["env=static8", "agent=q"], 16, 600),
+    "dynamic35-hybrid-shaped": (
+        ["env=dynamic35", "agent=hybrid", "agent.reward=shaped", "agent.learn_guided=true"],
+        97,
+        500,
+    ),
+    "dynamic5x16-q-shaped-no-end": (
+        [
+            "env=dynamic5x16",
+            "agent=q",
+            "agent.reward=shaped",
+            "agent.gamma=0.9",
+            "env.collision_ends_episode=false",
+            "env.max_steps=30",
+        ],
+        32,
+        600,
+    ),  # fmt: skip
+    "corridor20-regions-shaped": (
+        ["env=corridor20", "agent=regions", "agent.reward=shaped", "agent.gamma=0.95"],
+        32,
+        600,
+    ),
+    "static8-q-unit-safe": (["env=static8", "agent=q", "agent.reward=unit_safe"], 16, 400),
     "static35-hybrid-any": (["env=static35", "agent=hybrid", "agent.danger_source=any"], 64, 400),
     "dynamic35-hybrid": (["env=dynamic35", "agent=hybrid"], 97, 500),
     "dynamic35-q-no-end": (

@@ -530,7 +530,7 @@ def test_field_leads_to_goal_on_random_maps(problem):
     check_field_leads_to_goal(make_scenario(blocked, start, goal))
 
 
-SHIPPED = shipped_maps()
+SHIPPED = [m for m in shipped_maps() if "/" not in m]  # plain maps (S and G in the file)
 
 
 @pytest.mark.parametrize("name", SHIPPED or ["<no shipped maps yet>"])

@@ -23,7 +23,6 @@ from hybridq.components import build
 from hybridq.config import compose_config
 from hybridq.qtable import epsilon_at
 from hybridq.reference import RefBatch, f32, ref_config
-from hybridq.rewards import compute_rewards
 from hybridq.world import PAD
 
 
@@ -123,9 +122,9 @@ def run_pair(overrides: list[str], num_envs: int, ticks: int, backend: str = "to
 
         world_replay.save()
         res = world.step(decision.actions)
-        reward = compute_rewards(
-            parts.rewards, world.scenario_of_env, res.outcome, res.collided,
-            decision.guided_reward,
+        reward = parts.rewards(
+            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
+            world.frame_offset + obs.cell, world.frame_offset + res.next_obs.cell,
         )  # fmt: skip
         next_states = agent.encode(res.next_obs)
         table.update(
@@ -233,6 +232,36 @@ CASES = {
         500,
     ),
     "corridor20-regions": (["env=corridor20", "agent=regions", "agent.episodes=100"], 24, 900),
+    "dynamic35-hybrid-shaped": (
+        [
+            "env=dynamic35",
+            "agent=hybrid",
+            "agent.reward=shaped",
+            "agent.gamma=0.95",
+            "agent.learn_guided=true",
+            "agent.episodes=80",
+        ],
+        32,
+        900,
+    ),
+    "dynamic5x16-q-shaped-no-end": (
+        [
+            "env=dynamic5x16",
+            "agent=q",
+            "agent.reward=shaped",
+            "agent.gamma=0.9",
+            "env.collision_ends_episode=false",
+            "env.max_steps=40",
+            "agent.episodes=100",
+        ],
+        16,
+        600,
+    ),
+    "static8-q-unit-safe": (
+        ["env=static8", "agent=q", "agent.reward=unit_safe", "agent.episodes=150"],
+        16,
+        600,
+    ),
 }
 
 

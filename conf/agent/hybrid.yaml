@@ -1,26 +1,32 @@
 # hybrid: the report's A*-guided Q-learning, Part 2 "heuristic based action" (sections 3.7-3.8,
-# Algorithm 3; results 4.3). SPEC 1, 5, 7.
-# Decision per tick: if max(sensors) >= danger_threshold, epsilon-greedy on the Q-table; else on
-#          the A* path, the action toward the next path node; else (free space) the free_space
-#          rule. Guided ticks earn the `guided` reward and do not update the table (learn_guided).
-# State:   heading (4) x sensors (4^3) x prev_sensors (4^3) x goal_direction (8) x progress
-#          (progress_bins): the report's Part 2 state, position-free (SPEC 5).
+# Algorithm 3; results 4.3), with measured changes. SPEC 1, 5, 7.
+# Decision per tick: if a mover is in sensor range (max(sensors) >= danger_threshold, mover
+#          readings only), epsilon-greedy on the Q-table; else the guidance: on the A* path the
+#          action toward the next node, off it the free_space rule; on maps with movers, never a
+#          blind move (blind_moves). Every tick, guided or not, updates the table.
+# State:   the report's Part 2 state (heading x sensors x prev_sensors x goal_direction x
+#          progress) plus path_heading (the path's direction relative to the robot): position-
+#          free (SPEC 5), 2.1M states.
 # Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (SPEC 4).
-# Rewards: area: step -(H*W) + occupied, collision -(H*W), goal 0, guided 0 (tables 4.4, 4.6, 4.7;
-#          SPEC 6). Table 4.3 (8x8 map) used unit_guided instead: experiment=report_static8_hybrid.
-# Epsilon: eps_start null = 1.0, or 0.8 on maps with movers (tables 4.6-4.7); eps_end 0.05.
+# Rewards: shaped: step -1 + d(s) - gamma d(s') (d = BFS steps to the goal), collision
+#          -(max_steps + 1) with no shaping term (hybridq/rewards.py). The report's area rewards
+#          make an early crash cheaper than a long route; they stay in experiment=report_*.
+# Measured with these defaults (10000 episodes, seeds 0/1/2, 200 greedy episodes): static8 and
+#   static35 100%, optimal steps; dynamic5x16 100%, 0 collisions, 1.000x optimal; dynamic35
+#   100%, 0 collisions, 1.007-1.010x. The report's settings (experiment=report_dynamic35_hybrid)
+#   and each change alone: see the README's results section.
 defaults:
   - agent_schema         # hybridq.config.AgentConfig: keys and types checked at compose time
   - _self_
 
 name: hybrid             # which policy (q | hybrid | regions)
-features: [heading, sensors, prev_sensors, goal_direction, progress]  # report Part 2 state (SPEC 5)
+features: [heading, sensors, prev_sensors, goal_direction, progress, path_heading]  # + path_heading (SPEC 5)
 actions: relative5       # relative5 | absolute6 (SPEC 4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
-reward: area             # unit | area | unit_guided (SPEC 6)
+reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
 alpha: 0.1               # learning rate (report: 0.1 in every table)
-gamma: 1.0               # discount; the report has none
-eps_start: null          # null: 1.0, or 0.8 when the env has movers (SPEC 7)
+gamma: 0.99              # report: 1.0 (loops beside movers); 0.95: maze32 0-33% vs 47-52%
+eps_start: 1.0           # report: 0.8 on maps with movers (null); dynamic35 seed 0: 93.5% vs 100%
 eps_end: 0.05            # the report names no final epsilon for Part 2: 0.05 (SPEC 7)
 episodes: 10000          # episodes of the epsilon decay and of training (report: N = 10000)
 danger_threshold: 1      # max(sensors) >= this -> act from the Q-table (Algorithm 3: s(ps) >= 1)
@@ -36,5 +42,13 @@ danger_source: movers
 # collisions, nearest_node 9.5% / 6%. rejoin kept: it never steers into a wall. The report's
 # rule stays runnable via experiment=report_*_hybrid.
 free_space: rejoin
-learn_guided: false      # guided ticks do not update the table (Algorithm 3)
+# Blind moves: a turn or step back enters a cell no sensor covers; on a mover's lane a mover may
+# arrive there unseen (most collisions of the report's rule on Moving AI maps with movers).
+# take: the report; table: the table decides there; avoid: the guidance takes the move of least
+# lane-safe cost to go (hybridq/planning/lane_safe.py), so it crosses lanes facing them.
+# Measured on movingai_empty8 (seed 0): take 90% success / 10% collisions; table 21.5% / 0%
+# (shuttles); avoid 99.5% / 0.5%.
+blind_moves: avoid
+learn_guided: true       # guided ticks update the table too (Algorithm 3: false; then the
+                         # guided cells' values never form and stepping back into one is free)
 progress_bins: 4         # buckets of the progress ("distance completed") feature

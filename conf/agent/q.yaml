@@ -13,7 +13,7 @@ name: q                  # which policy (q | hybrid | regions)
 features: [position, heading, sensors]  # state features, encoded mixed-radix (SPEC 5)
 actions: relative5       # relative5 | absolute6 (SPEC 4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
-reward: unit             # unit | area | unit_guided (SPEC 6)
+reward: unit_safe        # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
 alpha: 0.1               # learning rate (report: 0.1 in every table)
 gamma: 1.0               # discount; the report has none
 eps_start: null          # null: 1.0 (tables 4.2, 4.5)

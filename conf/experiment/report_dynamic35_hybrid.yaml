@@ -27,4 +27,5 @@ agent:
   danger_source: any      # Algorithm 3: every reading counts (walls, machines, movers)
   free_space: nearest_node  # report 3.7.6: action of the nearest path node (Euclidean)
   learn_guided: false     # Algorithm 3: guided ticks get reward 0, no update
+  blind_moves: take       # the report follows the path wherever it turns
   progress_bins: 4        # the report names no bin count for "distance completed"
