@@ -514,6 +514,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             "reward": a.reward,
             "features": ",".join(a.features),
             "danger_source": a.danger_source,
+            "blind_moves": a.blind_moves,
+            "learn_guided": bool(a.learn_guided),
             "free_space": a.free_space,
         },
         {

@@ -136,11 +136,12 @@ REPORT_AGENT_SETTINGS: dict[str, dict] = {
 }
 
 # SPEC defaults of conf/agent/*.yaml
+# The measured defaults (conf/agent/*.yaml; the report's settings are experiment=report_*).
 AGENT_DEFAULTS: dict[str, dict] = {
     "q": {
         "features": ["position", "heading", "sensors"],
         "actions": "relative5",
-        "reward": "unit",
+        "reward": "unit_safe",
         "eps_start": None,
         "eps_end": 0.05,
         "episodes": 10000,
@@ -148,28 +149,36 @@ AGENT_DEFAULTS: dict[str, dict] = {
         "gamma": 1.0,
     },
     "hybrid": {
-        "features": ["heading", "sensors", "prev_sensors", "goal_direction", "progress"],
+        "features": [
+            "heading",
+            "sensors",
+            "prev_sensors",
+            "goal_direction",
+            "progress",
+            "path_heading",
+        ],
         "actions": "relative5",
-        "reward": "area",
+        "reward": "shaped",
         "free_space": "rejoin",
-        "eps_start": None,
+        "blind_moves": "avoid",
+        "eps_start": 1.0,
         "eps_end": 0.05,
         "episodes": 10000,
         "danger_threshold": 1,
-        "learn_guided": False,
+        "learn_guided": True,
         "alpha": 0.1,
-        "gamma": 1.0,
-    },
+        "gamma": 0.99,
+    },  # fmt: skip
     "regions": {
         "features": ["position", "heading", "sensors", "prev_sensors"],
         "actions": "absolute6",
-        "reward": "unit",
+        "reward": "shaped",
         "eps_start": None,
         "eps_end": 0.2,
-        "episodes": 5000,
-        "danger_threshold": 2,
+        "episodes": 10000,
+        "danger_threshold": 1,
         "alpha": 0.1,
-        "gamma": 1.0,
+        "gamma": 0.95,
     },
 }
 
@@ -552,7 +561,10 @@ def test_resolved_eps_start(name, eps_start, has_movers, want):
 
 
 def test_resolved_eps_start_on_composed_config(stub_conf):
-    cfg = _compose(["env=dynamic35", "agent=hybrid"], config_dir=stub_conf)
+    # eps_start null: 1.0, or 0.8 for the hybrid on a map with movers (the report's rule)
+    cfg = _compose(["env=dynamic35", "agent=hybrid", "agent.eps_start=null"], config_dir=stub_conf)
     assert resolved_eps_start(cfg.agent, len(cfg.env.movers) > 0) == 0.8
-    cfg = _compose(["env=static35", "agent=hybrid"], config_dir=stub_conf)
+    cfg = _compose(["env=static35", "agent=hybrid", "agent.eps_start=null"], config_dir=stub_conf)
     assert resolved_eps_start(cfg.agent, len(cfg.env.movers) > 0) == 1.0
+    cfg = _compose(["env=dynamic35", "agent=hybrid"], config_dir=stub_conf)
+    assert resolved_eps_start(cfg.agent, True) == 1.0  # the default sets it

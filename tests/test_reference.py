@@ -273,8 +273,8 @@ def test_batched_tick_matches_reference(case, backend):
     overrides, envs, ticks = CASES[case]
     stats = run_pair(overrides, envs, ticks, backend)
     assert stats["episodes"] > 0
-    if case == "static35-hybrid":  # danger_source=movers on a static map: always guided
-        assert stats["table"] == 0 and stats["written"] == 0
+    if case == "static35-hybrid":  # danger_source=movers on a static map: always guided,
+        assert stats["table"] == 0 and stats["written"] > 0  # and guided ticks learn
         return
     assert stats["written"] > 0 and stats["table"] > 0
     if "hybrid" in case or "regions" in case:

@@ -29,7 +29,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import hybridq.components as components_module
+import hybridq.rewards as rewards_module
 import hybridq.train as train_module
 from hybridq import evaluate as evaluate_module
 from hybridq import plan as plan_module
@@ -543,12 +543,12 @@ def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(
 
 def test_second_ctrl_c_stops_at_once_and_keeps_the_periodic_checkpoint(tmp_path, monkeypatch):
     run = tmp_path / "run"
-    _signal_on_tick(monkeypatch, 150, signal.SIGINT, signal.SIGINT)
+    _signal_on_tick(monkeypatch, 400, signal.SIGINT, signal.SIGINT)
     with pytest.raises(KeyboardInterrupt) as stop:
         train(cfg_of(*CRASH_RUN), run)
     assert not isinstance(stop.value, Interrupted)  # mid-tick: no checkpoint of that state
     ckpt = load_checkpoint(run)
-    assert ckpt["ticks"] < 150 and ckpt["episodes_done"] % 100 < 16  # the last periodic one
+    assert ckpt["ticks"] < 400 and ckpt["episodes_done"] % 100 < 16  # the last periodic one
     assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
 
 
@@ -585,12 +585,12 @@ def test_interrupted_atomic_write_keeps_the_old_file(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("bad", [float("inf"), float("nan")])
 def test_non_finite_q_stops_with_state_action_tick_episode(tmp_path, monkeypatch, bad):
-    def poisoned(scheme, shapes):
-        table = reward_table(scheme, shapes)
+    def poisoned(scheme, shapes, max_steps=None):
+        table = reward_table(scheme, shapes, max_steps)
         table[:, 0] = bad  # the step reward
         return table
 
-    monkeypatch.setattr(components_module, "reward_table", poisoned)
+    monkeypatch.setattr(rewards_module, "reward_table", poisoned)
     run = tmp_path / "run"
     cfg = cfg_of("env=static8", "agent=q", "agent.features=[heading,sensors]", *FAST)
     with pytest.raises(NonFiniteQ) as err:

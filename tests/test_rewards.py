@@ -50,13 +50,15 @@ def test_reward_values_on_a_35x35_map():
 
 
 def test_unknown_scheme_and_bad_sizes():
-    with pytest.raises(ValueError, match="unit, area, unit_guided"):
+    with pytest.raises(ValueError, match="unit, area, unit_guided, unit_safe, shaped"):
         reward_values("dense", 8, 8, 3)
-    with pytest.raises(ValueError, match="unit, area, unit_guided"):
+    with pytest.raises(ValueError, match="unit, area, unit_guided, unit_safe, shaped"):
         reward_table("dense", [(8, 8, 3)])
     with pytest.raises(ValueError, match="occupied"):
         reward_values("area", 8, 8, 65)
-    assert REWARD_SCHEMES == ("unit", "area", "unit_guided")
+    with pytest.raises(ValueError, match="max_steps"):
+        reward_values("shaped", 8, 8, 3, max_steps=0)
+    assert REWARD_SCHEMES == ("unit", "area", "unit_guided", "unit_safe", "shaped")
 
 
 def test_reward_table_rows_and_column_order():
