@@ -304,7 +304,7 @@ def test_run_writes_every_record(dynamic_run):
     assert hp["env"] == "dynamic5x16" and hp["agent"] == "hybrid"
     assert hp["episodes"] == n and hp["num_envs"] == cfg.num_envs and hp["seed"] == 0
     assert hp["alpha"] == pytest.approx(0.1) and hp["eps_start"] == pytest.approx(eps_start)
-    assert hp["reward"] == "area" and hp["features"] == ",".join(cfg.agent.features)
+    assert hp["reward"] == "shaped" and hp["features"] == ",".join(cfg.agent.features)
     assert tb["hparam/success_rate"][-1][1] == pytest.approx(ev["success_rate"])
 
     # q_table.pt: the table, the encoder description and the config
