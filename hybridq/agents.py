@@ -21,8 +21,9 @@ from hybridq.world import PAD, Observation, World, action_tables
 
 AGENTS = ("q", "hybrid", "regions")
 # hybrid: a guided move into a cell no sensor covers, on a mover's lane: take it (the report),
-# let the table decide, or avoid it (the move of least lane-safe cost to go instead).
-BLIND_MOVES = ("take", "table", "avoid")
+# let the table decide, avoid it (the move of least lane-safe cost to go instead), or avoid it
+# and, where none is left, check the cell first (hold while a mover is at or beside it).
+BLIND_MOVES = ("take", "table", "avoid", "check")
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])
@@ -132,6 +133,9 @@ class HybridAgent(Agent):
         t = torch.where(wanted >= 0, toward + 1, 0)
         if self.blind_moves != "take":
             t = self._guard_blind_moves(world, t, toward, heading)
+        # `check`: per key, the cell a guided blind lane entry would enter (-1: none) and the
+        # action that holds instead while a mover is at or beside that cell
+        self._blind_target, self._hold_action = self._blind_entries(world, t, heading)
         self._guide_key = t * 64 + _pack3(world.static_sensors)
         code = torch.arange(64).repeat_interleave(5 * 64)  # index = value + 320 * code
         value = torch.arange(5 * 64).repeat(64)
@@ -161,7 +165,7 @@ class HybridAgent(Agent):
         target = (at + torch.tensor(step)[m.clamp_min(0)]).clamp(0, lanes.numel() - 1)
         risky = (t > 0) & (m >= 0) & (m != heading) & lanes[target]
         if self.blind_moves == "table":
-            return torch.where(risky, 0, t)
+            return torch.where(risky, 0, t)  # `avoid` and `check` plan around them
         t = t.clone()
         F, Hf, Wf = world.frame_size, world.frame_height, world.frame_width
         lane_list = lanes.tolist()
@@ -200,12 +204,56 @@ class HybridAgent(Agent):
                         t[k] = best[2] + 1 if np.isfinite(best[0]) else 0
         return t
 
+    def _blind_entries(
+        self, world: World, t: torch.Tensor, heading: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per key: the frame cell a guided move enters without any sensor covering it, on a
+        mover's lane (-1: none, or `blind_moves` is not `check`), and the hold action (wait;
+        with in-place turns, the turn toward that cell: rotate, then move seen)."""
+        none = torch.full_like(t, -1)
+        if self.blind_moves != "check":
+            return none, none
+        new_heading, move = action_tables(world.actions, world.turn_moves)
+        a = (t - 1).clamp_min(0)
+        m = torch.as_tensor(move)[heading, a]
+        step = torch.tensor([dr * world.frame_width + dc for dr, dc in HEADING_DELTAS])
+        at = torch.arange(t.numel()) // 4
+        target = (at + step[m.clamp_min(0)]).clamp(0, world.mover_lanes.numel() - 1)
+        blind = (t > 0) & (m >= 0) & (m != heading) & world.mover_lanes[target]
+        hold = torch.full_like(t, -1)
+        names = world.action_names
+        if "wait" in names:
+            hold[:] = names.index("wait")
+        else:  # absolute6: turn in place toward the cell (left when it is behind)
+            right = (m - heading) % 4 == 3
+            hold = torch.where(right, names.index("turn_right"), names.index("turn_left"))
+        target_cell = target % world.frame_size
+        return torch.where(blind, target_cell, -1), torch.where(blind, hold, -1)
+
+    def _mover_beside(self, obs: Observation, target: torch.Tensor) -> torch.Tensor:
+        """bool `[B]`: a mover stands on `target` (a frame cell, -1: none) or next to it, so it
+        may enter it this tick (a proximity check of the blind cell: `blind_moves: check`)."""
+        world = self.world
+        if world.num_movers == 0:
+            return torch.zeros_like(target, dtype=torch.bool)
+        st = world.state
+        cells = world.mover_base + st.mover_along * world.mover_stride  # [B, M] frame cells
+        wf = world.frame_width
+        dr = (cells // wf - (target // wf).unsqueeze(1)).abs()
+        dc = (cells % wf - (target % wf).unsqueeze(1)).abs()
+        near = (dr + dc <= 1) & (world.mover_base >= 0)
+        return near.any(1) & (target >= 0)
+
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
         key, code, _ = self.world.obs_codes(obs)
         value = self._guide_key.index_select(0, key).add_(code, alpha=320)
         guide = self._guide_lut.index_select(0, value)
         guided = guide >= 0
+        if self.blind_moves == "check":
+            target = torch.where(guided, self._blind_target.index_select(0, key), -1)
+            hold = self._mover_beside(obs, target)
+            guide = torch.where(hold, self._hold_action.index_select(0, key), guide)
         actions = torch.where(guided, guide, greedy)
         learn = torch.ones_like(guided) if self.learn_guided else ~guided
         return Decision(actions, guided, learn, guided)

@@ -116,6 +116,9 @@ class AgentTables(NamedTuple):
     guide_key: np.ndarray  # int64 [S * F * 4] (empty: no guidance, plain q)
     guide_mul: int  # guide index = guide_key[key] + guide_mul * sensor code
     guide_lut: np.ndarray  # int64: guided action, -1 for the table
+    blind_target: np.ndarray  # int64 [S * F * 4]: cell of a blind lane entry, -1 (empty: none)
+    hold_action: np.ndarray  # int64 [S * F * 4]: action while a mover is beside that cell
+    frame_width: int
     learn_guided: bool  # guided ticks update the table
     reward_guided: bool  # guided ticks earn the `guided` reward column
     rewards: np.ndarray  # float32 [S * 4]: reward table, flat
@@ -142,6 +145,19 @@ def _sense(w, b, cell, heading, along):
         if -reach <= d <= reach:
             mask |= w.ray_bits[heading, d + reach]
     return w.mask_code[mask]
+
+
+@_jit
+def _mover_beside(w, b, target, along, frame_width):
+    """A mover of env b stands on frame cell `target` or next to it (agents.py: `check`)."""
+    tr, tc = target // frame_width, target % frame_width
+    for m in range(along.shape[1]):
+        base = w.mover_base[b, m]
+        if base >= 0:
+            c = base + along[b, m] * w.mover_stride[b, m]
+            if abs(c // frame_width - tr) + abs(c % frame_width - tc) <= 1:
+                return True
+    return False
 
 
 @_jit
@@ -201,6 +217,10 @@ def _train_tick(
         if guided_agent:
             a = g.guide_lut[g.guide_key[key] + g.guide_mul * code]
             guided = a >= 0
+            if guided and g.blind_target.shape[0] > 0:
+                blind = g.blind_target[key]
+                if blind >= 0 and _mover_beside(w, b, blind, along, g.frame_width):
+                    a = g.hold_action[key]
         if not guided:
             if u[b] < epsilon:
                 a = r[b]
@@ -408,8 +428,12 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
     if fast is None:
         raise FusedUnavailable("the fused tick needs the standard state encoder")
     table, m_sensors, m_prev = fast
+    none = torch.zeros(0, dtype=torch.int64)
+    blind_target = hold_action = none
     if type(agent) is HybridAgent:
         guide_key, guide_mul, guide_lut = agent._guide_key, 320, agent._guide_lut
+        if agent.blind_moves == "check":
+            blind_target, hold_action = agent._blind_target, agent._hold_action
         learn_guided, reward_guided = agent.learn_guided, True
     elif type(agent) is RegionsAgent:
         guide_key, guide_mul, guide_lut = agent._region_key, 8, agent._region_lut
@@ -426,6 +450,9 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
         guide_key=np.ascontiguousarray(guide_key.long().numpy()),
         guide_mul=int(guide_mul),
         guide_lut=np.ascontiguousarray(guide_lut.long().numpy()),
+        blind_target=np.ascontiguousarray(blind_target.long().numpy()),
+        hold_action=np.ascontiguousarray(hold_action.long().numpy()),
+        frame_width=int(agent.world.frame_width),
         learn_guided=bool(learn_guided),
         reward_guided=bool(reward_guided) and rewards.guided_column,
         rewards=np.ascontiguousarray(rewards.table.to(torch.float32).reshape(-1).numpy()),

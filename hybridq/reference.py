@@ -112,7 +112,7 @@ class RefConfig:
     gamma: float = 1.0
     danger_threshold: int = 1
     danger_source: str = "any"  # any | movers
-    blind_moves: str = "take"  # take | table | avoid
+    blind_moves: str = "take"  # take | table | avoid | check
     learn_guided: bool = False
     free_space: str = "rejoin"  # rejoin | nearest_node
     progress_bins: int = 4
@@ -158,7 +158,7 @@ class RefMap:
             for lr, lc in mv.patrol_cells:
                 self.lanes[lr][lc] = True
         self.lane_cost: dict = {}
-        if scenario.movers and cfg.blind_moves == "avoid":
+        if scenario.movers and cfg.blind_moves in ("avoid", "check"):
             n = cfg.num_actions
             new_heading = [
                 [action_effect(cfg.actions, cfg.turn_moves, h, a)[1] for a in range(n)]
@@ -439,8 +439,35 @@ class RefEnv:
             if self.map.movers and cfg.blind_moves != "take":
                 guide = self.guard_blind_move(guide)
             if max(readings) < cfg.danger_threshold and guide is not None:
+                if cfg.blind_moves == "check" and self.mover_beside_blind_entry(guide):
+                    guide = self.hold_action(guide)
                 return guide, True, cfg.learn_guided
         return (r if u < eps32 else argmax_first(row())), False, True
+
+    def blind_lane_entry(self, a: int) -> tuple[int, int] | None:
+        """The cell action `a` enters if no sensor covers it and it is on a mover's lane."""
+        cfg, m = self.cfg, self.map
+        move, _ = action_effect(cfg.actions, cfg.turn_moves, self.heading, a)
+        if move is None or move == self.heading:
+            return None
+        r, c = self.cell[0] + STEP[move][0], self.cell[1] + STEP[move][1]
+        inside = 0 <= r < m.h and 0 <= c < m.w
+        return (r, c) if inside and m.lanes[r][c] else None
+
+    def mover_beside_blind_entry(self, a: int) -> bool:
+        """`check`: a mover stands on the blind cell `a` enters, or next to it."""
+        cell = self.blind_lane_entry(a)
+        if cell is None:
+            return False
+        return any(abs(mr - cell[0]) + abs(mc - cell[1]) <= 1 for mr, mc in self.mover_cells())
+
+    def hold_action(self, a: int) -> int:
+        """Wait; with in-place turns only (absolute6), the turn toward the cell `a` enters."""
+        cfg = self.cfg
+        if cfg.actions == "relative5":
+            return 4
+        move, _ = action_effect(cfg.actions, cfg.turn_moves, self.heading, a)
+        return 5 if (move - self.heading) % 4 == 3 else 4
 
     def guard_blind_move(self, guide: int | None) -> int | None:
         """The hybrid's `blind_moves` rule: a guided move into a lane cell (a mover patrol)
@@ -460,6 +487,7 @@ class RefEnv:
 
         if cfg.blind_moves == "table":
             return None if guide is not None and blind(guide)[0] else guide
+        # avoid and check: the move of least lane-safe cost to go
         options = []
         for a in range(self.num_actions):
             is_blind, cell, heading = blind(a)

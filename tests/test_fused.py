@@ -48,6 +48,21 @@ CASES = {
         600,
     ),
     "static8-q-unit-safe": (["env=static8", "agent=q", "agent.reward=unit_safe"], 16, 400),
+    "room32-hybrid-check": (
+        ["env=movingai_room32", "agent=hybrid", "agent.blind_moves=check"],
+        48,
+        600,
+    ),
+    "empty8-hybrid-check-absolute6": (
+        [
+            "env=movingai_empty8",
+            "agent=hybrid",
+            "agent.blind_moves=check",
+            "agent.actions=absolute6",
+        ],
+        32,
+        500,
+    ),
     "static35-hybrid-any": (["env=static35", "agent=hybrid", "agent.danger_source=any"], 64, 400),
     "dynamic35-hybrid": (["env=dynamic35", "agent=hybrid"], 97, 500),
     "dynamic35-q-no-end": (

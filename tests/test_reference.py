@@ -257,6 +257,27 @@ CASES = {
         16,
         600,
     ),
+    "room32-hybrid-check": (
+        ["env=movingai_room32", "agent=hybrid", "agent.blind_moves=check", "agent.episodes=60"],
+        16,
+        700,
+    ),
+    "empty8-hybrid-check-absolute6": (
+        [
+            "env=movingai_empty8",
+            "agent=hybrid",
+            "agent.blind_moves=check",
+            "agent.actions=absolute6",
+            "agent.episodes=100",
+        ],
+        16,
+        600,
+    ),
+    "empty8-hybrid-table": (
+        ["env=movingai_empty8", "agent=hybrid", "agent.blind_moves=table", "agent.episodes=100"],
+        16,
+        500,
+    ),
     "static8-q-unit-safe": (
         ["env=static8", "agent=q", "agent.reward=unit_safe", "agent.episodes=150"],
         16,
