@@ -133,9 +133,9 @@ class HybridAgent(Agent):
         t = torch.where(wanted >= 0, toward + 1, 0)
         if self.blind_moves != "take":
             t = self._guard_blind_moves(world, t, toward, heading)
-        # `check`: per key, the cell a guided blind lane entry would enter (-1: none) and the
-        # action that holds instead while a mover is at or beside that cell
-        self._blind_target, self._hold_action = self._blind_entries(world, t, heading)
+        # `check`: per (heading, action), whether the action moves into a cell no sensor covers
+        # (1) and the action that holds instead while a mover is at or beside that cell
+        self._blind_move, self._hold_action = _blind_move_tables(world)
         self._guide_key = t * 64 + _pack3(world.static_sensors)
         code = torch.arange(64).repeat_interleave(5 * 64)  # index = value + 320 * code
         value = torch.arange(5 * 64).repeat(64)
@@ -204,45 +204,31 @@ class HybridAgent(Agent):
                         t[k] = best[2] + 1 if np.isfinite(best[0]) else 0
         return t
 
-    def _blind_entries(
-        self, world: World, t: torch.Tensor, heading: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per key: the frame cell a guided move enters without any sensor covering it, on a
-        mover's lane (-1: none, or `blind_moves` is not `check`), and the hold action (wait;
-        with in-place turns, the turn toward that cell: rotate, then move seen)."""
-        none = torch.full_like(t, -1)
-        if self.blind_moves != "check":
-            return none, none
-        new_heading, move = action_tables(world.actions, world.turn_moves)
-        a = (t - 1).clamp_min(0)
-        m = torch.as_tensor(move)[heading, a]
-        step = torch.tensor([dr * world.frame_width + dc for dr, dc in HEADING_DELTAS])
-        at = torch.arange(t.numel()) // 4
-        target = (at + step[m.clamp_min(0)]).clamp(0, world.mover_lanes.numel() - 1)
-        blind = (t > 0) & (m >= 0) & (m != heading) & world.mover_lanes[target]
-        hold = torch.full_like(t, -1)
-        names = world.action_names
-        if "wait" in names:
-            hold[:] = names.index("wait")
-        else:  # absolute6: turn in place toward the cell (left when it is behind)
-            right = (m - heading) % 4 == 3
-            hold = torch.where(right, names.index("turn_right"), names.index("turn_left"))
-        target_cell = target % world.frame_size
-        return torch.where(blind, target_cell, -1), torch.where(blind, hold, -1)
-
-    def _mover_beside(self, obs: Observation, target: torch.Tensor) -> torch.Tensor:
-        """bool `[B]`: a mover stands on `target` (a frame cell, -1: none) or next to it, so it
-        may enter it this tick (a proximity check of the blind cell: `blind_moves: check`)."""
+    def _hold_blind_moves(self, obs: Observation, actions: torch.Tensor) -> torch.Tensor:
+        """`check`: an action (guided or the table's) that enters a mover's lane cell no sensor
+        covers while a mover stands on that cell or next to it (so it may enter it this tick)
+        becomes the hold action: a proximity check of the blind cell, as a shield. Not where
+        the robot itself stands on a lane cell with a mover beside it: holding is no refuge."""
         world = self.world
-        if world.num_movers == 0:
-            return torch.zeros_like(target, dtype=torch.bool)
-        st = world.state
-        cells = world.mover_base + st.mover_along * world.mover_stride  # [B, M] frame cells
+        ha = obs.heading * world.num_actions + actions
+        blind = self._blind_move.index_select(0, ha) > 0
+        if world.num_movers == 0 or not bool(blind.any()):
+            return actions
+        target = obs.cell + world.move_offset.index_select(0, ha)  # frame cell of the move
+        lanes = world.mover_lanes
+        blind &= lanes.index_select(0, world.frame_offset + target)
+        cells = world.mover_base + world.state.mover_along * world.mover_stride  # [B, M]
         wf = world.frame_width
-        dr = (cells // wf - (target // wf).unsqueeze(1)).abs()
-        dc = (cells % wf - (target % wf).unsqueeze(1)).abs()
-        near = (dr + dc <= 1) & (world.mover_base >= 0)
-        return near.any(1) & (target >= 0)
+
+        def mover_beside(cell: torch.Tensor) -> torch.Tensor:
+            dr = (cells // wf - (cell // wf).unsqueeze(1)).abs()
+            dc = (cells % wf - (cell % wf).unsqueeze(1)).abs()
+            return ((dr + dc <= 1) & (world.mover_base >= 0)).any(1)
+
+        # hold only where holding is safe: not on a lane cell a mover is beside
+        exposed = lanes.index_select(0, world.frame_offset + obs.cell) & mover_beside(obs.cell)
+        hold = blind & mover_beside(target) & ~exposed
+        return torch.where(hold, self._hold_action.index_select(0, ha), actions)
 
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
@@ -250,11 +236,9 @@ class HybridAgent(Agent):
         value = self._guide_key.index_select(0, key).add_(code, alpha=320)
         guide = self._guide_lut.index_select(0, value)
         guided = guide >= 0
-        if self.blind_moves == "check":
-            target = torch.where(guided, self._blind_target.index_select(0, key), -1)
-            hold = self._mover_beside(obs, target)
-            guide = torch.where(hold, self._hold_action.index_select(0, key), guide)
         actions = torch.where(guided, guide, greedy)
+        if self.blind_moves == "check":
+            actions = self._hold_blind_moves(obs, actions)
         learn = torch.ones_like(guided) if self.learn_guided else ~guided
         return Decision(actions, guided, learn, guided)
 
@@ -301,6 +285,23 @@ class RegionsAgent(Agent):
         actions = torch.where(guided, region, greedy)
         # Algorithm 2 observes the real reward on region ticks too.
         return Decision(actions, guided, torch.ones_like(guided), torch.zeros_like(guided))
+
+
+def _blind_move_tables(world: World) -> tuple[torch.Tensor, torch.Tensor]:
+    """int64 `[4 * A]` per (heading, action): 1 where the action moves into a cell no sensor
+    covers (a move other than straight ahead), and the hold action that replaces it while a
+    mover is near that cell: wait, or with in-place turns only (absolute6) the turn toward it
+    (rotate, then the move is seen)."""
+    _, move = action_tables(world.actions, world.turn_moves)
+    heading = np.arange(4)[:, None]
+    blind = (move >= 0) & (move != heading)
+    names = world.action_names
+    if "wait" in names:
+        hold = np.full(move.shape, names.index("wait"))
+    else:  # toward the cell: right when it lies to the right, else left (also when behind)
+        right = (move - heading) % 4 == 3
+        hold = np.where(right, names.index("turn_right"), names.index("turn_left"))
+    return torch.as_tensor(blind.astype(np.int64).reshape(-1)), torch.as_tensor(hold.reshape(-1))
 
 
 def _pack3(readings: torch.Tensor) -> torch.Tensor:

@@ -116,8 +116,9 @@ class AgentTables(NamedTuple):
     guide_key: np.ndarray  # int64 [S * F * 4] (empty: no guidance, plain q)
     guide_mul: int  # guide index = guide_key[key] + guide_mul * sensor code
     guide_lut: np.ndarray  # int64: guided action, -1 for the table
-    blind_target: np.ndarray  # int64 [S * F * 4]: cell of a blind lane entry, -1 (empty: none)
-    hold_action: np.ndarray  # int64 [S * F * 4]: action while a mover is beside that cell
+    blind_move: np.ndarray  # int64 [4 * A]: the move enters an unsensed cell (empty: no check)
+    hold_action: np.ndarray  # int64 [4 * A]: the action instead, while a mover is beside it
+    lanes: np.ndarray  # int64 [S * F]: mover lane (patrol) cells
     frame_width: int
     learn_guided: bool  # guided ticks update the table
     reward_guided: bool  # guided ticks earn the `guided` reward column
@@ -217,10 +218,6 @@ def _train_tick(
         if guided_agent:
             a = g.guide_lut[g.guide_key[key] + g.guide_mul * code]
             guided = a >= 0
-            if guided and g.blind_target.shape[0] > 0:
-                blind = g.blind_target[key]
-                if blind >= 0 and _mover_beside(w, b, blind, along, g.frame_width):
-                    a = g.hold_action[key]
         if not guided:
             if u[b] < epsilon:
                 a = r[b]
@@ -230,6 +227,18 @@ def _train_tick(
                 for k in range(1, A):
                     if q[row + k] > best:
                         a, best = k, q[row + k]
+        if g.blind_move.shape[0] > 0:  # agents.py `check`: hold before a blind lane entry
+            ha = heading[b] * A + a
+            if g.blind_move[ha] != 0:
+                blind = cell[b] + w.move_offset[ha]
+                off = w.frame_offset[b]
+                if g.lanes[off + blind] != 0:
+                    if _mover_beside(w, b, blind, along, g.frame_width):
+                        exposed = g.lanes[off + cell[b]] != 0 and _mover_beside(
+                            w, b, cell[b], along, g.frame_width
+                        )
+                        if not exposed:  # holding on a threatened lane cell is no refuge
+                            a = g.hold_action[ha]
         learn = g.learn_guided or not guided
 
         # -- step (world.py, SPEC 2)
@@ -429,11 +438,11 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
         raise FusedUnavailable("the fused tick needs the standard state encoder")
     table, m_sensors, m_prev = fast
     none = torch.zeros(0, dtype=torch.int64)
-    blind_target = hold_action = none
+    blind_move = hold_action = none
     if type(agent) is HybridAgent:
         guide_key, guide_mul, guide_lut = agent._guide_key, 320, agent._guide_lut
         if agent.blind_moves == "check":
-            blind_target, hold_action = agent._blind_target, agent._hold_action
+            blind_move, hold_action = agent._blind_move, agent._hold_action
         learn_guided, reward_guided = agent.learn_guided, True
     elif type(agent) is RegionsAgent:
         guide_key, guide_mul, guide_lut = agent._region_key, 8, agent._region_lut
@@ -450,8 +459,9 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
         guide_key=np.ascontiguousarray(guide_key.long().numpy()),
         guide_mul=int(guide_mul),
         guide_lut=np.ascontiguousarray(guide_lut.long().numpy()),
-        blind_target=np.ascontiguousarray(blind_target.long().numpy()),
+        blind_move=np.ascontiguousarray(blind_move.long().numpy()),
         hold_action=np.ascontiguousarray(hold_action.long().numpy()),
+        lanes=np.ascontiguousarray(agent.world.mover_lanes.long().numpy()),
         frame_width=int(agent.world.frame_width),
         learn_guided=bool(learn_guided),
         reward_guided=bool(reward_guided) and rewards.guided_column,

@@ -439,10 +439,16 @@ class RefEnv:
             if self.map.movers and cfg.blind_moves != "take":
                 guide = self.guard_blind_move(guide)
             if max(readings) < cfg.danger_threshold and guide is not None:
-                if cfg.blind_moves == "check" and self.mover_beside_blind_entry(guide):
-                    guide = self.hold_action(guide)
-                return guide, True, cfg.learn_guided
-        return (r if u < eps32 else argmax_first(row())), False, True
+                return self.shield(guide), True, cfg.learn_guided
+        return self.shield(r if u < eps32 else argmax_first(row())), False, True
+
+    def shield(self, a: int) -> int:
+        """`blind_moves: check` (hybrid): hold instead of a blind lane entry near a mover."""
+        cfg = self.cfg
+        if cfg.agent == "hybrid" and cfg.blind_moves == "check":
+            if self.mover_beside_blind_entry(a):
+                return self.hold_action(a)
+        return a
 
     def blind_lane_entry(self, a: int) -> tuple[int, int] | None:
         """The cell action `a` enters if no sensor covers it and it is on a mover's lane."""
@@ -455,11 +461,18 @@ class RefEnv:
         return (r, c) if inside and m.lanes[r][c] else None
 
     def mover_beside_blind_entry(self, a: int) -> bool:
-        """`check`: a mover stands on the blind cell `a` enters, or next to it."""
+        """`check`: a mover stands on the blind cell `a` enters, or next to it, and the robot's
+        own cell is not a lane cell with a mover beside it (there holding is no refuge)."""
         cell = self.blind_lane_entry(a)
         if cell is None:
             return False
-        return any(abs(mr - cell[0]) + abs(mc - cell[1]) <= 1 for mr, mc in self.mover_cells())
+        movers = self.mover_cells()
+
+        def beside(p: tuple[int, int]) -> bool:
+            return any(abs(mr - p[0]) + abs(mc - p[1]) <= 1 for mr, mc in movers)
+
+        exposed = self.map.lanes[self.cell[0]][self.cell[1]] and beside(self.cell)
+        return beside(cell) and not exposed
 
     def hold_action(self, a: int) -> int:
         """Wait; with in-place turns only (absolute6), the turn toward the cell `a` enters."""

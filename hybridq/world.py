@@ -654,6 +654,11 @@ class World:
             st.cell[envs], st.heading[envs], movers, self.frame_offset[envs]
         )
 
+    @property
+    def move_offset(self) -> torch.Tensor:
+        """int64 `[4 * A]` per (heading, action): the frame-cell offset of the move (0: none)."""
+        return self._move_offset
+
     def forget_cached_codes(self) -> None:
         """Drop the step's caches of the state's mover and sensor codes: call after writing
         `state` in place by other means (its tensors' version counters do not see numpy
