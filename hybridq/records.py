@@ -7,6 +7,8 @@ temporary file in the same folder and renamed into place.
 from __future__ import annotations
 
 import csv
+import errno
+import fcntl
 import hashlib
 import io
 import json
@@ -33,6 +35,7 @@ ROUTE_JSON = "route.json"  # one greedy evaluation episode, tick by tick (env 0)
 CHECKPOINT_FORMAT = 1
 TEMP_SUFFIX = ".tmp"
 TENSORBOARD_DIR = "tb"
+LOCK_FILE = ".lock"  # held (flock) by the process that trains in the folder; holds its PID
 # Everything train() writes into a run folder.
 RUN_RECORDS = (EPISODES_CSV, CURVES_CSV, TENSORBOARD_DIR, CHECKPOINT, EVAL_JSON, ROUTE_JSON)
 # What every checkpoint holds (older or foreign files lacking one are refused by load_checkpoint).
@@ -41,6 +44,86 @@ CHECKPOINT_KEYS = ("q_table", "encoder", "config", "fingerprint", "episodes_done
 
 class CheckpointError(RuntimeError):
     """A checkpoint that is missing, unreadable, or does not fit the run."""
+
+
+class RunFolderBusy(RuntimeError):
+    """Another live process holds the run folder's lock; the message names its PID."""
+
+
+class RunFolderUnwritable(RuntimeError):
+    """The run folder (or a file in it) cannot be created or written; one-line message."""
+
+
+def run_folder_of(path: str | Path) -> Path:
+    """The run folder that `path` names: the folder itself or its `q_table.pt`.
+
+    Raises `CheckpointError` for anything else (another file, a missing path), naming what
+    was expected, so `resume=RUN/eval.json` is not mistaken for a corrupt checkpoint.
+    """
+    path = Path(path)
+    if path.is_dir():
+        return path
+    if path.name == CHECKPOINT and path.is_file():
+        return path.parent
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such run folder or checkpoint file")
+    raise CheckpointError(
+        f"{path}: not a run folder or its {CHECKPOINT} (expected a folder holding "
+        f"{CHECKPOINT}, or the path of that file)"
+    )
+
+
+def write_error(exc: OSError, run_dir: Path) -> RunFolderUnwritable:
+    """`exc` (from writing into `run_dir`) as one line naming the path and the reason."""
+    run_dir = Path(run_dir)
+    where = f"{exc.filename}: " if exc.filename and Path(exc.filename) != run_dir else ""
+    reason = exc.strerror or type(exc).__name__
+    if exc.errno in (errno.EEXIST, errno.ENOTDIR):
+        reason += " (a file is in the way of the run folder)"
+    return RunFolderUnwritable(f"cannot write the run folder {run_dir}: {where}{reason}")
+
+
+_HELD_LOCKS: dict[Path, int] = {}  # resolved run folder -> open lock file descriptor
+
+
+def lock_run_folder(run_dir: Path) -> None:
+    """Take the exclusive lock of `run_dir` for this process (creating the folder), or raise
+    `RunFolderBusy` naming the PID that holds it. Re-entrant within one process.
+
+    `flock` on `run_dir/.lock`: the kernel drops it when the holder exits, even by SIGKILL, so a
+    killed run never leaves a stale lock; the file's content (the PID) is only for the message.
+    """
+    run_dir = Path(run_dir)
+    key = run_dir.resolve()
+    if key in _HELD_LOCKS:
+        return
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise write_error(exc, run_dir) from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise RunFolderBusy(
+            f"{run_dir}: run folder in use by another run (PID {holder}); wait for it to end "
+            "or choose another folder (hydra.run.dir=...)"
+        ) from None
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError:
+        pass  # a full disk: the lock holds all the same, only the PID is not recorded
+    _HELD_LOCKS[key] = fd
+
+
+def unlock_run_folder(run_dir: Path) -> None:
+    """Release the lock `lock_run_folder` took (no-op if this process does not hold it)."""
+    fd = _HELD_LOCKS.pop(Path(run_dir).resolve(), None)
+    if fd is not None:
+        os.close(fd)  # closing the only descriptor releases the flock
 
 
 def _current_umask() -> int:
@@ -142,11 +225,39 @@ def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
         raise CheckpointError(f"{path}: checkpoint's {key} is damaged") from None
 
 
+class _WriteErrorKeeper:
+    """A file's `write`/`flush` that remembers the first OSError: torch.save's zip writer turns
+    a failed write (a full disk) into a RuntimeError that no longer says why."""
+
+    def __init__(self, file: BinaryIO) -> None:
+        self.file = file
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self.file.write(data)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def flush(self) -> None:
+        self.file.flush()
+
+
 def save_checkpoint(path: Path, payload: dict) -> None:
-    """`torch.save` the payload (plus the format number) atomically, streamed to disk."""
+    """`torch.save` the payload (plus the format number) atomically, streamed to disk.
+
+    A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
+    """
     packed = {k: _pack(v) if k in SPARSE_KEYS else v for k, v in payload.items()}
     with atomic_open(path) as f:
-        torch.save({"format": CHECKPOINT_FORMAT, **packed}, f)
+        out = _WriteErrorKeeper(f)
+        try:
+            torch.save({"format": CHECKPOINT_FORMAT, **packed}, out)
+        except RuntimeError:
+            if out.error is not None:
+                raise out.error from None
+            raise
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -251,6 +362,11 @@ class EpisodeLog:
 
     def __init__(self, path: Path, keep_rows: int | None = None) -> None:
         self.path = Path(path)
+        if keep_rows and not self.path.exists():
+            _log.warning(
+                "%s is missing, but the checkpoint is at episode %d: the file restarts there "
+                "(the rows of episodes 0..%d are lost)", self.path, keep_rows, keep_rows - 1,
+            )  # fmt: skip
         if keep_rows is not None and self.path.exists():
             # Resuming: drop rows written after the checkpoint we continue from.
             # (a killed run may have left a partial last line: it is past keep_rows, so dropped)
@@ -286,6 +402,11 @@ class CurveLog:
     def __init__(self, path: Path, resume_at: int | None = None) -> None:
         self.path = Path(path)
         self._fields: list[str] | None = None
+        if resume_at and not self.path.exists():
+            _log.warning(
+                "%s is missing, but the checkpoint is at episode %d: the file restarts there",
+                self.path, resume_at,
+            )  # fmt: skip
         if resume_at is not None and self.path.exists():
             # Resuming: keep the header and the complete rows up to the checkpoint's episode.
             with self.path.open(newline="") as f:
