@@ -44,6 +44,17 @@ MOVER_AXES = ("h", "v")
 MOVER_DIRECTIONS = (1, -1)
 REGION_ACTIONS = ("up", "down", "left", "right", "turn_left", "turn_right")  # absolute6 names
 
+# Seeds: torch.manual_seed takes [-2**63, 2**64 - 1]; evaluation seeds its own stream with
+# seed + EVAL_SEED_OFFSET, so a training seed must leave room for that.
+TORCH_SEED_RANGE = (-(2**63), 2**64 - 1)
+EVAL_SEED_OFFSET = 1_000_003
+TRAIN_SEED_RANGE = (TORCH_SEED_RANGE[0], TORCH_SEED_RANGE[1] - EVAL_SEED_OFFSET)
+# What `objective` may name: the eval.json metrics main() can return to a sweeper.
+OBJECTIVES = (
+    "success_rate", "collision_rate", "timeout_rate", "mean_steps", "mean_return",
+    "optimality_ratio",
+)  # fmt: skip
+
 # eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
 EPS_START_DEFAULT = 1.0
 EPS_START_HYBRID_DYNAMIC = 0.8
@@ -184,6 +195,21 @@ def _in_range(key: str, value: Any, low: float, high: float, low_open: bool = Fa
         raise ConfigError(f"{key}: {value} is not allowed; must be in {bracket}{low}, {high}]")
 
 
+def check_seed(key: str, value: int, allowed: tuple[int, int] = TORCH_SEED_RANGE) -> None:
+    """Refuse a seed the random generators cannot take (instead of an overflow deep inside)."""
+    low, high = allowed
+    if not low <= int(value) <= high:
+        raise ConfigError(
+            f"{key}: {value} is not allowed; must be in [{low}, {high}] (the range "
+            "torch.manual_seed takes"
+            + (
+                f", less the evaluation seed offset {EVAL_SEED_OFFSET})"
+                if high < 2**64 - 1
+                else ")"
+            )
+        )
+
+
 def validate_env(env: Any, prefix: str = "env") -> None:
     """Check the enumerated and ranged values of an env config (mapping or dataclass)."""
     _choice(f"{prefix}.mover_phase", _get(env, "mover_phase"), MOVER_PHASES)
@@ -276,6 +302,9 @@ def validate(cfg: Any) -> None:
         )
     for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
         _at_least(key, _get(cfg, key), 1)
+    check_seed("seed", _get(cfg, "seed"), TRAIN_SEED_RANGE)
+    if _get(cfg, "objective") is not None:  # configs saved before the key existed lack it
+        _choice("objective", _get(cfg, "objective"), OBJECTIVES)
     if _get(cfg, "backend") is not None:  # configs saved before the key existed lack it
         _choice("backend", _get(cfg, "backend"), BACKENDS)
 
