@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import time
 from dataclasses import dataclass
 
 import torch
@@ -11,10 +13,79 @@ from hybridq.agents import Agent, make_agent
 from hybridq.config import resolved_eps_start
 from hybridq.encoding import StateEncoder
 from hybridq.envs import scenario_from_env_config
-from hybridq.qtable import QTable, check_table_fits
+from hybridq.qtable import (
+    GIB,
+    QTable,
+    TableTooLarge,
+    check_table_fits,
+    footprint_bytes,
+    physical_memory_bytes,
+)
 from hybridq.rewards import reward_table
 from hybridq.scenario import Scenario
-from hybridq.world import World
+from hybridq.world import PAD, World
+
+log = logging.getLogger("hybridq.components")
+
+# Peak bytes a world takes, measured (peak RSS of build + a few ticks) with ~15% margin: per
+# frame cell of every scenario (direction fields, baked sensing/mover tables and the temporaries
+# that bake them) and per env (state, per-env tables, tick buffers; more with each mover).
+BYTES_PER_FRAME_CELL = 1792
+BYTES_PER_ENV = 512
+BYTES_PER_ENV_MOVER = 192
+# Setup (planning, baking) above this many frame cells takes seconds: say so before it starts.
+LARGE_SETUP_CELLS = 250_000
+
+
+class RunTooLarge(TableTooLarge):
+    """The config's world (maps, envs) and Q-table would not fit in the available memory."""
+
+
+def available_memory_bytes() -> int:
+    """Memory the run may use: the kernel's MemAvailable (free + reclaimable), else half the
+    physical memory (no /proc/meminfo)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return physical_memory_bytes() // 2
+
+
+def world_bytes(scenarios: list[Scenario], num_envs: int) -> tuple[int, int]:
+    """Estimated peak bytes of a `World` over `scenarios`: (map tables, envs)."""
+    height = max(s.height for s in scenarios)
+    width = max(s.width for s in scenarios)
+    cells = len(scenarios) * (height + 2 * PAD) * (width + 2 * PAD)
+    movers = max((len(s.movers) for s in scenarios), default=0)
+    return cells * BYTES_PER_FRAME_CELL, num_envs * (BYTES_PER_ENV + BYTES_PER_ENV_MOVER * movers)
+
+
+def check_memory(scenarios: list[Scenario], num_envs: int, table_bytes: int = 0) -> None:
+    """Raise `RunTooLarge` (one line, with the breakdown) unless the world of `num_envs` envs
+    over `scenarios` plus `table_bytes` fits in `available_memory_bytes()`. Allocates nothing."""
+    maps, envs = world_bytes(scenarios, num_envs)
+    need, budget = maps + envs + table_bytes, available_memory_bytes()
+    if need <= budget:
+        return
+    biggest = max(scenarios, key=lambda s: s.height * s.width)
+    parts = [
+        f"{num_envs} envs {envs / GIB:.2f} GiB",
+        f"{len(scenarios)} map(s) up to {biggest.height}x{biggest.width} {maps / GIB:.2f} GiB",
+    ]
+    if table_bytes:
+        parts.append(f"Q-table {table_bytes / GIB:.2f} GiB")
+    advice = max(
+        (envs, "lower num_envs"),
+        (maps, "use a smaller map or fewer scenarios (env.scen_lines)"),
+        (table_bytes, "use fewer or smaller state features"),
+    )[1]  # what to cut: the largest part
+    raise RunTooLarge(
+        f"this run needs about {need / GIB:.2f} GiB ({', '.join(parts)}), over the "
+        f"{budget / GIB:.2f} GiB of memory available; {advice}"
+    )
 
 
 @dataclass
@@ -61,16 +132,22 @@ def build(
 ) -> Components:
     """Everything a training or evaluation run needs; the table is new unless given."""
     scenarios = scenario_from_env_config(cfg.env)
-    world = build_world(
-        cfg,
-        scenarios,
-        num_envs or cfg.num_envs,
-        cfg.seed if seed is None else seed,
-        mover_phase,
-    )
+    num_envs = num_envs or cfg.num_envs
+    check_memory(scenarios, num_envs)  # before planning and baking allocate anything
+    cells = sum(s.height * s.width for s in scenarios)
+    started = time.perf_counter()
+    if cells > LARGE_SETUP_CELLS:
+        log.info(
+            "planning and baking %d scenario(s), %s cells: large maps take a while "
+            "(roughly 1 s per 100,000 cells)...", len(scenarios), f"{cells:,}",
+        )  # fmt: skip
+    world = build_world(cfg, scenarios, num_envs, cfg.seed if seed is None else seed, mover_phase)
+    if cells > LARGE_SETUP_CELLS:
+        log.info("planned and baked in %.1f s", time.perf_counter() - started)
     encoder = build_encoder(cfg, world)
     if table is None:
         check_table_fits(encoder.num_states, world.num_actions)
+        check_memory(scenarios, num_envs, footprint_bytes(encoder.num_states, world.num_actions))
         table = QTable(encoder.num_states, world.num_actions)
     agent = make_agent(
         cfg.agent.name,
