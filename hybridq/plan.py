@@ -118,6 +118,13 @@ def load_for_planning(args: argparse.Namespace) -> Scenario:
     )
 
 
+def png_path(name: str) -> Path:
+    """The file `--png NAME` writes: NAME, with `.png` appended unless it already ends so
+    (matplotlib would otherwise pick the format from the suffix, or append .png silently)."""
+    path = Path(name)
+    return path if path.suffix.lower() == ".png" else path.with_name(path.name + ".png")
+
+
 def draw_png(scenario: Scenario, path: list[Cell], out: str) -> None:
     """Obstacles dark, the path as a line, S and G marked."""
     import matplotlib
@@ -139,7 +146,7 @@ def draw_png(scenario: Scenario, path: list[Cell], out: str) -> None:
     ax.set_xticks([])
     ax.set_yticks([])
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
+    fig.savefig(out, dpi=100, format="png")
     plt.close(fig)
 
 
@@ -155,8 +162,10 @@ def main(argv: list[str] | None = None) -> int:
             f"({args.connectivity}-connected)"
         )
         if args.png:
-            draw_png(scenario, path, args.png)
-            print(f"wrote {args.png}")
+            out = png_path(args.png)
+            draw_png(scenario, path, str(out))
+            added = "" if str(out) == args.png else " (.png added to the name given)"
+            print(f"wrote {out}{added}")
         else:
             print(scenario.render(path))
     except (ValueError, OSError) as exc:  # MapError and GoalUnreachable are ValueErrors

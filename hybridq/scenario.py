@@ -9,11 +9,14 @@ Coordinates are `(row, col)`, row 0 at the top; outside the grid counts as wall.
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+_log = logging.getLogger("hybridq.scenario")
 
 MAPS_DIR = Path(__file__).parent / "maps"
 MAX_MAP_BYTES = 4 * 1024 * 1024  # a 2000x2000 grid; larger files are refused before parsing
@@ -279,6 +282,11 @@ def parse_movingai_map(text: str, source: str = "<text>") -> np.ndarray:
     for key in ("type", "height", "width"):
         if key not in header:
             raise MapError(f"{source}: Moving AI header lacks '{key}'")
+    if header["type"].lower() != "octile":
+        _log.warning(
+            "%s: Moving AI map type %r: only 'octile' is known; read as an octile grid",
+            source, header["type"],
+        )  # fmt: skip
     try:
         height, width = int(header["height"]), int(header["width"])
     except ValueError:
@@ -448,6 +456,15 @@ def make_scenario(
     for k, mv in enumerate(built):
         if tuple(start) in mv.patrol_cells:
             raise MapError(f"{source}: mover {k} patrol covers the start cell {tuple(start)}")
+        # legal but doubtful: one warning line each
+        if tuple(goal) in mv.patrol_cells:
+            _log.warning(
+                "%s: mover %d patrol covers the goal %s: the goal is blocked while it is there",
+                source, k, tuple(goal),
+            )  # fmt: skip
+        same = [j for j in range(k) if built[j] == mv]
+        if same:
+            _log.warning("%s: mover %d is a duplicate of mover %d", source, k, same[0])
     regs = tuple(_build_region(dict(g), (h, w), source, k) for k, g in enumerate(regions))
     return Scenario(
         name=name,
