@@ -200,7 +200,10 @@ def _read_job(job_dir: Path, objective_fn) -> Job:
         job.num = int(job_dir.name)
     eval_path = job_dir / EVAL_JSON
     if not eval_path.is_file():
-        job.problem = f"no {EVAL_JSON} (failed, killed or still running)"
+        error = job_error(job_dir)
+        job.problem = (
+            f"failed: {error}" if error else f"no {EVAL_JSON} (failed, killed or still running)"
+        )
         return job
     try:
         job.result = json.loads(eval_path.read_text())
@@ -216,6 +219,21 @@ def _read_job(job_dir: Path, objective_fn) -> Job:
     except (KeyError, TypeError, ValueError):
         job.objective = None
     return job
+
+
+JOB_LOG = "train.log"  # Hydra's log of the job (hydra.job.name is train)
+_ERROR_MARK = "][ERROR] - "  # Hydra's log format: [time][logger][LEVEL] - message
+
+
+def job_error(job_dir: Path) -> str | None:
+    """The last error line the job logged (`hybridq.train` logs its `error:` line there)."""
+    path = job_dir / JOB_LOG
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    errors = [ln.split(_ERROR_MARK, 1)[1] for ln in lines if _ERROR_MARK in ln]
+    return errors[-1].strip() if errors else None
 
 
 def find_job_dirs(root: Path) -> list[Path]:
