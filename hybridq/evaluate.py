@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import signal
 import sys
 from pathlib import Path
 
@@ -17,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.components import build
-from hybridq.config import ConfigError, validate
+from hybridq.config import EVAL_SEED_OFFSET, ConfigError, check_seed, validate
 from hybridq.outcomes import COLLISION, SUCCESS, TIMEOUT
 from hybridq.planning import GoalUnreachable, optimal_steps, optimal_steps_batch
 from hybridq.qtable import QTable, TableTooLarge
@@ -26,13 +28,19 @@ from hybridq.records import (
     CheckpointError,
     check_checkpoint_fits,
     load_checkpoint,
+    run_folder_of,
     scenario_fingerprint,
+    write_error,
     write_json,
 )
 from hybridq.rewards import compute_rewards
 from hybridq.scenario import MapError, advance_mover
 
-EVAL_SEED_OFFSET = 1_000_003  # evaluation draws mover phases from its own stream
+# EVAL_SEED_OFFSET (hybridq.config): evaluation draws mover phases from its own stream
+# eval.json fields that describe the run the checkpoint came from (kept from the old eval.json
+# only when its labels match the checkpoint's: a checkpoint copied from another run gets its own)
+RUN_LABELS = ("agent", "env", "seed")
+TRAINING_FIELDS = ("train_seconds", "env_steps", "episodes")
 
 
 def evaluate(
@@ -157,6 +165,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+        check_seed("--seed", value)
+    except ValueError as exc:  # ConfigError is a ValueError
+        raise argparse.ArgumentTypeError(
+            str(exc) if isinstance(exc, ConfigError) else f"{text!r} is not an integer"
+        ) from None
+    return value
+
+
 def load_run(run_dir: Path) -> tuple[DictConfig, QTable]:
     """The config and Q-table of a run folder, checked against what the config builds now.
 
@@ -185,24 +204,46 @@ def load_run(run_dir: Path) -> tuple[DictConfig, QTable]:
     return cfg, table
 
 
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.evaluate",
         description="Greedy evaluation of a saved run; rewrites RUN_DIR/eval.json.",
     )
-    parser.add_argument("run_dir", type=Path, help="a run folder containing q_table.pt")
+    parser.add_argument(
+        "run_dir", type=Path, help="a run folder containing q_table.pt, or that file"
+    )
     parser.add_argument(
         "--episodes", type=_positive_int, default=None, help="greedy episodes (default: config)"
     )
-    parser.add_argument("--seed", type=int, default=None, help="mover-phase seed for evaluation")
+    parser.add_argument("--seed", type=_seed, default=None, help="mover-phase seed for evaluation")
     args = parser.parse_args(argv)
+    # SIGTERM (a scheduler) as Ctrl-C: one line, exit 143, eval.json left as it was
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        cfg, table = load_run(args.run_dir)
+        return _evaluate_run(args)
+    except KeyboardInterrupt as exc:
+        signum = exc.args[0] if exc.args and isinstance(exc.args[0], int) else signal.SIGINT
+        print(
+            f"interrupted ({signal.Signals(signum).name}); eval.json was not rewritten",
+            file=sys.stderr,
+        )
+        return 128 + signum
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _evaluate_run(args: argparse.Namespace) -> int:
+    try:
+        run_dir = run_folder_of(args.run_dir)
+        cfg, table = load_run(run_dir)
         result = evaluate(cfg, table, episodes=args.episodes, seed=args.seed)
     except (CheckpointError, MapError, ConfigError, GoalUnreachable, TableTooLarge) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    run_dir = args.run_dir if args.run_dir.is_dir() else args.run_dir.parent  # or a .pt file
     path = run_dir / EVAL_JSON
     try:
         previous = json.loads(path.read_text()) if path.exists() else {}
@@ -210,14 +251,23 @@ def main(argv: list[str] | None = None) -> int:
         previous = {}  # unreadable: rewritten whole below
     if not isinstance(previous, dict):
         previous = {}
+    labels = {"agent": cfg.agent.name, "env": cfg.env.name, "seed": int(cfg.seed)}
+    if any(k in previous and previous[k] != v for k, v in labels.items()):
+        # the old eval.json is of another run (the checkpoint was copied in): drop its fields
+        previous = {k: v for k, v in previous.items() if k not in TRAINING_FIELDS}
     keep = {k: v for k, v in previous.items() if k not in result}  # the training fields
-    write_json(path, {**keep, **result})
+    try:
+        write_json(path, {**keep, **result, **labels})
+    except OSError as exc:
+        err = write_error(exc, run_dir)
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(
         f"success {result['success_rate']:.1%}  collision {result['collision_rate']:.1%}  "
         f"timeout {result['timeout_rate']:.1%}  mean steps {result['mean_steps']}  "
         f"optimal {result['optimal_steps']}  ratio {result['optimality_ratio']}"
     )
-    print(f"wrote {path}")
+    print(f"wrote {shlex.quote(str(path))}")
     return 0
 
 
