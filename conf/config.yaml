@@ -9,24 +9,27 @@ defaults:
   - _self_               # this file's values (before experiment, so experiments can override them)
   - experiment: null     # conf/experiment/*.yaml (`# @package _global_`): last word on everything
 
-seed: 0                  # RNG seed: same seed, same results (SPEC 7)
-num_envs: 256            # envs stepped together as one batch
+seed: 0                  # RNG seed: same seed, same results (SPEC 7); in [-2**63, 2**64 - 1000004]
+num_envs: 256            # envs stepped together as one batch (at most agent.episodes: clamped)
 num_threads: 1           # torch.set_num_threads; > 1: the fused kernels run in parallel at num_envs >= 1024
 backend: fused           # training tick: fused (one compiled loop over envs, numba) | torch; same numbers
 device: cpu              # torch device; the tables are small, CPU is the target
 log_every: 100           # episodes between logging points (TensorBoard, q_delta)
 checkpoint_every: 1000   # episodes between checkpoints
 eval_episodes: 200       # greedy evaluation episodes after training
-resume: null             # a run folder to continue from (its checkpoint and config)
+resume: null             # a run folder (or its q_table.pt) to continue from, in that folder
 progress_bar: true       # tqdm bar on the terminal
 plots: true              # write plots/ (reward, steps, Q-change, epsilon, outcomes, route) at the end
-objective: success_rate  # the eval metric main() returns (for Hydra sweepers)
+objective: success_rate  # the eval metric main() returns (for Hydra sweepers): success_rate,
+                         # collision_rate, timeout_rate, mean_steps, mean_return, optimality_ratio
 
 hydra:
   run:
-    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}       # one run folder per single run
+    # one run folder per single run; microseconds: two runs started together get two folders
+    # (and a folder in use is locked: a second run on it is refused)
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}      # one folder per multirun...
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}   # one folder per multirun...
     subdir: ${hydra.job.num}                           # ...with one subfolder per job
   help:
     app_name: hybridq.train

@@ -21,9 +21,11 @@ Reliability (see the README's "When things go wrong"):
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -38,6 +40,7 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException, MissingConfigException, OverrideParseException
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 from tqdm import tqdm
@@ -58,25 +61,45 @@ from hybridq.records import (
     CheckpointError,
     CurveLog,
     EpisodeLog,
+    RunFolderBusy,
+    RunFolderUnwritable,
     TensorBoardLog,
     check_checkpoint_fits,
     clear_records,
     load_checkpoint,
+    lock_run_folder,
     remove_stale_temp_files,
+    run_folder_of,
     save_checkpoint,
     scenario_fingerprint,
+    unlock_run_folder,
+    write_error,
     write_json,
 )
 from hybridq.rewards import compute_rewards
 from hybridq.scenario import MapError
 
 log = logging.getLogger("hybridq.train")
-USER_ERRORS = (MapError, ConfigError, GoalUnreachable, CheckpointError, TableTooLarge)
+USER_ERRORS = (
+    MapError, ConfigError, GoalUnreachable, CheckpointError, TableTooLarge, RunFolderBusy,
+    RunFolderUnwritable,
+)  # fmt: skip
 EXIT_USER_ERROR = 2
+# errno values that mean "the run folder cannot take this write" (not a bug): reported in one
+# line; the checkpoint on disk is whole (atomic writes), so the run can be resumed from it
+WRITE_ERRNOS = {
+    errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.EFBIG,
+    errno.ENOTDIR, errno.EEXIST, errno.EISDIR, errno.ENOENT, errno.EIO,
+}  # fmt: skip
 EXIT_NON_FINITE = 3
 # What a resumed run must share with its checkpoint to continue it exactly (the other keys, e.g.
 # log_every, eval_episodes, progress_bar, num_threads, backend, may change on resume).
 RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
+
+
+class JobFailed(RuntimeError):
+    """A multirun job that stopped on an error (already printed and logged): raised instead of
+    exiting, so that Hydra records the failure and starts the next job."""
 
 
 class NonFiniteQ(FloatingPointError):
@@ -330,20 +353,80 @@ def _build(cfg: DictConfig) -> Components:
         raise GoalUnreachable(f"env {cfg.env.name} (map {cfg.env.map}): {exc}") from None
 
 
+def warn_edited_hydra_config(run_dir: Path, saved: dict) -> None:
+    """Warn if `run_dir/.hydra/config.yaml` no longer matches the checkpoint's config: a resume
+    continues with the checkpoint's config, so edits to that file have no effect."""
+    path = run_dir / ".hydra" / "config.yaml"
+    try:
+        recorded = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except Exception:  # absent or unreadable: nothing to compare (the checkpoint decides)
+        return
+    if not isinstance(recorded, dict):
+        return
+    try:  # the run used num_envs clamped to agent.episodes (see train)
+        recorded["num_envs"] = min(int(recorded["num_envs"]), int(recorded["agent"]["episodes"]))
+    except (KeyError, TypeError, ValueError):
+        pass
+    diffs = [d for key in RUN_IDENTITY for d in _diff(saved.get(key), recorded.get(key), key)]
+    if diffs:
+        log.warning(
+            "%s differs from the checkpoint's config (%s); the resumed run uses the checkpoint's "
+            "config: edits to that file are ignored", path,
+            "; ".join(d.replace(" here", " in the file") for d in diffs[:3]),
+        )  # fmt: skip
+
+
+def check_rising_epsilon(eps_start: float, eps_end: float) -> None:
+    """Warn (legal, but likely a slip) when epsilon would rise over training."""
+    if eps_end > eps_start:
+        log.warning(
+            "agent.eps_end=%g is above agent.eps_start=%g: exploration rises during training",
+            eps_end, eps_start,
+        )  # fmt: skip
+
+
 def train(cfg: DictConfig, run_dir: Path) -> dict:
     """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics.
 
-    With `cfg.resume` (a run folder), continue from its checkpoint; `cfg` must match the
-    checkpoint's config in `RUN_IDENTITY`. Raises one of `USER_ERRORS` for bad input before
-    anything is written to `run_dir`, `NonFiniteQ` if a Q-value becomes inf/NaN, and
+    With `cfg.resume` (a run folder or its `q_table.pt`), continue from its checkpoint; `cfg`
+    must match the checkpoint's config in `RUN_IDENTITY`. Raises one of `USER_ERRORS` for bad
+    input before anything is written to `run_dir` (`RunFolderBusy` if another process trains
+    there: the folder is locked for the whole run), `RunFolderUnwritable` if a write into it
+    fails (the last checkpoint stays whole), `NonFiniteQ` if a Q-value becomes inf/NaN, and
     `KeyboardInterrupt` (`Interrupted` after a clean stop with a checkpoint) on Ctrl-C.
     """
     validate(cfg)
-    ckpt = load_checkpoint(Path(cfg.resume)) if cfg.resume else None
+    if cfg.num_envs > cfg.agent.episodes:
+        # more envs than episodes would train on (and count only agent.episodes of) the
+        # episodes of every env; the run needs no more envs than episodes
+        log.warning(
+            "num_envs=%d is more than agent.episodes=%d needs; using num_envs=%d",
+            cfg.num_envs, cfg.agent.episodes, cfg.agent.episodes,
+        )  # fmt: skip
+        cfg.num_envs = int(cfg.agent.episodes)
+    ckpt = load_checkpoint(run_folder_of(cfg.resume)) if cfg.resume else None
+    if ckpt is not None:
+        warn_edited_hydra_config(run_folder_of(cfg.resume), ckpt["config"])
+    run_dir = Path(run_dir)
+    if run_dir.is_dir():  # (as from the CLI) lock now: a second run stops before building
+        lock_run_folder(run_dir)
+    try:
+        return _train_locked(cfg, run_dir, ckpt)
+    except OSError as exc:
+        if exc.errno not in WRITE_ERRNOS:
+            raise
+        raise write_error(exc, run_dir) from exc
+    finally:
+        unlock_run_folder(run_dir)
+
+
+def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
+    """`train` once the run folder is locked and the checkpoint (if resuming) is loaded."""
     torch.set_num_threads(int(cfg.num_threads))
     parts = _build(cfg)
     world, table = parts.world, parts.table
     a = cfg.agent
+    check_rising_epsilon(float(parts.eps_start), float(a.eps_end))
     total, B = int(a.episodes), world.num_envs
     fingerprint = scenario_fingerprint(parts.scenarios)
     loop = TrainLoop(cfg, parts)
@@ -352,7 +435,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     q_before = table.values.clone()
     q_diff = torch.empty_like(q_before)  # reused at every logging point
     if ckpt is not None:
-        where = Path(cfg.resume)
+        where = run_folder_of(cfg.resume)
         check_checkpoint_fits(ckpt, parts.encoder, fingerprint, world.num_actions, where)
         check_same_run(ckpt["config"], cfg, where)
         loop.load_state_dict(ckpt, where)
@@ -370,7 +453,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
 
     # Everything is validated and built: from here on the run folder gets records.
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    lock_run_folder(run_dir)  # creates the folder (if train() did not lock it already)
     for stale in remove_stale_temp_files(run_dir):
         log.info("removed %s (left by a killed checkpoint write)", stale.name)
     resuming = ckpt is not None
@@ -597,6 +680,8 @@ def _fail(exc: BaseException, code: int) -> None:
         if isinstance(handler, logging.FileHandler):
             handler.handle(record)
     print(f"error: {message}", file=sys.stderr)
+    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+        raise JobFailed(message)
     sys.exit(code)
 
 
@@ -609,12 +694,23 @@ def main(cfg: DictConfig) -> float:
         raise
 
 
+def resume_hint(run_dir: Path) -> str:
+    """The command that continues the run in `run_dir`, shell-quoted for pasting."""
+    return f"python -m hybridq.train {shlex.quote(f'resume={run_dir}')}"
+
+
 def _main(cfg: DictConfig) -> float:
-    run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         if cfg.resume:
+            run_dir = run_folder_of(cfg.resume)
+            cfg.resume = str(run_dir)
             cfg = resumed_config(cfg, HydraConfig.get().overrides.task)
         result = train(cfg, run_dir)
+    except RunFolderUnwritable as exc:
+        if (run_dir / CHECKPOINT).is_file():
+            exc = f"{exc}; its last checkpoint is intact: fix that, then {resume_hint(run_dir)}"
+        _fail(exc, EXIT_USER_ERROR)
     except USER_ERRORS as exc:
         _fail(exc, EXIT_USER_ERROR)
     except NonFiniteQ as exc:
@@ -622,7 +718,7 @@ def _main(cfg: DictConfig) -> float:
     except KeyboardInterrupt as exc:
         signum = getattr(exc, "signum", signal.SIGINT)
         if (run_dir / CHECKPOINT).is_file():
-            hint = f"resume with: python -m hybridq.train resume={run_dir}"
+            hint = f"resume with: {resume_hint(run_dir)}"
         else:
             hint = "no checkpoint was written yet; start the run again"
         print(f"interrupted ({signal.Signals(signum).name}); {hint}", file=sys.stderr)
@@ -657,25 +753,93 @@ def hydra_error_line(exc: BaseException) -> str:
     return line
 
 
+def _raise_interrupted(signum: int, frame: object) -> None:
+    raise Interrupted(signum)
+
+
+def _override_value(argv: Sequence[str], key: str) -> str | None:
+    values = [a.split("=", 1)[1] for a in argv if a.startswith(f"{key}=")]
+    return values[-1] if values else None
+
+
+def _hydra_quoted(text: str) -> str:
+    """`text` as a quoted Hydra override value (spaces, commas, brackets stay literal)."""
+    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def prepare_argv(argv: list[str]) -> list[str]:
+    """The command line Hydra gets, and the run folder taken before Hydra writes into it.
+
+    `resume=RUN` without `hydra.run.dir`: the run's own folder becomes the Hydra run folder (so
+    the log goes to RUN/train.log and no new outputs/DATE/TIME/ appears) and `.hydra/` is not
+    rewritten (it keeps the config the run was started with). A single run with a fixed
+    `hydra.run.dir` locks that folder here, before Hydra rewrites its `.hydra/` and log: a
+    second run on a busy folder is refused before touching it. Raises the errors of
+    `lock_run_folder` (`RunFolderBusy`, `RunFolderUnwritable`).
+    """
+    if any(a.startswith("-") for a in argv):  # -m, --help, --cfg ...: Hydra decides
+        return argv
+    run_dir, resume = _override_value(argv, "hydra.run.dir"), _override_value(argv, "resume")
+    if resume and run_dir is None:
+        try:
+            folder = run_folder_of(resume)
+        except CheckpointError:
+            return argv  # train() reports it
+        argv = [*argv, f"hydra.run.dir={_hydra_quoted(str(folder))}", "hydra.output_subdir=null"]
+        run_dir = str(folder)
+    if run_dir is not None and "${" not in run_dir and not run_dir.startswith(("'", '"')):
+        lock_run_folder(Path(run_dir))
+    return argv
+
+
 def cli() -> None:
     """`python -m hybridq.train`: `main()`, with Hydra's composition errors (unknown config group
     option, wrong override key or type, bad override syntax) as one `error:` line and exit 2.
 
     Hydra prints such errors over several lines; with `HYDRA_FULL_ERROR=1` it raises them
     instead, which is what this sets (unless the user set it: then Hydra's full report stays).
-    Errors raised after the task started (bugs) keep their traceback.
+    A run folder Hydra cannot create or write (read-only, a file in the way, /proc) is one
+    `error:` line and exit 2 too; SIGTERM during startup or evaluation one `interrupted` line and
+    exit 143. Errors raised after the task started (bugs) keep their traceback.
     """
+    logging.raiseExceptions = False  # a log line an unwritable folder refuses: no traceback
+    signal.signal(signal.SIGTERM, _raise_interrupted)  # training installs its own handler
+    try:
+        sys.argv[1:] = prepare_argv(sys.argv[1:])
+    except (RunFolderBusy, RunFolderUnwritable) as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        sys.exit(EXIT_USER_ERROR)
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
         main()
         return
     os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
         main()
+    except JobFailed as exc:  # the sweeper re-raises the first failed job after all jobs ran
+        print(
+            f"error: multirun: at least one job failed (first: {exc}); the other jobs ran: "
+            "python -m hybridq.sweep MULTIRUN_DIR lists them",
+            file=sys.stderr,
+        )
+        sys.exit(EXIT_USER_ERROR)
     except (HydraException, OmegaConfBaseException) as exc:
         if getattr(exc, "raised_in_task", False):
             raise
         print(f"error: {hydra_error_line(exc)}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
+    except (OSError, ValueError) as exc:
+        # Hydra creating the run folder, its log file (logging wraps that OSError in a
+        # ValueError) or .hydra/: the folder cannot be written
+        cause = exc if isinstance(exc, OSError) else exc.__cause__
+        if getattr(exc, "raised_in_task", False) or not isinstance(cause, OSError):
+            raise
+        where = cause.filename or "the run folder"
+        print(f"error: cannot write the run folder: {where}: {cause.strerror}", file=sys.stderr)
+        sys.exit(EXIT_USER_ERROR)
+    except KeyboardInterrupt as exc:  # before the task started: nothing was written
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"interrupted ({signal.Signals(signum).name}) during startup", file=sys.stderr)
+        sys.exit(128 + signum)
     finally:
         os.environ.pop("HYDRA_FULL_ERROR", None)
 

@@ -271,8 +271,9 @@ def test_default_composition_on_stub_conf(stub_conf):
 def test_hydra_run_and_sweep_dirs(stub_conf):
     cfg = _compose(config_dir=stub_conf, return_hydra_config=True)
     hydra = OmegaConf.to_container(cfg.hydra, resolve=False)
-    assert hydra["run"]["dir"] == "outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}"
-    assert hydra["sweep"]["dir"] == "multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}"
+    # sub-second folder names: two runs started in the same second do not share a folder
+    assert hydra["run"]["dir"] == "outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}"
+    assert hydra["sweep"]["dir"] == "multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}"
     assert hydra["sweep"]["subdir"] == "${hydra.job.num}"
     assert hydra["job"]["chdir"] is False
 
