@@ -17,6 +17,10 @@ Reliability (see the README's "When things go wrong"):
   periodic checkpoint.
 - A Q-value that becomes inf or NaN stops training (exit 3) with the state, action, tick and
   episode where it happened; the last checkpoint (all finite) is kept.
+- The run folder is locked (`records.lock_run_folder`) for the whole run, resume included: a
+  second run on it is refused at once. A write into it that fails (read-only, full disk, a file
+  in the way) is one `error:` line, exit 2, with the resume command when a checkpoint exists.
+- In a multirun a failed job raises `JobFailed` instead of exiting, so the next jobs still run.
 """
 
 from __future__ import annotations

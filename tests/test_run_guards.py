@@ -562,3 +562,18 @@ def test_sigterm_during_startup_and_evaluation_is_one_line_exit_143(tmp_path):
         err.strip() == f"interrupted (SIGTERM); resume with: python -m hybridq.train 'resume={run}'"
     )
     assert not (run / "eval.json").exists() and load_checkpoint(run)["episodes_done"] == 200
+
+
+def test_sigterm_during_evaluate_cli_leaves_eval_json(tmp_path, tiny_run, monkeypatch, capsys):
+    run = copy_run(tiny_run, tmp_path / "run")
+    before = (run / "eval.json").read_bytes()
+
+    def terminated(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)  # the handler main() installed raises here
+        raise AssertionError("SIGTERM did not interrupt")
+
+    monkeypatch.setattr(evaluate_module, "evaluate", terminated)
+    assert evaluate_module.main([str(run)]) == 128 + signal.SIGTERM
+    assert capsys.readouterr().err == "interrupted (SIGTERM); eval.json was not rewritten\n"
+    assert (run / "eval.json").read_bytes() == before
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # restored
