@@ -282,13 +282,9 @@ def test_write_failure_mid_run_keeps_the_last_checkpoint_and_resumes_exactly(
 
 @pytest.mark.slow
 def test_cli_unwritable_run_folders_are_one_line_exit_2(tmp_path):
-    a_file = tmp_path / "a-file"
-    a_file.write_text("x")
     cases = {
-        "dev-null": "/dev/null",
-        "a-file": str(a_file),
-        "under-a-file": str(a_file / "run"),
-        "proc": "/proc/hybridq-test",
+        "dev-null": "/dev/null",  # refused when the CLI takes the folder's lock
+        "proc": "/proc/hybridq-test/${now:%H}",  # an interpolation: Hydra's own mkdir fails
     }
     procs = {
         name: python("-m", "hybridq.train", *TINY, f"hydra.run.dir={d}", cwd=tmp_path)
@@ -317,11 +313,24 @@ def test_cli_unwritable_run_folders_are_one_line_exit_2(tmp_path):
         assert proc.returncode == 2, (name, err)
         lines[name] = one_error_line(err)
         assert "cannot write the run folder" in lines[name], (name, lines[name])
-    assert a_file.read_text() == "x"
     full_line = lines["full"]
     assert "No space left on device" in full_line
     assert f"python -m hybridq.train 'resume={full}'" in full_line  # shell-quoted
     assert load_checkpoint(full)["episodes_done"] >= 100
+
+
+def test_run_folders_that_cannot_be_created_are_refused_before_hydra(tmp_path):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    for folder, reason in (
+        (a_file, "File exists (a file is in the way of the run folder)"),
+        (a_file / "run", "Not a directory (a file is in the way of the run folder)"),
+        (Path("/proc/hybridq-test"), "No such file or directory"),
+    ):
+        with pytest.raises(RunFolderUnwritable, match="cannot write the run folder ") as err:
+            train_module.prepare_argv([*TINY, f"hydra.run.dir={folder}"])
+        assert str(err.value).endswith(reason)
+    assert a_file.read_text() == "x"
 
 
 def _unshare_works() -> bool:
@@ -577,3 +586,22 @@ def test_sigterm_during_evaluate_cli_leaves_eval_json(tmp_path, tiny_run, monkey
     assert capsys.readouterr().err == "interrupted (SIGTERM); eval.json was not rewritten\n"
     assert (run / "eval.json").read_bytes() == before
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # restored
+
+
+def test_evaluate_into_an_unwritable_run_folder_is_one_line(
+    tmp_path, tiny_run, monkeypatch, capsys
+):
+    run = copy_run(tiny_run, tmp_path / "run")
+    before = (run / "eval.json").read_bytes()
+
+    def read_only(path, obj):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+
+    monkeypatch.setattr(evaluate_module, "write_json", read_only)
+    assert evaluate_module.main([str(run), "--episodes", "2"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert (
+        line
+        == f"error: cannot write the run folder {run}: {run / 'eval.json'}: Read-only file system"
+    )
+    assert (run / "eval.json").read_bytes() == before
