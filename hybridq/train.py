@@ -29,6 +29,7 @@ import errno
 import logging
 import math
 import os
+import re
 import shlex
 import signal
 import sys
@@ -699,8 +700,11 @@ def main(cfg: DictConfig) -> float:
 
 
 def resume_hint(run_dir: Path) -> str:
-    """The command that continues the run in `run_dir`, shell-quoted for pasting."""
-    return f"python -m hybridq.train {shlex.quote(f'resume={run_dir}')}"
+    """The command that continues the run in `run_dir`, quoted for the shell and, where the
+    path holds characters of Hydra's override grammar (quotes, commas, brackets ...), for Hydra."""
+    path = str(run_dir)
+    value = path if re.fullmatch(r"[\w./+@%:~ -]*", path) else _hydra_quoted(path)
+    return f"python -m hybridq.train {shlex.quote(f'resume={value}')}"
 
 
 def _main(cfg: DictConfig) -> float:
@@ -762,8 +766,18 @@ def _raise_interrupted(signum: int, frame: object) -> None:
 
 
 def _override_value(argv: Sequence[str], key: str) -> str | None:
-    values = [a.split("=", 1)[1] for a in argv if a.startswith(f"{key}=")]
-    return values[-1] if values else None
+    """The value the command line gives `key`, as Hydra parses it (quotes removed); None if
+    absent or not a plain string."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    values = [a for a in argv if a.startswith(f"{key}=")]
+    if not values:
+        return None
+    try:
+        value = OverridesParser.create().parse_override(values[-1]).value()
+    except Exception:  # bad syntax: Hydra reports it when it composes
+        return None
+    return value if isinstance(value, str) else None
 
 
 def _hydra_quoted(text: str) -> str:
@@ -791,7 +805,7 @@ def prepare_argv(argv: list[str]) -> list[str]:
             return argv  # train() reports it
         argv = [*argv, f"hydra.run.dir={_hydra_quoted(str(folder))}", "hydra.output_subdir=null"]
         run_dir = str(folder)
-    if run_dir is not None and "${" not in run_dir and not run_dir.startswith(("'", '"')):
+    if run_dir is not None and "${" not in run_dir:
         lock_run_folder(Path(run_dir))
     return argv
 

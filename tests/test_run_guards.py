@@ -416,9 +416,19 @@ def test_cli_resume_logs_into_the_run_and_warns_about_edits(tmp_path):
     assert not (tmp_path / "outputs").exists()
 
 
-def test_resume_hint_is_shell_quoted():
-    hint = train_module.resume_hint(Path("out/a b/it's"))
-    assert hint == "python -m hybridq.train 'resume=out/a b/it'\"'\"'s'"
+@pytest.mark.parametrize("folder", ["outputs/2026-12-16/10-00-00-123456", "a b", "it's, [odd] $x"])
+def test_resume_hint_pastes_back_to_the_same_folder(folder):
+    import shlex
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    hint = train_module.resume_hint(Path(folder))
+    words = shlex.split(hint)  # what the shell passes on
+    assert words[:3] == ["python", "-m", "hybridq.train"] and len(words) == 4
+    override = OverridesParser.create().parse_override(words[3])  # what Hydra makes of it
+    assert override.key_or_group == "resume" and override.value() == folder
+    if folder.startswith("outputs"):
+        assert hint == f"python -m hybridq.train resume={folder}"  # plain paths stay plain
 
 
 # ------------------------------------------------------------------------------------------------
