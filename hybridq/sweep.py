@@ -9,8 +9,9 @@ parameters other than `seed`, and writes into `--out` (default: the multirun fol
   optimality_ratio, train_seconds and of the sweep objective (what `hybridq.train.main` returns),
   the number of seeds that finished, and which row is the best;
 - `sweep.md`: the same as a Markdown table, the best setting (highest success rate, then fewest
-  mean steps), and the jobs that failed (no `eval.json`) or never started (combinations of the
-  basic sweeper's grid in `multirun.yaml` without a job folder);
+  mean steps), and the jobs that failed (no `eval.json`; with the error their `train.log` holds)
+  or never started (combinations of the basic sweeper's grid in `multirun.yaml` without a job
+  folder);
 - `sweep.png`: the objective (mean +- std over seeds) against each swept parameter, one line per
   combination of the other swept parameters.
 
