@@ -6,7 +6,6 @@ import logging
 import time
 from dataclasses import dataclass
 
-import torch
 from omegaconf import DictConfig
 
 from hybridq.agents import Agent, make_agent
@@ -21,7 +20,7 @@ from hybridq.qtable import (
     footprint_bytes,
     physical_memory_bytes,
 )
-from hybridq.rewards import reward_table
+from hybridq.rewards import Rewards, build_rewards
 from hybridq.scenario import Scenario
 from hybridq.world import PAD, World
 
@@ -95,7 +94,7 @@ class Components:
     encoder: StateEncoder
     table: QTable
     agent: Agent
-    rewards: torch.Tensor  # [S, 4] per scenario: step, collision, goal, guided
+    rewards: Rewards  # the reward scheme baked for these scenarios
     eps_start: float
 
 
@@ -157,9 +156,12 @@ def build(
         danger_threshold=cfg.agent.danger_threshold,
         danger_source=cfg.agent.get("danger_source", "any"),
         learn_guided=cfg.agent.learn_guided,
+        blind_moves=cfg.agent.get("blind_moves", "take"),
     )
     shapes = [(s.height, s.width, s.occupied) for s in scenarios]
-    rewards = reward_table(cfg.agent.reward, shapes)
+    rewards = build_rewards(
+        cfg.agent.reward, shapes, world.max_steps.tolist(), world.goal_distance, cfg.agent.gamma
+    )
     has_movers = any(s.movers for s in scenarios)
     eps_start = resolved_eps_start(cfg.agent, has_movers)
     return Components(scenarios, world, encoder, table, agent, rewards, eps_start)
