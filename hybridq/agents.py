@@ -24,6 +24,10 @@ AGENTS = ("q", "hybrid", "regions")
 # let the table decide, avoid it (the move of least lane-safe cost to go instead), or avoid it
 # and, where none is left, check the cell first (hold while a mover is at or beside it).
 BLIND_MOVES = ("take", "table", "avoid", "check")
+# hybrid: which readings send a tick to the table: any (the report), movers (readings the static
+# map does not explain), threats (movers; for a guided step ahead, only those that can reach
+# its cell this tick)
+DANGER_SOURCES = ("any", "movers", "threats")
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])
@@ -59,8 +63,10 @@ class Agent:
         self.encoder = encoder
         self.table = table
         self.danger_threshold = int(danger_threshold)
-        if danger_source not in ("any", "movers"):
-            raise ValueError(f"danger_source must be 'any' or 'movers', not {danger_source!r}")
+        if danger_source not in DANGER_SOURCES:
+            raise ValueError(
+                f"danger_source must be one of {DANGER_SOURCES}, not {danger_source!r}"
+            )
         self.danger_source = danger_source
         self.learn_guided = bool(learn_guided)
         if blind_moves not in BLIND_MOVES:
@@ -136,14 +142,31 @@ class HybridAgent(Agent):
         # `check`: per (heading, action), whether the action moves into a cell no sensor covers
         # (1) and the action that holds instead while a mover is at or beside that cell
         self._blind_move, self._hold_action = _blind_move_tables(world)
-        self._guide_key = t * 64 + _pack3(world.static_sensors)
-        code = torch.arange(64).repeat_interleave(5 * 64)  # index = value + 320 * code
-        value = torch.arange(5 * 64).repeat(64)
+        # key value = (lane bits * 5 + t) * 64 + static code; lane bits (`threats`): where a
+        # mover seen by a ray could enter the cell ahead this tick (_threat_bits)
+        lanes = _threat_bits(world, heading) if self.danger_source == "threats" else 0 * t
+        self._guide_key = (lanes * 5 + t) * 64 + _pack3(world.static_sensors)
+        self._guide_mul = span = 16 * 5 * 64  # index = value + span * sensor code
+        code = torch.arange(64).repeat_interleave(span)
+        value = torch.arange(span).repeat(64)
         readings, static = _unpack3(code), _unpack3(value % 64)
-        if self.danger_source == "movers":
+        guided_action = value // 64 % 5 - 1
+        if self.danger_source in ("movers", "threats"):
             readings = torch.where(readings > static, readings, 0)
         danger = readings.amax(1) >= self.danger_threshold
-        self._guide_lut = torch.where(~danger & (value >= 64), value // 64 - 1, -1)
+        if self.danger_source == "threats" and world.actions == "relative5":
+            # a guided step ahead is in danger only where a seen mover can enter its cell this
+            # tick: on it while it may step toward the robot, one beyond on a lane along the
+            # heading, or beside it on a lane across the heading
+            bits = value // (5 * 64)
+            threat = (
+                ((readings[:, 0] == 3) & (bits & 1 > 0))
+                | ((readings[:, 0] == 2) & (bits & 2 > 0))
+                | ((readings[:, 1] == 3) & (bits & 4 > 0))
+                | ((readings[:, 2] == 3) & (bits & 8 > 0))
+            )
+            danger = torch.where(guided_action == 0, threat, danger)
+        self._guide_lut = torch.where(~danger & (guided_action >= 0), guided_action, -1)
 
     def _guard_blind_moves(
         self, world: World, t: torch.Tensor, toward: torch.Tensor, heading: torch.Tensor
@@ -233,7 +256,7 @@ class HybridAgent(Agent):
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
         key, code, _ = self.world.obs_codes(obs)
-        value = self._guide_key.index_select(0, key).add_(code, alpha=320)
+        value = self._guide_key.index_select(0, key).add_(code, alpha=self._guide_mul)
         guide = self._guide_lut.index_select(0, value)
         guided = guide >= 0
         actions = torch.where(guided, guide, greedy)
@@ -285,6 +308,30 @@ class RegionsAgent(Agent):
         actions = torch.where(guided, region, greedy)
         # Algorithm 2 observes the real reward on region ticks too.
         return Decision(actions, guided, torch.ones_like(guided), torch.zeros_like(guided))
+
+
+def _threat_bits(world: World, heading: torch.Tensor) -> torch.Tensor:
+    """Per key (frame cell, heading), 4 bits: where a mover that a ray sees could enter the
+    cell ahead (X) this tick, by the lanes' axes: 1 on X itself, on a lane along the heading
+    (it may step toward the robot; a one-cell patrol counts as both axes); 2 one beyond X, on a
+    lane along the heading; 4 and 8 beside X (the forward-left and forward-right diagonal
+    cells), on a lane across the heading."""
+    axes = world.lane_axes
+    size = axes.numel()
+    step = torch.tensor([dr * world.frame_width + dc for dr, dc in HEADING_DELTAS])
+    at = torch.arange(heading.numel()) // 4
+    ahead = at + step[heading]
+    along = torch.where(heading % 2 == 0, 1, 2)  # east/west: a horizontal lane runs along
+
+    def lane(cell: torch.Tensor, bit: torch.Tensor) -> torch.Tensor:
+        return (axes[cell.clamp(0, size - 1)] & bit) > 0
+
+    return (
+        lane(ahead, along).long()
+        | lane(ahead + step[heading], along).long() * 2
+        | lane(ahead + step[(heading + 1) % 4], 3 - along).long() * 4
+        | lane(ahead + step[(heading + 3) % 4], 3 - along).long() * 8
+    )
 
 
 def _blind_move_tables(world: World) -> tuple[torch.Tensor, torch.Tensor]:

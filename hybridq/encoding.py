@@ -26,6 +26,7 @@ FEATURES: tuple[str, ...] = (
     "goal_direction",
     "progress",
     "path_heading",
+    "lane_ahead",
 )
 SENSOR_FEATURES: tuple[str, ...] = ("sensors", "prev_sensors")
 
@@ -34,6 +35,9 @@ NUM_SENSORS = 3  # forward, forward-left, forward-right (SPEC 3)
 SENSOR_LEVELS = 4  # a reading is 0..3
 SENSOR_CODES = SENSOR_LEVELS**NUM_SENSORS  # 64
 NUM_GOAL_DIRECTIONS = 8
+# lane_ahead: the cell ahead is on no mover lane (0), on a lane crossing the heading (1), or on
+# one along it (2)
+LANE_RELATIONS = 3
 DEFAULT_PROGRESS_BINS = 4
 
 _INT64_MAX = 2**63 - 1
@@ -54,6 +58,7 @@ def feature_radices(
         "goal_direction": NUM_GOAL_DIRECTIONS,
         "progress": int(progress_bins),
         "path_heading": NUM_HEADINGS,
+        "lane_ahead": LANE_RELATIONS,
     }
 
 

@@ -440,7 +440,7 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
     none = torch.zeros(0, dtype=torch.int64)
     blind_move = hold_action = none
     if type(agent) is HybridAgent:
-        guide_key, guide_mul, guide_lut = agent._guide_key, 320, agent._guide_lut
+        guide_key, guide_mul, guide_lut = agent._guide_key, agent._guide_mul, agent._guide_lut
         if agent.blind_moves == "check":
             blind_move, hold_action = agent._blind_move, agent._hold_action
         learn_guided, reward_guided = agent.learn_guided, True

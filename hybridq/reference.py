@@ -154,9 +154,12 @@ class RefMap:
         # Mover lanes (patrol cells) and, for `blind_moves: avoid`, the lane-safe cost to go
         # per (cell, heading): planning.lane_safe, common ground like the direction field.
         self.lanes = [[False] * self.w for _ in range(self.h)]
+        self.lane_axes = [[""] * self.w for _ in range(self.h)]  # "h", "v" or "hv"
         for mv in scenario.movers:
             for lr, lc in mv.patrol_cells:
                 self.lanes[lr][lc] = True
+                axes = "hv" if mv.lo == mv.hi else mv.axis  # a mover that never moves: both
+                self.lane_axes[lr][lc] = "".join(sorted(set(self.lane_axes[lr][lc] + axes)))
         self.lane_cost: dict = {}
         if scenario.movers and cfg.blind_moves in ("avoid", "check"):
             n = cfg.num_actions
@@ -272,6 +275,7 @@ class RefEnv:
             "goal_direction": 8,
             "progress": cfg.progress_bins,
             "path_heading": 4,
+            "lane_ahead": 3,
         }
         for f in cfg.features:
             if f not in radix:
@@ -401,6 +405,13 @@ class RefEnv:
             return m.goal_direction(r, c)
         if name == "progress":
             return m.progress[r][c]
+        if name == "lane_ahead":  # the cell ahead: on no lane 0, a crossing lane 1, along 2
+            ar, ac = r + STEP[self.heading][0], c + STEP[self.heading][1]
+            if not (0 <= ar < m.h and 0 <= ac < m.w):
+                return 0
+            axes = m.lane_axes[ar][ac]
+            along = "h" if self.heading % 2 == 0 else "v"
+            return 2 if along in axes else 1 if axes else 0
         # path_heading: the wanted heading relative to the robot (0 ahead, 1 left, 2 behind,
         # 3 right), 0 where the field has none
         w = m.wanted[r][c]
@@ -430,7 +441,7 @@ class RefEnv:
                 return region, True, True  # region ticks learn too (Algorithm 2)
         elif cfg.agent == "hybrid":
             readings = self.sensors
-            if cfg.danger_source == "movers":
+            if cfg.danger_source in ("movers", "threats"):
                 # only readings the static map does not explain: a mover is the first thing hit
                 static = self.sense(self.cell, self.heading, ())
                 readings = tuple(s if s > t else 0 for s, t in zip(readings, static, strict=True))
@@ -438,9 +449,34 @@ class RefEnv:
             guide = toward_action(cfg.actions, self.heading, wanted) if wanted >= 0 else None
             if self.map.movers and cfg.blind_moves != "take":
                 guide = self.guard_blind_move(guide)
-            if max(readings) < cfg.danger_threshold and guide is not None:
+            danger = max(readings) >= cfg.danger_threshold
+            if cfg.danger_source == "threats" and cfg.actions == "relative5" and guide == 0:
+                danger = self.step_ahead_threatened(readings)
+            if not danger and guide is not None:
                 return self.shield(guide), True, cfg.learn_guided
         return self.shield(r if u < eps32 else argmax_first(row())), False, True
+
+    def step_ahead_threatened(self, readings: tuple[int, int, int]) -> bool:
+        """`danger_source: threats`: a mover that a ray sees can enter the cell ahead X this
+        tick: on X, on a lane along the heading (or a mover that never moves); one beyond X on
+        a lane along the heading; or beside X on a lane across the heading."""
+        m = self.map
+        (r, c), h = self.cell, self.heading
+        f, left, right = STEP[h], STEP[(h + 1) % 4], STEP[(h + 3) % 4]
+        along = "h" if h % 2 == 0 else "v"
+        across = "v" if along == "h" else "h"
+
+        def lane(dr: int, dc: int, axis: str) -> bool:
+            rr, cc = r + dr, c + dc
+            return 0 <= rr < m.h and 0 <= cc < m.w and axis in m.lane_axes[rr][cc]
+
+        x = (f[0], f[1])
+        return (
+            (readings[0] == 3 and lane(*x, along))
+            or (readings[0] == 2 and lane(2 * f[0], 2 * f[1], along))
+            or (readings[1] == 3 and lane(x[0] + left[0], x[1] + left[1], across))
+            or (readings[2] == 3 and lane(x[0] + right[0], x[1] + right[1], across))
+        )
 
     def shield(self, a: int) -> int:
         """`blind_moves: check` (hybrid): hold instead of a blind lane entry near a mover."""

@@ -129,11 +129,12 @@ def action_tables(actions: str, turn_moves: bool = True) -> tuple[np.ndarray, np
 
 
 def _patrol_mask(scenario: Scenario) -> np.ndarray:
-    """bool `[H, W]`: the cells of the scenario's mover patrols."""
-    mask = np.zeros(scenario.shape, dtype=bool)
+    """int64 `[H, W]`: the cells of the scenario's mover patrols, bit 0 for a horizontal
+    mover's, bit 1 for a vertical mover's (both for a mover that never moves)."""
+    mask = np.zeros(scenario.shape, dtype=np.int64)
     for mv in scenario.movers:
-        for r, c in mv.patrol_cells:
-            mask[r, c] = True
+        for r, c in mv.patrol_cells:  # a one-cell patrol blocks both ways: both bits
+            mask[r, c] |= 3 if mv.lo == mv.hi else 1 if mv.axis == "h" else 2
     return mask
 
 
@@ -247,6 +248,7 @@ class World:
         step_offset = np.array([dr * Wf + dc for dr, dc in HEADING_DELTAS] + [0])
         self._new_heading = torch.as_tensor(new_heading.reshape(-1))
         self._move_offset = torch.as_tensor(step_offset[move].reshape(-1))
+        self._heading_offset = torch.as_tensor(step_offset[:4])  # one cell ahead, per heading
 
         # Sensor rays: [4 headings, 3 sensors x 3 distances] frame offsets.
         rays = np.zeros((4, 9), dtype=np.int64)
@@ -276,7 +278,10 @@ class World:
         self.wanted_heading = self.frame([f.heading(free_space) for f in self.fields], fill=-1)
         # Cells a mover can occupy (its patrol), per scenario: where a move the sensors do not
         # cover (a turn, a step back) may meet a mover.
-        self.mover_lanes = self.frame([_patrol_mask(s) for s in self.scenarios], fill=False)
+        self.mover_lanes = self.frame([_patrol_mask(s) > 0 for s in self.scenarios], fill=False)
+        # ... and their axes: bit 0 a horizontal lane, bit 1 a vertical one (the lane_ahead
+        # feature: does the cell ahead lie on a lane crossing the heading, or along it?)
+        self.lane_axes = self.frame([_patrol_mask(s) for s in self.scenarios], fill=0)
         # BFS steps to the goal (4-connected: the optimal steps on a static map, SPEC 4), float32
         # for the shaped rewards' potential; 0 on obstacles and cells cut off from the goal.
         self.goal_distance = self.frame(
@@ -803,6 +808,7 @@ class World:
             "goal_direction": 8,
             "progress": self.progress_bins,
             "path_heading": 4,
+            "lane_ahead": 3,
         }
 
     def features(self, obs: Observation, names: Sequence[str]) -> dict[str, torch.Tensor]:
@@ -832,6 +838,11 @@ class World:
             elif name == "path_heading":
                 wanted = self.wanted_heading[at].long()
                 out[name] = torch.where(wanted >= 0, (wanted - obs.heading) % 4, 0)
+            elif name == "lane_ahead":
+                ahead = at + self._heading_offset[obs.heading]
+                axes = self.lane_axes[ahead.clamp(0, self.lane_axes.numel() - 1)]
+                along = torch.where(obs.heading % 2 == 0, axes & 1, axes & 2) > 0  # E/W: h
+                out[name] = torch.where(along, 2, torch.where(axes > 0, 1, 0))
             else:
                 raise KeyError(f"unknown feature {name!r}")
         return out

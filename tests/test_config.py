@@ -160,7 +160,7 @@ AGENT_DEFAULTS: dict[str, dict] = {
         "actions": "relative5",
         "reward": "shaped",
         "free_space": "rejoin",
-        "blind_moves": "avoid",
+        "blind_moves": "check",
         "eps_start": 1.0,
         "eps_end": 0.05,
         "episodes": 10000,

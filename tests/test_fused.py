@@ -48,6 +48,17 @@ CASES = {
         600,
     ),
     "static8-q-unit-safe": (["env=static8", "agent=q", "agent.reward=unit_safe"], 16, 400),
+    "room32-hybrid-avoid-movers": (
+        [
+            "env=movingai_room32",
+            "agent=hybrid",
+            "agent.blind_moves=avoid",
+            "agent.danger_source=movers",
+            "agent.features=[heading,sensors,prev_sensors,goal_direction,progress,lane_ahead]",
+        ],
+        48,
+        500,
+    ),
     "room32-hybrid-check": (
         ["env=movingai_room32", "agent=hybrid", "agent.blind_moves=check"],
         48,

@@ -257,6 +257,17 @@ CASES = {
         16,
         600,
     ),
+    "room32-hybrid-avoid-movers": (
+        [
+            "env=movingai_room32",
+            "agent=hybrid",
+            "agent.blind_moves=avoid",
+            "agent.danger_source=movers",
+            "agent.features=[heading,sensors,prev_sensors,goal_direction,progress,lane_ahead]",
+        ],
+        16,
+        600,
+    ),
     "room32-hybrid-check": (
         ["env=movingai_room32", "agent=hybrid", "agent.blind_moves=check", "agent.episodes=60"],
         16,

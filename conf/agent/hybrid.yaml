@@ -20,7 +20,7 @@ defaults:
   - _self_
 
 name: hybrid             # which policy (q | hybrid | regions)
-features: [heading, sensors, prev_sensors, goal_direction, progress, path_heading]  # + path_heading (SPEC 5)
+features: [heading, sensors, prev_sensors, path_heading, lane_ahead]  # see State above
 actions: relative5       # relative5 | absolute6 (SPEC 4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
 reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
@@ -35,7 +35,7 @@ danger_threshold: 1      # max(sensors) >= this -> act from the Q-table (Algorit
 # Measured on dynamic35 (10000 episodes, seed 0, 200 greedy episodes): any -> 0% success, 100%
 # collisions (the position-free table steers the whole route through the narrow aisles and
 # learns to collide); movers -> 100% success, 0% collisions, 69.9 steps vs 64.8 optimal.
-danger_source: movers
+danger_source: threats
 # Free-space rule: the report's is nearest_node (action of the nearest path node, Euclidean);
 # rejoin takes a shortest route back to the nearest path node. Measured (seed 0, 200 greedy
 # episodes): dynamic35 both 100% (69.9 vs 70.2 steps); dynamic5x16 rejoin 4.5% success / 0%
@@ -48,7 +48,7 @@ free_space: rejoin
 # lane-safe cost to go (hybridq/planning/lane_safe.py), so it crosses lanes facing them.
 # Measured on movingai_empty8 (seed 0): take 90% success / 10% collisions; table 21.5% / 0%
 # (shuttles); avoid 99.5% / 0.5%.
-blind_moves: avoid
+blind_moves: check
 learn_guided: true       # guided ticks update the table too (Algorithm 3: false; then the
                          # guided cells' values never form and stepping back into one is free)
 progress_bins: 4         # buckets of the progress ("distance completed") feature
