@@ -51,7 +51,6 @@ from hybridq.records import (
 DEFAULT_MAPS = ("static8", "static35", "dynamic5x16", "dynamic35")
 DEFAULT_AGENTS = ("q", "hybrid")
 DEFAULT_SEEDS = (0, 1, 2)
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 # The report's own numbers (section 4.3.6, static35, 10000 episodes each).
 REPORT_MAP = "static35"
@@ -517,6 +516,8 @@ def _reusable(run_dir: Path, cfg) -> bool:
 
 
 def check_names(maps: Sequence[str], agents: Sequence[str]) -> None:
+    from hybridq.config import CONF_DIR  # the configs installed with the package
+
     for group, names in (("env", maps), ("agent", agents)):
         known = sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
         if not names:

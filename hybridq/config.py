@@ -27,10 +27,12 @@ from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
+import hybridq.conf
 from hybridq.encoding import FEATURES
 from hybridq.world import BACKENDS
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+# Found through the package (conf/ is installed as hybridq.conf), not through the checkout.
+CONF_DIR = Path(hybridq.conf.__file__).resolve().parent
 
 # Enumerated values (SPEC 2-7). Single source of truth for validate() and for other modules.
 AGENT_NAMES = ("q", "hybrid", "regions")

@@ -18,6 +18,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from hybridq.config import CONF_DIR
 from hybridq.scenario import (
     MapError,
     Scenario,
@@ -29,8 +30,7 @@ from hybridq.scenario import (
     resolve_map_path,
 )
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-ENV_CONF_DIR = REPO_ROOT / "conf" / "env"
+ENV_CONF_DIR = CONF_DIR / "env"
 MISSING_VALUE = "???"
 
 _DEFAULTS: dict[str, Any] = {

@@ -182,7 +182,8 @@ def _read_text(path: Path) -> str:
 def resolve_map_path(name_or_path: str | os.PathLike) -> Path:
     """A shipped map name (`static35`) or a path to a map file."""
     p = Path(name_or_path)
-    if p.suffix == "" and not p.exists():
+    # is_file, not exists: a folder named like a shipped map (a run folder `static8`) is no map
+    if p.suffix == "" and not p.is_file():
         shipped = MAPS_DIR / f"{p.name}.map"
         if shipped.is_file():
             return shipped
