@@ -13,10 +13,11 @@ seed: 0                  # RNG seed: same seed, same results (SPEC 7)
 num_envs: 256            # envs stepped together as one batch
 num_threads: 1           # torch.set_num_threads; > 1: the fused kernels run in parallel at num_envs >= 1024
 backend: fused           # training tick: fused (one compiled loop over envs, numba) | torch; same numbers
-device: cpu              # torch device; the tables are small, CPU is the target
 log_every: 100           # episodes between logging points (TensorBoard, q_delta)
 checkpoint_every: 1000   # episodes between checkpoints
 eval_episodes: 200       # greedy evaluation episodes after training
+eval_every: 2000         # episodes between greedy evaluations during training (eval/* in TensorBoard); 0: none
+periodic_eval_episodes: 50  # greedy episodes of each evaluation during training
 resume: null             # a run folder to continue from (its checkpoint and config)
 progress_bar: true       # tqdm bar on the terminal
 plots: true              # write plots/ (reward, steps, Q-change, epsilon, outcomes, route) at the end

@@ -9,6 +9,7 @@ not depend on which branch an env took (an independent reference can replay it).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import torch
@@ -19,6 +20,10 @@ from hybridq.scenario import ACTION_NAMES_ABSOLUTE
 from hybridq.world import Observation, World
 
 AGENTS = ("q", "hybrid", "regions")
+DANGER_SOURCES = ("any", "movers")  # what counts as danger for the hybrid (see HybridAgent)
+# The typed config keys (config.py): OmegaConf rejects any other value at compose time.
+AgentName = StrEnum("AgentName", {a: a for a in AGENTS})
+DangerSource = StrEnum("DangerSource", {d: d for d in DANGER_SOURCES})
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])
@@ -53,7 +58,7 @@ class Agent:
         self.encoder = encoder
         self.table = table
         self.danger_threshold = int(danger_threshold)
-        if danger_source not in ("any", "movers"):
+        if danger_source not in DANGER_SOURCES:
             raise ValueError(f"danger_source must be 'any' or 'movers', not {danger_source!r}")
         self.danger_source = danger_source
         self.learn_guided = bool(learn_guided)

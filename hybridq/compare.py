@@ -504,7 +504,7 @@ def overrides_for(
 
 def _reusable(run_dir: Path, cfg) -> bool:
     """A finished run in `run_dir` with the same config (for --reuse)."""
-    from omegaconf import OmegaConf
+    from hybridq.config import plain_config
 
     if not (run_dir / EVAL_JSON).is_file():
         return False
@@ -512,7 +512,7 @@ def _reusable(run_dir: Path, cfg) -> bool:
         saved = load_checkpoint(run_dir)["config"]
     except CheckpointError:
         return False
-    return saved == OmegaConf.to_container(cfg, resolve=True)
+    return saved == plain_config(cfg)
 
 
 def check_names(maps: Sequence[str], agents: Sequence[str]) -> None:

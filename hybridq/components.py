@@ -48,7 +48,8 @@ def build_world(
 
 
 def build_encoder(cfg: DictConfig, world: World) -> StateEncoder:
-    return StateEncoder(list(cfg.agent.features), world.feature_radices())
+    # str: the feature names go into checkpoints, which hold plain types only
+    return StateEncoder([str(f) for f in cfg.agent.features], world.feature_radices())
 
 
 def build(

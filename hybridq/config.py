@@ -5,12 +5,15 @@ lists `config_schema` first in its defaults list, so the dataclass `Config` belo
 YAML files merge into. `Config.env` is typed `EnvConfig` and `Config.agent` is typed `AgentConfig`,
 so whatever `conf/env/*.yaml`, `conf/agent/*.yaml`, `conf/experiment/*.yaml` or the command line
 put there is checked against the dataclasses: an unknown key or a value of the wrong type fails at
-compose time with OmegaConf's own message (wrapped by Hydra), before any work starts. The group
-schemas `env/env_schema` and `agent/agent_schema` are also registered, so a group file may name
-its schema in its own defaults list (`defaults: [agent_schema, _self_]`, as `conf/agent/*` do).
+compose time with OmegaConf's own message (wrapped by Hydra), before any work starts. Only
+`config_schema` is stored: the group files need no schema of their own, so `--help` lists no
+schema entry as a group choice.
 
-Types cannot check enumerated strings (`agent.reward: foo`), so `validate(cfg)` does that and
-raises `ConfigError` with a one-line message naming the key and the allowed values.
+Enumerated keys (`agent.reward`, `agent.name`, `backend`, ...) are typed with the Enum of the
+module that owns the choice, so OmegaConf rejects `agent.reward=foo` at compose time, naming the
+allowed values. `validate(cfg)` checks what types cannot (ranges, pairs, keys added with `+`) and
+the same choices on plain mappings (a checkpoint's saved config), raising `ConfigError` with a
+one-line message naming the key.
 
 `register_configs()` runs at import: the entry point must import this module before its
 `@hydra.main` function is called (otherwise `config_schema` is unknown to the defaults list).
@@ -25,26 +28,30 @@ from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 import hybridq.conf
-from hybridq.encoding import FEATURES
-from hybridq.world import BACKENDS
+from hybridq.agents import AGENTS, DANGER_SOURCES, AgentName, DangerSource
+from hybridq.encoding import FEATURES, Feature
+from hybridq.planning.direction_field import RULES, FreeSpaceRule
+from hybridq.rewards import REWARD_SCHEMES, RewardScheme
+from hybridq.scenario import ACTION_NAMES_ABSOLUTE, MOVER_AXES, MoverAxis, RegionAction
+from hybridq.world import ACTION_SETS as WORLD_ACTION_SETS
+from hybridq.world import BACKENDS, MOVER_PHASES, ActionSet, Backend, MoverPhase
 
 # Found through the package (conf/ is installed as hybridq.conf), not through the checkout.
 CONF_DIR = Path(hybridq.conf.__file__).resolve().parent
 
-# Enumerated values (SPEC 2-7). Single source of truth for validate() and for other modules.
-AGENT_NAMES = ("q", "hybrid", "regions")
-FEATURE_NAMES = FEATURES  # hybridq.encoding owns the feature list
-ACTION_SETS = ("relative5", "absolute6")
-REWARD_SCHEMES = ("unit", "area", "unit_guided")
-FREE_SPACE_RULES = ("nearest_node", "rejoin")
-DANGER_SOURCES = ("any", "movers")
-MOVER_PHASES = ("random", "fixed")
-MOVER_AXES = ("h", "v")
+# Enumerated values (SPEC 2-7), each defined once by the module that owns it (the schema types
+# below are their Enums, so OmegaConf checks them at compose time); validate() checks plain
+# mappings (e.g. a checkpoint's saved config) against the same tuples.
+AGENT_NAMES = AGENTS
+FEATURE_NAMES = FEATURES
+ACTION_SETS = tuple(WORLD_ACTION_SETS)
+FREE_SPACE_RULES = RULES
 MOVER_DIRECTIONS = (1, -1)
-REGION_ACTIONS = ("up", "down", "left", "right", "turn_left", "turn_right")  # absolute6 names
+REGION_ACTIONS = ACTION_NAMES_ABSOLUTE
+__all__ = ["DANGER_SOURCES", "MOVER_AXES", "MOVER_PHASES", "REWARD_SCHEMES"]  # re-exported
 
 # eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
 EPS_START_DEFAULT = 1.0
@@ -63,7 +70,7 @@ class ConfigError(ValueError):
 @dataclass
 class MoverConfig:
     cell: list[int] = MISSING  # [row, col] of the mover's configured start
-    axis: str = "h"  # h: moves along the row (changes column) | v: changes row
+    axis: MoverAxis = MoverAxis.h  # h: moves along the row (changes column) | v: changes row
     direction: int = 1  # +1 | -1: initial direction (used by mover_phase: fixed)
     patrol: list[int] | None = None  # [lo, hi] of the moving coordinate; None: maximal free run
 
@@ -72,7 +79,7 @@ class MoverConfig:
 class RegionConfig:
     rows: list[int] = MISSING  # [first, last] row, inclusive
     cols: list[int] = MISSING  # [first, last] column, inclusive
-    action: str = MISSING  # absolute6 action taken there: up | down | left | right | ...
+    action: RegionAction = MISSING  # absolute6 action taken there: up | down | left | right | ...
 
 
 @dataclass
@@ -88,16 +95,16 @@ class EnvConfig:
     start_heading: int = 0  # 0 east, 1 north, 2 west, 3 south
     max_steps: int | None = None  # None: 4*H*W
     collision_ends_episode: bool = True
-    mover_phase: str = "random"  # random | fixed
+    mover_phase: MoverPhase = MoverPhase.random  # random | fixed
 
 
 @dataclass
 class AgentConfig:
-    name: str = MISSING  # q | hybrid | regions
-    features: list[str] = MISSING  # from FEATURE_NAMES
-    actions: str = "relative5"  # relative5 | absolute6
+    name: AgentName = MISSING  # q | hybrid | regions
+    features: list[Feature] = MISSING  # from FEATURE_NAMES
+    actions: ActionSet = ActionSet.relative5  # relative5 | absolute6
     turn_moves: bool = True
-    reward: str = "unit"  # unit | area | unit_guided
+    reward: RewardScheme = RewardScheme.unit  # unit | area | unit_guided
     alpha: float = 0.1
     gamma: float = 1.0
     eps_start: float | None = None  # None: 1.0, except 0.8 for hybrid on maps with movers
@@ -106,8 +113,8 @@ class AgentConfig:
     danger_threshold: int = 1  # hybrid: max(sensors) >= this -> Q-table (regions uses 2)
     # which readings count as danger: any (the report) | movers (readings the known static map
     # does not explain, i.e. a mover is the first thing a ray hits)
-    danger_source: str = "any"
-    free_space: str = "rejoin"  # hybrid: nearest_node (report) | rejoin
+    danger_source: DangerSource = DangerSource.any
+    free_space: FreeSpaceRule = FreeSpaceRule.rejoin  # hybrid: nearest_node (report) | rejoin
     learn_guided: bool = False
     progress_bins: int = 4
 
@@ -121,11 +128,12 @@ class Config:
     num_threads: int = 1
     # the training tick: fused (one compiled loop over envs, numba) | torch (tensor ops); the
     # two give bit-identical runs (tests/test_fused.py)
-    backend: str = "fused"
-    device: str = "cpu"
+    backend: Backend = Backend.fused
     log_every: int = 100  # episodes between logging points (TensorBoard, q_delta)
     checkpoint_every: int = 1000  # episodes between checkpoints
     eval_episodes: int = 200
+    eval_every: int = 2000  # episodes between greedy evaluations during training (0: none)
+    periodic_eval_episodes: int = 50  # greedy episodes of each of those evaluations
     resume: str | None = None  # a run folder to continue from
     progress_bar: bool = True
     plots: bool = True  # write plots/ (curves, route picture) at the end of training
@@ -135,12 +143,18 @@ class Config:
 def register_configs() -> None:
     """Store the schemas in Hydra's ConfigStore (idempotent; runs at import)."""
     cs = ConfigStore.instance()
+    # Only the primary schema: `Config.env`/`Config.agent` are typed, so group files are checked
+    # without naming a schema, and `--help` offers no schema entries as group choices.
     cs.store(name="config_schema", node=Config)
-    cs.store(group="env", name="env_schema", node=EnvConfig)
-    cs.store(group="agent", name="agent_schema", node=AgentConfig)
 
 
 register_configs()
+
+
+def plain_config(cfg: Any) -> dict:
+    """A config as plain Python (Enum values as their strings: checkpoints and JSON hold no
+    hybridq classes, so `torch.load(weights_only=True)` reads them)."""
+    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
 def compose_config(overrides: Sequence[str] = ()) -> DictConfig:
@@ -278,6 +292,8 @@ def validate(cfg: Any) -> None:
         )
     for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
         _at_least(key, _get(cfg, key), 1)
+    _at_least("eval_every", _get(cfg, "eval_every"), 0)
+    _at_least("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
     if _get(cfg, "backend") is not None:  # configs saved before the key existed lack it
         _choice("backend", _get(cfg, "backend"), BACKENDS)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from enum import StrEnum
 from typing import Any
 
 import torch
@@ -27,6 +28,7 @@ FEATURES: tuple[str, ...] = (
     "progress",
     "path_heading",
 )
+Feature = StrEnum("Feature", {f: f for f in FEATURES})  # the typed config key (config.py)
 SENSOR_FEATURES: tuple[str, ...] = ("sensors", "prev_sensors")
 
 NUM_HEADINGS = 4

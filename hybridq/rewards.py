@@ -16,6 +16,7 @@ Which column a tick earns, highest priority first:
 from __future__ import annotations
 
 from collections.abc import Iterable
+from enum import StrEnum
 from typing import Any
 
 import torch
@@ -23,6 +24,7 @@ import torch
 from hybridq.outcomes import COLLISION, SUCCESS
 
 REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided")
+RewardScheme = StrEnum("RewardScheme", {s: s for s in REWARD_SCHEMES})  # typed config key
 REWARD_COLUMNS: tuple[str, ...] = ("step", "collision", "goal", "guided")
 STEP_COL, COLLISION_COL, GOAL_COL, GUIDED_COL = range(4)
 

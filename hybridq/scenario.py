@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,8 @@ MAX_SIDE = 2048
 
 # Headings (SPEC 3): 0 east, 1 north, 2 west, 3 south; (d_row, d_col) per heading.
 HEADING_DELTAS: tuple[tuple[int, int], ...] = ((0, 1), (-1, 0), (0, -1), (1, 0))
+MOVER_AXES = ("h", "v")  # h: a mover changes column | v: changes row
+MoverAxis = StrEnum("MoverAxis", {a: a for a in MOVER_AXES})  # typed config key
 HEADING_NAMES = ("east", "north", "west", "south")
 
 PLAIN_FREE = ".SG"
@@ -360,7 +363,7 @@ def _build_mover(spec: dict, blocked: np.ndarray, source: str, k: int) -> Mover:
     except (KeyError, TypeError, ValueError):
         raise MapError(f"{where}: 'cell' must be [row, col]") from None
     axis = str(spec.get("axis", "h"))
-    if axis not in ("h", "v"):
+    if axis not in MOVER_AXES:
         raise MapError(f"{where}: axis must be 'h' or 'v', not {axis!r}")
     direction = int(spec.get("direction", 1))
     if direction not in (1, -1):
@@ -401,6 +404,7 @@ def _build_mover(spec: dict, blocked: np.ndarray, source: str, k: int) -> Mover:
 
 
 ACTION_NAMES_ABSOLUTE = ("up", "down", "left", "right", "turn_left", "turn_right")
+RegionAction = StrEnum("RegionAction", {a: a for a in ACTION_NAMES_ABSOLUTE})  # typed config key
 
 
 def _build_region(spec: dict, shape: tuple[int, int], source: str, k: int) -> Region:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import torch
@@ -40,6 +41,7 @@ from hybridq.planning import direction_field
 from hybridq.scenario import HEADING_DELTAS, Scenario
 
 BACKENDS = ("fused", "torch")  # World.step and the training tick: fused.py, or tensor ops here
+MOVER_PHASES = ("random", "fixed")  # movers start at random or at their configured phase
 PAD = 3  # = sensor range: rays from any in-grid cell stay inside the frame
 SENSOR_RANGE = 3
 
@@ -47,6 +49,10 @@ ACTION_SETS: dict[str, tuple[str, ...]] = {
     "relative5": ("forward", "backward", "turn_left", "turn_right", "wait"),
     "absolute6": ("up", "down", "left", "right", "turn_left", "turn_right"),
 }
+# The typed config keys (config.py): OmegaConf rejects any other value at compose time.
+Backend = StrEnum("Backend", {b: b for b in BACKENDS})
+ActionSet = StrEnum("ActionSet", {a: a for a in ACTION_SETS})
+MoverPhase = StrEnum("MoverPhase", {p: p for p in MOVER_PHASES})
 # Goal-direction sectors as the report numbers them, indexed by round(angle / 45deg) mod 8
 # with angle measured counter-clockwise from east: east, NE, N, NW, W, SW, S, SE.
 _SECTOR_OF_OCTANT = (3, 2, 1, 0, 7, 6, 5, 4)
@@ -197,7 +203,7 @@ class World:
     ) -> None:
         if not scenarios:
             raise ValueError("World needs at least one scenario")
-        if mover_phase not in ("random", "fixed"):
+        if mover_phase not in MOVER_PHASES:
             raise ValueError(f"mover_phase must be 'random' or 'fixed', not {mover_phase!r}")
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, not {num_envs}")

@@ -7,13 +7,15 @@ whatever the state of `conf/env/`.
 
 from __future__ import annotations
 
+import re
 import shutil
+from enum import Enum
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from hydra.errors import HydraException
+from hydra.errors import ConfigCompositionException, HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -236,8 +238,8 @@ def stub_conf(tmp_path_factory) -> Path:
 def test_schemas_registered_in_config_store():
     repo = ConfigStore.instance().repo
     assert "config_schema.yaml" in repo
-    assert "env_schema.yaml" in repo["env"]
-    assert "agent_schema.yaml" in repo["agent"]
+    # no group schemas: they would show up in `--help` as env/agent choices
+    assert "env" not in repo and "agent" not in repo
     hc.register_configs()  # idempotent
     assert "config_schema.yaml" in ConfigStore.instance().repo
 
@@ -262,7 +264,8 @@ def test_default_composition_on_stub_conf(stub_conf):
     assert OmegaConf.get_type(cfg) is Config
     assert OmegaConf.get_type(cfg.env) is hc.EnvConfig
     assert OmegaConf.get_type(cfg.env.movers[0]) is hc.MoverConfig
-    assert (cfg.seed, cfg.num_envs, cfg.num_threads, cfg.device) == (0, 256, 1, "cpu")
+    assert (cfg.seed, cfg.num_envs, cfg.num_threads) == (0, 256, 1)
+    assert "device" not in cfg  # nothing read it: CPU is the target
     assert (cfg.log_every, cfg.checkpoint_every, cfg.eval_episodes) == (100, 1000, 200)
     assert cfg.resume is None and cfg.progress_bar is True and cfg.objective == "success_rate"
     validate(cfg)
@@ -366,22 +369,71 @@ def test_plus_appended_key_is_caught_by_validate(stub_conf):
 # ---------------------------------------------------------------------------------------------
 
 
+TYPED_CHOICES = [
+    ("agent.reward=foo", "agent.reward", hc.REWARD_SCHEMES),
+    ("agent.name=sarsa", "agent.name", hc.AGENT_NAMES),
+    ("agent.actions=absolute4", "agent.actions", hc.ACTION_SETS),
+    ("agent.free_space=teleport", "agent.free_space", hc.FREE_SPACE_RULES),
+    ("agent.danger_source=all", "agent.danger_source", hc.DANGER_SOURCES),
+    ("env.mover_phase=sync", "env.mover_phase", hc.MOVER_PHASES),
+    ("backend=gpu", "backend", hc.BACKENDS),
+    ("agent.features=[position,colour]", "agent.features", hc.FEATURE_NAMES),
+    ("env.movers=[{cell:[1,1],axis:d}]", "env.movers", hc.MOVER_AXES),
+    ("env.regions=[{rows:[0,1],cols:[0,1],action:jump}]", "env.regions", hc.REGION_ACTIONS),
+]
+
+
+@pytest.mark.parametrize("override, key, allowed", TYPED_CHOICES)
+def test_typed_choices_fail_at_compose(stub_conf, override, key, allowed):
+    """Enum-typed keys: OmegaConf refuses the value while composing, naming the allowed ones."""
+    from hybridq.train import hydra_error_line
+
+    with pytest.raises(ConfigCompositionException) as err:
+        _compose([override], config_dir=stub_conf)
+    line = hydra_error_line(err.value)
+    assert key in line and "\n" not in line
+    for value in allowed:
+        assert str(value) in line
+
+
+def _set(node: dict, dotted: str, value) -> None:
+    *parents, last = dotted.split(".")
+    for part in parents:
+        node = node[part]
+    node[last] = value
+
+
+@pytest.mark.parametrize(
+    "key, value, where",
+    [
+        ("agent.reward", "foo", "agent.reward"),
+        ("agent.name", "sarsa", "agent.name"),
+        ("env.mover_phase", "sync", "env.mover_phase"),
+        ("agent.features", ["position", "colour"], "agent.features[1]"),
+        ("env.movers", [{"cell": [1, 1], "axis": "d", "direction": 1}], "env.movers[0].axis"),
+    ],
+)
+def test_validate_rejects_choices_in_plain_configs(stub_conf, key, value, where):
+    """A saved (plain) config is not typed: validate() checks its choices against the same
+    tuples the Enums come from."""
+    cfg = hc.plain_config(_compose([], config_dir=stub_conf))
+    _set(cfg, key, value)
+    with pytest.raises(ConfigError, match=rf"^{re.escape(where)}: .* not allowed"):
+        validate(cfg)
+
+
+def test_typed_choices_are_plain_strings_in_saved_configs(stub_conf):
+    cfg = _compose(["agent=q"], config_dir=stub_conf)
+    assert isinstance(cfg.agent.reward, Enum) and cfg.agent.reward == "unit"
+    saved = hc.plain_config(cfg)
+    assert type(saved["agent"]["reward"]) is str and type(saved["backend"]) is str
+    assert all(type(f) is str for f in saved["agent"]["features"])
+
+
 @pytest.mark.parametrize(
     "override, key, allowed",
     [
-        ("agent.reward=foo", "agent.reward", hc.REWARD_SCHEMES),
-        ("agent.name=sarsa", "agent.name", hc.AGENT_NAMES),
-        ("agent.actions=absolute4", "agent.actions", hc.ACTION_SETS),
-        ("agent.free_space=teleport", "agent.free_space", hc.FREE_SPACE_RULES),
-        ("env.mover_phase=sync", "env.mover_phase", hc.MOVER_PHASES),
-        ("agent.features=[position,colour]", "agent.features[1]", hc.FEATURE_NAMES),
-        ("env.movers=[{cell:[1,1],axis:d}]", "env.movers[0].axis", hc.MOVER_AXES),
         ("env.movers=[{cell:[1,1],direction:2}]", "env.movers[0].direction", ("1", "-1")),
-        (
-            "env.regions=[{rows:[0,1],cols:[0,1],action:jump}]",
-            "env.regions[0].action",
-            hc.REGION_ACTIONS,
-        ),
         ("env.start_heading=4", "env.start_heading", ("0", "1", "2", "3")),
         ("agent.danger_threshold=7", "agent.danger_threshold", ("0", "4")),
     ],

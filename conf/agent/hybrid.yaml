@@ -9,10 +9,6 @@
 # Rewards: area: step -(H*W) + occupied, collision -(H*W), goal 0, guided 0 (tables 4.4, 4.6, 4.7;
 #          SPEC 6). Table 4.3 (8x8 map) used unit_guided instead: experiment=report_static8_hybrid.
 # Epsilon: eps_start null = 1.0, or 0.8 on maps with movers (tables 4.6-4.7); eps_end 0.05.
-defaults:
-  - agent_schema         # hybridq.config.AgentConfig: keys and types checked at compose time
-  - _self_
-
 name: hybrid             # which policy (q | hybrid | regions)
 features: [heading, sensors, prev_sensors, goal_direction, progress]  # report Part 2 state (SPEC 5)
 actions: relative5       # relative5 | absolute6 (SPEC 4)

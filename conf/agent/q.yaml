@@ -5,10 +5,6 @@
 # Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (SPEC 4).
 # Rewards: unit: step -1, collision -10, goal +20 (tables 4.2, 4.5; SPEC 6).
 # Epsilon decays geometrically from eps_start (null: 1.0) to eps_end over `episodes` (SPEC 7).
-defaults:
-  - agent_schema         # hybridq.config.AgentConfig: keys and types checked at compose time
-  - _self_
-
 name: q                  # which policy (q | hybrid | regions)
 features: [position, heading, sensors]  # state features, encoded mixed-radix (SPEC 5)
 actions: relative5       # relative5 | absolute6 (SPEC 4)

@@ -7,10 +7,6 @@
 # Actions: absolute6: up, down, left, right (move and face that way), turn_left, turn_right (in
 #          place) (section 3.6.3; SPEC 4).
 # Rewards: unit: step -1, collision -10, goal +20 (table 4.1; the text's goal 10 loses, SPEC 6).
-defaults:
-  - agent_schema         # hybridq.config.AgentConfig: keys and types checked at compose time
-  - _self_
-
 name: regions            # which policy (q | hybrid | regions)
 features: [position, heading, sensors, prev_sensors]  # report Part 1 state (SPEC 5)
 actions: absolute6       # relative5 | absolute6 (SPEC 4)

@@ -12,6 +12,7 @@ All arrays are numpy `[H, W]` in scenario coordinates; `stack_fields` pads and s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,6 +25,7 @@ if TYPE_CHECKING:
     import torch
 
 RULES = ("nearest_node", "rejoin")
+FreeSpaceRule = StrEnum("FreeSpaceRule", {r: r for r in RULES})  # typed config key
 
 
 @dataclass(frozen=True, eq=False)
