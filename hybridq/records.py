@@ -341,7 +341,7 @@ def read_episodes(path: Path) -> dict[str, list]:
 
 
 class TensorBoardLog:
-    """Scalars under `tb/`, one point per batch of completed episodes (x axis: episodes)."""
+    """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3)."""
 
     def __init__(self, run_dir: Path, purge_step: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter

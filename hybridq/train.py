@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +38,13 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException, MissingConfigException, OverrideParseException
+from hydra.utils import get_original_cwd
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 from tqdm import tqdm
 
 from hybridq.components import Components, build
-from hybridq.config import CONF_DIR, ConfigError, validate
+from hybridq.config import CONF_DIR, ConfigError, plain_config, validate
 from hybridq.evaluate import evaluate
 from hybridq.fused import FusedTick, FusedUnavailable
 from hybridq.outcomes import COLLISION, SUCCESS
@@ -108,6 +109,7 @@ class Finished:
     returns: list[float]
     steps: list[int]
     outcomes: list[int]
+    envs: list[int] = field(default_factory=list)  # which envs they ran in
 
 
 class TrainLoop:
@@ -173,6 +175,7 @@ class TrainLoop:
             self.episode_return[ended].tolist(),
             res.episode_steps[ended].tolist(),
             res.outcome[ended].tolist(),
+            ended.tolist(),
         )
         self.episode_return.masked_fill_(done, 0.0)
         self.episodes_ended += len(finished.returns)
@@ -197,6 +200,7 @@ class TrainLoop:
             returns.tolist(),
             fused.episode_steps.numpy()[ended].tolist(),
             fused.outcome.numpy()[ended].tolist(),
+            ended.tolist(),
         )
         self.episodes_ended += len(finished.returns)
         return finished
@@ -313,7 +317,7 @@ def _diff(a: Any, b: Any, prefix: str) -> list[str]:
 
 def check_same_run(saved: dict, cfg: DictConfig, where: str | Path) -> None:
     """Raise `CheckpointError` if `cfg` differs from the checkpoint's config in `RUN_IDENTITY`."""
-    now = OmegaConf.to_container(cfg, resolve=True)
+    now = plain_config(cfg)
     diffs = [d for key in RUN_IDENTITY for d in _diff(saved.get(key), now.get(key), key)]
     if diffs:
         more = f" (and {len(diffs) - 3} more)" if len(diffs) > 3 else ""
@@ -351,6 +355,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
     q_before = table.values.clone()
     q_diff = torch.empty_like(q_before)  # reused at every logging point
+    # The first episodes to end are the short ones (completion order), so TensorBoard's train/*
+    # curves start once every env has ended one episode (curves.csv keeps every logging point).
+    ended_once = torch.zeros(B, dtype=torch.bool)
     if ckpt is not None:
         where = Path(cfg.resume)
         check_checkpoint_fits(ckpt, parts.encoder, fingerprint, world.num_actions, where)
@@ -361,6 +368,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         done_count = int(ckpt["episodes_done"])
         train_seconds = float(ckpt.get("train_seconds", 0.0))
         window.update(ckpt.get("window", {}))
+        ended_once = ckpt.get("ended_once", torch.ones(B, dtype=torch.bool))
         log.info("resumed from %s at episode %d", cfg.resume, done_count)
     log.info(
         "%s on %s: %d envs, %d states x %d actions, Q-table %.1f MiB",
@@ -380,8 +388,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             log.warning("%s: replaced the records of an earlier run: %s", run_dir, replaced)
     episodes = EpisodeLog(run_dir / EPISODES_CSV, keep_rows=done_count if resuming else None)
     curves = CurveLog(run_dir / CURVES_CSV, resume_at=done_count if resuming else None)
-    # purge_step: hide TensorBoard points a killed run logged after its checkpoint
-    tb = TensorBoardLog(run_dir, purge_step=done_count + 1 if resuming else None)
+    # purge_step: hide TensorBoard points a killed run logged after its checkpoint (x: env steps)
+    tb = TensorBoardLog(run_dir, purge_step=loop.env_steps + 1 if resuming else None)
 
     def checkpoint() -> None:
         # never replace a good checkpoint; a float64 sum of float32s overflows only on inf/nan
@@ -395,12 +403,13 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             {
                 "q_table": table.values,
                 "encoder": parts.encoder.describe(),
-                "config": OmegaConf.to_container(cfg, resolve=True),
+                "config": plain_config(cfg),
                 "fingerprint": fingerprint,
                 "episodes_done": done_count,
                 "train_seconds": train_seconds + time.perf_counter() - t_start,
                 "q_before": q_before,
                 "window": dict(window),
+                "ended_once": ended_once.clone(),
                 **loop.state_dict(),
             },
         )
@@ -416,6 +425,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
     eps_start, eps_end = float(parts.eps_start), float(a.eps_end)
     log_every, ckpt_every = int(cfg.log_every), int(cfg.checkpoint_every)
+    eval_every, eval_n = int(cfg.get("eval_every", 0)), int(cfg.get("periodic_eval_episodes", 1))
+    all_ended_once = bool(ended_once.all())
     t_start = t_log = time.perf_counter()
     steps_at_log = loop.env_steps
     with stop_on_signals() as stop:
@@ -437,6 +448,9 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                 window["collision"] += outs.count(COLLISION)
                 previous, done_count = done_count, done_count + len(rets)
                 bar.update(len(rets))
+                if not all_ended_once:
+                    ended_once[finished.envs[:k]] = True
+                    all_ended_once = bool(ended_once.all())
 
                 if done_count // log_every > previous // log_every or done_count >= total:
                     now = time.perf_counter()
@@ -454,13 +468,21 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
                         "train/epsilon": float(epsilon),
                         "perf/env_steps_per_s": sps,
                     }
-                    tb.scalars(done_count, point)
+                    if all_ended_once or done_count >= total:
+                        tb.scalars(loop.env_steps, {**point, "train/episodes": done_count})
                     curves.write(done_count, point)
                     bar.set_postfix(
                         success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
                     )
                     window = dict.fromkeys(window, 0)
                     t_log, steps_at_log = now, loop.env_steps
+                if eval_every and done_count // eval_every > previous // eval_every:
+                    # greedy episodes on their own world and RNG: training's stream is untouched
+                    t_eval = time.perf_counter()
+                    ev = evaluate(cfg, table, episodes=eval_n)
+                    tb.scalars(loop.env_steps, eval_point(ev))
+                    spent = time.perf_counter() - t_eval
+                    t_start, t_log = t_start + spent, t_log + spent  # not training time
                 if done_count // ckpt_every > previous // ckpt_every:
                     checkpoint()
         except Interrupted:
@@ -531,6 +553,17 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         except Exception as exc:  # pictures must never fail a run whose records are written
             log.warning("plots not written: %s", exc)
     return result
+
+
+def eval_point(result: dict) -> dict[str, float]:
+    """The `eval/*` TensorBoard scalars of an evaluation (mean steps only if one succeeded)."""
+    point = {
+        "eval/success_rate": result["success_rate"],
+        "eval/collision_rate": result["collision_rate"],
+    }
+    if result["mean_steps"] is not None:
+        point["eval/mean_steps"] = result["mean_steps"]
+    return point
 
 
 def summary_lines(result: dict, run_dir: Path) -> list[str]:
@@ -609,11 +642,34 @@ def main(cfg: DictConfig) -> float:
         raise
 
 
+def _from_launch_folder(path: str) -> str:
+    """`path` made absolute against the folder the command was launched from (Hydra's original
+    cwd): with `hydra.job.chdir=true` the task runs inside its run folder."""
+    return str(Path(path) if Path(path).is_absolute() else Path(get_original_cwd()) / path)
+
+
+def resolve_launch_paths(cfg: DictConfig) -> None:
+    """Make the relative paths of `cfg` (`env.map`, `env.scen`, `resume`) absolute against the
+    launch folder, in place. A bare map name that is no file there stays a shipped map name."""
+    if cfg.get("resume"):
+        cfg.resume = _from_launch_folder(cfg.resume)
+    env = cfg.env
+    if env.get("scen"):
+        env.scen = _from_launch_folder(env.scen)
+    name = env.get("map")
+    if isinstance(name, str) and name not in ("", "???"):
+        candidate = Path(_from_launch_folder(name))
+        if Path(name).suffix or candidate.is_file():
+            env.map = str(candidate)
+
+
 def _main(cfg: DictConfig) -> float:
+    resolve_launch_paths(cfg)
     run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
     try:
         if cfg.resume:
             cfg = resumed_config(cfg, HydraConfig.get().overrides.task)
+            resolve_launch_paths(cfg)  # a saved config's paths are relative to its launch folder
         result = train(cfg, run_dir)
     except USER_ERRORS as exc:
         _fail(exc, EXIT_USER_ERROR)

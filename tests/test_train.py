@@ -292,11 +292,17 @@ def test_run_writes_every_record(dynamic_run):
         lo = x
     assert max(curves["train/q_delta"]) > 0  # the hybrid learned near the movers
 
-    # TensorBoard: the same scalars at the same steps, plus the hparams
+    # TensorBoard: the same scalars against env steps (`train/episodes` names the logging point;
+    # points before every env ended an episode are left out), plus the hparams
     tb = tb_scalars(run)
+    steps = [s for s, _ in tb["train/episodes"]]
+    rows = [xs.index(int(v)) for _, v in tb["train/episodes"]]
+    assert rows[-1] == len(xs) - 1 and steps == sorted(steps) and steps[-1] == ev["env_steps"]
     for tag in SCALARS:
-        assert [s for s, _ in tb[tag]] == xs, tag
-        assert [v for _, v in tb[tag]] == pytest.approx(curves[tag], rel=1e-5), tag
+        assert [s for s, _ in tb[tag]] == steps, tag
+        assert [v for _, v in tb[tag]] == pytest.approx([curves[tag][k] for k in rows], rel=1e-5), (
+            tag
+        )
     hp = tb_hparams(run)
     assert hp["env"] == "dynamic5x16" and hp["agent"] == "hybrid"
     assert hp["episodes"] == n and hp["num_envs"] == cfg.num_envs and hp["seed"] == 0

@@ -1,0 +1,58 @@
+"""TensorBoard conventions of a run: env steps on the x axis, periodic greedy evaluation
+(`eval/*`) that leaves the training untouched, no completion-order artefact at the start."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from hybridq.config import compose_config
+from hybridq.records import load_checkpoint, read_curves
+from hybridq.train import train
+
+FAST = ("env=static8", "agent=q", "num_envs=64", "progress_bar=false", "plots=false")
+
+
+def _scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+
+
+def test_periodic_eval_is_logged_and_leaves_training_unchanged(tmp_path):
+    common = (*FAST, "agent.episodes=400", "log_every=50", "eval_episodes=8", "backend=fused")
+    with_eval, without = tmp_path / "with", tmp_path / "without"
+    train(compose_config([*common, "eval_every=100", "periodic_eval_episodes=8"]), with_eval)
+    train(compose_config([*common, "eval_every=0"]), without)
+
+    a, b = load_checkpoint(with_eval), load_checkpoint(without)
+    assert torch.equal(a["q_table"], b["q_table"])
+    assert a["env_steps"] == b["env_steps"]
+    assert (with_eval / "episodes.csv").read_bytes() == (without / "episodes.csv").read_bytes()
+
+    tb, tb0 = _scalars(with_eval), _scalars(without)
+    assert not any(tag.startswith("eval/") for tag in tb0)
+    evals = tb["eval/success_rate"]
+    assert len(evals) == 4 == len(tb["eval/collision_rate"])
+    # at the env step of the tick that crossed 100, 200, 300, 400 episodes (the last: the end)
+    steps = [s for s, _ in evals]
+    assert steps == sorted(set(steps)) and all(s % 64 == 0 for s in steps)
+    assert steps[-1] == a["env_steps"]
+    assert all(0.0 <= v <= 1.0 for _, v in evals)
+
+
+def test_train_curves_start_once_every_env_ended_an_episode(tmp_path):
+    run = tmp_path / "run"
+    train(compose_config([*FAST, "agent.episodes=300", "log_every=10", "eval_every=0"]), run)
+    curves = read_curves(run / "curves.csv")
+    tb = _scalars(run)
+    logged = [int(v) for _, v in tb["train/episodes"]]
+    # curves.csv keeps every logging point; TensorBoard starts later, once each of the 64 envs
+    # has ended one episode (so at least 64 episodes), and keeps the final point
+    assert curves["episodes"][0] < 64 and logged[-1] == 300
+    assert logged[0] >= 64 and logged == [x for x in curves["episodes"] if x >= logged[0]]
+    steps = [s for s, _ in tb["train/episode_return"]]
+    assert steps == sorted(set(steps)) and all(s % 64 == 0 for s in steps)
