@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,joblib,submitit]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,joblib,submitit,gym]'
 	touch $(STAMP)
 
 venv: $(STAMP)

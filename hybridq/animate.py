@@ -72,15 +72,41 @@ def robot_polygon(cell, heading: int) -> np.ndarray:
     )
 
 
-def ray_segment(cell, heading: int, sensor: int, reading: int) -> tuple[list, list, tuple | None]:
-    """(xs, ys) of the ray from the robot to the cell it stops at, and the hit cell or None."""
+def ray_segment(
+    cell, heading: int, sensor: int, reading: int, shape: tuple[int, int] | None = None
+) -> tuple[list, list, tuple | None]:
+    """(xs, ys) of the ray from the robot to the cell it stops at, and the hit point or None.
+
+    With the grid's `shape`, a ray whose hit is the edge (a cell outside the grid) stops where
+    it crosses the grid's border, and the hit is drawn there: diagonal rays stay on the map.
+    """
     ray = sensor_rays(cell, heading)[sensor]
     if reading > 0:
         hit = ray[SENSOR_RANGE - reading]  # reading 4 - d: the blocked cell at distance d
         end = hit
     else:
         hit, end = None, ray[-1]
+    if shape is not None:
+        end = _clip_to_grid(cell, end, shape)
+        if hit is not None:
+            hit = end
     return [cell[1], end[1]], [cell[0], end[0]], hit
+
+
+def _clip_to_grid(start, end, shape: tuple[int, int]) -> tuple[float, float]:
+    """`end` moved back along the segment from `start` (a cell centre) onto the grid's border
+    (cell edges at -0.5 and size - 0.5) if it lies outside."""
+    t = 1.0
+    for axis in (0, 1):
+        d = end[axis] - start[axis]
+        low, high = -0.5, shape[axis] - 0.5
+        if end[axis] > high:
+            t = min(t, (high - start[axis]) / d)
+        elif end[axis] < low:
+            t = min(t, (low - start[axis]) / d)
+    if t >= 1.0:
+        return end
+    return (start[0] + t * (end[0] - start[0]), start[1] + t * (end[1] - start[1]))
 
 
 def animate_route(
@@ -130,7 +156,8 @@ def animate_route(
     counter = ax.set_title(" ", fontsize=9, family="monospace")
     fig.text(
         0.5, 0.01,
-        f"{cfg.agent.name} on {cfg.env.name}. Rays: grey clear, yellow 3 cells, orange 2, red 1"
+        f"{cfg.agent.name} on {cfg.env.name}. Sensor readings (4 - distance): "
+        "0 grey clear, 1 yellow (3 cells), 2 orange (2), 3 red (adjacent)"
         + (f" (first {max_frames - 1} ticks)" if truncated else ""),
         ha="center", va="bottom", fontsize=8,
     )  # fmt: skip
@@ -144,7 +171,7 @@ def animate_route(
         for patch, (mr, mc) in zip(movers, f["movers"], strict=True):
             patch.set_xy((mc - 0.4, mr - 0.4))
         for k in range(3):
-            xs, ys, hit = ray_segment(cell, heading, k, int(f["sensors"][k]))
+            xs, ys, hit = ray_segment(cell, heading, k, int(f["sensors"][k]), scenario.shape)
             colour = READING_COLOURS[int(f["sensors"][k])]
             rays[k].set_data(xs, ys)
             rays[k].set_color(colour)

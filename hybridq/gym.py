@@ -1,0 +1,314 @@
+"""Gymnasium interface (extra `gym`: `pip install 'hybridq[gym]'`): the world as a
+`gymnasium.Env` (one robot) and a `gymnasium.vector.VectorEnv` (a batch of robots stepped by the
+batched world's `World.step`, the compiled fused backend by default).
+
+    import gymnasium as gym
+    import hybridq.gym  # registers hybridq/Static8-v0, hybridq/Dynamic35-v0, ...
+
+    env = gym.make("hybridq/Static8-v0", render_mode="rgb_array")
+    envs = gym.make_vec("hybridq/Dynamic35-v0", num_envs=1024,
+                        vectorization_mode="vector_entry_point")
+
+Each shipped env config (`conf/env/NAME.yaml`) is registered as `hybridq/<Name>-v0`. The config
+is composed as for training (`env=NAME agent=q` plus `overrides`), so the agent config sets the
+action set (`agent.actions`), the reward scheme (`agent.reward`: unit by default, step -1,
+collision -10, goal +20) and the world options; nothing is guided, so guided rewards never apply.
+
+Observation (`MultiDiscrete`, int64, 10 entries; `OBS_FIELDS`): row, column, heading (0 east,
+1 north, 2 west, 3 south), the three proximity readings (forward, forward-left, forward-right;
+4 - distance of the first blocked cell within 3, 0 if none), the previous tick's readings, and
+the goal direction (8 sectors). Action: `Discrete(num_actions)` (relative5: forward, backward,
+turn_left, turn_right, wait). Episodes end by collision or success (terminated) or at the env's
+`max_steps` (truncated; no TimeLimit wrapper is needed).
+
+The vector env follows Gymnasium 1.x `AutoresetMode.SAME_STEP`: an env that finishes is reset in
+the same `step`, whose observation is then the new episode's first one; the last observation of
+the finished episode is `info["final_obs"][i]` (and `info["final_info"]` holds its `outcome`,
+`outcome_name` and `episode_steps`), with the masks `info["_final_obs"]`, `info["_final_info"]`.
+`reset(seed=s)` seeds the world's generator (movers' random phases); `render()` draws env 0 as an
+RGB array with the drawing code of the run pictures (`hybridq.plot`, `hybridq.animate`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from hybridq.components import build_world
+from hybridq.config import compose_config, validate
+from hybridq.envs import env_names, scenario_from_env_config
+from hybridq.outcomes import OUTCOME_NAMES
+from hybridq.rewards import compute_rewards, reward_table
+
+OBS_FIELDS = (
+    "row",
+    "col",
+    "heading",
+    "sensor_forward",
+    "sensor_left",
+    "sensor_right",
+    "prev_sensor_forward",
+    "prev_sensor_left",
+    "prev_sensor_right",
+    "goal_direction",
+)
+RENDER_FPS = 4
+_OUTCOME_NAMES = np.array(OUTCOME_NAMES)
+
+
+def env_id(name: str) -> str:
+    """The Gymnasium id of a shipped env config: `static8` -> `hybridq/Static8-v0`."""
+    title = "MovingAI" if name == "movingai" else name[:1].upper() + name[1:]
+    return f"hybridq/{title}-v0"
+
+
+class HybridQVectorEnv(VectorEnv):
+    """`num_envs` robots on the env config `env`, stepped together by `World.step`."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
+
+    def __init__(
+        self,
+        env: str = "static8",
+        num_envs: int = 1,
+        *,
+        overrides: Sequence[str] = (),
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
+        cfg = compose_config([f"env={env}", "agent=q", *overrides])
+        validate(cfg)
+        self.cfg = cfg
+        self.scenarios = scenario_from_env_config(cfg.env)
+        self.world = build_world(cfg, self.scenarios, int(num_envs), int(cfg.seed), None)
+        self.reward_table = reward_table(str(cfg.agent.reward), self.scenarios)
+        self.num_envs = int(num_envs)
+        self.render_mode = render_mode
+        height = max(s.height for s in self.scenarios)
+        width = max(s.width for s in self.scenarios)
+        self.single_observation_space = spaces.MultiDiscrete(
+            [height, width, 4, 4, 4, 4, 4, 4, 4, 8], dtype=np.int64
+        )
+        self.single_action_space = spaces.Discrete(self.world.num_actions)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._unguided = torch.zeros(self.num_envs, dtype=torch.bool)
+        self._started = False
+        self._renderer: _Renderer | None = None
+
+    def _encode(self, obs) -> np.ndarray:
+        """The observations `[B, 10]` (`OBS_FIELDS`) of a world observation."""
+        out = np.empty((self.num_envs, len(OBS_FIELDS)), dtype=np.int64)
+        row, col = self.world.row_col(obs.cell)
+        out[:, 0] = row.numpy()
+        out[:, 1] = col.numpy()
+        out[:, 2] = obs.heading.numpy()
+        out[:, 3:6] = obs.sensors.numpy()
+        out[:, 6:9] = obs.prev_sensors.numpy()
+        out[:, 9] = self.world.features(obs, ["goal_direction"])["goal_direction"].numpy()
+        return out
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is not None:
+            self.world.generator.manual_seed(int(seed))
+        self._started = True
+        return self._encode(self.world.reset()), {}
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        acts = torch.as_tensor(np.asarray(actions, dtype=np.int64).reshape(self.num_envs))
+        res = self.world.step(acts)
+        reward = compute_rewards(
+            self.reward_table, self.world.scenario_of_env, res.outcome, res.collided,
+            self._unguided,
+        )  # fmt: skip
+        terminated = res.terminated.numpy().copy()
+        truncated = res.truncated.numpy().copy()
+        obs = self._encode(res.obs)
+        info: dict[str, Any] = {}
+        done = terminated | truncated
+        if done.any():
+            last = self._encode(res.next_obs)
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(done):
+                final_obs[i] = last[i]
+            outcome = res.outcome.numpy().copy()
+            info = {
+                "final_obs": final_obs,
+                "_final_obs": done,
+                "final_info": {
+                    "outcome": outcome,
+                    "_outcome": done,
+                    "outcome_name": _OUTCOME_NAMES[outcome],
+                    "_outcome_name": done,
+                    "episode_steps": res.episode_steps.numpy().copy(),
+                    "_episode_steps": done,
+                },
+                "_final_info": done,
+            }
+        return obs, reward.numpy().astype(np.float64), terminated, truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """Env 0 as an RGB array (a 1-tuple, as `VectorEnv.render` returns one frame per env
+        drawn); None without `render_mode="rgb_array"`."""
+        if self.render_mode is None:
+            return None
+        return (self.render_env(0),)
+
+    def render_env(self, env: int) -> np.ndarray:
+        """One env's map, robot, sensor rays and movers as an `[H, W, 3]` uint8 array."""
+        if self._renderer is None:
+            self._renderer = _Renderer(self)
+        return self._renderer.draw(env)
+
+    def close(self, **kwargs: Any) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class HybridQEnv(gymnasium.Env):
+    """One robot on the env config `env` (a `HybridQVectorEnv` of one env underneath).
+
+    On the step that ends an episode it returns that episode's last observation; the world has
+    already started the next one, which `reset()` (without a seed) hands out.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
+
+    def __init__(
+        self, env: str = "static8", *, overrides: Sequence[str] = (), render_mode: str | None = None
+    ) -> None:
+        self.vector = HybridQVectorEnv(env, 1, overrides=overrides, render_mode=render_mode)
+        self.observation_space = self.vector.single_observation_space
+        self.action_space = self.vector.single_action_space
+        self.render_mode = render_mode
+        self._next_obs: np.ndarray | None = None  # the auto-reset's first observation
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is None and self._next_obs is not None:
+            obs, self._next_obs = self._next_obs, None
+            return obs, {}
+        self._next_obs = None
+        obs, info = self.vector.reset(seed=seed)
+        return obs[0], info
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.vector.step(np.array([action]))
+        info_out: dict[str, Any] = {}
+        if terminated[0] or truncated[0]:
+            self._next_obs = obs[0]
+            obs = info["final_obs"]
+            info_out = {"outcome": str(info["final_info"]["outcome_name"][0])}
+        else:
+            self._next_obs = None
+        return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), info_out
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            return None
+        return self.vector.render_env(0)
+
+    def close(self) -> None:
+        self.vector.close()
+
+
+class _Renderer:
+    """A matplotlib figure of one scenario, redrawn per frame (robot, rays, movers)."""
+
+    def __init__(self, vec: HybridQVectorEnv) -> None:
+        self.vec = vec
+        self.scenario_index: int | None = None
+
+    def _setup(self, scenario_index: int) -> None:
+        from matplotlib.patches import Polygon, Rectangle
+
+        from hybridq.animate import GIF_DPI, gif_figsize
+        from hybridq.plot import MOVER_COLOUR, draw_map, new_figure
+
+        scenario = self.vec.scenarios[scenario_index]
+        field = self.vec.world.fields[scenario_index]
+        self.fig = new_figure(gif_figsize(scenario))
+        self.fig.set_dpi(GIF_DPI)
+        ax = self.fig.add_subplot()
+        draw_map(ax, scenario, field.path)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+        self.robot = Polygon(np.zeros((3, 2)), closed=True, facecolor="tab:red", edgecolor="k",
+                             zorder=8)  # fmt: skip
+        ax.add_patch(self.robot)
+        self.movers = [
+            Rectangle((0, 0), 0.8, 0.8, facecolor=MOVER_COLOUR, edgecolor="k", zorder=7)
+            for _ in scenario.movers
+        ]
+        for m in self.movers:
+            ax.add_patch(m)
+        self.rays = [ax.plot([], [], linewidth=2.2, zorder=9)[0] for _ in range(3)]
+        self.title = ax.set_title(" ", fontsize=9, family="monospace")
+        self.fig.tight_layout()
+        self.scenario_index = scenario_index
+
+    def draw(self, env: int) -> np.ndarray:
+        from hybridq.animate import READING_COLOURS, ray_segment, robot_polygon
+
+        world = self.vec.world
+        scenario_index = int(world.scenario_of_env[env])
+        if scenario_index != self.scenario_index:
+            self.close()
+            self._setup(scenario_index)
+        snap = world.snapshot(env)
+        cell, heading = tuple(snap["cell"]), int(snap["heading"])
+        self.robot.set_xy(robot_polygon(cell, heading))
+        for patch, (mr, mc) in zip(self.movers, snap["movers"], strict=True):
+            patch.set_xy((mc - 0.4, mr - 0.4))
+        scenario = self.vec.scenarios[scenario_index]
+        for k, reading in enumerate(int(v) for v in snap["sensors"]):
+            xs, ys, _ = ray_segment(cell, heading, k, reading, scenario.shape)
+            self.rays[k].set_data(xs, ys)
+            self.rays[k].set_color(READING_COLOURS[reading])
+        self.title.set_text(f"step {int(snap['steps'])}")
+        self.fig.canvas.draw()
+        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self) -> None:
+        if self.scenario_index is not None:
+            self.fig.clear()
+            self.scenario_index = None
+
+
+def register_envs() -> list[str]:
+    """Register every shipped env config as `hybridq/<Name>-v0` (idempotent); the ids."""
+    ids = []
+    for name in env_names():
+        gid = env_id(name)
+        if gid not in gymnasium.registry:
+            gymnasium.register(
+                id=gid,
+                entry_point="hybridq.gym:HybridQEnv",
+                vector_entry_point="hybridq.gym:HybridQVectorEnv",
+                kwargs={"env": name},
+            )
+        ids.append(gid)
+    return ids
+
+
+ENV_IDS = register_envs()
