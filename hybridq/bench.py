@@ -7,6 +7,9 @@ Measures, in one process:
   backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
 - the plain-Python per-env reference (`hybridq.reference`) on the same env and agent, env-only
   and full, and the ratio batched / reference;
+- the Gymnasium `VectorEnv` (`hybridq.gym`, if gymnasium is installed) at `GYM_NUM_ENVS` robots:
+  env-steps/s of its `step` (encoding observations, rewards, autoreset infos) next to
+  `World.step` alone on the same env;
 - the wall time of `train` (default config, progress bar off, a temporary run folder) for
   10000 episodes on static35 with `q` and with `hybrid`;
 - Q-table bytes per env/agent and the peak resident memory of the process.
@@ -46,6 +49,8 @@ BATCH_SIZES = (1, 64, 256, 1024, 4096)
 THREADS = (1, 2)
 EPSILON = 0.2  # a mid-schedule epsilon for the full tick (the cost barely depends on it)
 REF_ENVS = 32  # reference envs per tick (the joint update needs a batch, as in training)
+GYM_ENVS = ("dynamic35",)
+GYM_NUM_ENVS = 1024
 
 
 # ------------------------------------------------------------------------------------------------
@@ -155,6 +160,48 @@ def train_tick(
         return ticks
 
     return run, parts.table.nbytes
+
+
+def gym_vector_ticks(env: str, num_envs: int, ticks: int) -> Callable[[], int]:
+    """`ticks` steps per call of `hybridq.gym.HybridQVectorEnv` with pre-drawn random actions."""
+    from hybridq.gym import HybridQVectorEnv
+
+    envs = HybridQVectorEnv(env, num_envs)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, envs.single_action_space.n, (64, num_envs))
+    k = [0]
+
+    def run() -> int:
+        for _ in range(ticks):
+            envs.step(actions[k[0] % 64])
+            k[0] += 1
+        return ticks
+
+    return run
+
+
+def gym_rates(envs: Sequence[str], seconds: float, repeats: int) -> list[dict]:
+    """VectorEnv against World.step (agent q, as hybridq.gym composes it), one thread."""
+    try:
+        import gymnasium  # noqa: F401
+    except ImportError:
+        return []
+    torch.set_num_threads(1)
+    out = []
+    for env in envs:
+        world = best_rate(env_only_tick(env, "q", GYM_NUM_ENVS, 4), seconds, repeats)
+        vec = best_rate(gym_vector_ticks(env, GYM_NUM_ENVS, 4), seconds, repeats)
+        out.append(
+            {
+                "env": env,
+                "num_envs": GYM_NUM_ENVS,
+                "world_step_steps_per_s": world["best"] * GYM_NUM_ENVS,
+                "vector_env_steps_per_s": vec["best"] * GYM_NUM_ENVS,
+                "vector_env_vs_world_step": vec["best"] / world["best"],
+            }
+        )
+    return out
 
 
 def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
@@ -277,6 +324,7 @@ def run(args: argparse.Namespace) -> dict:
                             file=sys.stderr,
                             flush=True,
                         )
+    gym = gym_rates(GYM_ENVS, seconds, repeats)
     torch.set_num_threads(threads_before)
     train_runs = []
     if args.episodes > 0:
@@ -299,6 +347,7 @@ def run(args: argparse.Namespace) -> dict:
         },
         "results": results,
         "reference": reference,
+        "gym": gym,
         "train_runs": train_runs,
         "memory": {
             "q_table_bytes": memory,
@@ -349,6 +398,14 @@ def format_report(doc: dict) -> str:
             f"  {r['env']:<12}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
             f"   full tick {_si(r['train_steps_per_s']):>8}/s"
         )
+    if doc.get("gym"):
+        lines += ["", "Gymnasium VectorEnv (hybridq.gym, agent q, 1 thread) vs World.step alone:"]
+        for r in doc["gym"]:
+            lines.append(
+                f"  {r['env']:<12} B={r['num_envs']}: VectorEnv.step "
+                f"{_si(r['vector_env_steps_per_s'])} env-steps/s, World.step "
+                f"{_si(r['world_step_steps_per_s'])}/s ({r['vector_env_vs_world_step']:.2f}x)"
+            )
     if doc["train_runs"]:
         lines += ["", "train (default config, progress bar off):"]
         for r in doc["train_runs"]:
