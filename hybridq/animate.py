@@ -3,7 +3,8 @@
 Each frame shows the grid with its obstacles, the A* path (faint), the movers' patrols (faint)
 and the movers, the goal, the robot as a triangle pointing along its heading with its three
 sensor rays (forward, forward-left, forward-right; range 3), each ray drawn up to the first
-blocked cell it sees and coloured by its reading (0 clear, 1 far, 2 near, 3 adjacent), and a step
+blocked cell it sees (the grid's border where that is the edge) and coloured by its reading
+(4 - distance: 0 clear, 1 at 3 cells, 2 at 2 cells, 3 adjacent; `reading_legend`), and a step
 counter with the branch that chose the tick's action. The last frame (the pose the episode ended
 in, rebuilt by `plot.route_frames`) is held for a second.
 
@@ -46,6 +47,21 @@ GIF_DPI = 80
 DEFAULT_FPS = 4
 DEFAULT_MAX_FRAMES = 300  # a timed-out q episode can last 4*H*W ticks; the GIF stops here
 READING_COLOURS = ("0.55", "gold", "darkorange", "red")  # reading 0 (clear) .. 3 (adjacent)
+READING_COLOUR_NAMES = ("grey", "yellow", "orange", "red")
+READING_MEANINGS = ("clear", "3 cells", "2 cells", "adjacent")  # reading 4 - d, d = distance
+
+
+def reading_legend() -> str:
+    """The GIF's legend: each reading (what the step counter shows) with its ray colour."""
+    parts = [
+        f"{k} {name} ({meaning})"
+        for k, (name, meaning) in enumerate(
+            zip(READING_COLOUR_NAMES, READING_MEANINGS, strict=True)
+        )
+    ]
+    return "sensor readings: " + ", ".join(parts)
+
+
 SENSOR_NAMES = ("forward", "forward-left", "forward-right")
 BRANCH_SHORT = {
     "astar": "A* guide",
@@ -156,8 +172,7 @@ def animate_route(
     counter = ax.set_title(" ", fontsize=9, family="monospace")
     fig.text(
         0.5, 0.01,
-        f"{cfg.agent.name} on {cfg.env.name}. Sensor readings (4 - distance): "
-        "0 grey clear, 1 yellow (3 cells), 2 orange (2), 3 red (adjacent)"
+        f"{cfg.agent.name} on {cfg.env.name}. {reading_legend()}"
         + (f" (first {max_frames - 1} ticks)" if truncated else ""),
         ha="center", va="bottom", fontsize=8,
     )  # fmt: skip

@@ -400,7 +400,8 @@ def plot(sweep: Sweep, path: Path) -> None:
         if x_key is None:  # only seeds (or nothing) swept: one point per job
             done = sweep.finished
             xs = [j.params.get(SEED_KEY, str(j.num)) for j in done]
-            ax.plot(range(len(xs)), [j.objective for j in done], "o-", label="jobs")
+            # seeds are replicates, not an axis: points, no line between them
+            ax.plot(range(len(xs)), [j.objective for j in done], "o", label="jobs")
             ax.set_xticks(range(len(xs)), xs)
             ax.set_xlabel(SEED_KEY)
             continue
@@ -431,6 +432,8 @@ def plot(sweep: Sweep, path: Path) -> None:
                 [p[1] for p in pts],
                 yerr=[0.0 if math.isnan(p[2]) else p[2] for p in pts],
                 marker="o",
+                # a line between categories (q, hybrid) would suggest values in between
+                linestyle="-" if numbers is not None else "none",
                 capsize=3,
                 label=label,
             )

@@ -327,3 +327,17 @@ def test_thread_budget_warning():
     assert sweep_mod.parallel_jobs({**joblib2, "n_jobs": -1}, cores=8) == 8
     assert sweep_mod.parallel_jobs({**joblib2, "n_jobs": -2}, cores=8) == 7
     assert sweep_mod.parallel_jobs({**joblib2, "n_jobs": 16}, cores=2) == 16
+
+
+@pytest.mark.slow
+def test_sweep_figure_does_not_join_categories(basic_sweep, tmp_path, monkeypatch):
+    """agent=q,hybrid is categorical: its points carry no line (a line suggests values between)."""
+    import matplotlib.pyplot as plt
+
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    sweep_mod.plot(sweep_mod.load_sweep(basic_sweep), tmp_path / "sweep.png")
+    (fig,) = figures
+    lines = [line for ax in fig.axes for line in ax.get_lines() if len(line.get_xdata()) > 1]
+    assert lines and all(line.get_linestyle() == "None" for line in lines)
+    plt.close(fig)
