@@ -280,6 +280,15 @@ def write_csv(path: Path, rows: list[dict]) -> Path:
     return Path(path)
 
 
+def _timing(info: dict) -> str:
+    """The grid's wall time when it was timed (`compare`), else the runs' summed training time
+    (tables written from finished runs, e.g. by the notebook)."""
+    wall = info.get("wall_seconds")
+    if wall is not None and math.isfinite(wall):
+        return f"Total wall time of the grid: {wall:.0f} s"
+    return f"Training time of the runs (sum, without evaluation): {info['train_seconds']:.0f} s"
+
+
 def markdown(rows: list[dict], checks: list[dict], info: dict) -> str:
     n_seeds = max((r["n_seeds"] for r in rows), default=0)
     head = ["env", "agent", *(title for _, title, _ in METRICS)]
@@ -288,9 +297,8 @@ def markdown(rows: list[dict], checks: list[dict], info: dict) -> str:
         "",
         f"Maps {', '.join(info['maps'])}; agents {', '.join(info['agents'])}; seeds "
         f"{', '.join(map(str, info['seeds']))}; episodes {info['episodes']}; "
-        f"{info['num_envs']} envs per run. Total wall time of the grid: "
-        f"{info['wall_seconds']:.0f} s on {info['cpus']} CPU(s) (train() uses "
-        f"{info['num_threads']} torch thread(s)).",
+        f"{info['num_envs']} envs per run. {_timing(info)} on {info['cpus']} CPU(s) (train() "
+        f"uses {info['num_threads']} torch thread(s)).",
         "",
         f"## Results (mean ± std over {n_seeds} seed(s))"
         if n_seeds > 1
@@ -398,15 +406,18 @@ def _band(curves: list[np.ndarray]):
 
 
 def plot_map(env: str, runs: list[dict], out: Path) -> Path:
-    """Both agents' moving-average return, steps and success share over episodes (seed band)."""
-    fig = new_figure((8.0, 9.0))
-    axes = fig.subplots(3, 1, sharex=True)
+    """Both agents' moving-average return, steps and success share over episodes (seed band).
+
+    Returns under different reward schemes are in different units: each agent then gets its own
+    return panel (never twin axes, which would invite comparing the two scales)."""
     agents = list(dict.fromkeys(r["agent"] for r in runs if r["env"] == env))
     rewards = {r["agent"]: r["reward"] for r in runs if r["env"] == env}
-    twin = len(set(rewards.values())) > 1
-    ret_axes = {}
-    for k, agent in enumerate(agents):
-        ret_axes[agent] = axes[0].twinx() if twin and k > 0 else axes[0]
+    twin = len(set(rewards.values())) > 1  # one return panel per agent
+    n_ret = len(agents) if twin else 1
+    fig = new_figure((8.0, 9.0 + 2.4 * (n_ret - 1)))
+    axes = fig.subplots(n_ret + 2, 1, sharex=True)
+    ret_axes = {agent: axes[k if twin else 0] for k, agent in enumerate(agents)}
+    steps_ax, success_ax = axes[n_ret], axes[n_ret + 1]
     for agent in agents:
         colour = AGENT_COLOURS.get(agent, f"C{agents.index(agent)}")
         rs = [r for r in runs if r["env"] == env and r["agent"] == agent]
@@ -417,9 +428,9 @@ def plot_map(env: str, runs: list[dict], out: Path) -> Path:
         label = f"{agent} ({len(rs)} seed{'s' if len(rs) > 1 else ''})"
         for ax, series in (
             (ret_axes[agent], [moving_average(e["return"][:n], w) for e in eps]),
-            (axes[1], [moving_average(e["steps"][:n], w) for e in eps]),
+            (steps_ax, [moving_average(e["steps"][:n], w) for e in eps]),
             (
-                axes[2],
+                success_ax,
                 [100 * moving_average(np.asarray(e["outcome"][:n]) == "success", w) for e in eps],
             ),
         ):
@@ -433,17 +444,17 @@ def plot_map(env: str, runs: list[dict], out: Path) -> Path:
             )
     if not twin:
         axes[0].set_ylabel(f"return ({next(iter(rewards.values()))} reward units)")
-    handles = [h for ax in dict.fromkeys(ret_axes.values()) for h in ax.get_lines()]
-    ret_axes[agents[-1]].legend(handles=handles, loc="lower right", fontsize=8)  # top-most
+    for ax in dict.fromkeys(ret_axes.values()):
+        ax.legend(loc="lower right", fontsize=8)
     several = any(sum(r["env"] == env and r["agent"] == a for r in runs) > 1 for a in agents)
     axes[0].set_title(
         f"{env}: moving averages over {w} episodes" + (", band: seeds' min-max" if several else ""),
         fontsize=11,
     )
-    axes[1].set_ylabel("steps per episode (ticks)")
-    axes[2].set_ylabel("success share (%)")
-    axes[2].set_ylim(0, 100)
-    axes[2].set_xlabel("episode (completed, across all envs)")
+    steps_ax.set_ylabel("steps per episode (ticks)")
+    success_ax.set_ylabel("success share (%)")
+    success_ax.set_ylim(0, 100)
+    success_ax.set_xlabel("episode (completed, across all envs)")
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -465,7 +476,8 @@ def write_comparison(run_dirs: Sequence[Path], out: Path, info: dict | None = No
         "seeds": list(dict.fromkeys(r["seed"] for r in runs)),
         "episodes": ", ".join(str(e) for e in dict.fromkeys(r["episodes"] for r in runs)),
         "num_envs": ", ".join(str(e) for e in dict.fromkeys(r["num_envs"] for r in runs)),
-        "wall_seconds": float("nan"),
+        "wall_seconds": None,  # known to compare() only, which times the whole grid
+        "train_seconds": sum(r["train_seconds"] for r in runs),
         "cpus": os.cpu_count(),
         "num_threads": first.get("num_threads", "?"),
         "log_every": first.get("log_every", "?"),

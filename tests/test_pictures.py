@@ -38,3 +38,35 @@ def test_a_ray_inside_the_grid_is_unchanged():
     # facing east from (3, 0) with reading 1 (blocked 3 cells ahead), far from any border
     xs, ys, hit = animate.ray_segment((3, 0), 0, 0, 1, (8, 8))
     assert (xs, ys, hit) == ([0, 3], [3, 3], (3, 3))
+
+
+def test_comparison_of_two_reward_schemes_has_no_twin_axes_and_no_nan(tmp_path, monkeypatch):
+    """q (unit rewards) and hybrid (area rewards) on static8, tabled from finished runs as the
+    notebook does: a return panel per agent (no twin axes), the runs' training time (not nan)."""
+    from matplotlib.figure import Figure
+
+    from hybridq.compare import write_comparison
+    from hybridq.config import compose_config
+    from hybridq.train import train
+
+    run_dirs = []
+    for agent in ("q", "hybrid"):
+        cfg = compose_config(
+            ["env=static8", f"agent={agent}", "agent.episodes=60", "num_envs=16",
+             "eval_episodes=4", "progress_bar=false", "plots=false", "eval_every=0"]
+        )  # fmt: skip
+        run_dirs.append(tmp_path / agent)
+        train(cfg, run_dirs[-1])
+    figures = []
+    save = Figure.savefig
+    monkeypatch.setattr(
+        Figure, "savefig", lambda fig, *a, **k: (figures.append(fig), save(fig, *a, **k))
+    )
+    paths = write_comparison(run_dirs, tmp_path / "cmp")
+    md = paths["md"].read_text()
+    assert "nan" not in md and "Training time of the runs" in md
+    (fig,) = [f for f in figures if len(f.axes) >= 3]
+    boxes = [tuple(ax.get_position().bounds) for ax in fig.axes]
+    assert len(boxes) == len(set(boxes)) == 4  # return q, return hybrid, steps, success
+    labels = [ax.get_ylabel() for ax in fig.axes[:2]]
+    assert "unit" in labels[0] and "area" in labels[1]
