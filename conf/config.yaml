@@ -9,7 +9,7 @@ defaults:
   - _self_               # this file's values (before experiment, so experiments can override them)
   - experiment: null     # conf/experiment/*.yaml (`# @package _global_`): last word on everything
 
-seed: 0                  # RNG seed: same seed, same results (SPEC 7)
+seed: 0                  # RNG seed: same seed, same results (spec §7)
 num_envs: 256            # envs stepped together as one batch
 num_threads: 1           # torch.set_num_threads; > 1: the fused kernels run in parallel at num_envs >= 1024
 backend: fused           # training tick: fused (one compiled loop over envs, numba) | torch; same numbers
@@ -32,7 +32,7 @@ hydra:
   help:
     app_name: hybridq.train
     header: |-
-      python -m hybridq.train [key=value ...] [-m for a sweep]
+      hybridq-train (or python -m hybridq.train) [key=value ...] [-m for a sweep]
 
       Trains a tabular Q-table for a robot on batched grid worlds (q, or the A*-guided hybrid,
       or the corridor regions agent), evaluates it greedily and writes the records (tb/,

@@ -98,3 +98,25 @@ def test_configs_are_found_through_the_package():
     assert CONF_DIR == Path(hybridq.conf.__file__).resolve().parent
     assert ENV_CONF_DIR == CONF_DIR / "env"
     assert {"static8", "dynamic35"} <= set(env_names())
+
+
+def test_user_facing_text_points_only_inside_the_checkout():
+    """README, docs, notebooks and config comments: no paths outside the repo, no SPEC.md
+    (the spec is docs/spec.md), no internal issue numbers."""
+    import re
+
+    pattern = re.compile(r"\.\./shared|shared/(reference|data)|SPEC\.md|[Ii]ssue [0-9]+")
+    files = [REPO / "README.md", REPO / "ARCHITECTURE.md"]
+    files += [
+        *REPO.glob("docs/*.md"),
+        *REPO.glob("notebooks/*.ipynb"),
+        *REPO.glob("conf/**/*.yaml"),
+    ]
+    assert (REPO / "docs" / "spec.md").is_file() and (REPO / "docs" / "performance.md").is_file()
+    hits = [
+        f"{p.relative_to(REPO)}:{n}"
+        for p in files
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert not hits, hits

@@ -1,17 +1,17 @@
 # regions: the report's region-directed Q-learning in the hospital corridor, Part 1 "manually
-# setting the regions" (section 3.6, Algorithm 2; results 4.2). SPEC 1, 5, 7.
+# setting the regions" (section 3.6, Algorithm 2; results 4.2). spec §1, 5, 7.
 # Decision per tick: if max(sensors) >= danger_threshold (2), epsilon-greedy on the Q-table; else
 #          the action of the env region the robot stands in (R1: up, R2: right; env.regions).
 #          Every tick updates the table (Algorithm 2). Needs an env with regions (corridor20).
 # State:   position (H*W) x heading (4) x sensors (4^3) x prev_sensors (4^3): section 3.6.4.
 # Actions: absolute6: up, down, left, right (move and face that way), turn_left, turn_right (in
-#          place) (section 3.6.3; SPEC 4).
-# Rewards: unit: step -1, collision -10, goal +20 (table 4.1; the text's goal 10 loses, SPEC 6).
+#          place) (section 3.6.3; spec §4).
+# Rewards: unit: step -1, collision -10, goal +20 (table 4.1; the text's goal 10 loses, spec §6).
 name: regions            # which policy (q | hybrid | regions)
-features: [position, heading, sensors, prev_sensors]  # report Part 1 state (SPEC 5)
-actions: absolute6       # relative5 | absolute6 (SPEC 4)
+features: [position, heading, sensors, prev_sensors]  # report Part 1 state (spec §5)
+actions: absolute6       # relative5 | absolute6 (spec §4)
 turn_moves: true         # unused by absolute6 (its turns are in place)
-reward: unit             # unit | area | unit_guided (SPEC 6)
+reward: unit             # unit | area | unit_guided (spec §6)
 alpha: 0.1               # learning rate (table 4.1)
 gamma: 1.0               # discount; the report has none
 eps_start: null          # null: 1.0 (table 4.1)

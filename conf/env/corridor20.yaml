@@ -1,4 +1,4 @@
-# corridor20: the L-shaped hospital corridor, 20x20 (report Part 1, section 4.2; SPEC 9).
+# corridor20: the L-shaped hospital corridor, 20x20 (report Part 1, section 4.2; spec §9).
 # Description: walls except an L of corridor 5 wide; start (18, 3) at the bottom of the vertical
 #   leg R1 (action up), goal (3, 18) at the far right end of the horizontal leg R2 (action right).
 #   Shortest route 30 steps. Map: hybridq/maps/corridor20.map.

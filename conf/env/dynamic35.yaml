@@ -1,4 +1,4 @@
-# dynamic35: the complex dynamic grid world, 35x35 (report Part 2.4, section 4.3.10; SPEC 9).
+# dynamic35: the complex dynamic grid world, 35x35 (report Part 2.4, section 4.3.10; spec §9).
 # Description: the static35 floor (same machines, start (33, 1), goal (1, 33); shortest route
 #   64 steps). Map: hybridq/maps/dynamic35.map.
 # Movers: 6 (3 horizontal, 3 vertical); each patrol is a cut of the shortest routes, so the A*

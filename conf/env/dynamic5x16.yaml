@@ -1,5 +1,5 @@
 # dynamic5x16: the simple dynamic grid world, a 5x16 corridor (report Part 2.3, section 4.3.7;
-#   SPEC 9).
+#   spec §9).
 # Description: no static obstacles; start (2, 0) at the left end, goal (2, 15) at the right end;
 #   shortest route 15 steps. Map: hybridq/maps/dynamic5x16.map.
 # Movers: three vertical shuttles across the full corridor height (columns 4, 8, 12; rows 0-4);

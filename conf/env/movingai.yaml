@@ -1,4 +1,4 @@
-# movingai: any Moving AI benchmark map with start/goal pairs from its .scen file (SPEC 2).
+# movingai: any Moving AI benchmark map with start/goal pairs from its .scen file (spec §2).
 # Description: `map` is a Moving AI .map file (`type octile` header; `.` `G` `S` passable,
 #   `@` `O` `T` `W` blocked); each line of `scen_lines` (0-based, over the .scen's scenario
 #   lines) becomes one scenario, all trained together. Without a .scen file, give start and goal.

@@ -1,4 +1,4 @@
-# static35: the factory floor, 35x35 (report Part 2.2, section 4.3.4; SPEC 9).
+# static35: the factory floor, 35x35 (report Part 2.2, section 4.3.4; spec §9).
 # Description: outer wall, three production lines of machines with one bay each on the shortest
 #   routes (plus detour bays), smaller machines in the aisles; start (33, 1) bottom-left, goal
 #   (1, 33) top-right; shortest route 64 steps. Map: hybridq/maps/static35.map.

@@ -1,4 +1,4 @@
-# static8: a small static grid world, 8x8 (report Part 2.1, section 4.3.1; SPEC 9).
+# static8: a small static grid world, 8x8 (report Part 2.1, section 4.3.1; spec §9).
 # Description: start (0, 0), goal (7, 7); walls in column 3 (rows 0-2) and column 6 (rows 2-7)
 #   force a detour: shortest route 18 steps against a Manhattan distance of 14.
 #   Map: hybridq/maps/static8.map.

@@ -14,14 +14,14 @@ agent:
   name: hybrid
   # report Part 2 state (3.7.4)
   features: [heading, sensors, prev_sensors, goal_direction, progress]
-  actions: relative5      # SPEC 4
+  actions: relative5      # spec §4
   turn_moves: true        # report 3.7.3: "the orientation changes as it moves"
   # preferred 0, default -(H*W)+occupied, obstacle -(H*W), goal 0 (table 4.6)
   reward: area
   alpha: 0.1              # table 4.6: learning rate 0.1
   gamma: 1.0              # the report has no discount
   eps_start: 0.8          # table 4.6: initial epsilon 0.8
-  eps_end: 0.05           # the report names no final epsilon here: 0.05 (SPEC 7)
+  eps_end: 0.05           # the report names no final epsilon here: 0.05 (spec §7)
   episodes: 10000         # table 4.6: N = 10000
   danger_threshold: 1     # Algorithm 3: s(ps) >= 1 -> Q-table
   danger_source: any      # Algorithm 3: every reading counts (walls, machines, movers)

@@ -11,12 +11,12 @@ defaults:
 
 agent:
   name: q
-  features: [position, heading, sensors]  # the report names none for simple Q: SPEC 5
-  actions: relative5      # SPEC 4
+  features: [position, heading, sensors]  # the report names none for simple Q: spec §5
+  actions: relative5      # spec §4
   turn_moves: true        # report 3.7.3: "the orientation changes as it moves"
   reward: unit            # default -1, obstacle -10, goal +20 (table 4.2)
   alpha: 0.1              # table 4.2: learning rate 0.1
   gamma: 1.0              # the report has no discount
   eps_start: 1.0          # table 4.2: initial epsilon 1
-  eps_end: 0.05           # the report names no final epsilon here: 0.05 (SPEC 7)
+  eps_end: 0.05           # the report names no final epsilon here: 0.05 (spec §7)
   episodes: 10000         # table 4.2: N = 10000
