@@ -281,6 +281,13 @@ def test_fused_world_step_rejects_out_of_range_actions():
 
 
 def test_backend_is_validated():
-    cfg = compose_config(["backend=gpu"])
+    from hydra.errors import ConfigCompositionException
+
+    from hybridq.config import plain_config
+
+    with pytest.raises(ConfigCompositionException, match="backend=gpu"):
+        compose_config(["backend=gpu"])  # typed: refused while composing
+    cfg = plain_config(compose_config([]))  # a saved config is plain: validate checks it
+    cfg["backend"] = "gpu"
     with pytest.raises(ConfigError, match="backend: 'gpu' is not allowed; choose one of: fused"):
         validate(cfg)
