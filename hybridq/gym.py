@@ -117,8 +117,12 @@ class HybridQVectorEnv(VectorEnv):
         return out
 
     def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+        self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every env; `seed` seeds the one world generator (a list: its first entry, as
+        the envs share that generator)."""
+        if seed is not None and not isinstance(seed, int | np.integer):
+            seed = int(list(seed)[0])
         super().reset(seed=seed)
         if seed is not None:
             self.world.generator.manual_seed(int(seed))
