@@ -31,7 +31,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 import hybridq.conf
-from hybridq.agents import AGENTS, DANGER_SOURCES, AgentName, DangerSource
+from hybridq.agents import AGENTS, BLIND_MOVES, DANGER_SOURCES, AgentName, BlindMove, DangerSource
 from hybridq.encoding import FEATURES, Feature
 from hybridq.planning.direction_field import RULES, FreeSpaceRule
 from hybridq.rewards import REWARD_SCHEMES, RewardScheme
@@ -51,7 +51,7 @@ ACTION_SETS = tuple(WORLD_ACTION_SETS)
 FREE_SPACE_RULES = RULES
 MOVER_DIRECTIONS = (1, -1)
 REGION_ACTIONS = ACTION_NAMES_ABSOLUTE
-__all__ = ["DANGER_SOURCES", "MOVER_AXES", "MOVER_PHASES", "REWARD_SCHEMES"]  # re-exported
+__all__ = ["BLIND_MOVES", "DANGER_SOURCES", "MOVER_AXES", "MOVER_PHASES", "REWARD_SCHEMES"]
 
 # eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
 EPS_START_DEFAULT = 1.0
@@ -104,7 +104,7 @@ class AgentConfig:
     features: list[Feature] = MISSING  # from FEATURE_NAMES
     actions: ActionSet = ActionSet.relative5  # relative5 | absolute6
     turn_moves: bool = True
-    reward: RewardScheme = RewardScheme.unit  # unit | area | unit_guided
+    reward: RewardScheme = RewardScheme.unit  # unit | area | unit_guided | unit_safe | shaped
     alpha: float = 0.1
     gamma: float = 1.0
     eps_start: float | None = None  # None: 1.0, except 0.8 for hybrid on maps with movers
@@ -116,6 +116,9 @@ class AgentConfig:
     danger_source: DangerSource = DangerSource.any
     free_space: FreeSpaceRule = FreeSpaceRule.rejoin  # hybrid: nearest_node (report) | rejoin
     learn_guided: bool = False
+    # hybrid: a guided turn or step back into a mover's lane (a cell no sensor covers): take
+    # it (the report) | table (the Q-table decides)
+    blind_moves: BlindMove = BlindMove.take
     progress_bins: int = 4
 
 
@@ -229,6 +232,8 @@ def validate_agent(agent: Any, prefix: str = "agent") -> None:
     _choice(f"{prefix}.reward", _get(agent, "reward"), REWARD_SCHEMES)
     _choice(f"{prefix}.free_space", _get(agent, "free_space"), FREE_SPACE_RULES)
     _choice(f"{prefix}.danger_source", _get(agent, "danger_source"), DANGER_SOURCES)
+    if _get(agent, "blind_moves") is not None:  # configs saved before the key existed lack it
+        _choice(f"{prefix}.blind_moves", _get(agent, "blind_moves"), BLIND_MOVES)
     features = list(_get(agent, "features"))
     if not features:
         names = ", ".join(FEATURE_NAMES)

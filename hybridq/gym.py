@@ -11,8 +11,9 @@ batched world's `World.step`, the compiled fused backend by default).
 
 Each shipped env config (`conf/env/NAME.yaml`) is registered as `hybridq/<Name>-v0`. The config
 is composed as for training (`env=NAME agent=q` plus `overrides`), so the agent config sets the
-action set (`agent.actions`), the reward scheme (`agent.reward`: unit by default, step -1,
-collision -10, goal +20) and the world options; nothing is guided, so guided rewards never apply.
+action set (`agent.actions`), the reward scheme (`agent.reward`: the `q` agent's by default, e.g.
+`overrides=["agent.reward=unit"]` for step -1, collision -10, goal +20) and the world options;
+nothing is guided, so guided rewards never apply.
 
 Observation (`MultiDiscrete`, int64, 10 entries; `OBS_FIELDS`): row, column, heading (0 east,
 1 north, 2 west, 3 south), the three proximity readings (forward, forward-left, forward-right;
@@ -64,8 +65,10 @@ _OUTCOME_NAMES = np.array(OUTCOME_NAMES)
 
 
 def env_id(name: str) -> str:
-    """The Gymnasium id of a shipped env config: `static8` -> `hybridq/Static8-v0`."""
-    title = "MovingAI" if name == "movingai" else name[:1].upper() + name[1:]
+    """The Gymnasium id of a shipped env config: `static8` -> `hybridq/Static8-v0`,
+    `movingai_room32` -> `hybridq/MovingAIRoom32-v0`."""
+    parts = name.split("_")  # movingai_room32 -> MovingAIRoom32
+    title = "".join("MovingAI" if p == "movingai" else p[:1].upper() + p[1:] for p in parts)
     return f"hybridq/{title}-v0"
 
 

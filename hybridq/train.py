@@ -68,7 +68,6 @@ from hybridq.records import (
     scenario_fingerprint,
     write_json,
 )
-from hybridq.rewards import compute_rewards
 from hybridq.scenario import MapError
 
 log = logging.getLogger("hybridq.train")
@@ -147,9 +146,9 @@ class TrainLoop:
         world, agent, table = self.world, self.agent, self.table
         decision = agent.act(self.obs, self.states, epsilon, self.generator)
         res = world.step(decision.actions)
-        reward = compute_rewards(
-            self.parts.rewards, world.scenario_of_env, res.outcome, res.collided,
-            decision.guided_reward,
+        reward = self.parts.rewards(
+            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
+            world.frame_offset + self.obs.cell, world.frame_offset + res.next_obs.cell,
         )  # fmt: skip
         next_states = agent.encode(res.next_obs)
         table.update(
@@ -537,6 +536,8 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
             "reward": a.reward,
             "features": ",".join(a.features),
             "danger_source": a.danger_source,
+            "blind_moves": a.blind_moves,
+            "learn_guided": bool(a.learn_guided),
             "free_space": a.free_space,
         },
         {
@@ -570,13 +571,19 @@ def summary_lines(result: dict, run_dir: Path) -> list[str]:
     def fmt(v, spec):
         return "n/a" if v is None else format(v, spec)
 
+    per_scenario = [
+        f"  {s['scenario']}: success {s['success_rate']:.1%}, collision {s['collision_rate']:.1%}"
+        f" ({s['episodes']} episodes)"
+        for s in result.get("per_scenario", [])
+    ]
     return [
         f"trained {result['agent']} on {result['env']}: {result['episodes']} episodes, "
         f"{result['env_steps']:,} env steps in {result['train_seconds']:.1f} s "
         f"({result['env_steps'] / max(result['train_seconds'], 1e-9):,.0f} steps/s)",
         f"greedy eval over {result['eval_episodes']} episodes: success {result['success_rate']:.1%}"
         f", collision {result['collision_rate']:.1%}, timeout {result['timeout_rate']:.1%}",
-        f"mean steps {fmt(result['mean_steps'], '.1f')} vs optimal "
+        *per_scenario,
+        f"successful episodes: mean steps {fmt(result['mean_steps'], '.1f')} vs optimal "
         f"{fmt(result['optimal_steps'], '.1f')} (ratio {fmt(result['optimality_ratio'], '.3f')})",
         f"records in {run_dir}",
     ]
@@ -650,17 +657,17 @@ def _from_launch_folder(path: str) -> str:
 
 def resolve_launch_paths(cfg: DictConfig) -> None:
     """Make the relative paths of `cfg` (`env.map`, `env.scen`, `resume`) absolute against the
-    launch folder, in place. A bare map name that is no file there stays a shipped map name."""
+    launch folder, in place. A map or scen that is no file there stays as given: a shipped name
+    (`static8`, `movingai/arena.map.scen`), or a missing file that the map loader reports."""
     if cfg.get("resume"):
         cfg.resume = _from_launch_folder(cfg.resume)
     env = cfg.env
-    if env.get("scen"):
-        env.scen = _from_launch_folder(env.scen)
-    name = env.get("map")
-    if isinstance(name, str) and name not in ("", "???"):
-        candidate = Path(_from_launch_folder(name))
-        if Path(name).suffix or candidate.is_file():
-            env.map = str(candidate)
+    for key in ("map", "scen"):
+        value = env.get(key)
+        if isinstance(value, str) and value not in ("", "???"):
+            candidate = Path(_from_launch_folder(value))
+            if candidate.is_file():
+                env[key] = str(candidate)
 
 
 def _main(cfg: DictConfig) -> float:

@@ -82,9 +82,9 @@ def test_reset_seed_makes_movers_reproducible():
 
 
 def test_rewards_follow_the_config_scheme():
-    """unit (agent=q's default): step -1, collision -10, goal +20; area via an override."""
+    """unit: step -1, collision -10, goal +20; area: the map's size; both via overrides."""
     path = [0] * 3  # facing east from (0, 0) on static8: the wall in column 3 after 2 steps
-    env = hg.HybridQEnv("static8")
+    env = hg.HybridQEnv("static8", overrides=["agent.reward=unit"])
     env.reset(seed=0)
     rewards = [env.step(a)[1] for a in path]
     assert rewards == [-1.0, -1.0, -10.0]

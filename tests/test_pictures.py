@@ -50,10 +50,10 @@ def test_comparison_of_two_reward_schemes_has_no_twin_axes_and_no_nan(tmp_path, 
     from hybridq.train import train
 
     run_dirs = []
-    for agent in ("q", "hybrid"):
+    for agent, reward in (("q", "unit"), ("hybrid", "area")):
         cfg = compose_config(
-            ["env=static8", f"agent={agent}", "agent.episodes=60", "num_envs=16",
-             "eval_episodes=4", "progress_bar=false", "plots=false", "eval_every=0"]
+            ["env=static8", f"agent={agent}", f"agent.reward={reward}", "agent.episodes=60",
+             "num_envs=16", "eval_episodes=4", "progress_bar=false", "plots=false", "eval_every=0"]
         )  # fmt: skip
         run_dirs.append(tmp_path / agent)
         train(cfg, run_dirs[-1])
