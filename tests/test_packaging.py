@@ -54,6 +54,17 @@ def test_wheel_holds_every_config_and_map(wheel_names):
     assert "hybridq/conf/__init__.py" in wheel_names
 
 
+def test_wheel_holds_every_module(wheel_names):
+    """The package list in pyproject.toml is explicit: a new subpackage must be added there."""
+    modules = {
+        p.relative_to(REPO).as_posix()
+        for p in (REPO / "hybridq").rglob("*.py")
+        if "__pycache__" not in p.parts
+    }
+    missing = sorted(modules - wheel_names)
+    assert not missing, f"not in the wheel (add the package to pyproject.toml): {missing}"
+
+
 def test_wheel_has_license_and_console_scripts(wheel_names):
     info = next(n for n in wheel_names if n.endswith(".dist-info/entry_points.txt"))
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in wheel_names)
