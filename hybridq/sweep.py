@@ -9,8 +9,9 @@ parameters other than `seed`, and writes into `--out` (default: the multirun fol
   optimality_ratio, train_seconds and of the sweep objective (what `hybridq.train.main` returns),
   the number of seeds that finished, and which row is the best;
 - `sweep.md`: the same as a Markdown table, the best setting (highest success rate, then fewest
-  mean steps), and the jobs that failed (no `eval.json`) or never started (combinations of the
-  basic sweeper's grid in `multirun.yaml` without a job folder);
+  mean steps), and the jobs that failed (no `eval.json`; with the error their `train.log` holds)
+  or never started (combinations of the basic sweeper's grid in `multirun.yaml` without a job
+  folder);
 - `sweep.png`: the objective (mean +- std over seeds) against each swept parameter, one line per
   combination of the other swept parameters.
 
@@ -200,7 +201,10 @@ def _read_job(job_dir: Path, objective_fn) -> Job:
         job.num = int(job_dir.name)
     eval_path = job_dir / EVAL_JSON
     if not eval_path.is_file():
-        job.problem = f"no {EVAL_JSON} (failed, killed or still running)"
+        error = job_error(job_dir)
+        job.problem = (
+            f"failed: {error}" if error else f"no {EVAL_JSON} (failed, killed or still running)"
+        )
         return job
     try:
         job.result = json.loads(eval_path.read_text())
@@ -216,6 +220,21 @@ def _read_job(job_dir: Path, objective_fn) -> Job:
     except (KeyError, TypeError, ValueError):
         job.objective = None
     return job
+
+
+JOB_LOG = "train.log"  # Hydra's log of the job (hydra.job.name is train)
+_ERROR_MARK = "][ERROR] - "  # Hydra's log format: [time][logger][LEVEL] - message
+
+
+def job_error(job_dir: Path) -> str | None:
+    """The last error line the job logged (`hybridq.train` logs its `error:` line there)."""
+    path = job_dir / JOB_LOG
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    errors = [ln.split(_ERROR_MARK, 1)[1] for ln in lines if _ERROR_MARK in ln]
+    return errors[-1].strip() if errors else None
 
 
 def find_job_dirs(root: Path) -> list[Path]:
