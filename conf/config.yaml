@@ -9,14 +9,15 @@ defaults:
   - _self_               # this file's values (before experiment, so experiments can override them)
   - experiment: null     # conf/experiment/*.yaml (`# @package _global_`): last word on everything
 
-seed: 0                  # RNG seed: same seed, same results (SPEC 7); in [-2**63, 2**64 - 1000004]
+seed: 0                  # RNG seed: same seed, same results (spec §7); in [-2**63, 2**64 - 1000004]
 num_envs: 256            # envs stepped together as one batch (at most agent.episodes: clamped)
 num_threads: 1           # torch.set_num_threads; > 1: the fused kernels run in parallel at num_envs >= 1024
 backend: fused           # training tick: fused (one compiled loop over envs, numba) | torch; same numbers
-device: cpu              # torch device; the tables are small, CPU is the target
 log_every: 100           # episodes between logging points (TensorBoard, q_delta)
 checkpoint_every: 1000   # episodes between checkpoints
 eval_episodes: 200       # greedy evaluation episodes after training
+eval_every: 2000         # episodes between greedy evaluations during training (eval/* in TensorBoard); 0: none
+periodic_eval_episodes: 50  # greedy episodes of each evaluation during training
 resume: null             # a run folder (or its q_table.pt) to continue from, in that folder
 progress_bar: true       # tqdm bar on the terminal
 plots: true              # write plots/ (reward, steps, Q-change, epsilon, outcomes, route) at the end
@@ -34,7 +35,7 @@ hydra:
   help:
     app_name: hybridq.train
     header: |-
-      python -m hybridq.train [key=value ...] [-m for a sweep]
+      hybridq-train (or python -m hybridq.train) [key=value ...] [-m for a sweep]
 
       Trains a tabular Q-table for a robot on batched grid worlds (q, or the A*-guided hybrid,
       or the corridor regions agent), evaluates it greedily and writes the records (tb/,

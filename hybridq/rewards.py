@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Any
 
 import torch
@@ -41,6 +42,7 @@ import torch
 from hybridq.outcomes import COLLISION, SUCCESS
 
 REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided", "unit_safe", "shaped")
+RewardScheme = StrEnum("RewardScheme", {s: s for s in REWARD_SCHEMES})  # typed config key
 # Schemes with a reward of their own for guided ticks (the report's); the others charge a guided
 # tick like any other, so a guided move into a mover costs a collision.
 GUIDED_REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided")

@@ -1,13 +1,13 @@
 # hybrid: the report's A*-guided Q-learning, Part 2 "heuristic based action" (sections 3.7-3.8,
-# Algorithm 3; results 4.3), with measured changes. SPEC 1, 5, 7.
+# Algorithm 3; results 4.3), with measured changes. spec §1, 5, 7.
 # Decision per tick: if a mover is in sensor range (max(sensors) >= danger_threshold, mover
 #          readings only), epsilon-greedy on the Q-table; else the guidance: on the A* path the
 #          action toward the next node, off it the free_space rule; on maps with movers, never a
 #          blind move (blind_moves). Every tick, guided or not, updates the table.
 # State:   the report's Part 2 state (heading x sensors x prev_sensors x goal_direction x
 #          progress) plus path_heading (the path's direction relative to the robot): position-
-#          free (SPEC 5), 2.1M states.
-# Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (SPEC 4).
+#          free (spec §5), 2.1M states.
+# Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (spec §4).
 # Rewards: shaped: step -1 + d(s) - gamma d(s') (d = BFS steps to the goal), collision
 #          -(max_steps + 1) with no shaping term (hybridq/rewards.py). The report's area rewards
 #          make an early crash cheaper than a long route; they stay in experiment=report_*.
@@ -15,19 +15,15 @@
 #   static35 100%, optimal steps; dynamic5x16 100%, 0 collisions, 1.000x optimal; dynamic35
 #   100%, 0 collisions, 1.007-1.010x. The report's settings (experiment=report_dynamic35_hybrid)
 #   and each change alone: see the README's results section.
-defaults:
-  - agent_schema         # hybridq.config.AgentConfig: keys and types checked at compose time
-  - _self_
-
 name: hybrid             # which policy (q | hybrid | regions)
 features: [heading, sensors, prev_sensors, path_heading, lane_ahead]  # see State above
-actions: relative5       # relative5 | absolute6 (SPEC 4)
+actions: relative5       # relative5 | absolute6 (spec §4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
 reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
 alpha: 0.1               # learning rate (report: 0.1 in every table)
 gamma: 0.99              # report: 1.0 (loops beside movers); 0.95: maze32 0-33% vs 47-52%
 eps_start: 1.0           # report: 0.8 on maps with movers (null); dynamic35 seed 0: 93.5% vs 100%
-eps_end: 0.05            # the report names no final epsilon for Part 2: 0.05 (SPEC 7)
+eps_end: 0.05            # the report names no final epsilon for Part 2: 0.05 (spec §7)
 episodes: 10000          # episodes of the epsilon decay and of training (report: N = 10000)
 danger_threshold: 1      # max(sensors) >= this -> act from the Q-table (Algorithm 3: s(ps) >= 1)
 # Which readings count as danger. The report: any (walls and machines too). Default: movers, i.e.
