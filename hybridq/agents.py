@@ -233,30 +233,42 @@ class HybridAgent(Agent):
         return t
 
     def _hold_blind_moves(self, obs: Observation, actions: torch.Tensor) -> torch.Tensor:
-        """`check`: an action (guided or the table's) that enters a mover's lane cell no sensor
-        covers while a mover stands on that cell or next to it (so it may enter it this tick)
-        becomes the hold action: a proximity check of the blind cell, as a shield. Not where
-        the robot itself stands on a lane cell with a mover beside it: holding is no refuge."""
+        """`check`, a shield on every action (guided or the table's): a move into a mover's
+        lane cell that no sensor covers while a mover stands on that cell or next to it (so
+        it may enter it this tick) is replaced by the first of (the hold action, then the
+        actions in order) whose cell is free and not such a threatened lane cell (the robot's
+        own cell for wait). A proximity check of the blind cell; where no action is safe, the
+        action stays."""
         world = self.world
-        ha = obs.heading * world.num_actions + actions
+        A = world.num_actions
+        ha = obs.heading * A + actions
         blind = self._blind_move.index_select(0, ha) > 0
         if world.num_movers == 0 or not bool(blind.any()):
             return actions
-        target = obs.cell + world.move_offset.index_select(0, ha)  # frame cell of the move
-        lanes = world.mover_lanes
-        blind &= lanes.index_select(0, world.frame_offset + target)
+        offset, lanes = world.frame_offset, world.mover_lanes
         cells = world.mover_base + world.state.mover_along * world.mover_stride  # [B, M]
         wf = world.frame_width
 
-        def mover_beside(cell: torch.Tensor) -> torch.Tensor:
+        def threatened(ha: torch.Tensor) -> torch.Tensor:
+            cell = obs.cell + world.move_offset.index_select(0, ha)
             dr = (cells // wf - (cell // wf).unsqueeze(1)).abs()
             dc = (cells % wf - (cell % wf).unsqueeze(1)).abs()
-            return ((dr + dc <= 1) & (world.mover_base >= 0)).any(1)
+            beside = ((dr + dc <= 1) & (world.mover_base >= 0)).any(1)
+            return lanes.index_select(0, offset + cell) & beside, cell
 
-        # hold only where holding is safe: not on a lane cell a mover is beside
-        exposed = lanes.index_select(0, world.frame_offset + obs.cell) & mover_beside(obs.cell)
-        hold = blind & mover_beside(target) & ~exposed
-        return torch.where(hold, self._hold_action.index_select(0, ha), actions)
+        hit, _ = threatened(ha)
+        todo = blind & hit
+        if not bool(todo.any()):
+            return actions
+        out = actions.clone()
+        for k in range(-1, A):  # -1: the hold action
+            cand = self._hold_action.index_select(0, ha) if k < 0 else torch.full_like(ha, k)
+            cand_ha = obs.heading * A + cand
+            hit, cell = threatened(cand_ha)
+            ok = ~hit & ~world.blocked.index_select(0, offset + cell)
+            out = torch.where(todo & ok, cand, out)
+            todo &= ~ok
+        return out
 
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)

@@ -162,6 +162,29 @@ def _mover_beside(w, b, target, along, frame_width):
 
 
 @_jit
+def _threatened(w, g, b, target, along):
+    """Frame cell `target` of env b is a lane cell with a mover on it or next to it."""
+    return g.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(
+        w, b, target, along, g.frame_width
+    )
+
+
+@_jit
+def _shield(w, g, A, b, a, c, h, along):
+    """agents.py `_hold_blind_moves`: a blind move into a threatened lane cell becomes the
+    first of (hold, 0, 1, ...) whose cell is free and not threatened; else it stays."""
+    ha = h * A + a
+    if g.blind_move[ha] == 0 or not _threatened(w, g, b, c + w.move_offset[ha], along):
+        return a
+    for k in range(-1, A):
+        cand = g.hold_action[ha] if k < 0 else k
+        target = c + w.move_offset[h * A + cand]
+        if w.kind[w.frame_offset[b] + target] != 1 and not _threatened(w, g, b, target, along):
+            return cand
+    return a
+
+
+@_jit
 def _step_env(w, A, b, a, c, h, steps, along, direction):
     """SPEC 2 for env b taking action a at (cell c, heading h): the movers of row b advance
     in place; returns (new cell, new heading, episode steps, status), where status = cell
@@ -227,18 +250,8 @@ def _train_tick(
                 for k in range(1, A):
                     if q[row + k] > best:
                         a, best = k, q[row + k]
-        if g.blind_move.shape[0] > 0:  # agents.py `check`: hold before a blind lane entry
-            ha = heading[b] * A + a
-            if g.blind_move[ha] != 0:
-                blind = cell[b] + w.move_offset[ha]
-                off = w.frame_offset[b]
-                if g.lanes[off + blind] != 0:
-                    if _mover_beside(w, b, blind, along, g.frame_width):
-                        exposed = g.lanes[off + cell[b]] != 0 and _mover_beside(
-                            w, b, cell[b], along, g.frame_width
-                        )
-                        if not exposed:  # holding on a threatened lane cell is no refuge
-                            a = g.hold_action[ha]
+        if g.blind_move.shape[0] > 0:  # agents.py `check`: the shield on blind lane entries
+            a = _shield(w, g, A, b, a, cell[b], heading[b], along)
         learn = g.learn_guided or not guided
 
         # -- step (world.py, SPEC 2)

@@ -479,12 +479,33 @@ class RefEnv:
         )
 
     def shield(self, a: int) -> int:
-        """`blind_moves: check` (hybrid): hold instead of a blind lane entry near a mover."""
+        """`blind_moves: check` (hybrid): a blind move into a lane cell with a mover on it or
+        beside it becomes the first of (hold, 0, 1, ...) whose cell is free and not such a
+        threatened lane cell (the own cell for a move in place); else it stays."""
         cfg = self.cfg
-        if cfg.agent == "hybrid" and cfg.blind_moves == "check":
-            if self.mover_beside_blind_entry(a):
-                return self.hold_action(a)
+        if cfg.agent != "hybrid" or cfg.blind_moves != "check":
+            return a
+        if self.blind_lane_entry(a) is None or not self.threatened(self.target(a)):
+            return a
+        for cand in (self.hold_action(a), *range(self.num_actions)):
+            cell = self.target(cand)
+            if not self.map.wall(*cell) and not self.threatened(cell):
+                return cand
         return a
+
+    def target(self, a: int) -> tuple[int, int]:
+        """The cell action `a` moves into (the robot's own cell for a move in place)."""
+        move, _ = action_effect(self.cfg.actions, self.cfg.turn_moves, self.heading, a)
+        if move is None:
+            return self.cell
+        return self.cell[0] + STEP[move][0], self.cell[1] + STEP[move][1]
+
+    def threatened(self, cell: tuple[int, int]) -> bool:
+        """A lane cell with a mover on it or next to it (it may enter it this tick)."""
+        r, c = cell
+        if not (0 <= r < self.map.h and 0 <= c < self.map.w) or not self.map.lanes[r][c]:
+            return False
+        return any(abs(mr - r) + abs(mc - c) <= 1 for mr, mc in self.mover_cells())
 
     def blind_lane_entry(self, a: int) -> tuple[int, int] | None:
         """The cell action `a` enters if no sensor covers it and it is on a mover's lane."""
@@ -495,20 +516,6 @@ class RefEnv:
         r, c = self.cell[0] + STEP[move][0], self.cell[1] + STEP[move][1]
         inside = 0 <= r < m.h and 0 <= c < m.w
         return (r, c) if inside and m.lanes[r][c] else None
-
-    def mover_beside_blind_entry(self, a: int) -> bool:
-        """`check`: a mover stands on the blind cell `a` enters, or next to it, and the robot's
-        own cell is not a lane cell with a mover beside it (there holding is no refuge)."""
-        cell = self.blind_lane_entry(a)
-        if cell is None:
-            return False
-        movers = self.mover_cells()
-
-        def beside(p: tuple[int, int]) -> bool:
-            return any(abs(mr - p[0]) + abs(mc - p[1]) <= 1 for mr, mc in movers)
-
-        exposed = self.map.lanes[self.cell[0]][self.cell[1]] and beside(self.cell)
-        return beside(cell) and not exposed
 
     def hold_action(self, a: int) -> int:
         """Wait; with in-place turns only (absolute6), the turn toward the cell `a` enters."""

@@ -151,14 +151,8 @@ AGENT_DEFAULTS: dict[str, dict] = {
         "gamma": 1.0,
     },
     "hybrid": {
-        "features": [
-            "heading",
-            "sensors",
-            "prev_sensors",
-            "goal_direction",
-            "progress",
-            "path_heading",
-        ],
+        "features": ["heading", "sensors", "prev_sensors", "path_heading", "lane_ahead"],
+        "danger_source": "threats",
         "actions": "relative5",
         "reward": "shaped",
         "free_space": "rejoin",
