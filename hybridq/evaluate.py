@@ -20,7 +20,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.components import build
 from hybridq.config import EVAL_SEED_OFFSET, ConfigError, check_seed, validate
-from hybridq.outcomes import COLLISION, SUCCESS, TIMEOUT
+from hybridq.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 from hybridq.planning import GoalUnreachable, optimal_steps, optimal_steps_batch
 from hybridq.qtable import QTable, TableTooLarge
 from hybridq.records import (
@@ -129,6 +129,7 @@ def evaluate(
         "optimal_steps_all": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
         "optimal_steps_per_episode": optimal.tolist(),
         "steps_per_episode": st.tolist(),
+        "outcome_per_episode": [OUTCOME_NAMES[o] for o in outcome.tolist()],
         "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
     }
     if len(parts.scenarios) > 1:

@@ -30,6 +30,7 @@ def test_feature_radices_values():
         "goal_direction": 8,
         "progress": 4,
         "path_heading": 4,
+        "lane_ahead": 3,
     }
     assert tuple(feature_radices(5, 16, 3)) == FEATURES
     with pytest.raises(ValueError, match="progress_bins"):
@@ -143,17 +144,17 @@ def test_encode_validation_and_missing_feature():
 
 def test_large_feature_lists_give_exact_python_ints():
     enc = StateEncoder(FEATURES, feature_radices(2048, 2048, 1000))
-    expected = 2048 * 2048 * 4 * 64 * 64 * 8 * 1000 * 4
+    expected = 2048 * 2048 * 4 * 64 * 64 * 8 * 1000 * 4 * 3
     assert enc.num_states == expected and type(enc.num_states) is int
     top = {f: torch.tensor([r - 1]) for f, r in zip(enc.features, enc.radices, strict=True)}
     assert enc.encode(top).item() == expected - 1  # still fits int64
 
     huge = StateEncoder(FEATURES, {f: 10**6 for f in FEATURES})
-    assert huge.num_states == 10**42 and type(huge.num_states) is int
-    assert huge.multipliers[0] == 10**36
-    i = 123456 * 10**36 + 42
+    assert huge.num_states == 10**48 and type(huge.num_states) is int
+    assert huge.multipliers[0] == 10**42
+    i = 123456 * 10**42 + 42 * 10**6 + 7
     d = huge.decode(i, readings=False)
-    assert d["position"] == 123456 and d["path_heading"] == 42
+    assert d["position"] == 123456 and d["path_heading"] == 42 and d["lane_ahead"] == 7
     with pytest.raises(OverflowError):
         huge.encode({f: torch.tensor([0]) for f in FEATURES})
 

@@ -1,0 +1,252 @@
+"""The learning design: shaped rewards, blind moves, threats, lane_ahead, movers across routes.
+
+Small hand-built worlds with exact expected values; the batched/fused/reference equivalence of
+the same rules is in test_fused.py and test_reference.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hybridq.config import compose_config
+from hybridq.envs import load_env
+from hybridq.evaluate import evaluate
+from hybridq.generator import movers_across_route
+from hybridq.outcomes import COLLISION, RUNNING, SUCCESS
+from hybridq.planning import astar
+from hybridq.qtable import QTable
+from hybridq.rewards import build_rewards, reward_values
+from hybridq.scenario import HEADING_DELTAS, make_scenario
+from hybridq.world import World, action_tables
+from tests.test_agents import act, build, frame_cell, grid, place
+
+EAST, NORTH, WEST, SOUTH = range(4)
+FORWARD, BACKWARD, TURN_LEFT, TURN_RIGHT, WAIT = range(5)
+COMPACT = ["heading", "sensors", "prev_sensors", "path_heading", "lane_ahead"]
+
+
+def f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+# ------------------------------------------------------------------------------------------------
+# rewards
+
+
+def test_unit_safe_and_shaped_values():
+    # a crash costs more than any route: a route ends by max_steps
+    assert reward_values("unit_safe", 6, 7, 5) == {
+        "step": -1.0,
+        "collision": -169.0,
+        "goal": 20.0,
+        "guided": -1.0,
+    }
+    assert reward_values("shaped", 6, 7, 5, max_steps=30)["collision"] == -31.0
+    assert reward_values("shaped", 6, 7, 5)["goal"] == -1.0  # the goal tick is a step
+
+
+def test_shaped_rewards_on_a_corridor_by_hand():
+    """1x6 corridor, start (0, 0) east, goal (0, 5): d = 5 - col; gamma 0.95."""
+    scen = make_scenario(grid(1, 6), (0, 0), (0, 5))
+    world = World([scen], 4, mover_phase="fixed")
+    rewards = build_rewards("shaped", [scen], world.max_steps.tolist(), world.goal_distance, 0.95)
+    at = torch.tensor([frame_cell(world, 0, c) for c in (0, 2, 4, 1)])
+    nxt = torch.tensor([frame_cell(world, 0, c) for c in (1, 2, 5, 1)])
+    outcome = torch.tensor([RUNNING, RUNNING, SUCCESS, COLLISION])
+    collided = outcome == COLLISION
+    r = rewards(torch.zeros(4, dtype=torch.int64), outcome, collided, ~collided, at, nxt)
+    g = f32(0.95)
+    assert r.tolist() == [
+        f32(-1.0 + f32(5 - f32(g * 4))),  # a step along the route: (1 - gamma)(d - 1) = 0.2
+        f32(-1.0 + f32(3 - f32(g * 3))),  # a wait costs what it adds
+        0.0,  # the goal tick pays the last step back: -1 + d(s) = 0
+        -25.0,  # a crash: -(max_steps + 1), max_steps = 4 * 1 * 6, no shaping term
+    ]
+    assert r[0] == pytest.approx(0.2, abs=1e-6)
+
+
+def test_shaped_return_rises_as_the_agent_learns(tmp_path):
+    """Episode returns under the new rewards: early crashes cost more than later successes."""
+    from hybridq.records import read_episodes
+    from hybridq.train import train
+
+    cfg = compose_config(
+        ["env=dynamic5x16", "agent.episodes=2000", "num_envs=32", "eval_episodes=8"]
+        + ["plots=false", "progress_bar=false", "eval_every=0"]
+    )
+    train(cfg, tmp_path / "run")
+    ret = read_episodes(tmp_path / "run" / "episodes.csv")["return"]
+    assert np.mean(ret[-200:]) > np.mean(ret[:200])
+
+
+# ------------------------------------------------------------------------------------------------
+# blind moves: lane-safe guidance and the proximity shield
+
+# 7x7 open room, a vertical shuttle over the whole column 3: every route from the west half to
+# the east half crosses its lane.
+ROOM = dict(blocked=grid(7, 7), start=(5, 0), goal=(1, 6))
+LANE = [{"cell": [3, 3], "axis": "v", "direction": 1, "patrol": [0, 6]}]
+
+
+def guided_moves(agent) -> dict[tuple[int, int, int], int]:
+    """The guide table of a hybrid as {(row, col, heading): action} (guided keys only)."""
+    world = agent.world
+    out = {}
+    t = agent._guide_key // 64 % 5
+    for k in t.nonzero().squeeze(1).tolist():
+        fc, h = k // 4 % world.frame_size, k % 4
+        r, c = fc // world.frame_width - 3, fc % world.frame_width - 3
+        if 0 <= r < 7 and 0 <= c < 7:
+            out[(r, c, h)] = int(t[k]) - 1
+    return out
+
+
+@pytest.mark.parametrize("rule", ["take", "avoid"])
+def test_avoid_enters_lanes_only_facing_them(rule):
+    scen = make_scenario(**ROOM, movers=LANE)
+    _, _, agent = build(scen, 1, blind_moves=rule, danger_source="movers")
+    _, move = action_tables("relative5")
+    blind_entries = [
+        (r, c, h)
+        for (r, c, h), a in guided_moves(agent).items()
+        if move[h, a] >= 0 and move[h, a] != h and c + HEADING_DELTAS[move[h, a]][1] == 3
+    ]
+    if rule == "take":
+        assert blind_entries  # the A* field turns into the lane somewhere
+        return
+    assert blind_entries == []
+    # and the guidance alone still leads from the start to the goal
+    new_heading, _ = action_tables("relative5")
+    guide = guided_moves(agent)
+    (r, c), h = scen.start, scen.start_heading
+    for _ in range(40):
+        a = guide[(r, c, h)]
+        dr, dc = HEADING_DELTAS[move[h, a]]
+        r, c, h = r + dr, c + dc, int(new_heading[h, a])
+        if (r, c) == scen.goal:
+            break
+    assert (r, c) == scen.goal
+
+
+def test_check_holds_escapes_or_goes_by_a_proximity_check():
+    """Robot at (2, 1) facing north; the table picks turn_right (east, into the lane cell
+    (2, 2) that no sensor covers). Lanes: columns 2 and 3."""
+    lanes = [
+        {"cell": [0, 2], "axis": "v", "direction": 1, "patrol": [0, 6]},
+        {"cell": [0, 3], "axis": "v", "direction": 1, "patrol": [0, 6]},
+    ]
+    scen = make_scenario(grid(7, 7), (6, 0), (0, 6), movers=lanes)
+    world, table, agent = build(
+        scen, 3, blind_moves="check", danger_threshold=0, danger_source="movers"
+    )
+    table.values[:, TURN_RIGHT] = 1.0  # danger_threshold 0: the table decides every tick
+    world.reset()
+    st = world.state
+    # env 0: mover beside (2, 2) -> hold (wait; the robot's cell is no lane)
+    # env 1: movers far away -> the turn is taken
+    # env 2: robot on the lane (2, 2) with a mover ahead (exposed), target (2, 3) threatened:
+    #        wait, forward and backward are threatened too; turn_left (west, no lane) escapes
+    cells = [(2, 1), (2, 1), (2, 2)]
+    st.cell = torch.tensor([frame_cell(world, r, c) for r, c in cells])
+    st.heading = torch.tensor([NORTH, NORTH, NORTH])
+    st.mover_along = torch.tensor([[1, 6], [5, 6], [1, 3]])
+    st.sensors = world.sense(st.cell, st.heading, world.mover_cells(st))
+    obs = world.observation()
+    assert act(agent, obs).actions.tolist() == [WAIT, TURN_RIGHT, TURN_LEFT]
+    _, _, take = build(scen, 3, blind_moves="avoid", danger_threshold=0, danger_source="movers")
+    take.table.values[:, TURN_RIGHT] = 1.0
+    assert act(take, obs).actions.tolist() == [TURN_RIGHT] * 3  # no shield: can fail
+
+
+# ------------------------------------------------------------------------------------------------
+# threats and lane_ahead
+
+
+def test_threats_hand_a_step_ahead_to_the_table_only_when_a_mover_can_enter_its_cell():
+    """Robot at (2, 1) facing east on its path; a vertical lane crosses at column 2."""
+    lane = [{"cell": [0, 2], "axis": "v", "direction": 1, "patrol": [0, 4]}]
+    scen = make_scenario(grid(5, 7), (2, 0), (2, 6), movers=lane)
+    for source, expect in (("threats", [True, False]), ("movers", [False, False])):
+        world, _, agent = build(scen, 2, danger_source=source, blind_moves="check")
+        # env 0: the mover stands on the cell ahead (it leaves it sideways this tick);
+        # env 1: the mover is beside that cell (forward-left diagonal): it may enter it
+        obs = place(world, [(2, 1), (2, 1)], [EAST, EAST], mover_rows=[2, 1])
+        assert obs.sensors.tolist() == [[3, 1, 1], [0, 3, 1]]  # 1s: the grid edge
+        decision = act(agent, obs)
+        assert decision.guided.tolist() == expect, source
+        if expect[0]:
+            assert int(decision.actions[0]) == FORWARD
+
+
+def test_lane_ahead_feature():
+    lanes = [
+        {"cell": [0, 2], "axis": "v", "direction": 1, "patrol": [0, 4]},
+        {"cell": [4, 4], "axis": "h", "direction": 1, "patrol": [4, 5]},
+    ]
+    scen = make_scenario(grid(5, 7), (2, 0), (0, 6), movers=lanes)
+    world = World([scen], 5)
+    obs = place(
+        world,
+        [(2, 1), (3, 2), (1, 0), (3, 4), (4, 3)],
+        [EAST, NORTH, EAST, SOUTH, EAST],
+    )
+    got = world.features(obs, ["lane_ahead"])["lane_ahead"].tolist()
+    # across (vertical lane, heading east), along (heading north on it), none, across
+    # (horizontal lane, heading south), along (horizontal lane ahead, heading east)
+    assert got == [1, 2, 0, 1, 2]
+
+
+# ------------------------------------------------------------------------------------------------
+# movers across routes (the movingai_* env configs) and evaluation records
+
+
+def test_movers_across_route_cross_the_route_and_spare_its_ends():
+    blocked = grid(12, 12, [(r, 6) for r in range(0, 9)])
+    start, goal = (0, 0), (0, 11)
+    movers = movers_across_route(blocked, start, goal, 3, seed=4)
+    assert movers == movers_across_route(blocked, start, goal, 3, seed=4)  # deterministic
+    route = set(astar(blocked, start, goal))
+    assert len(movers) == 3
+    for m in movers:
+        lo, hi = m["patrol"]
+        r, c = m["cell"]
+        cells = (
+            [(t, c) for t in range(lo, hi + 1)]
+            if m["axis"] == "v"
+            else [(r, t) for t in range(lo, hi + 1)]
+        )
+        assert hi > lo and route & set(cells) and start not in cells and goal not in cells
+        assert not any(blocked[p] for p in cells)
+
+
+@pytest.mark.parametrize("name", ["movingai_empty8", "movingai_maze32", "movingai_room32",
+                                  "movingai_arena"])  # fmt: skip
+def test_movingai_env_configs_put_movers_across_routes(name):
+    scenarios = load_env(name)
+    routes = [set(astar(s.blocked, s.start, s.goal)) for s in scenarios]
+    for mv in scenarios[0].movers:
+        assert any(route & set(mv.patrol_cells) for route in routes), name
+        assert all(s.start not in mv.patrol_cells for s in scenarios)
+
+
+def test_eval_steps_and_optimal_over_the_same_episodes_and_per_scenario():
+    """An untrained table on movingai_room32 (two scenarios): some episodes fail; steps,
+    optimal steps and their ratio are means over the same (successful) episodes."""
+    from hybridq.components import build as build_parts
+
+    cfg = compose_config(["env=movingai_room32", "eval_episodes=40"])
+    parts = build_parts(cfg, num_envs=1)
+    r = evaluate(cfg, QTable(parts.encoder.num_states, parts.world.num_actions))
+    steps = np.array(r["steps_per_episode"])
+    optimal = np.array(r["optimal_steps_per_episode"])
+    ok = (np.array(r["outcome_per_episode"]) == "success") & (optimal > 0)
+    assert 0 < ok.sum() < 40  # the guidance alone does not pass every mover
+    assert r["mean_steps"] == pytest.approx(steps[ok].mean())
+    assert r["optimal_steps"] == pytest.approx(optimal[ok].mean())
+    assert r["optimality_ratio"] == pytest.approx((steps[ok] / optimal[ok]).mean())
+    assert r["optimal_steps_all"] == pytest.approx(optimal[optimal > 0].mean())
+    per = r["per_scenario"]
+    assert [s["episodes"] for s in per] == [20, 20]
+    assert np.mean([s["success_rate"] for s in per]) == pytest.approx(r["success_rate"])
