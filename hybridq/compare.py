@@ -62,6 +62,9 @@ SETTLE_REL_TOL = 0.05
 SETTLE_NOISE_SIGMAS = 4.0
 Q_SETTLE_FRACTION = 0.10
 Q_TAIL_FRACTION = 0.10
+GREEDY_LEVEL = 0.9  # "greedy success >= 90% from ep": the learning speed, in any reward units
+# periodic greedy evaluations of every compared run (train's eval_every, 50 episodes each)
+COMPARE_EVAL_EVERY = 500
 
 # (key in the run metrics, column title in comparison.md, format)
 METRICS = (
@@ -72,6 +75,7 @@ METRICS = (
     ("settle_steps", "steps settle @ ep", ",.0f"),
     ("q_settle", "Q-change settles @ ep", ",.0f"),
     ("q_tail_ratio", "Q-change tail/peak", ".3f"),
+    ("greedy_settle", "greedy success >= 90% from ep", ",.0f"),
     ("success_rate", "greedy success", ".0%"),
     ("collision_rate", "greedy collision", ".0%"),
     ("mean_steps", "mean steps", ".1f"),
@@ -151,6 +155,30 @@ def q_tail_ratio(q_delta: Sequence[float], fraction: float = Q_TAIL_FRACTION) ->
     return float(q[-k:].mean() / peak)
 
 
+def greedy_success_episode(run_dir: Path, episodes: int, level: float = GREEDY_LEVEL) -> int:
+    """Episodes completed at the first periodic greedy evaluation (`eval/success_rate` in the
+    run's TensorBoard events) from which the greedy success stays >= `level`, up to and
+    including the final evaluation (eval.json); `episodes` (the run's count) when it never
+    does, or when the run logged no periodic evaluation."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(Path(run_dir) / "tb"), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = acc.Tags().get("scalars", [])
+    if "eval/success_rate" not in tags or "train/episodes" not in tags:
+        return int(episodes)
+    at = {e.step: e.value for e in acc.Scalars("train/episodes")}  # env steps -> episodes
+    points = [(at.get(e.step), e.value) for e in acc.Scalars("eval/success_rate")]
+    final = json.loads((Path(run_dir) / EVAL_JSON).read_text())["success_rate"]
+    points = [(int(n), v) for n, v in points if n is not None] + [(int(episodes), final)]
+    first = int(episodes)
+    for n, v in reversed(points):
+        if v < level:
+            break
+        first = n
+    return first
+
+
 def run_metrics(run_dir: Path) -> dict:
     """One run's numbers: eval.json's, plus the settle measures from its episodes and curves."""
     run_dir = Path(run_dir)
@@ -173,6 +201,7 @@ def run_metrics(run_dir: Path) -> dict:
     row["q_settle"] = q_settle_episode(curves["episodes"], curves["train/q_delta"])
     row["q_tail_ratio"] = q_tail_ratio(curves["train/q_delta"])
     row["q_delta_zero"] = max(curves["train/q_delta"]) == 0.0
+    row["greedy_settle"] = greedy_success_episode(run_dir, result["episodes"])
     return row
 
 
@@ -243,6 +272,7 @@ def claims(rows: list[dict]) -> list[dict]:
             ("settle_return", "settle_return"),
             ("settle_steps", "settle_steps"),
             ("q_flatter", "q_settle"),
+            ("greedy_sooner", "greedy_settle"),
         ):
             c[name], c[f"{name}_numbers"] = _verdict(q, h, key)
         if h["q_delta_zero"]:
@@ -354,19 +384,21 @@ def markdown(rows: list[dict], checks: list[dict], info: dict) -> str:
         'the mean ± std intervals do not overlap; "(spreads overlap)": the means differ but '
         "not by more than the two spreads together.",
         "",
-        "| env | hybrid faster (wall time) | fewer episodes to settle: return | "
-        "fewer episodes to settle: steps | flatter Q-change (settles sooner) |",
-        "|---|---|---|---|---|",
+        "| env | hybrid faster (wall time) | fewer episodes to greedy success >= 90% | "
+        "fewer episodes to settle: return | fewer episodes to settle: steps | "
+        "flatter Q-change (settles sooner) |",
+        "|---|---|---|---|---|---|",
     ]
     for c in checks:
         lines.append(
             f"| {c['env']} | {c['faster']}: {c['faster_numbers']} s (q/hybrid "
-            f"{c['time_ratio']:.2f}x) | {c['settle_return']}: {c['settle_return_numbers']} | "
+            f"{c['time_ratio']:.2f}x) | {c['greedy_sooner']}: {c['greedy_sooner_numbers']} | "
+            f"{c['settle_return']}: {c['settle_return_numbers']} | "
             f"{c['settle_steps']}: {c['settle_steps_numbers']} | {c['q_flatter']}: "
             f"{c['q_flatter_numbers']} |"
         )
     if not checks:
-        lines.append("| (no map with both q and hybrid) | | | | |")
+        lines.append("| (no map with both q and hybrid) | | | | | |")
     lines += [
         "",
         "## Notes",
@@ -380,13 +412,18 @@ def markdown(rows: list[dict], checks: list[dict], info: dict) -> str:
         "last max(w, N // 10) episodes (the tail); tol = max(5% of the moving average's range "
         "over the run, 4 x std(tail) / sqrt(w), i.e. 4 standard errors of a w-episode mean). "
         "The earliest possible value is w. Returns are in each agent's own reward "
-        "units (q: `unit`, hybrid: `area` by default), so compare episodes, not returns.",
+        "units (q: `unit_safe`, hybrid: `shaped` by default), so compare episodes, not returns.",
+        f"- *greedy success >= {GREEDY_LEVEL:.0%} from ep*: the episodes completed at the first "
+        f"periodic greedy evaluation (every {COMPARE_EVAL_EVERY} episodes, "
+        "`periodic_eval_episodes` each) from which greedy success stays at or above "
+        f"{GREEDY_LEVEL:.0%} through the final evaluation; the run's episode count when it "
+        "never does. The measure of learning speed that does not depend on the reward units.",
         "- *Q-change settles @ ep*: the first logging point (every "
         f"{info['log_every']} episodes) after which `train/q_delta` (mean |Q_now - Q_before| over "
         f"the table) stays at or below {Q_SETTLE_FRACTION:.0%} of its peak; the run's last "
         "logging point (its episode count) when it never does. A curve that is zero "
-        "throughout (the hybrid on a static map: with `danger_source: movers` it never consults "
-        "the table) settles at the first point. *Q-change tail/peak*: the mean q_delta of the "
+        "throughout (a table that never changes) settles at the first point. "
+        "*Q-change tail/peak*: the mean q_delta of the "
         f"last {Q_TAIL_FRACTION:.0%} of logging points over its peak (0: flat; scale-free, "
         "because the reward schemes and table sizes differ).",
         "- *greedy success / collision*, *mean steps* (successful episodes), *optimal steps* "
@@ -506,7 +543,10 @@ def run_folder(out: Path, env: str, agent: str, seed: int) -> Path:
 def overrides_for(
     env: str, agent: str, seed: int, episodes: int | None, num_envs: int | None, extra=()
 ) -> list[str]:
-    ov = [f"env={env}", f"agent={agent}", f"seed={seed}", "progress_bar=false"]
+    ov = [
+        f"env={env}", f"agent={agent}", f"seed={seed}", "progress_bar=false",
+        f"eval_every={COMPARE_EVAL_EVERY}",
+    ]  # fmt: skip
     if episodes is not None:
         ov.append(f"agent.episodes={episodes}")
     if num_envs is not None:

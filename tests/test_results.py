@@ -207,6 +207,7 @@ def test_compare_claims_from_numbers():
             ("settle_return", settle),
             ("settle_steps", settle),
             ("q_settle", q_settle),
+            ("greedy_settle", settle),
             ("success_rate", success),
         ):
             r[f"{key}_mean"], r[f"{key}_std"] = v, 1.0
@@ -216,6 +217,24 @@ def test_compare_claims_from_numbers():
     assert c["faster"] == "holds" and math.isclose(c["time_ratio"], 3.0)
     assert c["settle_return"] == "holds (spreads overlap)"
     assert c["q_flatter"] == "fails"
+
+
+def test_greedy_success_episode_reads_the_periodic_evaluations(tmp_path):
+    from hybridq.config import compose_config
+    from hybridq.train import train
+
+    got = {}
+    for agent in ("hybrid", "q"):
+        cfg = compose_config(
+            ["env=static8", f"agent={agent}", "agent.episodes=600", "num_envs=16"]
+            + ["eval_every=100", "periodic_eval_episodes=4", "eval_episodes=4"]
+            + ["progress_bar=false", "plots=false"]
+        )
+        train(cfg, tmp_path / agent)
+        got[agent] = compare.greedy_success_episode(tmp_path / agent, 600)
+    # the guidance solves static8 from the first evaluation (the tick that passes episode 100
+    # ends up to 16 episodes); plain q has not learned it yet
+    assert 100 <= got["hybrid"] < 116 and got["q"] == 600
 
 
 def test_compare_cli_errors(tmp_path, capsys):
