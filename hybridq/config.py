@@ -33,6 +33,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 import hybridq.conf
 from hybridq.agents import AGENTS, BLIND_MOVES, DANGER_SOURCES, AgentName, BlindMove, DangerSource
 from hybridq.encoding import FEATURES, Feature
+from hybridq.generator import STYLES as WORLD_STYLES
 from hybridq.planning.direction_field import RULES, FreeSpaceRule
 from hybridq.rewards import REWARD_SCHEMES, RewardScheme
 from hybridq.scenario import ACTION_NAMES_ABSOLUTE, MOVER_AXES, MoverAxis, RegionAction
@@ -107,6 +108,14 @@ class EnvConfig:
     max_steps: int | None = None  # None: 4*H*W
     collision_ends_episode: bool = True
     mover_phase: MoverPhase = MoverPhase.random  # random | fixed
+    # map: generated (env=generated): seeded worlds, hybridq/generator.py
+    num_maps: int = 64  # how many worlds
+    size: list[int] = field(default_factory=lambda: [12, 40])  # [min, max] rows and columns
+    styles: list[str] = field(default_factory=lambda: list(WORLD_STYLES))  # in turn, per world
+    mover_count: list[int] = field(default_factory=lambda: [1, 4])  # [min, max] per world
+    world_seed: int = 0  # the worlds' seed (the run's `seed` leaves them as they are)
+    # map: multi (env=multi): the scenarios of several env configs, trained together
+    members: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -238,6 +247,25 @@ def validate_env(env: Any, prefix: str = "env") -> None:
     _at_least(f"{prefix}.max_steps", _get(env, "max_steps"), 1)
     if len(_get(env, "scen_lines")) == 0:
         raise ConfigError(f"{prefix}.scen_lines: must list at least one line index")
+    if _get(env, "map") == "generated":
+        _at_least(f"{prefix}.num_maps", _get(env, "num_maps"), 1)
+        _pair(f"{prefix}.size", _get(env, "size"))
+        _pair(f"{prefix}.mover_count", _get(env, "mover_count"))
+        lo, hi = _get(env, "size")
+        if not 5 <= lo <= hi <= 256:
+            raise ConfigError(f"{prefix}.size: [{lo}, {hi}] must satisfy 5 <= min <= max <= 256")
+        lo, hi = _get(env, "mover_count")
+        if not 0 <= lo <= hi:
+            raise ConfigError(f"{prefix}.mover_count: [{lo}, {hi}] must satisfy 0 <= min <= max")
+        styles = list(_get(env, "styles"))
+        if not styles:
+            raise ConfigError(f"{prefix}.styles: list at least one of {', '.join(WORLD_STYLES)}")
+        for k, s in enumerate(styles):
+            _choice(f"{prefix}.styles[{k}]", s, WORLD_STYLES)
+    if _get(env, "map") == "multi" and not list(_get(env, "members")):
+        raise ConfigError(
+            f"{prefix}.members: env=multi needs env configs, e.g. [dynamic35, static8]"
+        )
     for k, mv in enumerate(_get(env, "movers")):
         where = f"{prefix}.movers[{k}]"
         _choice(f"{where}.axis", _get(mv, "axis"), MOVER_AXES)

@@ -19,6 +19,7 @@ from typing import Any
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hybridq.config import CONF_DIR
+from hybridq.generator import STYLES, generate_scenarios
 from hybridq.scenario import (
     MapError,
     Scenario,
@@ -82,6 +83,20 @@ def scenario_from_env_config(cfg: Any) -> list[Scenario]:
     start = _cell(env["start"], "env.start")
     goal = _cell(env["goal"], "env.goal")
 
+    if map_name == "generated":
+        return generate_scenarios(
+            int(env.get("num_maps", 64)),
+            size=tuple(env.get("size", (12, 40))),
+            styles=tuple(env.get("styles", STYLES)),
+            movers=tuple(env.get("mover_count", (1, 4))),
+            seed=int(env.get("world_seed", 0)),
+            start_heading=start_heading,
+        )
+    if map_name == "multi":
+        members = list(env.get("members") or [])
+        if not members:
+            raise MapError("env.members: env=multi needs env configs, e.g. [dynamic35, static8]")
+        return [s for name in members for s in _member(str(name))]
     path = resolve_map_path(str(map_name))
     text = _read_text(path)
     if is_movingai(text):
@@ -145,6 +160,16 @@ def _movingai(
             for s in scenarios
         ]
     return scenarios
+
+
+def _member(name: str) -> list[Scenario]:
+    """The scenarios of one member of env=multi: a config in conf/env/ (not multi itself)."""
+    if name == "multi":
+        raise MapError("env.members: env=multi cannot list itself")
+    try:
+        return load_env(name)
+    except FileNotFoundError as exc:
+        raise MapError(f"env.members: {exc}") from None
 
 
 def env_names() -> list[str]:

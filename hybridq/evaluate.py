@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -138,8 +139,9 @@ def evaluate(
             {
                 "scenario": s.name,
                 "episodes": int((scen == i).sum()),
-                "success_rate": float(success[scen == i].mean()),
-                "collision_rate": float(collided[scen == i].mean()),
+                # None for a world no evaluation episode ran on (more worlds than episodes)
+                "success_rate": float(success[scen == i].mean()) if (scen == i).any() else None,
+                "collision_rate": float(collided[scen == i].mean()) if (scen == i).any() else None,
             }
             for i, s in enumerate(parts.scenarios)
         ]
@@ -235,6 +237,15 @@ def main(argv: list[str] | None = None) -> int:
         "--episodes", type=_positive_int, default=None, help="greedy episodes (default: config)"
     )
     parser.add_argument("--seed", type=_seed, default=None, help="mover-phase seed for evaluation")
+    parser.add_argument(
+        "env_overrides",
+        nargs="*",
+        metavar="ENV_OVERRIDE",
+        help="other worlds to evaluate the run's table on, as Hydra env overrides (env=dynamic35, "
+        "or env=movingai env.map=PATH env.scen=PATH 'env.scen_lines=[0]' 'env.movers=[...]'); "
+        "the result goes to RUN_DIR/eval-NAME.json, never over eval.json. Needs a "
+        "position-free state (no `position` feature).",
+    )
     args = parser.parse_args(argv)
     # SIGTERM (a scheduler) as Ctrl-C: one line, exit 143, eval.json left as it was
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -251,14 +262,54 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
+def on_other_worlds(cfg: DictConfig, env_overrides: list[str], where: Path) -> DictConfig:
+    """The run's config with its env replaced by the one `env_overrides` compose (`env=NAME`
+    first, then `env.KEY=VALUE`s; without `env=`, the run's own env config is the base).
+    Refuses (`ConfigError`) overrides of other keys and a state that depends on the map."""
+    from hybridq.config import compose_config, plain_config
+
+    bad = [o for o in env_overrides if not o.lstrip("+~").startswith("env")]
+    if bad:
+        raise ConfigError(f"{bad[0]}: only env overrides (env=..., env.KEY=...) choose the worlds")
+    if "position" in [str(f) for f in cfg.agent.features]:
+        raise ConfigError(
+            f"{where}: the table's state has the `position` feature, whose values mean cells of "
+            "the training map: it cannot be used on other worlds (a position-free agent can)"
+        )
+    base = (
+        [] if any(o.split("=", 1)[0] == "env" for o in env_overrides) else [f"env={cfg.env.name}"]
+    )
+    env = compose_config([*base, *env_overrides]).env
+    other = OmegaConf.create(plain_config(cfg))
+    other.env = OmegaConf.to_container(env, resolve=True, enum_to_str=True)
+    validate(other)
+    return other
+
+
+def _world_name(env: DictConfig) -> str:
+    """`eval-NAME.json`'s NAME: the env's name, with the Moving AI map's for env=movingai."""
+    name = str(env.name)
+    if name == "movingai" and env.get("map"):
+        name += "-" + Path(str(env.map)).stem
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
 def _evaluate_run(args: argparse.Namespace) -> int:
     try:
         run_dir = run_folder_of(args.run_dir)
         cfg, table = load_run(run_dir)
+        if args.env_overrides:
+            cfg = on_other_worlds(cfg, list(args.env_overrides), run_dir)
+            check_same_encoding(cfg, table, run_dir)
         result = evaluate(cfg, table, episodes=args.episodes, seed=args.seed)
     except (CheckpointError, MapError, ConfigError, GoalUnreachable, TableTooLarge) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except (HydraException, OmegaConfBaseException) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    if args.env_overrides:
+        return _write_other_worlds(run_dir, cfg, result)
     path = run_dir / EVAL_JSON
     try:
         previous = json.loads(path.read_text()) if path.exists() else {}
@@ -284,6 +335,45 @@ def _evaluate_run(args: argparse.Namespace) -> int:
     )
     print(f"wrote {shlex.quote(str(path))}")
     return 0
+
+
+def check_same_encoding(cfg: DictConfig, table: QTable, where: Path) -> None:
+    """Refuse a table whose state encoding the other worlds would read differently."""
+    parts = build(cfg, num_envs=1, table=table)
+    if parts.encoder.num_states != table.num_states:
+        raise CheckpointError(
+            f"{where}: the table has {table.num_states} states, these worlds' encoding "
+            f"{parts.encoder.num_states} ({parts.encoder.describe()})"
+        )
+
+
+def _write_other_worlds(run_dir: Path, cfg: DictConfig, result: dict) -> int:
+    path = run_dir / f"eval-{_world_name(cfg.env)}.json"
+    record = {
+        **result,
+        "agent": str(cfg.agent.name),
+        "env": str(cfg.env.name),
+        "trained_on": json.loads((run_dir / EVAL_JSON).read_text()).get("env")
+        if (run_dir / EVAL_JSON).is_file()
+        else None,
+        "env_config": OmegaConf.to_container(cfg.env, resolve=True, enum_to_str=True),
+    }
+    try:
+        write_json(path, record)
+    except OSError as exc:
+        print(f"error: {write_error(exc, run_dir)}", file=sys.stderr)
+        return 2
+    _print_summary(result)
+    print(f"wrote {shlex.quote(str(path))}")
+    return 0
+
+
+def _print_summary(result: dict) -> None:
+    print(
+        f"success {result['success_rate']:.1%}  collision {result['collision_rate']:.1%}  "
+        f"timeout {result['timeout_rate']:.1%}  mean steps {result['mean_steps']}  "
+        f"optimal {result['optimal_steps']}  ratio {result['optimality_ratio']}"
+    )
 
 
 if __name__ == "__main__":

@@ -81,3 +81,111 @@ def movers_across_route(
             }
         )
     return movers
+
+
+# ---------------------------------------------------------------------------------------------
+# Generated worlds (env=generated): maps of several styles with movers across their routes
+
+STYLES: tuple[str, ...] = ("rooms", "aisles", "scatter", "open")
+
+
+def _rooms(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Walls one cell thick every 4-8 cells, a door of 1-2 cells in each wall segment."""
+    blocked = np.zeros((h, w), dtype=bool)
+    rows = list(range(int(rng.integers(4, 8)), h - 2, int(rng.integers(4, 8))))
+    cols = list(range(int(rng.integers(4, 8)), w - 2, int(rng.integers(4, 8))))
+    for r in rows:
+        blocked[r, :] = True
+    for c in cols:
+        blocked[:, c] = True
+    edges_r, edges_c = [0, *[r + 1 for r in rows]], [0, *[c + 1 for c in cols]]
+    ends_r, ends_c = [*rows, h], [*cols, w]
+    for r in rows:  # a door in every segment of a horizontal wall, between two vertical walls
+        for c0, c1 in zip(edges_c, ends_c, strict=True):
+            if c1 - c0 >= 1:
+                d = int(rng.integers(c0, c1))
+                blocked[r, d : min(d + int(rng.integers(1, 3)), c1)] = False
+    for c in cols:
+        for r0, r1 in zip(edges_r, ends_r, strict=True):
+            if r1 - r0 >= 1:
+                d = int(rng.integers(r0, r1))
+                blocked[d : min(d + int(rng.integers(1, 3)), r1), c] = False
+    return blocked
+
+
+def _aisles(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Rectangular machine blocks (2-4 x 3-6 cells) in rows and columns, aisles 1-3 wide."""
+    blocked = np.zeros((h, w), dtype=bool)
+    r = int(rng.integers(1, 3))
+    while r < h - 2:
+        bh = int(rng.integers(2, 5))
+        c = int(rng.integers(1, 3))
+        while c < w - 2:
+            bw = int(rng.integers(3, 7))
+            blocked[r : min(r + bh, h - 1), c : min(c + bw, w - 1)] = True
+            c += bw + int(rng.integers(1, 4))
+        r += bh + int(rng.integers(1, 4))
+    return blocked
+
+
+def _scatter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    return rng.random((h, w)) < rng.uniform(0.08, 0.2)
+
+
+def generate_scenarios(
+    num_maps: int,
+    *,
+    size: tuple[int, int] = (12, 40),
+    styles: tuple[str, ...] = STYLES,
+    movers: tuple[int, int] = (1, 4),
+    seed: int = 0,
+    start_heading: int = 0,
+) -> list:
+    """`num_maps` solvable worlds: map i has a style from `styles` (in turn), a side length drawn
+    from `size` (rows and columns separately), a start and a goal at least half the map apart
+    (BFS steps) and `movers` (lo, hi) shuttles across its A* route. Same seed, same worlds."""
+    from hybridq.planning.baselines import bfs_distances
+    from hybridq.scenario import make_scenario
+
+    unknown = [s for s in styles if s not in STYLES]
+    if unknown or not styles:
+        raise ValueError(f"unknown world style(s) {unknown}; choose from {', '.join(STYLES)}")
+    out = []
+    for i in range(int(num_maps)):
+        rng = np.random.default_rng([int(seed), i])
+        style = styles[i % len(styles)]
+        for _attempt in range(50):
+            h, w = (int(rng.integers(size[0], size[1] + 1)) for _ in range(2))
+            blocked = {
+                "rooms": _rooms, "aisles": _aisles, "scatter": _scatter,
+                "open": lambda _r, a, b: np.zeros((a, b), dtype=bool),
+            }[style](rng, h, w)  # fmt: skip
+            free = np.argwhere(~blocked)
+            start = tuple(int(v) for v in free[rng.integers(len(free))])
+            dist = bfs_distances(blocked, [start])
+            far = np.argwhere(dist >= (h + w) // 2)
+            if len(far) == 0:
+                continue
+            goal = tuple(int(v) for v in far[rng.integers(len(far))])
+            count = int(rng.integers(movers[0], movers[1] + 1))
+            shuttles = movers_across_route(
+                blocked, start, goal, count, seed=int(rng.integers(1 << 30)),
+                reach=int(rng.integers(1, 4)),
+            )  # fmt: skip
+            if len(shuttles) < min(count, 1):
+                continue
+            out.append(
+                make_scenario(
+                    blocked,
+                    start,
+                    goal,
+                    name=f"gen{i}-{style}-{h}x{w}",
+                    movers=shuttles,
+                    start_heading=start_heading,
+                    source=f"<generated world {i}, seed {seed}>",
+                )  # fmt: skip
+            )
+            break
+        else:
+            raise ValueError(f"generated world {i} ({style}): no solvable layout in 50 tries")
+    return out

@@ -659,11 +659,19 @@ def summary_lines(result: dict, run_dir: Path) -> list[str]:
     def fmt(v, spec):
         return "n/a" if v is None else format(v, spec)
 
+    worlds = [s for s in result.get("per_scenario", []) if s["episodes"]]
     per_scenario = [
         f"  {s['scenario']}: success {s['success_rate']:.1%}, collision {s['collision_rate']:.1%}"
         f" ({s['episodes']} episodes)"
-        for s in result.get("per_scenario", [])
+        for s in worlds
     ]
+    if len(per_scenario) > 8:  # many worlds: the weakest, the rest is in eval.json
+        worst = min(worlds, key=lambda s: s["success_rate"])
+        below = sum(s["success_rate"] < 1 for s in worlds)
+        per_scenario = [
+            f"  {len(worlds)} worlds evaluated, {below} below 100% success; the weakest "
+            f"{worst['scenario']}: {worst['success_rate']:.1%} (per world: eval.json)"
+        ]
     return [
         f"trained {result['agent']} on {result['env']}: {result['episodes']} episodes, "
         f"{result['env_steps']:,} env steps in {result['train_seconds']:.1f} s "

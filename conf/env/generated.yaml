@@ -1,0 +1,23 @@
+# generated: seeded training worlds of several styles, with movers across their routes
+# (hybridq/generator.py), all trained together with one table.
+# Description: `num_maps` worlds, style in turn from `styles` (rooms: walls with 1-2 cell doors;
+#   aisles: rectangular machine blocks with aisles 1-3 wide; scatter: random obstacle cells;
+#   open: empty floor), rows and columns drawn from `size`, a start and a goal at least half the
+#   map apart, `mover_count` shuttles across the A* route (perpendicular to it, up to 3 cells
+#   each way). `world_seed` fixes the worlds: the run's `seed` does not change them.
+#   `python -m hybridq.plan generated --world N` draws world N.
+# Termination: collision or goal -> terminated; max_steps (null: 4*H*W of each world) ->
+#   truncated.
+# Agents: hybrid (its state is position-free, so the table can be used on other maps:
+#   `python -m hybridq.evaluate RUN_DIR env=dynamic35`).
+name: generated
+map: generated
+num_maps: 64
+size: [12, 40]
+styles: [rooms, aisles, scatter, open]
+mover_count: [1, 4]
+world_seed: 0
+start_heading: 0
+max_steps: null          # null -> 4*H*W per world
+collision_ends_episode: true
+mover_phase: random      # random | fixed
