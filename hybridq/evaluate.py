@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         "the result goes to RUN_DIR/eval-NAME.json, never over eval.json. Needs a "
         "position-free state (no `position` feature).",
     )
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # options may follow the overrides
     # SIGTERM (a scheduler) as Ctrl-C: one line, exit 143, eval.json left as it was
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:

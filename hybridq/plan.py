@@ -1,7 +1,8 @@
 """`python -m hybridq.plan MAP`: plan an A* path on a map and print or draw it.
 
-MAP is a shipped map name (`static35`), a plain-text map file, or a Moving AI `.map` (then the
-start and goal come from `--scen FILE --line N`, or from `--start r,c --goal r,c`).
+MAP is a shipped map name (`static35`), a plain-text map file, a Moving AI `.map` (then the
+start and goal come from `--scen FILE --line N`, or from `--start r,c --goal r,c`), or
+`generated` with `--world N` (world N of env=generated's defaults, `--world-seed S`).
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
             "examples:\n"
             "  python -m hybridq.plan static35\n"
             "  python -m hybridq.plan arena.map --scen arena.map.scen --line 5 --connectivity 8\n"
-            "  python -m hybridq.plan my.map --start 0,0 --goal 7,7 --png path.png"
+            "  python -m hybridq.plan my.map --start 0,0 --goal 7,7 --png path.png\n"
+            "  python -m hybridq.plan generated --world 3 --png world3.png"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -79,6 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--png", metavar="FILE", help="draw the map and path to this PNG instead of text"
     )
+    parser.add_argument(
+        "--world", metavar="N", type=int, default=0,
+        help="with MAP generated: which generated world (0-based; default 0)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--world-seed", metavar="S", type=int, default=0,
+        help="with MAP generated: the worlds' seed (env.world_seed; default 0)",
+    )  # fmt: skip
     return parser
 
 
@@ -94,6 +104,12 @@ def load_for_planning(args: argparse.Namespace) -> Scenario:
     """The scenario named by the command line (map, optional .scen line, start/goal overrides)."""
     start = parse_cell(args.start, "--start") if args.start else None
     goal = parse_cell(args.goal, "--goal") if args.goal else None
+    if args.map == "generated":
+        from hybridq.generator import generate_scenarios
+
+        if args.world < 0:
+            raise MapError(f"--world {args.world}: must be >= 0")
+        return generate_scenarios(args.world + 1, seed=args.world_seed)[args.world]
     path = resolve_map_path(args.map)
     if _looks_movingai(path):
         if args.scen:

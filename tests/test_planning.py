@@ -15,6 +15,7 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from hybridq.envs import load_env
 from hybridq.planning import (
     GoalUnreachable,
     astar,
@@ -555,12 +556,9 @@ def test_optimal_steps_on_configured_envs(config: Path | None):
     if config is None:
         pytest.skip("conf/env/*.yaml not written yet")
     cfg = yaml.safe_load(config.read_text())
-    if cfg.get("map") not in SHIPPED:
-        pytest.skip(f"{config.name}: not a shipped map")
-    try:
-        scenario = load_scenario(cfg["map"], movers=cfg.get("movers") or [])
-    except MapError as exc:
-        pytest.skip(f"{config.name} does not load: {exc}")
+    if cfg.get("map") == "???":
+        pytest.skip(f"{config.name}: takes its map from the command line")
+    scenario = max(load_env(config.stem), key=lambda s: len(s.movers))  # the first with most
     rng = np.random.default_rng(0)
     m = len(scenario.movers)
     along = np.array([rng.integers(mv.lo, mv.hi + 1, 50) for mv in scenario.movers]).T
