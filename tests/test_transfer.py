@@ -99,3 +99,23 @@ def test_evaluate_refuses_tables_bound_to_their_map(generated_run, tmp_path, cap
     assert not (q_run / "eval-dynamic35.json").exists()
     assert evaluate_cli.main([str(generated_run), "seed=3"]) == 2  # not an env override
     assert "only env overrides" in capsys.readouterr().err
+
+
+def test_transfer_command_table(tmp_path, capsys):
+    from hybridq import transfer
+
+    out = tmp_path / "t"
+    rc = transfer.main(
+        ["--targets", "dynamic5x16,movingai_empty8", "--out", str(out), "agent.episodes=200"]
+        + ["num_envs=16", "env.num_maps=4", "eval_episodes=8", "eval_every=0"]
+    )
+    assert rc == 0
+    md = (out / "transfer.md").read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| dynamic5x16") or
+            line.startswith("| movingai_empty8")]  # fmt: skip
+    assert len(rows) == 2 and all(row.count("%") == 6 for row in rows)
+    own = json.loads((out / "dynamic5x16" / "seed0" / "eval.json").read_text())
+    assert f"{own['success_rate']:.1%}" in rows[0]  # the map's own run, from its eval.json
+    with (out / "transfer.csv").open() as f:
+        assert len(f.read().splitlines()) == 3
+    assert transfer.main(["--targets", "nowhere", "--out", str(tmp_path / "x")]) == 2

@@ -1,0 +1,146 @@
+"""One table on unseen worlds: `python -m hybridq.transfer`.
+
+Trains the hybrid on generated worlds only (`env=generated`), then evaluates that table greedily
+on each target env (worlds it never saw), beside the same agent trained on the target itself and
+beside the all-zero table (the guidance and rules alone). Writes `OUT/transfer.md` and
+`OUT/transfer.csv`; every run's folder is under OUT (`generated/seedS`, `TARGET/seedS`), and each
+cross-map evaluation is `generated/seedS/eval-TARGET.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from collections.abc import Sequence
+from datetime import datetime
+from pathlib import Path
+
+DEFAULT_TARGETS = (
+    "dynamic35",
+    "dynamic5x16",
+    "movingai_empty8",
+    "movingai_maze32",
+    "movingai_room32",
+    "movingai_arena",
+)
+COLUMNS = ("generated", "own", "zero")  # the table trained on generated worlds, on the map, none
+TITLES = {
+    "generated": "trained on generated worlds only",
+    "own": "trained on this map",
+    "zero": "all-zero table (guidance alone)",
+}
+
+
+def _cell(result: dict) -> str:
+    ratio = result["optimality_ratio"]
+    steps = "" if ratio is None else f", {ratio:.3f}x optimal"
+    return f"{result['success_rate']:.1%} ({result['collision_rate']:.1%} coll.{steps})"
+
+
+def transfer(
+    targets: Sequence[str] = DEFAULT_TARGETS,
+    seeds: Sequence[int] = (0,),
+    *,
+    out: Path,
+    overrides: Sequence[str] = (),
+    log=print,
+) -> list[dict]:
+    """Train on generated worlds per seed, evaluate on every target; returns one row per
+    (target, seed) with the three evaluations (eval.json metrics)."""
+    from hybridq.config import compose_config
+    from hybridq.evaluate import evaluate, load_run, on_other_worlds
+    from hybridq.qtable import QTable
+    from hybridq.train import train
+
+    quiet = ["progress_bar=false", "plots=false", *overrides]
+    rows = []
+    for seed in seeds:
+        gen_dir = Path(out) / "generated" / f"seed{seed}"
+        t = time.perf_counter()
+        own = train(compose_config(["env=generated", f"seed={seed}", *quiet]), gen_dir)
+        log(
+            f"seed {seed}: trained on {own['episodes']} episodes of generated worlds in "
+            f"{own['train_seconds']:.1f} s ({time.perf_counter() - t:.0f} s with evaluation)"
+        )
+        cfg, table = load_run(gen_dir)
+        for target in targets:
+            other = on_other_worlds(cfg, [f"env={target}"], gen_dir)
+            row = {"target": target, "seed": seed, "generated": evaluate(other, table)}
+            tcfg = compose_config([f"env={target}", f"seed={seed}", *quiet])
+            row["own"] = train(tcfg, Path(out) / target / f"seed{seed}")
+            row["zero"] = evaluate(other, QTable(table.num_states, table.num_actions))
+            log(f"  {target}: " + "; ".join(f"{c} {_cell(row[c])}" for c in COLUMNS))
+            rows.append(row)
+    return rows
+
+
+def write_transfer(rows: list[dict], out: Path, info: str) -> Path:
+    """`transfer.md` (the table) and `transfer.csv` (every number) in `out`."""
+    out = Path(out)
+    lines = [
+        "# One table on unseen worlds",
+        "",
+        info,
+        "",
+        "Greedy success (collisions, steps against the optimum that knows the movers' phases) "
+        "over each target's evaluation episodes:",
+        "",
+        "| target | seed | " + " | ".join(TITLES[c] for c in COLUMNS) + " |",
+        "|---|---|" + "---|" * len(COLUMNS),
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['target']} | {r['seed']} | " + " | ".join(_cell(r[c]) for c in COLUMNS) + " |"
+        )
+    (out / "transfer.md").write_text("\n".join(lines) + "\n")
+    keys = ("success_rate", "collision_rate", "timeout_rate", "mean_steps", "optimality_ratio")
+    with (out / "transfer.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["target", "seed", *(f"{c}_{k}" for c in COLUMNS for k in keys)])
+        for r in rows:
+            w.writerow([r["target"], r["seed"], *(r[c][k] for c in COLUMNS for k in keys)])
+    return out / "transfer.md"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m hybridq.transfer",
+        description="Train the hybrid on generated worlds only; evaluate that table on each "
+        "target env, beside the agent trained on the target and the all-zero table.",
+    )
+    parser.add_argument("--targets", default=",".join(DEFAULT_TARGETS), help="env configs")
+    parser.add_argument("--seeds", default="0", help="seeds, e.g. 0,1,2")
+    parser.add_argument("--out", type=Path, default=None, help="default outputs/transfer/DATE/TIME")
+    parser.add_argument(
+        "overrides", nargs="*", help="Hydra overrides for every run, e.g. agent.episodes=30000"
+    )
+    args = parser.parse_args(argv)
+    from hydra.errors import HydraException
+
+    from hybridq.config import ConfigError
+    from hybridq.records import CheckpointError
+    from hybridq.scenario import MapError
+
+    out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+        targets = [t for t in args.targets.split(",") if t.strip()]
+        t = time.perf_counter()
+        rows = transfer(targets, seeds, out=out, overrides=args.overrides)
+    except (ValueError, ConfigError, MapError, CheckpointError, HydraException) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    info = (
+        f"Hybrid (defaults{', ' + ' '.join(args.overrides) if args.overrides else ''}) trained "
+        f"on env=generated only; seeds {', '.join(map(str, seeds))}; "
+        f"{time.perf_counter() - t:.0f} s in all."
+    )
+    print(f"wrote {write_transfer(rows, out, info)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
