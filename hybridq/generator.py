@@ -86,7 +86,7 @@ def movers_across_route(
 # ---------------------------------------------------------------------------------------------
 # Generated worlds (env=generated): maps of several styles with movers across their routes
 
-STYLES: tuple[str, ...] = ("rooms", "aisles", "scatter", "open")
+STYLES: tuple[str, ...] = ("rooms", "aisles", "scatter", "open", "maze")
 
 
 def _rooms(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -128,6 +128,42 @@ def _aisles(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return blocked
 
 
+def _maze(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A maze of corridors 2 cells wide between walls 1 cell thick (a spanning tree of 3x3
+    blocks carved depth first), with a few extra openings so that it has loops."""
+    blocked = np.ones((h, w), dtype=bool)
+    rows, cols = (h - 1) // 3, (w - 1) // 3
+    if rows < 1 or cols < 1:
+        return np.zeros((h, w), dtype=bool)
+
+    def carve(r: int, c: int) -> None:
+        blocked[3 * r + 1 : 3 * r + 3, 3 * c + 1 : 3 * c + 3] = False
+
+    seen = {(0, 0)}
+    stack = [(0, 0)]
+    carve(0, 0)
+    while stack:
+        r, c = stack[-1]
+        nxt = [
+            (r + dr, c + dc)
+            for dr, dc in ((0, 1), (1, 0), (0, -1), (-1, 0))
+            if 0 <= r + dr < rows and 0 <= c + dc < cols and (r + dr, c + dc) not in seen
+        ]
+        if not nxt:
+            stack.pop()
+            continue
+        nr, nc = nxt[int(rng.integers(len(nxt)))]
+        carve(nr, nc)  # and the wall between the two blocks
+        blocked[min(3 * r, 3 * nr) + 1 : max(3 * r, 3 * nr) + 3,
+                min(3 * c, 3 * nc) + 1 : max(3 * c, 3 * nc) + 3] = False  # fmt: skip
+        seen.add((nr, nc))
+        stack.append((nr, nc))
+    walls = np.argwhere(blocked[1:-1, 1:-1]) + 1
+    for r, c in walls[rng.random(len(walls)) < 0.03]:  # loops
+        blocked[r, c] = False
+    return blocked
+
+
 def _scatter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return rng.random((h, w)) < rng.uniform(0.08, 0.2)
 
@@ -157,7 +193,7 @@ def generate_scenarios(
         for _attempt in range(50):
             h, w = (int(rng.integers(size[0], size[1] + 1)) for _ in range(2))
             blocked = {
-                "rooms": _rooms, "aisles": _aisles, "scatter": _scatter,
+                "rooms": _rooms, "aisles": _aisles, "scatter": _scatter, "maze": _maze,
                 "open": lambda _r, a, b: np.zeros((a, b), dtype=bool),
             }[style](rng, h, w)  # fmt: skip
             free = np.argwhere(~blocked)

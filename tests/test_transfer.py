@@ -20,7 +20,7 @@ FAST = ["progress_bar=false", "plots=false", "eval_every=0"]
 
 def test_generated_worlds_are_valid_and_seeded():
     worlds = generate_scenarios(16, size=(10, 30), seed=5)
-    assert [w.name.split("-")[1] for w in worlds] == [STYLES[i % 4] for i in range(16)]
+    assert [w.name.split("-")[1] for w in worlds] == [STYLES[i % len(STYLES)] for i in range(16)]
     for w in worlds:
         assert 10 <= w.height <= 30 and 10 <= w.width <= 30
         d = bfs_distances(w.blocked, [w.start])

@@ -2,9 +2,10 @@
 # (hybridq/generator.py), all trained together with one table.
 # Description: `num_maps` worlds, style in turn from `styles` (rooms: walls with 1-2 cell doors;
 #   aisles: rectangular machine blocks with aisles 1-3 wide; scatter: random obstacle cells;
-#   open: empty floor), rows and columns drawn from `size`, a start and a goal at least half the
-#   map apart, `mover_count` shuttles across the A* route (perpendicular to it, up to 3 cells
-#   each way). `world_seed` fixes the worlds: the run's `seed` does not change them.
+#   open: empty floor; maze: corridors 2 cells wide, a few loops), rows and columns drawn
+#   from `size`, a start and a goal at least half the map apart, `mover_count` shuttles across
+#   the A* route (perpendicular to it, up to 3 cells each way). `world_seed` fixes the
+#   worlds: the run's `seed` does not change them.
 #   `python -m hybridq.plan generated --world N` draws world N.
 # Termination: collision or goal -> terminated; max_steps (null: 4*H*W of each world) ->
 #   truncated.
@@ -14,7 +15,7 @@ name: generated
 map: generated
 num_maps: 64
 size: [12, 40]
-styles: [rooms, aisles, scatter, open]
+styles: [rooms, aisles, scatter, open, maze]
 mover_count: [1, 4]
 world_seed: 0
 start_heading: 0
