@@ -151,7 +151,8 @@ class HybridAgent(Agent):
         # mover seen by a ray could enter the cell ahead this tick (_threat_bits)
         lanes = _threat_bits(world, heading) if self.danger_source == "threats" else 0 * t
         self._guide_key = (lanes * 5 + t) * 64 + _pack3(world.static_sensors)
-        self._guide_mul = span = 16 * 5 * 64  # index = value + span * sensor code
+        # index = value + span * sensor code (lane bits only matter, and take room, for threats)
+        self._guide_mul = span = (16 if self.danger_source == "threats" else 1) * 5 * 64
         code = torch.arange(64).repeat_interleave(span)
         value = torch.arange(span).repeat(64)
         readings, static = _unpack3(code), _unpack3(value % 64)

@@ -532,25 +532,20 @@ class RefEnv:
         ties, forward moves preferred among the others."""
         cfg, m = self.cfg, self.map
         (r, c), h = self.cell, self.heading
-
-        def blind(a: int) -> tuple[bool, tuple[int, int] | None, int]:
-            move, heading = action_effect(cfg.actions, cfg.turn_moves, h, a)
-            if move is None:
-                return False, None, heading
-            cell = (r + STEP[move][0], c + STEP[move][1])
-            inside = 0 <= cell[0] < m.h and 0 <= cell[1] < m.w
-            return move != h and inside and m.lanes[cell[0]][cell[1]], cell, heading
-
         if cfg.blind_moves == "table":
-            return None if guide is not None and blind(guide)[0] else guide
+            blind = guide is not None and self.blind_lane_entry(guide) is not None
+            return None if blind else guide
         # avoid and check: the move of least lane-safe cost to go
         options = []
         for a in range(self.num_actions):
-            is_blind, cell, heading = blind(a)
-            if cell is None or m.wall(*cell):
+            move, heading = action_effect(cfg.actions, cfg.turn_moves, h, a)
+            if move is None:
+                continue
+            cell = (r + STEP[move][0], c + STEP[move][1])
+            is_blind = self.blind_lane_entry(a) is not None
+            if m.wall(*cell):
                 continue
             total = 1.0 + (m.h * m.w if is_blind else 0.0) + m.lane_cost[cell][heading]
-            move, _ = action_effect(cfg.actions, cfg.turn_moves, h, a)
             options.append((total, move != h, a))
         if not options:
             return guide
