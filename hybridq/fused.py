@@ -588,7 +588,8 @@ class FusedTick:
         self.outcome = torch.zeros(B, dtype=torch.int64)
         self.episode_steps = torch.zeros(B, dtype=torch.int64)
         self._target = np.zeros(B, dtype=self.np_dtype)
-        self._update_index = np.zeros(B, dtype=np.int64)
+        # flat Q index each env updates (-1: none); a caller may swap in its own [B] int64 array
+        self.update_index = np.zeros(B, dtype=np.int64)
         self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
@@ -635,7 +636,7 @@ class FusedTick:
             self._alpha, self._gamma, np.float32(epsilon), n(self._u), n(self._r),
             *self._state_views(), n(states), n(next_states), n(episode_return),
             n(self.actions), n(self.reward), n(self.outcome), n(self.episode_steps),
-            self._target, self._update_index, self._done_flag, self._done_envs,
+            self._target, self.update_index, self._done_flag, self._done_envs,
             self._done_return,
         )  # fmt: skip
 

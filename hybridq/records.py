@@ -203,14 +203,25 @@ def write_json(path: Path, obj: Any) -> None:
 SPARSE_KEYS = ("q_table", "q_before")  # tables stored as (flat index, value) when mostly zero
 
 
-def _pack(table: torch.Tensor) -> torch.Tensor | dict:
-    """A mostly-zero table as its nonzero entries: a 6.5M-state corridor table is 157 MB dense
-    but a few MB sparse, and it is written every `checkpoint_every` episodes."""
+class Packed:
+    """A value `save_checkpoint` stores as it is (a table already packed by `pack_table`)."""
+
+    def __init__(self, value: torch.Tensor | dict) -> None:
+        self.value = value
+
+
+def pack_table(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor | dict:
+    """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices): a
+    6.5M-state corridor table is 157 MB dense but a few MB sparse, and it is written every
+    `checkpoint_every` episodes. Dense when that is smaller."""
     flat = table.reshape(-1)
-    index = flat.nonzero().squeeze(1)
     if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
         return table
     return {"shape": list(table.shape), "index": index, "values": flat[index].clone()}
+
+
+def _pack(table: torch.Tensor) -> torch.Tensor | dict:
+    return pack_table(table, table.reshape(-1).nonzero().squeeze(1))
 
 
 def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
@@ -245,11 +256,15 @@ class _WriteErrorKeeper:
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
-    """`torch.save` the payload (plus the format number) atomically, streamed to disk.
+    """`torch.save` the payload (plus the format number) atomically, streamed to disk; the
+    tables of `SPARSE_KEYS` packed (`pack_table`) unless given as `Packed`.
 
     A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
     """
-    packed = {k: _pack(v) if k in SPARSE_KEYS else v for k, v in payload.items()}
+    packed = {
+        k: v.value if isinstance(v, Packed) else _pack(v) if k in SPARSE_KEYS else v
+        for k, v in payload.items()
+    }
     with atomic_open(path) as f:
         out = _WriteErrorKeeper(f)
         try:

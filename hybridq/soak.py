@@ -33,6 +33,7 @@ from omegaconf.errors import OmegaConfBaseException
 from hybridq.components import build
 from hybridq.config import ConfigError, compose_config, validate
 from hybridq.planning import GoalUnreachable
+from hybridq.qlog import QChange
 from hybridq.qtable import TableTooLarge, epsilon_at, footprint_bytes
 from hybridq.scenario import MapError
 from hybridq.train import NonFiniteQ, TrainLoop, hydra_error_line, one_line
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     except (MapError, ConfigError, GoalUnreachable, TableTooLarge) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
-    loop = TrainLoop(cfg, parts)
+    loop = TrainLoop(cfg, parts, track_writes=True)
     table = parts.table
     episodes_per_cycle, log_every = int(cfg.agent.episodes), int(cfg.log_every)
     eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{table.num_actions} actions, {args.minutes:g} min; RSS at start {rss_start / MIB:.1f} MiB"
     )
 
-    done, q_snapshot = 0, table.values.clone()
+    done, q_change = 0, QChange(table.values)
     t0 = time.perf_counter()
     deadline = t0 + 60.0 * args.minutes
     baseline: int | None = None
@@ -129,9 +130,9 @@ def main(argv: list[str] | None = None) -> int:
             finished = loop.tick(epsilon)
             if finished is not None:
                 previous, done = done, done + len(finished.returns)
-                if done // log_every > previous // log_every:  # as train(): q_delta snapshot
-                    _ = (table.values - q_snapshot).abs().mean().item()
-                    q_snapshot = table.values.clone()
+                if done // log_every > previous // log_every:  # as train(): q_delta
+                    q_change.add(loop.writes.drain())
+                    q_change.measure()
     except NonFiniteQ as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         return 1

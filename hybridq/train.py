@@ -57,6 +57,7 @@ from hybridq.evaluate import evaluate
 from hybridq.fused import FusedTick, FusedUnavailable
 from hybridq.outcomes import COLLISION, SUCCESS
 from hybridq.planning import GoalUnreachable
+from hybridq.qlog import PackedTable, QChange, WriteLog
 from hybridq.qtable import TableTooLarge, epsilon_at
 from hybridq.records import (
     CHECKPOINT,
@@ -67,6 +68,7 @@ from hybridq.records import (
     CheckpointError,
     CurveLog,
     EpisodeLog,
+    Packed,
     RunFolderBusy,
     RunFolderUnwritable,
     TensorBoardLog,
@@ -146,7 +148,9 @@ class TrainLoop:
     the agent RNG, the running episode returns and the counters (`state_dict`).
     """
 
-    def __init__(self, cfg: DictConfig, parts: Components) -> None:
+    def __init__(self, cfg: DictConfig, parts: Components, *, track_writes: bool = False) -> None:
+        """`track_writes`: log the table entries each tick writes (`writes`, a `WriteLog`), for
+        the Q-change curve and the checkpoints of `train`."""
         self.parts = parts
         self.world, self.agent, self.table = parts.world, parts.agent, parts.table
         self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
@@ -166,6 +170,10 @@ class TrainLoop:
         self.ticks = 0
         self.env_steps = 0
         self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
+        self.writes: WriteLog | None = None
+        if track_writes:  # beyond 1/4 of the table, the readers scan the whole table anyway
+            limit = max(self.table.values.numel() // 4, 1 << 16)
+            self.writes = WriteLog(self.world.num_envs, limit)
 
     def tick(self, epsilon: float) -> Finished | None:
         """One tick of every env; the episodes that ended on it (None if none)."""
@@ -183,6 +191,9 @@ class TrainLoop:
             self.states, decision.actions, reward, next_states, res.terminated, decision.learn,
             self.alpha, self.gamma,
         )  # fmt: skip
+        if self.writes is not None:
+            written = torch.add(decision.actions, self.states, alpha=table.num_actions)
+            self.writes.slot()[:] = written.masked_fill_(~decision.learn, -1).numpy()
         # Finite check of the table rows of this tick's states (they hold the entries it wrote):
         # one gather, one sum, one sync, ~5 us on 256 envs against a ~500 us tick (dynamic35).
         rows = table.values.index_select(0, self.states)
@@ -211,6 +222,8 @@ class TrainLoop:
     def _fused_tick(self, epsilon: float) -> Finished | None:
         """`tick` as one compiled loop (fused.py): the same draws, updates and records."""
         fused, B = self.fused, self.world.num_envs
+        if self.writes is not None:  # the kernel writes the tick's Q indices into the log
+            fused.update_index = self.writes.slot()
         ended, returns, bad = fused.tick(
             epsilon, self.generator, self.states, self._next_states, self.episode_return
         )
@@ -437,11 +450,9 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
     check_rising_epsilon(float(parts.eps_start), float(a.eps_end))
     total, B = int(a.episodes), world.num_envs
     fingerprint = scenario_fingerprint(parts.scenarios)
-    loop = TrainLoop(cfg, parts)
+    loop = TrainLoop(cfg, parts, track_writes=True)
     done_count, train_seconds = 0, 0.0
     window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
-    q_before = table.values.clone()
-    q_diff = torch.empty_like(q_before)  # reused at every logging point
     # The first episodes to end are the short ones (completion order), so TensorBoard's train/*
     # curves start once every env has ended one episode (curves.csv keeps every logging point).
     ended_once = torch.zeros(B, dtype=torch.bool)
@@ -451,12 +462,25 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
         check_same_run(ckpt["config"], cfg, where)
         loop.load_state_dict(ckpt, where)
         table.values.copy_(ckpt["q_table"])
-        q_before = ckpt.get("q_before", q_before)
+        try:
+            q_change = QChange.from_checkpoint(table.values, ckpt)
+        except (KeyError, TypeError, IndexError, ValueError, RuntimeError, AttributeError):
+            raise CheckpointError(f"{where}: checkpoint's q_before is damaged") from None
         done_count = int(ckpt["episodes_done"])
         train_seconds = float(ckpt.get("train_seconds", 0.0))
         window.update(ckpt.get("window", {}))
         ended_once = ckpt.get("ended_once", torch.ones(B, dtype=torch.bool))
         log.info("resumed from %s at episode %d", cfg.resume, done_count)
+    else:
+        q_change = QChange(table.values)
+    # the checkpoint's packed table, refreshed from the entries written since the last one
+    packed = PackedTable(table.values, zero=ckpt is None)
+
+    def drain_writes() -> None:
+        written = loop.writes.drain()
+        q_change.add(written)
+        packed.add(written)
+
     log.info(
         "%s on %s: %d envs, %d states x %d actions, Q-table %.1f MiB",
         a.name, cfg.env.name, B, parts.encoder.num_states, world.num_actions,
@@ -479,8 +503,10 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
     tb = TensorBoardLog(run_dir, purge_step=loop.env_steps + 1 if resuming else None)
 
     def checkpoint() -> None:
-        # never replace a good checkpoint; a float64 sum of float32s overflows only on inf/nan
-        if not math.isfinite(float(table.values.sum(dtype=torch.float64))):
+        # never replace a good checkpoint: the entries written since the last one are finite
+        drain_writes()
+        q_table, finite = packed.pack()
+        if not finite:
             raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {done_count}")
         episodes.flush()
         curves.flush()
@@ -488,13 +514,13 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
         save_checkpoint(
             run_dir / CHECKPOINT,
             {
-                "q_table": table.values,
+                "q_table": Packed(q_table),
                 "encoder": parts.encoder.describe(),
                 "config": plain_config(cfg),
                 "fingerprint": fingerprint,
                 "episodes_done": done_count,
                 "train_seconds": train_seconds + time.perf_counter() - t_start,
-                "q_before": q_before,
+                **q_change.state(),
                 "window": dict(window),
                 "ended_once": ended_once.clone(),
                 **loop.state_dict(),
@@ -543,9 +569,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
                     now = time.perf_counter()
                     n = window["n"]
                     sps = (loop.env_steps - steps_at_log) / max(now - t_log, 1e-9)
-                    torch.sub(table.values, q_before, out=q_diff)
-                    q_delta = float(q_diff.abs_().mean())
-                    q_before.copy_(table.values)
+                    drain_writes()
+                    q_delta = q_change.measure()
                     point = {
                         "train/episode_return": window["return"] / n,
                         "train/episode_length": window["steps"] / n,

@@ -1,0 +1,127 @@
+"""The written-entries log (`hybridq.qlog`): the Q-change and the packed checkpoint table it
+gives must be the ones a scan of the whole table gives.
+
+- `QChange.measure` over the written entries equals the whole-table figure bit for bit (the
+  log unknown: `pending` None), and the float64 mean |Q_now - Q_before| to rounding;
+- `PackedTable.pack` equals `records._pack` of the table (sparse and dense), and its finite check
+  sees a non-finite value written since the last pack;
+- `WriteLog` returns the distinct written indices (-1 dropped), across chunk compactions, and None
+  once more than its limit were written;
+- a checkpoint's `q_before_entries` restores the Q-change state exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hybridq.qlog import PackedTable, QChange, WriteLog
+from hybridq.records import _pack
+
+
+def _write_ticks(rng, values: torch.Tensor, log: WriteLog, ticks: int, zero_some: bool = False):
+    flat = values.reshape(-1).numpy()
+    written = []
+    for _ in range(ticks):
+        slot = log.slot()
+        idx = rng.integers(0, flat.size, log.num_envs)
+        idx[rng.random(log.num_envs) < 0.3] = -1  # envs that did not learn
+        slot[:] = idx
+        for i in idx[idx >= 0]:
+            # some writes put back the old value or write a zero: they must not count
+            r = rng.random()
+            if zero_some and r < 0.1:
+                flat[i] = 0.0
+            elif r > 0.2:
+                flat[i] = np.float32(rng.normal())
+        written.append(idx[idx >= 0])
+    return np.unique(np.concatenate(written)) if written else np.empty(0, np.int64)
+
+
+def _same_pack(a, b) -> bool:
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and torch.equal(a, b)
+    return (
+        a["shape"] == b["shape"]
+        and torch.equal(a["index"], b["index"])
+        and torch.equal(a["values"], b["values"])
+    )
+
+
+def test_write_log_gives_distinct_indices_across_compactions() -> None:
+    rng = np.random.default_rng(0)
+    values = torch.zeros(500, 4)
+    log = WriteLog(16, limit=10_000)
+    want = _write_ticks(rng, values, log, 150)  # > 64 ticks: compacted twice
+    got = log.drain()
+    assert got is not None and np.array_equal(got, want)
+    assert len(log.drain()) == 0  # drained
+    _write_ticks(rng, values, log, 300)
+    small = WriteLog(16, limit=50)
+    _write_ticks(rng, values, small, 10)
+    assert small.drain() is None  # over the limit: unknown
+    assert small.drain() is not None  # and known again after the drain
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_q_change_over_written_entries_equals_the_whole_table(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    values = torch.from_numpy(rng.normal(size=(300, 5)).astype(np.float32))
+    tracked, full = QChange(values), QChange(values)
+    log = WriteLog(32, limit=100_000)
+    for window in range(4):
+        before = tracked.before.clone()
+        _write_ticks(rng, values, log, 20 + 30 * window)
+        tracked.add(log.drain())
+        full.add(None)  # unknown: scans the whole table
+        a, b = tracked.measure(), full.measure()
+        assert a == b  # bit for bit
+        want = (values.double() - before.double()).abs().mean().item()
+        assert a == pytest.approx(want, rel=1e-12, abs=0)
+        assert torch.equal(tracked.before, values) and torch.equal(full.before, values)
+    assert tracked.measure() == 0.0  # nothing written since
+
+
+def test_q_change_restores_from_checkpoint_state() -> None:
+    rng = np.random.default_rng(3)
+    values = torch.zeros(200, 5)
+    q = QChange(values)
+    log = WriteLog(8, limit=100_000)
+    _write_ticks(rng, values, log, 10)
+    q.add(log.drain())
+    q.measure()
+    _write_ticks(rng, values, log, 10)  # a checkpoint between logging points
+    q.add(log.drain())
+    state = q.state()
+    assert set(state) == {"q_before_entries"}
+    resumed = QChange.from_checkpoint(values, state)
+    assert torch.equal(resumed.before, q.before)
+    _write_ticks(rng, values, log, 10)
+    written = log.drain()
+    q.add(written)
+    resumed.add(written)
+    assert resumed.measure() == q.measure()
+    old_style = QChange.from_checkpoint(values, {"q_before": torch.zeros(200, 5)})
+    assert old_style.pending is None  # a full q_before: the next figure scans the table
+
+
+def test_packed_table_equals_a_full_pack() -> None:
+    rng = np.random.default_rng(4)
+    values = torch.zeros(2000, 5)
+    packed = PackedTable(values, zero=True)
+    log = WriteLog(16, limit=100_000)
+    for ticks in (5, 40, 0, 700):  # sparse, sparse, unchanged, then dense
+        _write_ticks(rng, values, log, ticks, zero_some=True)
+        packed.add(log.drain())
+        got, finite = packed.pack()
+        assert finite and _same_pack(got, _pack(values))
+    assert isinstance(got, torch.Tensor)  # the last one: more than a third nonzero, dense
+    rescanned = PackedTable(values, zero=False)  # a resumed run: the first pack scans
+    assert _same_pack(rescanned.pack()[0], _pack(values))
+    slot = log.slot()
+    slot[:] = -1
+    slot[3] = 17
+    values.reshape(-1)[17] = float("inf")
+    packed.add(log.drain())
+    assert packed.pack()[1] is False
