@@ -1,5 +1,12 @@
 """Greedy evaluation (epsilon 0; the hybrid still follows its guidance) against optimal steps.
 
+All episodes run at once, one env each. An episode that comes back to a world state it was in
+(robot cell, heading, readings, previous readings, every mover's position and direction) under
+the deterministic greedy policy repeats that loop until it times out: it is cut there (Brent's
+cycle detection, a compare per tick) and its end is filled in from the loop, as running it to
+`max_steps` would give: outcome timeout, `max_steps` steps, the loop's rewards added one by one in
+float32, the route extended. `eval.json` counts them (`cut_episodes`, with `cut_rule`).
+
 `python -m hybridq.evaluate RUN_DIR [--episodes N] [--seed S]` re-evaluates a saved run and
 rewrites its `eval.json` (keeping the training fields).
 """
@@ -19,6 +26,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from hybridq.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.components import build
 from hybridq.config import EVAL_SEED_OFFSET, ConfigError, check_seed, validate
 from hybridq.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
@@ -41,6 +49,99 @@ from hybridq.scenario import MapError, advance_mover
 # only when its labels match the checkpoint's: a checkpoint copied from another run gets its own)
 RUN_LABELS = ("agent", "env", "seed")
 TRAINING_FIELDS = ("train_seconds", "env_steps", "episodes")
+# State features that depend on the world state only (not on time): with these, a state seen
+# again under the greedy policy means a loop. A feature not listed here turns the cut off.
+LOOP_SAFE_FEATURES = frozenset(
+    ("position", "heading", "sensors", "prev_sensors", "goal_direction", "progress",
+     "path_heading", "lane_ahead")
+)  # fmt: skip
+CUT_RULE = (
+    "an episode back in a world state it was in (cell, heading, readings, previous readings, "
+    "movers) under the deterministic greedy policy loops until max_steps: stopped there and "
+    "completed from the loop (timeout, max_steps steps, the loop's rewards)"
+)
+CUT_RING = 4096  # longest loop that can be cut (ticks of rewards kept per env)
+
+
+class LoopCut:
+    """Brent's cycle detection on every env's world state, one compare per tick.
+
+    Per env: the state saved at the last power of two (`saved`), the ticks since (`lam`) and
+    the last `ring` rewards. A state equal to the saved one closes a loop of `lam` ticks.
+    """
+
+    def __init__(self, world, n: int) -> None:
+        self.world = world
+        self.ring = max(64, min(CUT_RING, (1 << 24) // max(n, 1)))
+        self.rewards = np.zeros((n, self.ring), dtype=np.float32)
+        self.saved = self._key()
+        self.power = torch.ones(n, dtype=torch.int64)
+        self.lam = torch.zeros(n, dtype=torch.int64)
+        self.loops: dict[int, tuple[int, int, np.ndarray]] = {}  # env -> (tick, length, rewards)
+
+    def _key(self) -> torch.Tensor:
+        st = self.world.state
+        return torch.cat(
+            [
+                st.cell[:, None], st.heading[:, None], st.sensors, st.prev_sensors,
+                st.mover_along, st.mover_dir,
+            ],
+            dim=1,
+        )  # fmt: skip
+
+    def tick(self, t: int, reward: torch.Tensor, running: torch.Tensor) -> torch.Tensor:
+        """After tick `t` (0-based) with its rewards; `running`: envs whose episode goes on.
+        Returns the envs whose loop closed now (recorded in `loops`)."""
+        self.rewards[:, t % self.ring] = reward.numpy()
+        key = self._key()
+        self.lam += 1
+        closed = running & (key == self.saved).all(1) & (self.lam <= self.ring)
+        move = running & ~closed & (self.lam == self.power)
+        if bool(move.any()):
+            self.saved[move] = key[move]
+            self.power[move] *= 2
+            self.lam[move] = 0
+        for b in closed.nonzero().squeeze(1).tolist():
+            lam = int(self.lam[b])
+            ticks = [(t - lam + 1 + k) % self.ring for k in range(lam)]
+            self.loops[b] = (t, lam, self.rewards[b, ticks].copy())
+        return closed
+
+    def fill_returns(self, returns: torch.Tensor, max_steps: torch.Tensor) -> None:
+        """Add each cut episode's remaining rewards (ticks t+1 .. max_steps-1) in tick order, in
+        float32, as the uncut loop would have."""
+        if not self.loops:
+            return
+        envs = list(self.loops)
+        ret = returns.numpy()
+        acc = ret[envs].copy()
+        left = np.array([int(max_steps[b]) - 1 - self.loops[b][0] for b in envs])
+        lam = np.array([self.loops[b][1] for b in envs])
+        cyc = np.zeros((len(envs), int(lam.max())), dtype=np.float32)
+        for j, b in enumerate(envs):
+            cyc[j, : lam[j]] = self.loops[b][2]
+        rows = np.arange(len(envs))
+        for u in range(int(left.max(initial=0))):  # one float32 addition per env and tick
+            acc = np.where(u < left, acc + cyc[rows, u % lam], acc)
+        ret[envs] = acc
+
+
+def loop_cut_applies(agent) -> bool:
+    """The greedy policy is a function of the world state: a known agent type (a subclass may
+    keep its own state) and only time-free state features."""
+    return type(agent) in (Agent, HybridAgent, RegionsAgent) and all(
+        str(f) in LOOP_SAFE_FEATURES for f in agent.encoder.features
+    )
+
+
+def _extend_route(route: list[dict], t: int, lam: int, max_steps: int) -> None:
+    """The route of an episode cut after tick `t` in a loop of `lam` ticks, as running it on to
+    `max_steps` records it: the loop's snapshots again, then the final pose (a timeout)."""
+    for k in range(t + 1, max_steps):
+        route.append({**route[k - lam], "steps": k})
+    last = route[max_steps - lam]
+    final = {k: v for k, v in last.items() if k not in ("action", "guided", "on_path")}
+    route.append({**final, "steps": max_steps, "end": TIMEOUT})
 
 
 def evaluate(
@@ -50,11 +151,13 @@ def evaluate(
     episodes: int | None = None,
     seed: int | None = None,
     record_env: int | None = None,
+    cut_loops: bool = True,
 ) -> dict:
     """Run one greedy episode in each of `episodes` envs; returns the eval.json metrics.
 
     With `record_env`, the result also holds that env's route: per tick its cell, heading,
     sensors, movers and which branch chose the action (for plots and animations).
+    `cut_loops`: stop the episodes that loop (see the module docstring; same results).
     """
     n = int(episodes or cfg.eval_episodes)
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
@@ -70,6 +173,9 @@ def evaluate(
     returns = torch.zeros(n)
     hit = torch.zeros(n, dtype=torch.bool)  # any collision, also where collisions do not end it
     route: list[dict] = []
+    cut = LoopCut(world, n) if cut_loops and loop_cut_applies(agent) else None
+    cut_envs = torch.zeros(n, dtype=torch.bool)
+    t = 0
     while not bool(finished.all()):
         states = agent.encode(obs)
         decision = agent.act(obs, states, 0.0, generator)
@@ -95,6 +201,19 @@ def evaluate(
         obs = res.obs
         if record_env is not None and bool(newly[record_env]):
             route.append(_final_pose(parts.scenarios, world, res, record_env, route[-1]))
+        if cut is not None:
+            closed = cut.tick(t, r, ~finished)
+            if bool(closed.any()):
+                steps = torch.where(closed, world.env_max_steps, steps)
+                outcome = torch.where(closed, TIMEOUT, outcome)
+                finished |= closed
+                cut_envs |= closed
+                if record_env is not None and bool(closed[record_env]):
+                    _, lam, _ = cut.loops[record_env]
+                    _extend_route(route, t, lam, int(world.env_max_steps[record_env]))
+        t += 1
+    if cut is not None:
+        cut.fill_returns(returns, world.env_max_steps)
 
     optimal = np.full(n, -1, dtype=np.int64)
     for i, scen in enumerate(parts.scenarios):
@@ -132,6 +251,8 @@ def evaluate(
         "steps_per_episode": st.tolist(),
         "outcome_per_episode": [OUTCOME_NAMES[o] for o in outcome.tolist()],
         "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
+        "cut_episodes": int(cut_envs.sum()),
+        "cut_rule": CUT_RULE if cut is not None else "off",
     }
     if len(parts.scenarios) > 1:
         scen = world.scenario_of_env.numpy()
