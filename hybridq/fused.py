@@ -17,13 +17,19 @@ tensors and of the Q-table storage) and with the tables those modules baked:
 Same semantics, same random stream, same float32 rounding order: `tests/test_fused.py` asserts
 that world states, Q-tables and episode records are bit-identical to the torch tick. Random
 numbers stay torch draws (`torch.rand(B)` and `torch.randint(A, (B,))` per tick), so a run's
-numbers do not depend on the backend. With more than one torch thread (`num_threads`), the
-per-env loops run in parallel (`prange`; each env writes only its own entries, so the results
-do not depend on the thread count).
+numbers do not depend on the backend. Each kernel is compiled twice: serial, and with its
+per-env loop as a `prange` (each env writes only its own entries, so the results do not depend
+on the thread count). `KernelChoice` runs, tick by tick, the variant that measures fastest: the
+serial kernel, the parallel one on one thread (for the training tick numba's separate loop-body
+function measured 2x faster here), or, with `num_threads` > 1 and B >= `PARALLEL_MIN_ENVS`, the
+parallel one on all threads, left when another process holds a core.
 """
 
 from __future__ import annotations
 
+import math
+import threading
+import time
 import types
 from typing import NamedTuple
 
@@ -47,7 +53,7 @@ class FusedUnavailable(RuntimeError):
 
 
 def _jit(fn):
-    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn) if numba is not None else fn
 
 
 def _serial_and_parallel(fn) -> dict[bool, object]:
@@ -59,7 +65,7 @@ def _serial_and_parallel(fn) -> dict[bool, object]:
     twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel")
     twin.__qualname__ = twin.__name__
     return {
-        False: numba.njit(cache=True, nogil=True)(fn),
+        False: numba.njit(cache=True, nogil=True, error_model="numpy")(fn),
         True: numba.njit(cache=True, nogil=True, parallel=True)(twin),
     }
 
@@ -72,17 +78,153 @@ prange = numba.prange if numba is not None else range
 PARALLEL_MIN_ENVS = 1024
 
 
-def _parallel_threads(num_envs: int) -> bool:
-    """Use the parallel kernels when torch is set to more than one thread (`num_threads`) and
-    the batch is large enough; the numba thread count follows torch's. Otherwise the serial
-    kernels run and no thread pool is started."""
+# True: each tick runs the fastest measured of the kernel variants (`KernelChoice`); False: the
+# parallel kernel whenever more than one thread is allowed, else the serial one (tests).
+MEASURED_CHOICE = True
+
+
+def _max_threads(num_envs: int) -> int:
+    """Threads a tick may use: torch's count (`num_threads`) for batches of at least
+    `PARALLEL_MIN_ENVS` envs, else 1."""
     n = torch.get_num_threads()
     if n <= 1 or num_envs < PARALLEL_MIN_ENVS or numba is None:
-        return False
-    n = min(n, numba.config.NUMBA_NUM_THREADS)
-    if numba.get_num_threads() != n:
+        return 1
+    return min(n, numba.config.NUMBA_NUM_THREADS)
+
+
+_numba_threads: dict[int, int] = {}  # calling thread -> the numba thread count set for it
+
+
+def _set_numba_threads(n: int) -> None:
+    """`numba.set_num_threads(n)` (per calling thread), skipped when already set (~1 us)."""
+    me = threading.get_ident()
+    if _numba_threads.get(me) != n:
+        # numba's first call starts its OpenMP layer, which sets the OpenMP thread count that
+        # torch shares (the same libgomp) to NUMBA_NUM_THREADS: keep torch's `num_threads`
+        torch_threads = torch.get_num_threads()
         numba.set_num_threads(n)
+        if torch.get_num_threads() != torch_threads:
+            torch.set_num_threads(torch_threads)
+        _numba_threads[me] = n
+
+
+def _parallel_threads(num_envs: int) -> bool:
+    """More than one thread allowed for this batch (the numba thread count then follows)."""
+    n = _max_threads(num_envs)
+    if n > 1:
+        _set_numba_threads(n)
     return n > 1
+
+
+class KernelChoice:
+    """Which compiled variant runs a tick, by measured time: the results are the same for all
+    (each env writes only its own entries), so the choice is a matter of speed only.
+
+    Variants `(parallel, threads)`: the serial kernel; the parallel (`prange`) kernel on one
+    thread, which numba compiles into a separate loop-body function (measured here 2x faster
+    than the serial kernel for the training tick, the same for `World.step`); and, with more
+    threads allowed, the parallel kernel on all of them, which pays off at large B on free cores
+    and costs up to 20x when another process holds a core (a parallel tick waits for a thread
+    the scheduler does not run). The serial kernel runs first; each other variant is tried for
+    `PROBE` ticks, and the fastest (by median) runs on. A variant's next try comes `period`
+    ticks later: the period doubles each time it loses, and is long enough to keep the tries
+    near 1 % of the time (up to `MAX_PERIOD`). When the running variant gets 1.5x slower than
+    its best (another process took a core), the variants that measured less than twice its new
+    time are tried at once.
+    """
+
+    PROBE = 3
+    FIRST_PERIOD = 8
+    MAX_PERIOD = 8192
+
+    def __init__(self, *, one_thread_parallel: bool = True) -> None:
+        """`one_thread_parallel`: the parallel kernel on one thread is a variant (not for
+        `World.step`, where it measured the same as the serial one)."""
+        self.one_thread_parallel = one_thread_parallel
+        self.variants: list[tuple[bool, int]] = [(False, 1)]
+        self.best = (False, 1)
+        self.best_times: list[float] = []  # the best variant's last seconds per tick
+        self.best_ref = math.inf  # its lowest median of 5 ticks since it won
+        self.period: dict[tuple[bool, int], int] = {}
+        self.next_probe: dict[tuple[bool, int], int] = {}
+        self.last: dict[tuple[bool, int], float] = {}  # each variant's last median
+        self.probe: tuple[bool, int] | None = None  # the variant being tried
+        self.probe_times: list[float] = []
+        self.current = self.best
+        self.ticks = 0
+        self._threads = 0
+
+    def _set_variants(self, threads: int) -> None:
+        self._threads = threads
+        variants = [(False, 1)] + ([(True, 1)] if self.one_thread_parallel else [])
+        self.variants = variants + ([(True, threads)] if threads > 1 else [])
+        for k, v in enumerate(self.variants):
+            if v not in self.period:
+                self.period[v] = self.FIRST_PERIOD
+                self.next_probe[v] = self.ticks + self.FIRST_PERIOD * k
+        if self.best not in self.variants:  # the thread count changed
+            self.best, self.best_times, self.best_ref = (False, 1), [], math.inf
+        if self.probe not in self.variants:
+            self.probe, self.probe_times = None, []
+
+    def pick(self, num_envs: int) -> bool:
+        """This tick's kernel, True: the parallel one (numba's thread count is set for it)."""
+        threads = _max_threads(num_envs)
+        if not MEASURED_CHOICE:
+            if threads > 1:
+                _set_numba_threads(threads)
+            return threads > 1
+        if threads != self._threads:
+            self._set_variants(threads)
+        if self.probe is None:
+            for v in self.variants:
+                if v != self.best and self.ticks >= self.next_probe[v]:
+                    self.probe = v
+                    break
+        self.current = self.best if self.probe is None else self.probe
+        parallel, n = self.current
+        if parallel:
+            _set_numba_threads(n)
+        return parallel
+
+    def record(self, seconds: float) -> None:
+        """The seconds the picked kernel took."""
+        if not MEASURED_CHOICE:
+            return
+        self.ticks += 1
+        if self.current == self.best:
+            self.best_times = [*self.best_times[-15:], seconds]
+            if len(self.best_times) >= 5:
+                now = _median(self.best_times[-5:])
+                if now > 1.5 * self.best_ref:  # got slower: try the ones that may win now
+                    for v in self.variants:
+                        if v != self.best and self.last.get(v, 0.0) < 2 * now:
+                            self.next_probe[v] = min(self.next_probe[v], self.ticks)
+                    self.best_ref, self.best_times = now, self.best_times[-5:]
+                self.best_ref = min(self.best_ref, now)
+            return
+        self.probe_times.append(seconds)
+        if len(self.probe_times) < self.PROBE:
+            return
+        v, self.probe = self.probe, None
+        other = self.last[v] = _median(self.probe_times)
+        mine = _median(self.best_times) if self.best_times else math.inf
+        if other < 0.95 * mine:
+            winner, loser, ratio = v, self.best, mine / other
+            self.last[self.best] = mine
+            self.best, self.best_times, self.best_ref = v, self.probe_times, other
+        else:
+            winner, loser, ratio = self.best, v, other / max(mine, 1e-12)
+        self.period[winner] = self.FIRST_PERIOD
+        # the loser's next try: later each time it loses, and late enough to cost ~1 %
+        cost = min(ratio, 1e3) * self.PROBE * 100
+        self.period[loser] = int(min(max(2 * self.period[loser], cost), self.MAX_PERIOD))
+        self.next_probe[loser] = self.ticks + self.period[loser]
+        self.probe_times = []
+
+
+def _median(xs: list[float]) -> float:
+    return sorted(xs)[len(xs) // 2]
 
 
 class WorldTables(NamedTuple):
@@ -510,6 +652,7 @@ class WorldStep:
         self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)
         self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
+        self._choice = KernelChoice(one_thread_parallel=False)
 
     def step(self, actions: torch.Tensor) -> StepResult:
         world, st = self.world, self.world.state
@@ -525,12 +668,15 @@ class WorldStep:
         cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
         steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
         terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
-        n_done = _WORLD_STEP[_parallel_threads(B)](
+        kernel = _WORLD_STEP[self._choice.pick(B)]
+        t0 = time.perf_counter()
+        n_done = kernel(
             self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
             st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
             cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
             episode_steps, self._done_flag, self._done_envs,
         )  # fmt: skip
+        self._choice.record(time.perf_counter() - t0)
         if n_done < 0:
             b = -1 - n_done
             raise ValueError(
@@ -597,16 +743,16 @@ class FusedTick:
         self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
         self._r = torch.empty(B, dtype=torch.int64)
         self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
+        self._choice = KernelChoice()
         self._warm_up()
 
     def _warm_up(self) -> None:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
-        B = self.world.num_envs
-        for kernel, args in (
-            (_TRAIN_TICK[_parallel_threads(B)], self._tick_args(0.0, self._r, self._r, self._u)),
-            (_reset_finished, self._reset_args(0, _phase_draws(self.world, 0), self._r)),
-        ):
+        tick_args = self._tick_args(0.0, self._r, self._r, self._u)
+        kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
+        kernels.append((_reset_finished, self._reset_args(0, _phase_draws(self.world, 0), self._r)))
+        for kernel, args in kernels:
             kernel.compile(tuple(numba.typeof(a) for a in args))
 
     def _numpy(self, t: torch.Tensor) -> np.ndarray:
@@ -664,9 +810,11 @@ class FusedTick:
         world, B = self.world, self.world.num_envs
         torch.rand(B, generator=generator, out=self._u)
         torch.randint(0, self.table.num_actions, (B,), generator=generator, out=self._r)
-        n_done, bad = _TRAIN_TICK[_parallel_threads(B)](
-            *self._tick_args(epsilon, states, next_states, episode_return)
-        )
+        kernel = _TRAIN_TICK[self._choice.pick(B)]
+        args = self._tick_args(epsilon, states, next_states, episode_return)
+        t0 = time.perf_counter()
+        n_done, bad = kernel(*args)
+        self._choice.record(time.perf_counter() - t0)
         if n_done:
             draws = _phase_draws(world, n_done)
             _reset_finished(*self._reset_args(n_done, draws, next_states))

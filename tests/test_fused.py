@@ -171,6 +171,7 @@ def two_threads(monkeypatch):
     from hybridq import fused
 
     monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)
+    monkeypatch.setattr(fused, "MEASURED_CHOICE", False)  # the parallel kernel on every tick
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     yield
@@ -278,6 +279,7 @@ def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, monkeypa
     from hybridq import fused
 
     monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)  # threads=2: the parallel kernel
+    monkeypatch.setattr(fused, "MEASURED_CHOICE", False)  # on every tick
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
