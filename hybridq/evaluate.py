@@ -28,7 +28,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.components import build
-from hybridq.config import EVAL_SEED_OFFSET, ConfigError, check_seed, validate
+from hybridq.config import EVAL_SEED_OFFSET, ConfigError, check_seed, plain_config, validate
 from hybridq.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 from hybridq.planning import GoalUnreachable, optimal_steps, optimal_steps_batch
 from hybridq.qtable import QTable, TableTooLarge
@@ -126,6 +126,31 @@ class LoopCut:
         ret[envs] = acc
 
 
+_PARTS: dict[tuple, object] = {}  # the last evaluations' built parts (see _eval_parts)
+
+
+def _eval_parts(cfg: DictConfig, n: int, seed: int, table: QTable):
+    """`build(cfg, num_envs=n, seed=seed, table=table)`, reused for the same config, size,
+    seed and table (training's periodic evaluations): the world's generator is seeded again,
+    so the evaluation is the one a fresh build gives. Planning and baking cost 0.1-0.5 s a
+    build; the last two are kept."""
+    key = (json.dumps(plain_config(cfg), sort_keys=True, default=str), n, seed, id(table))
+    parts = _PARTS.get(key)
+    if parts is None or parts.table is not table:
+        parts = build(cfg, num_envs=n, seed=seed, table=table)
+        while len(_PARTS) >= 2:
+            _PARTS.pop(next(iter(_PARTS)))
+        _PARTS[key] = parts
+    else:
+        parts.world.generator.manual_seed(int(seed))
+    return parts
+
+
+def forget_eval_parts() -> None:
+    """Drop the kept parts (and the tables they hold)."""
+    _PARTS.clear()
+
+
 def loop_cut_applies(agent) -> bool:
     """The greedy policy is a function of the world state: a known agent type (a subclass may
     keep its own state) and only time-free state features."""
@@ -161,7 +186,7 @@ def evaluate(
     """
     n = int(episodes or cfg.eval_episodes)
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
-    parts = build(cfg, num_envs=n, seed=seed, table=table)
+    parts = _eval_parts(cfg, n, seed, table)
     world, agent = parts.world, parts.agent
     obs = world.reset()
     along0, dir0 = world.state.mover_along.clone(), world.state.mover_dir.clone()

@@ -53,7 +53,7 @@ from tqdm import tqdm
 
 from hybridq.components import Components, build
 from hybridq.config import CONF_DIR, ConfigError, plain_config, validate
-from hybridq.evaluate import evaluate
+from hybridq.evaluate import evaluate, forget_eval_parts
 from hybridq.fused import FusedTick, FusedUnavailable
 from hybridq.outcomes import COLLISION, SUCCESS
 from hybridq.planning import GoalUnreachable
@@ -170,15 +170,24 @@ class TrainLoop:
         self.ticks = 0
         self.env_steps = 0
         self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
+        self.tick_seconds = 0.0
         self.writes: WriteLog | None = None
         if track_writes:  # beyond 1/4 of the table, the readers scan the whole table anyway
             limit = max(self.table.values.numel() // 4, 1 << 16)
             self.writes = WriteLog(self.world.num_envs, limit)
 
     def tick(self, epsilon: float) -> Finished | None:
-        """One tick of every env; the episodes that ended on it (None if none)."""
-        if self.fused is not None:
-            return self._fused_tick(epsilon)
+        """One tick of every env; the episodes that ended on it (None if none). The seconds
+        spent here add up in `tick_seconds` (the bench compares them with the whole loop)."""
+        t0 = time.perf_counter()
+        try:
+            if self.fused is not None:
+                return self._fused_tick(epsilon)
+            return self._torch_tick(epsilon)
+        finally:
+            self.tick_seconds += time.perf_counter() - t0
+
+    def _torch_tick(self, epsilon: float) -> Finished | None:
         world, agent, table = self.world, self.agent, self.table
         decision = agent.act(self.obs, self.states, epsilon, self.generator)
         res = world.step(decision.actions)
@@ -406,7 +415,7 @@ def check_rising_epsilon(eps_start: float, eps_end: float) -> None:
         )  # fmt: skip
 
 
-def train(cfg: DictConfig, run_dir: Path) -> dict:
+def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
     """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics.
 
     With `cfg.resume` (a run folder or its `q_table.pt`), continue from its checkpoint; `cfg`
@@ -415,6 +424,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     there: the folder is locked for the whole run), `RunFolderUnwritable` if a write into it
     fails (the last checkpoint stays whole), `NonFiniteQ` if a Q-value becomes inf/NaN, and
     `KeyboardInterrupt` (`Interrupted` after a clean stop with a checkpoint) on Ctrl-C.
+    `timing`, if given, receives `tick_seconds`: the seconds spent in the ticks (the bench).
     """
     validate(cfg)
     if cfg.num_envs > cfg.agent.episodes:
@@ -432,7 +442,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
     if run_dir.is_dir():  # (as from the CLI) lock now: a second run stops before building
         lock_run_folder(run_dir)
     try:
-        return _train_locked(cfg, run_dir, ckpt)
+        return _train_locked(cfg, run_dir, ckpt, timing)
     except OSError as exc:
         if exc.errno not in WRITE_ERRNOS:
             raise
@@ -441,7 +451,7 @@ def train(cfg: DictConfig, run_dir: Path) -> dict:
         unlock_run_folder(run_dir)
 
 
-def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
+def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dict | None) -> dict:
     """`train` once the run folder is locked and the checkpoint (if resuming) is loaded."""
     torch.set_num_threads(int(cfg.num_threads))
     parts = _build(cfg)
@@ -623,6 +633,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
         raise Interrupted(late_signal)
 
     result = evaluate(cfg, table, record_env=0)
+    forget_eval_parts()  # they hold this run's table
     write_json(run_dir / ROUTE_JSON, result.pop("route"))
     result.update(
         {
@@ -635,6 +646,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None) -> dict:
         }
     )
     write_json(run_dir / EVAL_JSON, result)
+    if timing is not None:  # not recorded: timing of this process
+        timing["tick_seconds"] = loop.tick_seconds
     tb.hparams(
         {
             "env": cfg.env.name,
