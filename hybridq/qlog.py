@@ -35,6 +35,14 @@ def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
     return np.union1d(a, b) if len(a) else b
 
 
+def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
+    """`np.isin(a, sorted_b)` for a sorted `sorted_b`, by binary search."""
+    if not len(sorted_b):
+        return np.zeros(len(a), dtype=bool)
+    pos = np.minimum(np.searchsorted(sorted_b, a), len(sorted_b) - 1)
+    return sorted_b[pos] == a
+
+
 class WriteLog:
     """Flat indices of the table entries the training ticks wrote, since the last `drain`.
 
@@ -106,7 +114,7 @@ class QChange:
     def state(self) -> dict:
         """For a checkpoint: Q_before as the entries where it may differ from the table."""
         if self.pending is None:
-            return {"q_before": self.before}
+            return {"q_before": self.before.clone()}
         idx = self.pending
         return {
             "q_before_entries": {
@@ -156,11 +164,16 @@ class PackedTable:
         if self.nonzero is None or self.pending is None:
             finite = bool(np.isfinite(now).all())
             index = np.flatnonzero(now)
-        else:
-            written = now[self.pending]
+        else:  # only the written entries can have become zero or nonzero
+            pending, nonzero = self.pending, self.nonzero
+            written = now[pending]
             finite = bool(np.isfinite(written).all())
-            candidates = np.union1d(self.nonzero, self.pending)
-            index = candidates[now[candidates] != 0]
+            known = _isin_sorted(pending, nonzero)
+            zeroed = pending[known & (written == 0)]
+            if len(zeroed):
+                nonzero = nonzero[~_isin_sorted(nonzero, zeroed)]
+            index = np.concatenate([nonzero, pending[~known & (written != 0)]])
+            index.sort(kind="stable")  # two sorted runs: a merge
         self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
         return pack_table(self.values, torch.from_numpy(index)), finite
 

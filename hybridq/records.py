@@ -16,6 +16,7 @@ import logging
 import os
 import shutil
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -217,7 +218,8 @@ def pack_table(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor | dict:
     flat = table.reshape(-1)
     if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
         return table
-    return {"shape": list(table.shape), "index": index, "values": flat[index].clone()}
+    values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
+    return {"shape": list(table.shape), "index": index, "values": values}
 
 
 def _pack(table: torch.Tensor) -> torch.Tensor | dict:
@@ -273,6 +275,39 @@ def save_checkpoint(path: Path, payload: dict) -> None:
             if out.error is not None:
                 raise out.error from None
             raise
+
+
+class CheckpointWriter:
+    """`save_checkpoint` on a background thread, one at a time, so the training loop goes on
+    while a checkpoint is written and fsynced (the file appears whole or not at all, as
+    before). The payload must not share memory that changes afterwards. `save` waits for the
+    previous write first; `wait` blocks until the last one is on disk and raises its error."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def save(self, path: Path, payload: dict, save=None) -> None:
+        """Write `payload` to `path` with `save` (default `save_checkpoint`)."""
+        self.wait()
+        save = save_checkpoint if save is None else save
+
+        def write() -> None:
+            try:
+                save(path, payload)
+            except BaseException as exc:  # handed to the next wait()
+                self._error = exc
+
+        self._thread = threading.Thread(target=write, name="hybridq-checkpoint")
+        self._thread.start()
+
+    def wait(self, *, raise_error: bool = True) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        error, self._error = self._error, None
+        if error is not None and raise_error:
+            raise error
 
 
 def load_checkpoint(path: Path) -> dict:

@@ -66,6 +66,7 @@ from hybridq.records import (
     EVAL_JSON,
     ROUTE_JSON,
     CheckpointError,
+    CheckpointWriter,
     CurveLog,
     EpisodeLog,
     Packed,
@@ -406,6 +407,15 @@ def warn_edited_hydra_config(run_dir: Path, saved: dict) -> None:
         )  # fmt: skip
 
 
+@contextmanager
+def _finishing(writer: CheckpointWriter) -> Iterator[None]:
+    """On the way out (an error included), wait for a checkpoint still being written."""
+    try:
+        yield
+    finally:
+        writer.wait(raise_error=False)
+
+
 def check_rising_epsilon(eps_start: float, eps_end: float) -> None:
     """Warn (legal, but likely a slip) when epsilon would rise over training."""
     if eps_end > eps_start:
@@ -512,16 +522,21 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     # purge_step: hide TensorBoard points a killed run logged after its checkpoint (x: env steps)
     tb = TensorBoardLog(run_dir, purge_step=loop.env_steps + 1 if resuming else None)
 
+    writer = CheckpointWriter()
+
     def checkpoint() -> None:
         # never replace a good checkpoint: the entries written since the last one are finite
         drain_writes()
         q_table, finite = packed.pack()
         if not finite:
             raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {done_count}")
+        if isinstance(q_table, torch.Tensor):  # dense: the live table; the write runs on
+            q_table = q_table.clone()
         episodes.flush()
         curves.flush()
         tb.flush()
-        save_checkpoint(
+        # written on a background thread (one at a time): the loop goes on meanwhile
+        writer.save(
             run_dir / CHECKPOINT,
             {
                 "q_table": Packed(q_table),
@@ -535,6 +550,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
                 "ended_once": ended_once.clone(),
                 **loop.state_dict(),
             },
+            save=save_checkpoint,  # this module's name (tests replace it)
         )
 
     bar = tqdm(
@@ -552,7 +568,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     all_ended_once = bool(ended_once.all())
     t_start = t_log = time.perf_counter()
     steps_at_log = loop.env_steps
-    with stop_on_signals() as stop:
+    with stop_on_signals() as stop, _finishing(writer):
         try:
             while done_count < total:
                 if stop.signum is not None:
@@ -609,12 +625,14 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
                     checkpoint()
         except Interrupted:
             checkpoint()
+            writer.wait()
             tb.close()
             bar.close()
             log.warning("interrupted at episode %d; checkpoint written to %s", done_count, run_dir)
             raise
         except (KeyboardInterrupt, NonFiniteQ):
             # mid-tick: the state is not consistent, so the last periodic checkpoint stays
+            writer.wait(raise_error=False)
             episodes.flush()
             curves.flush()
             tb.close()
@@ -624,6 +642,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
         train_seconds += time.perf_counter() - t_start
         t_start = time.perf_counter()  # checkpoint() adds the time since t_start
         checkpoint()
+        writer.wait()
         episodes.close()
         curves.close()
         late_signal = stop.signum
