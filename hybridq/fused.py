@@ -223,6 +223,28 @@ class KernelChoice:
         self.probe_times = []
 
 
+class _Calls:
+    """Calls of compiled kernels without numba's per-call dispatch (resolving the types of
+    some 50 arguments: ~4 us of an 8 us B=1 kernel call): after a first call through the
+    dispatcher, the compiled entry point for those argument types is called directly. The
+    owner passes arguments of the same types on every call (its own arrays, the world's int64
+    state, the table's dtype), so the entry point stays the right one; the dispatcher is kept
+    where numba has none at hand."""
+
+    def __init__(self) -> None:
+        self._entry: dict[int, object] = {}
+
+    def __call__(self, kernel, args: tuple):
+        entry = self._entry.get(id(kernel))
+        if entry is not None:
+            return entry(*args)
+        out = kernel(*args)
+        sig = tuple(numba.typeof(a) for a in args)
+        compiled = kernel.overloads.get(sig)
+        self._entry[id(kernel)] = getattr(compiled, "entry_point", None) or kernel
+        return out
+
+
 def _median(xs: list[float]) -> float:
     return sorted(xs)[len(xs) // 2]
 
@@ -653,6 +675,7 @@ class WorldStep:
         self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
         self._choice = KernelChoice(one_thread_parallel=False)
+        self._call = _Calls()
 
     def step(self, actions: torch.Tensor) -> StepResult:
         world, st = self.world, self.world.state
@@ -669,13 +692,14 @@ class WorldStep:
         steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
         terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
         kernel = _WORLD_STEP[self._choice.pick(B)]
-        t0 = time.perf_counter()
-        n_done = kernel(
+        args = (
             self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
             st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
             cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
             episode_steps, self._done_flag, self._done_envs,
         )  # fmt: skip
+        t0 = time.perf_counter()
+        n_done = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)
         if n_done < 0:
             b = -1 - n_done
@@ -744,6 +768,7 @@ class FusedTick:
         self._r = torch.empty(B, dtype=torch.int64)
         self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
         self._choice = KernelChoice()
+        self._call = _Calls()
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -813,11 +838,11 @@ class FusedTick:
         kernel = _TRAIN_TICK[self._choice.pick(B)]
         args = self._tick_args(epsilon, states, next_states, episode_return)
         t0 = time.perf_counter()
-        n_done, bad = kernel(*args)
+        n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)
         if n_done:
             draws = _phase_draws(world, n_done)
-            _reset_finished(*self._reset_args(n_done, draws, next_states))
+            self._call(_reset_finished, self._reset_args(n_done, draws, next_states))
         world.forget_cached_codes()  # written in place: the torch step must not trust them
         return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
 
