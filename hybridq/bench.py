@@ -12,7 +12,16 @@ Measures, in one process:
   `World.step` alone on the same env;
 - the wall time of `train` (default config, progress bar off, a temporary run folder) for
   10000 episodes on static35 with `q` and with `hybrid`;
-- Q-table bytes per env/agent and the peak resident memory of the process.
+- Q-table bytes per env/agent and the peak resident memory of the process;
+- the training loop against its ticks: `train` (default config, progress bar and plots off)
+  on every shipped env at its default `num_envs`, env-steps per second of the whole training
+  loop against those of the ticks inside it (`TrainLoop.tick_seconds`) and of this bench's
+  tick at that B;
+- 2 threads against 1 with another process holding a core (a busy-loop child process);
+- start-up: the process wall time of `python -m hybridq.train --help`, of a default static35
+  hybrid run (with and without plots) and of `import torch` alone (the floor);
+- greedy evaluation (`eval_episodes`, the default agent): seconds with and without the cut of
+  looping episodes, on a table whose policy loops (dynamic35, q, waiting).
 
 Rates are wall-clock: each is the best of a few short timing windows, which keeps bursts of
 load from other processes out of the number; the load average is printed next to the machine.
@@ -29,6 +38,7 @@ import os
 import platform
 import random
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -261,6 +271,104 @@ def train_run(env: str, agent: str, episodes: int) -> dict:
     }
 
 
+def loop_run(env: str, agent: str) -> dict:
+    """`train` (default config, progress bar and plots off) on `env`: the training loop's
+    env-steps/s against those of the ticks inside it."""
+    from hybridq.train import train
+
+    cfg = compose_config([f"env={env}", f"agent={agent}", "progress_bar=false", "plots=false"])
+    threads = torch.get_num_threads()
+    timing: dict = {}
+    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as run_dir:
+        result = train(cfg, Path(run_dir), timing)
+    torch.set_num_threads(threads)
+    steps, loop_s, tick_s = result["env_steps"], result["train_seconds"], timing["tick_seconds"]
+    return {
+        "env": env,
+        "agent": agent,
+        "num_envs": int(cfg.num_envs),
+        "env_steps": int(steps),
+        "train_seconds": float(loop_s),
+        "tick_seconds": float(tick_s),
+        "loop_steps_per_s": steps / loop_s,
+        "tick_steps_per_s": steps / tick_s,
+        "loop_vs_tick": tick_s / loop_s,
+    }
+
+
+def _busy_child() -> subprocess.Popen:
+    """A process that keeps one core busy (a Python busy loop) until it is killed."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def threads_under_load(env: str, agent: str, num_envs: int, seconds: float, repeats: int) -> dict:
+    """Full training tick with 1 and 2 threads while another process holds a core."""
+    fn, _ = train_tick(env, agent, num_envs, max(1, 4096 // num_envs))
+    child = _busy_child()
+    try:
+        time.sleep(0.2)  # let it start
+        rates = {}
+        for t in (1, 2, 1, 2):  # twice each, alternating: the best of each
+            torch.set_num_threads(t)
+            settle = time.perf_counter()
+            while time.perf_counter() - settle < 0.3:  # the kernel choice tries its variants
+                fn()
+            r = best_rate(fn, seconds, repeats)["best"] * num_envs
+            rates[t] = max(rates.get(t, 0.0), r)
+    finally:
+        child.kill()
+        child.wait()
+    return {
+        "env": env,
+        "agent": agent,
+        "num_envs": num_envs,
+        "steps_per_s_1": rates[1],
+        "steps_per_s_2": rates[2],
+        "two_vs_one": rates[2] / rates[1],
+    }
+
+
+def _wall(argv: Sequence[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def startup_times(repeats: int = 2) -> dict:
+    """Process wall seconds (best of `repeats`) of the start-up figures."""
+    py = sys.executable
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as tmp:
+        run = [py, "-m", "hybridq.train", "env=static35", "agent=hybrid", "progress_bar=false"]
+        cases = {
+            "import_torch": [py, "-c", "import torch"],
+            "train_help": [py, "-m", "hybridq.train", "--help"],
+            "static35_hybrid_run": [*run, f"hydra.run.dir={tmp}/a"],
+            "static35_hybrid_run_no_plots": [*run, "plots=false", f"hydra.run.dir={tmp}/b"],
+        }
+        for name, argv in cases.items():
+            out[name] = min(_wall(argv) for _ in range(repeats))
+    return out
+
+
+def eval_times() -> dict:
+    """Greedy evaluation (`eval_episodes`) with and without the loop cut, on dynamic35 with
+    agent q and a table that waits (the policy never reaches the goal)."""
+    from hybridq.evaluate import evaluate
+
+    cfg = compose_config(["env=dynamic35", "agent=q"])
+    table = build(cfg).table
+    table.values[:, 4] = 1.0  # relative5 action 4: wait
+    out = {"env": "dynamic35", "agent": "q", "episodes": int(cfg.eval_episodes)}
+    for cut in (True, False):
+        t0 = time.perf_counter()
+        ev = evaluate(cfg, table, cut_loops=cut)
+        out["seconds_cut" if cut else "seconds_uncut"] = time.perf_counter() - t0
+        if cut:
+            out["cut_episodes"] = ev["cut_episodes"]
+    return out
+
+
 # ------------------------------------------------------------------------------------------------
 # the benchmark
 
@@ -330,6 +438,27 @@ def run(args: argparse.Namespace) -> dict:
     if args.episodes > 0:
         for agent in ("q", "hybrid"):
             train_runs.append(train_run("static35", agent, args.episodes))
+    torch.set_num_threads(1)
+    loops = []
+    if args.loops:
+        for env in args.envs:
+            loops.append(loop_run(env, DEFAULT_AGENT.get(env, "hybrid")))
+            tick = [
+                r for r in results
+                if r["env"] == env and r["num_envs"] == loops[-1]["num_envs"] and r["threads"] == 1
+            ]  # fmt: skip
+            if tick:
+                loops[-1]["bench_tick_steps_per_s"] = tick[0]["train_steps_per_s"]
+                loops[-1]["loop_vs_bench_tick"] = (
+                    loops[-1]["loop_steps_per_s"] / tick[0]["train_steps_per_s"]
+                )
+    loaded = None
+    if args.load and 2 in args.threads and (os.cpu_count() or 1) > 1:
+        env = "dynamic35" if "dynamic35" in args.envs else args.envs[0]
+        loaded = threads_under_load(env, DEFAULT_AGENT.get(env, "hybrid"), 4096, seconds, repeats)
+    torch.set_num_threads(threads_before)
+    startup = startup_times() if args.startup else {}
+    evaluation = eval_times() if args.eval else {}
     torch.set_num_threads(threads_before)
     machine["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     return {
@@ -349,6 +478,10 @@ def run(args: argparse.Namespace) -> dict:
         "reference": reference,
         "gym": gym,
         "train_runs": train_runs,
+        "loops": loops,
+        "threads_under_load": loaded,
+        "startup_seconds": startup,
+        "evaluation": evaluation,
         "memory": {
             "q_table_bytes": memory,
             "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
@@ -380,7 +513,7 @@ def format_report(doc: dict) -> str:
         "torch train = the same tick with backend=torch; env = World.step alone (fused)",
         "",
         f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env ticks/s':>13}{'env steps/s':>13}"
-        f"{'train ticks/s':>15}{'train steps/s':>15}{'torch train':>13}"
+        f"{'train ticks/s':>15}{'train steps/s':>15}{'ns/step':>9}{'torch train':>13}"
         f"{'x ref env':>11}{'x ref train':>12}{'x ref torch':>12}",
     ]
     for r in doc["results"]:
@@ -388,6 +521,7 @@ def format_report(doc: dict) -> str:
             f"{r['env']:<12}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
             f"{_si(r['env_ticks_per_s']):>13}{_si(r['env_steps_per_s']):>13}"
             f"{_si(r['train_ticks_per_s']):>15}{_si(r['train_steps_per_s']):>15}"
+            f"{1e9 / r['train_steps_per_s']:>9.0f}"
             f"{_si(r['torch_train_steps_per_s']):>13}"
             f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
             f"{r['torch_train_vs_reference']:>11.1f}x"
@@ -415,6 +549,46 @@ def format_report(doc: dict) -> str:
                 f"{r['env_steps']:,} env-steps, {r['num_envs']} envs, "
                 f"{r['num_threads']} threads), eval success {r['success_rate']:.0%}"
             )
+    lines += _threads_lines(doc)
+    if doc.get("loops"):
+        lines += [
+            "",
+            "training loop vs its ticks (train, default config, progress bar and plots off, 1 "
+            "thread; steps/s = env-steps per second):",
+        ]
+        for r in doc["loops"]:
+            bench = r.get("bench_tick_steps_per_s")
+            vs_bench = (
+                f", bench tick at B={r['num_envs']} {_si(bench)}/s: "
+                f"loop/bench tick {r['loop_vs_bench_tick']:.2f}"
+                if bench
+                else ""
+            )
+            lines.append(
+                f"  {r['env']:<12}{r['agent']:<8} B={r['num_envs']}: loop "
+                f"{_si(r['loop_steps_per_s'])}/s ({r['train_seconds']:.2f} s), its ticks "
+                f"{_si(r['tick_steps_per_s'])}/s "
+                f"({r['tick_seconds']:.2f} s): loop/tick {r['loop_vs_tick']:.2f}{vs_bench}"
+            )
+    if doc.get("startup_seconds"):
+        st = doc["startup_seconds"]
+        lines += [
+            "",
+            "start-up (process wall, best of 2): "
+            f"python -m hybridq.train --help {st['train_help']:.2f} s; default static35 hybrid "
+            f"run {st['static35_hybrid_run']:.2f} s ({st['static35_hybrid_run_no_plots']:.2f} s "
+            f"with plots=false); import torch alone {st['import_torch']:.2f} s",
+        ]
+    if doc.get("evaluation"):
+        ev = doc["evaluation"]
+        lines += [
+            "",
+            f"greedy evaluation, {ev['env']} {ev['agent']} waiting ({ev['episodes']} episodes that "
+            f"time out): {ev['seconds_cut']:.2f} s with the loop cut ({ev['cut_episodes']} cut), "
+            f"{ev['seconds_uncut']:.2f} s run to max_steps "
+            f"({ev['seconds_uncut'] / ev['seconds_cut']:.1f}x)",
+        ]
+    lines += _summary_lines(doc)
     mem = doc["memory"]
     lines += ["", "memory:"]
     for k, v in mem["q_table_bytes"].items():
@@ -422,6 +596,57 @@ def format_report(doc: dict) -> str:
     lines.append(f"  peak RSS of this process: {mem['peak_rss_bytes'] / 2**20:.0f} MiB")
     lines.append(f"total bench time {doc['seconds']:.0f} s")
     return "\n".join(lines)
+
+
+def _threads_lines(doc: dict) -> list[str]:
+    pairs = _thread_pairs(doc)
+    lines = []
+    if pairs:
+        worst = min(pairs, key=lambda p: p[2])
+        lines += [
+            "",
+            f"2 threads / 1 thread (full tick), same run: {len(pairs)} pairs, lowest "
+            f"{worst[2]:.2f}x ({worst[0]} B={worst[1]}), highest {max(p[2] for p in pairs):.2f}x",
+        ]
+    load = doc.get("threads_under_load")
+    if load:
+        lines.append(
+            f"  with another process holding a core: {load['env']} B={load['num_envs']}: "
+            f"1 thread {_si(load['steps_per_s_1'])}/s, 2 threads {_si(load['steps_per_s_2'])}/s "
+            f"({load['two_vs_one']:.2f}x)"
+        )
+    return lines
+
+
+def _thread_pairs(doc: dict) -> list[tuple[str, int, float]]:
+    one = {(r["env"], r["agent"], r["num_envs"]): r for r in doc["results"] if r["threads"] == 1}
+    return [
+        (r["env"], r["num_envs"], r["train_steps_per_s"] / base["train_steps_per_s"])
+        for r in doc["results"]
+        if r["threads"] == 2 and (base := one.get((r["env"], r["agent"], r["num_envs"])))
+    ]
+
+
+def _summary_lines(doc: dict) -> list[str]:
+    """The speed targets' figures in one place (ratios of this run)."""
+    out = []
+    for r in doc["results"]:
+        if r["env"] == "dynamic35" and r["threads"] == 1 and r["num_envs"] in (1, 1024):
+            out.append(
+                f"  dynamic35 {r['agent']} B={r['num_envs']}: full tick "
+                f"{r['train_vs_reference']:.1f}x the reference "
+                f"({1e9 / r['train_steps_per_s']:.0f} ns/env-step), World.step "
+                f"{r['env_vs_reference']:.1f}x"
+            )
+    if doc.get("loops"):
+        worst = min(doc["loops"], key=lambda r: r["loop_vs_tick"])
+        out.append(f"  loop/tick lowest: {worst['loop_vs_tick']:.2f} ({worst['env']})")
+    pairs = _thread_pairs(doc)
+    if pairs:
+        out.append(f"  2 threads / 1 thread lowest: {min(p[2] for p in pairs):.2f}x")
+    if doc.get("threads_under_load"):
+        out.append(f"  ... with a core busy: {doc['threads_under_load']['two_vs_one']:.2f}x")
+    return ["", "summary:", *out] if out else []
 
 
 def _int_list(text: str) -> list[int]:
@@ -451,6 +676,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--episodes", type=int, default=None, help="static35 train runs (0: skip; def. 10000)"
     )
     p.add_argument("--progress", action="store_true", help="progress lines on stderr")
+    p.add_argument("--no-loops", dest="loops", action="store_false", help="skip loop vs tick")
+    p.add_argument(
+        "--no-load", dest="load", action="store_false", help="skip 2 threads with a core busy"
+    )
+    p.add_argument("--no-startup", dest="startup", action="store_false", help="skip start-up")
+    p.add_argument("--no-eval", dest="eval", action="store_false", help="skip evaluation times")
     args = p.parse_args(argv)
     if args.quick:
         args.envs = args.envs or ["static35", "dynamic35"]
