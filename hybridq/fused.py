@@ -53,7 +53,7 @@ class FusedUnavailable(RuntimeError):
 
 
 def _jit(fn):
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn) if numba is not None else fn
+    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
 
 
 def _serial_and_parallel(fn) -> dict[bool, object]:
@@ -65,7 +65,7 @@ def _serial_and_parallel(fn) -> dict[bool, object]:
     twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel")
     twin.__qualname__ = twin.__name__
     return {
-        False: numba.njit(cache=True, nogil=True, error_model="numpy")(fn),
+        False: numba.njit(cache=True, nogil=True)(fn),
         True: numba.njit(cache=True, nogil=True, parallel=True)(twin),
     }
 
