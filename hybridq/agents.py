@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from hybridq.encoding import StateEncoder
-from hybridq.planning.lane_safe import lane_safe_costs
+from hybridq.planning.lane_safe import ALONG_LANE_COST, lane_safe_costs
 from hybridq.qtable import QTable
 from hybridq.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
 from hybridq.world import PAD, Observation, World, action_tables
@@ -86,23 +86,37 @@ class Agent:
         """
         fast = self._fast_encoder()
         if fast is None:
-            return self.encoder.encode(self.world.features(obs, self.encoder.features))
-        table, m_sensors, m_prev = fast
+            own = self.key_features()
+            values = self.world.features(obs, [f for f in self.encoder.features if f not in own])
+            if own:
+                key = (self.world.frame_offset + obs.cell) * 4 + obs.heading
+                values.update({f: v.index_select(0, key) for f, v in own.items()})
+            return self.encoder.encode(values)
+        table, m_sensors, m_prev, m_ahead = fast
         key, code, prev = self.world.obs_codes(obs)
         idx = table.index_select(0, key)
         if m_sensors:
             idx.add_(code, alpha=m_sensors)
         if m_prev:
             idx.add_(prev, alpha=m_prev)
+        if m_ahead:
+            idx.add_(self.world.features(obs, ("mover_ahead",))["mover_ahead"], alpha=m_ahead)
         return idx
 
-    def _fast_encoder(self) -> tuple[torch.Tensor, int, int] | None:
-        """(table, sensors multiplier, prev_sensors multiplier), built once per encoder."""
+    def key_features(self) -> dict[str, torch.Tensor]:
+        """State features the agent itself defines, per key (frame cell, heading); none here."""
+        return {}
+
+    def _fast_encoder(self) -> tuple[torch.Tensor, int, int, int] | None:
+        """(table, sensors, prev_sensors and mover_ahead multipliers), built once per
+        encoder."""
         enc = self.encoder
         cached = self.__dict__.get("_fast_enc")
         if cached is not None and cached[0] is enc:
             return cached[1]
-        fast = _state_table(self.world, enc) if type(enc) is StateEncoder else None
+        fast = None
+        if type(enc) is StateEncoder:
+            fast = _state_table(self.world, enc, self.key_features())
         self._fast_enc = (enc, fast)
         return fast
 
@@ -144,12 +158,23 @@ class HybridAgent(Agent):
         t = torch.where(wanted >= 0, toward + 1, 0)
         if self.blind_moves != "take":
             t = self._guard_blind_moves(world, t, toward, heading)
+        # guide_move: the guided move's direction relative to the robot (0 also for none)
+        move = torch.as_tensor(action_tables(world.actions, world.turn_moves)[1])
+        moved = move[heading, (t - 1).clamp_min(0)]
+        self._guide_move = torch.where((t > 0) & (moved >= 0), (moved - heading) % 4, 0)
         # `check`: per (heading, action), whether the action moves into a cell no sensor covers
         # (1) and the action that holds instead while a mover is at or beside that cell
         self._blind_move, self._hold_action = _blind_move_tables(world)
         # key value = (lane bits * 5 + t) * 64 + static code; lane bits (`threats`): where a
         # mover seen by a ray could enter the cell ahead this tick (_threat_bits)
         lanes = _threat_bits(world, heading) if self.danger_source == "threats" else 0 * t
+        if self.danger_source == "threats" and world.actions == "relative5":
+            # a guided move other than ahead: bit 1 where it enters a lane cell (elsewhere no
+            # mover can reach its cell, so the move is never handed to the table)
+            target = (torch.arange(t.numel()) // 4 + world.move_offset[heading * 5 + t - 1]).clamp(
+                0, world.mover_lanes.numel() - 1
+            )
+            lanes = torch.where(t > 1, world.mover_lanes[target].long(), lanes)
         self._guide_key = (lanes * 5 + t) * 64 + _pack3(world.static_sensors)
         # index = value + span * sensor code (lane bits only matter, and take room, for threats)
         self._guide_mul = span = (16 if self.danger_source == "threats" else 1) * 5 * 64
@@ -171,7 +196,9 @@ class HybridAgent(Agent):
                 | ((readings[:, 1] == 3) & (bits & 4 > 0))
                 | ((readings[:, 2] == 3) & (bits & 8 > 0))
             )
-            danger = torch.where(guided_action == 0, threat, danger)
+            danger = torch.where(
+                guided_action == 0, threat, danger & ((guided_action < 0) | (bits & 1 > 0))
+            )
         self._guide_lut = torch.where(~danger & (guided_action >= 0), guided_action, -1)
 
     def _guard_blind_moves(
@@ -205,7 +232,18 @@ class HybridAgent(Agent):
             lane_grid = lane_grid[PAD : PAD + scen.height, PAD : PAD + scen.width].numpy()
             # more than any detour (a route visits each cell once): blind only as a last resort
             penalty = float(scen.height * scen.width)
-            cost = lane_safe_costs(scen.blocked, scen.goal, lane_grid, new_heading, move, penalty)
+            axes = world.lane_axes[s * F : (s + 1) * F].view(Hf, Wf)
+            axes = axes[PAD : PAD + scen.height, PAD : PAD + scen.width].numpy()
+            cost = lane_safe_costs(
+                scen.blocked,
+                scen.goal,
+                lane_grid,
+                new_heading,
+                move,
+                penalty,
+                axes,
+                ALONG_LANE_COST,
+            )
             for r, c in zip(*np.nonzero(~scen.blocked), strict=True):
                 fi = s * F + (int(r) + PAD) * Wf + int(c) + PAD
                 for h in range(4):
@@ -270,6 +308,9 @@ class HybridAgent(Agent):
             out = torch.where(todo & ok, cand, out)
             todo &= ~ok
         return out
+
+    def key_features(self) -> dict[str, torch.Tensor]:
+        return {"guide_move": self._guide_move}
 
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
@@ -377,8 +418,11 @@ def _unpack3(code: torch.Tensor) -> torch.Tensor:
     return torch.stack((code // 16, code // 4 % 4, code % 4), dim=1)
 
 
-def _state_table(world: World, encoder: StateEncoder) -> tuple[torch.Tensor, int, int] | None:
-    """Bake an encoder for the world: `encode(obs) = table[key] + ms * sensors + mp * prev`.
+def _state_table(
+    world: World, encoder: StateEncoder, own: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, int, int, int] | None:
+    """Bake an encoder for the world: `encode(obs) = table[key] + ms * sensors + mp * prev +
+    ma * mover_ahead`; `own` holds the agent's own per-key features (`key_features`).
 
     `table[key]` (key = frame offset * 4 + cell * 4 + heading, all frame cells and headings) is
     the sum over the cell and heading features of value * multiplier, so the state index is
@@ -392,25 +436,36 @@ def _state_table(world: World, encoder: StateEncoder) -> tuple[torch.Tensor, int
     heading = torch.arange(4).repeat(size)  # ...in every heading: the key order
     none = torch.zeros(size * 4, 3, dtype=torch.int64)
     obs = Observation(at % world.frame_size, heading, none, none)
-    cell_features = [f for f in encoder.features if f not in ("sensors", "prev_sensors")]
+    per_tick = ("sensors", "prev_sensors", "mover_ahead")
+    cell_features = [f for f in encoder.features if f not in per_tick and f not in own]
     try:
         values = world.features_at(at, obs, cell_features)
     except KeyError:
         return None
+    values.update(own)
     table = torch.zeros(size * 4, dtype=torch.int64)
-    m_sensors = m_prev = 0
+    m_sensors = m_prev = m_ahead = 0
     for f, m in zip(encoder.features, encoder.multipliers, strict=True):
         if f == "sensors":
             m_sensors = m
         elif f == "prev_sensors":
             m_prev = m
+        elif f == "mover_ahead":
+            m_ahead = m
         else:
             table += values[f].long() * m
-    return table, m_sensors, m_prev
+    return table, m_sensors, m_prev, m_ahead
 
 
 def make_agent(name: str, world: World, encoder: StateEncoder, table: QTable, **kw) -> Agent:
     classes = {"q": Agent, "hybrid": HybridAgent, "regions": RegionsAgent}
     if name not in classes:
         raise ValueError(f"unknown agent {name!r} (choose from {', '.join(AGENTS)})")
-    return classes[name](world, encoder, table, **kw)
+    agent = classes[name](world, encoder, table, **kw)
+    if "guide_move" in encoder.features and "guide_move" not in agent.key_features():
+        raise ValueError(
+            f"state feature 'guide_move' is the hybrid's guidance; agent {name!r} has none"
+        )
+    if "mover_ahead" in encoder.features and not world.predict_ahead:
+        raise ValueError("state feature 'mover_ahead' needs World(predict_ahead=True)")
+    return agent

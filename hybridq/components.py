@@ -114,6 +114,7 @@ def build_world(
         free_space=agent.free_space,
         seed=seed,
         backend=cfg.get("backend", "torch"),
+        predict_ahead="mover_ahead" in [str(f) for f in agent.features],
     )
 
 

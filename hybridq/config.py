@@ -109,10 +109,10 @@ class EnvConfig:
     collision_ends_episode: bool = True
     mover_phase: MoverPhase = MoverPhase.random  # random | fixed
     # map: generated (env=generated): seeded worlds, hybridq/generator.py
-    num_maps: int = 64  # how many worlds
-    size: list[int] = field(default_factory=lambda: [12, 40])  # [min, max] rows and columns
+    num_maps: int = 512  # how many worlds
+    size: list[int] = field(default_factory=lambda: [8, 48])  # [min, max] rows and columns
     styles: list[str] = field(default_factory=lambda: list(WORLD_STYLES))  # in turn, per world
-    mover_count: list[int] = field(default_factory=lambda: [1, 4])  # [min, max] per world
+    mover_count: list[int] = field(default_factory=lambda: [1, 6])  # [min, max] per world
     world_seed: int = 0  # the worlds' seed (the run's `seed` leaves them as they are)
     # map: multi (env=multi): the scenarios of several env configs, trained together
     members: list[str] = field(default_factory=list)

@@ -28,6 +28,9 @@ FEATURES: tuple[str, ...] = (
     "progress",
     "path_heading",
     "lane_ahead",
+    "lane_here",
+    "mover_ahead",
+    "guide_move",
 )
 Feature = StrEnum("Feature", {f: f for f in FEATURES})  # the typed config key (config.py)
 SENSOR_FEATURES: tuple[str, ...] = ("sensors", "prev_sensors")
@@ -39,7 +42,13 @@ SENSOR_CODES = SENSOR_LEVELS**NUM_SENSORS  # 64
 NUM_GOAL_DIRECTIONS = 8
 # lane_ahead: the cell ahead is on no mover lane (0), on a lane crossing the heading (1), or on
 # one along it (2)
-LANE_RELATIONS = 3
+LANE_RELATIONS = 3  # lane_here: the same for the robot's own cell
+# mover_ahead: no mover on or next to the cell ahead (0), moving forward collides this tick (1),
+# movers there but the cell ahead stays clear (2) (World.mover_ahead)
+AHEAD_PREDICTIONS = 3
+# guide_move (the hybrid's): the direction of the guidance's move relative to the robot, 0 ahead
+# (also where it has none), 1 left, 2 behind, 3 right; it differs from path_heading where the
+# blind-move rule routes the guidance around a lane
 DEFAULT_PROGRESS_BINS = 4
 
 _INT64_MAX = 2**63 - 1
@@ -61,6 +70,9 @@ def feature_radices(
         "progress": int(progress_bins),
         "path_heading": NUM_HEADINGS,
         "lane_ahead": LANE_RELATIONS,
+        "lane_here": LANE_RELATIONS,
+        "mover_ahead": AHEAD_PREDICTIONS,
+        "guide_move": NUM_HEADINGS,
     }
 
 

@@ -105,6 +105,9 @@ class WorldTables(NamedTuple):
     mover_hi: np.ndarray  # int64 [B, M]
     mover_start: np.ndarray  # int64 [B, M]: fixed-phase start
     mover_start_dir: np.ndarray  # int64 [B, M]
+    ahead_offset: np.ndarray  # int64 [4]: frame offset of the cell ahead, per heading
+    frame_width: int
+    predict_ahead: bool  # observations carry mover_ahead (World.predict_ahead)
 
 
 class AgentTables(NamedTuple):
@@ -113,6 +116,7 @@ class AgentTables(NamedTuple):
     state_table: np.ndarray  # int64 [S * F * 4]: cell and heading features, weighted
     sensor_mul: int  # state multiplier of the sensor code
     prev_mul: int  # ... and of the previous tick's sensor code
+    ahead_mul: int  # ... and of the mover_ahead prediction (0: not in the state)
     guide_key: np.ndarray  # int64 [S * F * 4] (empty: no guidance, plain q)
     guide_mul: int  # guide index = guide_key[key] + guide_mul * sensor code
     guide_lut: np.ndarray  # int64: guided action, -1 for the table
@@ -146,6 +150,29 @@ def _sense(w, b, cell, heading, along):
         if -reach <= d <= reach:
             mask |= w.ray_bits[heading, d + reach]
     return w.mask_code[mask]
+
+
+@_jit
+def _mover_ahead(w, b, cell, heading, along, direction):
+    """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
+    2 a mover on or next to the cell ahead that stays clear, 0 none."""
+    x = cell + w.ahead_offset[heading]
+    W = w.frame_width
+    xr, xc = x // W, x % W
+    out = 0
+    for m in range(along.shape[1]):
+        base = w.mover_base[b, m]
+        if base < 0:
+            continue
+        lo, hi, a, d = w.mover_lo[b, m], w.mover_hi[b, m], along[b, m], direction[b, m]
+        nxt = a + d if lo <= a + d <= hi else (a - d if lo <= a - d <= hi else a)
+        stride = w.mover_stride[b, m]
+        now_c, next_c = base + a * stride, base + nxt * stride
+        if next_c == x or (now_c == x and next_c == cell):
+            return 1
+        if now_c != cell and abs(now_c // W - xr) + abs(now_c % W - xc) <= 1:
+            out = 2
+    return out
 
 
 @_jit
@@ -279,6 +306,8 @@ def _train_tick(
             rew = rew + (g.potential[off + cell[b]] - g.shaping_gamma * g.potential[off + new_c])
         s2 = g.state_table[(w.frame_offset[b] + new_c) * 4 + new_h]
         s2 += g.sensor_mul * scode + g.prev_mul * code
+        if g.ahead_mul != 0:
+            s2 += g.ahead_mul * _mover_ahead(w, b, new_c, new_h, along, direction)
         boot = q[s2 * A]
         for k in range(1, A):
             boot = max(boot, q[s2 * A + k])
@@ -332,10 +361,10 @@ def _train_tick(
 def _reset_finished(
     w, n_done, done_envs, draw_u, draw_up, random_phase,
     cell, heading, sensors, prev, steps, along, direction,
-    state_table, sensor_mul, next_states,
+    state_table, sensor_mul, next_states, ahead_mul, ahead,
 ):  # fmt: skip
     """Put the finished envs at their start with fresh mover phases (and, given a state
-    table, write their next state)."""
+    table, write their next state; given `ahead`, their mover_ahead)."""
     M = along.shape[1]
     for j in range(n_done):
         b = done_envs[j]
@@ -352,14 +381,22 @@ def _reset_finished(
         scode = _sense(w, b, c, h, along)
         sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
         prev[b, 0], prev[b, 1], prev[b, 2] = 0, 0, 0
+        if w.predict_ahead:
+            pa = _mover_ahead(w, b, c, h, along, direction)
+            if ahead.shape[0]:
+                ahead[b] = pa
+        else:
+            pa = 0
         if state_table.shape[0]:
-            next_states[b] = state_table[(w.frame_offset[b] + c) * 4 + h] + sensor_mul * scode
+            s0 = state_table[(w.frame_offset[b] + c) * 4 + h] + sensor_mul * scode
+            next_states[b] = s0 + ahead_mul * pa
 
 
 def _world_step(
     w, actions, cell, heading, sensors, steps, along, direction,
     next_cell, next_heading, next_sensors, obs_cell, obs_heading, obs_sensors, obs_prev,
     obs_steps, terminated, truncated, collided, outcome, episode_steps, done_flag, done_envs,
+    next_ahead, obs_ahead,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state, writes new arrays (`along` and
     `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
@@ -385,6 +422,8 @@ def _world_step(
         obs_sensors[b, 0], obs_sensors[b, 1], obs_sensors[b, 2] = s0, s1, s2
         for k in range(3):
             obs_prev[b, k] = sensors[b, k]
+        if w.predict_ahead:
+            next_ahead[b] = obs_ahead[b] = _mover_ahead(w, b, new_c, new_h, along, direction)
         done_flag[b] = w.status_lut[3, status] != 0
     n_done = 0
     for b in range(B):
@@ -442,6 +481,9 @@ def world_tables(world: World) -> WorldTables:
         mover_hi=n(world.mover_hi.long().reshape(B, M)),
         mover_start=n(world._mover_start.long().reshape(B, M)),
         mover_start_dir=n(world._mover_start_dir.long().reshape(B, M)),
+        ahead_offset=n(world._heading_offset.long()),
+        frame_width=int(world.frame_width),
+        predict_ahead=bool(world.predict_ahead),
     )
 
 
@@ -449,7 +491,7 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
     fast = agent._fast_encoder()
     if fast is None:
         raise FusedUnavailable("the fused tick needs the standard state encoder")
-    table, m_sensors, m_prev = fast
+    table, m_sensors, m_prev, m_ahead = fast
     none = torch.zeros(0, dtype=torch.int64)
     blind_move = hold_action = none
     if type(agent) is HybridAgent:
@@ -469,6 +511,7 @@ def agent_tables(agent: Agent, rewards: Rewards) -> AgentTables:
         state_table=np.ascontiguousarray(table.long().numpy()),
         sensor_mul=int(m_sensors),
         prev_mul=int(m_prev),
+        ahead_mul=int(m_ahead),
         guide_key=np.ascontiguousarray(guide_key.long().numpy()),
         guide_mul=int(guide_mul),
         guide_lut=np.ascontiguousarray(guide_lut.long().numpy()),
@@ -525,11 +568,13 @@ class WorldStep:
         cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
         steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
         terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
+        ahead_n = B if world.predict_ahead else 0
+        next_ahead, obs_ahead = np.zeros(ahead_n, i64), np.zeros(ahead_n, i64)
         n_done = _WORLD_STEP[_parallel_threads(B)](
             self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
             st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
             cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
-            episode_steps, self._done_flag, self._done_envs,
+            episode_steps, self._done_flag, self._done_envs, next_ahead, obs_ahead,
         )  # fmt: skip
         if n_done < 0:
             b = -1 - n_done
@@ -540,11 +585,13 @@ class WorldStep:
             _reset_finished(
                 self.w, n_done, self._done_envs, *_phase_draws(world, n_done),
                 cell, heading, sensors, prev, steps, along, direction,
-                self._no_states, 0, self._no_states,
+                self._no_states, 0, self._no_states, 0, obs_ahead,
             )  # fmt: skip
         t = torch.from_numpy
         next_obs = Observation(t(next_cell), t(next_heading), t(next_sensors), st.sensors)
         obs = Observation(t(cell), t(heading), t(sensors), t(prev))
+        if world.predict_ahead:
+            next_obs.mover_ahead, obs.mover_ahead = t(next_ahead), t(obs_ahead)
         st.cell, st.heading, st.sensors, st.prev_sensors = (
             obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
         )  # fmt: skip
@@ -593,6 +640,7 @@ class FusedTick:
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
         self._numpy_cache: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+        self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
         self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
         self._r = torch.empty(B, dtype=torch.int64)
         self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
@@ -643,6 +691,7 @@ class FusedTick:
         return (
             self.w, n_done, self._done_envs, *draws, *self._state_views(),
             self.g.state_table, self.g.sensor_mul, self._numpy(next_states),
+            self.g.ahead_mul, self._no_ahead,
         )  # fmt: skip
 
     def tick(

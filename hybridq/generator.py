@@ -171,9 +171,9 @@ def _scatter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 def generate_scenarios(
     num_maps: int,
     *,
-    size: tuple[int, int] = (12, 40),
+    size: tuple[int, int] = (8, 48),
     styles: tuple[str, ...] = STYLES,
-    movers: tuple[int, int] = (1, 4),
+    movers: tuple[int, int] = (1, 6),
     seed: int = 0,
     start_heading: int = 0,
 ) -> list:

@@ -35,7 +35,7 @@ import numpy as np
 
 from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from hybridq.planning import direction_field
-from hybridq.planning.lane_safe import lane_safe_costs
+from hybridq.planning.lane_safe import ALONG_LANE_COST, lane_safe_costs
 from hybridq.scenario import ACTION_NAMES_ABSOLUTE, Scenario
 
 _F32 = struct.Struct("<f")
@@ -175,6 +175,8 @@ class RefMap:
                 scenario.blocked, self.goal, np.array(self.lanes), np.array(new_heading),
                 np.array([[-1 if x is None else x for x in row] for row in move]),
                 float(self.h * self.w),
+                np.array([[("h" in a) + 2 * ("v" in a) for a in row] for row in self.lane_axes]),
+                ALONG_LANE_COST,
             )  # fmt: skip
             self.lane_cost = {
                 (rr, cc): cost[rr, cc].tolist() for rr in range(self.h) for cc in range(self.w)
@@ -276,6 +278,9 @@ class RefEnv:
             "progress": cfg.progress_bins,
             "path_heading": 4,
             "lane_ahead": 3,
+            "lane_here": 3,
+            "mover_ahead": 3,
+            "guide_move": 4,
         }
         for f in cfg.features:
             if f not in radix:
@@ -405,17 +410,56 @@ class RefEnv:
             return m.goal_direction(r, c)
         if name == "progress":
             return m.progress[r][c]
-        if name == "lane_ahead":  # the cell ahead: on no lane 0, a crossing lane 1, along 2
-            ar, ac = r + STEP[self.heading][0], c + STEP[self.heading][1]
+        if name in ("lane_ahead", "lane_here"):  # no lane 0, a crossing lane 1, along 2
+            ar, ac = r, c
+            if name == "lane_ahead":  # the cell ahead
+                ar, ac = r + STEP[self.heading][0], c + STEP[self.heading][1]
             if not (0 <= ar < m.h and 0 <= ac < m.w):
                 return 0
             axes = m.lane_axes[ar][ac]
             along = "h" if self.heading % 2 == 0 else "v"
             return 2 if along in axes else 1 if axes else 0
+        if name == "mover_ahead":
+            return self.mover_ahead()
+        if name == "guide_move":  # the guided move's direction, relative (0 also for none)
+            guide = self.guide()
+            move = (
+                None
+                if guide is None
+                else action_effect(self.cfg.actions, self.cfg.turn_moves, self.heading, guide)[0]
+            )
+            return 0 if move is None else (move - self.heading) % 4
         # path_heading: the wanted heading relative to the robot (0 ahead, 1 left, 2 behind,
         # 3 right), 0 where the field has none
         w = m.wanted[r][c]
         return (w - self.heading) % 4 if w >= 0 else 0
+
+    def mover_ahead(self) -> int:
+        """1 if moving forward would collide with a mover this tick (its next cell is the cell
+        ahead X, or it stands on X and steps onto the robot's cell); else 2 if a mover stands
+        on X or next to it (not on the robot's cell); else 0."""
+        r, c = self.cell
+        x = (r + STEP[self.heading][0], c + STEP[self.heading][1])
+        now = self.mover_cells()
+        saved = [list(ph) for ph in self.phase]
+        self.advance_movers()  # where the mover rule takes them next
+        nxt = self.mover_cells()
+        self.phase = saved
+        if any(n == x or (o == x and n == self.cell) for o, n in zip(now, nxt, strict=True)):
+            return 1
+        near = [o for o in now if o != self.cell and abs(o[0] - x[0]) + abs(o[1] - x[1]) <= 1]
+        return 2 if near else 0
+
+    def guide(self) -> int | None:
+        """The hybrid's guided action at this pose (None: no guidance), blind-move rule
+        applied; the danger test is `decide`'s."""
+        cfg = self.cfg
+        rr, cc = self.cell
+        wanted = self.map.wanted[rr][cc]
+        guide = toward_action(cfg.actions, self.heading, wanted) if wanted >= 0 else None
+        if self.map.movers and cfg.blind_moves != "take":
+            guide = self.guard_blind_move(guide)
+        return guide
 
     def state(self) -> int:
         """Mixed-radix index of the current observation, first feature most significant."""
@@ -445,13 +489,19 @@ class RefEnv:
                 # only readings the static map does not explain: a mover is the first thing hit
                 static = self.sense(self.cell, self.heading, ())
                 readings = tuple(s if s > t else 0 for s, t in zip(readings, static, strict=True))
-            wanted = self.map.wanted[rr][cc]
-            guide = toward_action(cfg.actions, self.heading, wanted) if wanted >= 0 else None
-            if self.map.movers and cfg.blind_moves != "take":
-                guide = self.guard_blind_move(guide)
+            guide = self.guide()
             danger = max(readings) >= cfg.danger_threshold
             if cfg.danger_source == "threats" and cfg.actions == "relative5" and guide == 0:
                 danger = self.step_ahead_threatened(readings)
+            elif cfg.danger_source == "threats" and cfg.actions == "relative5" and guide:
+                # another guided move: in danger only into a lane cell (no mover reaches others)
+                tr, tc = self.target(guide)
+                danger = (
+                    danger
+                    and 0 <= tr < self.map.h
+                    and 0 <= tc < self.map.w
+                    and (self.map.lanes[tr][tc])
+                )
             if not danger and guide is not None:
                 return self.shield(guide), True, cfg.learn_guided
         return self.shield(r if u < eps32 else argmax_first(row())), False, True

@@ -25,6 +25,9 @@ DEFAULT_TARGETS = (
     "movingai_room32",
     "movingai_arena",
 )
+# the training on generated worlds (overrides come after, so they win): 1M episodes over the
+# 512 worlds, about 1-2 minutes here; no periodic evaluation (each rebuilds all the worlds)
+GENERATED_TRAINING = ("agent.episodes=1000000", "num_envs=2048", "eval_every=0")
 COLUMNS = ("generated", "own", "zero")  # the table trained on generated worlds, on the map, none
 TITLES = {
     "generated": "trained on generated worlds only",
@@ -59,7 +62,8 @@ def transfer(
     for seed in seeds:
         gen_dir = Path(out) / "generated" / f"seed{seed}"
         t = time.perf_counter()
-        own = train(compose_config(["env=generated", f"seed={seed}", *quiet]), gen_dir)
+        gen_cfg = compose_config(["env=generated", f"seed={seed}", *GENERATED_TRAINING, *quiet])
+        own = train(gen_cfg, gen_dir)
         log(
             f"seed {seed}: trained on {own['episodes']} episodes of generated worlds in "
             f"{own['train_seconds']:.1f} s ({time.perf_counter() - t:.0f} s with evaluation)"

@@ -175,6 +175,10 @@ class Observation:
     heading: torch.Tensor
     sensors: torch.Tensor
     prev_sensors: torch.Tensor
+    # int64 [B] `mover_ahead` (World.predict_ahead): 0 no mover on or next to the cell ahead,
+    # 1 moving forward collides with one this tick, 2 movers there but forward is clear.
+    # None when the world does not predict (no encoder asks for it).
+    mover_ahead: torch.Tensor | None = None
 
 
 @dataclass
@@ -210,6 +214,7 @@ class World:
         seed: int = 0,
         scenario_of_env: Sequence[int] | None = None,
         backend: str = "torch",
+        predict_ahead: bool = False,
     ) -> None:
         if not scenarios:
             raise ValueError("World needs at least one scenario")
@@ -220,6 +225,8 @@ class World:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
         self.backend = backend
+        # observations carry `mover_ahead` (the one-tick prediction of the cell ahead)
+        self.predict_ahead = bool(predict_ahead)
         self._fused_step = None  # fused.WorldStep, built on the first fused step
         self.scenarios = list(scenarios)
         self.num_envs = B = int(num_envs)
@@ -678,7 +685,45 @@ class World:
 
     def observation(self) -> Observation:
         st = self.state
-        return Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
+        obs = Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
+        if self.predict_ahead:
+            obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
+        return obs
+
+    def mover_ahead(
+        self,
+        cell: torch.Tensor,
+        heading: torch.Tensor,
+        along: torch.Tensor,
+        direction: torch.Tensor,
+    ) -> torch.Tensor:
+        """The `mover_ahead` feature `[B]` of poses `(cell, heading)` with movers at `(along,
+        direction)` `[B, M]`: a one-tick prediction for the cell ahead X, from the movers on X
+        and on the cells next to it (all four are cells the rays see: X and the one beyond on
+        the forward ray, X's sides the first cells of the diagonal rays), each advanced by the
+        mover rule (SPEC 2), as a tracker that knows the lanes would predict them.
+
+        1: moving forward collides this tick (a mover's next cell is X, or it stands on X and
+        steps onto the robot's cell); 2: a mover is on or next to X but X stays clear; 0: none.
+        """
+        ahead = torch.add(cell, self._heading_offset.index_select(0, heading))
+        if not self.num_movers:
+            return torch.zeros_like(cell)
+        lo, hi = self.mover_lo, self.mover_hi
+        on = torch.add(along, direction)
+        back = torch.sub(along, direction)
+        nxt = torch.where(
+            (on >= lo) & (on <= hi), on, torch.where((back >= lo) & (back <= hi), back, along)
+        )
+        now_c = self.mover_base + along * self.mover_stride
+        next_c = self.mover_base + nxt * self.mover_stride
+        valid = self.mover_base >= 0
+        x, here = ahead.unsqueeze(1), cell.unsqueeze(1)
+        hits = valid & ((next_c == x) | ((now_c == x) & (next_c == here)))
+        Wf = self.frame_width
+        dist = (now_c // Wf - x // Wf).abs() + (now_c % Wf - x % Wf).abs()
+        near = valid & (dist <= 1) & (now_c != here)
+        return torch.where(hits.any(1), 1, torch.where(near.any(1), 2, 0))
 
     def step(self, actions: torch.Tensor) -> StepResult:
         """Advance every env one tick (SPEC 2) and auto-reset the ones that finished.
@@ -740,6 +785,17 @@ class World:
         prev, prev_code = st.sensors, self._state_sensor_code(st)
         next_obs = Observation(new_cell, new_heading, sensors, prev)
         _attach_codes(next_obs, key, scode, prev_code)
+        if self.predict_ahead:
+            if M:  # the movers' new cells, before any reset
+                env_major = mcode.index_select(0, self._m_env_major)
+                next_obs.mover_ahead = self.mover_ahead(
+                    new_cell,
+                    new_heading,
+                    self._m_along.index_select(0, env_major).view(B, M),
+                    self._m_dir.index_select(0, env_major).view(B, M),
+                )
+            else:
+                next_obs.mover_ahead = torch.zeros_like(new_cell)
 
         envs = done.nonzero().squeeze(1)
         n = envs.shape[0]
@@ -790,6 +846,7 @@ class World:
         else:
             obs, obs_code = Observation(new_cell, new_heading, sensors, prev), scode
             obs.__dict__.update(_codes=next_obs.__dict__.get("_codes"))
+            obs.mover_ahead = next_obs.mover_ahead
             st.steps = steps
         st.cell, st.heading, st.sensors, st.prev_sensors = (
             obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
@@ -801,6 +858,8 @@ class World:
             st.mover_dir = self._m_dir.index_select(0, env_major).view(B, M)
             versions = (_version(st.mover_along), _version(st.mover_dir))
             self._mc = (st.mover_along, st.mover_dir, versions, mcode)
+        if self.predict_ahead and n:
+            obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
         return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
 
     # -- features --------------------------------------------------------------------------------
@@ -815,6 +874,9 @@ class World:
             "progress": self.progress_bins,
             "path_heading": 4,
             "lane_ahead": 3,
+            "lane_here": 3,
+            "mover_ahead": 3,
+            "guide_move": 4,  # the agent's (HybridAgent.key_features)
         }
 
     def features(self, obs: Observation, names: Sequence[str]) -> dict[str, torch.Tensor]:
@@ -844,11 +906,23 @@ class World:
             elif name == "path_heading":
                 wanted = self.wanted_heading[at].long()
                 out[name] = torch.where(wanted >= 0, (wanted - obs.heading) % 4, 0)
-            elif name == "lane_ahead":
-                ahead = at + self._heading_offset[obs.heading]
-                axes = self.lane_axes[ahead.clamp(0, self.lane_axes.numel() - 1)]
+            elif name in ("lane_ahead", "lane_here"):
+                if name == "lane_ahead":
+                    at_lane = (at + self._heading_offset[obs.heading]).clamp(
+                        0, self.lane_axes.numel() - 1
+                    )
+                else:
+                    at_lane = at
+                axes = self.lane_axes[at_lane]
                 along = torch.where(obs.heading % 2 == 0, axes & 1, axes & 2) > 0  # E/W: h
                 out[name] = torch.where(along, 2, torch.where(axes > 0, 1, 0))
+            elif name == "mover_ahead":
+                if obs.mover_ahead is None:
+                    raise ValueError(
+                        "the mover_ahead feature needs World(predict_ahead=True): this "
+                        "observation has no prediction"
+                    )
+                out[name] = obs.mover_ahead
             else:
                 raise KeyError(f"unknown feature {name!r}")
         return out

@@ -151,7 +151,7 @@ AGENT_DEFAULTS: dict[str, dict] = {
         "gamma": 1.0,
     },
     "hybrid": {
-        "features": ["heading", "sensors", "prev_sensors", "path_heading", "lane_ahead"],
+        "features": ["sensors", "guide_move", "lane_ahead", "lane_here", "mover_ahead"],
         "danger_source": "threats",
         "actions": "relative5",
         "reward": "shaped",

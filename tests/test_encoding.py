@@ -31,6 +31,9 @@ def test_feature_radices_values():
         "progress": 4,
         "path_heading": 4,
         "lane_ahead": 3,
+        "lane_here": 3,
+        "mover_ahead": 3,
+        "guide_move": 4,
     }
     assert tuple(feature_radices(5, 16, 3)) == FEATURES
     with pytest.raises(ValueError, match="progress_bins"):
@@ -143,20 +146,21 @@ def test_encode_validation_and_missing_feature():
 
 
 def test_large_feature_lists_give_exact_python_ints():
-    enc = StateEncoder(FEATURES, feature_radices(2048, 2048, 1000))
+    first8 = FEATURES[:8]  # position ... lane_ahead: the product still fits int64
+    enc = StateEncoder(first8, feature_radices(2048, 2048, 1000))
     expected = 2048 * 2048 * 4 * 64 * 64 * 8 * 1000 * 4 * 3
     assert enc.num_states == expected and type(enc.num_states) is int
     top = {f: torch.tensor([r - 1]) for f, r in zip(enc.features, enc.radices, strict=True)}
     assert enc.encode(top).item() == expected - 1  # still fits int64
 
-    huge = StateEncoder(FEATURES, {f: 10**6 for f in FEATURES})
+    huge = StateEncoder(first8, {f: 10**6 for f in first8})
     assert huge.num_states == 10**48 and type(huge.num_states) is int
     assert huge.multipliers[0] == 10**42
     i = 123456 * 10**42 + 42 * 10**6 + 7
     d = huge.decode(i, readings=False)
     assert d["position"] == 123456 and d["path_heading"] == 42 and d["lane_ahead"] == 7
     with pytest.raises(OverflowError):
-        huge.encode({f: torch.tensor([0]) for f in FEATURES})
+        huge.encode({f: torch.tensor([0]) for f in first8})
 
 
 def test_unknown_and_duplicate_features_are_rejected():

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from hybridq.components import build as build_components
 from hybridq.config import compose_config
 from hybridq.envs import load_env
 from hybridq.evaluate import evaluate
@@ -19,7 +20,7 @@ from hybridq.planning import astar
 from hybridq.qtable import QTable
 from hybridq.rewards import build_rewards, reward_values
 from hybridq.scenario import HEADING_DELTAS, make_scenario
-from hybridq.world import World, action_tables
+from hybridq.world import Observation, World, action_tables
 from tests.test_agents import act, build, frame_cell, grid, place
 
 EAST, NORTH, WEST, SOUTH = range(4)
@@ -196,6 +197,92 @@ def test_lane_ahead_feature():
     # across (vertical lane, heading east), along (heading north on it), none, across
     # (horizontal lane, heading south), along (horizontal lane ahead, heading east)
     assert got == [1, 2, 0, 1, 2]
+
+
+def test_lane_here_feature():
+    lanes = [
+        {"cell": [0, 2], "axis": "v", "direction": 1, "patrol": [0, 4]},
+        {"cell": [4, 4], "axis": "h", "direction": 1, "patrol": [4, 5]},
+    ]
+    scen = make_scenario(grid(5, 7), (2, 0), (0, 6), movers=lanes)
+    world = World([scen], 4)
+    obs = place(world, [(2, 2), (2, 2), (4, 5), (2, 1)], [EAST, SOUTH, NORTH, EAST])
+    # on the vertical lane facing east (across) and south (along); on the horizontal lane
+    # facing north (across); beside a lane (none)
+    assert world.features(obs, ["lane_here"])["lane_here"].tolist() == [1, 2, 1, 0]
+
+
+def _placed(world: World, cells, headings, along, direction) -> World:
+    world.reset()
+    st = world.state
+    st.cell = torch.tensor([frame_cell(world, r, c) for r, c in cells])
+    st.heading = torch.tensor(list(headings), dtype=torch.int64)
+    st.mover_along = torch.tensor([[a] for a in along], dtype=torch.int64)
+    st.mover_dir = torch.tensor([[d] for d in direction], dtype=torch.int64)
+    st.sensors = world.sense(st.cell, st.heading, world.mover_cells(st))
+    world.forget_cached_codes()
+    return world
+
+
+@pytest.mark.parametrize(
+    "axis, patrol, along, direction, expect",
+    [
+        # a vertical lane through the cell ahead X = (2, 2); rows 0..4
+        ("v", [0, 4], [1, 1, 3, 2, 4, 0], [1, -1, -1, 1, 1, -1], [1, 2, 1, 2, 0, 0]),
+        # a horizontal lane along the robot's row; columns 1..5: a swap, an entry, a leaver
+        ("h", [1, 5], [2, 3, 3], [-1, -1, 1], [1, 1, 2]),
+    ],
+)
+def test_mover_ahead_by_hand(axis, patrol, along, direction, expect):
+    """Robot at (2, 1) facing east: X = (2, 2). 1: moving forward collides this tick (the
+    mover's next cell is X, or it leaves X for the robot's cell); 2: a mover on X or next to
+    it that does not; 0: none near. Row 4 moving down and row 0 moving up turn back (the
+    mover rule) and stay two cells from X."""
+    start = (2, 0) if axis == "v" else (3, 1)
+    lane = [{"cell": [0, 2] if axis == "v" else [2, 1], "axis": axis, "direction": 1,
+             "patrol": patrol}]  # fmt: skip
+    scen = make_scenario(grid(5, 7), start, (0, 6), movers=lane)
+    n = len(along)
+    for backend in ("torch", "fused"):
+        world = World([scen], n, backend=backend, predict_ahead=True, mover_phase="fixed")
+        _placed(world, [(2, 1)] * n, [EAST] * n, along, direction)
+        assert world.observation().mover_ahead.tolist() == expect, backend
+    # a tick later both backends predict the same for the new poses
+    results = []
+    for backend in ("torch", "fused"):
+        world = World([scen], n, backend=backend, predict_ahead=True, mover_phase="fixed")
+        _placed(world, [(2, 1)] * n, [EAST] * n, along, direction)
+        res = world.step(torch.full((n,), WAIT, dtype=torch.int64))
+        results.append((res.next_obs.mover_ahead.tolist(), res.obs.mover_ahead.tolist()))
+    assert results[0] == results[1]
+
+
+def test_mover_ahead_needs_a_predicting_world():
+    scen = make_scenario(grid(3, 5), (1, 0), (1, 4))
+    world = World([scen], 2)
+    assert world.reset().mover_ahead is None
+    with pytest.raises(ValueError, match="predict_ahead"):
+        world.features(world.observation(), ["mover_ahead"])
+
+
+def test_guide_move_is_the_guidance_direction():
+    """With no movers the guidance is the direction field: guide_move == path_heading at every
+    pose the field covers; with lanes and `check` it leaves the field where the field's move
+    would enter a lane blind."""
+    for env, differs in (("static8", False), ("movingai_room32", True)):
+        cfg = compose_config([f"env={env}", "agent=hybrid", "agent.blind_moves=check"])
+        parts = build_components(cfg, num_envs=1)
+        world, agent = parts.world, parts.agent
+        key = torch.arange(world.wanted_heading.numel() * 4)
+        at, heading = key // 4, key % 4
+        free = world.wanted_heading[at] >= 0
+        zeros = torch.zeros(key.numel(), 3, dtype=torch.int64)
+        o = Observation(at - world.frame_offset[0], heading, zeros, zeros)
+        path = world.features_at(at, o, ["path_heading"])["path_heading"]
+        guide = agent.key_features()["guide_move"]
+        same = (guide[free] == path[free]).float().mean().item()
+        assert (same < 1.0) == differs, env
+        assert same > 0.5, env
 
 
 # ------------------------------------------------------------------------------------------------

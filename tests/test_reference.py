@@ -268,6 +268,27 @@ CASES = {
         16,
         600,
     ),
+    "room32-hybrid-ahead": (
+        [
+            "env=movingai_room32",
+            "agent=hybrid",
+            "agent.features=[sensors,guide_move,lane_ahead,lane_here,mover_ahead]",
+            "agent.episodes=60",
+        ],
+        16,
+        600,
+    ),
+    "room32-hybrid-ahead-take": (
+        [
+            "env=movingai_room32",
+            "agent=hybrid",
+            "agent.blind_moves=take",
+            "agent.features=[heading,prev_sensors,mover_ahead,guide_move,lane_here]",
+            "agent.episodes=60",
+        ],
+        16,
+        500,
+    ),
     "room32-hybrid-check": (
         ["env=movingai_room32", "agent=hybrid", "agent.blind_moves=check", "agent.episodes=60"],
         16,

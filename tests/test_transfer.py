@@ -26,7 +26,7 @@ def test_generated_worlds_are_valid_and_seeded():
         d = bfs_distances(w.blocked, [w.start])
         assert d[w.goal] >= (w.height + w.width) // 2  # reachable, and far
         route = set(astar(w.blocked, w.start, w.goal))
-        assert 1 <= len(w.movers) <= 4
+        assert 1 <= len(w.movers) <= 6
         for mv in w.movers:
             cells = set(mv.patrol_cells)
             assert route & cells  # across the route

@@ -1,22 +1,28 @@
 # hybrid: the report's A*-guided Q-learning, Part 2 "heuristic based action" (sections 3.7-3.8,
 # Algorithm 3; results 4.3), with measured changes. spec §1, 5, 7.
 # Decision per tick: if a mover is in sensor range (max(sensors) >= danger_threshold, mover
-#          readings only), epsilon-greedy on the Q-table; else the guidance: on the A* path the
+#          readings only) where it can reach the cell the guidance moves into (danger_source:
+#          threats), epsilon-greedy on the Q-table; else the guidance: on the A* path the
 #          action toward the next node, off it the free_space rule; on maps with movers, never a
 #          blind move (blind_moves). Every tick, guided or not, updates the table.
-# State:   the report's Part 2 state (heading x sensors x prev_sensors x goal_direction x
-#          progress) plus path_heading (the path's direction relative to the robot): position-
-#          free (spec §5), 2.1M states.
+# State:   sensors x guide_move (the guidance's move, relative) x lane_ahead x lane_here (the
+#          cell ahead / the robot's cell on a lane: none, across, along) x mover_ahead (a
+#          one-tick prediction: moving forward collides / movers near but clear / none):
+#          6,912 states, position-free and heading-free (spec §5), so one table serves any map.
+#          The report's state (heading x sensors x prev_sensors x goal_direction x progress)
+#          stays in experiment=report_*_hybrid.
 # Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (spec §4).
 # Rewards: shaped: step -1 + d(s) - gamma d(s') (d = BFS steps to the goal), collision
 #          -(max_steps + 1) with no shaping term (hybridq/rewards.py). The report's area rewards
 #          make an early crash cheaper than a long route; they stay in experiment=report_*.
-# Measured with these defaults (10000 episodes, seeds 0/1/2, 200 greedy episodes): static8 and
-#   static35 100%, optimal steps; dynamic5x16 100%, 0 collisions, 1.000x optimal; dynamic35
-#   100%, 0 collisions, 1.007-1.010x. The report's settings (experiment=report_dynamic35_hybrid)
-#   and each change alone: see the README's results section.
+# Measured with these defaults (10000 episodes, seeds 0/1/2, 200 greedy episodes): see the
+#   README's results; every shipped map 100% with 0 collisions. Before mover_ahead, lane_here
+#   and guide_move (heading x sensors x prev_sensors x path_heading x lane_ahead, 196,608
+#   states) the in-map results were as good, but a table trained on generated worlds met
+#   never-visited states on other maps (36-100% of its decisions there) and failed on them
+#   (python -m hybridq.transfer: dynamic35 53-95%, the Moving AI maze 3.5%).
 name: hybrid             # which policy (q | hybrid | regions)
-features: [heading, sensors, prev_sensors, path_heading, lane_ahead]  # see State above
+features: [sensors, guide_move, lane_ahead, lane_here, mover_ahead]  # see State above
 actions: relative5       # relative5 | absolute6 (spec §4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
 reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)

@@ -13,10 +13,10 @@
 #   `python -m hybridq.evaluate RUN_DIR env=dynamic35`).
 name: generated
 map: generated
-num_maps: 64
-size: [12, 40]
+num_maps: 512
+size: [8, 48]
 styles: [rooms, aisles, scatter, open, maze]
-mover_count: [1, 4]
+mover_count: [1, 6]
 world_seed: 0
 start_heading: 0
 max_steps: null          # null -> 4*H*W per world

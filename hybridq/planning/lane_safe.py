@@ -7,7 +7,10 @@ guidance should enter a mover's lane (its patrol cells) only with a forward move
 
 `lane_safe_costs` is a Dijkstra search backwards from the goal over (cell, heading) states with
 the action set's own moves: each move costs 1, plus `penalty` when it enters a lane cell by a
-move other than forward. The hybrid replaces a guided blind lane entry by the move of least
+move other than forward, plus `along_cost` when it moves along a lane (a cell whose lane runs
+in the move's direction: a mover may come head-on, and a shuttle's lane cannot be crossed
+lengthwise past its turning point), so routes take a parallel aisle where one is near. The
+hybrid replaces a guided blind lane entry by the move of least
 cost to go, so that it turns before or after a lane and crosses it facing it.
 """
 
@@ -19,6 +22,9 @@ import numpy as np
 
 from hybridq.scenario import HEADING_DELTAS, Cell
 
+# the hybrid's extra cost of a move along a lane (measured: see conf/agent/hybrid.yaml)
+ALONG_LANE_COST = 2.0
+
 
 def lane_safe_costs(
     blocked: np.ndarray,
@@ -27,11 +33,14 @@ def lane_safe_costs(
     new_heading: np.ndarray,
     move: np.ndarray,
     penalty: float,
+    lane_axes: np.ndarray | None = None,
+    along_cost: float = 0.0,
 ) -> np.ndarray:
     """float `[H, W, 4]`: least cost from (cell, heading) to the goal (inf: unreachable).
 
     `new_heading`, `move` are `world.action_tables` (per heading and action: the new heading
-    and the heading of the move, -1 for none); `lanes` bool `[H, W]` the mover patrol cells.
+    and the heading of the move, -1 for none); `lanes` bool `[H, W]` the mover patrol cells;
+    `lane_axes` int `[H, W]` their axes (bit 0 horizontal, bit 1 vertical), for `along_cost`.
     """
     blocked = np.asarray(blocked, dtype=bool)
     h, w = blocked.shape
@@ -58,6 +67,8 @@ def lane_safe_costs(
             if (pr, pc) == tuple(goal):
                 continue  # the episode ends at the goal
             step = 1.0 + (penalty if (m != hb and lanes[r, c]) else 0.0)
+            if along_cost and lane_axes is not None and lane_axes[r, c] & (1 if m % 2 == 0 else 2):
+                step += along_cost
             if d + step < cost[pr, pc, hb]:
                 cost[pr, pc, hb] = d + step
                 heapq.heappush(heap, (d + step, pr, pc, hb))
