@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from hybridq.encoding import StateEncoder
-from hybridq.planning.lane_safe import ALONG_LANE_COST, lane_safe_costs
+from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.qtable import QTable
 from hybridq.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
 from hybridq.world import PAD, Observation, World, action_tables
@@ -230,8 +230,7 @@ class HybridAgent(Agent):
                 continue
             lane_grid = lanes[s * F : (s + 1) * F].view(Hf, Wf)
             lane_grid = lane_grid[PAD : PAD + scen.height, PAD : PAD + scen.width].numpy()
-            # more than any detour (a route visits each cell once): blind only as a last resort
-            penalty = float(scen.height * scen.width)
+            penalty = blind_entry_penalty(scen.height, scen.width, self.blind_moves)
             axes = world.lane_axes[s * F : (s + 1) * F].view(Hf, Wf)
             axes = axes[PAD : PAD + scen.height, PAD : PAD + scen.width].numpy()
             cost = lane_safe_costs(
@@ -277,14 +276,16 @@ class HybridAgent(Agent):
         it may enter it this tick) is replaced by the first of (the hold action, then the
         actions in order) whose cell is free and not such a threatened lane cell (the robot's
         own cell for wait). A proximity check of the blind cell; where no action is safe, the
-        action stays."""
+        action stays. A move into a known wall or obstacle (the map is known: the sensors do not
+        cover the robot's sides) is replaced the same way."""
         world = self.world
         A = world.num_actions
         ha = obs.heading * A + actions
         blind = self._blind_move.index_select(0, ha) > 0
-        if world.num_movers == 0 or not bool(blind.any()):
-            return actions
         offset, lanes = world.frame_offset, world.mover_lanes
+        into_wall = world.blocked.index_select(0, offset + obs.cell + world.move_offset[ha])
+        if not bool(into_wall.any()) and (world.num_movers == 0 or not bool(blind.any())):
+            return actions
         cells = world.mover_base + world.state.mover_along * world.mover_stride  # [B, M]
         wf = world.frame_width
 
@@ -296,7 +297,7 @@ class HybridAgent(Agent):
             return lanes.index_select(0, offset + cell) & beside, cell
 
         hit, _ = threatened(ha)
-        todo = blind & hit
+        todo = (blind & hit) | into_wall
         if not bool(todo.any()):
             return actions
         out = actions.clone()

@@ -198,10 +198,14 @@ def _threatened(w, g, b, target, along):
 
 @_jit
 def _shield(w, g, A, b, a, c, h, along):
-    """agents.py `_hold_blind_moves`: a blind move into a threatened lane cell becomes the
-    first of (hold, 0, 1, ...) whose cell is free and not threatened; else it stays."""
+    """agents.py `_hold_blind_moves`: a blind move into a threatened lane cell, or a move into
+    a wall, becomes the first of (hold, 0, 1, ...) whose cell is free and not threatened; else
+    it stays."""
     ha = h * A + a
-    if g.blind_move[ha] == 0 or not _threatened(w, g, b, c + w.move_offset[ha], along):
+    into_wall = w.kind[w.frame_offset[b] + c + w.move_offset[ha]] == 1
+    if not into_wall and (
+        g.blind_move[ha] == 0 or not _threatened(w, g, b, c + w.move_offset[ha], along)
+    ):
         return a
     for k in range(-1, A):
         cand = g.hold_action[ha] if k < 0 else k

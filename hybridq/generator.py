@@ -42,6 +42,7 @@ def movers_across_route(
     seed: int = 0,
     reach: int = 3,
     keep_clear: int = 3,
+    junctions: bool = False,
 ) -> list[dict]:
     """Up to `count` shuttles across the A* route from `start` to `goal` (env-config dicts).
 
@@ -49,7 +50,9 @@ def movers_across_route(
     start and the goal; a patrol is the free run perpendicular to the route through its
     crossing point, up to `reach` cells each way, and never covers the start or the goal.
     Crossings whose perpendicular run is a single cell (a one-cell-wide corridor) are skipped.
-    `seed` picks the initial directions.
+    With `junctions`, each crossing also gets a second shuttle through the next route cell on
+    the other axis (where it fits), meeting the first one there: a robot on the first lane
+    then faces a lane along its heading. `seed` picks the initial directions.
     """
     blocked = np.asarray(blocked, dtype=bool)
     path = astar(blocked, start, goal)
@@ -80,6 +83,25 @@ def movers_across_route(
                 "patrol": [int(lo), int(hi)],
             }
         )
+        if junctions and len(movers) < count:
+            other, nxt = ("h" if axis == "v" else "v"), path[i + 1]
+            lo, hi = _free_run(blocked, nxt, other, reach)
+            k = 1 if other == "h" else 0  # the moving coordinate; keep off the first lane's cell
+            if path[i][k] < nxt[k]:
+                lo = max(lo, path[i][k] + 1)
+            elif path[i][k] > nxt[k]:
+                hi = min(hi, path[i][k] - 1)
+            cells = [(t, nxt[1]) if other == "v" else (nxt[0], t) for t in range(lo, hi + 1)]
+            if hi - lo >= 1 and start not in cells and goal not in cells and not used & set(cells):
+                used |= set(cells)
+                movers.append(
+                    {
+                        "cell": [int(nxt[0]), int(nxt[1])],
+                        "axis": other,
+                        "direction": int(rng.choice([-1, 1])),
+                        "patrol": [int(lo), int(hi)],
+                    }
+                )
     return movers
 
 
@@ -206,7 +228,7 @@ def generate_scenarios(
             count = int(rng.integers(movers[0], movers[1] + 1))
             shuttles = movers_across_route(
                 blocked, start, goal, count, seed=int(rng.integers(1 << 30)),
-                reach=int(rng.integers(1, 4)),
+                reach=int(rng.integers(1, 4)), junctions=bool(rng.random() < 0.25),
             )  # fmt: skip
             if len(shuttles) < min(count, 1):
                 continue

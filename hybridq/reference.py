@@ -35,7 +35,7 @@ import numpy as np
 
 from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from hybridq.planning import direction_field
-from hybridq.planning.lane_safe import ALONG_LANE_COST, lane_safe_costs
+from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.scenario import ACTION_NAMES_ABSOLUTE, Scenario
 
 _F32 = struct.Struct("<f")
@@ -174,7 +174,7 @@ class RefMap:
             cost = lane_safe_costs(
                 scenario.blocked, self.goal, np.array(self.lanes), np.array(new_heading),
                 np.array([[-1 if x is None else x for x in row] for row in move]),
-                float(self.h * self.w),
+                blind_entry_penalty(self.h, self.w, cfg.blind_moves),
                 np.array([[("h" in a) + 2 * ("v" in a) for a in row] for row in self.lane_axes]),
                 ALONG_LANE_COST,
             )  # fmt: skip
@@ -530,12 +530,14 @@ class RefEnv:
 
     def shield(self, a: int) -> int:
         """`blind_moves: check` (hybrid): a blind move into a lane cell with a mover on it or
-        beside it becomes the first of (hold, 0, 1, ...) whose cell is free and not such a
-        threatened lane cell (the own cell for a move in place); else it stays."""
+        beside it, or a move into a wall, becomes the first of (hold, 0, 1, ...) whose cell is
+        free and not such a threatened lane cell (the own cell for a move in place); else it
+        stays."""
         cfg = self.cfg
         if cfg.agent != "hybrid" or cfg.blind_moves != "check":
             return a
-        if self.blind_lane_entry(a) is None or not self.threatened(self.target(a)):
+        blind_risk = self.blind_lane_entry(a) is not None and self.threatened(self.target(a))
+        if not blind_risk and not self.map.wall(*self.target(a)):
             return a
         for cand in (self.hold_action(a), *range(self.num_actions)):
             cell = self.target(cand)
@@ -595,7 +597,8 @@ class RefEnv:
             is_blind = self.blind_lane_entry(a) is not None
             if m.wall(*cell):
                 continue
-            total = 1.0 + (m.h * m.w if is_blind else 0.0) + m.lane_cost[cell][heading]
+            penalty = blind_entry_penalty(m.h, m.w, cfg.blind_moves)
+            total = 1.0 + (penalty if is_blind else 0.0) + m.lane_cost[cell][heading]
             options.append((total, move != h, a))
         if not options:
             return guide

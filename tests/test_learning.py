@@ -181,6 +181,26 @@ def test_threats_hand_a_step_ahead_to_the_table_only_when_a_mover_can_enter_its_
             assert int(decision.actions[0]) == FORWARD
 
 
+def test_threats_hand_a_guided_turn_to_the_table_only_into_a_lane_cell():
+    """Robot at (2, 2) facing east, goal straight north: the guidance turns left into (1, 2).
+    A mover seen ahead on a lane at column 4 cannot reach (1, 2): the turn stays guided. A
+    mover on a lane through (1, 2) can: the table decides."""
+    cases = (
+        ({"cell": [2, 4], "axis": "v", "direction": 1, "patrol": [0, 4]}, 2, True),
+        ({"cell": [1, 3], "axis": "h", "direction": 1, "patrol": [2, 4]}, 3, False),
+    )
+    for lane, along, guided in cases:
+        scen = make_scenario(grid(5, 5), (2, 2), (0, 2), movers=[lane])
+        for source, expect in (("threats", guided), ("movers", False)):
+            world, _, agent = build(scen, 1, danger_source=source, blind_moves="take")
+            obs = place(world, [(2, 2)], [EAST], mover_rows=[along])
+            assert max(world.mover_danger(obs)[0].tolist()) > 0  # the mover is seen
+            decision = act(agent, obs)
+            assert bool(decision.guided[0]) == expect, (lane["axis"], source)
+            if expect:
+                assert int(decision.actions[0]) == TURN_LEFT
+
+
 def test_lane_ahead_feature():
     lanes = [
         {"cell": [0, 2], "axis": "v", "direction": 1, "patrol": [0, 4]},

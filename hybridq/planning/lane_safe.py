@@ -26,6 +26,12 @@ from hybridq.scenario import HEADING_DELTAS, Cell
 ALONG_LANE_COST = 2.0
 
 
+def blind_entry_penalty(height: int, width: int, blind_moves: str) -> float:
+    """The cost of a blind lane entry: with `check` (the shield holds such a move while a mover
+    is near its cell) a detour of up to 12 steps; else more than any detour (a last resort)."""
+    return 12.0 if blind_moves == "check" else float(height * width)
+
+
 def lane_safe_costs(
     blocked: np.ndarray,
     goal: Cell,
