@@ -53,7 +53,7 @@ TRAINING_FIELDS = ("train_seconds", "env_steps", "episodes")
 # again under the greedy policy means a loop. A feature not listed here turns the cut off.
 LOOP_SAFE_FEATURES = frozenset(
     ("position", "heading", "sensors", "prev_sensors", "goal_direction", "progress",
-     "path_heading", "lane_ahead")
+     "path_heading", "lane_ahead", "lane_here", "mover_ahead", "guide_move")
 )  # fmt: skip
 CUT_RULE = (
     "an episode back in a world state it was in (cell, heading, readings, previous readings, "
