@@ -27,8 +27,13 @@ def _biased_table(overrides: list[str], action: int, bias: float):
 @pytest.mark.parametrize(
     ("overrides", "action", "bias", "all_cut"),
     [
-        # hybrid on movers: some episodes succeed, the ones turning on the spot loop
-        (["env=dynamic5x16", "agent=hybrid", "eval_episodes=60"], 2, 0.2, False),
+        # hybrid on movers (no shield): some episodes succeed, the ones stepping back loop
+        (
+            ["env=dynamic5x16", "agent=hybrid", "eval_episodes=60", "agent.blind_moves=avoid"],
+            1,
+            0.2,
+            False,
+        ),  # fmt: skip
         # q waiting for ever among movers: the loop is the movers' common period
         (["env=dynamic35", "agent=q", "eval_episodes=20"], 4, 0.9, True),
     ],
