@@ -722,7 +722,7 @@ def test_fuzz_world_keeps_its_invariants(spec, action_seed):
         scen = make_scenario(
             blocked, start, goal, name="fuzz", movers=movers, start_heading=heading
         )
-        world = World([scen], num_envs, **options)
+        world = World([scen], num_envs, predict_ahead=True, **options)
     except (MapError, GoalUnreachable):
         return
     h, w = scen.shape
@@ -741,7 +741,7 @@ def test_fuzz_world_keeps_its_invariants(spec, action_seed):
             assert bool(((o.sensors >= 0) & (o.sensors <= 3)).all())
             assert bool(((o.prev_sensors >= 0) & (o.prev_sensors <= 3)).all())
             assert bool(((o.heading >= 0) & (o.heading <= 3)).all())
-            feats = world.features(o, list(radices))
+            feats = world.features(o, [f for f in radices if f != "guide_move"])  # the agent's
             for name, v in feats.items():
                 assert bool(((v >= 0) & (v < radices[name])).all()), name
         m = len(scen.movers)
