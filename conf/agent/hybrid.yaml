@@ -49,7 +49,11 @@ free_space: rejoin
 # take: the report; table: the table decides there; avoid: the guidance takes the move of least
 # lane-safe cost to go (hybridq/planning/lane_safe.py), so it crosses lanes facing them.
 # Measured on movingai_empty8 (seed 0): take 90% success / 10% collisions; table 21.5% / 0%
-# (shuttles); avoid 99.5% / 0.5%.
+# (shuttles); avoid 99.5% / 0.5%. check: as avoid, plus a shield (a move into a lane cell no
+# sensor covers waits while a mover is beside that cell; a move into a known wall is replaced
+# too), and a blind entry costs the guidance 12 steps instead of more than any detour. On a
+# table trained on generated worlds only (seed 0), the Moving AI maze went 94.5% / 5.5% (walls
+# hit by turns the sensors cannot see) -> 86% / 0% (a loop around a lane) -> 100% / 0%.
 blind_moves: check
 learn_guided: true       # guided ticks update the table too (Algorithm 3: false; then the
                          # guided cells' values never form and stepping back into one is free)
