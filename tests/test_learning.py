@@ -328,6 +328,31 @@ def test_movers_across_route_cross_the_route_and_spare_its_ends():
         assert not any(blocked[p] for p in cells)
 
 
+def test_movers_across_route_junctions_meet_on_the_next_route_cell():
+    blocked = grid(14, 14)
+    start, goal = (7, 0), (7, 13)
+    plain = movers_across_route(blocked, start, goal, 4, seed=2)
+    joined = movers_across_route(blocked, start, goal, 4, seed=2, junctions=True)
+    assert all(m["axis"] == "v" for m in plain)  # a straight route east: all across it
+    route = astar(blocked, start, goal)
+    assert len(joined) == 4 and [m["axis"] for m in joined].count("h") >= 1
+    for k, along in enumerate(joined):
+        if along["axis"] != "h":
+            continue
+        across = joined[k - 1]  # placed right after the crossing it meets
+        i = route.index(tuple(across["cell"]))
+        assert across["axis"] == "v" and tuple(along["cell"]) == route[i + 1]
+        lo, hi = along["patrol"]
+        assert lo > across["cell"][1] and hi > lo  # it never covers the crossing's cell
+    cells = [
+        (r, t) if m["axis"] == "h" else (t, c)
+        for m in joined
+        for r, c in [m["cell"]]
+        for t in range(m["patrol"][0], m["patrol"][1] + 1)
+    ]
+    assert len(cells) == len(set(cells))  # no two patrols share a cell
+
+
 @pytest.mark.parametrize("name", ["movingai_empty8", "movingai_maze32", "movingai_room32",
                                   "movingai_arena"])  # fmt: skip
 def test_movingai_env_configs_put_movers_across_routes(name):
