@@ -25,9 +25,9 @@ DEFAULT_TARGETS = (
     "movingai_room32",
     "movingai_arena",
 )
-# the training on generated worlds (overrides come after, so they win): 1M episodes over the
-# 512 worlds, about 1-2 minutes here; no periodic evaluation (each rebuilds all the worlds)
-GENERATED_TRAINING = ("agent.episodes=1000000", "num_envs=2048", "eval_every=0")
+# the training on generated worlds (overrides come after, so they win): 2M episodes over the
+# 512 worlds, 2-3 minutes here (1M: seed 1 circled in maze32, 59%); no periodic evaluation
+GENERATED_TRAINING = ("agent.episodes=2000000", "num_envs=2048", "eval_every=0")
 COLUMNS = ("generated", "own", "zero")  # the table trained on generated worlds, on the map, none
 TITLES = {
     "generated": "trained on generated worlds only",

@@ -11,8 +11,8 @@
 # Termination: collision or goal -> terminated; max_steps (null: 4*H*W of each world) ->
 #   truncated.
 # Agents: hybrid (its state is position-free, so the table can be used on other maps:
-#   `python -m hybridq.evaluate RUN_DIR env=dynamic35`). One million episodes over the 512
-#   worlds (`agent.episodes=1000000 num_envs=2048 eval_every=0`, about a minute here) is what
+#   `python -m hybridq.evaluate RUN_DIR env=dynamic35`). Two million episodes over the 512
+#   worlds (`agent.episodes=2000000 num_envs=2048 eval_every=0`, 2-3 minutes here) is what
 #   `python -m hybridq.transfer` trains.
 name: generated
 map: generated
