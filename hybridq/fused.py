@@ -317,6 +317,15 @@ def _sense(w, b, cell, heading, along):
 
 
 @_jit
+def _mover_rule(lo, hi, a, d):
+    """SPEC 2's mover rule: (next position, direction) of a mover at `a` moving `d` in its
+    patrol lo..hi: step; leaving the patrol, reverse and step; a one-cell patrol stays."""
+    if not lo <= a + d <= hi:
+        d = -d
+    return (a + d if lo <= a + d <= hi else a), d
+
+
+@_jit
 def _mover_ahead(w, b, cell, heading, along, direction):
     """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
     2 a mover on or next to the cell ahead that stays clear, 0 none."""
@@ -328,8 +337,8 @@ def _mover_ahead(w, b, cell, heading, along, direction):
         base = w.mover_base[b, m]
         if base < 0:
             continue
-        lo, hi, a, d = w.mover_lo[b, m], w.mover_hi[b, m], along[b, m], direction[b, m]
-        nxt = a + d if lo <= a + d <= hi else (a - d if lo <= a - d <= hi else a)
+        a = along[b, m]
+        nxt, _ = _mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], a, direction[b, m])
         stride = w.mover_stride[b, m]
         now_c, next_c = base + a * stride, base + nxt * stride
         if next_c == x or (now_c == x and next_c == cell):
@@ -394,11 +403,8 @@ def _step_env(w, A, b, a, c, h, steps, along, direction):
         status += 6
     hit = False
     for m in range(along.shape[1]):
-        lo, hi, d = w.mover_lo[b, m], w.mover_hi[b, m], direction[b, m]
         old = along[b, m]
-        if not lo <= old + d <= hi:
-            d = -d  # leaving the patrol: reverse; a one-cell patrol stays
-        new = old + d if lo <= old + d <= hi else old
+        new, d = _mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], old, direction[b, m])
         along[b, m], direction[b, m] = new, d
         base = w.mover_base[b, m]
         if base >= 0:

@@ -709,12 +709,9 @@ class World:
         ahead = torch.add(cell, self._heading_offset.index_select(0, heading))
         if not self.num_movers:
             return torch.zeros_like(cell)
-        lo, hi = self.mover_lo, self.mover_hi
-        on = torch.add(along, direction)
-        back = torch.sub(along, direction)
-        nxt = torch.where(
-            (on >= lo) & (on <= hi), on, torch.where((back >= lo) & (back <= hi), back, along)
-        )
+        # the mover rule is the step's own table: code -> next code -> its position
+        code = torch.add(self._m_code_base, along, alpha=4).add_(direction).view(-1)
+        nxt = self._m_along.index_select(0, self._m_next.index_select(0, code)).view_as(along)
         now_c = self.mover_base + along * self.mover_stride
         next_c = self.mover_base + nxt * self.mover_stride
         valid = self.mover_base >= 0
