@@ -33,6 +33,16 @@ def _free_run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> tuple[i
     return lo, hi
 
 
+def _shuttle(cell: Cell, axis: str, lo: int, hi: int, rng: np.random.Generator) -> dict:
+    """An env-config mover dict: through `cell` along `axis`, patrol lo..hi, random direction."""
+    return {
+        "cell": [int(cell[0]), int(cell[1])],
+        "axis": axis,
+        "direction": int(rng.choice([-1, 1])),
+        "patrol": [int(lo), int(hi)],
+    }
+
+
 def movers_across_route(
     blocked: np.ndarray,
     start: Cell,
@@ -75,14 +85,7 @@ def movers_across_route(
         if hi - lo < 1 or start in cells or goal in cells or used & set(cells):
             continue
         used |= set(cells)
-        movers.append(
-            {
-                "cell": [int(path[i][0]), int(path[i][1])],
-                "axis": axis,
-                "direction": int(rng.choice([-1, 1])),
-                "patrol": [int(lo), int(hi)],
-            }
-        )
+        movers.append(_shuttle(path[i], axis, lo, hi, rng))
         if junctions and len(movers) < count:
             other, nxt = ("h" if axis == "v" else "v"), path[i + 1]
             lo, hi = _free_run(blocked, nxt, other, reach)
@@ -94,14 +97,7 @@ def movers_across_route(
             cells = [(t, nxt[1]) if other == "v" else (nxt[0], t) for t in range(lo, hi + 1)]
             if hi - lo >= 1 and start not in cells and goal not in cells and not used & set(cells):
                 used |= set(cells)
-                movers.append(
-                    {
-                        "cell": [int(nxt[0]), int(nxt[1])],
-                        "axis": other,
-                        "direction": int(rng.choice([-1, 1])),
-                        "patrol": [int(lo), int(hi)],
-                    }
-                )
+                movers.append(_shuttle(nxt, other, lo, hi, rng))
     return movers
 
 

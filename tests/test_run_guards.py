@@ -52,6 +52,7 @@ from hybridq.records import (
 from hybridq.scenario import make_scenario, parse_movingai_map
 from hybridq.sweep import load_sweep
 from hybridq.train import train
+from tests.test_reliability import python
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ("num_envs=8", "num_threads=1", "eval_episodes=4", "progress_bar=false", "plots=false")
@@ -68,19 +69,6 @@ def one_error_line(text: str) -> str:
     assert len(lines) == 1, text
     assert lines[0].startswith("error: "), text
     return lines[0]
-
-
-def python(*args: str, cwd: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    env.pop("HYDRA_FULL_ERROR", None)
-    return subprocess.Popen(
-        [sys.executable, *args],
-        cwd=cwd,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
 
 
 def patched_cli(patch: str, *args: str, cwd: Path) -> subprocess.Popen:
