@@ -1,5 +1,5 @@
 # hybridq primary config: `python -m hybridq.train env=dynamic35 agent=hybrid`.
-# Schema: hybridq/config.py (dataclass `Config`, stored as `config_schema`). Every key below, and
+# Schema: hybridq/config/schema.py (dataclass `Config`, stored as `config_schema`). Every key below, and
 # every key of the env/agent/experiment files, is checked against it at compose time: a wrong key
 # or a wrong type fails before any work starts. Report runs: `experiment=report_static35_q` etc.
 defaults:
@@ -47,7 +47,7 @@ hydra:
         python -m hybridq.train resume=outputs/DATE/TIME
         python -m hybridq.train -m env=static8,static35 agent=q,hybrid seed=0,1,2
     footer: |-
-      Keys and types are checked against hybridq/config.py before any work starts.
+      Keys and types are checked against hybridq/config/schema.py before any work starts.
       See README.md for the envs, agents, records and what the errors mean.
     template: |-
       ${hydra.help.header}

@@ -5,8 +5,8 @@ Measures, in one process:
   with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
   bookkeeping: `hybridq.train.TrainLoop.tick`, the loop `train` runs), the latter with both tick
   backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
-- the plain-Python per-env reference (`hybridq.reference`) on the same env and agent, env-only
-  and full, and the ratio batched / reference;
+- the plain-Python per-env reference (`hybridq.learning.reference`) on the same env and agent,
+  env-only and full, and the ratio batched / reference;
 - the Gymnasium `VectorEnv` (`hybridq.gym`, if gymnasium is installed) at `GYM_NUM_ENVS` robots:
   env-steps/s of its `step` (encoding observations, rewards, autoreset infos) next to
   `World.step` alone on the same env;
@@ -48,10 +48,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridq.components import build, build_world
-from hybridq.config import compose_config
-from hybridq.envs import scenario_from_env_config
-from hybridq.reference import RefBatch, ref_config
+from hybridq.config.build import build, build_world
+from hybridq.config.schema import compose_config
+from hybridq.learning.reference import RefBatch, ref_config
+from hybridq.world.env_configs import scenario_from_env_config
 
 SHIPPED_ENVS = ("static8", "static35", "dynamic5x16", "dynamic35", "corridor20")
 DEFAULT_AGENT = {"corridor20": "regions"}  # the rest: hybrid

@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridq.plot import DPI, ma_window, moving_average, new_figure
-from hybridq.records import (
+from hybridq.records.plots import DPI, ma_window, moving_average, new_figure
+from hybridq.records.run_files import (
     CURVES_CSV,
     EPISODES_CSV,
     EVAL_JSON,
@@ -556,7 +556,7 @@ def overrides_for(
 
 def _reusable(run_dir: Path, cfg) -> bool:
     """A finished run in `run_dir` with the same config (for --reuse)."""
-    from hybridq.config import plain_config
+    from hybridq.config.schema import plain_config
 
     if not (run_dir / EVAL_JSON).is_file():
         return False
@@ -568,7 +568,7 @@ def _reusable(run_dir: Path, cfg) -> bool:
 
 
 def check_names(maps: Sequence[str], agents: Sequence[str]) -> None:
-    from hybridq.config import CONF_DIR  # the configs installed with the package
+    from hybridq.conf import CONF_DIR  # the configs installed with the package
 
     for group, names in (("env", maps), ("agent", agents)):
         known = sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
@@ -592,7 +592,7 @@ def compare(
     log: Callable[[str], None] | None = print,
 ) -> dict:
     """Train every map x agent x seed into `out`, then `write_comparison`; returns its paths."""
-    from hybridq.config import compose_config
+    from hybridq.config.schema import compose_config
     from hybridq.train import train
 
     check_names(maps, agents)

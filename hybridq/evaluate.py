@@ -26,13 +26,13 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from hybridq.agents import Agent, HybridAgent, RegionsAgent
-from hybridq.components import build
-from hybridq.config import EVAL_SEED_OFFSET, ConfigError, check_seed, plain_config, validate
-from hybridq.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
+from hybridq.config.build import build
+from hybridq.config.schema import EVAL_SEED_OFFSET, ConfigError, check_seed, plain_config, validate
+from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
+from hybridq.learning.qtable import QTable, TableTooLarge
+from hybridq.maps.scenario import MapError, advance_mover
 from hybridq.planning import GoalUnreachable, optimal_steps, optimal_steps_batch
-from hybridq.qtable import QTable, TableTooLarge
-from hybridq.records import (
+from hybridq.records.run_files import (
     EVAL_JSON,
     CheckpointError,
     check_checkpoint_fits,
@@ -42,9 +42,9 @@ from hybridq.records import (
     write_error,
     write_json,
 )
-from hybridq.scenario import MapError, advance_mover
+from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 
-# EVAL_SEED_OFFSET (hybridq.config): evaluation draws mover phases from its own stream
+# EVAL_SEED_OFFSET (hybridq.config.schema): evaluation draws mover phases from its own stream
 # eval.json fields that describe the run the checkpoint came from (kept from the old eval.json
 # only when its labels match the checkpoint's: a checkpoint copied from another run gets its own)
 RUN_LABELS = ("agent", "env", "seed")
@@ -412,7 +412,7 @@ def on_other_worlds(cfg: DictConfig, env_overrides: list[str], where: Path) -> D
     """The run's config with its env replaced by the one `env_overrides` compose (`env=NAME`
     first, then `env.KEY=VALUE`s; without `env=`, the run's own env config is the base).
     Refuses (`ConfigError`) overrides of other keys and a state that depends on the map."""
-    from hybridq.config import compose_config, plain_config
+    from hybridq.config.schema import compose_config, plain_config
 
     bad = [o for o in env_overrides if not o.lstrip("+~").startswith("env")]
     if bad:

@@ -27,7 +27,8 @@ the same `step`, whose observation is then the new episode's first one; the last
 the finished episode is `info["final_obs"][i]` (and `info["final_info"]` holds its `outcome`,
 `outcome_name` and `episode_steps`), with the masks `info["_final_obs"]`, `info["_final_info"]`.
 `reset(seed=s)` seeds the world's generator (movers' random phases); `render()` draws env 0 as an
-RGB array with the drawing code of the run pictures (`hybridq.plot`, `hybridq.animate`).
+RGB array with the drawing code of the run pictures (`hybridq.records.plots`,
+`hybridq.records.animation`).
 """
 
 from __future__ import annotations
@@ -42,11 +43,11 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from hybridq.components import build_world
-from hybridq.config import compose_config, validate
-from hybridq.envs import env_names, scenario_from_env_config
-from hybridq.outcomes import OUTCOME_NAMES
-from hybridq.rewards import compute_rewards, reward_table
+from hybridq.config.build import build_world
+from hybridq.config.schema import compose_config, validate
+from hybridq.learning.rewards import compute_rewards, reward_table
+from hybridq.world.env_configs import env_names, scenario_from_env_config
+from hybridq.world.outcomes import OUTCOME_NAMES
 
 OBS_FIELDS = (
     "row",
@@ -247,8 +248,8 @@ class _Renderer:
     def _setup(self, scenario_index: int) -> None:
         from matplotlib.patches import Polygon, Rectangle
 
-        from hybridq.animate import GIF_DPI, gif_figsize
-        from hybridq.plot import MOVER_COLOUR, draw_map, new_figure
+        from hybridq.records.animation import GIF_DPI, gif_figsize
+        from hybridq.records.plots import MOVER_COLOUR, draw_map, new_figure
 
         scenario = self.vec.scenarios[scenario_index]
         field = self.vec.world.fields[scenario_index]
@@ -275,7 +276,7 @@ class _Renderer:
         self.scenario_index = scenario_index
 
     def draw(self, env: int) -> np.ndarray:
-        from hybridq.animate import READING_COLOURS, ray_segment, robot_polygon
+        from hybridq.records.animation import READING_COLOURS, ray_segment, robot_polygon
 
         world = self.vec.world
         scenario_index = int(world.scenario_of_env[env])

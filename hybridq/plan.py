@@ -11,8 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hybridq.planning import astar, path_cost
-from hybridq.scenario import (
+from hybridq.maps.scenario import (
     Cell,
     MapError,
     Scenario,
@@ -22,6 +21,7 @@ from hybridq.scenario import (
     make_scenario,
     resolve_map_path,
 )
+from hybridq.planning import astar, path_cost
 
 EXIT_ERROR = 2
 
@@ -105,7 +105,7 @@ def load_for_planning(args: argparse.Namespace) -> Scenario:
     start = parse_cell(args.start, "--start") if args.start else None
     goal = parse_cell(args.goal, "--goal") if args.goal else None
     if args.map == "generated":
-        from hybridq.generator import generate_scenarios
+        from hybridq.world.generator import generate_scenarios
 
         if args.world < 0:
             raise MapError(f"--world {args.world}: must be >= 0")

@@ -30,12 +30,12 @@ import torch
 from hydra.errors import HydraException
 from omegaconf.errors import OmegaConfBaseException
 
-from hybridq.components import build
-from hybridq.config import ConfigError, compose_config, validate
+from hybridq.config.build import build
+from hybridq.config.schema import ConfigError, compose_config, validate
+from hybridq.learning.qlog import QChange
+from hybridq.learning.qtable import TableTooLarge, epsilon_at, footprint_bytes
+from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
-from hybridq.qlog import QChange
-from hybridq.qtable import TableTooLarge, epsilon_at, footprint_bytes
-from hybridq.scenario import MapError
 from hybridq.train import NonFiniteQ, TrainLoop, hydra_error_line, one_line
 
 MIB = 2**20

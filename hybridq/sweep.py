@@ -48,7 +48,7 @@ FORMATS = {
 }
 SWEEP_MD, SWEEP_CSV, SWEEP_PNG = "sweep.md", "sweep.csv", "sweep.png"
 MULTIRUN_YAML = "multirun.yaml"
-EVAL_JSON = "eval.json"  # hybridq.records.EVAL_JSON (not imported: that pulls in torch)
+EVAL_JSON = "eval.json"  # hybridq.records.run_files.EVAL_JSON (not imported: that pulls in torch)
 
 
 class SweepError(RuntimeError):

@@ -51,15 +51,15 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 from tqdm import tqdm
 
-from hybridq.components import Components, build
-from hybridq.config import CONF_DIR, ConfigError, plain_config, validate
+from hybridq.config.build import Components, build
+from hybridq.config.schema import CONF_DIR, ConfigError, plain_config, validate
 from hybridq.evaluate import evaluate, forget_eval_parts
-from hybridq.fused import FusedTick, FusedUnavailable
-from hybridq.outcomes import COLLISION, SUCCESS
+from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
+from hybridq.learning.qlog import PackedTable, QChange, WriteLog
+from hybridq.learning.qtable import TableTooLarge, epsilon_at
+from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
-from hybridq.qlog import PackedTable, QChange, WriteLog
-from hybridq.qtable import TableTooLarge, epsilon_at
-from hybridq.records import (
+from hybridq.records.run_files import (
     CHECKPOINT,
     CURVES_CSV,
     EPISODES_CSV,
@@ -85,7 +85,8 @@ from hybridq.records import (
     write_error,
     write_json,
 )
-from hybridq.scenario import MapError
+from hybridq.world.choices import DEFAULT_BACKEND
+from hybridq.world.outcomes import COLLISION, SUCCESS
 
 log = logging.getLogger("hybridq.train")
 USER_ERRORS = (
@@ -160,7 +161,7 @@ class TrainLoop:
         self.states = self.agent.encode(self.obs)
         self.episode_return = torch.zeros(self.world.num_envs)
         self.fused: FusedTick | None = None
-        if cfg.get("backend", "fused") == "fused":
+        if cfg.get("backend", DEFAULT_BACKEND) == "fused":
             try:
                 self.fused = FusedTick(
                     self.world, self.agent, self.table, parts.rewards, self.alpha, self.gamma
@@ -692,7 +693,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     )
     tb.close()
     if cfg.plots:
-        from hybridq.plot import write_run_plots  # matplotlib is imported only here
+        from hybridq.records.plots import write_run_plots  # matplotlib is imported only here
 
         try:
             write_run_plots(run_dir)

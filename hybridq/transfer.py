@@ -52,9 +52,9 @@ def transfer(
 ) -> list[dict]:
     """Train on generated worlds per seed, evaluate on every target; returns one row per
     (target, seed) with the three evaluations (eval.json metrics)."""
-    from hybridq.config import compose_config
+    from hybridq.config.schema import compose_config
     from hybridq.evaluate import evaluate, load_run, on_other_worlds
-    from hybridq.qtable import QTable
+    from hybridq.learning.qtable import QTable
     from hybridq.train import train
 
     quiet = ["progress_bar=false", "plots=false", *overrides]
@@ -123,9 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from hydra.errors import HydraException
 
-    from hybridq.config import ConfigError
-    from hybridq.records import CheckpointError
-    from hybridq.scenario import MapError
+    from hybridq.config.schema import ConfigError
+    from hybridq.maps.scenario import MapError
+    from hybridq.records.run_files import CheckpointError
 
     out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)

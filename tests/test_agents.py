@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 import torch
 
-from hybridq.agents import HybridAgent, RegionsAgent, make_agent
-from hybridq.encoding import StateEncoder
-from hybridq.outcomes import RUNNING, SUCCESS
-from hybridq.qtable import QTable
-from hybridq.scenario import make_scenario
-from hybridq.world import PAD, Observation, World
+from hybridq.learning.agents import HybridAgent, RegionsAgent, make_agent
+from hybridq.learning.encoding import StateEncoder
+from hybridq.learning.qtable import QTable
+from hybridq.maps.scenario import make_scenario
+from hybridq.world.batched import PAD, Observation, World
+from hybridq.world.outcomes import RUNNING, SUCCESS
 
 EAST, NORTH, WEST, SOUTH = 0, 1, 2, 3
 # relative5 (SPEC 4)

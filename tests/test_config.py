@@ -1,4 +1,5 @@
-"""Structured configs (hybridq/config.py) and the conf/ tree, composed with Hydra's compose API.
+"""Structured configs (hybridq/config/schema.py) and the conf/ tree, composed with Hydra's compose
+API.
 
 Tests that compose the real `conf/` skip per missing `conf/env/<name>.yaml`. Schema tests compose
 a copy of `conf/` in a temp dir where missing env files are replaced by small stubs, so they run
@@ -19,8 +20,8 @@ from hydra.errors import ConfigCompositionException, HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from hybridq import config as hc
-from hybridq.config import (
+from hybridq.config import schema as hc
+from hybridq.config.schema import (
     CONF_DIR,
     AgentConfig,
     Config,
@@ -375,15 +376,15 @@ def test_plus_appended_key_is_caught_by_validate(stub_conf):
 
 TYPED_CHOICES = [
     ("agent.reward=foo", "agent.reward", hc.REWARD_SCHEMES),
-    ("agent.name=sarsa", "agent.name", hc.AGENT_NAMES),
-    ("agent.actions=absolute4", "agent.actions", hc.ACTION_SETS),
-    ("agent.free_space=teleport", "agent.free_space", hc.FREE_SPACE_RULES),
+    ("agent.name=sarsa", "agent.name", hc.AGENTS),
+    ("agent.actions=absolute4", "agent.actions", tuple(hc.ACTION_SETS)),
+    ("agent.free_space=teleport", "agent.free_space", hc.RULES),
     ("agent.danger_source=all", "agent.danger_source", hc.DANGER_SOURCES),
     ("env.mover_phase=sync", "env.mover_phase", hc.MOVER_PHASES),
     ("backend=gpu", "backend", hc.BACKENDS),
-    ("agent.features=[position,colour]", "agent.features", hc.FEATURE_NAMES),
+    ("agent.features=[position,colour]", "agent.features", hc.FEATURES),
     ("env.movers=[{cell:[1,1],axis:d}]", "env.movers", hc.MOVER_AXES),
-    ("env.regions=[{rows:[0,1],cols:[0,1],action:jump}]", "env.regions", hc.REGION_ACTIONS),
+    ("env.regions=[{rows:[0,1],cols:[0,1],action:jump}]", "env.regions", hc.ACTION_NAMES_ABSOLUTE),
 ]
 
 
@@ -561,9 +562,9 @@ def test_experiment_composes_on_stub_conf(stub_conf, name):
 
 
 def test_reward_names_match_rewards_module():
-    rewards = pytest.importorskip("hybridq.rewards")
+    rewards = pytest.importorskip("hybridq.learning.rewards")
     if not hasattr(rewards, "reward_values"):
-        pytest.skip("hybridq.rewards.reward_values not available")
+        pytest.skip("hybridq.learning.rewards.reward_values not available")
     h, w, occupied = 35, 35, 101
     symbols = {"-(H*W)+occupied": -(h * w) + occupied, "-(H*W)": -(h * w)}
     for scheme, values in REWARD_SCHEME_VALUES.items():
@@ -572,13 +573,17 @@ def test_reward_names_match_rewards_module():
             assert got[column] == symbols.get(want, want), f"{scheme}.{column}"
 
 
-def test_enumerations_match_other_modules():
-    encoding = pytest.importorskip("hybridq.encoding")
-    assert tuple(hc.FEATURE_NAMES) == tuple(encoding.FEATURES)
-    rewards = pytest.importorskip("hybridq.rewards")
-    assert tuple(hc.REWARD_SCHEMES) == tuple(rewards.REWARD_SCHEMES)
-    scenario = pytest.importorskip("hybridq.scenario")
-    assert tuple(hc.REGION_ACTIONS) == tuple(scenario.ACTION_NAMES_ABSOLUTE)
+def test_each_choice_is_defined_once_by_its_owner():
+    # The schema and the modules that use a choice hold the owner's object, not a copy.
+    from hybridq.learning import agents, choices, encoding, rewards
+    from hybridq.world import batched
+    from hybridq.world import choices as world_choices
+
+    assert hc.FEATURES is choices.FEATURES is encoding.FEATURES
+    assert hc.REWARD_SCHEMES is choices.REWARD_SCHEMES is rewards.REWARD_SCHEMES
+    assert hc.AGENTS is choices.AGENTS is agents.AGENTS
+    assert hc.ACTION_SETS is world_choices.ACTION_SETS is batched.ACTION_SETS
+    assert hc.BACKENDS is world_choices.BACKENDS is batched.BACKENDS
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Tests for hybridq.encoding: mixed-radix state encoding (SPEC 5)."""
+"""Tests for hybridq.learning.encoding: mixed-radix state encoding (SPEC 5)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybridq.encoding import (
+from hybridq.learning.encoding import (
     FEATURES,
     StateEncoder,
     feature_radices,

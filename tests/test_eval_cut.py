@@ -8,8 +8,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridq.components import build
-from hybridq.config import compose_config
+from hybridq.config.build import build
+from hybridq.config.schema import compose_config
 from hybridq.evaluate import evaluate, loop_cut_applies
 
 

@@ -1,4 +1,5 @@
-"""The fused tick (`hybridq/fused.py`, `backend=fused`) against the torch tick, bit for bit.
+"""The fused tick (`hybridq/learning/fused_tick.py`, `backend=fused`) against the torch tick, bit
+for bit.
 
 Each case runs `TrainLoop` twice from the same config, once per backend, with a decaying
 epsilon (greedy decisions on a table the run has already changed), and asserts after every
@@ -14,10 +15,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from hybridq.components import build
-from hybridq.config import ConfigError, compose_config, validate
-from hybridq.fused import FusedTick, FusedUnavailable
-from hybridq.qtable import QTable
+from hybridq.config.build import build
+from hybridq.config.schema import ConfigError, compose_config, validate
+from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
+from hybridq.learning.qtable import QTable
 from hybridq.train import TrainLoop
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
@@ -187,7 +188,7 @@ def test_fused_tick_is_bit_identical_to_torch(case):
 @pytest.fixture
 def two_threads(monkeypatch):
     """num_threads=2, and the parallel kernels for any batch size (not only B >= 1024)."""
-    from hybridq import fused
+    from hybridq.learning import fused_tick as fused
 
     monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)
     monkeypatch.setattr(fused, "MEASURED_CHOICE", False)  # the parallel kernel on every tick
@@ -199,7 +200,7 @@ def two_threads(monkeypatch):
 
 @pytest.mark.parametrize("case", ["dynamic35-hybrid", "corridor20-regions"])
 def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
-    from hybridq import fused
+    from hybridq.learning import fused_tick as fused
 
     assert fused._parallel_threads(8) == (fused.numba.config.NUMBA_NUM_THREADS > 1)
     overrides, envs, ticks = CASES[case]
@@ -263,7 +264,7 @@ def test_fused_tick_leaves_the_torch_world_consistent():
 
 
 def test_unknown_agent_class_falls_back_to_torch(caplog):
-    from hybridq.agents import HybridAgent
+    from hybridq.learning.agents import HybridAgent
 
     class MyHybrid(HybridAgent):  # a user's extension: its act() must be the one that runs
         pass
@@ -295,7 +296,7 @@ WORLD_CASES = [
 )
 def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, monkeypatch):
     """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
-    from hybridq import fused
+    from hybridq.learning import fused_tick as fused
 
     monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)  # threads=2: the parallel kernel
     monkeypatch.setattr(fused, "MEASURED_CHOICE", False)  # on every tick
@@ -353,7 +354,7 @@ def test_fused_world_step_rejects_out_of_range_actions():
 def test_backend_is_validated():
     from hydra.errors import ConfigCompositionException
 
-    from hybridq.config import plain_config
+    from hybridq.config.schema import plain_config
 
     with pytest.raises(ConfigCompositionException, match="backend=gpu"):
         compose_config(["backend=gpu"])  # typed: refused while composing

@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
 import hybridq.gym as hg  # noqa: E402
-from hybridq.scenario import load_scenario  # noqa: E402
+from hybridq.maps.scenario import load_scenario  # noqa: E402
 
 
 @pytest.mark.parametrize("env_id", ["hybridq/Static8-v0", "hybridq/Dynamic35-v0"])

@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridq import fused
+from hybridq.learning import fused_tick as fused
 
 pytestmark = pytest.mark.skipif(fused.numba is None, reason="needs numba")
 

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from hybridq.records import load_checkpoint
+from hybridq.records.run_files import load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = [

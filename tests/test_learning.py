@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 import torch
 
-from hybridq.components import build as build_components
-from hybridq.config import compose_config
-from hybridq.envs import load_env
+from hybridq.config.build import build as build_components
+from hybridq.config.schema import compose_config
 from hybridq.evaluate import evaluate
-from hybridq.generator import movers_across_route
-from hybridq.outcomes import COLLISION, RUNNING, SUCCESS
+from hybridq.learning.qtable import QTable
+from hybridq.learning.rewards import build_rewards, reward_values
+from hybridq.maps.scenario import HEADING_DELTAS, make_scenario
 from hybridq.planning import astar
-from hybridq.qtable import QTable
-from hybridq.rewards import build_rewards, reward_values
-from hybridq.scenario import HEADING_DELTAS, make_scenario
-from hybridq.world import Observation, World, action_tables
+from hybridq.world.batched import Observation, World, action_tables
+from hybridq.world.env_configs import load_env
+from hybridq.world.generator import movers_across_route
+from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS
 from tests.test_agents import act, build, frame_cell, grid, place
 
 EAST, NORTH, WEST, SOUTH = range(4)
@@ -70,7 +70,7 @@ def test_shaped_rewards_on_a_corridor_by_hand():
 
 def test_shaped_return_rises_as_the_agent_learns(tmp_path):
     """Episode returns under the new rewards: early crashes cost more than later successes."""
-    from hybridq.records import read_episodes
+    from hybridq.records.run_files import read_episodes
     from hybridq.train import train
 
     cfg = compose_config(
@@ -366,7 +366,7 @@ def test_movingai_env_configs_put_movers_across_routes(name):
 def test_eval_steps_and_optimal_over_the_same_episodes_and_per_scenario():
     """An untrained table on movingai_room32 (two scenarios): some episodes fail; steps,
     optimal steps and their ratio are means over the same (successful) episodes."""
-    from hybridq.components import build as build_parts
+    from hybridq.config.build import build as build_parts
 
     cfg = compose_config(["env=movingai_room32", "eval_episodes=40"])
     parts = build_parts(cfg, num_envs=1)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from hybridq import animate
-from hybridq.plot import read_sensors
-from hybridq.scenario import load_scenario
+from hybridq.maps.scenario import load_scenario
+from hybridq.records import animation as animate
+from hybridq.records.plots import read_sensors
 
 COLOUR_NAMES = {"0.55": "grey", "gold": "yellow", "darkorange": "orange", "red": "red"}
 
@@ -46,7 +46,7 @@ def test_comparison_of_two_reward_schemes_has_no_twin_axes_and_no_nan(tmp_path, 
     from matplotlib.figure import Figure
 
     from hybridq.compare import write_comparison
-    from hybridq.config import compose_config
+    from hybridq.config.schema import compose_config
     from hybridq.train import train
 
     run_dirs = []

@@ -15,18 +15,7 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from hybridq.envs import load_env
-from hybridq.planning import (
-    GoalUnreachable,
-    astar,
-    bfs_distances,
-    direction_field,
-    optimal_steps,
-    optimal_steps_batch,
-    path_cost,
-    stack_fields,
-)
-from hybridq.scenario import (
+from hybridq.maps.scenario import (
     HEADING_DELTAS,
     MapError,
     Scenario,
@@ -37,6 +26,17 @@ from hybridq.scenario import (
     read_scen,
     shipped_maps,
 )
+from hybridq.planning import (
+    GoalUnreachable,
+    astar,
+    bfs_distances,
+    direction_field,
+    optimal_steps,
+    optimal_steps_batch,
+    path_cost,
+    stack_fields,
+)
+from hybridq.world.env_configs import load_env
 
 REPO = Path(__file__).resolve().parents[1]
 MOVINGAI = REPO / "hybridq" / "maps" / "movingai"

@@ -1,5 +1,5 @@
-"""The written-entries log (`hybridq.qlog`): the Q-change and the packed checkpoint table it
-gives must be the ones a scan of the whole table gives.
+"""The written-entries log (`hybridq.learning.qlog`): the Q-change and the packed checkpoint table
+it gives must be the ones a scan of the whole table gives.
 
 - `QChange.measure` over the written entries equals the whole-table figure bit for bit (the
   log unknown: `pending` None), and the float64 mean |Q_now - Q_before| to rounding;
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from hybridq.qlog import PackedTable, QChange, WriteLog
-from hybridq.records import _pack
+from hybridq.learning.qlog import PackedTable, QChange, WriteLog
+from hybridq.records.run_files import _pack
 
 
 def _write_ticks(rng, values: torch.Tensor, log: WriteLog, ticks: int, zero_some: bool = False):

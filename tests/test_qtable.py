@@ -1,4 +1,4 @@
-"""Tests for hybridq.qtable: the batched update, epsilon-greedy, the schedule and size checks."""
+"""Tests for hybridq.learning.qtable: the batched update, epsilon-greedy, schedule, size checks."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybridq.qtable import (
+from hybridq.learning.qtable import (
     GIB,
     QTable,
     TableTooLarge,
@@ -256,7 +256,7 @@ def test_state_dict_round_trip_and_mean_abs_change():
 
 
 def test_mean_abs_change_over_several_chunks(monkeypatch):
-    import hybridq.qtable as qt
+    import hybridq.learning.qtable as qt
 
     monkeypatch.setattr(qt, "_MEAN_ABS_CHUNK", 7)
     q = QTable(10, 3)

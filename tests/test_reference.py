@@ -1,5 +1,5 @@
 """The batched tick (World + agent + rewards + QTable, as in train.py's loop) against the
-plain-Python per-env reference (`hybridq/reference.py`), tick by tick.
+plain-Python per-env reference (`hybridq/learning/reference.py`), tick by tick.
 
 Both sides get the same random numbers: before each batched call the harness saves the torch
 generator's state and replays the same draws on a copy (`rand(B)` then `randint(B)` for the
@@ -19,11 +19,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridq.components import build
-from hybridq.config import compose_config
-from hybridq.qtable import epsilon_at
-from hybridq.reference import RefBatch, f32, ref_config
-from hybridq.world import PAD
+from hybridq.config.build import build
+from hybridq.config.schema import compose_config
+from hybridq.learning.qtable import epsilon_at
+from hybridq.learning.reference import RefBatch, f32, ref_config
+from hybridq.world.batched import PAD
 
 
 class Replay:
@@ -336,9 +336,9 @@ def test_batched_tick_matches_reference(case, backend):
 
 def test_large_frame_mover_path_matches_reference(monkeypatch):
     """Frames over `_REGION_MAX_FRAME` cells clamp mover offsets: same results."""
-    import hybridq.world
+    import hybridq.world.batched
 
-    monkeypatch.setattr(hybridq.world, "_REGION_MAX_FRAME", 0)
+    monkeypatch.setattr(hybridq.world.batched, "_REGION_MAX_FRAME", 0)
     stats = run_pair(["env=dynamic5x16", "agent=hybrid", "agent.episodes=100"], 16, 400)
     assert stats["episodes"] > 0 and stats["written"] > 0
 

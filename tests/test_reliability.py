@@ -29,33 +29,33 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import hybridq.rewards as rewards_module
+import hybridq.learning.rewards as rewards_module
 import hybridq.train as train_module
 from hybridq import evaluate as evaluate_module
 from hybridq import plan as plan_module
 from hybridq import soak as soak_module
-from hybridq.config import ConfigError, compose_config
-from hybridq.envs import scenario_from_env_config
-from hybridq.outcomes import OUTCOME_NAMES
-from hybridq.planning import GoalUnreachable
-from hybridq.qtable import TableTooLarge
-from hybridq.records import (
-    CHECKPOINT,
-    CheckpointError,
-    atomic_write_bytes,
-    load_checkpoint,
-    save_checkpoint,
-)
-from hybridq.rewards import reward_table
-from hybridq.scenario import (
+from hybridq.config.schema import ConfigError, compose_config
+from hybridq.learning.qtable import TableTooLarge
+from hybridq.learning.rewards import reward_table
+from hybridq.maps.scenario import (
     MAX_MAP_BYTES,
     MapError,
     load_scenario,
     make_scenario,
     parse_movingai_map,
 )
+from hybridq.planning import GoalUnreachable
+from hybridq.records.run_files import (
+    CHECKPOINT,
+    CheckpointError,
+    atomic_write_bytes,
+    load_checkpoint,
+    save_checkpoint,
+)
 from hybridq.train import Interrupted, NonFiniteQ, train
-from hybridq.world import PAD, World
+from hybridq.world.batched import PAD, World
+from hybridq.world.env_configs import scenario_from_env_config
+from hybridq.world.outcomes import OUTCOME_NAMES
 
 REPO = Path(__file__).resolve().parents[1]
 RECORDS = ("episodes.csv", "curves.csv", "tb", CHECKPOINT, "eval.json", "route.json")

@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from hybridq import animate, compare, plot
-from hybridq.config import compose_config
+from hybridq.config.schema import compose_config
+from hybridq.records import animation as animate
+from hybridq import compare
+from hybridq.records import plots as plot
 from hybridq.train import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -220,7 +222,7 @@ def test_compare_claims_from_numbers():
 
 
 def test_greedy_success_episode_reads_the_periodic_evaluations(tmp_path):
-    from hybridq.config import compose_config
+    from hybridq.config.schema import compose_config
     from hybridq.train import train
 
     got = {}

@@ -1,4 +1,4 @@
-"""Tests for hybridq.rewards and hybridq.outcomes (SPEC 6, 7)."""
+"""Tests for hybridq.learning.rewards and hybridq.world.outcomes (SPEC 6, 7)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from hybridq.outcomes import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT
-from hybridq.rewards import (
+from hybridq.learning.rewards import (
     COLLISION_COL,
     GOAL_COL,
     GUIDED_COL,
@@ -19,6 +18,7 @@ from hybridq.rewards import (
     reward_table,
     reward_values,
 )
+from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT
 
 
 def test_outcome_codes():

@@ -35,12 +35,19 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-import hybridq.components as components_module
+import hybridq.config.build as components_module
 import hybridq.train as train_module
 from hybridq import evaluate as evaluate_module
 from hybridq import plan as plan_module
-from hybridq.config import TORCH_SEED_RANGE, TRAIN_SEED_RANGE, ConfigError, compose_config, validate
-from hybridq.records import (
+from hybridq.config.schema import (
+    TORCH_SEED_RANGE,
+    TRAIN_SEED_RANGE,
+    ConfigError,
+    compose_config,
+    validate,
+)
+from hybridq.maps.scenario import make_scenario, parse_movingai_map
+from hybridq.records.run_files import (
     CHECKPOINT,
     CheckpointError,
     RunFolderBusy,
@@ -49,7 +56,6 @@ from hybridq.records import (
     lock_run_folder,
     unlock_run_folder,
 )
-from hybridq.scenario import make_scenario, parse_movingai_map
 from hybridq.sweep import load_sweep
 from hybridq.train import train
 from tests.test_reliability import python
@@ -152,7 +158,7 @@ def test_lock_is_reentrant_and_released_after_a_run(tmp_path):
     unlock_run_folder(run)
     holder = python(
         "-c",
-        f"from hybridq.records import lock_run_folder as l; l({str(run)!r}); print('ok')",
+        f"from hybridq.records.run_files import lock_run_folder as l; l({str(run)!r}); print('ok')",
         cwd=tmp_path,
     )
     assert holder.communicate(timeout=60)[0].strip() == "ok"  # free again for others
@@ -163,7 +169,7 @@ def test_lock_held_by_another_process_is_refused_in_process(tmp_path):
     run.mkdir()
     holder = python(
         "-c",
-        "import time\nfrom hybridq.records import lock_run_folder as l\n"
+        "import time\nfrom hybridq.records.run_files import lock_run_folder as l\n"
         f"l({str(run)!r}); print('locked', flush=True); time.sleep(600)",
         cwd=tmp_path,
     )
@@ -222,13 +228,13 @@ def test_num_envs_above_episodes_is_clamped_with_a_warning(tmp_path, caplog):
 
 def test_large_setup_reports_progress(monkeypatch, caplog):
     monkeypatch.setattr(components_module, "LARGE_SETUP_CELLS", 10)
-    with caplog.at_level(logging.INFO, logger="hybridq.components"):
+    with caplog.at_level(logging.INFO, logger="hybridq.config.build"):
         components_module.build(cfg_of("env=static8", "agent=q", "num_envs=2"))
     assert "planning and baking 1 scenario(s)" in caplog.text
     assert "planned and baked in" in caplog.text
     caplog.clear()
     monkeypatch.setattr(components_module, "LARGE_SETUP_CELLS", 10**9)
-    with caplog.at_level(logging.INFO, logger="hybridq.components"):
+    with caplog.at_level(logging.INFO, logger="hybridq.config.build"):
         components_module.build(cfg_of("env=static8", "agent=q", "num_envs=2"))
     assert "planning" not in caplog.text  # small maps stay quiet
 
@@ -494,7 +500,7 @@ def test_edited_hydra_config_and_missing_records_warn_on_resume(tmp_path, tiny_r
 
 
 def test_doubtful_maps_and_movers_warn_once_each(caplog):
-    with caplog.at_level(logging.WARNING, logger="hybridq.scenario"):
+    with caplog.at_level(logging.WARNING, logger="hybridq.maps.scenario"):
         parse_movingai_map("type foo\nheight 1\nwidth 2\nmap\n..\n", "x.map")
         parse_movingai_map("type octile\nheight 1\nwidth 2\nmap\n..\n", "y.map")
     assert [r.getMessage() for r in caplog.records] == [
@@ -503,7 +509,7 @@ def test_doubtful_maps_and_movers_warn_once_each(caplog):
     caplog.clear()
     blocked = np.zeros((3, 5), dtype=bool)
     mover = {"cell": [1, 2], "axis": "h"}
-    with caplog.at_level(logging.WARNING, logger="hybridq.scenario"):
+    with caplog.at_level(logging.WARNING, logger="hybridq.maps.scenario"):
         make_scenario(blocked, (0, 0), (2, 4), movers=[mover, dict(mover)], source="m.map")
         make_scenario(blocked, (0, 0), (1, 4), movers=[mover], source="g.map")
     assert [r.getMessage() for r in caplog.records] == [

@@ -11,8 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybridq.envs import ENV_CONF_DIR, load_env_yaml, scenario_from_env_config
-from hybridq.scenario import (
+from hybridq.maps.scenario import (
     HEADING_DELTAS,
     MAPS_DIR,
     MapError,
@@ -27,6 +26,7 @@ from hybridq.scenario import (
     read_scen,
     shipped_maps,
 )
+from hybridq.world.env_configs import ENV_CONF_DIR, load_env_yaml, scenario_from_env_config
 
 MOVINGAI_DIR = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
@@ -335,7 +335,7 @@ def test_shipped_map_loads(name):
 
 
 def test_env_yaml_keys_match_schema():
-    config = pytest.importorskip("hybridq.config")
+    config = pytest.importorskip("hybridq.config.schema")
     from omegaconf import OmegaConf
 
     for path in sorted(ENV_CONF_DIR.glob("*.yaml")):

@@ -17,7 +17,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from hybridq import sweep as sweep_mod
-from hybridq.config import CONF_DIR
+from hybridq.config.schema import CONF_DIR
 from hybridq.train import objective
 
 SMALL = ["agent.episodes=200", "eval_episodes=8", "progress_bar=false"]

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import torch
 
-from hybridq.config import compose_config
-from hybridq.records import load_checkpoint, read_curves
+from hybridq.config.schema import compose_config
+from hybridq.records.run_files import load_checkpoint, read_curves
 from hybridq.train import train
 
 FAST = ("env=static8", "agent=q", "num_envs=64", "progress_bar=false", "plots=false")

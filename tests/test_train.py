@@ -26,20 +26,20 @@ import torch
 from omegaconf import OmegaConf
 
 import hybridq.train as train_module
-from hybridq.config import compose_config
-from hybridq.encoding import StateEncoder
+from hybridq.config.schema import compose_config
 from hybridq.evaluate import main as evaluate_main
+from hybridq.learning.encoding import StateEncoder
+from hybridq.learning.qtable import epsilon_at
+from hybridq.maps.scenario import load_scenario
 from hybridq.planning import optimal_steps
-from hybridq.qtable import epsilon_at
-from hybridq.records import (
+from hybridq.records.run_files import (
     CheckpointError,
     load_checkpoint,
     read_curves,
     read_episodes,
 )
-from hybridq.scenario import load_scenario
 from hybridq.train import train
-from hybridq.world import World
+from hybridq.world.batched import World
 
 REPO = Path(__file__).resolve().parents[1]
 SCALARS = (
@@ -203,7 +203,7 @@ def test_hybrid_follows_path_and_never_updates_table(tmp_path, env, danger_sourc
     assert set(eps["outcome"]) == {"success"} and set(eps["steps"]) == {optimum}
     assert set(read_curves(run / "curves.csv")["train/q_delta"]) == {0.0}
     # and the greedy route is the A* path itself, every tick guided (the last entry, `end`, is
-    # recorded after the auto-reset: see hybridq/plot.py)
+    # recorded after the auto-reset: see hybridq/records/plots.py)
     route = read_json(run / "route.json")
     ticks = [s for s in route if "end" not in s]
     assert [tuple(s["cell"]) for s in ticks] == World([scen], 1).fields[0].path[:-1]

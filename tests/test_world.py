@@ -22,10 +22,10 @@ import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from hybridq.envs import load_env
-from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
-from hybridq.scenario import MapError, Mover, Scenario, load_scenario, make_scenario
-from hybridq.world import PAD, Observation, World
+from hybridq.maps.scenario import MapError, Mover, Scenario, load_scenario, make_scenario
+from hybridq.world.batched import PAD, Observation, World
+from hybridq.world.env_configs import load_env
+from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
 EAST, NORTH, WEST, SOUTH = 0, 1, 2, 3
 ACTION_NAMES = {

@@ -13,7 +13,7 @@
 #          stays in experiment=report_*_hybrid.
 # Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (spec §4).
 # Rewards: shaped: step -1 + d(s) - gamma d(s') (d = BFS steps to the goal), collision
-#          -(max_steps + 1) with no shaping term (hybridq/rewards.py). The report's area rewards
+#          -(max_steps + 1) with no shaping term (hybridq/learning/rewards.py). The report's area rewards
 #          make an early crash cheaper than a long route; they stay in experiment=report_*.
 # Measured with these defaults (10000 episodes, seeds 0/1/2, 200 greedy episodes): see the
 #   README's results; every shipped map 100% with 0 collisions. Before mover_ahead, lane_here
@@ -25,7 +25,7 @@ name: hybrid             # which policy (q | hybrid | regions)
 features: [sensors, guide_move, lane_ahead, lane_here, mover_ahead]  # see State above
 actions: relative5       # relative5 | absolute6 (spec §4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
-reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
+reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/learning/rewards.py)
 alpha: 0.1               # learning rate (report: 0.1 in every table)
 gamma: 0.99              # report: 1.0 (loops beside movers); 0.95: maze32 0-33% vs 47-52%
 eps_start: 1.0           # report: 0.8 on maps with movers (null); dynamic35 seed 0: 93.5% vs 100%

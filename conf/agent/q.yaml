@@ -9,7 +9,7 @@ name: q                  # which policy (q | hybrid | regions)
 features: [position, heading, sensors]  # state features, encoded mixed-radix (spec §5)
 actions: relative5       # relative5 | absolute6 (spec §4)
 turn_moves: true         # turn_left/turn_right also move one cell in the new heading
-reward: unit_safe        # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
+reward: unit_safe        # unit | area | unit_guided | unit_safe | shaped (hybridq/learning/rewards.py)
 alpha: 0.1               # learning rate (report: 0.1 in every table)
 gamma: 1.0               # discount; the report has none
 eps_start: null          # null: 1.0 (tables 4.2, 4.5)

@@ -7,7 +7,7 @@
 # State:   position (H*W) x heading (4) x sensors (4^3) x prev_sensors (4^3): section 3.6.4.
 # Actions: absolute6: up, down, left, right (move and face that way), turn_left, turn_right (in
 #          place) (section 3.6.3; spec §4).
-# Rewards: shaped (step -1 + d(s) - gamma d(s'), collision -(max_steps + 1); hybridq/rewards.py).
+# Rewards: shaped (step -1 + d(s) - gamma d(s'), collision -(max_steps + 1); hybridq/learning/rewards.py).
 #          The report's table 4.1 (unit: step -1, collision -10, goal +20, gamma 1, threshold 2,
 #          5000 episodes) stays runnable as experiment=report_corridor20_regions; there a crash
 #          costs less than the route, and the table learns to crash.
@@ -17,7 +17,7 @@ name: regions            # which policy (q | hybrid | regions)
 features: [position, heading, sensors, prev_sensors]  # report Part 1 state (spec §5)
 actions: absolute6       # relative5 | absolute6 (spec §4)
 turn_moves: true         # unused by absolute6 (its turns are in place)
-reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/rewards.py)
+reward: shaped           # unit | area | unit_guided | unit_safe | shaped (hybridq/learning/rewards.py)
 alpha: 0.1               # learning rate (table 4.1)
 gamma: 0.95              # discount (the report has none: 1.0)
 eps_start: null          # null: 1.0 (table 4.1)

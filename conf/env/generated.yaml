@@ -1,5 +1,5 @@
 # generated: seeded training worlds of several styles, with movers across their routes
-# (hybridq/generator.py), all trained together with one table.
+# (hybridq/world/generator.py), all trained together with one table.
 # Description: `num_maps` worlds, style in turn from `styles` (rooms: walls with 1-2 cell doors;
 #   aisles: rectangular machine blocks with aisles 1-3 wide; scatter: random obstacle cells;
 #   open: empty floor; maze: corridors 2 cells wide, a few loops), rows and columns drawn

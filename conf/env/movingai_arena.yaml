@@ -1,7 +1,7 @@
 # movingai_arena: the Moving AI benchmark map arena (a 49x49 Dragon Age: Origins arena) with movers across its routes.
 # Description: 2 start/goal pair(s) from arena.map.scen (lines [120, 124], the longest routes of
 #   the file), trained together; map and .scen ship in hybridq/maps/movingai (source, citation:
-#   its README). 3 shuttles cross each pair's A* route (hybridq.generator.movers_across_route:
+#   its README). 3 shuttles cross each pair's A* route (hybridq.world.generator.movers_across_route:
 #   perpendicular to the route where they cross it, up to 3 cells each way); every mover is
 #   present in every scenario.
 # Movers: 6; mover_phase random (a random cell of the patrol and direction at every reset).

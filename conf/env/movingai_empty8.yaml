@@ -1,7 +1,7 @@
 # movingai_empty8: the Moving AI benchmark map empty-8-8 (an open 8x8 room (no obstacles)) with movers across its routes.
 # Description: 1 start/goal pair(s) from empty-8-8-even-1.scen (lines [3], the longest routes of
 #   the file), trained together; map and .scen ship in hybridq/maps/movingai (source, citation:
-#   its README). 3 shuttles cross each pair's A* route (hybridq.generator.movers_across_route:
+#   its README). 3 shuttles cross each pair's A* route (hybridq.world.generator.movers_across_route:
 #   perpendicular to the route where they cross it, up to 3 cells each way); every mover is
 #   present in every scenario.
 # Movers: 3; mover_phase random (a random cell of the patrol and direction at every reset).

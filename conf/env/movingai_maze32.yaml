@@ -1,7 +1,7 @@
 # movingai_maze32: the Moving AI benchmark map maze-32-32-2 (a 32x32 maze with 2-cell-wide corridors) with movers across its routes.
 # Description: 2 start/goal pair(s) from maze-32-32-2-even-1.scen (lines [122, 199], the longest routes of
 #   the file), trained together; map and .scen ship in hybridq/maps/movingai (source, citation:
-#   its README). 3 shuttles cross each pair's A* route (hybridq.generator.movers_across_route:
+#   its README). 3 shuttles cross each pair's A* route (hybridq.world.generator.movers_across_route:
 #   perpendicular to the route where they cross it, up to 3 cells each way); every mover is
 #   present in every scenario.
 # Movers: 6; mover_phase random (a random cell of the patrol and direction at every reset).

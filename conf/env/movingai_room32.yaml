@@ -1,7 +1,7 @@
 # movingai_room32: the Moving AI benchmark map room-32-32-4 (a 32x32 grid of 4x4 rooms joined by doors) with movers across its routes.
 # Description: 2 start/goal pair(s) from room-32-32-4-even-1.scen (lines [95, 80], the longest routes of
 #   the file), trained together; map and .scen ship in hybridq/maps/movingai (source, citation:
-#   its README). 3 shuttles cross each pair's A* route (hybridq.generator.movers_across_route:
+#   its README). 3 shuttles cross each pair's A* route (hybridq.world.generator.movers_across_route:
 #   perpendicular to the route where they cross it, up to 3 cells each way); every mover is
 #   present in every scenario.
 # Movers: 6; mover_phase random (a random cell of the patrol and direction at every reset).

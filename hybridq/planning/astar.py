@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from hybridq.scenario import HEADING_DELTAS, Cell, Scenario
+from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario
 
 SQRT2 = math.sqrt(2.0)
 

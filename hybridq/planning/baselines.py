@@ -14,7 +14,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from hybridq.scenario import HEADING_DELTAS, Cell, Scenario
+from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario
 
 
 def bfs_distances(blocked: np.ndarray, sources: Iterable[Cell]) -> np.ndarray:

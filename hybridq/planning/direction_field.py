@@ -17,9 +17,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario
 from hybridq.planning.astar import astar
 from hybridq.planning.baselines import bfs_distances
-from hybridq.scenario import HEADING_DELTAS, Cell, Scenario
 
 if TYPE_CHECKING:
     import torch

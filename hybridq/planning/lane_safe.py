@@ -20,7 +20,7 @@ import heapq
 
 import numpy as np
 
-from hybridq.scenario import HEADING_DELTAS, Cell
+from hybridq.maps.scenario import HEADING_DELTAS, Cell
 
 # the hybrid's extra cost of a move along a lane (measured: see conf/agent/hybrid.yaml)
 ALONG_LANE_COST = 2.0

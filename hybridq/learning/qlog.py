@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hybridq.records import pack_table
+from hybridq.records.run_files import pack_table
 
 _CHUNK_TICKS = 64  # ticks per buffer chunk
 

@@ -9,30 +9,17 @@ not depend on which branch an env took (an independent reference can replay it).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import torch
 
-from hybridq.encoding import StateEncoder
+from hybridq.learning.choices import AGENTS, BLIND_MOVES, DANGER_SOURCES
+from hybridq.learning.encoding import StateEncoder
+from hybridq.learning.qtable import QTable
+from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
-from hybridq.qtable import QTable
-from hybridq.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
-from hybridq.world import PAD, Observation, World, action_tables
+from hybridq.world.batched import PAD, Observation, World, action_tables
 
-AGENTS = ("q", "hybrid", "regions")
-# hybrid: which readings send a tick to the table: any (the report), movers (readings the static
-# map does not explain), threats (movers; for a guided step ahead, only those that can reach
-# its cell this tick)
-DANGER_SOURCES = ("any", "movers", "threats")
-# hybrid: a guided move into a cell no sensor covers, on a mover's lane: take it (the report),
-# let the table decide, avoid it (the move of least lane-safe cost to go instead), or avoid it
-# and, where none is left, check the cell first (hold while a mover is at or beside it).
-BLIND_MOVES = ("take", "table", "avoid", "check")
-# The typed config keys (config.py): OmegaConf rejects any other value at compose time.
-AgentName = StrEnum("AgentName", {a: a for a in AGENTS})
-DangerSource = StrEnum("DangerSource", {d: d for d in DANGER_SOURCES})
-BlindMove = StrEnum("BlindMove", {m: m for m in BLIND_MOVES})
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])

@@ -24,9 +24,9 @@ from typing import Any, BinaryIO
 
 import torch
 
-from hybridq.outcomes import OUTCOME_NAMES
+from hybridq.world.outcomes import OUTCOME_NAMES
 
-_log = logging.getLogger("hybridq.records")
+_log = logging.getLogger("hybridq.records.run_files")
 
 CHECKPOINT = "q_table.pt"
 EPISODES_CSV = "episodes.csv"
@@ -355,7 +355,7 @@ def check_checkpoint_fits(
 ) -> None:
     """Raise `CheckpointError` unless `ckpt` was made for this state encoder, action set and map.
 
-    `encoder` is a `hybridq.encoding.StateEncoder` (compared through its `describe()`),
+    `encoder` is a `hybridq.learning.encoding.StateEncoder` (compared through its `describe()`),
     `fingerprint` the `scenario_fingerprint` of the scenarios the run builds now.
     """
     saved = ckpt["encoder"]

@@ -36,11 +36,11 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from hybridq.agents import Agent, HybridAgent, RegionsAgent
-from hybridq.outcomes import COLLISION, SUCCESS
-from hybridq.qtable import QTable
-from hybridq.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL, Rewards
-from hybridq.world import Observation, StepResult, World
+from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
+from hybridq.learning.qtable import QTable
+from hybridq.learning.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL, Rewards
+from hybridq.world.batched import Observation, StepResult, World
+from hybridq.world.outcomes import COLLISION, SUCCESS
 
 try:  # numba is a dependency; without it `backend=torch` still works
     import numba

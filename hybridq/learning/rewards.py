@@ -34,15 +34,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import Any
 
 import torch
 
-from hybridq.outcomes import COLLISION, SUCCESS
+from hybridq.learning.choices import REWARD_SCHEMES
+from hybridq.world.outcomes import COLLISION, SUCCESS
 
-REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided", "unit_safe", "shaped")
-RewardScheme = StrEnum("RewardScheme", {s: s for s in REWARD_SCHEMES})  # typed config key
 # Schemes with a reward of their own for guided ticks (the report's); the others charge a guided
 # tick like any other, so a guided move into a mover costs a collision.
 GUIDED_REWARD_SCHEMES: tuple[str, ...] = ("unit", "area", "unit_guided")
@@ -135,8 +133,8 @@ def compute_rewards(
     """Per-env table rewards of one tick, float `[B]` (module docstring: the precedence).
 
     `table` from `reward_table`; `scenario_index` int `[B]` rows of it; `outcome` int `[B]` codes
-    of `hybridq.outcomes`; `collided` bool `[B]` (also true for collisions that did not end the
-    episode); `guided` bool `[B]`: ticks that earn the `guided` column.
+    of `hybridq.world.outcomes`; `collided` bool `[B]` (also true for collisions that did not end
+    the episode); `guided` bool `[B]`: ticks that earn the `guided` column.
     """
     col = torch.where(collided | (outcome == COLLISION), COLLISION_COL, STEP_COL)
     col = torch.where(outcome == SUCCESS, GOAL_COL, col)

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hybridq.maps.scenario import Cell
 from hybridq.planning.astar import astar
-from hybridq.scenario import Cell
 
 
 def _free_run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> tuple[int, int]:
@@ -198,8 +198,8 @@ def generate_scenarios(
     """`num_maps` solvable worlds: map i has a style from `styles` (in turn), a side length drawn
     from `size` (rows and columns separately), a start and a goal at least half the map apart
     (BFS steps) and `movers` (lo, hi) shuttles across its A* route. Same seed, same worlds."""
+    from hybridq.maps.scenario import make_scenario
     from hybridq.planning.baselines import bfs_distances
-    from hybridq.scenario import make_scenario
 
     unknown = [s for s in styles if s not in STYLES]
     if unknown or not styles:

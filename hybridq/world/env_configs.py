@@ -18,19 +18,19 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from hybridq.config import CONF_DIR
-from hybridq.generator import STYLES, generate_scenarios
-from hybridq.scenario import (
+from hybridq.conf import CONF_DIR
+from hybridq.maps.scenario import (
     MapError,
     Scenario,
-    _read_text,
     is_movingai,
     load_movingai_scenarios,
     make_scenario,
     parse_plain_map,
+    read_map_text,
     resolve_map_path,
     resolve_scen_path,
 )
+from hybridq.world.generator import STYLES, generate_scenarios
 
 ENV_CONF_DIR = CONF_DIR / "env"
 MISSING_VALUE = "???"
@@ -71,7 +71,7 @@ def _cell(value: Any, key: str) -> tuple[int, int] | None:
 
 
 def scenario_from_env_config(cfg: Any) -> list[Scenario]:
-    """The scenarios of an env config (keys of `hybridq.config.EnvConfig`)."""
+    """The scenarios of an env config (keys of `hybridq.config.schema.EnvConfig`)."""
     env = dict(_DEFAULTS)
     env.update(_plain(cfg))
     map_name = env.get("map")
@@ -98,7 +98,7 @@ def scenario_from_env_config(cfg: Any) -> list[Scenario]:
             raise MapError("env.members: env=multi needs env configs, e.g. [dynamic35, static8]")
         return [s for name in members for s in _member(str(name))]
     path = resolve_map_path(str(map_name))
-    text = _read_text(path)
+    text = read_map_text(path)
     if is_movingai(text):
         return _movingai(env, path, movers, regions, start_heading, start, goal)
 

@@ -23,36 +23,50 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-import hybridq.conf
-from hybridq.agents import AGENTS, BLIND_MOVES, DANGER_SOURCES, AgentName, BlindMove, DangerSource
-from hybridq.encoding import FEATURES, Feature
-from hybridq.generator import STYLES as WORLD_STYLES
+from hybridq.conf import CONF_DIR
+from hybridq.learning.choices import (
+    AGENTS,
+    BLIND_MOVES,
+    DANGER_SOURCES,
+    FEATURES,
+    REWARD_SCHEMES,
+    AgentName,
+    BlindMove,
+    DangerSource,
+    Feature,
+    RewardScheme,
+)
+from hybridq.maps.scenario import (
+    ACTION_NAMES_ABSOLUTE,
+    MOVER_AXES,
+    MOVER_DIRECTIONS,
+    MoverAxis,
+    RegionAction,
+)
 from hybridq.planning.direction_field import RULES, FreeSpaceRule
-from hybridq.rewards import REWARD_SCHEMES, RewardScheme
-from hybridq.scenario import ACTION_NAMES_ABSOLUTE, MOVER_AXES, MoverAxis, RegionAction
-from hybridq.world import ACTION_SETS as WORLD_ACTION_SETS
-from hybridq.world import BACKENDS, MOVER_PHASES, ActionSet, Backend, MoverPhase
+from hybridq.world.choices import (
+    ACTION_SETS,
+    BACKENDS,
+    DEFAULT_BACKEND,
+    MOVER_PHASES,
+    ActionSet,
+    Backend,
+    MoverPhase,
+)
+from hybridq.world.generator import STYLES
 
-# Found through the package (conf/ is installed as hybridq.conf), not through the checkout.
-CONF_DIR = Path(hybridq.conf.__file__).resolve().parent
-
-# Enumerated values (SPEC 2-7), each defined once by the module that owns it (the schema types
-# below are their Enums, so OmegaConf checks them at compose time); validate() checks plain
-# mappings (e.g. a checkpoint's saved config) against the same tuples.
-AGENT_NAMES = AGENTS
-FEATURE_NAMES = FEATURES
-ACTION_SETS = tuple(WORLD_ACTION_SETS)
-FREE_SPACE_RULES = RULES
-MOVER_DIRECTIONS = (1, -1)
-REGION_ACTIONS = ACTION_NAMES_ABSOLUTE
-__all__ = ["BLIND_MOVES", "DANGER_SOURCES", "MOVER_AXES", "MOVER_PHASES", "REWARD_SCHEMES"]
+# Enumerated values (SPEC 2-7) are each defined once, by the module that owns the choice
+# (world/choices.py, learning/choices.py, maps/scenario.py, planning/direction_field.py,
+# world/generator.py): the schema types below are their Enums, so OmegaConf checks them at
+# compose time, and validate() checks plain mappings (e.g. a checkpoint's saved config) against
+# the same tuples.
+__all__ = ["BACKENDS", "CONF_DIR", "MOVER_AXES", "MOVER_PHASES"]
 
 # Seeds: torch.manual_seed takes [-2**63, 2**64 - 1]; evaluation seeds its own stream with
 # seed + EVAL_SEED_OFFSET, so a training seed must leave room for that.
@@ -108,10 +122,10 @@ class EnvConfig:
     max_steps: int | None = None  # None: 4*H*W
     collision_ends_episode: bool = True
     mover_phase: MoverPhase = MoverPhase.random  # random | fixed
-    # map: generated (env=generated): seeded worlds, hybridq/generator.py
+    # map: generated (env=generated): seeded worlds, hybridq/world/generator.py
     num_maps: int = 512  # how many worlds
     size: list[int] = field(default_factory=lambda: [8, 48])  # [min, max] rows and columns
-    styles: list[str] = field(default_factory=lambda: list(WORLD_STYLES))  # in turn, per world
+    styles: list[str] = field(default_factory=lambda: list(STYLES))  # in turn, per world
     mover_count: list[int] = field(default_factory=lambda: [1, 6])  # [min, max] per world
     world_seed: int = 0  # the worlds' seed (the run's `seed` leaves them as they are)
     # map: multi (env=multi): the scenarios of several env configs, trained together
@@ -121,7 +135,7 @@ class EnvConfig:
 @dataclass
 class AgentConfig:
     name: AgentName = MISSING  # q | hybrid | regions
-    features: list[Feature] = MISSING  # from FEATURE_NAMES
+    features: list[Feature] = MISSING  # from FEATURES
     actions: ActionSet = ActionSet.relative5  # relative5 | absolute6
     turn_moves: bool = True
     reward: RewardScheme = RewardScheme.unit  # unit | area | unit_guided | unit_safe | shaped
@@ -151,7 +165,7 @@ class Config:
     num_threads: int = 1
     # the training tick: fused (one compiled loop over envs, numba) | torch (tensor ops); the
     # two give bit-identical runs (tests/test_fused.py)
-    backend: Backend = Backend.fused
+    backend: Backend = Backend(DEFAULT_BACKEND)
     log_every: int = 100  # episodes between logging points (TensorBoard, q_delta)
     checkpoint_every: int = 1000  # episodes between checkpoints
     eval_episodes: int = 200
@@ -259,9 +273,9 @@ def validate_env(env: Any, prefix: str = "env") -> None:
             raise ConfigError(f"{prefix}.mover_count: [{lo}, {hi}] must satisfy 0 <= min <= max")
         styles = list(_get(env, "styles"))
         if not styles:
-            raise ConfigError(f"{prefix}.styles: list at least one of {', '.join(WORLD_STYLES)}")
+            raise ConfigError(f"{prefix}.styles: list at least one of {', '.join(STYLES)}")
         for k, s in enumerate(styles):
-            _choice(f"{prefix}.styles[{k}]", s, WORLD_STYLES)
+            _choice(f"{prefix}.styles[{k}]", s, STYLES)
     if _get(env, "map") == "multi" and not list(_get(env, "members")):
         raise ConfigError(
             f"{prefix}.members: env=multi needs env configs, e.g. [dynamic35, static8]"
@@ -274,26 +288,26 @@ def validate_env(env: Any, prefix: str = "env") -> None:
         _pair(f"{where}.patrol", _get(mv, "patrol"))
     for k, rg in enumerate(_get(env, "regions")):
         where = f"{prefix}.regions[{k}]"
-        _choice(f"{where}.action", _get(rg, "action"), REGION_ACTIONS)
+        _choice(f"{where}.action", _get(rg, "action"), ACTION_NAMES_ABSOLUTE)
         _pair(f"{where}.rows", _get(rg, "rows"))
         _pair(f"{where}.cols", _get(rg, "cols"))
 
 
 def validate_agent(agent: Any, prefix: str = "agent") -> None:
     """Check the enumerated and ranged values of an agent config (mapping or dataclass)."""
-    _choice(f"{prefix}.name", _get(agent, "name"), AGENT_NAMES)
-    _choice(f"{prefix}.actions", _get(agent, "actions"), ACTION_SETS)
+    _choice(f"{prefix}.name", _get(agent, "name"), AGENTS)
+    _choice(f"{prefix}.actions", _get(agent, "actions"), tuple(ACTION_SETS))
     _choice(f"{prefix}.reward", _get(agent, "reward"), REWARD_SCHEMES)
-    _choice(f"{prefix}.free_space", _get(agent, "free_space"), FREE_SPACE_RULES)
+    _choice(f"{prefix}.free_space", _get(agent, "free_space"), RULES)
     _choice(f"{prefix}.danger_source", _get(agent, "danger_source"), DANGER_SOURCES)
     if _get(agent, "blind_moves") is not None:  # configs saved before the key existed lack it
         _choice(f"{prefix}.blind_moves", _get(agent, "blind_moves"), BLIND_MOVES)
     features = list(_get(agent, "features"))
     if not features:
-        names = ", ".join(FEATURE_NAMES)
+        names = ", ".join(FEATURES)
         raise ConfigError(f"{prefix}.features: must list at least one of: {names}")
     for k, name in enumerate(features):
-        _choice(f"{prefix}.features[{k}]", name, FEATURE_NAMES)
+        _choice(f"{prefix}.features[{k}]", name, FEATURES)
     duplicates = sorted({f for f in features if features.count(f) > 1})
     if duplicates:
         raise ConfigError(f"{prefix}.features: duplicated feature(s): {', '.join(duplicates)}")

@@ -17,15 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-_log = logging.getLogger("hybridq.scenario")
+_log = logging.getLogger("hybridq.maps.scenario")
 
-MAPS_DIR = Path(__file__).parent / "maps"
+MAPS_DIR = Path(__file__).parent  # the shipped maps lie beside this module
 MAX_MAP_BYTES = 4 * 1024 * 1024  # a 2000x2000 grid; larger files are refused before parsing
 MAX_SIDE = 2048
 
 # Headings (SPEC 3): 0 east, 1 north, 2 west, 3 south; (d_row, d_col) per heading.
 HEADING_DELTAS: tuple[tuple[int, int], ...] = ((0, 1), (-1, 0), (0, -1), (1, 0))
 MOVER_AXES = ("h", "v")  # h: a mover changes column | v: changes row
+MOVER_DIRECTIONS = (1, -1)  # a mover's initial step along its axis
 MoverAxis = StrEnum("MoverAxis", {a: a for a in MOVER_AXES})  # typed config key
 HEADING_NAMES = ("east", "north", "west", "south")
 
@@ -159,7 +160,7 @@ class Scenario:
 # Reading map files
 
 
-def _read_text(path: Path) -> str:
+def read_map_text(path: Path) -> str:
     path = Path(path)
     if not path.exists():
         raise MapError(f"{path}: map file not found")
@@ -344,7 +345,7 @@ class ScenLine:
 def read_scen(path: str | os.PathLike) -> list[ScenLine]:
     """Parse a Moving AI `.scen` file: `version 1`, then tab-separated lines (x = col, y = row)."""
     p = Path(path)
-    text = _read_text(p)
+    text = read_map_text(p)
     lines = text.splitlines()
     if not lines or not lines[0].lower().startswith("version"):
         raise MapError(f"{p}: not a Moving AI .scen file (first line must be 'version 1')")
@@ -505,7 +506,7 @@ def load_scenario(
 ) -> Scenario:
     """Load a plain-text map (or a shipped map by name) into a Scenario."""
     path = resolve_map_path(map_path)
-    text = _read_text(path)
+    text = read_map_text(path)
     if is_movingai(text):
         raise MapError(f"{path}: Moving AI map: use load_movingai_scenarios with a .scen file")
     blocked, start, goal, desc = parse_plain_map(text, str(path))
@@ -536,7 +537,7 @@ def load_movingai_scenarios(
     `starts_goals` gives explicit (start, goal) pairs instead of a `.scen` file.
     """
     path = Path(map_path)
-    blocked = parse_movingai_map(_read_text(path), str(path))
+    blocked = parse_movingai_map(read_map_text(path), str(path))
     pairs: list[tuple[Cell, Cell, str]] = []
     if scen_path is not None:
         scen = read_scen(scen_path)

@@ -31,28 +31,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import torch
 
-from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from hybridq.maps.scenario import HEADING_DELTAS, Scenario
 from hybridq.planning import bfs_distances, direction_field
-from hybridq.scenario import HEADING_DELTAS, Scenario
+from hybridq.world.choices import ACTION_SETS, BACKENDS, MOVER_PHASES
+from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
-BACKENDS = ("fused", "torch")  # World.step and the training tick: fused.py, or tensor ops here
-MOVER_PHASES = ("random", "fixed")  # movers start at random or at their configured phase
 PAD = 3  # = sensor range: rays from any in-grid cell stay inside the frame
 SENSOR_RANGE = 3
 
-ACTION_SETS: dict[str, tuple[str, ...]] = {
-    "relative5": ("forward", "backward", "turn_left", "turn_right", "wait"),
-    "absolute6": ("up", "down", "left", "right", "turn_left", "turn_right"),
-}
-# The typed config keys (config.py): OmegaConf rejects any other value at compose time.
-Backend = StrEnum("Backend", {b: b for b in BACKENDS})
-ActionSet = StrEnum("ActionSet", {a: a for a in ACTION_SETS})
-MoverPhase = StrEnum("MoverPhase", {p: p for p in MOVER_PHASES})
 # Goal-direction sectors as the report numbers them, indexed by round(angle / 45deg) mod 8
 # with angle measured counter-clockwise from east: east, NE, N, NW, W, SW, S, SE.
 _SECTOR_OF_OCTANT = (3, 2, 1, 0, 7, 6, 5, 4)
@@ -735,7 +725,7 @@ class World:
             raise RuntimeError("call reset() before step()")
         if self.backend == "fused":
             if self._fused_step is None:
-                from hybridq.fused import WorldStep  # fused.py builds on this module
+                from hybridq.learning.fused_tick import WorldStep  # fused.py builds on this module
 
                 self._fused_step = WorldStep(self)
             return self._fused_step.step(actions)

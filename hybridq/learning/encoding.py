@@ -14,25 +14,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from enum import StrEnum
 from typing import Any
 
 import torch
 
-FEATURES: tuple[str, ...] = (
-    "position",
-    "heading",
-    "sensors",
-    "prev_sensors",
-    "goal_direction",
-    "progress",
-    "path_heading",
-    "lane_ahead",
-    "lane_here",
-    "mover_ahead",
-    "guide_move",
-)
-Feature = StrEnum("Feature", {f: f for f in FEATURES})  # the typed config key (config.py)
+from hybridq.learning.choices import FEATURES
+
 SENSOR_FEATURES: tuple[str, ...] = ("sensors", "prev_sensors")
 
 NUM_HEADINGS = 4

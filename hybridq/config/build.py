@@ -8,11 +8,10 @@ from dataclasses import dataclass
 
 from omegaconf import DictConfig
 
-from hybridq.agents import Agent, make_agent
-from hybridq.config import resolved_eps_start
-from hybridq.encoding import StateEncoder
-from hybridq.envs import scenario_from_env_config
-from hybridq.qtable import (
+from hybridq.config.schema import resolved_eps_start
+from hybridq.learning.agents import Agent, make_agent
+from hybridq.learning.encoding import StateEncoder
+from hybridq.learning.qtable import (
     GIB,
     QTable,
     TableTooLarge,
@@ -20,11 +19,13 @@ from hybridq.qtable import (
     footprint_bytes,
     physical_memory_bytes,
 )
-from hybridq.rewards import Rewards, build_rewards
-from hybridq.scenario import Scenario
-from hybridq.world import PAD, World
+from hybridq.learning.rewards import Rewards, build_rewards
+from hybridq.maps.scenario import Scenario
+from hybridq.world.batched import PAD, World
+from hybridq.world.choices import DEFAULT_BACKEND
+from hybridq.world.env_configs import scenario_from_env_config
 
-log = logging.getLogger("hybridq.components")
+log = logging.getLogger("hybridq.config.build")
 
 # Peak bytes a world takes, measured (peak RSS of build + a few ticks) with ~15% margin: per
 # frame cell of every scenario (direction fields, baked sensing/mover tables and the temporaries
@@ -113,7 +114,7 @@ def build_world(
         progress_bins=agent.progress_bins,
         free_space=agent.free_space,
         seed=seed,
-        backend=cfg.get("backend", "torch"),
+        backend=cfg.get("backend", DEFAULT_BACKEND),
         predict_ahead="mover_ahead" in [str(f) for f in agent.features],
     )
 

@@ -33,10 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hybridq.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, Scenario
 from hybridq.planning import direction_field
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
-from hybridq.scenario import ACTION_NAMES_ABSOLUTE, Scenario
+from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
 _F32 = struct.Struct("<f")
 GUIDED_REWARD_SCHEMES = ("unit", "area", "unit_guided")  # the others charge guided ticks alike

@@ -1,0 +1,521 @@
+"""Pictures of a finished run: `python -m hybridq.plot RUN_DIR` writes PNGs into `RUN_DIR/plots/`.
+
+From the run's own files (`episodes.csv`, `curves.csv`, `route.json`, the config in `q_table.pt`):
+
+- `reward.png`    total reward per episode;
+- `steps.png`     steps (ticks) per episode;
+- `q_change.png`  mean |Q_now - Q_before| over the table between logging points (`train/q_delta`);
+- `epsilon.png`   the exploration rate over episodes (`train/epsilon`);
+- `outcomes.png`  shares of success / collision / timeout over episodes (stacked, moving window);
+- `route.png`     the map, the A* path, the movers' patrol segments and the greedy evaluation route
+                  of `route.json`, each move coloured by the branch that chose it.
+
+Per-episode series are drawn raw (faint) with a trailing moving average on top. Its window is
+`ma_window(n) = min(200, max(1, n // 10))` episodes for a run of `n` episodes (200 for the
+report's 10000), and the average at episode k is the mean of episodes k-w+1..k (drawn from the
+first full window on). Logged curves (Q-change) use a moving average of `curve_window(n) =
+min(10, max(1, n // 10))` logging points. Epsilon is a deterministic schedule: one line, no average.
+
+Every figure is drawn on a matplotlib `Figure` with the Agg canvas (no pyplot state), at
+`FIGSIZE` inches and `DPI`, i.e. `PLOT_SIZE_PX` pixels; `route.png` is sized by the map's aspect
+(`route_figsize`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from omegaconf import DictConfig, OmegaConf
+
+from hybridq.config.build import build
+from hybridq.maps.scenario import HEADING_DELTAS, Scenario, advance_mover
+from hybridq.records.run_files import (
+    CHECKPOINT,
+    CURVES_CSV,
+    EPISODES_CSV,
+    ROUTE_JSON,
+    CheckpointError,
+    load_checkpoint,
+    read_curves,
+    read_episodes,
+)
+from hybridq.world.batched import SENSOR_RANGE, action_tables
+from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS
+
+PLOTS_DIR = "plots"
+FIGSIZE = (8.0, 4.5)  # inches
+DPI = 100
+PLOT_SIZE_PX = (int(FIGSIZE[0] * DPI), int(FIGSIZE[1] * DPI))  # (width, height) of each PNG
+MA_MAX_WINDOW = 200
+CURVE_MAX_WINDOW = 10
+RAW_ALPHA = 0.25
+LEGEND_INCHES = 0.9  # room below the map in route.png for the legend
+
+# Which branch of the policy chose an action (route.json `guided` / `on_path`, the agent's name).
+BRANCH_STYLE = {
+    "astar": ("tab:blue", "A* guidance (on the path)"),
+    "free_space": ("tab:orange", "free-space rule (off the path)"),
+    "region": ("tab:cyan", "region action"),
+    "q_table": ("tab:red", "Q-table (greedy)"),
+}
+OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "timeout": "0.6"}
+MOVER_COLOUR = "tab:purple"
+PATH_COLOUR = "tab:blue"
+
+
+class RunRecordsError(RuntimeError):
+    """A folder that is not a hybridq run folder, or misses the records a picture needs."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a run
+
+
+@dataclass
+class Run:
+    """What the pictures need from a run folder."""
+
+    run_dir: Path
+    config: DictConfig | None
+    episodes: dict[str, list]
+    curves: dict[str, list]
+    route: list[dict] | None
+
+
+def load_run(run_dir: Path) -> Run:
+    """Read a run folder's records; raises `RunRecordsError` if it has none."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunRecordsError(f"{run_dir}: not a folder")
+    ep_path, cv_path = run_dir / EPISODES_CSV, run_dir / CURVES_CSV
+    if not ep_path.is_file() or not cv_path.is_file():
+        raise RunRecordsError(
+            f"{run_dir}: no run records (expected {EPISODES_CSV} and {CURVES_CSV}; "
+            "is this a hybridq.train run folder?)"
+        )
+    episodes = read_episodes(ep_path)
+    if not episodes["episode"]:
+        raise RunRecordsError(f"{ep_path}: no completed episodes recorded")
+    config = None
+    if (run_dir / CHECKPOINT).is_file():
+        config = OmegaConf.create(load_checkpoint(run_dir)["config"])
+    route_path = run_dir / ROUTE_JSON
+    route = json.loads(route_path.read_text()) if route_path.is_file() else None
+    return Run(run_dir, config, episodes, read_curves(cv_path), route)
+
+
+def run_config(run_dir: Path) -> DictConfig:
+    """The run's config, from its checkpoint."""
+    try:
+        return OmegaConf.create(load_checkpoint(run_dir)["config"])
+    except CheckpointError as exc:
+        raise RunRecordsError(str(exc)) from None
+
+
+def run_scenario(cfg: DictConfig) -> tuple[Scenario, list[tuple[int, int]]]:
+    """The run's (first) scenario and its A* path, rebuilt from the config."""
+    parts = build(cfg, num_envs=1)
+    return parts.scenarios[0], [tuple(c) for c in parts.world.fields[0].path]
+
+
+# ---------------------------------------------------------------------------------------------
+# Smoothing
+
+
+def ma_window(n: int) -> int:
+    """Moving-average window (episodes) for a run of `n` episodes: min(200, max(1, n // 10))."""
+    return min(MA_MAX_WINDOW, max(1, n // 10))
+
+
+def curve_window(n: int) -> int:
+    """Moving-average window (logging points) for a curve of `n` points."""
+    return min(CURVE_MAX_WINDOW, max(1, n // 10))
+
+
+def moving_average(values, window: int) -> np.ndarray:
+    """Trailing mean over `window` values; element i averages values[i : i + window].
+
+    Has `len(values) - window + 1` elements; element i belongs to position i + window - 1.
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if window <= 1 or len(x) < window:
+        return x.copy() if window <= 1 else np.empty(0)
+    c = np.cumsum(np.concatenate([[0.0], x]))
+    return (c[window:] - c[:-window]) / window
+
+
+# ---------------------------------------------------------------------------------------------
+# Route: the greedy episode, tick by tick, with the final pose the world's auto-reset hides
+
+
+def branch_of(entry: dict, agent_name: str) -> str:
+    """Which branch chose the entry's action: astar | free_space | region | q_table."""
+    if not entry.get("guided"):
+        return "q_table"
+    if agent_name == "regions":
+        return "region"
+    return "astar" if entry.get("on_path") else "free_space"
+
+
+def sensor_rays(
+    cell: tuple[int, int], heading: int
+) -> list[list[tuple[int, int]]]:  # forward, forward-left, forward-right
+    """The cells each of the three sensors looks at, nearest first (SPEC 3; range 3)."""
+    fwd = HEADING_DELTAS[heading]
+    left, right = HEADING_DELTAS[(heading + 1) % 4], HEADING_DELTAS[(heading + 3) % 4]
+    dirs = (fwd, (fwd[0] + left[0], fwd[1] + left[1]), (fwd[0] + right[0], fwd[1] + right[1]))
+    r, c = cell
+    return [[(r + d * dr, c + d * dc) for d in range(1, SENSOR_RANGE + 1)] for dr, dc in dirs]
+
+
+def read_sensors(
+    scenario: Scenario, cell: tuple[int, int], heading: int, movers
+) -> tuple[int, int, int]:
+    """Readings 4 - d of the first blocked cell (edge, obstacle, mover) per ray, else 0."""
+    occupied = {tuple(m) for m in movers}
+    out = []
+    for ray in sensor_rays(cell, heading):
+        reading = 0
+        for d, rc in enumerate(ray, start=1):
+            if not scenario.is_free(rc) or rc in occupied:
+                reading = SENSOR_RANGE + 1 - d
+                break
+        out.append(reading)
+    return tuple(out)
+
+
+def route_frames(route: list[dict], scenario: Scenario, cfg: DictConfig) -> list[dict]:
+    """The route's ticks plus the pose the episode ended in.
+
+    `route.json`'s last entry (`end`) holds the final pose and the outcome; only the outcome is
+    read here, and the final pose is rebuilt from the last tick's action: the robot on its
+    candidate cell (the goal on success), or on its cell with `collision_at` the cell it hit;
+    the movers advanced one tick. Every returned frame has cell, heading, sensors, movers
+    (lists of [row, col]) and `step`; the tick frames also `action` and `branch`, the last `end`
+    (an outcome name).
+    """
+    ticks = [e for e in route if "end" not in e]
+    end = next((e["end"] for e in route if "end" in e), None)
+    name = cfg.agent.name
+    frames = []
+    for k, e in enumerate(ticks):
+        frames.append(
+            {
+                "cell": tuple(e["cell"]),
+                "heading": int(e["heading"]),
+                "sensors": tuple(e["sensors"]),
+                "movers": [tuple(m) for m in e["movers"]],
+                "step": k,
+                "action": int(e["action"]),
+                "branch": branch_of(e, name),
+            }
+        )
+    if not ticks:
+        return frames
+    last = ticks[-1]
+    new_heading, move = action_tables(cfg.agent.actions, cfg.agent.turn_moves)
+    h, a = int(last["heading"]), int(last["action"])
+    cell = tuple(last["cell"])
+    if move[h, a] >= 0:
+        dr, dc = HEADING_DELTAS[move[h, a]]
+        candidate = (cell[0] + dr, cell[1] + dc)
+    else:
+        candidate = cell
+    movers = []
+    for mv, (mr, mc), d in zip(scenario.movers, last["movers"], last["mover_dir"], strict=True):
+        along = mc if mv.axis == "h" else mr
+        along, _ = advance_mover(along, int(d), mv.lo, mv.hi)
+        movers.append(mv.cell(along))
+    final = {
+        "heading": int(new_heading[h, a]),
+        "movers": movers,
+        "step": len(ticks),
+        "end": OUTCOME_NAMES[end] if end is not None else "running",
+    }
+    if end == COLLISION:
+        final["cell"] = cell
+        final["collision_at"] = candidate
+    else:
+        final["cell"] = candidate if end == SUCCESS or scenario.is_free(candidate) else cell
+    final["sensors"] = read_sensors(scenario, final["cell"], final["heading"], movers)
+    frames.append(final)
+    return frames
+
+
+def greedy_route(cfg: DictConfig, run_dir: Path, seed: int | None = None) -> list[dict]:
+    """One greedy episode with the run's saved table (`evaluate(..., episodes=1, record_env=0)`)."""
+    from hybridq.evaluate import evaluate
+    from hybridq.learning.qtable import QTable
+
+    ckpt = load_checkpoint(run_dir)
+    table = QTable(*ckpt["q_table"].shape)
+    table.values.copy_(ckpt["q_table"])
+    return evaluate(cfg, table, episodes=1, seed=seed, record_env=0)["route"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Drawing
+
+
+def new_figure(figsize=FIGSIZE) -> Figure:
+    fig = Figure(figsize=figsize, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _title(run: Run) -> str:
+    if run.config is None:
+        return run.run_dir.name
+    c = run.config
+    return f"{c.agent.name} on {c.env.name} (seed {c.seed})"
+
+
+def _series_figure(
+    ax, x, y, window: int, colour: str, label: str, alpha: float = RAW_ALPHA
+) -> None:
+    ax.plot(x, y, color=colour, alpha=alpha, linewidth=0.7, label=f"{label} (raw)")
+    ma = moving_average(y, window)
+    if len(ma):
+        ax.plot(
+            x[window - 1 :], ma, color=colour, linewidth=1.8, label=f"moving average ({window})"
+        )
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+
+
+def plot_episode_series(run: Run, key: str, ylabel: str, title: str, colour: str, out: Path):
+    y = np.asarray(run.episodes[key], dtype=np.float64)
+    x = np.arange(1, len(y) + 1)
+    fig = new_figure()
+    ax = fig.add_subplot()
+    _series_figure(ax, x, y, ma_window(len(y)), colour, key)
+    ax.set_xlabel("episode (completed, across all envs)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{title}: {_title(run)}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=DPI)
+    return out
+
+
+def plot_q_change(run: Run, out: Path) -> Path:
+    fig = new_figure()
+    ax = fig.add_subplot()
+    x = np.asarray(run.curves.get("episodes", []))
+    y = np.asarray(run.curves.get("train/q_delta", []), dtype=np.float64)
+    if len(y):
+        _series_figure(ax, x, y, curve_window(len(y)), "tab:purple", "mean |dQ|", alpha=0.45)
+    interval = run.config.log_every if run.config is not None else "?"
+    ax.set_xlabel("episode (completed, across all envs)")
+    ax.set_ylabel(f"mean |Q_now - Q_before|\n(reward units, per {interval} episodes)")
+    ax.set_title(f"Q-value change: {_title(run)}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=DPI)
+    return out
+
+
+def plot_epsilon(run: Run, out: Path) -> Path:
+    fig = new_figure()
+    ax = fig.add_subplot()
+    x = np.asarray(run.curves.get("episodes", []))
+    y = np.asarray(run.curves.get("train/epsilon", []), dtype=np.float64)
+    ax.plot(x, y, color="tab:green", linewidth=1.8, label="epsilon at the logging point")
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("episode (completed, across all envs)")
+    ax.set_ylabel("epsilon (probability of a random action)")
+    ax.set_title(f"Exploration rate: {_title(run)}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=DPI)
+    return out
+
+
+def outcome_shares(outcomes: list[str], window: int) -> dict[str, np.ndarray]:
+    """Per outcome, its share over the trailing `window` episodes (from the first full window)."""
+    arr = np.asarray(outcomes)
+    return {
+        name: moving_average((arr == name).astype(np.float64), window) for name in OUTCOME_COLOURS
+    }
+
+
+def plot_outcomes(run: Run, out: Path) -> Path:
+    outcomes = run.episodes["outcome"]
+    w = ma_window(len(outcomes))
+    shares = outcome_shares(outcomes, w)
+    x = np.arange(w, len(outcomes) + 1)
+    fig = new_figure()
+    ax = fig.add_subplot()
+    ax.stackplot(
+        x,
+        *(shares[k] * 100 for k in OUTCOME_COLOURS),
+        labels=list(OUTCOME_COLOURS),
+        colors=list(OUTCOME_COLOURS.values()),
+        alpha=0.85,
+    )
+    ax.set_xlim(1, max(len(outcomes), 2))
+    ax.set_ylim(0, 100)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_xlabel("episode (completed, across all envs)")
+    ax.set_ylabel(f"share of the last {w} episodes (%)")
+    ax.set_title(f"Episode outcomes: {_title(run)}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=DPI)
+    return out
+
+
+def route_figsize(scenario: Scenario) -> tuple[float, float]:
+    """Inches for `route.png`: 8 wide, the map's aspect, room below for the legend."""
+    h, w = scenario.shape
+    height = float(np.clip(7.0 * h / w + 1.0 + LEGEND_INCHES, 3.5, 10.0))
+    return 8.0, round(height * DPI) / DPI  # whole pixels
+
+
+def draw_map(ax, scenario: Scenario, path=None, patrols: bool = True) -> None:
+    """Obstacles, grid, start/goal, the A* path and the movers' patrol segments on `ax`."""
+    h, w = scenario.shape
+    ax.imshow(scenario.blocked, cmap="Greys", vmin=0, vmax=1.25, interpolation="nearest", zorder=0)
+    # cell borders as one collection (minor-tick grids make every redraw of an animation slow)
+    edges = [[(x, -0.5), (x, h - 0.5)] for x in np.arange(-0.5, w, 1)]
+    edges += [[(-0.5, y), (w - 0.5, y)] for y in np.arange(-0.5, h, 1)]
+    ax.add_collection(LineCollection(edges, colors="0.85", linewidths=0.4, zorder=0.5))
+    step = max(1, int(np.ceil(max(h, w) / 10)))
+    ax.set_xticks(np.arange(0, w, step))
+    ax.set_yticks(np.arange(0, h, step))
+    ax.set_xlabel("column")
+    ax.set_ylabel("row")
+    if patrols:
+        for mv in scenario.movers:
+            cells = mv.patrol_cells
+            (r0, c0), (r1, c1) = cells[0], cells[-1]
+            ax.plot(
+                [c0, c1], [r0, r1], color=MOVER_COLOUR, alpha=0.35, linewidth=7,
+                solid_capstyle="round", zorder=1,
+            )  # fmt: skip
+    if path:
+        ax.plot(
+            [c for _, c in path], [r for r, _ in path], color=PATH_COLOUR, linewidth=7,
+            alpha=0.2, solid_capstyle="round", zorder=2,
+        )  # fmt: skip
+    for (r, c), mark, colour in ((scenario.start, "S", "tab:green"), (scenario.goal, "G", "gold")):
+        ax.plot(c, r, "s", color=colour, markersize=11, zorder=3, markeredgecolor="k")
+        ax.text(c, r, mark, ha="center", va="center", fontsize=7, weight="bold", zorder=4)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+
+
+def plot_route(
+    cfg: DictConfig, route: list[dict], out: Path, scenario=None, path=None, title=None
+) -> Path:
+    """`route.png`: map, A* path, patrols and the greedy route coloured by branch."""
+    if scenario is None:
+        scenario, path = run_scenario(cfg)
+    frames = route_frames(route, scenario, cfg)
+    fig = new_figure(route_figsize(scenario))
+    ax = fig.add_subplot()
+    draw_map(ax, scenario, path)
+    used = set()
+    for a, b in zip(frames, frames[1:], strict=False):
+        colour = BRANCH_STYLE[a["branch"]][0]
+        used.add(a["branch"])
+        (r0, c0), (r1, c1) = a["cell"], b["cell"]
+        if (r0, c0) == (r1, c1):
+            ax.plot(c0, r0, "o", color=colour, markersize=5, zorder=5, alpha=0.8)
+        else:
+            ax.plot([c0, c1], [r0, r1], color=colour, linewidth=2.0, zorder=5)
+    if frames:
+        last = frames[-1]
+        r, c = last["cell"]
+        ax.plot(c, r, "o", color="k", markersize=6, zorder=6)
+        if "collision_at" in last:
+            cr, cc = last["collision_at"]
+            ax.plot(cc, cr, "X", color="red", markersize=13, markeredgecolor="k", zorder=7)
+    handles = [
+        Line2D([], [], color=BRANCH_STYLE[k][0], linewidth=2.6, label=BRANCH_STYLE[k][1])
+        for k in BRANCH_STYLE
+        if k in used
+    ]
+    handles += [
+        Line2D([], [], color=PATH_COLOUR, alpha=0.2, linewidth=7, label="A* path (movers ignored)"),
+        Line2D([], [], color="k", marker="o", linestyle="", label="route end; dot = no move"),
+    ]
+    if scenario.movers:
+        handles.append(
+            Line2D([], [], color=MOVER_COLOUR, alpha=0.35, linewidth=7, label="mover patrols")
+        )
+    if frames and "collision_at" in frames[-1]:
+        handles.append(
+            Line2D([], [], color="red", marker="X", linestyle="", markersize=10, label="collision")
+        )
+    fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    end = frames[-1].get("end", "?") if frames else "no ticks"
+    ax.set_title(
+        title
+        or f"greedy route: {cfg.agent.name} on {cfg.env.name}, {max(len(frames) - 1, 0)} steps, "
+        f"{end}"
+    )
+    fig.tight_layout(rect=(0, LEGEND_INCHES / fig.get_figheight(), 1, 1))
+    fig.savefig(out, dpi=DPI)
+    return out
+
+
+def write_run_plots(run_dir: Path) -> list[Path]:
+    """Write the run's PNGs into `run_dir/plots/`; returns their paths (route.png last).
+
+    `route.png` needs the config (checkpoint); without `route.json` one greedy episode is run
+    with the saved table. Raises `RunRecordsError` for a folder without records.
+    """
+    run = load_run(run_dir)
+    out = Path(run_dir) / PLOTS_DIR
+    out.mkdir(exist_ok=True)
+    paths = [
+        plot_episode_series(
+            run, "return", "total reward per episode (reward units)", "Return", "tab:blue",
+            out / "reward.png",
+        ),
+        plot_episode_series(
+            run, "steps", "steps per episode (ticks)", "Episode length", "tab:brown",
+            out / "steps.png",
+        ),
+        plot_q_change(run, out / "q_change.png"),
+        plot_epsilon(run, out / "epsilon.png"),
+        plot_outcomes(run, out / "outcomes.png"),
+    ]  # fmt: skip
+    if run.config is not None:
+        route = run.route if run.route is not None else greedy_route(run.config, run.run_dir)
+        paths.append(plot_route(run.config, route, out / "route.png"))
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m hybridq.plot",
+        description=(
+            "Write a run's pictures into RUN_DIR/plots/: reward, steps, Q-change, epsilon and "
+            "outcome shares per episode (raw, faint, with a moving average of "
+            "min(200, episodes // 10) episodes), and route.png (map, A* path, mover patrols, "
+            "the greedy route coloured by the branch that chose each action)."
+        ),
+    )
+    parser.add_argument("run_dir", type=Path, help="a hybridq.train run folder")
+    args = parser.parse_args(argv)
+    try:
+        paths = write_run_plots(args.run_dir)
+    except (RunRecordsError, CheckpointError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
