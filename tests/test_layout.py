@@ -101,8 +101,7 @@ def test_imports_run_bottom_up():
 
 def test_import_graph_has_no_cycle():
     graph = {
-        name: {r for t, _ in _imports(name) if (r := _resolve(t)) and r != name}
-        for name in MODULES
+        name: {r for t, _ in _imports(name) if (r := _resolve(t)) and r != name} for name in MODULES
     }
     # A package's __init__ is imported before its modules; ignore the edge module -> its parent.
     for name, targets in graph.items():
