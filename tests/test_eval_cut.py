@@ -1,4 +1,4 @@
-"""Greedy evaluation cuts the episodes that loop (`evaluate.LoopCut`) without changing a result:
+"""Greedy evaluation cuts the episodes that loop (`greedy.LoopCut`) without changing a result:
 every eval.json field (steps, outcomes, returns, collisions, the recorded route) is the same as
 running them to `max_steps`, and `cut_episodes` says how many were cut.
 """
@@ -10,7 +10,8 @@ import torch
 
 from hybridq.config.build import build
 from hybridq.config.schema import compose_config
-from hybridq.evaluate import evaluate, loop_cut_applies
+from hybridq.evaluate import evaluate
+from hybridq.learning.greedy import loop_cut_applies, run_greedy
 
 
 def _biased_table(overrides: list[str], action: int, bias: float):
@@ -65,3 +66,13 @@ def test_cut_needs_a_policy_of_the_world_state_alone() -> None:
 
     parts.agent.__class__ = Stateful  # a subclass may keep state of its own: no cut
     assert not loop_cut_applies(parts.agent)
+
+
+def test_evaluate_is_the_library_run_on_the_parts_a_config_builds() -> None:
+    cfg, table = _biased_table(["env=dynamic5x16", "agent=hybrid", "eval_episodes=30"], 0, 0.3)
+    parts = build(cfg, num_envs=30, seed=7, table=table)
+    direct = run_greedy(parts.world, parts.agent, parts.rewards, parts.scenarios, seed=7,
+                        record_env=3)  # fmt: skip
+    assert evaluate(cfg, table, seed=7, record_env=3) == {
+        "eval_episodes": 30, "eval_seed": 7, **direct
+    }  # fmt: skip

@@ -1,0 +1,320 @@
+"""Greedy evaluation (epsilon 0; the hybrid still follows its guidance) against optimal steps.
+
+`run_greedy` plays one greedy episode in every env of a world at once, with a given agent (its
+Q-table inside) and reward scheme, and returns the metrics of `eval.json`; building those parts
+from a run's config is the `hybridq.evaluate` command's job.
+
+An episode that comes back to a world state it was in (robot cell, heading, readings, previous
+readings, every mover's position and direction) under the deterministic greedy policy repeats
+that loop until it times out: it is cut there (Brent's cycle detection, a compare per tick,
+`LoopCut`) and its end is filled in from the loop, as running it to `max_steps` would give:
+outcome timeout, `max_steps` steps, the loop's rewards added one by one in float32, the route
+extended. The result counts them (`cut_episodes`, with `cut_rule`).
+
+With `record_env`, the result's `route` is that env's episode as the world played it (the
+pictures draw it; nothing re-simulates it). One entry per tick, the state the tick starts from
+(`World.snapshot`: `steps`, `cell`, `heading`, the world's `sensors` and `prev_sensors`, `movers`
+cells and `mover_dir`) and what the policy did (`action`, `guided`, `on_path`, `branch`: one of
+`BRANCHES`); then one end entry: the pose the episode ended in before the world's auto-reset
+(the world's `next_obs`: cell, heading, readings; the movers one tick on), its `steps`, `end`
+(the outcome code) and, for a collision, `collision_at`, the cell the last move went for.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
+from hybridq.learning.rewards import Rewards
+from hybridq.maps.scenario import Scenario, advance_mover
+from hybridq.planning import optimal_steps, optimal_steps_batch
+from hybridq.world.batched import StepResult, World
+from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
+
+# State features that depend on the world state only (not on time): with these, a state seen
+# again under the greedy policy means a loop. A feature not listed here turns the cut off.
+LOOP_SAFE_FEATURES = frozenset(
+    ("position", "heading", "sensors", "prev_sensors", "goal_direction", "progress",
+     "path_heading", "lane_ahead", "lane_here", "mover_ahead", "guide_move")
+)  # fmt: skip
+CUT_RULE = (
+    "an episode back in a world state it was in (cell, heading, readings, previous readings, "
+    "movers) under the deterministic greedy policy loops until max_steps: stopped there and "
+    "completed from the loop (timeout, max_steps steps, the loop's rewards)"
+)
+CUT_RING = 4096  # longest loop that can be cut (ticks of rewards kept per env)
+# Which branch of the policy chose a tick's action (a route entry's `branch`)
+BRANCHES = ("astar", "free_space", "region", "q_table")
+
+
+class LoopCut:
+    """Brent's cycle detection on every env's world state, one compare per tick.
+
+    Per env: the state saved at the last power of two (`saved`), the ticks since (`lam`) and
+    the last `ring` rewards. A state equal to the saved one closes a loop of `lam` ticks.
+    """
+
+    def __init__(self, world: World, n: int) -> None:
+        self.world = world
+        self.ring = max(64, min(CUT_RING, (1 << 24) // max(n, 1)))
+        self.rewards = np.zeros((n, self.ring), dtype=np.float32)
+        self.saved = self._key()
+        self.power = torch.ones(n, dtype=torch.int64)
+        self.lam = torch.zeros(n, dtype=torch.int64)
+        self.loops: dict[int, tuple[int, int, np.ndarray]] = {}  # env -> (tick, length, rewards)
+
+    def _key(self) -> torch.Tensor:
+        st = self.world.state
+        return torch.cat(
+            [
+                st.cell[:, None], st.heading[:, None], st.sensors, st.prev_sensors,
+                st.mover_along, st.mover_dir,
+            ],
+            dim=1,
+        )  # fmt: skip
+
+    def tick(self, t: int, reward: torch.Tensor, running: torch.Tensor) -> torch.Tensor:
+        """After tick `t` (0-based) with its rewards; `running`: envs whose episode goes on.
+        Returns the envs whose loop closed now (recorded in `loops`)."""
+        self.rewards[:, t % self.ring] = reward.numpy()
+        key = self._key()
+        self.lam += 1
+        closed = running & (key == self.saved).all(1) & (self.lam <= self.ring)
+        move = running & ~closed & (self.lam == self.power)
+        if bool(move.any()):
+            self.saved[move] = key[move]
+            self.power[move] *= 2
+            self.lam[move] = 0
+        for b in closed.nonzero().squeeze(1).tolist():
+            lam = int(self.lam[b])
+            ticks = [(t - lam + 1 + k) % self.ring for k in range(lam)]
+            self.loops[b] = (t, lam, self.rewards[b, ticks].copy())
+        return closed
+
+    def fill_returns(self, returns: torch.Tensor, max_steps: torch.Tensor) -> None:
+        """Add each cut episode's remaining rewards (ticks t+1 .. max_steps-1) in tick order, in
+        float32, as the uncut loop would have."""
+        if not self.loops:
+            return
+        envs = list(self.loops)
+        ret = returns.numpy()
+        acc = ret[envs].copy()
+        left = np.array([int(max_steps[b]) - 1 - self.loops[b][0] for b in envs])
+        lam = np.array([self.loops[b][1] for b in envs])
+        cyc = np.zeros((len(envs), int(lam.max())), dtype=np.float32)
+        for j, b in enumerate(envs):
+            cyc[j, : lam[j]] = self.loops[b][2]
+        rows = np.arange(len(envs))
+        for u in range(int(left.max(initial=0))):  # one float32 addition per env and tick
+            acc = np.where(u < left, acc + cyc[rows, u % lam], acc)
+        ret[envs] = acc
+
+
+def loop_cut_applies(agent: Agent) -> bool:
+    """The greedy policy is a function of the world state: a known agent type (a subclass may
+    keep its own state) and only time-free state features."""
+    return type(agent) in (Agent, HybridAgent, RegionsAgent) and all(
+        str(f) in LOOP_SAFE_FEATURES for f in agent.encoder.features
+    )
+
+
+def branch_of(agent_name: str, guided: bool, on_path: bool) -> str:
+    """Which branch chose a tick's action (one of `BRANCHES`): the Q-table unless guided; a
+    guided tick is the regions agent's region action, else the A* guidance on the path or the
+    free-space rule off it."""
+    if not guided:
+        return "q_table"
+    if agent_name == RegionsAgent.name:
+        return "region"
+    return "astar" if on_path else "free_space"
+
+
+class RouteRecorder:
+    """The route of one env's first episode (the module docstring gives the entries)."""
+
+    def __init__(self, world: World, scenarios: list[Scenario], agent_name: str, env: int):
+        self.world, self.scenarios, self.agent_name, self.env = world, scenarios, agent_name, env
+        self.route: list[dict] = []
+        self._target = torch.zeros(1, dtype=torch.int64)  # frame cell the last tick's move went for
+
+    def tick(self, cell: torch.Tensor, actions: torch.Tensor, guided: torch.Tensor) -> None:
+        """Before the step: the state the tick starts from and the policy's choice."""
+        world, b = self.world, self.env
+        entry = world.snapshot(b)
+        entry["action"] = int(actions[b])
+        entry["guided"] = bool(guided[b])
+        entry["on_path"] = bool(world.on_path[world.frame_offset[b] + cell[b]])
+        entry["branch"] = branch_of(self.agent_name, entry["guided"], entry["on_path"])
+        self.route.append(entry)
+        # the cell the move goes for (the world's move table): where a collision happened
+        ha = entry["heading"] * world.num_actions + entry["action"]
+        self._target = cell[b : b + 1] + world.move_offset[ha]
+
+    def end(self, res: StepResult) -> None:
+        """After the step that ended the episode: its last pose, before the auto-reset."""
+        world, b, last = self.world, self.env, self.route[-1]
+        obs = res.next_obs
+        r, c = world.row_col(obs.cell[b : b + 1])
+        scen = self.scenarios[int(world.scenario_of_env[b])]
+        # The world has already reset the movers: the pose's movers are the last tick's, one
+        # tick on by the mover rule (SPEC 2)
+        movers, dirs = [], []
+        for mv, (mr, mc), d in zip(scen.movers, last["movers"], last["mover_dir"], strict=True):
+            along, d = advance_mover(mc if mv.axis == "h" else mr, int(d), mv.lo, mv.hi)
+            movers.append(mv.cell(along))
+            dirs.append(d)
+        entry = {
+            "cell": (int(r), int(c)),
+            "heading": int(obs.heading[b]),
+            "sensors": tuple(int(v) for v in obs.sensors[b]),
+            "prev_sensors": tuple(int(v) for v in obs.prev_sensors[b]),
+            "steps": int(res.episode_steps[b]),
+            "movers": movers,
+            "mover_dir": dirs,
+            "end": int(res.outcome[b]),
+        }
+        if entry["end"] == COLLISION:  # the robot stayed where it was
+            hr, hc = world.row_col(self._target)
+            entry["collision_at"] = (int(hr), int(hc))
+        self.route.append(entry)
+
+    def loop_to(self, t: int, lam: int, max_steps: int) -> None:
+        """The route of an episode cut after tick `t` in a loop of `lam` ticks, as running it
+        on to `max_steps` records it: the loop's entries again, then the final pose (a
+        timeout: the state the loop is in at `max_steps`)."""
+        route = self.route
+        for k in range(t + 1, max_steps):
+            route.append({**route[k - lam], "steps": k})
+        last = route[max_steps - lam]
+        tick_only = ("action", "guided", "on_path", "branch")
+        final = {k: v for k, v in last.items() if k not in tick_only}
+        route.append({**final, "steps": max_steps, "end": TIMEOUT})
+
+
+def run_greedy(
+    world: World,
+    agent: Agent,
+    rewards: Rewards,
+    scenarios: list[Scenario],
+    *,
+    seed: int,
+    record_env: int | None = None,
+    cut_loops: bool = True,
+) -> dict:
+    """Run one greedy episode in each of the world's envs from a fresh `world.reset()`; returns
+    the metrics (rates, steps, returns, optimal steps per episode, cut episodes; per scenario
+    with more than one).
+
+    `seed` seeds the policy's generator. `record_env`: the result also holds that env's `route`
+    (the module docstring). `cut_loops`: stop the episodes that loop (same results).
+    """
+    n = world.num_envs
+    obs = world.reset()
+    along0, dir0 = world.state.mover_along.clone(), world.state.mover_dir.clone()
+    generator = torch.Generator().manual_seed(seed)
+
+    finished = torch.zeros(n, dtype=torch.bool)
+    steps = torch.zeros(n, dtype=torch.int64)
+    outcome = torch.zeros(n, dtype=torch.int64)
+    returns = torch.zeros(n)
+    hit = torch.zeros(n, dtype=torch.bool)  # any collision, also where collisions do not end it
+    recorder = None
+    if record_env is not None:
+        recorder = RouteRecorder(world, scenarios, agent.name, record_env)
+    cut = LoopCut(world, n) if cut_loops and loop_cut_applies(agent) else None
+    cut_envs = torch.zeros(n, dtype=torch.bool)
+    t = 0
+    while not bool(finished.all()):
+        states = agent.encode(obs)
+        decision = agent.act(obs, states, 0.0, generator)
+        if recorder is not None and not bool(finished[record_env]):
+            recorder.tick(obs.cell, decision.actions, decision.guided)
+        res = world.step(decision.actions)
+        r = rewards(
+            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
+            world.frame_offset + obs.cell, world.frame_offset + res.next_obs.cell,
+        )  # fmt: skip
+        returns += torch.where(finished, 0.0, r)
+        hit |= res.collided & ~finished
+        newly = res.done & ~finished
+        steps = torch.where(newly, res.episode_steps, steps)
+        outcome = torch.where(newly, res.outcome, outcome)
+        finished |= res.done
+        obs = res.obs
+        if recorder is not None and bool(newly[record_env]):
+            recorder.end(res)
+        if cut is not None:
+            closed = cut.tick(t, r, ~finished)
+            if bool(closed.any()):
+                steps = torch.where(closed, world.env_max_steps, steps)
+                outcome = torch.where(closed, TIMEOUT, outcome)
+                finished |= closed
+                cut_envs |= closed
+                if recorder is not None and bool(closed[record_env]):
+                    _, lam, _ = cut.loops[record_env]
+                    recorder.loop_to(t, lam, int(world.env_max_steps[record_env]))
+        t += 1
+    if cut is not None:
+        cut.fill_returns(returns, world.env_max_steps)
+
+    optimal = _optimal_steps(world, scenarios, along0, dir0)
+    success = (outcome == SUCCESS).numpy()
+    collided = ((outcome == COLLISION) | hit).numpy()
+    st = steps.numpy()
+    # steps, optimal steps and their ratio over the same episodes: the successful ones
+    ok = success & (optimal > 0)
+    result = {
+        "success_rate": float(success.mean()),
+        # episodes with a collision: the ones it ended, or (collision_ends_episode false) any hit
+        "collision_rate": float(collided.mean()),
+        "timeout_rate": float((outcome == TIMEOUT).float().mean()),
+        "mean_steps": float(st[ok].mean()) if ok.any() else None,
+        "mean_return": float(returns.mean()),
+        "optimal_steps": float(optimal[ok].mean()) if ok.any() else None,
+        "optimal_steps_all": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
+        "optimal_steps_per_episode": optimal.tolist(),
+        "steps_per_episode": st.tolist(),
+        "outcome_per_episode": [OUTCOME_NAMES[o] for o in outcome.tolist()],
+        "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
+        "cut_episodes": int(cut_envs.sum()),
+        "cut_rule": CUT_RULE if cut is not None else "off",
+    }
+    if len(scenarios) > 1:
+        scen = world.scenario_of_env.numpy()
+        result["per_scenario"] = [
+            {
+                "scenario": s.name,
+                "episodes": int((scen == i).sum()),
+                # None for a world no evaluation episode ran on (more worlds than episodes)
+                "success_rate": float(success[scen == i].mean()) if (scen == i).any() else None,
+                "collision_rate": float(collided[scen == i].mean()) if (scen == i).any() else None,
+            }
+            for i, s in enumerate(scenarios)
+        ]
+    if recorder is not None:
+        result["route"] = recorder.route
+    return result
+
+
+def _optimal_steps(
+    world: World, scenarios: list[Scenario], along0: torch.Tensor, dir0: torch.Tensor
+) -> np.ndarray:
+    """Per env, the fewest steps from its start with its movers' first phases (-1: none)."""
+    optimal = np.full(world.num_envs, -1, dtype=np.int64)
+    for i, scen in enumerate(scenarios):
+        envs = (world.scenario_of_env == i).nonzero().squeeze(1)
+        if scen.movers:
+            m = len(scen.movers)
+            optimal[envs.numpy()] = np.asarray(
+                optimal_steps_batch(
+                    scen,
+                    along0[envs, :m].numpy(),
+                    dir0[envs, :m].numpy(),
+                    max_steps=int(world.max_steps[i]),
+                )
+            )
+        else:
+            best = optimal_steps(scen)
+            optimal[envs.numpy()] = -1 if best is None else best
+    return optimal
