@@ -26,9 +26,8 @@ The vector env follows Gymnasium 1.x `AutoresetMode.SAME_STEP`: an env that fini
 the same `step`, whose observation is then the new episode's first one; the last observation of
 the finished episode is `info["final_obs"][i]` (and `info["final_info"]` holds its `outcome`,
 `outcome_name` and `episode_steps`), with the masks `info["_final_obs"]`, `info["_final_info"]`.
-`reset(seed=s)` seeds the world's generator (movers' random phases); `render()` draws env 0 as an
-RGB array with the drawing code of the run pictures (`hybridq.records.plots`,
-`hybridq.records.animation`).
+`reset(seed=s)` seeds the world's generator (movers' random phases); `render()` draws env 0's
+`World.snapshot` as an RGB array with the GIF's drawing (`hybridq.records.animation.SceneView`).
 """
 
 from __future__ import annotations
@@ -239,67 +238,36 @@ class HybridQEnv(gymnasium.Env):
 
 
 class _Renderer:
-    """A matplotlib figure of one scenario, redrawn per frame (robot, rays, movers)."""
+    """The GIF's `SceneView` of one scenario, showing an env's `World.snapshot` per frame."""
 
     def __init__(self, vec: HybridQVectorEnv) -> None:
         self.vec = vec
         self.scenario_index: int | None = None
 
     def _setup(self, scenario_index: int) -> None:
-        from matplotlib.patches import Polygon, Rectangle
+        from hybridq.records.animation import GIF_DPI, SceneView
 
-        from hybridq.records.animation import GIF_DPI, gif_figsize
-        from hybridq.records.plots import MOVER_COLOUR, draw_map, new_figure
-
-        scenario = self.vec.scenarios[scenario_index]
-        field = self.vec.world.fields[scenario_index]
-        self.fig = new_figure(gif_figsize(scenario))
-        self.fig.set_dpi(GIF_DPI)
-        ax = self.fig.add_subplot()
-        draw_map(ax, scenario, field.path)
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_xlabel("")
-        ax.set_ylabel("")
-        self.robot = Polygon(np.zeros((3, 2)), closed=True, facecolor="tab:red", edgecolor="k",
-                             zorder=8)  # fmt: skip
-        ax.add_patch(self.robot)
-        self.movers = [
-            Rectangle((0, 0), 0.8, 0.8, facecolor=MOVER_COLOUR, edgecolor="k", zorder=7)
-            for _ in scenario.movers
-        ]
-        for m in self.movers:
-            ax.add_patch(m)
-        self.rays = [ax.plot([], [], linewidth=2.2, zorder=9)[0] for _ in range(3)]
-        self.title = ax.set_title(" ", fontsize=9, family="monospace")
-        self.fig.tight_layout()
+        self.view = SceneView(
+            self.vec.scenarios[scenario_index], self.vec.world.fields[scenario_index].path
+        )
+        self.view.fig.set_dpi(GIF_DPI)
+        self.view.fig.tight_layout()
         self.scenario_index = scenario_index
 
     def draw(self, env: int) -> np.ndarray:
-        from hybridq.records.animation import READING_COLOURS, ray_segment, robot_polygon
-
-        world = self.vec.world
-        scenario_index = int(world.scenario_of_env[env])
+        scenario_index = int(self.vec.world.scenario_of_env[env])
         if scenario_index != self.scenario_index:
             self.close()
             self._setup(scenario_index)
-        snap = world.snapshot(env)
-        cell, heading = tuple(snap["cell"]), int(snap["heading"])
-        self.robot.set_xy(robot_polygon(cell, heading))
-        for patch, (mr, mc) in zip(self.movers, snap["movers"], strict=True):
-            patch.set_xy((mc - 0.4, mr - 0.4))
-        scenario = self.vec.scenarios[scenario_index]
-        for k, reading in enumerate(int(v) for v in snap["sensors"]):
-            xs, ys, _ = ray_segment(cell, heading, k, reading, scenario.shape)
-            self.rays[k].set_data(xs, ys)
-            self.rays[k].set_color(READING_COLOURS[reading])
-        self.title.set_text(f"step {int(snap['steps'])}")
-        self.fig.canvas.draw()
-        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+        snap = self.vec.world.snapshot(env)
+        self.view.show(snap, f"step {int(snap['steps'])}")
+        fig = self.view.fig
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
     def close(self) -> None:
         if self.scenario_index is not None:
-            self.fig.clear()
+            self.view.fig.clear()
             self.scenario_index = None
 
 

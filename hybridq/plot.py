@@ -1,6 +1,47 @@
-"""`python -m hybridq.plot`: see `hybridq.records.plots`."""
+"""`python -m hybridq.plot RUN_DIR`: a run's pictures in `RUN_DIR/plots/` (`hybridq.records.plots`).
 
-from hybridq.records.plots import main
+The route picture draws the run's `route.json`; a run without one, or with one recorded before
+routes held every tick's state (older runs), gets its route recorded again by the run's
+evaluation (`hybridq.evaluate.evaluation_route`: the same greedy episode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hybridq.evaluate import evaluation_route
+from hybridq.records.plots import RouteRecordError, RunRecordsError, write_run_plots
+from hybridq.records.run_files import CheckpointError
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m hybridq.plot",
+        description=(
+            "Write a run's pictures into RUN_DIR/plots/: reward, steps, Q-change, epsilon and "
+            "outcome shares per episode (raw, faint, with a moving average of "
+            "min(200, episodes // 10) episodes), and route.png (map, A* path, mover patrols, "
+            "the greedy route coloured by the branch that chose each action)."
+        ),
+    )
+    parser.add_argument("run_dir", type=Path, help="a hybridq.train run folder")
+    args = parser.parse_args(argv)
+    try:
+        try:
+            paths = write_run_plots(args.run_dir)
+        except RouteRecordError as exc:
+            print(f"note: {exc}; recording the route again with the run's evaluation",
+                  file=sys.stderr)  # fmt: skip
+            paths = write_run_plots(args.run_dir, route=evaluation_route(args.run_dir))
+    except (RunRecordsError, CheckpointError, ValueError, KeyError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -6,7 +6,6 @@ import pytest
 
 from hybridq.maps.scenario import load_scenario
 from hybridq.records import animation as animate
-from hybridq.records.plots import read_sensors
 
 COLOUR_NAMES = {"0.55": "grey", "gold": "yellow", "darkorange": "orange", "red": "red"}
 
@@ -25,8 +24,7 @@ def test_rays_stay_on_the_grid(cell, heading):
     if not scenario.is_free(cell):
         pytest.skip("an obstacle cell")
     h, w = scenario.shape
-    readings = read_sensors(scenario, cell, heading, [])
-    for k, reading in enumerate(readings):
+    for k, reading in [(k, r) for k in range(3) for r in range(4)]:  # every sensor, any reading
         xs, ys, hit = animate.ray_segment(cell, heading, k, reading, scenario.shape)
         for x, y in zip(xs, ys, strict=True):
             assert -0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5, (k, reading, xs, ys)

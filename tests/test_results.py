@@ -16,11 +16,16 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from hybridq.config.schema import compose_config
-from hybridq.records import animation as animate
+from hybridq import animate as animate_cli
 from hybridq import compare
+from hybridq import plot as plot_cli
+from hybridq.config.schema import compose_config
+from hybridq.learning.greedy import BRANCHES, branch_of
+from hybridq.maps.scenario import SENSOR_DIRECTIONS
+from hybridq.records import animation as animate
 from hybridq.records import plots as plot
 from hybridq.train import train
+from hybridq.world.batched import SENSOR_RANGE
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "reproduce_report.ipynb"
@@ -62,20 +67,34 @@ def test_run_plots_written_with_expected_size(runs, name):
         assert im.size == (round(w * plot.DPI), round(h * plot.DPI))
 
 
-def test_route_frames_rebuild_the_episode(runs):
+def _sensed(scenario, cell, movers, direction, distance) -> bool:
+    """Whether a ray sees something at `distance` along `direction`: the edge, an obstacle or a
+    mover (what the drawn ray must stop at)."""
+    rc = (cell[0] + distance * direction[0], cell[1] + distance * direction[1])
+    return not scenario.is_free(rc) or rc in movers
+
+
+def test_route_frames_are_the_recorded_episode(runs):
     run_dir = runs["dynamic5x16_hybrid"]
     cfg = plot.run_config(run_dir)
     scenario, path = plot.run_scenario(cfg)
     assert path[0] == scenario.start and path[-1] == scenario.goal
-    route = json.loads((run_dir / "route.json").read_text())
-    frames = plot.route_frames(route, scenario, cfg)
+    route = plot.read_route(run_dir / "route.json")
+    frames = plot.route_frames(route)
     assert len(frames) == len(route)  # the ticks, then the end pose instead of the reset pose
-    for entry, frame in zip(route[:-1], frames[:-1], strict=True):
-        # our ray geometry reproduces the world's readings
-        assert plot.read_sensors(scenario, frame["cell"], frame["heading"], frame["movers"]) == (
-            tuple(entry["sensors"])
-        )
-        assert frame["branch"] in plot.BRANCH_STYLE
+    for entry, frame in zip(route, frames, strict=True):
+        assert frame["sensors"] == tuple(entry["sensors"])  # the world's readings, as recorded
+        assert frame["step"] == entry["steps"]
+        # the drawn rays stop where the world's readings say something blocks them
+        for k, reading in enumerate(frame["sensors"]):
+            direction = SENSOR_DIRECTIONS[frame["heading"]][k]
+            ends = SENSOR_RANGE + 1 - reading if reading else SENSOR_RANGE + 1
+            movers = set(frame["movers"])
+            assert not any(_sensed(scenario, frame["cell"], movers, direction, d)
+                           for d in range(1, ends))  # fmt: skip
+            if reading:
+                assert _sensed(scenario, frame["cell"], movers, direction, ends)
+    assert all(f["branch"] in plot.BRANCH_STYLE for f in frames[:-1])
     end = frames[-1]
     assert end["end"] in ("success", "collision", "timeout")
     if end["end"] == "success":
@@ -84,11 +103,52 @@ def test_route_frames_rebuild_the_episode(runs):
         assert abs(prev["cell"][0] - cur["cell"][0]) + abs(prev["cell"][1] - cur["cell"][1]) <= 1
 
 
+def test_a_collision_is_recorded_where_the_move_went():
+    """q with an untrained (zero) table on static8 walks forward into the wall ahead."""
+    from hybridq.config.build import build
+    from hybridq.evaluate import evaluate
+
+    cfg = compose_config(["env=static8", "agent=q"])
+    parts = build(cfg, num_envs=1)
+    route = evaluate(cfg, parts.table, episodes=1, record_env=0)["route"]
+    end = plot.route_frames(route)[-1]
+    assert end["end"] == "collision"
+    (r0, c0), (r1, c1) = end["cell"], end["collision_at"]
+    assert abs(r0 - r1) + abs(c0 - c1) == 1 and not parts.scenarios[0].is_free((r1, c1))
+
+
 def test_branch_of():
-    assert plot.branch_of({"guided": False, "on_path": True}, "hybrid") == "q_table"
-    assert plot.branch_of({"guided": True, "on_path": True}, "hybrid") == "astar"
-    assert plot.branch_of({"guided": True, "on_path": False}, "hybrid") == "free_space"
-    assert plot.branch_of({"guided": True, "on_path": False}, "regions") == "region"
+    assert branch_of("hybrid", guided=False, on_path=True) == "q_table"
+    assert branch_of("hybrid", guided=True, on_path=True) == "astar"
+    assert branch_of("hybrid", guided=True, on_path=False) == "free_space"
+    assert branch_of("regions", guided=True, on_path=False) == "region"
+    assert tuple(plot.BRANCH_STYLE) == BRANCHES
+
+
+def _older_route(run_dir: Path, tmp_path: Path) -> Path:
+    """A copy of the run whose route.json is as older runs wrote it (no `branch`)."""
+    import shutil
+
+    old = tmp_path / "older"
+    shutil.copytree(run_dir, old, ignore=shutil.ignore_patterns("plots", "tb"))
+    route = json.loads((old / "route.json").read_text())
+    (old / "route.json").write_text(json.dumps([{k: v for k, v in e.items() if k != "branch"}
+                                                for e in route]))  # fmt: skip
+    return old
+
+
+def test_an_older_route_is_refused_by_the_library_and_recorded_again_by_the_commands(
+    runs, tmp_path, capsys
+):
+    old = _older_route(runs["static8_q"], tmp_path)
+    with pytest.raises(plot.RouteRecordError) as exc:
+        plot.write_run_plots(old)
+    assert str(old / "route.json") in str(exc.value) and "\n" not in str(exc.value)
+    assert not (old / "plots").exists()  # refused before drawing anything
+    assert plot_cli.main([str(old)]) == 0
+    assert "note: " in capsys.readouterr().err and (old / "plots" / "route.png").is_file()
+    assert animate_cli.main([str(old), "--out", str(tmp_path / "o.gif"), "--max-frames", "5"]) == 0
+    assert (tmp_path / "o.gif").is_file()
 
 
 def test_moving_average():
@@ -101,13 +161,13 @@ def test_moving_average():
 
 def test_plot_cli(runs, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        plot.main(["--help"])
+        plot_cli.main(["--help"])
     assert exc.value.code == 0
     capsys.readouterr()
-    assert plot.main([str(tmp_path)]) == 2
+    assert plot_cli.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
-    assert plot.main([str(tmp_path / "missing")]) == 2
+    assert plot_cli.main([str(tmp_path / "missing")]) == 2
     assert capsys.readouterr().err.startswith("error: ")
 
 
@@ -124,14 +184,14 @@ def test_gif_has_frames(runs, tmp_path):
 
 def test_animate_cli_fresh_episode(runs, tmp_path, capsys):
     out = tmp_path / "fresh.gif"
-    rc = animate.main(
+    rc = animate_cli.main(
         [str(runs["static8_q"]), "--out", str(out), "--episodes-seed", "7", "--max-frames", "20"]
     )
     assert rc == 0 and out.is_file()
     with Image.open(out) as im:
         assert im.n_frames > 1
     capsys.readouterr()
-    assert animate.main([str(tmp_path)]) == 2
+    assert animate_cli.main([str(tmp_path)]) == 2
     assert capsys.readouterr().err.startswith("error: ")
 
 

@@ -25,6 +25,15 @@ MAX_SIDE = 2048
 
 # Headings (SPEC 3): 0 east, 1 north, 2 west, 3 south; (d_row, d_col) per heading.
 HEADING_DELTAS: tuple[tuple[int, int], ...] = ((0, 1), (-1, 0), (0, -1), (1, 0))
+# The three proximity sensors' directions (SPEC 3) per heading: forward, forward-left (the
+# heading plus the one to its left), forward-right; each looks 1..3 steps that way.
+SENSOR_DIRECTIONS: tuple[tuple[tuple[int, int], ...], ...] = tuple(
+    tuple(
+        (f[0] + s[0], f[1] + s[1])
+        for s in ((0, 0), HEADING_DELTAS[(h + 1) % 4], HEADING_DELTAS[(h + 3) % 4])
+    )
+    for h, f in enumerate(HEADING_DELTAS)
+)
 MOVER_AXES = ("h", "v")  # h: a mover changes column | v: changes row
 MOVER_DIRECTIONS = (1, -1)  # a mover's initial step along its axis
 MoverAxis = StrEnum("MoverAxis", {a: a for a in MOVER_AXES})  # typed config key

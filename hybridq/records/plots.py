@@ -1,4 +1,5 @@
-"""Pictures of a finished run: `python -m hybridq.plot RUN_DIR` writes PNGs into `RUN_DIR/plots/`.
+"""Pictures of a finished run (`write_run_plots`; the command is `python -m hybridq.plot RUN_DIR`):
+PNGs in `RUN_DIR/plots/`.
 
 From the run's own files (`episodes.csv`, `curves.csv`, `route.json`, the config in `q_table.pt`):
 
@@ -8,7 +9,9 @@ From the run's own files (`episodes.csv`, `curves.csv`, `route.json`, the config
 - `epsilon.png`   the exploration rate over episodes (`train/epsilon`);
 - `outcomes.png`  shares of success / collision / timeout over episodes (stacked, moving window);
 - `route.png`     the map, the A* path, the movers' patrol segments and the greedy evaluation route
-                  of `route.json`, each move coloured by the branch that chose it.
+                  of `route.json`, each move coloured by the branch that chose it. The route is
+                  drawn as the evaluation recorded it (`hybridq.learning.greedy`: each tick's
+                  state and branch, the end pose): nothing here simulates or senses.
 
 Per-episode series are drawn raw (faint) with a trailing moving average on top. Its window is
 `ma_window(n) = min(200, max(1, n // 10))` episodes for a run of `n` episodes (200 for the
@@ -23,9 +26,7 @@ Every figure is drawn on a matplotlib `Figure` with the Agg canvas (no pyplot st
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,7 +38,8 @@ from matplotlib.lines import Line2D
 from omegaconf import DictConfig, OmegaConf
 
 from hybridq.config.build import build
-from hybridq.maps.scenario import HEADING_DELTAS, Scenario, advance_mover
+from hybridq.learning.greedy import BRANCHES
+from hybridq.maps.scenario import Scenario
 from hybridq.records.run_files import (
     CHECKPOINT,
     CURVES_CSV,
@@ -48,8 +50,7 @@ from hybridq.records.run_files import (
     read_curves,
     read_episodes,
 )
-from hybridq.world.batched import SENSOR_RANGE, action_tables
-from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS
+from hybridq.world.outcomes import OUTCOME_NAMES
 
 PLOTS_DIR = "plots"
 FIGSIZE = (8.0, 4.5)  # inches
@@ -60,13 +61,19 @@ CURVE_MAX_WINDOW = 10
 RAW_ALPHA = 0.25
 LEGEND_INCHES = 0.9  # room below the map in route.png for the legend
 
-# Which branch of the policy chose an action (route.json `guided` / `on_path`, the agent's name).
-BRANCH_STYLE = {
-    "astar": ("tab:blue", "A* guidance (on the path)"),
-    "free_space": ("tab:orange", "free-space rule (off the path)"),
-    "region": ("tab:cyan", "region action"),
-    "q_table": ("tab:red", "Q-table (greedy)"),
-}
+# Colour and legend of each branch of the policy (a route entry's `branch`), in BRANCHES' order
+BRANCH_STYLE = dict(
+    zip(
+        BRANCHES,
+        (
+            ("tab:blue", "A* guidance (on the path)"),
+            ("tab:orange", "free-space rule (off the path)"),
+            ("tab:cyan", "region action"),
+            ("tab:red", "Q-table (greedy)"),
+        ),
+        strict=True,
+    )
+)
 OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "timeout": "0.6"}
 MOVER_COLOUR = "tab:purple"
 PATH_COLOUR = "tab:blue"
@@ -74,6 +81,16 @@ PATH_COLOUR = "tab:blue"
 
 class RunRecordsError(RuntimeError):
     """A folder that is not a hybridq run folder, or misses the records a picture needs."""
+
+
+class RouteRecordError(RunRecordsError):
+    """A run without a usable `route.json`: none, unreadable, or recorded before routes held
+    every tick's state and branch and the end pose (older runs)."""
+
+
+# The fields a picture reads from a route's tick entries and from its end entry
+TICK_FIELDS = ("steps", "cell", "heading", "sensors", "movers", "action", "branch")
+END_FIELDS = ("steps", "cell", "heading", "sensors", "movers", "end")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -88,7 +105,6 @@ class Run:
     config: DictConfig | None
     episodes: dict[str, list]
     curves: dict[str, list]
-    route: list[dict] | None
 
 
 def load_run(run_dir: Path) -> Run:
@@ -108,9 +124,39 @@ def load_run(run_dir: Path) -> Run:
     config = None
     if (run_dir / CHECKPOINT).is_file():
         config = OmegaConf.create(load_checkpoint(run_dir)["config"])
-    route_path = run_dir / ROUTE_JSON
-    route = json.loads(route_path.read_text()) if route_path.is_file() else None
-    return Run(run_dir, config, episodes, read_curves(cv_path), route)
+    return Run(run_dir, config, episodes, read_curves(cv_path))
+
+
+def read_route(path: Path) -> list[dict]:
+    """The entries of a `route.json`; raises `RouteRecordError` (one line, naming the file)
+    for a missing or unreadable file or one without the recorded states."""
+    path = Path(path)
+    if not path.is_file():
+        raise RouteRecordError(f"{path}: no such file (the route of the run's evaluation)")
+    try:
+        route = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise RouteRecordError(f"{path}: unreadable ({' '.join(str(exc).split())})") from None
+    problem = route_problem(route)
+    if problem is not None:
+        raise RouteRecordError(f"{path}: {problem}")
+    return route
+
+
+def route_problem(route) -> str | None:
+    """Why `route` cannot be drawn as recorded (None if it can): tick entries, then one end
+    entry, each with the fields the pictures read (`TICK_FIELDS`, `END_FIELDS`)."""
+    if not isinstance(route, list) or not route or not all(isinstance(e, dict) for e in route):
+        return "not a list of route entries"
+    for k, entry in enumerate(route):
+        is_end = k == len(route) - 1
+        missing = [f for f in (END_FIELDS if is_end else TICK_FIELDS) if f not in entry]
+        if missing:
+            return (
+                f"entry {k} has no {', '.join(missing)} (recorded before routes held each "
+                "tick's state and branch and the end pose)"
+            )
+    return None
 
 
 def run_config(run_dir: Path) -> DictConfig:
@@ -154,112 +200,31 @@ def moving_average(values, window: int) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# Route: the greedy episode, tick by tick, with the final pose the world's auto-reset hides
+# Route: the greedy episode as evaluation recorded it, tick by tick, then the pose it ended in
 
 
-def branch_of(entry: dict, agent_name: str) -> str:
-    """Which branch chose the entry's action: astar | free_space | region | q_table."""
-    if not entry.get("guided"):
-        return "q_table"
-    if agent_name == "regions":
-        return "region"
-    return "astar" if entry.get("on_path") else "free_space"
-
-
-def sensor_rays(
-    cell: tuple[int, int], heading: int
-) -> list[list[tuple[int, int]]]:  # forward, forward-left, forward-right
-    """The cells each of the three sensors looks at, nearest first (SPEC 3; range 3)."""
-    fwd = HEADING_DELTAS[heading]
-    left, right = HEADING_DELTAS[(heading + 1) % 4], HEADING_DELTAS[(heading + 3) % 4]
-    dirs = (fwd, (fwd[0] + left[0], fwd[1] + left[1]), (fwd[0] + right[0], fwd[1] + right[1]))
-    r, c = cell
-    return [[(r + d * dr, c + d * dc) for d in range(1, SENSOR_RANGE + 1)] for dr, dc in dirs]
-
-
-def read_sensors(
-    scenario: Scenario, cell: tuple[int, int], heading: int, movers
-) -> tuple[int, int, int]:
-    """Readings 4 - d of the first blocked cell (edge, obstacle, mover) per ray, else 0."""
-    occupied = {tuple(m) for m in movers}
-    out = []
-    for ray in sensor_rays(cell, heading):
-        reading = 0
-        for d, rc in enumerate(ray, start=1):
-            if not scenario.is_free(rc) or rc in occupied:
-                reading = SENSOR_RANGE + 1 - d
-                break
-        out.append(reading)
-    return tuple(out)
-
-
-def route_frames(route: list[dict], scenario: Scenario, cfg: DictConfig) -> list[dict]:
-    """The route's ticks plus the pose the episode ended in.
-
-    `route.json`'s last entry (`end`) holds the final pose and the outcome; only the outcome is
-    read here, and the final pose is rebuilt from the last tick's action: the robot on its
-    candidate cell (the goal on success), or on its cell with `collision_at` the cell it hit;
-    the movers advanced one tick. Every returned frame has cell, heading, sensors, movers
-    (lists of [row, col]) and `step`; the tick frames also `action` and `branch`, the last `end`
-    (an outcome name).
-    """
-    ticks = [e for e in route if "end" not in e]
-    end = next((e["end"] for e in route if "end" in e), None)
-    name = cfg.agent.name
+def route_frames(route: list[dict]) -> list[dict]:
+    """The frames of a recorded route (`route_problem` is None): per tick entry its cell,
+    heading, sensors, movers (tuples), `step`, `action` and `branch`; the end entry's pose with
+    `end` (an outcome name) and, for a collision, `collision_at`."""
     frames = []
-    for k, e in enumerate(ticks):
-        frames.append(
-            {
-                "cell": tuple(e["cell"]),
-                "heading": int(e["heading"]),
-                "sensors": tuple(e["sensors"]),
-                "movers": [tuple(m) for m in e["movers"]],
-                "step": k,
-                "action": int(e["action"]),
-                "branch": branch_of(e, name),
-            }
-        )
-    if not ticks:
-        return frames
-    last = ticks[-1]
-    new_heading, move = action_tables(cfg.agent.actions, cfg.agent.turn_moves)
-    h, a = int(last["heading"]), int(last["action"])
-    cell = tuple(last["cell"])
-    if move[h, a] >= 0:
-        dr, dc = HEADING_DELTAS[move[h, a]]
-        candidate = (cell[0] + dr, cell[1] + dc)
-    else:
-        candidate = cell
-    movers = []
-    for mv, (mr, mc), d in zip(scenario.movers, last["movers"], last["mover_dir"], strict=True):
-        along = mc if mv.axis == "h" else mr
-        along, _ = advance_mover(along, int(d), mv.lo, mv.hi)
-        movers.append(mv.cell(along))
-    final = {
-        "heading": int(new_heading[h, a]),
-        "movers": movers,
-        "step": len(ticks),
-        "end": OUTCOME_NAMES[end] if end is not None else "running",
-    }
-    if end == COLLISION:
-        final["cell"] = cell
-        final["collision_at"] = candidate
-    else:
-        final["cell"] = candidate if end == SUCCESS or scenario.is_free(candidate) else cell
-    final["sensors"] = read_sensors(scenario, final["cell"], final["heading"], movers)
-    frames.append(final)
+    for e in route:
+        frame = {
+            "cell": tuple(e["cell"]),
+            "heading": int(e["heading"]),
+            "sensors": tuple(int(v) for v in e["sensors"]),
+            "movers": [tuple(m) for m in e["movers"]],
+            "step": int(e["steps"]),
+        }
+        if "end" in e:
+            frame["end"] = OUTCOME_NAMES[int(e["end"])]
+            if "collision_at" in e:
+                frame["collision_at"] = tuple(e["collision_at"])
+        else:
+            frame["action"] = int(e["action"])
+            frame["branch"] = str(e["branch"])
+        frames.append(frame)
     return frames
-
-
-def greedy_route(cfg: DictConfig, run_dir: Path, seed: int | None = None) -> list[dict]:
-    """One greedy episode with the run's saved table (`evaluate(..., episodes=1, record_env=0)`)."""
-    from hybridq.evaluate import evaluate
-    from hybridq.learning.qtable import QTable
-
-    ckpt = load_checkpoint(run_dir)
-    table = QTable(*ckpt["q_table"].shape)
-    table.values.copy_(ckpt["q_table"])
-    return evaluate(cfg, table, episodes=1, seed=seed, record_env=0)["route"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -418,7 +383,7 @@ def plot_route(
     """`route.png`: map, A* path, patrols and the greedy route coloured by branch."""
     if scenario is None:
         scenario, path = run_scenario(cfg)
-    frames = route_frames(route, scenario, cfg)
+    frames = route_frames(route)
     fig = new_figure(route_figsize(scenario))
     ax = fig.add_subplot()
     draw_map(ax, scenario, path)
@@ -467,13 +432,16 @@ def plot_route(
     return out
 
 
-def write_run_plots(run_dir: Path) -> list[Path]:
+def write_run_plots(run_dir: Path, route: list[dict] | None = None) -> list[Path]:
     """Write the run's PNGs into `run_dir/plots/`; returns their paths (route.png last).
 
-    `route.png` needs the config (checkpoint); without `route.json` one greedy episode is run
-    with the saved table. Raises `RunRecordsError` for a folder without records.
+    `route.png` needs the config (checkpoint) and draws `route` (default: the run's
+    `route.json`, read before anything is drawn). Raises `RunRecordsError` for a folder without
+    records, `RouteRecordError` for a missing or older route.json.
     """
     run = load_run(run_dir)
+    if run.config is not None and route is None:
+        route = read_route(Path(run_dir) / ROUTE_JSON)
     out = Path(run_dir) / PLOTS_DIR
     out.mkdir(exist_ok=True)
     paths = [
@@ -490,32 +458,5 @@ def write_run_plots(run_dir: Path) -> list[Path]:
         plot_outcomes(run, out / "outcomes.png"),
     ]  # fmt: skip
     if run.config is not None:
-        route = run.route if run.route is not None else greedy_route(run.config, run.run_dir)
         paths.append(plot_route(run.config, route, out / "route.png"))
     return paths
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m hybridq.plot",
-        description=(
-            "Write a run's pictures into RUN_DIR/plots/: reward, steps, Q-change, epsilon and "
-            "outcome shares per episode (raw, faint, with a moving average of "
-            "min(200, episodes // 10) episodes), and route.png (map, A* path, mover patrols, "
-            "the greedy route coloured by the branch that chose each action)."
-        ),
-    )
-    parser.add_argument("run_dir", type=Path, help="a hybridq.train run folder")
-    args = parser.parse_args(argv)
-    try:
-        paths = write_run_plots(args.run_dir)
-    except (RunRecordsError, CheckpointError, ValueError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    for p in paths:
-        print(f"wrote {p}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
