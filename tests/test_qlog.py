@@ -3,7 +3,7 @@ it gives must be the ones a scan of the whole table gives.
 
 - `QChange.measure` over the written entries equals the whole-table figure bit for bit (the
   log unknown: `pending` None), and the float64 mean |Q_now - Q_before| to rounding;
-- `PackedTable.pack` equals `records._pack` of the table (sparse and dense), and its finite check
+- `PackedTable.pack` equals `pack_table` of the whole table (sparse and dense), and its finite check
   sees a non-finite value written since the last pack;
 - `WriteLog` returns the distinct written indices (-1 dropped), across chunk compactions, and None
   once more than its limit were written;
@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridq.learning.qlog import PackedTable, QChange, WriteLog
-from hybridq.records.run_files import _pack
+from hybridq.learning.qlog import PackedTable, QChange, WriteLog, pack_table
 
 
 def _write_ticks(rng, values: torch.Tensor, log: WriteLog, ticks: int, zero_some: bool = False):
@@ -115,10 +114,10 @@ def test_packed_table_equals_a_full_pack() -> None:
         _write_ticks(rng, values, log, ticks, zero_some=True)
         packed.add(log.drain())
         got, finite = packed.pack()
-        assert finite and _same_pack(got, _pack(values))
+        assert finite and _same_pack(got, pack_table(values))
     assert isinstance(got, torch.Tensor)  # the last one: more than a third nonzero, dense
     rescanned = PackedTable(values, zero=False)  # a resumed run: the first pack scans
-    assert _same_pack(rescanned.pack()[0], _pack(values))
+    assert _same_pack(rescanned.pack()[0], pack_table(values))
     slot = log.slot()
     slot[:] = -1
     slot[3] = 17

@@ -11,9 +11,11 @@ straight into its buffer; -1: the env did not learn); its two readers look at th
   its old value adds exactly 0, so the figure is the same whichever superset of the changed
   entries is summed (the whole table after a resume from an old checkpoint, or after the log
   overflowed): a resumed run logs the same numbers as an uninterrupted one.
-- `PackedTable`, the checkpoint's form of the table (`records.pack_table`: its nonzero entries
-  when that is smaller), kept up to date from the written entries instead of scanning the table
-  at every checkpoint; with the finite check of the entries written since the last checkpoint.
+- `PackedTable`, the checkpoint's form of the table (`pack_table`: its nonzero entries when
+  that is smaller), kept up to date from the written entries instead of scanning the table at
+  every checkpoint; with the finite check of the entries written since the last checkpoint.
+
+`TableWatch` hands each drained batch of written entries to both readers.
 
 Both fall back to the whole table when the log is unknown (`None`): more entries than `limit`
 were written (a long window on a small table), or the state before the window is not known.
@@ -24,9 +26,20 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hybridq.records.run_files import pack_table
-
 _CHUNK_TICKS = 64  # ticks per buffer chunk
+
+
+def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor | dict:
+    """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices; None:
+    found here): a 6.5M-state corridor table is 157 MB dense but a few MB sparse, and a
+    checkpoint holds it every `checkpoint_every` episodes. Dense when that is smaller."""
+    flat = table.reshape(-1)
+    if index is None:
+        index = flat.nonzero().squeeze(1)
+    if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
+        return table
+    values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
+    return {"shape": list(table.shape), "index": index, "values": values}
 
 
 def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
@@ -140,7 +153,7 @@ class QChange:
 
 
 class PackedTable:
-    """`records.pack_table` of the live table, refreshed from the entries written since the last
+    """`pack_table` of the live table, refreshed from the entries written since the last
     `pack` (`add`), so a checkpoint does not scan the whole table."""
 
     def __init__(self, values: torch.Tensor, *, zero: bool) -> None:
@@ -178,4 +191,38 @@ class PackedTable:
         return pack_table(self.values, torch.from_numpy(index)), finite
 
 
-__all__ = ["PackedTable", "QChange", "WriteLog"]
+class TableWatch:
+    """The two readers of a training loop's `WriteLog`: the Q-change curve (`q_delta`) and the
+    checkpoint's packed table (`pack`); each call first hands them the entries written since."""
+
+    def __init__(self, writes: WriteLog, q_change: QChange, packed: PackedTable) -> None:
+        self.writes, self.q_change, self.packed = writes, q_change, packed
+
+    @classmethod
+    def fresh(cls, writes: WriteLog, values: torch.Tensor) -> TableWatch:
+        """For a run that starts from the all-zero table `values`."""
+        return cls(writes, QChange(values), PackedTable(values, zero=True))
+
+    @classmethod
+    def resumed(cls, writes: WriteLog, values: torch.Tensor, ckpt: dict) -> TableWatch:
+        """For a run resumed from `ckpt` (`values` already holds its table); raises what
+        `QChange.from_checkpoint` raises on a damaged `q_before`."""
+        return cls(writes, QChange.from_checkpoint(values, ckpt), PackedTable(values, zero=False))
+
+    def _drain(self) -> None:
+        written = self.writes.drain()
+        self.q_change.add(written)
+        self.packed.add(written)
+
+    def q_delta(self) -> float:
+        """`QChange.measure`: the Q-change since the last call."""
+        self._drain()
+        return self.q_change.measure()
+
+    def pack(self) -> tuple[torch.Tensor | dict, bool]:
+        """`PackedTable.pack`: the packed table and whether the entries written are finite."""
+        self._drain()
+        return self.packed.pack()
+
+
+__all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "pack_table"]

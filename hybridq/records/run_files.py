@@ -24,6 +24,7 @@ from typing import Any, BinaryIO
 
 import torch
 
+from hybridq.learning.qlog import pack_table
 from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
@@ -211,21 +212,6 @@ class Packed:
         self.value = value
 
 
-def pack_table(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor | dict:
-    """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices): a
-    6.5M-state corridor table is 157 MB dense but a few MB sparse, and it is written every
-    `checkpoint_every` episodes. Dense when that is smaller."""
-    flat = table.reshape(-1)
-    if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
-        return table
-    values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
-    return {"shape": list(table.shape), "index": index, "values": values}
-
-
-def _pack(table: torch.Tensor) -> torch.Tensor | dict:
-    return pack_table(table, table.reshape(-1).nonzero().squeeze(1))
-
-
 def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
     if isinstance(stored, torch.Tensor):
         return stored
@@ -264,7 +250,7 @@ def save_checkpoint(path: Path, payload: dict) -> None:
     A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
     """
     packed = {
-        k: v.value if isinstance(v, Packed) else _pack(v) if k in SPARSE_KEYS else v
+        k: v.value if isinstance(v, Packed) else pack_table(v) if k in SPARSE_KEYS else v
         for k, v in payload.items()
     }
     with atomic_open(path) as f:
