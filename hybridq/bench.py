@@ -3,8 +3,8 @@
 Measures, in one process:
 - per shipped env, at batch sizes B and torch thread counts T: env-only ticks/s (`World.step`
   with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
-  bookkeeping: `hybridq.train.TrainLoop.tick`, the loop `train` runs), the latter with both tick
-  backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
+  bookkeeping: `hybridq.learning.loop.TrainLoop.tick`, the loop `train` runs), the latter with
+  both tick backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
 - the plain-Python per-env reference (`hybridq.learning.reference`) on the same env and agent,
   env-only and full, and the ratio batched / reference;
 - the Gymnasium `VectorEnv` (`hybridq.gym`, if gymnasium is installed) at `GYM_NUM_ENVS` robots:
@@ -158,7 +158,7 @@ def train_tick(
 ) -> tuple[Callable[[], int], int]:
     """`ticks` full training ticks per call (`TrainLoop.tick`, the loop `train` runs) with the
     given tick backend; also returns the Q-table bytes."""
-    from hybridq.train import TrainLoop
+    from hybridq.learning.loop import TrainLoop
 
     cfg = _config(env, agent, num_envs, [f"backend={backend}"])
     parts = build(cfg)

@@ -3,8 +3,9 @@
 `python -m hybridq.soak [--minutes 10] [--env dynamic35] [--agent hybrid] [OVERRIDE ...]`
 (`hybridq.bench --soak` calls `main(argv)`).
 
-It runs the training tick of `hybridq.train` (`TrainLoop`: act, step, reward, batched update,
-finite check) over `num_envs` envs, episode after episode, for `--minutes` of wall-clock time.
+It runs the training tick of `hybridq.train` (`learning.loop.TrainLoop`: act, step, reward,
+batched update, finite check) over `num_envs` envs, episode after episode, for `--minutes` of
+wall-clock time.
 The epsilon schedule restarts every `agent.episodes` episodes (so exploration, and the spread
 of touched table entries, never dies out) and the Q-convergence snapshot of every logging point
 is taken as in training. Nothing is written to disk.
@@ -32,11 +33,12 @@ from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.config.build import build
 from hybridq.config.schema import ConfigError, compose_config, validate
+from hybridq.learning.loop import NonFiniteQ, TrainLoop
 from hybridq.learning.qlog import QChange
 from hybridq.learning.qtable import TableTooLarge, epsilon_at, footprint_bytes
 from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
-from hybridq.train import NonFiniteQ, TrainLoop, hydra_error_line, one_line
+from hybridq.records.error_lines import hydra_error_line, one_line
 
 MIB = 2**20
 STATUS = Path("/proc/self/status")

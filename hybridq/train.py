@@ -17,10 +17,15 @@ Reliability (see the README's "When things go wrong"):
   periodic checkpoint.
 - A Q-value that becomes inf or NaN stops training (exit 3) with the state, action, tick and
   episode where it happened; the last checkpoint (all finite) is kept.
-- The run folder is locked (`records.lock_run_folder`) for the whole run, resume included: a
-  second run on it is refused at once. A write into it that fails (read-only, full disk, a file
-  in the way) is one `error:` line, exit 2, with the resume command when a checkpoint exists.
+- The run folder is locked (`records.run_files.lock_run_folder`) for the whole run, resume
+  included: a second run on it is refused at once. A write into it that fails (read-only, full
+  disk, a file in the way) is one `error:` line, exit 2, with the resume command when a
+  checkpoint exists.
 - In a multirun a failed job raises `JobFailed` instead of exiting, so the next jobs still run.
+
+The parts `train` puts together: the tick in `learning.loop` (`TrainLoop`), resuming and
+checkpoints in `records.checkpoints`, the records written while training (and the counters
+behind them) in `records.train_records`, greedy evaluation in `hybridq.evaluate`.
 """
 
 from __future__ import annotations
@@ -34,59 +39,41 @@ import shlex
 import signal
 import sys
 import threading
-import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import HydraException, MissingConfigException, OverrideParseException
+from hydra.errors import HydraException
 from hydra.types import RunMode
 from hydra.utils import get_original_cwd
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
-from tqdm import tqdm
+from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.config.build import Components, build
-from hybridq.config.schema import CONF_DIR, ConfigError, plain_config, validate
+from hybridq.config.schema import CONF_DIR, ConfigError, validate
 from hybridq.evaluate import evaluate, forget_eval_parts
-from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
-from hybridq.learning.qlog import PackedTable, QChange, WriteLog
+from hybridq.learning.loop import NonFiniteQ, TrainLoop
+from hybridq.learning.qlog import TableWatch
 from hybridq.learning.qtable import TableTooLarge, epsilon_at
 from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
+from hybridq.records.checkpoints import Checkpointer, resumed_config, warn_edited_hydra_config
+from hybridq.records.error_lines import hydra_error_line, one_line
 from hybridq.records.run_files import (
     CHECKPOINT,
-    CURVES_CSV,
-    EPISODES_CSV,
-    EVAL_JSON,
-    ROUTE_JSON,
     CheckpointError,
-    CheckpointWriter,
-    CurveLog,
-    EpisodeLog,
-    Packed,
     RunFolderBusy,
     RunFolderUnwritable,
-    TensorBoardLog,
-    check_checkpoint_fits,
-    clear_records,
     load_checkpoint,
     lock_run_folder,
-    remove_stale_temp_files,
     run_folder_of,
-    save_checkpoint,
-    scenario_fingerprint,
     unlock_run_folder,
     write_error,
-    write_json,
 )
-from hybridq.world.choices import DEFAULT_BACKEND
-from hybridq.world.outcomes import COLLISION, SUCCESS
+from hybridq.records.train_records import TrainProgress, TrainRecords, run_hparams
 
 log = logging.getLogger("hybridq.train")
 USER_ERRORS = (
@@ -101,18 +88,11 @@ WRITE_ERRNOS = {
     errno.ENOTDIR, errno.EEXIST, errno.EISDIR, errno.ENOENT, errno.EIO,
 }  # fmt: skip
 EXIT_NON_FINITE = 3
-# What a resumed run must share with its checkpoint to continue it exactly (the other keys, e.g.
-# log_every, eval_episodes, progress_bar, num_threads, backend, may change on resume).
-RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
 
 
 class JobFailed(RuntimeError):
     """A multirun job that stopped on an error (already printed and logged): raised instead of
     exiting, so that Hydra records the failure and starts the next job."""
-
-
-class NonFiniteQ(FloatingPointError):
-    """A Q-value became inf or NaN; the message names the state, action, tick and episode."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -121,195 +101,6 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum = signum
-
-
-def one_line(text: object) -> str:
-    """`text` with its lines joined by "; " (messages end up on one terminal line)."""
-    return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
-
-
-# --------------------------------------------------------------------------------------------
-# The tick, shared by train() and hybridq.soak
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Finished:
-    """The episodes that ended on one tick, in env order."""
-
-    returns: list[float]
-    steps: list[int]
-    outcomes: list[int]
-    envs: list[int] = field(default_factory=list)  # which envs they ran in
-
-
-class TrainLoop:
-    """One training tick over all envs: act, step, reward, update, finite check, bookkeeping.
-
-    Holds everything a checkpoint must capture to continue exactly: the world state and RNG,
-    the agent RNG, the running episode returns and the counters (`state_dict`).
-    """
-
-    def __init__(self, cfg: DictConfig, parts: Components, *, track_writes: bool = False) -> None:
-        """`track_writes`: log the table entries each tick writes (`writes`, a `WriteLog`), for
-        the Q-change curve and the checkpoints of `train`."""
-        self.parts = parts
-        self.world, self.agent, self.table = parts.world, parts.agent, parts.table
-        self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
-        self.generator = torch.Generator().manual_seed(int(cfg.seed))
-        self.obs = self.world.reset()
-        self.states = self.agent.encode(self.obs)
-        self.episode_return = torch.zeros(self.world.num_envs)
-        self.fused: FusedTick | None = None
-        if cfg.get("backend", DEFAULT_BACKEND) == "fused":
-            try:
-                self.fused = FusedTick(
-                    self.world, self.agent, self.table, parts.rewards, self.alpha, self.gamma
-                )
-            except FusedUnavailable as exc:  # e.g. a subclassed agent: its own act() must run
-                log.warning("backend=fused: %s; using the torch tick (same results)", exc)
-            self._next_states = torch.empty_like(self.states)
-        self.ticks = 0
-        self.env_steps = 0
-        self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
-        self.tick_seconds = 0.0
-        self.writes: WriteLog | None = None
-        if track_writes:  # beyond 1/4 of the table, the readers scan the whole table anyway
-            limit = max(self.table.values.numel() // 4, 1 << 16)
-            self.writes = WriteLog(self.world.num_envs, limit)
-
-    def tick(self, epsilon: float) -> Finished | None:
-        """One tick of every env; the episodes that ended on it (None if none). The seconds
-        spent here add up in `tick_seconds` (the bench compares them with the whole loop)."""
-        t0 = time.perf_counter()
-        try:
-            if self.fused is not None:
-                return self._fused_tick(epsilon)
-            return self._torch_tick(epsilon)
-        finally:
-            self.tick_seconds += time.perf_counter() - t0
-
-    def _torch_tick(self, epsilon: float) -> Finished | None:
-        world, agent, table = self.world, self.agent, self.table
-        decision = agent.act(self.obs, self.states, epsilon, self.generator)
-        res = world.step(decision.actions)
-        reward = self.parts.rewards(
-            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
-            world.frame_offset + self.obs.cell, world.frame_offset + res.next_obs.cell,
-        )  # fmt: skip
-        next_states = agent.encode(res.next_obs)
-        table.update(
-            self.states, decision.actions, reward, next_states, res.terminated, decision.learn,
-            self.alpha, self.gamma,
-        )  # fmt: skip
-        if self.writes is not None:
-            written = torch.add(decision.actions, self.states, alpha=table.num_actions)
-            self.writes.slot()[:] = written.masked_fill_(~decision.learn, -1).numpy()
-        # Finite check of the table rows of this tick's states (they hold the entries it wrote):
-        # one gather, one sum, one sync, ~5 us on 256 envs against a ~500 us tick (dynamic35).
-        rows = table.values.index_select(0, self.states)
-        if not math.isfinite(float(rows.sum())):
-            self._non_finite(rows, decision.actions, reward, res.episode_steps)
-        self.episode_return += reward
-        self.env_steps += world.num_envs
-        self.ticks += 1
-        self.obs = res.obs
-        done = res.done
-        if not bool(done.any()):
-            self.states = next_states
-            return None
-        self.states = agent.encode(self.obs)
-        ended = done.nonzero().squeeze(1)
-        finished = Finished(
-            self.episode_return[ended].tolist(),
-            res.episode_steps[ended].tolist(),
-            res.outcome[ended].tolist(),
-            ended.tolist(),
-        )
-        self.episode_return.masked_fill_(done, 0.0)
-        self.episodes_ended += len(finished.returns)
-        return finished
-
-    def _fused_tick(self, epsilon: float) -> Finished | None:
-        """`tick` as one compiled loop (fused.py): the same draws, updates and records."""
-        fused, B = self.fused, self.world.num_envs
-        if self.writes is not None:  # the kernel writes the tick's Q indices into the log
-            fused.update_index = self.writes.slot()
-        ended, returns, bad = fused.tick(
-            epsilon, self.generator, self.states, self._next_states, self.episode_return
-        )
-        if bad >= 0:
-            rows = self.table.values.index_select(0, self.states)
-            self._non_finite(rows, fused.actions, fused.reward, fused.episode_steps)
-        self.env_steps += B
-        self.ticks += 1
-        self.states, self._next_states = self._next_states, self.states
-        self.obs = self.world.observation()
-        if not len(ended):
-            return None
-        finished = Finished(
-            returns.tolist(),
-            fused.episode_steps.numpy()[ended].tolist(),
-            fused.outcome.numpy()[ended].tolist(),
-            ended.tolist(),
-        )
-        self.episodes_ended += len(finished.returns)
-        return finished
-
-    def _non_finite(self, rows, actions, reward, episode_steps) -> None:
-        """Raise `NonFiniteQ` naming the first env whose state's Q-values went inf/NaN."""
-        where = f"on training tick {self.ticks + 1}"
-        bad = ~torch.isfinite(rows)
-        if not bool(bad.any()):  # all finite, but their float32 sum overflowed: diverging
-            raise NonFiniteQ(
-                f"Q-values of magnitude {float(rows.abs().max()):g} {where} "
-                f"({self.episodes_ended} episodes completed): the table diverges; check "
-                "agent.alpha, agent.gamma and the reward scheme"
-            )
-        env = int(bad.any(1).nonzero()[0, 0])
-        state, action = int(self.states[env]), int(actions[env])
-        if not bool(bad[env, action]):  # another action of that state (not written now)
-            action = int(bad[env].nonzero()[0, 0])
-        described = ", ".join(f"{k}={v}" for k, v in self.parts.encoder.decode(state).items())
-        names = self.world.action_names
-        action_name = names[action] if action < len(names) else "?"
-        raise NonFiniteQ(
-            f"Q-value became {float(rows[env, action])} at state {state} ({described}), action "
-            f"{action} ({action_name}) {where} (env {env}, step {int(episode_steps[env])} of "
-            f"its episode, {self.episodes_ended} episodes completed; reward "
-            f"{float(reward[env]):g}); check agent.alpha, agent.gamma and the reward scheme"
-        )
-
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "world_state": self.world.state.clone().__dict__,
-            "world_rng": self.world.generator.get_state(),
-            "agent_rng": self.generator.get_state(),
-            "episode_return": self.episode_return.clone(),
-            "env_steps": self.env_steps,
-            "ticks": self.ticks,
-        }
-
-    def load_state_dict(self, ckpt: dict[str, Any], where: str | Path) -> None:
-        try:
-            state = type(self.world.state)(**ckpt["world_state"])
-            ret = ckpt["episode_return"]
-            want = (self.world.num_envs,)
-            if tuple(state.cell.shape) != want or tuple(ret.shape) != want:
-                raise ValueError(f"{tuple(state.cell.shape)} envs, this config has {want}")
-            self.world.generator.set_state(ckpt["world_rng"])
-            self.generator.set_state(ckpt["agent_rng"])
-        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
-            raise CheckpointError(
-                f"{where}: checkpoint's world state does not fit this run ({one_line(exc)})"
-            ) from None
-        self.world.state = state
-        self.episode_return = ret.clone()
-        self.env_steps = int(ckpt["env_steps"])
-        self.ticks = int(ckpt.get("ticks", self.env_steps // self.world.num_envs))
-        self.episodes_ended = int(ckpt["episodes_done"])
-        self.obs = self.world.observation()
-        self.states = self.agent.encode(self.obs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -350,71 +141,11 @@ def stop_on_signals() -> Iterator[_StopFlag]:
 # --------------------------------------------------------------------------------------------
 
 
-def _diff(a: Any, b: Any, prefix: str) -> list[str]:
-    """Keys where two plain configs differ, as `key: a vs b`."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in list(a) + [k for k in b if k not in a]:
-            out += _diff(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
-        return out
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        return [
-            d
-            for k, (x, y) in enumerate(zip(a, b, strict=True))
-            for d in _diff(x, y, f"{prefix}[{k}]")
-        ]
-    return [] if a == b else [f"{prefix}: {a!r} in the checkpoint, {b!r} here"]
-
-
-def check_same_run(saved: dict, cfg: DictConfig, where: str | Path) -> None:
-    """Raise `CheckpointError` if `cfg` differs from the checkpoint's config in `RUN_IDENTITY`."""
-    now = plain_config(cfg)
-    diffs = [d for key in RUN_IDENTITY for d in _diff(saved.get(key), now.get(key), key)]
-    if diffs:
-        more = f" (and {len(diffs) - 3} more)" if len(diffs) > 3 else ""
-        raise CheckpointError(
-            f"{where}: checkpoint is from another run config: {'; '.join(diffs[:3])}{more}; "
-            f"`python -m hybridq.train resume={where}` alone continues the run as it was started"
-        )
-
-
 def _build(cfg: DictConfig) -> Components:
     try:
         return build(cfg)
     except GoalUnreachable as exc:
         raise GoalUnreachable(f"env {cfg.env.name} (map {cfg.env.map}): {exc}") from None
-
-
-def warn_edited_hydra_config(run_dir: Path, saved: dict) -> None:
-    """Warn if `run_dir/.hydra/config.yaml` no longer matches the checkpoint's config: a resume
-    continues with the checkpoint's config, so edits to that file have no effect."""
-    path = run_dir / ".hydra" / "config.yaml"
-    try:
-        recorded = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-    except Exception:  # absent or unreadable: nothing to compare (the checkpoint decides)
-        return
-    if not isinstance(recorded, dict):
-        return
-    try:  # the run used num_envs clamped to agent.episodes (see train)
-        recorded["num_envs"] = min(int(recorded["num_envs"]), int(recorded["agent"]["episodes"]))
-    except (KeyError, TypeError, ValueError):
-        pass
-    diffs = [d for key in RUN_IDENTITY for d in _diff(saved.get(key), recorded.get(key), key)]
-    if diffs:
-        log.warning(
-            "%s differs from the checkpoint's config (%s); the resumed run uses the checkpoint's "
-            "config: edits to that file are ignored", path,
-            "; ".join(d.replace(" here", " in the file") for d in diffs[:3]),
-        )  # fmt: skip
-
-
-@contextmanager
-def _finishing(writer: CheckpointWriter) -> Iterator[None]:
-    """On the way out (an error included), wait for a checkpoint still being written."""
-    try:
-        yield
-    finally:
-        writer.wait(raise_error=False)
 
 
 def check_rising_epsilon(eps_start: float, eps_end: float) -> None:
@@ -430,11 +161,12 @@ def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
     """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics.
 
     With `cfg.resume` (a run folder or its `q_table.pt`), continue from its checkpoint; `cfg`
-    must match the checkpoint's config in `RUN_IDENTITY`. Raises one of `USER_ERRORS` for bad
-    input before anything is written to `run_dir` (`RunFolderBusy` if another process trains
-    there: the folder is locked for the whole run), `RunFolderUnwritable` if a write into it
-    fails (the last checkpoint stays whole), `NonFiniteQ` if a Q-value becomes inf/NaN, and
-    `KeyboardInterrupt` (`Interrupted` after a clean stop with a checkpoint) on Ctrl-C.
+    must match the checkpoint's config in `records.checkpoints.RUN_IDENTITY`. Raises one of
+    `USER_ERRORS` for bad input before anything is written to `run_dir` (`RunFolderBusy` if
+    another process trains there: the folder is locked for the whole run),
+    `RunFolderUnwritable` if a write into it fails (the last checkpoint stays whole),
+    `NonFiniteQ` if a Q-value becomes inf/NaN, and `KeyboardInterrupt` (`Interrupted` after a
+    clean stop with a checkpoint) on Ctrl-C.
     `timing`, if given, receives `tick_seconds`: the seconds spent in the ticks (the bench).
     """
     validate(cfg)
@@ -463,254 +195,109 @@ def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
 
 
 def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dict | None) -> dict:
-    """`train` once the run folder is locked and the checkpoint (if resuming) is loaded."""
+    """`train` once the run folder is locked and the checkpoint (if resuming) is loaded: build
+    the parts, resume, then the loop (act, step, learn; record; periodic evaluation; checkpoint),
+    then the final evaluation and plots."""
     torch.set_num_threads(int(cfg.num_threads))
     parts = _build(cfg)
-    world, table = parts.world, parts.table
-    a = cfg.agent
-    check_rising_epsilon(float(parts.eps_start), float(a.eps_end))
-    total, B = int(a.episodes), world.num_envs
-    fingerprint = scenario_fingerprint(parts.scenarios)
+    eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
+    check_rising_epsilon(eps_start, eps_end)
     loop = TrainLoop(cfg, parts, track_writes=True)
-    done_count, train_seconds = 0, 0.0
-    window = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
-    # The first episodes to end are the short ones (completion order), so TensorBoard's train/*
-    # curves start once every env has ended one episode (curves.csv keeps every logging point).
-    ended_once = torch.zeros(B, dtype=torch.bool)
+    table_writes = TableWatch.fresh(loop.writes, parts.table.values)
+    progress = TrainProgress(int(cfg.agent.episodes), loop.world.num_envs, table_writes)
+    checkpoints = Checkpointer(run_dir, cfg, parts, loop, progress)
     if ckpt is not None:
-        where = run_folder_of(cfg.resume)
-        check_checkpoint_fits(ckpt, parts.encoder, fingerprint, world.num_actions, where)
-        check_same_run(ckpt["config"], cfg, where)
-        loop.load_state_dict(ckpt, where)
-        table.values.copy_(ckpt["q_table"])
-        try:
-            q_change = QChange.from_checkpoint(table.values, ckpt)
-        except (KeyError, TypeError, IndexError, ValueError, RuntimeError, AttributeError):
-            raise CheckpointError(f"{where}: checkpoint's q_before is damaged") from None
-        done_count = int(ckpt["episodes_done"])
-        train_seconds = float(ckpt.get("train_seconds", 0.0))
-        window.update(ckpt.get("window", {}))
-        ended_once = ckpt.get("ended_once", torch.ones(B, dtype=torch.bool))
-        log.info("resumed from %s at episode %d", cfg.resume, done_count)
-    else:
-        q_change = QChange(table.values)
-    # the checkpoint's packed table, refreshed from the entries written since the last one
-    packed = PackedTable(table.values, zero=ckpt is None)
-
-    def drain_writes() -> None:
-        written = loop.writes.drain()
-        q_change.add(written)
-        packed.add(written)
-
-    log.info(
-        "%s on %s: %d envs, %d states x %d actions, Q-table %.1f MiB",
-        a.name, cfg.env.name, B, parts.encoder.num_states, world.num_actions,
-        table.nbytes / 2**20,
-    )  # fmt: skip
-
+        checkpoints.restore(ckpt, run_folder_of(cfg.resume))
+    _log_run_size(cfg, parts)
     # Everything is validated and built: from here on the run folder gets records.
-    run_dir = Path(run_dir)
-    lock_run_folder(run_dir)  # creates the folder (if train() did not lock it already)
-    for stale in remove_stale_temp_files(run_dir):
-        log.info("removed %s (left by a killed checkpoint write)", stale.name)
-    resuming = ckpt is not None
-    if not resuming:
-        replaced = clear_records(run_dir)
-        if replaced:
-            log.warning("%s: replaced the records of an earlier run: %s", run_dir, replaced)
-    episodes = EpisodeLog(run_dir / EPISODES_CSV, keep_rows=done_count if resuming else None)
-    curves = CurveLog(run_dir / CURVES_CSV, resume_at=done_count if resuming else None)
-    # purge_step: hide TensorBoard points a killed run logged after its checkpoint (x: env steps)
-    tb = TensorBoardLog(run_dir, purge_step=loop.env_steps + 1 if resuming else None)
-
-    writer = CheckpointWriter()
-
-    def checkpoint() -> None:
-        # never replace a good checkpoint: the entries written since the last one are finite
-        drain_writes()
-        q_table, finite = packed.pack()
-        if not finite:
-            raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {done_count}")
-        if isinstance(q_table, torch.Tensor):  # dense: the live table; the write runs on
-            q_table = q_table.clone()
-        episodes.flush()
-        curves.flush()
-        tb.flush()
-        # written on a background thread (one at a time): the loop goes on meanwhile
-        writer.save(
-            run_dir / CHECKPOINT,
-            {
-                "q_table": Packed(q_table),
-                "encoder": parts.encoder.describe(),
-                "config": plain_config(cfg),
-                "fingerprint": fingerprint,
-                "episodes_done": done_count,
-                "train_seconds": train_seconds + time.perf_counter() - t_start,
-                **q_change.state(),
-                "window": dict(window),
-                "ended_once": ended_once.clone(),
-                **loop.state_dict(),
-            },
-            save=save_checkpoint,  # this module's name (tests replace it)
-        )
-
-    bar = tqdm(
-        total=total,
-        initial=done_count,
-        unit="ep",
-        disable=not cfg.progress_bar,
-        dynamic_ncols=True,
-        mininterval=0.5,  # a log file (no tty) gets a line per refresh
-    )
+    records = TrainRecords(
+        run_dir, progress, resuming=ckpt is not None, env_steps=loop.env_steps,
+        progress_bar=bool(cfg.progress_bar),
+    )  # fmt: skip
     # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
-    eps_start, eps_end = float(parts.eps_start), float(a.eps_end)
-    log_every, ckpt_every = int(cfg.log_every), int(cfg.checkpoint_every)
+    total, log_every, ckpt_every = progress.total, int(cfg.log_every), int(cfg.checkpoint_every)
     eval_every, eval_n = int(cfg.get("eval_every", 0)), int(cfg.get("periodic_eval_episodes", 1))
-    all_ended_once = bool(ended_once.all())
-    t_start = t_log = time.perf_counter()
-    steps_at_log = loop.env_steps
-    with stop_on_signals() as stop, _finishing(writer):
-        try:
-            while done_count < total:
-                if stop.signum is not None:
-                    raise Interrupted(stop.signum)
-                epsilon = epsilon_at(done_count, eps_start, eps_end, total)
-                finished = loop.tick(epsilon)
-                if finished is None:
-                    continue
-                k = min(len(finished.returns), total - done_count)
-                rets, lens, outs = finished.returns[:k], finished.steps[:k], finished.outcomes[:k]
-                episodes.write(done_count, rets, lens, outs)
-                window["return"] += sum(rets)
-                window["steps"] += sum(lens)
-                window["n"] += len(rets)
-                window["success"] += outs.count(SUCCESS)
-                window["collision"] += outs.count(COLLISION)
-                previous, done_count = done_count, done_count + len(rets)
-                bar.update(len(rets))
-                if not all_ended_once:
-                    ended_once[finished.envs[:k]] = True
-                    all_ended_once = bool(ended_once.all())
-
-                if done_count // log_every > previous // log_every or done_count >= total:
-                    now = time.perf_counter()
-                    n = window["n"]
-                    sps = (loop.env_steps - steps_at_log) / max(now - t_log, 1e-9)
-                    drain_writes()
-                    q_delta = q_change.measure()
-                    point = {
-                        "train/episode_return": window["return"] / n,
-                        "train/episode_length": window["steps"] / n,
-                        "train/success_rate": window["success"] / n,
-                        "train/collision_rate": window["collision"] / n,
-                        "train/q_delta": q_delta,
-                        "train/epsilon": float(epsilon),
-                        "perf/env_steps_per_s": sps,
-                    }
-                    if all_ended_once or done_count >= total:
-                        tb.scalars(loop.env_steps, {**point, "train/episodes": done_count})
-                    curves.write(done_count, point)
-                    bar.set_postfix(
-                        success=f"{window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
-                    )
-                    window = dict.fromkeys(window, 0)
-                    t_log, steps_at_log = now, loop.env_steps
-                if eval_every and done_count // eval_every > previous // eval_every:
-                    # greedy episodes on their own world and RNG: training's stream is untouched
-                    t_eval = time.perf_counter()
-                    ev = evaluate(cfg, table, episodes=eval_n)
-                    tb.scalars(loop.env_steps, eval_point(ev))
-                    spent = time.perf_counter() - t_eval
-                    t_start, t_log = t_start + spent, t_log + spent  # not training time
-                if done_count // ckpt_every > previous // ckpt_every:
-                    checkpoint()
-        except Interrupted:
-            checkpoint()
-            writer.wait()
-            tb.close()
-            bar.close()
-            log.warning("interrupted at episode %d; checkpoint written to %s", done_count, run_dir)
-            raise
-        except (KeyboardInterrupt, NonFiniteQ):
-            # mid-tick: the state is not consistent, so the last periodic checkpoint stays
-            writer.wait(raise_error=False)
-            episodes.flush()
-            curves.flush()
-            tb.close()
-            bar.close()
-            raise
-        bar.close()
-        train_seconds += time.perf_counter() - t_start
-        t_start = time.perf_counter()  # checkpoint() adds the time since t_start
-        checkpoint()
-        writer.wait()
-        episodes.close()
-        curves.close()
+    progress.clock.start()
+    with stop_on_signals() as stop, _ending_early(checkpoints, records):
+        while not progress.done:
+            if stop.signum is not None:
+                raise Interrupted(stop.signum)
+            epsilon = epsilon_at(progress.episodes, eps_start, eps_end, total)
+            finished = loop.tick(epsilon)  # act, step, learn
+            if finished is None:
+                continue
+            before, now = records.add_episodes(finished)
+            if now // log_every > before // log_every or progress.done:
+                records.log_point(loop.env_steps, epsilon)
+            if eval_every and now // eval_every > before // eval_every:
+                with progress.clock.paused():  # own world and RNG: training's stream untouched
+                    records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
+            if now // ckpt_every > before // ckpt_every:
+                checkpoints.save(records)
+        progress.clock.stop()
+        checkpoints.save(records)
+        checkpoints.wait()
+        records.end_training()
         late_signal = stop.signum
     if late_signal is not None:  # arrived during the last tick: training is complete
-        tb.close()
+        records.stop()
         log.warning("interrupted after training; checkpoint written to %s", run_dir)
         raise Interrupted(late_signal)
 
-    result = evaluate(cfg, table, record_env=0)
+    result = evaluate(cfg, parts.table, record_env=0)
     forget_eval_parts()  # they hold this run's table
-    write_json(run_dir / ROUTE_JSON, result.pop("route"))
     result.update(
-        {
-            "train_seconds": train_seconds,
-            "env_steps": loop.env_steps,
-            "episodes": done_count,
-            "agent": a.name,
-            "env": cfg.env.name,
-            "seed": int(cfg.seed),
-        }
-    )
-    write_json(run_dir / EVAL_JSON, result)
+        train_seconds=progress.clock.seconds(), env_steps=loop.env_steps,
+        episodes=progress.episodes, agent=cfg.agent.name, env=cfg.env.name, seed=int(cfg.seed),
+    )  # fmt: skip
+    records.write_results(result, run_hparams(cfg, eps_start))
     if timing is not None:  # not recorded: timing of this process
         timing["tick_seconds"] = loop.tick_seconds
-    tb.hparams(
-        {
-            "env": cfg.env.name,
-            "agent": a.name,
-            "seed": int(cfg.seed),
-            "alpha": float(a.alpha),
-            "gamma": float(a.gamma),
-            "eps_start": parts.eps_start,
-            "eps_end": float(a.eps_end),
-            "episodes": total,
-            "num_envs": B,
-            "reward": a.reward,
-            "features": ",".join(a.features),
-            "danger_source": a.danger_source,
-            "blind_moves": a.blind_moves,
-            "learn_guided": bool(a.learn_guided),
-            "free_space": a.free_space,
-        },
-        {
-            k: result[k] if result[k] is not None else math.nan
-            for k in ("success_rate", "collision_rate", "mean_steps", "optimality_ratio")
-        },
-    )
-    tb.close()
     if cfg.plots:
-        from hybridq.records.plots import write_run_plots  # matplotlib is imported only here
-
-        try:
-            write_run_plots(run_dir)
-        except Exception as exc:  # pictures must never fail a run whose records are written
-            log.warning("plots not written: %s", exc)
+        _write_plots(run_dir)
     return result
 
 
-def eval_point(result: dict) -> dict[str, float]:
-    """The `eval/*` TensorBoard scalars of an evaluation (mean steps only if one succeeded)."""
-    point = {
-        "eval/success_rate": result["success_rate"],
-        "eval/collision_rate": result["collision_rate"],
-    }
-    if result["mean_steps"] is not None:
-        point["eval/mean_steps"] = result["mean_steps"]
-    return point
+def _log_run_size(cfg: DictConfig, parts: Components) -> None:
+    log.info(
+        "%s on %s: %d envs, %d states x %d actions, Q-table %.1f MiB",
+        cfg.agent.name, cfg.env.name, parts.world.num_envs, parts.encoder.num_states,
+        parts.world.num_actions, parts.table.nbytes / 2**20,
+    )  # fmt: skip
+
+
+@contextmanager
+def _ending_early(checkpoints: Checkpointer, records: TrainRecords) -> Iterator[None]:
+    """How the training loop ends early. A clean stop (`Interrupted`, at a tick boundary) writes
+    a checkpoint of now; a stop mid-tick (a second Ctrl-C, `NonFiniteQ`) keeps the last periodic
+    one, its state not being consistent. Either way the records are flushed, and on any way out
+    a checkpoint still being written is waited for."""
+    try:
+        yield
+    except Interrupted:
+        checkpoints.save(records)
+        checkpoints.wait()
+        records.stop()
+        log.warning(
+            "interrupted at episode %d; checkpoint written to %s",
+            records.progress.episodes, records.run_dir,
+        )  # fmt: skip
+        raise
+    except (KeyboardInterrupt, NonFiniteQ):
+        checkpoints.wait(raise_error=False)
+        records.stop()
+        raise
+    finally:
+        checkpoints.wait(raise_error=False)
+
+
+def _write_plots(run_dir: Path) -> None:
+    from hybridq.records.plots import write_run_plots  # matplotlib is imported only here
+
+    try:
+        write_run_plots(run_dir)
+    except Exception as exc:  # pictures must never fail a run whose records are written
+        log.warning("plots not written: %s", exc)
 
 
 def summary_lines(result: dict, run_dir: Path) -> list[str]:
@@ -756,31 +343,6 @@ def objective(result: dict, name: str) -> float:
 # --------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------
-
-
-def _override_key(override: str) -> str:
-    key = override.split("=", 1)[0].lstrip("+~")
-    return key.split("@", 1)[0]
-
-
-def resumed_config(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
-    """The config of `resume=RUN_DIR` on the command line: the checkpoint's config, with the
-    keys this command line overrides taken from `cfg` (so `resume=RUN_DIR` alone continues the
-    run as it was started; an override of a `RUN_IDENTITY` key that disagrees with the
-    checkpoint is then refused by `train`)."""
-    saved = load_checkpoint(Path(cfg.resume))["config"]
-    keys = [_override_key(o) for o in overrides]
-    if any(k.split(".")[0] == "experiment" for k in keys):
-        return cfg  # an experiment sets many keys: take the command line as composed
-    try:
-        merged = OmegaConf.merge(cfg, {k: v for k, v in saved.items() if k != "resume"})
-        for key in keys:
-            if key != "resume":
-                OmegaConf.update(merged, key, OmegaConf.select(cfg, key), merge=False)
-    except OmegaConfBaseException:
-        return cfg  # an older or foreign config: let train() report what differs
-    merged.resume = cfg.resume
-    return merged
 
 
 def _fail(exc: BaseException, code: int) -> None:
@@ -863,31 +425,6 @@ def _main(cfg: DictConfig) -> float:
     for line in summary_lines(result, run_dir):
         print(line)
     return objective(result, cfg.objective)
-
-
-def hydra_error_line(exc: BaseException) -> str:
-    """One line for an error Hydra raised while composing the config."""
-    if isinstance(exc, MissingConfigException) and exc.options is not None:
-        head = str(exc).splitlines()[0].removeprefix("In 'config': ")
-        group = (exc.missing_cfg_file or "").rsplit("/", 1)[0]
-        options = [o for o in exc.options if not o.endswith("_schema")]
-        return f"{head} (available {group} options: {', '.join(options)})"
-    if isinstance(exc, OverrideParseException):
-        return f"cannot parse override {exc.override!r}: {one_line(exc.message)}"
-    if isinstance(exc, MissingConfigException):
-        return one_line(exc)
-    head = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    cause = exc.__cause__ if isinstance(exc.__cause__, OmegaConfBaseException) else None
-    if cause is None and isinstance(exc, OmegaConfBaseException):
-        cause, head = exc, ""
-    if cause is None:
-        return one_line(exc)
-    msg = (getattr(cause, "msg", None) or str(cause)).splitlines()[0]
-    line = f"{head.rstrip('.')}: {msg}" if head else msg
-    schema = getattr(cause, "object_type", None)
-    if isinstance(cause, ConfigKeyError | ConfigAttributeError) and is_dataclass(schema):
-        line += f" (keys of {schema.__name__}: {', '.join(f.name for f in fields(schema))})"
-    return line
 
 
 def _raise_interrupted(signum: int, frame: object) -> None:

@@ -391,7 +391,7 @@ TYPED_CHOICES = [
 @pytest.mark.parametrize("override, key, allowed", TYPED_CHOICES)
 def test_typed_choices_fail_at_compose(stub_conf, override, key, allowed):
     """Enum-typed keys: OmegaConf refuses the value while composing, naming the allowed ones."""
-    from hybridq.train import hydra_error_line
+    from hybridq.records.error_lines import hydra_error_line
 
     with pytest.raises(ConfigCompositionException) as err:
         _compose([override], config_dir=stub_conf)

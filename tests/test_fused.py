@@ -18,8 +18,8 @@ import torch
 from hybridq.config.build import build
 from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
+from hybridq.learning.loop import TrainLoop
 from hybridq.learning.qtable import QTable
-from hybridq.train import TrainLoop
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 

@@ -30,11 +30,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import hybridq.learning.rewards as rewards_module
-import hybridq.train as train_module
 from hybridq import evaluate as evaluate_module
 from hybridq import plan as plan_module
 from hybridq import soak as soak_module
 from hybridq.config.schema import ConfigError, compose_config
+from hybridq.learning.loop import NonFiniteQ, TrainLoop
 from hybridq.learning.qtable import TableTooLarge
 from hybridq.learning.rewards import reward_table
 from hybridq.maps.scenario import (
@@ -52,7 +52,7 @@ from hybridq.records.run_files import (
     load_checkpoint,
     save_checkpoint,
 )
-from hybridq.train import Interrupted, NonFiniteQ, train
+from hybridq.train import Interrupted, train
 from hybridq.world.batched import PAD, World
 from hybridq.world.env_configs import scenario_from_env_config
 from hybridq.world.outcomes import OUTCOME_NAMES
@@ -512,7 +512,7 @@ def test_sigint_checkpoints_flushes_and_exits_130(tmp_path, reference_run):
 
 def _signal_on_tick(monkeypatch, tick: int, *signals: int) -> None:
     """Make the training tick number `tick` send `signals` to this very process."""
-    real = train_module.TrainLoop.tick
+    real = TrainLoop.tick
 
     def tick_and_signal(self, epsilon):
         out = real(self, epsilon)
@@ -521,7 +521,7 @@ def _signal_on_tick(monkeypatch, tick: int, *signals: int) -> None:
                 os.kill(os.getpid(), sig)
         return out
 
-    monkeypatch.setattr(train_module.TrainLoop, "tick", tick_and_signal)
+    monkeypatch.setattr(TrainLoop, "tick", tick_and_signal)
 
 
 def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(

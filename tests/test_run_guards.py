@@ -36,6 +36,7 @@ import torch
 from omegaconf import OmegaConf
 
 import hybridq.config.build as components_module
+import hybridq.records.checkpoints as checkpoints_module
 import hybridq.train as train_module
 from hybridq import evaluate as evaluate_module
 from hybridq import plan as plan_module
@@ -98,6 +99,7 @@ def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None
 HOLD = """
 import os, time
 from pathlib import Path
+import hybridq.learning.loop as loop
 import hybridq.train as t
 
 def hold(real):
@@ -128,7 +130,7 @@ def held_cli(where: str, tmp_path: Path, *args: str) -> tuple[subprocess.Popen, 
 def test_second_run_on_a_busy_folder_is_refused_and_the_first_finishes_untouched(tmp_path):
     run = tmp_path / "run"
     first, started, go = held_cli(
-        "t.TrainLoop.tick", tmp_path, *TINY, "seed=1", f"hydra.run.dir={run}"
+        "loop.TrainLoop.tick", tmp_path, *TINY, "seed=1", f"hydra.run.dir={run}"
     )
     wait_for(started, first)  # training: the folder is locked, .hydra/ written
     hydra_config = (run / ".hydra" / "config.yaml").read_bytes()
@@ -244,7 +246,7 @@ def test_large_setup_reports_progress(monkeypatch, caplog):
 
 
 def _failing_checkpoint_writes(monkeypatch, fail_from: int, err: int = errno.ENOSPC) -> None:
-    real, calls = train_module.save_checkpoint, []
+    real, calls = checkpoints_module.save_checkpoint, []
 
     def save(path, payload):
         calls.append(path)
@@ -252,7 +254,7 @@ def _failing_checkpoint_writes(monkeypatch, fail_from: int, err: int = errno.ENO
             raise OSError(err, os.strerror(err))
         real(path, payload)
 
-    monkeypatch.setattr(train_module, "save_checkpoint", save)
+    monkeypatch.setattr(checkpoints_module, "save_checkpoint", save)
 
 
 @pytest.mark.parametrize("err", [errno.ENOSPC, errno.EROFS, errno.EACCES])
@@ -288,14 +290,14 @@ def test_cli_unwritable_run_folders_are_one_line_exit_2(tmp_path):
     full = tmp_path / "full disk"
     patch = """
     import errno
-    import hybridq.train as t
-    real, calls = t.save_checkpoint, []
+    import hybridq.records.checkpoints as c
+    real, calls = c.save_checkpoint, []
     def save(path, payload):
         calls.append(path)
         if len(calls) >= 2:
             raise OSError(errno.ENOSPC, "No space left on device")
         real(path, payload)
-    t.save_checkpoint = save
+    c.save_checkpoint = save
     """
     procs["full"] = patched_cli(
         patch, *TINY, "agent.episodes=400", "checkpoint_every=100", f"hydra.run.dir={full}",

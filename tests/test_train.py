@@ -25,7 +25,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-import hybridq.train as train_module
+import hybridq.records.checkpoints as checkpoints_module
 from hybridq.config.schema import compose_config
 from hybridq.evaluate import main as evaluate_main
 from hybridq.learning.encoding import StateEncoder
@@ -501,7 +501,7 @@ def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
     """A run killed after its first checkpoint and resumed ends as if never interrupted."""
     full = tmp_path / "full"
     first: list[Path] = []
-    real_save = train_module.save_checkpoint
+    real_save = checkpoints_module.save_checkpoint
 
     def save_and_keep_first(path, payload):
         real_save(path, payload)
@@ -510,7 +510,7 @@ def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
             shutil.copy(path, keep)
             first.append(keep)
 
-    monkeypatch.setattr(train_module, "save_checkpoint", save_and_keep_first)
+    monkeypatch.setattr(checkpoints_module, "save_checkpoint", save_and_keep_first)
     train(cfg_of(*RESUME), full)
     monkeypatch.undo()
     ckpt0 = load_checkpoint(first[0])

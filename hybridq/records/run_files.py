@@ -128,6 +128,19 @@ def unlock_run_folder(run_dir: Path) -> None:
         os.close(fd)  # closing the only descriptor releases the flock
 
 
+def prepare_run_folder(run_dir: Path, *, resuming: bool) -> None:
+    """Make `run_dir` ready for a training run's records: lock it (creating it; a no-op if this
+    process holds the lock already), remove the temporary files a killed checkpoint write left
+    and, unless `resuming`, the records of an earlier run there."""
+    lock_run_folder(run_dir)
+    for stale in remove_stale_temp_files(run_dir):
+        _log.info("removed %s (left by a killed checkpoint write)", stale.name)
+    if not resuming:
+        replaced = clear_records(run_dir)
+        if replaced:
+            _log.warning("%s: replaced the records of an earlier run: %s", run_dir, replaced)
+
+
 def _current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -1,0 +1,216 @@
+"""The training loop as library code: one tick over all envs (act, step, reward, Q update,
+finite check, bookkeeping), on the torch backend or as one compiled loop (`FusedTick`).
+
+`hybridq.train` runs it with its records and checkpoints around it; `hybridq.soak` and
+`hybridq.bench` run it bare. A `TrainLoop` holds everything a checkpoint must capture to continue
+exactly (`state_dict`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import torch
+from omegaconf import DictConfig
+
+from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
+from hybridq.learning.qlog import WriteLog
+from hybridq.world.choices import DEFAULT_BACKEND
+
+if TYPE_CHECKING:
+    from hybridq.config.build import Components
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteQ(FloatingPointError):
+    """A Q-value became inf or NaN; the message names the state, action, tick and episode."""
+
+
+class LoopStateMismatch(ValueError):
+    """A saved loop state (`TrainLoop.state_dict`) that does not fit this loop: another number
+    of envs, or damaged."""
+
+
+@dataclass
+class Finished:
+    """The episodes that ended on one tick, in env order."""
+
+    returns: list[float]
+    steps: list[int]
+    outcomes: list[int]
+    envs: list[int] = field(default_factory=list)  # which envs they ran in
+
+
+class TrainLoop:
+    """One training tick over all envs: act, step, reward, update, finite check, bookkeeping.
+
+    Holds everything a checkpoint must capture to continue exactly: the world state and RNG,
+    the agent RNG, the running episode returns and the counters (`state_dict`).
+    """
+
+    def __init__(self, cfg: DictConfig, parts: Components, *, track_writes: bool = False) -> None:
+        """`track_writes`: log the table entries each tick writes (`writes`, a `WriteLog`), for
+        the Q-change curve and the checkpoints of `train`."""
+        self.parts = parts
+        self.world, self.agent, self.table = parts.world, parts.agent, parts.table
+        self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
+        self.generator = torch.Generator().manual_seed(int(cfg.seed))
+        self.obs = self.world.reset()
+        self.states = self.agent.encode(self.obs)
+        self.episode_return = torch.zeros(self.world.num_envs)
+        self.fused: FusedTick | None = None
+        if cfg.get("backend", DEFAULT_BACKEND) == "fused":
+            try:
+                self.fused = FusedTick(
+                    self.world, self.agent, self.table, parts.rewards, self.alpha, self.gamma
+                )
+            except FusedUnavailable as exc:  # e.g. a subclassed agent: its own act() must run
+                log.warning("backend=fused: %s; using the torch tick (same results)", exc)
+            self._next_states = torch.empty_like(self.states)
+        self.ticks = 0
+        self.env_steps = 0
+        self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
+        self.tick_seconds = 0.0
+        self.writes: WriteLog | None = None
+        if track_writes:  # beyond 1/4 of the table, the readers scan the whole table anyway
+            limit = max(self.table.values.numel() // 4, 1 << 16)
+            self.writes = WriteLog(self.world.num_envs, limit)
+
+    def tick(self, epsilon: float) -> Finished | None:
+        """One tick of every env; the episodes that ended on it (None if none). The seconds
+        spent here add up in `tick_seconds` (the bench compares them with the whole loop)."""
+        t0 = time.perf_counter()
+        try:
+            if self.fused is not None:
+                return self._fused_tick(epsilon)
+            return self._torch_tick(epsilon)
+        finally:
+            self.tick_seconds += time.perf_counter() - t0
+
+    def _torch_tick(self, epsilon: float) -> Finished | None:
+        world, agent, table = self.world, self.agent, self.table
+        decision = agent.act(self.obs, self.states, epsilon, self.generator)
+        res = world.step(decision.actions)
+        reward = self.parts.rewards(
+            world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
+            world.frame_offset + self.obs.cell, world.frame_offset + res.next_obs.cell,
+        )  # fmt: skip
+        next_states = agent.encode(res.next_obs)
+        table.update(
+            self.states, decision.actions, reward, next_states, res.terminated, decision.learn,
+            self.alpha, self.gamma,
+        )  # fmt: skip
+        if self.writes is not None:
+            written = torch.add(decision.actions, self.states, alpha=table.num_actions)
+            self.writes.slot()[:] = written.masked_fill_(~decision.learn, -1).numpy()
+        # Finite check of the table rows of this tick's states (they hold the entries it wrote):
+        # one gather, one sum, one sync, ~5 us on 256 envs against a ~500 us tick (dynamic35).
+        rows = table.values.index_select(0, self.states)
+        if not math.isfinite(float(rows.sum())):
+            self._non_finite(rows, decision.actions, reward, res.episode_steps)
+        self.episode_return += reward
+        self.env_steps += world.num_envs
+        self.ticks += 1
+        self.obs = res.obs
+        done = res.done
+        if not bool(done.any()):
+            self.states = next_states
+            return None
+        self.states = agent.encode(self.obs)
+        ended = done.nonzero().squeeze(1)
+        finished = Finished(
+            self.episode_return[ended].tolist(),
+            res.episode_steps[ended].tolist(),
+            res.outcome[ended].tolist(),
+            ended.tolist(),
+        )
+        self.episode_return.masked_fill_(done, 0.0)
+        self.episodes_ended += len(finished.returns)
+        return finished
+
+    def _fused_tick(self, epsilon: float) -> Finished | None:
+        """`tick` as one compiled loop (`FusedTick`): the same draws, updates and records."""
+        fused, B = self.fused, self.world.num_envs
+        if self.writes is not None:  # the kernel writes the tick's Q indices into the log
+            fused.update_index = self.writes.slot()
+        ended, returns, bad = fused.tick(
+            epsilon, self.generator, self.states, self._next_states, self.episode_return
+        )
+        if bad >= 0:
+            rows = self.table.values.index_select(0, self.states)
+            self._non_finite(rows, fused.actions, fused.reward, fused.episode_steps)
+        self.env_steps += B
+        self.ticks += 1
+        self.states, self._next_states = self._next_states, self.states
+        self.obs = self.world.observation()
+        if not len(ended):
+            return None
+        finished = Finished(
+            returns.tolist(),
+            fused.episode_steps.numpy()[ended].tolist(),
+            fused.outcome.numpy()[ended].tolist(),
+            ended.tolist(),
+        )
+        self.episodes_ended += len(finished.returns)
+        return finished
+
+    def _non_finite(self, rows, actions, reward, episode_steps) -> None:
+        """Raise `NonFiniteQ` naming the first env whose state's Q-values went inf/NaN."""
+        where = f"on training tick {self.ticks + 1}"
+        bad = ~torch.isfinite(rows)
+        if not bool(bad.any()):  # all finite, but their float32 sum overflowed: diverging
+            raise NonFiniteQ(
+                f"Q-values of magnitude {float(rows.abs().max()):g} {where} "
+                f"({self.episodes_ended} episodes completed): the table diverges; check "
+                "agent.alpha, agent.gamma and the reward scheme"
+            )
+        env = int(bad.any(1).nonzero()[0, 0])
+        state, action = int(self.states[env]), int(actions[env])
+        if not bool(bad[env, action]):  # another action of that state (not written now)
+            action = int(bad[env].nonzero()[0, 0])
+        described = ", ".join(f"{k}={v}" for k, v in self.parts.encoder.decode(state).items())
+        names = self.world.action_names
+        action_name = names[action] if action < len(names) else "?"
+        raise NonFiniteQ(
+            f"Q-value became {float(rows[env, action])} at state {state} ({described}), action "
+            f"{action} ({action_name}) {where} (env {env}, step {int(episode_steps[env])} of "
+            f"its episode, {self.episodes_ended} episodes completed; reward "
+            f"{float(reward[env]):g}); check agent.alpha, agent.gamma and the reward scheme"
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        """The world state and RNG, the agent RNG, the running returns and the counters."""
+        return {
+            "world_state": self.world.state.clone().__dict__,
+            "world_rng": self.world.generator.get_state(),
+            "agent_rng": self.generator.get_state(),
+            "episode_return": self.episode_return.clone(),
+            "env_steps": self.env_steps,
+            "ticks": self.ticks,
+        }
+
+    def load_state_dict(self, ckpt: dict[str, Any]) -> None:
+        """Continue from `ckpt` (a checkpoint holding a `state_dict` and `episodes_done`); raises
+        `LoopStateMismatch` if its world state does not fit this loop."""
+        try:
+            state = type(self.world.state)(**ckpt["world_state"])
+            ret = ckpt["episode_return"]
+            want = (self.world.num_envs,)
+            if tuple(state.cell.shape) != want or tuple(ret.shape) != want:
+                raise ValueError(f"{tuple(state.cell.shape)} envs, this config has {want}")
+            self.world.generator.set_state(ckpt["world_rng"])
+            self.generator.set_state(ckpt["agent_rng"])
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise LoopStateMismatch(str(exc)) from None
+        self.world.state = state
+        self.episode_return = ret.clone()
+        self.env_steps = int(ckpt["env_steps"])
+        self.ticks = int(ckpt.get("ticks", self.env_steps // self.world.num_envs))
+        self.episodes_ended = int(ckpt["episodes_done"])
+        self.obs = self.world.observation()
+        self.states = self.agent.encode(self.obs)

@@ -1,0 +1,266 @@
+"""What a training run records while it runs, and the counters behind those records.
+
+`TrainProgress` holds the counters a checkpoint keeps (episodes done, the logging window, which
+envs have ended an episode, the training seconds, the Q-table's written entries); `TrainRecords`
+writes from them into the run folder: `episodes.csv` (every episode), `curves.csv` and
+TensorBoard (every logging point, periodic evaluations), the progress bar, and at the end
+`route.json`, `eval.json` and the hyperparameters.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from hybridq.learning.loop import Finished
+from hybridq.learning.qlog import TableWatch
+from hybridq.records.run_files import (
+    CURVES_CSV,
+    EPISODES_CSV,
+    EVAL_JSON,
+    ROUTE_JSON,
+    CurveLog,
+    EpisodeLog,
+    TensorBoardLog,
+    prepare_run_folder,
+    write_json,
+)
+from hybridq.world.outcomes import COLLISION, SUCCESS
+
+
+class TrainClock:
+    """Training seconds: those of the run before (its checkpoint's) plus the time since `start`,
+    without the time spent `paused` (periodic evaluations are not training time)."""
+
+    def __init__(self, seconds: float = 0.0) -> None:
+        self.saved = seconds
+        self.started: float | None = None
+
+    def start(self) -> None:
+        self.started = time.perf_counter()
+
+    def stop(self) -> None:
+        self.saved = self.seconds()
+        self.started = None
+
+    def seconds(self) -> float:
+        running = 0.0 if self.started is None else time.perf_counter() - self.started
+        return self.saved + running
+
+    @contextmanager
+    def paused(self) -> Iterator[None]:
+        self.stop()
+        try:
+            yield
+        finally:
+            self.start()
+
+
+class TrainProgress:
+    """The counters of a training run that its checkpoint keeps (`state_dict`), so that a
+    resumed run logs and checkpoints exactly as an uninterrupted one."""
+
+    def __init__(self, total: int, num_envs: int, table_writes: TableWatch) -> None:
+        self.total = total  # agent.episodes: training ends when this many have completed
+        self.episodes = 0  # completed episodes counted so far (at most `total`)
+        # sums over the episodes since the last logging point
+        self.window: dict[str, float] = {
+            "return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0,
+        }  # fmt: skip
+        # The first episodes to end are the short ones (completion order), so TensorBoard's
+        # train/* curves start once every env has ended one episode (curves.csv keeps every
+        # logging point).
+        self.ended_once = torch.zeros(num_envs, dtype=torch.bool)
+        self.all_ended_once = False
+        self.clock = TrainClock()
+        self.table_writes = table_writes  # the Q-change curve and the checkpoint's table
+
+    @property
+    def done(self) -> bool:
+        return self.episodes >= self.total
+
+    def add(self, finished: Finished) -> tuple[list[float], list[int], list[int]]:
+        """Count the episodes that ended on a tick, up to `total`; their returns, steps and
+        outcomes (the counted ones)."""
+        k = min(len(finished.returns), self.total - self.episodes)
+        rets, lens, outs = finished.returns[:k], finished.steps[:k], finished.outcomes[:k]
+        w = self.window
+        w["return"] += sum(rets)
+        w["steps"] += sum(lens)
+        w["n"] += len(rets)
+        w["success"] += outs.count(SUCCESS)
+        w["collision"] += outs.count(COLLISION)
+        self.episodes += len(rets)
+        if not self.all_ended_once:
+            self.ended_once[finished.envs[:k]] = True
+            self.all_ended_once = bool(self.ended_once.all())
+        return rets, lens, outs
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes_done": self.episodes,
+            "train_seconds": self.clock.seconds(),
+            **self.table_writes.q_change.state(),
+            "window": dict(self.window),
+            "ended_once": self.ended_once.clone(),
+        }
+
+    def load_state_dict(self, ckpt: dict[str, Any]) -> None:
+        """The counters of `ckpt` (the Q-change state is restored with `table_writes`)."""
+        self.episodes = int(ckpt["episodes_done"])
+        self.clock = TrainClock(float(ckpt.get("train_seconds", 0.0)))
+        self.window.update(ckpt.get("window", {}))
+        self.ended_once = ckpt.get("ended_once", torch.ones_like(self.ended_once))
+        self.all_ended_once = bool(self.ended_once.all())
+
+
+def eval_point(result: dict) -> dict[str, float]:
+    """The `eval/*` TensorBoard scalars of an evaluation (mean steps only if one succeeded)."""
+    point = {
+        "eval/success_rate": result["success_rate"],
+        "eval/collision_rate": result["collision_rate"],
+    }
+    if result["mean_steps"] is not None:
+        point["eval/mean_steps"] = result["mean_steps"]
+    return point
+
+
+def run_hparams(cfg: DictConfig, eps_start: float) -> dict[str, Any]:
+    """The hyperparameters TensorBoard shows beside a run's final metrics."""
+    a = cfg.agent
+    return {
+        "env": cfg.env.name,
+        "agent": a.name,
+        "seed": int(cfg.seed),
+        "alpha": float(a.alpha),
+        "gamma": float(a.gamma),
+        "eps_start": eps_start,
+        "eps_end": float(a.eps_end),
+        "episodes": int(a.episodes),
+        "num_envs": int(cfg.num_envs),
+        "reward": a.reward,
+        "features": ",".join(a.features),
+        "danger_source": a.danger_source,
+        "blind_moves": a.blind_moves,
+        "learn_guided": bool(a.learn_guided),
+        "free_space": a.free_space,
+    }
+
+
+class TrainRecords:
+    """The records a training run writes into its folder, from its `TrainProgress`.
+
+    Creating it locks and prepares the run folder (`prepare_run_folder`): call it only once
+    everything is validated and built. A resumed run (`resuming`) keeps its records up to the
+    checkpoint's episode and hides the TensorBoard points logged after it.
+    """
+
+    def __init__(
+        self,
+        run_dir: Path,
+        progress: TrainProgress,
+        *,
+        resuming: bool,
+        env_steps: int,
+        progress_bar: bool,
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        prepare_run_folder(self.run_dir, resuming=resuming)
+        done = progress.episodes
+        self.episodes = EpisodeLog(
+            self.run_dir / EPISODES_CSV, keep_rows=done if resuming else None
+        )
+        self.curves = CurveLog(self.run_dir / CURVES_CSV, resume_at=done if resuming else None)
+        # purge_step: hide TensorBoard points a killed run logged after its checkpoint (x: env
+        # steps)
+        self.tb = TensorBoardLog(self.run_dir, purge_step=env_steps + 1 if resuming else None)
+        self.bar = tqdm(
+            total=progress.total,
+            initial=progress.episodes,
+            unit="ep",
+            disable=not progress_bar,
+            dynamic_ncols=True,
+            mininterval=0.5,  # a log file (no tty) gets a line per refresh
+        )
+        # where the last logging point was: env steps and training seconds (for steps/s)
+        self.steps_at_log, self.seconds_at_log = env_steps, progress.clock.seconds()
+
+    def add_episodes(self, finished: Finished) -> tuple[int, int]:
+        """Count and write the episodes that ended on a tick; the episodes done before and
+        after them."""
+        before = self.progress.episodes
+        rets, lens, outs = self.progress.add(finished)
+        self.episodes.write(before, rets, lens, outs)
+        self.bar.update(len(rets))
+        return before, self.progress.episodes
+
+    def log_point(self, env_steps: int, epsilon: float) -> None:
+        """A logging point: the window's means, the Q-change and the speed since the last one,
+        to `curves.csv`, TensorBoard and the progress bar; the window starts again."""
+        p = self.progress
+        seconds = p.clock.seconds()
+        n = p.window["n"]
+        sps = (env_steps - self.steps_at_log) / max(seconds - self.seconds_at_log, 1e-9)
+        point = {
+            "train/episode_return": p.window["return"] / n,
+            "train/episode_length": p.window["steps"] / n,
+            "train/success_rate": p.window["success"] / n,
+            "train/collision_rate": p.window["collision"] / n,
+            "train/q_delta": p.table_writes.q_delta(),
+            "train/epsilon": float(epsilon),
+            "perf/env_steps_per_s": sps,
+        }
+        if p.all_ended_once or p.done:
+            self.tb.scalars(env_steps, {**point, "train/episodes": p.episodes})
+        self.curves.write(p.episodes, point)
+        self.bar.set_postfix(
+            success=f"{p.window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
+        )
+        p.window = dict.fromkeys(p.window, 0)
+        self.steps_at_log, self.seconds_at_log = env_steps, seconds
+
+    def eval_point(self, env_steps: int, result: dict) -> None:
+        """A periodic greedy evaluation's `eval/*` scalars."""
+        self.tb.scalars(env_steps, eval_point(result))
+
+    def flush(self) -> None:
+        """Put what is written so far on disk (before a checkpoint: the records of a resumed
+        run must reach its checkpoint's episode)."""
+        self.episodes.flush()
+        self.curves.flush()
+        self.tb.flush()
+
+    def stop(self) -> None:
+        """Training stopped early (a signal, an error): flush and close what the loop writes."""
+        self.episodes.flush()
+        self.curves.flush()
+        self.tb.close()
+        self.bar.close()
+
+    def end_training(self) -> None:
+        """Training is complete: close the bar and the CSV files (TensorBoard stays open for the
+        final evaluation)."""
+        self.bar.close()
+        self.episodes.close()
+        self.curves.close()
+
+    def write_results(self, result: dict, hparams: dict[str, Any]) -> None:
+        """The final evaluation's records: `route.json` (its recorded episode, taken out of
+        `result`), `eval.json` and the hyperparameters with the final metrics; closes
+        TensorBoard."""
+        write_json(self.run_dir / ROUTE_JSON, result.pop("route"))
+        write_json(self.run_dir / EVAL_JSON, result)
+        metrics = ("success_rate", "collision_rate", "mean_steps", "optimality_ratio")
+        self.tb.hparams(
+            hparams, {k: result[k] if result[k] is not None else math.nan for k in metrics}
+        )
+        self.tb.close()
