@@ -242,7 +242,7 @@ def test_fused_tick_continues_from_a_restored_state():
     ckpt = first.state_dict()
     ckpt["episodes_done"] = first.episodes_ended
     second = loop_of(overrides, 32, "fused", table=first.table)
-    second.load_state_dict(ckpt, "in-memory checkpoint")
+    second.load_state_dict(ckpt)
     run_both(whole, second, 150)
 
 

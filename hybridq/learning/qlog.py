@@ -224,5 +224,9 @@ class TableWatch:
         self._drain()
         return self.packed.pack()
 
+    def state(self) -> dict:
+        """For a checkpoint: `QChange.state` (the packed table is rebuilt from the table)."""
+        return self.q_change.state()
+
 
 __all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "pack_table"]

@@ -108,7 +108,7 @@ class TrainProgress:
         return {
             "episodes_done": self.episodes,
             "train_seconds": self.clock.seconds(),
-            **self.table_writes.q_change.state(),
+            **self.table_writes.state(),
             "window": dict(self.window),
             "ended_once": self.ended_once.clone(),
         }
