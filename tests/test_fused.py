@@ -18,8 +18,8 @@ import torch
 from hybridq.config.build import build
 from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
+from hybridq.learning.loop import TrainLoop
 from hybridq.learning.qtable import QTable
-from hybridq.train import TrainLoop
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
@@ -242,7 +242,7 @@ def test_fused_tick_continues_from_a_restored_state():
     ckpt = first.state_dict()
     ckpt["episodes_done"] = first.episodes_ended
     second = loop_of(overrides, 32, "fused", table=first.table)
-    second.load_state_dict(ckpt, "in-memory checkpoint")
+    second.load_state_dict(ckpt)
     run_both(whole, second, 150)
 
 

@@ -24,6 +24,7 @@ from typing import Any, BinaryIO
 
 import torch
 
+from hybridq.learning.qlog import pack_table
 from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
@@ -127,6 +128,19 @@ def unlock_run_folder(run_dir: Path) -> None:
         os.close(fd)  # closing the only descriptor releases the flock
 
 
+def prepare_run_folder(run_dir: Path, *, resuming: bool) -> None:
+    """Make `run_dir` ready for a training run's records: lock it (creating it; a no-op if this
+    process holds the lock already), remove the temporary files a killed checkpoint write left
+    and, unless `resuming`, the records of an earlier run there."""
+    lock_run_folder(run_dir)
+    for stale in remove_stale_temp_files(run_dir):
+        _log.info("removed %s (left by a killed checkpoint write)", stale.name)
+    if not resuming:
+        replaced = clear_records(run_dir)
+        if replaced:
+            _log.warning("%s: replaced the records of an earlier run: %s", run_dir, replaced)
+
+
 def _current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -211,21 +225,6 @@ class Packed:
         self.value = value
 
 
-def pack_table(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor | dict:
-    """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices): a
-    6.5M-state corridor table is 157 MB dense but a few MB sparse, and it is written every
-    `checkpoint_every` episodes. Dense when that is smaller."""
-    flat = table.reshape(-1)
-    if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
-        return table
-    values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
-    return {"shape": list(table.shape), "index": index, "values": values}
-
-
-def _pack(table: torch.Tensor) -> torch.Tensor | dict:
-    return pack_table(table, table.reshape(-1).nonzero().squeeze(1))
-
-
 def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
     if isinstance(stored, torch.Tensor):
         return stored
@@ -264,7 +263,7 @@ def save_checkpoint(path: Path, payload: dict) -> None:
     A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
     """
     packed = {
-        k: v.value if isinstance(v, Packed) else _pack(v) if k in SPARSE_KEYS else v
+        k: v.value if isinstance(v, Packed) else pack_table(v) if k in SPARSE_KEYS else v
         for k, v in payload.items()
     }
     with atomic_open(path) as f:
