@@ -236,10 +236,7 @@ def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
         return run
 
     def run_env() -> int:
-        for one in ref.envs:
-            res = one.step(rnd.randrange(num_actions))
-            if res["terminated"] or res["truncated"]:
-                one.reset(phases(1)[0] if movers else None)
+        ref.step([rnd.randrange(num_actions) for _ in range(REF_ENVS)], phases)
         return REF_ENVS
 
     return run_env

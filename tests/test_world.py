@@ -1,19 +1,25 @@
-"""The batched world (SPEC 2-4, issue "The world", item 5).
+"""The batched world (SPEC 2-4, issue "The world", item 5), on both backends.
 
-Two kinds of tests:
+Every test that builds a world runs once per backend (`torch`, `fused`), named explicitly. Two
+kinds of tests:
 - tiny hand-built worlds with exact expected values written out by hand from the SPEC
   (action tables, sensor readings, mover bounces, collisions, goal/timeout, auto-reset,
   random mover phases, features);
 - hypothesis property tests over random small maps: invariants, batched == single-env stepping,
-  multi-scenario == per-scenario worlds, and the World against `RefEnv`, an independent
-  plain-Python single-env simulator written from SPEC 2-4 (it shares no code with world.py);
-  the same comparison as a seeded sweep over 120 random maps with movers and on the shipped
-  dynamic envs.
+  multi-scenario == per-scenario worlds, and the World against the plain-Python reference
+  (`hybridq.learning.reference`, which shares no tick code with the world); the same
+  comparison as a seeded sweep over 120 random maps with movers and on the shipped dynamic envs.
+
+Every world `make_world` builds has a reference twin (`RefBatch`, the world alone: no agent)
+with the same scenarios and options, fed the world's own mover-phase draws (`Replay`); the
+`step` helper ticks both and asserts that every env's result and state agree. So the hand-worked
+examples check the reference too, and the property tests need no comparison code of their own.
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 from collections import Counter, deque
 
 import numpy as np
@@ -22,10 +28,12 @@ import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from hybridq.learning.reference import RefBatch, RefConfig
 from hybridq.maps.scenario import MapError, Mover, Scenario, load_scenario, make_scenario
-from hybridq.world.batched import PAD, Observation, World
+from hybridq.world.batched import PAD, Observation, StepResult, World
 from hybridq.world.env_configs import load_env
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from tests.test_reference import Replay
 
 EAST, NORTH, WEST, SOUTH = 0, 1, 2, 3
 ACTION_NAMES = {
@@ -70,16 +78,79 @@ def mover(cell, axis, direction, patrol=None) -> dict:
     return spec
 
 
-def make_world(scenarios, num_envs=1, **kw) -> tuple[World, Observation]:
+# World options the reference follows too (the rest do not change the world's tick).
+REFERENCE_OPTIONS = ("actions", "turn_moves", "max_steps", "collision_ends_episode", "mover_phase")
+# world -> (its reference twin, the replay of its generator); weak: a test's worlds die with it
+TWINS: weakref.WeakKeyDictionary[World, tuple[RefBatch, Replay]] = weakref.WeakKeyDictionary()
+both_backends = pytest.mark.parametrize("backend", ["torch", "fused"])
+
+
+def make_world(backend: str, scenarios, num_envs=1, **kw) -> tuple[World, Observation]:
+    """A reset World of `backend` (fixed mover phases unless told) and its reference twin."""
     if isinstance(scenarios, Scenario):
         scenarios = [scenarios]
     kw.setdefault("mover_phase", "fixed")
-    world = World(scenarios, num_envs, **kw)
-    return world, world.reset()
+    world = World(scenarios, num_envs, backend=backend, **kw)
+    # features=(): the world alone, no state index
+    cfg = RefConfig(features=(), **{k: kw[k] for k in REFERENCE_OPTIONS if k in kw})
+    ref = RefBatch.build(scenarios, num_envs, cfg, kw.get("scenario_of_env"))
+    replay = Replay(world.generator)
+    replay.save()
+    obs = world.reset()
+    ref.reset(replay.phases(world.num_movers))
+    replay.check()
+    TWINS[world] = (ref, replay)
+    check_twin(world, ref)
+    return world, obs
 
 
-def step(world: World, *actions: int):
-    return world.step(torch.tensor(actions, dtype=torch.int64))
+def step(world: World, *actions: int) -> StepResult:
+    """One tick of `world`; with a reference twin, the twin ticks too and both must agree."""
+    twin = TWINS.get(world)
+    if twin is None:
+        return world.step(torch.tensor(actions, dtype=torch.int64))
+    ref, replay = twin
+    replay.save()
+    res = world.step(torch.tensor(actions, dtype=torch.int64))
+    expect = ref.step(actions, replay.phases(world.num_movers))
+    replay.check()  # the reference's resets used exactly the world's draws
+    for i, record in enumerate(expect):
+        assert world_record(world, res, i) == record, (i, actions[i])
+    check_twin(world, ref)
+    return res
+
+
+def check_twin(world: World, ref: RefBatch) -> None:
+    """Every env of `world` in the state of its reference env, and within the SPEC's bounds."""
+    for i, env in enumerate(ref.envs):
+        snap = world.snapshot(i)
+        check_invariants(world.scenarios[int(world.scenario_of_env[i])], snap)
+        assert snap == env.snapshot(), i
+
+
+def world_record(world: World, res: StepResult, i: int = 0) -> dict:
+    """Env i's tick as `RefEnv.step` reports it: the successor (before any reset), the ending."""
+    o = res.next_obs
+    return {
+        "cell": cell_of(world, o, i),
+        "heading": int(o.heading[i]),
+        "sensors": readings(o, i),
+        "prev_sensors": prev_readings(o, i),
+        "outcome": int(res.outcome[i]),
+        "terminated": bool(res.terminated[i]),
+        "truncated": bool(res.truncated[i]),
+        "collided": bool(res.collided[i]),
+        "episode_steps": int(res.episode_steps[i]),
+    }
+
+
+def check_invariants(scen: Scenario, snap: dict) -> None:
+    r, c = snap["cell"]
+    assert scen.in_bounds((r, c)) and not scen.blocked[r, c], snap
+    for m, cell in zip(scen.movers, snap["movers"], strict=True):
+        assert cell in m.patrol_cells and scen.is_free(cell), snap
+    assert all(0 <= v <= 3 for v in snap["sensors"] + snap["prev_sensors"]), snap
+    assert snap["mover_dir"] == [d for d in snap["mover_dir"] if d in (1, -1)]
 
 
 def cell_of(world: World, obs: Observation, i: int = 0) -> tuple[int, int]:
@@ -200,13 +271,15 @@ ABSOLUTE6 = {
 }
 
 
+@both_backends
 @pytest.mark.parametrize("actions", ["relative5", "absolute6"])
-def test_action_names_and_count(actions):
-    world, _ = make_world(scenario(3, 3, (0, 0), (2, 2)), actions=actions)
+def test_action_names_and_count(backend, actions):
+    world, _ = make_world(backend, scenario(3, 3, (0, 0), (2, 2)), actions=actions)
     assert tuple(world.action_names) == ACTION_NAMES[actions]
     assert world.num_actions == len(ACTION_NAMES[actions])
 
 
+@both_backends
 @pytest.mark.parametrize(
     ("actions", "turn_moves", "table"),
     [
@@ -217,11 +290,12 @@ def test_action_names_and_count(actions):
     ],
 )
 @pytest.mark.parametrize("heading", range(4))
-def test_action_table(actions, turn_moves, table, heading):
+def test_action_table(backend, actions, turn_moves, table, heading):
     names = ACTION_NAMES[actions]
     assert set(table) == {(h, a) for h in range(4) for a in names}
     # one env per action, all starting at (2, 2) facing `heading`
     world, obs = make_world(
+        backend,
         scenario(5, 5, (2, 2), (0, 0), heading=heading),
         len(names),
         actions=actions,
@@ -239,21 +313,23 @@ def test_action_table(actions, turn_moves, table, heading):
     assert res.episode_steps.tolist() == [1] * len(names)
 
 
-def test_action_table_in_multi_heading_world():
+@both_backends
+def test_action_table_in_multi_heading_world(backend):
     """The same table with all four headings in one world (one scenario per start heading)."""
     scens = [scenario(5, 5, (2, 2), (0, 0), heading=h) for h in range(4)]
     keys = sorted(RELATIVE5_TURN_MOVES)
-    world, _ = make_world(scens, len(keys), scenario_of_env=[h for h, _ in keys])
+    world, _ = make_world(backend, scens, len(keys), scenario_of_env=[h for h, _ in keys])
     res = step(world, *[REL[a] for _, a in keys])
     assert [pose(world, res.next_obs, i) for i in range(len(keys))] == [
         RELATIVE5_TURN_MOVES[k] for k in keys
     ]
 
 
+@both_backends
 @pytest.mark.parametrize("heading", range(4))
-def test_turn_moves_reach_every_neighbour_in_one_tick(heading):
+def test_turn_moves_reach_every_neighbour_in_one_tick(backend, heading):
     """SPEC 4: with turn_moves each 4-neighbour is one relative5 action away, any heading."""
-    world, _ = make_world(scenario(5, 5, (2, 2), (0, 0), heading=heading), 5)
+    world, _ = make_world(backend, scenario(5, 5, (2, 2), (0, 0), heading=heading), 5)
     res = step(world, *range(5))
     moved = {cell_of(world, res.next_obs, i) for i in range(4)}
     assert moved == {(1, 2), (3, 2), (2, 1), (2, 3)}
@@ -277,18 +353,21 @@ def expected(k: int, value: int) -> tuple[int, int, int]:
     return tuple(out)
 
 
+@both_backends
 @pytest.mark.parametrize("heading", range(4))
-def test_sensors_none_in_range(heading):
+def test_sensors_none_in_range(backend, heading):
     # from the centre of a 9x9 grid every ray's first 3 cells are free and inside
-    world, obs = make_world(scenario(9, 9, (4, 4), (0, 0), heading=heading))
+    world, obs = make_world(backend, scenario(9, 9, (4, 4), (0, 0), heading=heading))
     assert readings(obs) == (0, 0, 0)
 
 
+@both_backends
 @pytest.mark.parametrize(("heading", "k", "d"), RAY_CASES)
-def test_sensor_static_obstacle(heading, k, d):
+def test_sensor_static_obstacle(backend, heading, k, d):
     dr, dc = RAYS[heading][k]
     world, obs = make_world(
-        scenario(9, 9, (4, 4), (0, 0), obstacles=[(4 + d * dr, 4 + d * dc)], heading=heading)
+        backend,
+        scenario(9, 9, (4, 4), (0, 0), obstacles=[(4 + d * dr, 4 + d * dc)], heading=heading),
     )
     assert readings(obs) == expected(k, 4 - d)
     f, left, right = readings(obs)
@@ -310,33 +389,36 @@ def _wall_cases():
     return cases
 
 
+@both_backends
 @pytest.mark.parametrize(("heading", "k", "d", "exit_via"), _wall_cases())
-def test_sensor_wall(heading, k, d, exit_via):
+def test_sensor_wall(backend, heading, k, d, exit_via):
     """The ray leaves the 9x9 grid (through a row or a column edge) at distance d."""
     dr, dc = RAYS[heading][k]
     near = {-1: d - 1, 1: 9 - d}
     r = near[dr] if exit_via == "row" else 4
     c = near[dc] if exit_via == "col" else 4
-    _, obs = make_world(scenario(9, 9, (r, c), (0, 0), heading=heading))
+    _, obs = make_world(backend, scenario(9, 9, (r, c), (0, 0), heading=heading))
     assert readings(obs)[k] == 4 - d
 
 
-def test_sensor_wall_examples():
+@both_backends
+def test_sensor_wall_examples(backend):
     # 3x3, at the centre facing east: every ray leaves the grid at distance 2
-    _, obs = make_world(scenario(3, 3, (1, 1), (0, 0), heading=EAST))
+    _, obs = make_world(backend, scenario(3, 3, (1, 1), (0, 0), heading=EAST))
     assert readings(obs) == (2, 2, 2)
     # top-left corner facing east: forward edge at 3, forward-left (north-east) at 1,
     # forward-right (south-east) along the diagonal (1,1), (2,2), then out at 3
-    _, obs = make_world(scenario(3, 3, (0, 0), (2, 0), heading=EAST))
+    _, obs = make_world(backend, scenario(3, 3, (0, 0), (2, 0), heading=EAST))
     assert readings(obs) == (1, 3, 1)
     # same corner facing south: forward (1,0), (2,0), out at 3; forward-left = south-east
     # (1,1), (2,2), out at 3; forward-right = south-west: out at 1
-    _, obs = make_world(scenario(3, 3, (0, 0), (2, 2), heading=SOUTH))
+    _, obs = make_world(backend, scenario(3, 3, (0, 0), (2, 2), heading=SOUTH))
     assert readings(obs) == (1, 1, 3)
 
 
+@both_backends
 @pytest.mark.parametrize(("heading", "k", "d"), RAY_CASES)
-def test_sensor_mover(heading, k, d):
+def test_sensor_mover(backend, heading, k, d):
     dr, dc = RAYS[heading][k]
     tr, tc = 4 + d * dr, 4 + d * dc
     # a two-cell patrol through the target cell that avoids the robot's start (4, 4)
@@ -344,36 +426,39 @@ def test_sensor_mover(heading, k, d):
         spec = mover((tr, tc), "v", 1, [tr, tr + 1] if tr < 8 else [tr - 1, tr])
     else:
         spec = mover((tr, tc), "h", 1, [tc, tc + 1] if tc < 8 else [tc - 1, tc])
-    world, obs = make_world(scenario(9, 9, (4, 4), (0, 0), movers=[spec], heading=heading))
+    world, obs = make_world(backend, scenario(9, 9, (4, 4), (0, 0), movers=[spec], heading=heading))
     assert world.snapshot(0)["movers"] == [(tr, tc)]
     assert readings(obs) == expected(k, 4 - d)
 
 
-def test_sensor_first_blocked_cell_wins_and_range_is_three():
+@both_backends
+def test_sensor_first_blocked_cell_wins_and_range_is_three(backend):
     # obstacles at distance 2 and 3 forward: reading of the first one
-    _, obs = make_world(scenario(9, 9, (4, 4), (0, 0), obstacles=[(4, 6), (4, 7)]))
+    _, obs = make_world(backend, scenario(9, 9, (4, 4), (0, 0), obstacles=[(4, 6), (4, 7)]))
     assert readings(obs) == (2, 0, 0)
     # obstacle at distance 1 with a mover further along: 3
     s = scenario(9, 9, (4, 4), (0, 0), obstacles=[(4, 5)], movers=[mover((4, 7), "v", 1)])
-    _, obs = make_world(s)
+    _, obs = make_world(backend, s)
     assert readings(obs) == (3, 0, 0)
     # distance 4 is out of range, forward and diagonal
-    _, obs = make_world(scenario(9, 9, (4, 4), (0, 0), obstacles=[(4, 8), (0, 8), (8, 8)]))
+    _, obs = make_world(backend, scenario(9, 9, (4, 4), (0, 0), obstacles=[(4, 8), (0, 8), (8, 8)]))
     assert readings(obs) == (0, 0, 0)
 
 
-def test_sensor_goal_is_not_an_obstacle():
-    _, obs = make_world(scenario(9, 9, (4, 4), (4, 5)))
+@both_backends
+def test_sensor_goal_is_not_an_obstacle(backend):
+    _, obs = make_world(backend, scenario(9, 9, (4, 4), (4, 5)))
     assert readings(obs) == (0, 0, 0)
-    _, obs = make_world(scenario(9, 9, (4, 4), (3, 5)))
+    _, obs = make_world(backend, scenario(9, 9, (4, 4), (3, 5)))
     assert readings(obs) == (0, 0, 0)
 
 
-def test_sensors_read_after_the_tick_against_new_mover_cells():
+@both_backends
+def test_sensors_read_after_the_tick_against_new_mover_cells(backend):
     # robot waits at (4, 4) facing east; a vertical mover on column 6 moves down one row per tick:
     # (3,6) on no ray; (4,6) forward d=2; (5,6) on no ray; (6,6) forward-right d=2
     s = scenario(9, 9, (4, 4), (0, 0), movers=[mover((3, 6), "v", 1, [2, 8])])
-    world, obs = make_world(s)
+    world, obs = make_world(backend, s)
     assert readings(obs) == (0, 0, 0)
     seen = []
     for _ in range(3):
@@ -382,9 +467,10 @@ def test_sensors_read_after_the_tick_against_new_mover_cells():
     assert seen == [((2, 0, 0), (0, 0, 0)), ((0, 0, 0), (2, 0, 0)), ((0, 0, 2), (0, 0, 0))]
 
 
-def test_sensors_after_a_move_use_the_new_pose():
+@both_backends
+def test_sensors_after_a_move_use_the_new_pose(backend):
     # 5x5, robot at (2,0) facing east; obstacle at (2,3). Diagonals leave the grid at 3.
-    world, obs = make_world(scenario(5, 5, (2, 0), (0, 4), obstacles=[(2, 3)]))
+    world, obs = make_world(backend, scenario(5, 5, (2, 0), (0, 4), obstacles=[(2, 3)]))
     assert readings(obs) == (1, 1, 1)
     res = step(world, FORWARD)  # -> (2,1): obstacle at d=2; diagonals still out at 3
     assert readings(res.next_obs) == (2, 1, 1)
@@ -401,10 +487,11 @@ def test_sensors_after_a_move_use_the_new_pose():
 # SPEC 2: movers
 
 
-def test_mover_bounces_at_the_grid_edge():
+@both_backends
+def test_mover_bounces_at_the_grid_edge(backend):
     # row 2 of a 3x6 grid is free: the default patrol is columns 0..5
     s = scenario(3, 6, (0, 0), (0, 5), movers=[mover((2, 3), "h", 1)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     assert world.snapshot(0)["movers"] == [(2, 3)]
     assert run_movers(world, 9) == [
         ([(2, 4)], [1]),
@@ -419,10 +506,11 @@ def test_mover_bounces_at_the_grid_edge():
     ]
 
 
-def test_mover_bounces_at_a_static_obstacle():
+@both_backends
+def test_mover_bounces_at_a_static_obstacle(backend):
     # obstacle at (2,4): the default patrol of a mover at (2,1) is columns 0..3
     s = scenario(3, 6, (0, 0), (0, 5), obstacles=[(2, 4)], movers=[mover((2, 1), "h", -1)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     assert run_movers(world, 6) == [
         ([(2, 0)], [-1]),
         ([(2, 1)], [1]),
@@ -433,10 +521,11 @@ def test_mover_bounces_at_a_static_obstacle():
     ]
 
 
-def test_mover_bounces_at_its_patrol_ends():
+@both_backends
+def test_mover_bounces_at_its_patrol_ends(backend):
     # vertical mover on column 1 patrolling rows 1..3 of a free 6x3 grid
     s = scenario(6, 3, (5, 0), (0, 0), movers=[mover((2, 1), "v", 1, [1, 3])])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     assert run_movers(world, 7) == [
         ([(3, 1)], [1]),
         ([(2, 1)], [-1]),  # row 4 is free but outside the patrol
@@ -448,9 +537,10 @@ def test_mover_bounces_at_its_patrol_ends():
     ]
 
 
-def test_mover_with_two_cell_patrol_alternates():
+@both_backends
+def test_mover_with_two_cell_patrol_alternates(backend):
     s = scenario(3, 4, (0, 0), (0, 3), movers=[mover((2, 2), "h", 1, [1, 2])])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     assert run_movers(world, 4) == [
         ([(2, 1)], [-1]),
         ([(2, 2)], [1]),
@@ -459,9 +549,10 @@ def test_mover_with_two_cell_patrol_alternates():
     ]
 
 
-def test_movers_ignore_each_other():
+@both_backends
+def test_movers_ignore_each_other(backend):
     s = scenario(3, 5, (0, 0), (0, 4), movers=[mover((1, 0), "h", 1), mover((1, 4), "h", -1)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     assert run_movers(world, 4) == [
         ([(1, 1), (1, 3)], [1, -1]),
         ([(1, 2), (1, 2)], [1, -1]),  # they share a cell
@@ -470,10 +561,11 @@ def test_movers_ignore_each_other():
     ]
 
 
-def test_movers_ignore_the_robot():
+@both_backends
+def test_movers_ignore_the_robot(backend):
     # collisions do not end the episode: the mover passes through the robot's cell
     s = scenario(3, 4, (2, 0), (0, 3), heading=NORTH, movers=[mover((1, 2), "h", -1)])
-    world, _ = make_world(s, collision_ends_episode=False)
+    world, _ = make_world(backend, s, collision_ends_episode=False)
     res = step(world, FORWARD)  # robot -> (1,0); mover -> (1,1)
     assert not bool(res.collided[0])
     res = step(world, WAIT)  # mover -> (1,0): onto the waiting robot
@@ -486,32 +578,36 @@ def test_movers_ignore_the_robot():
     assert world.snapshot(0)["mover_dir"] == [1]
 
 
-def test_mover_blocked_both_ways_stays():
+@both_backends
+def test_mover_blocked_both_ways_stays(backend):
     # make_scenario refuses a one-cell patrol; build the Scenario directly to reach SPEC 2's
     # "if that is blocked too it stays"
     stuck = Mover(axis="h", fixed=2, lo=1, hi=1, start=1, direction=1)
     s = Scenario(name="stuck", blocked=grid(3, 3), start=(0, 0), goal=(0, 2), movers=(stuck,))
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     for _ in range(3):
         res = step(world, WAIT)
         assert int(res.outcome[0]) == RUNNING
         assert world.snapshot(0)["movers"] == [(2, 1)]
 
 
-def test_world_argument_errors():
+@both_backends
+def test_world_argument_errors(backend):
     s = scenario(3, 3, (0, 0), (2, 2))
     with pytest.raises(ValueError, match="mover_phase"):
-        World([s], 1, mover_phase="sometimes")
+        World([s], 1, mover_phase="sometimes", backend=backend)
     with pytest.raises(ValueError, match="num_envs"):
-        World([s], 0)
+        World([s], 0, backend=backend)
     with pytest.raises(ValueError, match="at least one scenario"):
-        World([], 1)
+        World([], 1, backend=backend)
     with pytest.raises(ValueError, match="scenario_of_env"):
-        World([s, s], 2, scenario_of_env=[0, 2])
+        World([s, s], 2, scenario_of_env=[0, 2], backend=backend)
     with pytest.raises(ValueError, match="action set"):
-        World([s], 1, actions="diagonal8")
+        World([s], 1, actions="diagonal8", backend=backend)
     with pytest.raises(RuntimeError, match="reset"):
-        World([s], 1).step(torch.zeros(1, dtype=torch.int64))
+        World([s], 1, backend=backend).step(torch.zeros(1, dtype=torch.int64))
+    with pytest.raises(ValueError, match="backend"):
+        World([s], 1, backend="gpu")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -525,14 +621,16 @@ def assert_collision(world, res, i=0, cell=None):
         assert cell_of(world, res.next_obs, i) == cell  # the robot never enters the obstacle
 
 
-def test_collision_with_static_obstacle():
+@both_backends
+def test_collision_with_static_obstacle(backend):
     s = scenario(3, 3, (1, 1), (0, 0), obstacles=[(1, 2)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     res = step(world, FORWARD)
     assert_collision(world, res, cell=(1, 1))
     assert int(res.episode_steps[0]) == 1
 
 
+@both_backends
 @pytest.mark.parametrize(
     ("start", "heading", "action"),
     [
@@ -545,33 +643,36 @@ def test_collision_with_static_obstacle():
         ((2, 0), NORTH, TURN_LEFT),
     ],
 )
-def test_collision_with_grid_edge(start, heading, action):
-    world, _ = make_world(scenario(3, 3, start, (1, 1), heading=heading))
+def test_collision_with_grid_edge(backend, start, heading, action):
+    world, _ = make_world(backend, scenario(3, 3, start, (1, 1), heading=heading))
     res = step(world, action)
     assert_collision(world, res, cell=start)
 
 
+@both_backends
 @pytest.mark.parametrize("action", ["up", "down", "left", "right"])
-def test_collision_with_edge_absolute(action):
+def test_collision_with_edge_absolute(backend, action):
     start = {"up": (0, 1), "down": (2, 1), "left": (1, 0), "right": (1, 2)}[action]
-    world, _ = make_world(scenario(3, 3, start, (1, 1)), actions="absolute6")
+    world, _ = make_world(backend, scenario(3, 3, start, (1, 1)), actions="absolute6")
     res = step(world, ABS[action])
     assert_collision(world, res, cell=start)
 
 
-def test_collision_moving_into_a_movers_new_cell():
+@both_backends
+def test_collision_moving_into_a_movers_new_cell(backend):
     # robot (1,0) facing east; vertical mover on column 1 from (0,1) moving down -> (1,1)
     s = scenario(3, 3, (1, 0), (2, 2), movers=[mover((0, 1), "v", 1)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     res = step(world, FORWARD)
     assert_collision(world, res, cell=(1, 0))
 
 
-def test_no_collision_following_a_mover_into_its_old_cell():
+@both_backends
+def test_no_collision_following_a_mover_into_its_old_cell(backend):
     # robot (1,0) facing east behind a mover at (1,1) moving east: it moves into the cell the
     # mover leaves (neither the mover's new cell nor a swap)
     s = scenario(3, 5, (1, 0), (2, 4), movers=[mover((1, 1), "h", 1, [1, 4])])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     for expect_robot, expect_mover in [((1, 1), (1, 2)), ((1, 2), (1, 3))]:
         res = step(world, FORWARD)
         assert int(res.outcome[0]) == RUNNING and not bool(res.collided[0])
@@ -579,11 +680,12 @@ def test_no_collision_following_a_mover_into_its_old_cell():
         assert world.snapshot(0)["movers"] == [expect_mover]
 
 
+@both_backends
 @pytest.mark.parametrize("goal", [(0, 4), (1, 2)])
-def test_swap_collision(goal):
+def test_swap_collision(backend, goal):
     # 3x5; robot at (2,0) facing east; mover on row 1 from (1,4) moving west
     s = scenario(3, 5, (2, 0), goal, movers=[mover((1, 4), "h", -1)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     res = step(world, TURN_LEFT)  # robot -> (1,0) facing north; mover -> (1,3)
     assert int(res.outcome[0]) == RUNNING
     res = step(world, TURN_RIGHT)  # robot -> (1,1) facing east; mover -> (1,2)
@@ -595,9 +697,10 @@ def test_swap_collision(goal):
     assert_collision(world, res, cell=(1, 1))
 
 
-def test_mover_moving_into_a_waiting_robot():
+@both_backends
+def test_mover_moving_into_a_waiting_robot(backend):
     s = scenario(3, 4, (2, 0), (0, 3), heading=NORTH, movers=[mover((1, 3), "h", -1)])
-    world, _ = make_world(s)
+    world, _ = make_world(backend, s)
     res = step(world, FORWARD)  # robot -> (1,0); mover -> (1,2)
     assert int(res.outcome[0]) == RUNNING
     res = step(world, WAIT)  # mover -> (1,1)
@@ -607,11 +710,12 @@ def test_mover_moving_into_a_waiting_robot():
     assert int(res.episode_steps[0]) == 3
 
 
+@both_backends
 @pytest.mark.parametrize("ends", [True, False])
-def test_collision_takes_precedence_over_success(ends):
+def test_collision_takes_precedence_over_success(backend, ends):
     # the goal (1,1) is the robot's candidate and the mover's new cell
     s = scenario(3, 3, (1, 0), (1, 1), movers=[mover((0, 1), "v", 1)])
-    world, _ = make_world(s, collision_ends_episode=ends)
+    world, _ = make_world(backend, s, collision_ends_episode=ends)
     res = step(world, FORWARD)
     assert bool(res.collided[0])
     assert int(res.outcome[0]) == (COLLISION if ends else RUNNING)
@@ -619,6 +723,7 @@ def test_collision_takes_precedence_over_success(ends):
     assert cell_of(world, res.next_obs) == (1, 0)
 
 
+@both_backends
 @pytest.mark.parametrize(
     ("actions", "start", "heading", "goal", "sequence"),
     [
@@ -628,8 +733,8 @@ def test_collision_takes_precedence_over_success(ends):
         ("absolute6", (2, 2), EAST, (0, 1), [ABS["up"], ABS["left"], ABS["up"]]),
     ],
 )
-def test_goal_reached(actions, start, heading, goal, sequence):
-    world, _ = make_world(scenario(3, 3, start, goal, heading=heading), actions=actions)
+def test_goal_reached(backend, actions, start, heading, goal, sequence):
+    world, _ = make_world(backend, scenario(3, 3, start, goal, heading=heading), actions=actions)
     for t, a in enumerate(sequence, start=1):
         res = step(world, a)
         if t < len(sequence):
@@ -641,8 +746,9 @@ def test_goal_reached(actions, start, heading, goal, sequence):
     assert pose(world, res.obs) == (start, heading)  # auto-reset
 
 
-def test_timeout_is_truncation():
-    world, _ = make_world(scenario(3, 3, (1, 1), (0, 0)), max_steps=3)
+@both_backends
+def test_timeout_is_truncation(backend):
+    world, _ = make_world(backend, scenario(3, 3, (1, 1), (0, 0)), max_steps=3)
     for t in (1, 2):
         res = step(world, WAIT)
         assert int(res.outcome[0]) == RUNNING and not bool(res.done[0])
@@ -656,8 +762,9 @@ def test_timeout_is_truncation():
     assert int(res.outcome[0]) == RUNNING and int(res.episode_steps[0]) == 1
 
 
-def test_default_max_steps_is_4hw():
-    world, _ = make_world(scenario(2, 3, (0, 0), (1, 2)))
+@both_backends
+def test_default_max_steps_is_4hw(backend):
+    world, _ = make_world(backend, scenario(2, 3, (0, 0), (1, 2)))
     for _ in range(4 * 2 * 3 - 1):
         res = step(world, WAIT)
         assert int(res.outcome[0]) == RUNNING
@@ -665,23 +772,25 @@ def test_default_max_steps_is_4hw():
     assert int(res.outcome[0]) == TIMEOUT and int(res.episode_steps[0]) == 24
 
 
-def test_terminal_outcomes_on_the_last_tick_are_not_truncations():
+@both_backends
+def test_terminal_outcomes_on_the_last_tick_are_not_truncations(backend):
     s = scenario(3, 3, (1, 1), (1, 2), obstacles=[(0, 1)], heading=NORTH)
-    world, _ = make_world(s, 2, max_steps=1)
+    world, _ = make_world(backend, s, 2, max_steps=1)
     res = step(world, FORWARD, TURN_RIGHT)  # env 0 hits the obstacle, env 1 reaches the goal
     assert res.outcome.tolist() == [COLLISION, SUCCESS]
     assert res.terminated.tolist() == [True, True]
     assert res.truncated.tolist() == [False, False]
     # without collision_ends_episode, a collision on the last tick is a timeout
-    world, _ = make_world(s, 1, max_steps=1, collision_ends_episode=False)
+    world, _ = make_world(backend, s, 1, max_steps=1, collision_ends_episode=False)
     res = step(world, FORWARD)
     assert int(res.outcome[0]) == TIMEOUT and bool(res.collided[0])
     assert bool(res.truncated[0]) and not bool(res.terminated[0])
 
 
-def test_collision_does_not_end_episode_when_disabled():
+@both_backends
+def test_collision_does_not_end_episode_when_disabled(backend):
     s = scenario(3, 3, (1, 1), (0, 0), obstacles=[(1, 2)])
-    world, _ = make_world(s, collision_ends_episode=False)
+    world, _ = make_world(backend, s, collision_ends_episode=False)
     res = step(world, FORWARD)  # into the obstacle
     assert bool(res.collided[0]) and int(res.outcome[0]) == RUNNING
     assert not bool(res.terminated[0]) and not bool(res.truncated[0])
@@ -701,10 +810,11 @@ def test_collision_does_not_end_episode_when_disabled():
 # SPEC 2: auto-reset
 
 
-def test_auto_reset_only_resets_the_finished_env():
+@both_backends
+def test_auto_reset_only_resets_the_finished_env(backend):
     # 3x3, robot at (1,1) facing north, goal (1,2); vertical mover on column 0 from (0,0) down
     s = scenario(3, 3, (1, 1), (1, 2), heading=NORTH, movers=[mover((0, 0), "v", 1)])
-    world, obs0 = make_world(s, 2)
+    world, obs0 = make_world(backend, s, 2)
     # facing north at (1,1): forward out at 2, NW = mover at (0,0): 3, NE out at 2
     assert readings(obs0, 0) == readings(obs0, 1) == (2, 3, 2)
     res = step(world, TURN_RIGHT, WAIT)  # env 0 turns east onto the goal
@@ -743,9 +853,10 @@ def test_auto_reset_only_resets_the_finished_env():
     assert prev_readings(res2.next_obs, 0) == (2, 3, 2)
 
 
-def test_auto_reset_after_collision_and_timeout():
+@both_backends
+def test_auto_reset_after_collision_and_timeout(backend):
     s = scenario(3, 3, (1, 1), (0, 0), obstacles=[(1, 2)])
-    world, _ = make_world(s, 3, max_steps=2)
+    world, _ = make_world(backend, s, 3, max_steps=2)
     res = step(world, FORWARD, TURN_RIGHT, WAIT)  # env0 collides; env1 -> (2,1) south
     assert res.outcome.tolist() == [COLLISION, RUNNING, RUNNING]
     assert pose(world, res.obs, 0) == ((1, 1), EAST)
@@ -782,11 +893,12 @@ def phases(world: World) -> list[tuple]:
     return out
 
 
-def test_random_phase_covers_patrols_and_directions():
+@both_backends
+def test_random_phase_covers_patrols_and_directions(backend):
     scen = phase_scenario()
     patrols = [set(m.patrol_cells) for m in scen.movers]
     assert patrols == [{(1, 1), (1, 2), (1, 3), (1, 4)}, {(2, 5), (3, 5), (4, 5), (5, 5)}]
-    world = World([scen], 250, mover_phase="random", seed=3)
+    world = World([scen], 250, mover_phase="random", seed=3, backend=backend)
     seen = [Counter(), Counter()]
     for _ in range(4):
         world.reset()
@@ -804,17 +916,17 @@ def test_random_phase_covers_patrols_and_directions():
         assert min(cells.values()) > 1000 / 4 * 0.75
 
 
-def test_random_phase_is_redrawn_at_auto_reset():
+@both_backends
+def test_random_phase_is_redrawn_at_auto_reset(backend):
     # facing north at (0,0): forward collides every tick, so every env resets every tick
     scen = phase_scenario(heading=NORTH)
-    world = World([scen], 100, mover_phase="random", seed=5)
-    world.reset()
+    world, _ = make_world(backend, scen, 100, mover_phase="random", seed=5)
     patrols = [set(m.patrol_cells) for m in scen.movers]
     seen = [set(), set()]
     first = phases(world)
     changed = 0
     for _ in range(10):
-        res = world.step(torch.zeros(100, dtype=torch.int64))
+        res = step(world, *[FORWARD] * 100)
         assert res.outcome.tolist() == [COLLISION] * 100
         now = phases(world)
         changed += sum(a != b for a, b in zip(first, now, strict=True))
@@ -828,27 +940,27 @@ def test_random_phase_is_redrawn_at_auto_reset():
         assert seen[m] == {(c, d) for c in patrols[m] for d in (1, -1)}
 
 
-def _trajectory(seed: int, ticks: int = 30, envs: int = 16) -> list:
-    world = World([phase_scenario()], envs, mover_phase="random", seed=seed)
-    world.reset()
+def _trajectory(backend: str, seed: int, ticks: int = 30, envs: int = 16) -> list:
+    world, _ = make_world(backend, phase_scenario(), envs, mover_phase="random", seed=seed)
     rng = np.random.default_rng(123)
     out = [[world.snapshot(i) for i in range(envs)]]
     for _ in range(ticks):
-        res = world.step(torch.as_tensor(rng.integers(0, 5, envs)))
+        res = step(world, *rng.integers(0, 5, envs).tolist())
         out.append([world.snapshot(i) for i in range(envs)] + [res.outcome.tolist()])
     return out
 
 
-def test_random_phase_same_seed_same_run_different_seed_differs():
-    a, b, c = _trajectory(11), _trajectory(11), _trajectory(12)
+@both_backends
+def test_random_phase_same_seed_same_run_different_seed_differs(backend):
+    a, b, c = _trajectory(backend, 11), _trajectory(backend, 11), _trajectory(backend, 12)
     assert a == b
     assert a[0] != c[0]  # initial phases differ
     assert a != c
 
 
-def test_fixed_phase_uses_configured_start_and_direction():
-    world = World([phase_scenario()], 5, mover_phase="fixed", seed=1)
-    world.reset()
+@both_backends
+def test_fixed_phase_uses_configured_start_and_direction(backend):
+    world, _ = make_world(backend, phase_scenario(), 5, mover_phase="fixed", seed=1)
     assert phases(world) == [(((1, 2), 1), ((3, 5), -1))] * 5
 
 
@@ -883,19 +995,21 @@ OFF_AXIS_SECTORS = {  # (d_row, d_col) robot -> goal: sector (45-degree sectors 
 }
 
 
+@both_backends
 @pytest.mark.parametrize("table", [NEIGHBOUR_SECTORS, OFF_AXIS_SECTORS])
-def test_goal_direction_sectors(table):
+def test_goal_direction_sectors(backend, table):
     vectors = sorted(table)
     scens = [scenario(7, 7, (3, 3), (3 + dr, 3 + dc)) for dr, dc in vectors]
-    world, obs = make_world(scens, len(scens))
+    world, obs = make_world(backend, scens, len(scens))
     got = world.features(obs, ["goal_direction"])["goal_direction"].tolist()
     assert got == [table[v] for v in vectors]
 
 
-def test_goal_direction_every_cell_is_the_nearest_compass_direction():
+@both_backends
+def test_goal_direction_every_cell_is_the_nearest_compass_direction(backend):
     goal = (2, 4)
     cells = [(r, c) for r in range(6) for c in range(7) if (r, c) != goal]
-    world = World([scenario(6, 7, (0, 0), goal)], len(cells), mover_phase="fixed")
+    world, _ = make_world(backend, scenario(6, 7, (0, 0), goal), len(cells))
     got = world.features(obs_at(world, cells), ["goal_direction"])["goal_direction"].tolist()
     unit = {s: (dr / math.hypot(dr, dc), dc / math.hypot(dr, dc))
             for (dr, dc), s in NEIGHBOUR_SECTORS.items()}  # fmt: skip
@@ -905,22 +1019,23 @@ def test_goal_direction_every_cell_is_the_nearest_compass_direction():
         assert sector == best, (r, c)
 
 
-def test_position_feature_is_row_major():
-    world = World([scenario(4, 6, (3, 5), (0, 0))], 24, mover_phase="fixed")
+@both_backends
+def test_position_feature_is_row_major(backend):
+    world, obs = make_world(backend, scenario(4, 6, (3, 5), (0, 0)), 24)
     cells = [(r, c) for r in range(4) for c in range(6)]
     got = world.features(obs_at(world, cells), ["position"])["position"].tolist()
     assert got == [r * 6 + c for r, c in cells]
     assert world.feature_radices()["position"] == 24
     # through the tick: start (3,5) = 23; backward facing east -> (3,4) = 22
-    obs = world.reset()
     assert world.features(obs, ["position"])["position"].tolist() == [23] * 24
-    res = world.step(torch.full((24,), BACKWARD))
+    res = step(world, *[BACKWARD] * 24)
     assert world.features(res.obs, ["position"])["position"].tolist() == [22] * 24
 
 
-def test_heading_and_prev_sensors_features():
+@both_backends
+def test_heading_and_prev_sensors_features(backend):
     s = scenario(9, 9, (4, 4), (0, 0), movers=[mover((3, 6), "v", 1, [2, 8])])
-    world, obs = make_world(s)
+    world, obs = make_world(backend, s)
     feats = world.features(obs, ["heading", "sensors", "prev_sensors"])
     assert [int(feats[k][0]) for k in ("heading", "sensors", "prev_sensors")] == [0, 0, 0]
     res = step(world, WAIT)  # forward reading 2 (see the mover test above)
@@ -933,181 +1048,20 @@ def test_heading_and_prev_sensors_features():
 
 
 # ------------------------------------------------------------------------------------------------
-# An independent single-env simulator from SPEC 2-4 (plain Python, shares no code with world.py)
-
-SPEC_STEP = {0: (0, 1), 1: (-1, 0), 2: (0, -1), 3: (1, 0)}  # SPEC 3: east, north, west, south
+# The reference itself
 
 
-def spec_action(actions: str, turn_moves: bool, heading: int, a: int):
-    """(heading of the move or None, new heading) for action index `a` (SPEC 4)."""
-    name = ACTION_NAMES[actions][a]
-    left, right = (heading + 1) % 4, (heading - 1) % 4
-    if actions == "relative5":
-        if name == "forward":
-            return heading, heading
-        if name == "backward":
-            return (heading + 2) % 4, heading
-        if name == "turn_left":
-            return (left if turn_moves else None), left
-        if name == "turn_right":
-            return (right if turn_moves else None), right
-        return None, heading  # wait
-    facing = {"up": 1, "down": 3, "left": 2, "right": 0}
-    if name in facing:
-        return facing[name], facing[name]
-    return None, left if name == "turn_left" else right
-
-
-class RefEnv:
-    def __init__(self, scen: Scenario, *, actions="relative5", turn_moves=True, max_steps=None,
-                 collision_ends_episode=True):  # fmt: skip
-        self.blocked = scen.blocked.tolist()
-        self.h, self.w = len(self.blocked), len(self.blocked[0])
-        self.start, self.goal, self.start_heading = scen.start, scen.goal, scen.start_heading
-        # the configured data of each mover: axis, fixed coordinate, patrol range, start, direction
-        self.mover_data = [(m.axis, m.fixed, m.lo, m.hi) for m in scen.movers]
-        self.fixed_phase = [(m.start, m.direction) for m in scen.movers]
-        self.actions, self.turn_moves = actions, turn_moves
-        self.max_steps = max_steps or 4 * self.h * self.w
-        self.ends = collision_ends_episode
-        self.reset()
-
-    def wall(self, cell) -> bool:
-        r, c = cell
-        return not (0 <= r < self.h and 0 <= c < self.w) or self.blocked[r][c]
-
-    def mover_cell(self, k: int, along: int):
-        axis, fixed, _, _ = self.mover_data[k]
-        return (fixed, along) if axis == "h" else (along, fixed)
-
-    def movers(self):
-        return [self.mover_cell(k, a) for k, (a, _) in enumerate(self.phase)]
-
-    def sense(self):
-        r, c = self.cell
-        fr, fc = SPEC_STEP[self.heading]
-        lr, lc = SPEC_STEP[(self.heading + 1) % 4]
-        rr, rc = SPEC_STEP[(self.heading + 3) % 4]
-        movers = set(self.movers())
-        out = []
-        for dr, dc in ((fr, fc), (fr + lr, fc + lc), (fr + rr, fc + rc)):
-            reading = 0
-            for d in (1, 2, 3):
-                cell = (r + d * dr, c + d * dc)
-                if self.wall(cell) or cell in movers:
-                    reading = 4 - d
-                    break
-            out.append(reading)
-        return tuple(out)
-
-    def reset(self, phase=None):
-        self.cell, self.heading, self.steps = self.start, self.start_heading, 0
-        self.phase = list(phase if phase is not None else self.fixed_phase)
-        self.prev = (0, 0, 0)
-        self.sensors = self.sense()
-
-    def advance_movers(self):
-        new = []
-        for k, (along, d) in enumerate(self.phase):
-            _, _, lo, hi = self.mover_data[k]
-
-            def blocked(t, k=k, lo=lo, hi=hi):
-                return not lo <= t <= hi or self.wall(self.mover_cell(k, t))
-
-            if blocked(along + d):
-                d = -d
-                if blocked(along + d):
-                    new.append((along, d))
-                    continue
-            new.append((along + d, d))
-        self.phase = new
-
-    def step(self, a: int) -> dict:
-        move, new_heading = spec_action(self.actions, self.turn_moves, self.heading, a)
-        r, c = self.cell
-        cand = self.cell if move is None else (r + SPEC_STEP[move][0], c + SPEC_STEP[move][1])
-        old = self.movers()
-        self.advance_movers()
-        new = self.movers()
-        swap = any(o == cand and n == self.cell for o, n in zip(old, new, strict=True))
-        collided = self.wall(cand) or cand in new or swap
-        success = not collided and cand == self.goal
-        self.steps += 1
-        terminated = success or (collided and self.ends)
-        truncated = not terminated and self.steps >= self.max_steps
-        if not collided:
-            self.cell = cand
-        self.heading = new_heading  # (a collided move still turns; SPEC: "kept in place")
-        self.prev, self.sensors = self.sensors, self.sense()
-        if success:
-            outcome = SUCCESS
-        elif collided and terminated:
-            outcome = COLLISION
-        elif truncated:
-            outcome = TIMEOUT
-        else:
-            outcome = RUNNING
-        record = {
-            "cell": self.cell,
-            "heading": self.heading,
-            "sensors": self.sensors,
-            "prev_sensors": self.prev,
-            "movers": new,
-            "outcome": outcome,
-            "terminated": terminated,
-            "truncated": truncated,
-            "collided": collided,
-            "episode_steps": self.steps,
-        }
-        if terminated or truncated:
-            self.reset()  # SPEC 2: envs reset themselves in the tick that ends them
-        return record
-
-    def snapshot(self) -> dict:
-        return {
-            "cell": self.cell,
-            "heading": self.heading,
-            "sensors": self.sensors,
-            "prev_sensors": self.prev,
-            "steps": self.steps,
-            "movers": self.movers(),
-            "mover_dir": [d for _, d in self.phase],
-        }
-
-
-def world_record(world: World, res, i: int = 0) -> dict:
-    o = res.next_obs
-    return {
-        "cell": cell_of(world, o, i),
-        "heading": int(o.heading[i]),
-        "sensors": readings(o, i),
-        "prev_sensors": prev_readings(o, i),
-        "outcome": int(res.outcome[i]),
-        "terminated": bool(res.terminated[i]),
-        "truncated": bool(res.truncated[i]),
-        "collided": bool(res.collided[i]),
-        "episode_steps": int(res.episode_steps[i]),
-    }
-
-
-def phase_of(scen: Scenario, snap: dict) -> list[tuple[int, int]]:
-    """(along, direction) per mover from a world snapshot."""
-    out = []
-    for m, (r, c), d in zip(scen.movers, snap["movers"], snap["mover_dir"], strict=True):
-        out.append((c if m.axis == "h" else r, d))
-    return out
-
-
-def test_ref_env_agrees_on_the_hand_built_swap():
-    """Sanity check of the reference simulator itself on a hand-computed case."""
+def test_reference_agrees_on_the_hand_built_swap():
+    """Sanity check of the reference alone on a hand-computed case (the swap test above)."""
     s = scenario(3, 5, (2, 0), (0, 4), movers=[mover((1, 4), "h", -1)])
-    ref = RefEnv(s)
-    assert [ref.step(a)["outcome"] for a in (TURN_LEFT, TURN_RIGHT, FORWARD)] == [
+    ref = RefBatch.build([s], 1, RefConfig(features=(), mover_phase="fixed"))
+    ref.reset()
+    assert [ref.step([a])[0]["outcome"] for a in (TURN_LEFT, TURN_RIGHT, FORWARD)] == [
         RUNNING,
         RUNNING,
         COLLISION,
     ]
-    assert ref.snapshot()["cell"] == (2, 0)  # reset
+    assert ref.envs[0].snapshot()["cell"] == (2, 0)  # reset
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1240,70 +1194,39 @@ def world_kwargs(opts: dict) -> dict:
 action_lists = st.lists(st.integers(0, 5), min_size=10, max_size=40)
 
 
-def check_invariants(scen: Scenario, snap: dict) -> None:
-    r, c = snap["cell"]
-    assert scen.in_bounds((r, c)) and not scen.blocked[r, c], snap
-    for m, cell in zip(scen.movers, snap["movers"], strict=True):
-        assert cell in m.patrol_cells and scen.is_free(cell), snap
-    assert all(0 <= v <= 3 for v in snap["sensors"] + snap["prev_sensors"]), snap
-    assert snap["mover_dir"] == [d for d in snap["mover_dir"] if d in (1, -1)]
+def compare_with_reference(backend, scen, kw, acts, mover_phase="fixed", seed=0) -> None:
+    """Step a one-env World and its reference twin with `acts` (see `step`)."""
+    compare_batch_with_reference(backend, [scen], [0], kw, [acts], mover_phase, seed)
 
 
-def compare_with_reference(scen, kw, acts, mover_phase="fixed", seed=0) -> None:
-    """Step a one-env World and RefEnv with `acts`; compare every tick's result and state."""
-    compare_batch_with_reference([scen], [0], kw, [acts], mover_phase, seed)
-
-
-def compare_batch_with_reference(scens, which, kw, seqs, mover_phase="fixed", seed=0) -> None:
-    """A World of len(which) envs (env i on scens[which[i]], actions seqs[i]) against one RefEnv
-    per env; every tick's result and every env's state must agree.
-
-    With random phases each RefEnv adopts the phase the world drew at each reset (after checking
-    it lies on the patrol); the dynamics from there on must agree.
-    """
-    B = len(which)
-    world = World(scens, B, mover_phase=mover_phase, seed=seed, scenario_of_env=which, **kw)
-    world.reset()
-    refs = [RefEnv(scens[k], **kw) for k in which]
-
-    def sync(i):
-        scen, snap = scens[which[i]], world.snapshot(i)
-        check_invariants(scen, snap)
-        assert snap["steps"] == 0 and snap["prev_sensors"] == (0, 0, 0)
-        if mover_phase == "random":
-            refs[i].reset(phase_of(scen, snap))
-        assert snap == refs[i].snapshot()
-
-    for i in range(B):
-        sync(i)
+def compare_batch_with_reference(
+    backend, scens, which, kw, seqs, mover_phase="fixed", seed=0
+) -> None:
+    """A World of len(which) envs (env i on scens[which[i]], actions seqs[i]) and its reference
+    twin: every tick's result and every env's state agree (`step`), phases drawn by the world."""
+    world, _ = make_world(
+        backend, scens, len(which), mover_phase=mover_phase, seed=seed, scenario_of_env=which, **kw
+    )
     for t in range(len(seqs[0])):
-        acts = [seq[t] % world.num_actions for seq in seqs]
-        res = step(world, *acts)
-        for i, ref in enumerate(refs):
-            expect = ref.step(acts[i])
-            expect.pop("movers")
-            assert world_record(world, res, i) == expect, (i, acts[i])
-            if bool(res.done[i]):
-                sync(i)
-            else:
-                snap = world.snapshot(i)
-                assert snap == ref.snapshot()
-                check_invariants(scens[which[i]], snap)
+        step(world, *[seq[t] % world.num_actions for seq in seqs])
 
 
+@both_backends
 @PROPERTY
 @given(scen=small_scenarios(), opts=world_options, acts=action_lists)
-def test_property_world_matches_reference(scen, opts, acts):
-    """World (one env, fixed phases) == RefEnv tick by tick, including sensors and outcomes."""
-    compare_with_reference(scen, world_kwargs(opts), acts)
+def test_property_world_matches_reference(backend, scen, opts, acts):
+    """World (one env, fixed phases) == the reference tick by tick, sensors and outcomes too."""
+    compare_with_reference(backend, scen, world_kwargs(opts), acts)
 
 
+@both_backends
 @PROPERTY
 @given(scen=small_scenarios(), opts=world_options, acts=action_lists, seed=st.integers(0, 99))
-def test_property_random_phase_matches_reference(scen, opts, acts, seed):
-    compare_with_reference(scen, world_kwargs(opts), acts, mover_phase="random", seed=seed)
+def test_property_random_phase_matches_reference(backend, scen, opts, acts, seed):
+    compare_with_reference(backend, scen, world_kwargs(opts), acts, mover_phase="random", seed=seed)
 
 
+@both_backends
 @PROPERTY
 @given(
     scens=st.lists(small_scenarios(max_side=6), min_size=1, max_size=3),
@@ -1312,13 +1235,13 @@ def test_property_random_phase_matches_reference(scen, opts, acts, seed):
     phase=st.sampled_from(["random", "fixed"]),
     data=st.data(),
 )
-def test_property_multi_scenario_world_matches_reference(scens, opts, seed, phase, data):
-    """Several envs over several scenarios (padded frame, padding movers) against RefEnvs."""
+def test_property_multi_scenario_world_matches_reference(backend, scens, opts, seed, phase, data):
+    """Several envs over several scenarios (padded frame, padding movers) against the reference."""
     B = data.draw(st.integers(1, 5))
     which = data.draw(st.lists(st.integers(0, len(scens) - 1), min_size=B, max_size=B))
     T = data.draw(st.integers(5, 30))
     seqs = [data.draw(st.lists(st.integers(0, 5), min_size=T, max_size=T)) for _ in range(B)]
-    compare_batch_with_reference(scens, which, world_kwargs(opts), seqs, phase, seed)
+    compare_batch_with_reference(backend, scens, which, world_kwargs(opts), seqs, phase, seed)
 
 
 OPTION_GRID = [
@@ -1329,27 +1252,32 @@ OPTION_GRID = [
 ]
 
 
-def test_world_matches_reference_on_seeded_random_maps():
+@both_backends
+def test_world_matches_reference_on_seeded_random_maps(backend):
     """A wider deterministic sweep than hypothesis' examples: 120 maps, all with movers."""
     rng = np.random.default_rng(2024)
     for k, scen in enumerate(seeded_scenarios(7, 120, min_movers=1)):
         opts = OPTION_GRID[k % len(OPTION_GRID)]
         acts = rng.integers(0, 6, 40).tolist()
         phase = "random" if k % 2 else "fixed"
-        compare_with_reference(scen, world_kwargs(opts), acts, mover_phase=phase, seed=k)
+        compare_with_reference(backend, scen, world_kwargs(opts), acts, mover_phase=phase, seed=k)
 
 
+@both_backends
 @pytest.mark.parametrize("name", ["corridor20", "dynamic5x16", "dynamic35"])
-def test_shipped_envs_match_reference(name):
+def test_shipped_envs_match_reference(backend, name):
     (scen,) = load_env(name)
     assert scen.movers
     rng = np.random.default_rng(len(name))
     for k, opts in enumerate(OPTION_GRID[:4]):
         acts = rng.integers(0, 6, 120).tolist()
-        compare_with_reference(scen, world_kwargs(opts), acts, mover_phase="random", seed=k)
+        compare_with_reference(
+            backend, scen, world_kwargs(opts), acts, mover_phase="random", seed=k
+        )
 
 
-def test_loaded_map_with_configured_movers_matches_reference():
+@both_backends
+def test_loaded_map_with_configured_movers_matches_reference(backend):
     movers = [mover((6, 4), "v", 1), mover((3, 2), "h", -1, [0, 5])]
     scen = load_scenario("static8", movers=movers, start_heading=SOUTH)
     assert [m.patrol_cells[0] for m in scen.movers] == [(0, 4), (3, 0)]
@@ -1358,18 +1286,19 @@ def test_loaded_map_with_configured_movers_matches_reference():
     for k, opts in enumerate(OPTION_GRID):
         acts = rng.integers(0, 6, 60).tolist()
         phase = "random" if k % 2 else "fixed"
-        compare_with_reference(scen, world_kwargs(opts), acts, mover_phase=phase, seed=k)
+        compare_with_reference(backend, scen, world_kwargs(opts), acts, mover_phase=phase, seed=k)
 
 
+@both_backends
 @PROPERTY
 @given(scen=small_scenarios(), opts=world_options, data=st.data())
-def test_property_batched_equals_single(scen, opts, data):
+def test_property_batched_equals_single(backend, scen, opts, data):
     kw = world_kwargs(opts)
     B = data.draw(st.integers(2, 4))
     T = data.draw(st.integers(1, 40))
     seqs = [data.draw(st.lists(st.integers(0, 5), min_size=T, max_size=T)) for _ in range(B)]
-    batch, obs = make_world(scen, B, **kw)
-    singles = [make_world(scen, 1, **kw)[0] for _ in range(B)]
+    batch, obs = make_world(backend, scen, B, **kw)
+    singles = [make_world(backend, scen, 1, **kw)[0] for _ in range(B)]
     prev_obs_sensors = [readings(obs, i) for i in range(B)]
     for t in range(T):
         acts = [seqs[i][t] % batch.num_actions for i in range(B)]
@@ -1390,24 +1319,25 @@ def test_property_batched_equals_single(scen, opts, data):
                 assert prev_readings(res.obs, i) == (0, 0, 0)
 
 
+@both_backends
 @PROPERTY
 @given(
     scens=st.lists(small_scenarios(max_side=7), min_size=2, max_size=2),
     opts=world_options,
     data=st.data(),
 )
-def test_property_multi_scenario_equals_single_scenario_worlds(scens, opts, data):
+def test_property_multi_scenario_equals_single_scenario_worlds(backend, scens, opts, data):
     kw = world_kwargs(opts)
     B = data.draw(st.integers(2, 4))
     which = data.draw(st.lists(st.integers(0, 1), min_size=B, max_size=B))
     T = data.draw(st.integers(1, 30))
     seqs = [data.draw(st.lists(st.integers(0, 5), min_size=T, max_size=T)) for _ in range(B)]
-    multi, _ = make_world(scens, B, scenario_of_env=which, **kw)
+    multi, _ = make_world(backend, scens, B, scenario_of_env=which, **kw)
     assert (multi.height, multi.width) == (
         max(s.height for s in scens),
         max(s.width for s in scens),
     )
-    singles = [make_world(scens[k], 1, **kw)[0] for k in which]
+    singles = [make_world(backend, scens[k], 1, **kw)[0] for k in which]
     for t in range(T):
         acts = [seqs[i][t] % multi.num_actions for i in range(B)]
         res = step(multi, *acts)

@@ -3,19 +3,24 @@
 Two jobs:
 - the *speed baseline* of `hybridq.bench`: the report's per-env loop style (one robot, one
   decision, one table update per step), written plainly in Python;
-- an *independent check* of the batched code: `tests/test_reference.py` steps B of these envs
-  next to the batched `World` + agent + `QTable` with the same actions and uniform draws and
-  asserts that both agree exactly, tick by tick, for thousands of ticks.
+- the *independent check* of the batched code, on both backends: `tests/test_reference.py`
+  steps B of these envs next to the batched `World` + agent + `QTable` with the same actions
+  and uniform draws and asserts that both agree exactly, tick by tick, for thousands of ticks;
+  `tests/test_world.py` steps the world alone (`RefBatch.step`) next to every hand-worked
+  SPEC example and random small map.
 
-It shares no tick code with `world.py`, `agents.py`, `encoding.py`, `rewards.py` or
-`qtable.py`: only the scenario (`scenario.py`) and the direction field of its A* path
-(`planning/`, built once per scenario, like the world does) are common ground.
+It shares no tick code with `world/batched.py`, `learning/fused_tick.py`, `agents.py`,
+`encoding.py`, `rewards.py` or `qtable.py`: only the scenario with the rules `maps/scenario.py`
+states in plain Python (heading deltas, mover cells, the mover rule `advance_mover`) and the
+direction field of its A* path (`planning/`, built once per scenario, like the world does) are
+common ground.
 
 Random numbers are injected, never drawn here. Per tick each env consumes one epsilon-greedy
 pair `(u, r)` (u uniform in [0, 1) as float32, r an action index: SPEC 7 draws both for every
 env on every tick, whatever branch the agent takes), and every reset with random mover phases
-consumes per mover `(u_along, u_flip)`. `RefBatch.tick` takes them as lists, so they can come
-from a replay of the batched run's torch generators (the test) or from `random` (the bench).
+consumes per mover `(u_along, u_flip)`. `RefBatch.tick` and `RefBatch.step` take them as lists,
+so they can come from a replay of the batched run's torch generators (the tests) or from
+`random` (the bench).
 
 Float32. The batched table is float32, so the reference rounds every arithmetic result of the
 update to float32 (`f32`) in the same order as `QTable.update`: `target = r + f32(gamma) * boot`
@@ -33,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, Scenario
+from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS, Scenario, advance_mover
 from hybridq.planning import direction_field
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
@@ -41,8 +46,6 @@ from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 _F32 = struct.Struct("<f")
 GUIDED_REWARD_SCHEMES = ("unit", "area", "unit_guided")  # the others charge guided ticks alike
 
-# SPEC 3: heading 0 east, 1 north, 2 west, 3 south as (d_row, d_col); turning left adds 1.
-STEP = ((0, 1), (-1, 0), (0, -1), (1, 0))
 SENSOR_RANGE = 3
 # SPEC 3 goal sectors, report numbering, for the octant k = round(angle / 45 degrees) mod 8 with
 # the angle counter-clockwise from east: E -> 3, NE -> 2, N -> 1, NW -> 0, W -> 7, SW -> 6, ...
@@ -59,12 +62,11 @@ def f32(x: float) -> float:
 def reward_values(scheme: str, scenario: Scenario, max_steps: int) -> dict[str, float]:
     """SPEC 6: the step / collision / goal / guided rewards of a scheme on a map."""
     area = scenario.height * scenario.width
-    occupied = int(scenario.blocked.sum()) + 1  # static obstacles plus the goal
     if scheme == "unit":
         return {"step": -1.0, "collision": -10.0, "goal": 20.0, "guided": -1.0}
     if scheme == "area":
         return {
-            "step": float(occupied - area),
+            "step": float(scenario.occupied - area),
             "collision": float(-area),
             "goal": 0.0,
             "guided": 0.0,
@@ -89,7 +91,7 @@ def goal_distances(scenario: Scenario) -> list[list[int]]:
         d += 1
         nxt = []
         for r, c in frontier:
-            for dr, dc in STEP:
+            for dr, dc in HEADING_DELTAS:
                 p = (r + dr, c + dc)
                 if 0 <= p[0] < h and 0 <= p[1] < w and not blocked[p[0]][p[1]] and p not in seen:
                     seen.add(p)
@@ -136,7 +138,9 @@ class RefMap:
         self.blocked = scenario.blocked.tolist()
         self.start, self.goal = scenario.start, scenario.goal
         self.start_heading = scenario.start_heading
-        self.movers = [(m.axis, m.fixed, m.lo, m.hi, m.start, m.direction) for m in scenario.movers]
+        self.movers = scenario.movers
+        # each mover's cell per position along its axis (`Mover.cell`, looked up once here)
+        self.mover_cell = [{t: mv.cell(t) for t in range(mv.lo, mv.hi + 1)} for mv in self.movers]
         self.max_steps = cfg.max_steps or 4 * self.h * self.w
         self.rewards = reward_values(cfg.reward, scenario, self.max_steps)
         # shaped rewards: + d(s) - gamma * d(s') on every tick but a collision
@@ -293,7 +297,7 @@ class RefEnv:
         self.phase: list[list[int]] = []  # [along, direction] per mover
         self.sensors = (0, 0, 0)
         self.prev = (0, 0, 0)
-        self.s = 0  # state index of the current observation (kept by RefBatch)
+        self.s = 0  # state index of the current observation (kept by RefBatch.reset, .tick)
 
     # -- world ---------------------------------------------------------------------------------
     def reset(self, phase_draws: Sequence[tuple[float, float]] | None = None) -> None:
@@ -303,39 +307,24 @@ class RefEnv:
         self.cell, self.heading, self.steps = m.start, m.start_heading, 0
         self.prev = (0, 0, 0)
         self.phase = []
-        for k, (_, _, lo, hi, start, direction) in enumerate(m.movers):
+        for k, mv in enumerate(m.movers):
             if self.cfg.mover_phase == "fixed":
-                self.phase.append([start, direction])
+                self.phase.append([mv.start, mv.direction])
                 continue
             u_along, u_flip = phase_draws[k]
-            n = hi - lo + 1
-            along = lo + min(int(f32(u_along * n)), n - 1)
+            n = mv.hi - mv.lo + 1
+            along = mv.lo + min(int(f32(u_along * n)), n - 1)
             self.phase.append([along, -1 if u_flip < 0.5 else 1])
         self.sensors = self.sense(self.cell, self.heading, self.mover_cells())
 
     def mover_cells(self) -> list[tuple[int, int]]:
-        out = []
-        for (axis, fixed, _, _, _, _), (along, _) in zip(self.map.movers, self.phase, strict=True):
-            out.append((fixed, along) if axis == "h" else (along, fixed))
-        return out
-
-    def mover_free(self, k: int, along: int) -> bool:
-        """Whether mover k may stand at `along`: inside its patrol and not a wall."""
-        axis, fixed, lo, hi, _, _ = self.map.movers[k]
-        if not lo <= along <= hi:
-            return False
-        return not (self.map.wall(fixed, along) if axis == "h" else self.map.wall(along, fixed))
+        cells = self.map.mover_cell
+        return [cells[k][along] for k, (along, _) in enumerate(self.phase)]
 
     def advance_movers(self) -> None:
-        """One cell per tick; at a blocked next cell reverse and step that way; else stay."""
-        for k, ph in enumerate(self.phase):
-            along, d = ph
-            if not self.mover_free(k, along + d):
-                d = -d
-                if not self.mover_free(k, along + d):
-                    ph[1] = d
-                    continue
-            ph[0], ph[1] = along + d, d
+        """One tick of every mover: the mover rule of `maps.scenario` (SPEC 2)."""
+        for mv, ph in zip(self.map.movers, self.phase, strict=True):
+            ph[0], ph[1] = advance_mover(ph[0], ph[1], mv.lo, mv.hi)
 
     def sense(
         self, cell: tuple[int, int], heading: int, movers: Sequence[tuple[int, int]]
@@ -343,9 +332,9 @@ class RefEnv:
         """Forward, forward-left, forward-right readings: 4 - distance of the first blocked
         cell within range 3 (wall, obstacle, edge or mover), 0 if none (SPEC 3)."""
         r, c = cell
-        fr, fc = STEP[heading]
-        lr, lc = STEP[(heading + 1) % 4]
-        rr, rc = STEP[(heading + 3) % 4]
+        fr, fc = HEADING_DELTAS[heading]
+        lr, lc = HEADING_DELTAS[(heading + 1) % 4]
+        rr, rc = HEADING_DELTAS[(heading + 3) % 4]
         out = []
         for dr, dc in ((fr, fc), (fr + lr, fc + lc), (fr + rr, fc + rc)):
             reading = 0
@@ -358,11 +347,14 @@ class RefEnv:
         return out[0], out[1], out[2]
 
     def step(self, action: int) -> dict:
-        """One tick of SPEC 2 (no auto-reset: `RefBatch` resets with the tick's draws)."""
+        """One tick of SPEC 2: the pose and readings after it and how it ended (no auto-reset:
+        `RefBatch` resets with the tick's draws)."""
         m, cfg = self.map, self.cfg
         move, new_heading = action_effect(cfg.actions, cfg.turn_moves, self.heading, action)
         r, c = self.cell
-        cand = self.cell if move is None else (r + STEP[move][0], c + STEP[move][1])
+        cand = self.cell
+        if move is not None:
+            cand = (r + HEADING_DELTAS[move][0], c + HEADING_DELTAS[move][1])
         old = self.mover_cells()
         self.advance_movers()
         new = self.mover_cells()
@@ -385,11 +377,27 @@ class RefEnv:
         else:
             outcome = RUNNING
         return {
+            "cell": self.cell,
+            "heading": self.heading,
+            "sensors": self.sensors,
+            "prev_sensors": self.prev,
             "outcome": outcome,
             "terminated": terminated,
             "truncated": truncated,
             "collided": collided,
             "episode_steps": self.steps,
+        }
+
+    def snapshot(self) -> dict:
+        """The env's pose and movers, as `World.snapshot` gives them."""
+        return {
+            "cell": self.cell,
+            "heading": self.heading,
+            "sensors": self.sensors,
+            "prev_sensors": self.prev,
+            "steps": self.steps,
+            "movers": self.mover_cells(),
+            "mover_dir": [d for _, d in self.phase],
         }
 
     # -- observation -> state ------------------------------------------------------------------
@@ -413,7 +421,7 @@ class RefEnv:
         if name in ("lane_ahead", "lane_here"):  # no lane 0, a crossing lane 1, along 2
             ar, ac = r, c
             if name == "lane_ahead":  # the cell ahead
-                ar, ac = r + STEP[self.heading][0], c + STEP[self.heading][1]
+                ar, ac = r + HEADING_DELTAS[self.heading][0], c + HEADING_DELTAS[self.heading][1]
             if not (0 <= ar < m.h and 0 <= ac < m.w):
                 return 0
             axes = m.lane_axes[ar][ac]
@@ -439,7 +447,7 @@ class RefEnv:
         ahead X, or it stands on X and steps onto the robot's cell); else 2 if a mover stands
         on X or next to it (not on the robot's cell); else 0."""
         r, c = self.cell
-        x = (r + STEP[self.heading][0], c + STEP[self.heading][1])
+        x = (r + HEADING_DELTAS[self.heading][0], c + HEADING_DELTAS[self.heading][1])
         now = self.mover_cells()
         saved = [list(ph) for ph in self.phase]
         self.advance_movers()  # where the mover rule takes them next
@@ -512,7 +520,7 @@ class RefEnv:
         a lane along the heading; or beside X on a lane across the heading."""
         m = self.map
         (r, c), h = self.cell, self.heading
-        f, left, right = STEP[h], STEP[(h + 1) % 4], STEP[(h + 3) % 4]
+        f, left, right = HEADING_DELTAS[h], HEADING_DELTAS[(h + 1) % 4], HEADING_DELTAS[(h + 3) % 4]
         along = "h" if h % 2 == 0 else "v"
         across = "v" if along == "h" else "h"
 
@@ -550,7 +558,7 @@ class RefEnv:
         move, _ = action_effect(self.cfg.actions, self.cfg.turn_moves, self.heading, a)
         if move is None:
             return self.cell
-        return self.cell[0] + STEP[move][0], self.cell[1] + STEP[move][1]
+        return self.cell[0] + HEADING_DELTAS[move][0], self.cell[1] + HEADING_DELTAS[move][1]
 
     def threatened(self, cell: tuple[int, int]) -> bool:
         """A lane cell with a mover on it or next to it (it may enter it this tick)."""
@@ -565,7 +573,7 @@ class RefEnv:
         move, _ = action_effect(cfg.actions, cfg.turn_moves, self.heading, a)
         if move is None or move == self.heading:
             return None
-        r, c = self.cell[0] + STEP[move][0], self.cell[1] + STEP[move][1]
+        r, c = self.cell[0] + HEADING_DELTAS[move][0], self.cell[1] + HEADING_DELTAS[move][1]
         inside = 0 <= r < m.h and 0 <= c < m.w
         return (r, c) if inside and m.lanes[r][c] else None
 
@@ -593,7 +601,7 @@ class RefEnv:
             move, heading = action_effect(cfg.actions, cfg.turn_moves, h, a)
             if move is None:
                 continue
-            cell = (r + STEP[move][0], c + STEP[move][1])
+            cell = (r + HEADING_DELTAS[move][0], c + HEADING_DELTAS[move][1])
             is_blind = self.blind_lane_entry(a) is not None
             if m.wall(*cell):
                 continue
@@ -619,18 +627,26 @@ class RefBatch:
     """
 
     envs: list[RefEnv]
+    # movers per env in the phase draws: the most of any scenario (the world pads to that many)
+    num_movers: int = 0
     q: dict[int, list[float]] = field(default_factory=dict)
     written: dict[tuple[int, int], float] = field(default_factory=dict)
 
     @classmethod
-    def build(cls, scenarios: Sequence[Scenario], num_envs: int, cfg: RefConfig) -> RefBatch:
-        """Env i runs scenario i mod len(scenarios) (the world's default assignment)."""
+    def build(
+        cls,
+        scenarios: Sequence[Scenario],
+        num_envs: int,
+        cfg: RefConfig,
+        scenario_of_env: Sequence[int] | None = None,
+    ) -> RefBatch:
+        """Env i runs scenario `scenario_of_env[i]`, by default i mod len(scenarios) (the
+        world's assignment)."""
         maps = [RefMap(s, cfg) for s in scenarios]
-        return cls([RefEnv(maps[i % len(maps)], cfg) for i in range(num_envs)])
-
-    @property
-    def num_movers(self) -> int:
-        return max(len(env.map.movers) for env in self.envs)
+        if scenario_of_env is None:
+            scenario_of_env = [i % len(maps) for i in range(num_envs)]
+        envs = [RefEnv(maps[k], cfg) for k in scenario_of_env]
+        return cls(envs, num_movers=max(len(s.movers) for s in scenarios))
 
     def row(self, state: int) -> list[float]:
         return self.q.get(state) or [0.0] * self.envs[0].num_actions
@@ -638,15 +654,26 @@ class RefBatch:
     def reset(self, phase_draws: PhaseDraws | None = None) -> None:
         """Reset every env; with random mover phases `phase_draws(n)` gives n envs' draws."""
         self._reset(self.envs, phase_draws)
+        for env in self.envs:
+            env.s = env.state()
 
     def _reset(self, envs: Sequence[RefEnv], phase_draws: PhaseDraws | None) -> None:
+        """The auto-reset of SPEC 2, for the envs that finished this tick (in env order)."""
         cfg = self.envs[0].cfg
         draws = None
         if envs and cfg.mover_phase == "random" and self.num_movers:
             draws = phase_draws(len(envs))  # one call per tick, like the batched reset
         for j, env in enumerate(envs):
             env.reset(draws[j] if draws is not None else None)
-            env.s = env.state()
+
+    def step(self, actions: Sequence[int], phase_draws: PhaseDraws | None = None) -> list[dict]:
+        """The world's tick alone on given actions (the bench's env-only baseline, the world
+        tests): every env steps (`RefEnv.step`'s result per env), then the finished ones reset.
+        No agent: the state index `RefEnv.s` is `reset`'s and `tick`'s, left alone here."""
+        out = [env.step(a) for env, a in zip(self.envs, actions, strict=True)]
+        finished = [res["terminated"] or res["truncated"] for res in out]
+        self._reset([env for env, f in zip(self.envs, finished, strict=True) if f], phase_draws)
+        return out
 
     def tick(
         self,
@@ -684,15 +711,14 @@ class RefBatch:
                     state=s,
                     reward=reward,
                     next_state=env.s,
-                    cell=env.cell,
-                    heading=env.heading,
-                    sensors=env.sensors,
-                    prev_sensors=env.prev,
                     **res,
                 )
             )
         self.written = self.learn(out)
-        self._reset([env for env, t in zip(self.envs, out, strict=True) if t.done], phase_draws)
+        finished = [env for env, t in zip(self.envs, out, strict=True) if t.done]
+        self._reset(finished, phase_draws)
+        for env in finished:
+            env.s = env.state()
         return out
 
     def learn(self, transitions: Sequence[Transition]) -> dict[tuple[int, int], float]:
