@@ -16,6 +16,9 @@ table.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -27,7 +30,8 @@ from hybridq.world.batched import PAD
 
 
 class Replay:
-    """Draws the same numbers as a torch generator from a saved state."""
+    """Draws the same numbers as a torch generator from a saved state (here, and for the
+    reference twins of test_world.py's worlds)."""
 
     def __init__(self, generator: torch.Generator) -> None:
         self.source = generator
@@ -352,3 +356,23 @@ def test_duplicate_targets_are_averaged_like_the_batched_update():
 def test_f32_rounds_like_torch():
     x = torch.tensor([0.1, 1 / 3, 1e-8, 123456.789], dtype=torch.float64)
     assert [f32(v) for v in x.tolist()] == x.float().tolist()
+
+
+def test_the_reference_loads_no_tick_code_of_the_batched_side():
+    """The independent check: importing the reference loads neither backend's tick, nor the
+    agents, encoding, rewards and Q-table it is compared with, nor torch."""
+    batched = [
+        "torch",
+        "hybridq.world.batched",
+        "hybridq.learning.fused_tick",
+        "hybridq.learning.agents",
+        "hybridq.learning.encoding",
+        "hybridq.learning.rewards",
+        "hybridq.learning.qtable",
+    ]
+    code = (
+        "import sys, hybridq.learning.reference; "
+        f"print([m for m in {batched!r} if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
