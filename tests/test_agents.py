@@ -25,8 +25,10 @@ from hybridq.learning.agents import HybridAgent, RegionsAgent, make_agent
 from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import QTable
 from hybridq.maps.scenario import make_scenario
-from hybridq.world.batched import PAD, Observation, World
+from hybridq.world.batched import World
+from hybridq.world.frame import PAD
 from hybridq.world.outcomes import RUNNING, SUCCESS
+from hybridq.world.state import Observation
 
 EAST, NORTH, WEST, SOUTH = 0, 1, 2, 3
 # relative5 (SPEC 4)
@@ -89,7 +91,7 @@ def place(world: World, cells, headings, mover_rows=None) -> Observation:
     st.heading = torch.tensor(list(headings), dtype=torch.int64)
     if mover_rows is not None:
         st.mover_along = torch.tensor([[r] for r in mover_rows], dtype=torch.int64)
-    st.sensors = world.sense(st.cell, st.heading, world.mover_cells(st))
+    world.resense()
     return world.observation()
 
 

@@ -1,5 +1,5 @@
-"""The fused tick (`hybridq/learning/fused_tick.py`, `backend=fused`) against the torch tick, bit
-for bit.
+"""The fused tick (`learning/fused_tick.py`, `world/fused_step.py`; `backend=fused`) against the
+torch tick, bit for bit.
 
 Each case runs `TrainLoop` twice from the same config, once per backend, with a decaying
 epsilon (greedy decisions on a table the run has already changed), and asserts after every
@@ -188,10 +188,10 @@ def test_fused_tick_is_bit_identical_to_torch(case):
 @pytest.fixture
 def two_threads(monkeypatch):
     """num_threads=2, and the parallel kernels for any batch size (not only B >= 1024)."""
-    from hybridq.learning import fused_tick as fused
+    from hybridq.world import kernels
 
-    monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)
-    monkeypatch.setattr(fused, "MEASURED_CHOICE", False)  # the parallel kernel on every tick
+    monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)
+    monkeypatch.setattr(kernels, "MEASURED_CHOICE", False)  # the parallel kernel on every tick
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     yield
@@ -200,9 +200,9 @@ def two_threads(monkeypatch):
 
 @pytest.mark.parametrize("case", ["dynamic35-hybrid", "corridor20-regions"])
 def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
-    from hybridq.learning import fused_tick as fused
+    from hybridq.world import kernels
 
-    assert fused._parallel_threads(8) == (fused.numba.config.NUMBA_NUM_THREADS > 1)
+    assert (kernels.max_threads(8) > 1) == (kernels.numba.config.NUMBA_NUM_THREADS > 1)
     overrides, envs, ticks = CASES[case]
     run_both(loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused"), ticks)
 
@@ -247,8 +247,8 @@ def test_fused_tick_continues_from_a_restored_state():
 
 
 def test_fused_tick_leaves_the_torch_world_consistent():
-    """After fused ticks, the torch World.step sees the state the kernel wrote in place (its
-    caches of the state's codes are dropped)."""
+    """After fused ticks, the torch World.step sees the state the kernel wrote in place (it
+    keeps no caches of the state's codes)."""
     overrides = ["env=dynamic35", "agent=hybrid"]
     a, b = loop_of(overrides, 16, "torch"), loop_of(overrides, 16, "fused")
     b.world.backend = "torch"  # World.step of both loops' worlds: the torch step
@@ -296,10 +296,10 @@ WORLD_CASES = [
 )
 def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, monkeypatch):
     """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
-    from hybridq.learning import fused_tick as fused
+    from hybridq.world import kernels
 
-    monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)  # threads=2: the parallel kernel
-    monkeypatch.setattr(fused, "MEASURED_CHOICE", False)  # on every tick
+    monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)  # threads=2: the parallel kernel
+    monkeypatch.setattr(kernels, "MEASURED_CHOICE", False)  # on every tick
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:

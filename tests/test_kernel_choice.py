@@ -1,5 +1,5 @@
-"""`fused.KernelChoice`: the kernel variant of each tick, by measured time (the variants give the
-same results: tests/test_fused.py). Here with made-up timings: it settles on the fastest variant,
+"""`kernels.KernelChoice`: the kernel variant of each tick, by measured time (the variants give the
+same results: tests/test_kernels.py). Here with made-up timings: it settles on the fastest variant,
 keeps the tries of a slow one near 1 % of the ticks, and moves off a variant that gets slow.
 """
 
@@ -8,23 +8,23 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridq.learning import fused_tick as fused
+from hybridq.world import kernels
 
-pytestmark = pytest.mark.skipif(fused.numba is None, reason="needs numba")
+pytestmark = pytest.mark.skipif(kernels.numba is None, reason="needs numba")
 
 
 @pytest.fixture
 def two_threads(monkeypatch):
-    monkeypatch.setattr(fused, "PARALLEL_MIN_ENVS", 1)
-    monkeypatch.setattr(fused.numba.config, "NUMBA_NUM_THREADS", 2)
-    monkeypatch.setattr(fused, "_set_numba_threads", lambda n: None)
+    monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)
+    monkeypatch.setattr(kernels.numba.config, "NUMBA_NUM_THREADS", 2)
+    monkeypatch.setattr(kernels, "_set_numba_threads", lambda n: None)
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     yield
     torch.set_num_threads(before)
 
 
-def run(choice: fused.KernelChoice, cost, ticks: int, start: int = 0) -> dict:
+def run(choice: kernels.KernelChoice, cost, ticks: int, start: int = 0) -> dict:
     """`ticks` ticks where variant v takes cost(v, tick) seconds; the ticks each variant ran."""
     ran: dict = {}
     for t in range(start, start + ticks):
@@ -37,7 +37,7 @@ def run(choice: fused.KernelChoice, cost, ticks: int, start: int = 0) -> dict:
 
 def test_settles_on_the_fastest_and_rarely_tries_a_slow_one(two_threads) -> None:
     times = {(False, 1): 2.0, (True, 1): 1.0, (True, 2): 20.0}  # another process holds a core
-    choice = fused.KernelChoice()
+    choice = kernels.KernelChoice()
     ran = run(choice, lambda v, t: times[v], 20000)
     assert choice.best == (True, 1)
     assert ran[(True, 1)] > 0.98 * 20000
@@ -50,13 +50,13 @@ def test_moves_to_threads_when_cores_free_up_and_back_when_one_is_taken(two_thre
         busy = t < 3000 or t >= 20000  # a core is busy, free, then busy again
         return {(False, 1): 2.0, (True, 1): 1.0, (True, 2): 20.0 if busy else 0.6}[v]
 
-    choice = fused.KernelChoice()
+    choice = kernels.KernelChoice()
     run(choice, cost, 3000)
     assert choice.best == (True, 1)
     # tried again at most MAX_PERIOD ticks later
     ran = run(choice, cost, 17000, start=3000)
     assert choice.best == (True, 2)
-    assert ran[(True, 2)] > 17000 - fused.KernelChoice.MAX_PERIOD - 100
+    assert ran[(True, 2)] > 17000 - kernels.KernelChoice.MAX_PERIOD - 100
     ran = run(choice, cost, 400, start=20000)
     assert choice.best == (True, 1)  # left the slow variant within a few ticks
     assert ran[(True, 2)] < 20
@@ -66,10 +66,10 @@ def test_one_thread_allowed_never_runs_the_threaded_variant() -> None:
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        choice = fused.KernelChoice()
+        choice = kernels.KernelChoice()
         ran = run(choice, lambda v, t: 1.0 if v == (False, 1) else 0.5, 500)
         assert torch.get_num_threads() == 1  # numba's thread layer left torch's count alone
-        world_choice = fused.KernelChoice(one_thread_parallel=False)
+        world_choice = kernels.KernelChoice(one_thread_parallel=False)
         world_ran = run(world_choice, lambda v, t: 1.0, 500)
     finally:
         torch.set_num_threads(before)

@@ -17,10 +17,12 @@ from hybridq.learning.qtable import QTable
 from hybridq.learning.rewards import build_rewards, reward_values
 from hybridq.maps.scenario import HEADING_DELTAS, make_scenario
 from hybridq.planning import astar
-from hybridq.world.batched import Observation, World, action_tables
+from hybridq.world.batched import World
 from hybridq.world.env_configs import load_env
+from hybridq.world.frame import action_tables
 from hybridq.world.generator import movers_across_route
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS
+from hybridq.world.state import Observation
 from tests.test_agents import act, build, frame_cell, grid, place
 
 EAST, NORTH, WEST, SOUTH = range(4)
@@ -153,7 +155,7 @@ def test_check_holds_escapes_or_goes_by_a_proximity_check():
     st.cell = torch.tensor([frame_cell(world, r, c) for r, c in cells])
     st.heading = torch.tensor([NORTH, NORTH, NORTH])
     st.mover_along = torch.tensor([[1, 6], [5, 6], [1, 3]])
-    st.sensors = world.sense(st.cell, st.heading, world.mover_cells(st))
+    world.resense()
     obs = world.observation()
     assert act(agent, obs).actions.tolist() == [WAIT, TURN_RIGHT, TURN_LEFT]
     _, _, take = build(scen, 3, blind_moves="avoid", danger_threshold=0, danger_source="movers")
@@ -239,8 +241,7 @@ def _placed(world: World, cells, headings, along, direction) -> World:
     st.heading = torch.tensor(list(headings), dtype=torch.int64)
     st.mover_along = torch.tensor([[a] for a in along], dtype=torch.int64)
     st.mover_dir = torch.tensor([[d] for d in direction], dtype=torch.int64)
-    st.sensors = world.sense(st.cell, st.heading, world.mover_cells(st))
-    world.forget_cached_codes()
+    world.resense()
     return world
 
 

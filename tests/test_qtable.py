@@ -36,7 +36,7 @@ def _tensors(rows):
 
 
 def _scratch_is_clean(q: QTable) -> bool:
-    return q._sum is not None and not q._sum.any() and not q._count.any()
+    return not q.scratch().any()
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -60,8 +60,8 @@ def test_update_hand_computed_two_state_example(dtype):
     torch.testing.assert_close(q.values, expected)
     assert q.values.shape == (2, 2) and q.values.numel() == 4
     # The masked env's write went to the trash slot, which is outside `values`.
-    assert q._storage.numel() == 5 and q._storage[4].item() != 0.0
-    assert q.values.data_ptr() == q._storage.data_ptr()
+    assert q.storage.numel() == 5 and q.storage[4].item() != 0.0
+    assert q.values.data_ptr() == q.storage.data_ptr()
     assert _scratch_is_clean(q)
 
 

@@ -23,7 +23,7 @@ from hybridq.config.build import build
 from hybridq.config.schema import compose_config
 from hybridq.learning.qtable import epsilon_at
 from hybridq.learning.reference import RefBatch, f32, ref_config
-from hybridq.world.batched import PAD
+from hybridq.world.frame import PAD
 
 
 class Replay:
@@ -336,9 +336,9 @@ def test_batched_tick_matches_reference(case, backend):
 
 def test_large_frame_mover_path_matches_reference(monkeypatch):
     """Frames over `_REGION_MAX_FRAME` cells clamp mover offsets: same results."""
-    import hybridq.world.batched
+    import hybridq.world.tables
 
-    monkeypatch.setattr(hybridq.world.batched, "_REGION_MAX_FRAME", 0)
+    monkeypatch.setattr(hybridq.world.tables, "_REGION_MAX_FRAME", 0)
     stats = run_pair(["env=dynamic5x16", "agent=hybrid", "agent.episodes=100"], 16, 400)
     assert stats["episodes"] > 0 and stats["written"] > 0
 

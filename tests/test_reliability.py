@@ -53,8 +53,9 @@ from hybridq.records.run_files import (
     save_checkpoint,
 )
 from hybridq.train import Interrupted, NonFiniteQ, train
-from hybridq.world.batched import PAD, World
+from hybridq.world.batched import World
 from hybridq.world.env_configs import scenario_from_env_config
+from hybridq.world.frame import PAD
 from hybridq.world.outcomes import OUTCOME_NAMES
 
 REPO = Path(__file__).resolve().parents[1]

@@ -23,9 +23,11 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from hybridq.maps.scenario import MapError, Mover, Scenario, load_scenario, make_scenario
-from hybridq.world.batched import PAD, Observation, World
+from hybridq.world.batched import World
 from hybridq.world.env_configs import load_env
+from hybridq.world.frame import PAD
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from hybridq.world.state import Observation
 
 EAST, NORTH, WEST, SOUTH = 0, 1, 2, 3
 ACTION_NAMES = {

@@ -21,9 +21,10 @@ from hybridq.learning.qtable import (
 )
 from hybridq.learning.rewards import Rewards, build_rewards
 from hybridq.maps.scenario import Scenario
-from hybridq.world.batched import PAD, World
+from hybridq.world.batched import World
 from hybridq.world.choices import DEFAULT_BACKEND
 from hybridq.world.env_configs import scenario_from_env_config
+from hybridq.world.frame import PAD
 
 log = logging.getLogger("hybridq.config.build")
 

@@ -9,6 +9,7 @@ not depend on which branch an env took (an independent reference can replay it).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -18,13 +19,40 @@ from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import QTable
 from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
-from hybridq.world.batched import PAD, Observation, World, action_tables
+from hybridq.world.batched import World
+from hybridq.world.frame import PAD, SENSOR_CODES, action_tables
+from hybridq.world.state import Observation
 
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
 # ahead -> forward, left -> turn_left, behind -> backward, right -> turn_right.
 _RELATIVE_TOWARD = torch.tensor([0, 2, 1, 3])
 # absolute6 action moving along an absolute heading: east right, north up, west left, south down.
 _ABSOLUTE_TOWARD = torch.tensor([3, 0, 2, 1])
+# The hybrid's guide values t per key: 0 no guidance, else 1 + the action toward the heading.
+_GUIDE_VALUES = 5
+# The regions agent's values per key: 0 outside every region, else 1 + the region action.
+_REGION_VALUES = 8
+
+
+class AgentTables(NamedTuple):
+    """An agent's baked policy and its encoder's state table, as the compiled training tick
+    (`learning/fused_tick.py`) reads them: int64 numpy arrays per key (frame cell, heading)."""
+
+    state_table: np.ndarray  # [S * F * 4]: cell and heading features, weighted
+    sensor_mul: int  # state multiplier of the sensor code
+    prev_mul: int  # ... and of the previous tick's sensor code
+    ahead_mul: int  # ... and of the mover_ahead prediction (0: not in the state)
+    guide_key: np.ndarray  # [S * F * 4] (empty: no guidance, plain q)
+    guide_mul: int  # guide index = guide_key[key] + guide_mul * sensor code
+    guide_lut: np.ndarray  # guided action, -1 for the table
+    blind_move: np.ndarray  # [4 * A]: the move enters an unsensed cell (empty: no check)
+    hold_action: np.ndarray  # [4 * A]: the action instead, while a mover is beside it
+    learn_guided: bool  # guided ticks update the table
+    reward_guided: bool  # guided ticks earn the `guided` reward column (if the scheme has one)
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.long().numpy())
 
 
 @dataclass
@@ -94,6 +122,44 @@ class Agent:
         """State features the agent itself defines, per key (frame cell, heading); none here."""
         return {}
 
+    def kernel_tables(self) -> AgentTables | None:
+        """This agent's tables for the fused tick; None where the tick cannot reproduce it (a
+        subclass, whose `act` may differ, or an encoder other than `StateEncoder`)."""
+        if type(self) is not Agent:
+            return None
+        none = torch.zeros(0, dtype=torch.int64)
+        return self._kernel_tables(none, 0, none, learn_guided=True, reward_guided=False)
+
+    def _kernel_tables(
+        self,
+        guide_key: torch.Tensor,
+        guide_mul: int,
+        guide_lut: torch.Tensor,
+        *,
+        learn_guided: bool,
+        reward_guided: bool,
+        blind_move: torch.Tensor | None = None,
+        hold_action: torch.Tensor | None = None,
+    ) -> AgentTables | None:
+        fast = self._fast_encoder()
+        if fast is None:
+            return None
+        table, m_sensors, m_prev, m_ahead = fast
+        none = torch.zeros(0, dtype=torch.int64)
+        return AgentTables(
+            state_table=_numpy(table),
+            sensor_mul=int(m_sensors),
+            prev_mul=int(m_prev),
+            ahead_mul=int(m_ahead),
+            guide_key=_numpy(guide_key),
+            guide_mul=int(guide_mul),
+            guide_lut=_numpy(guide_lut),
+            blind_move=_numpy(none if blind_move is None else blind_move),
+            hold_action=_numpy(none if hold_action is None else hold_action),
+            learn_guided=bool(learn_guided),
+            reward_guided=bool(reward_guided),
+        )
+
     def _fast_encoder(self) -> tuple[torch.Tensor, int, int, int] | None:
         """(table, sensors, prev_sensors and mover_ahead multipliers), built once per
         encoder."""
@@ -162,13 +228,14 @@ class HybridAgent(Agent):
                 0, world.mover_lanes.numel() - 1
             )
             lanes = torch.where(t > 1, world.mover_lanes[target].long(), lanes)
-        self._guide_key = (lanes * 5 + t) * 64 + _pack3(world.static_sensors)
+        self._guide_key = (lanes * _GUIDE_VALUES + t) * SENSOR_CODES + _pack3(world.static_sensors)
         # index = value + span * sensor code (lane bits only matter, and take room, for threats)
-        self._guide_mul = span = (16 if self.danger_source == "threats" else 1) * 5 * 64
-        code = torch.arange(64).repeat_interleave(span)
-        value = torch.arange(span).repeat(64)
-        readings, static = _unpack3(code), _unpack3(value % 64)
-        guided_action = value // 64 % 5 - 1
+        lane_values = 16 if self.danger_source == "threats" else 1
+        self._guide_mul = span = lane_values * _GUIDE_VALUES * SENSOR_CODES
+        code = torch.arange(SENSOR_CODES).repeat_interleave(span)
+        value = torch.arange(span).repeat(SENSOR_CODES)
+        readings, static = _unpack3(code), _unpack3(value % SENSOR_CODES)
+        guided_action = value // SENSOR_CODES % _GUIDE_VALUES - 1
         if self.danger_source in ("movers", "threats"):
             readings = torch.where(readings > static, readings, 0)
         danger = readings.amax(1) >= self.danger_threshold
@@ -176,7 +243,7 @@ class HybridAgent(Agent):
             # a guided step ahead is in danger only where a seen mover can enter its cell this
             # tick: on it while it may step toward the robot, one beyond on a lane along the
             # heading, or beside it on a lane across the heading
-            bits = value // (5 * 64)
+            bits = value // (_GUIDE_VALUES * SENSOR_CODES)
             threat = (
                 ((readings[:, 0] == 3) & (bits & 1 > 0))
                 | ((readings[:, 0] == 2) & (bits & 2 > 0))
@@ -300,6 +367,17 @@ class HybridAgent(Agent):
     def key_features(self) -> dict[str, torch.Tensor]:
         return {"guide_move": self._guide_move}
 
+    def kernel_tables(self) -> AgentTables | None:
+        if type(self) is not HybridAgent:
+            return None
+        check = self.blind_moves == "check"
+        return self._kernel_tables(
+            self._guide_key, self._guide_mul, self._guide_lut,
+            learn_guided=self.learn_guided, reward_guided=True,
+            blind_move=self._blind_move if check else None,
+            hold_action=self._hold_action if check else None,
+        )  # fmt: skip
+
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
         key, code, _ = self.world.obs_codes(obs)
@@ -340,16 +418,26 @@ class RegionsAgent(Agent):
         # Baked: per key (frame cell, heading) the region action + 1 (0: none); per (sensor
         # code, that value) the region action, or -1 in danger or outside every region.
         self._region_key = (self.region_action + 1).repeat_interleave(4)
-        code = torch.arange(64).repeat_interleave(8)  # index = value + 8 * code
-        value = torch.arange(8).repeat(64)
+        # index = value + _REGION_VALUES * code
+        code = torch.arange(SENSOR_CODES).repeat_interleave(_REGION_VALUES)
+        value = torch.arange(_REGION_VALUES).repeat(SENSOR_CODES)
         danger = _unpack3(code).amax(1) >= self.danger_threshold
         self._region_lut = torch.where(~danger & (value > 0), value - 1, -1)
+
+    def kernel_tables(self) -> AgentTables | None:
+        if type(self) is not RegionsAgent:
+            return None
+        # Algorithm 2 learns on region ticks too
+        return self._kernel_tables(
+            self._region_key, _REGION_VALUES, self._region_lut, learn_guided=True,
+            reward_guided=False,
+        )  # fmt: skip
 
     def act(self, obs, states, epsilon, generator) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, generator)
         key, code, _ = self.world.obs_codes(obs)
         region = self._region_lut.index_select(
-            0, self._region_key.index_select(0, key).add_(code, alpha=8)
+            0, self._region_key.index_select(0, key).add_(code, alpha=_REGION_VALUES)
         )
         guided = region >= 0
         actions = torch.where(guided, region, greedy)

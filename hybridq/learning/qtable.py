@@ -137,6 +137,12 @@ class QTable:
         self._count: torch.Tensor | None = None
 
     @property
+    def storage(self) -> torch.Tensor:
+        """The flat `[S * A + 1]` storage behind `values` (row-major, then one trash slot that
+        masked-out updates write to): what compiled kernels read and write in place."""
+        return self._storage
+
+    @property
     def nbytes(self) -> int:
         """Bytes of the values storage (trash slot included; update scratch not)."""
         return self._storage.numel() * self._storage.element_size()
@@ -168,7 +174,10 @@ class QTable:
         return torch.where(u < epsilon, r, self.greedy(states))
 
     # -- learning ----------------------------------------------------------------------------
-    def _scratch(self) -> torch.Tensor:
+    def scratch(self) -> torch.Tensor:
+        """The update's accumulator, complex `[S * A + 1]`: per flat (s, a) the sum of the
+        targets (real) and their count (imaginary), all zero between updates. `update` and the
+        fused tick share it; allocated on first use."""
         if self._acc is None:
             ctype = torch.complex64 if self.dtype == torch.float32 else torch.complex128
             self._acc = torch.zeros(self._storage.numel(), dtype=ctype)
@@ -196,7 +205,7 @@ class QTable:
         indices, also for masked envs. Cost O(B), fixed shapes, deterministic.
         """
         flat = self._storage
-        acc = self._scratch()
+        acc = self.scratch()
         # index_select / index_copy_ / index_fill_ rather than advanced indexing: same result,
         # less per-call overhead on the small [B] index tensors of every tick.
         boot = self.values.index_select(0, next_states).amax(dim=1)  # pre-update table

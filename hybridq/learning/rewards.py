@@ -34,8 +34,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 
 from hybridq.learning.choices import REWARD_SCHEMES
@@ -144,6 +145,16 @@ def compute_rewards(
     return table.reshape(-1).index_select(0, flat)
 
 
+class RewardTables(NamedTuple):
+    """A `Rewards` as the compiled tick reads it (numpy, float32)."""
+
+    table: np.ndarray  # [S * columns]: `Rewards.table` flat, one row per scenario
+    columns: int  # len(REWARD_COLUMNS)
+    potential: np.ndarray  # [S * F] shaping potential per frame cell (empty: no shaping)
+    gamma: np.float32  # discount of the shaping term
+    guided_column: bool  # guided ticks earn the `guided` column
+
+
 @dataclass(frozen=True)
 class Rewards:
     """A run's reward scheme, baked: what a tick earns, for both tick backends.
@@ -183,6 +194,17 @@ class Rewards:
         crashed = collided | (outcome == COLLISION)
         return r + torch.where(crashed, torch.zeros_like(shaping), shaping)
 
+    def kernel_tables(self) -> RewardTables:
+        """This scheme's tables for the fused tick (`learning/fused_tick.py`)."""
+        potential = np.zeros(0, np.float32) if self.potential is None else self.potential.numpy()
+        return RewardTables(
+            table=np.ascontiguousarray(self.table.to(torch.float32).reshape(-1).numpy()),
+            columns=len(REWARD_COLUMNS),
+            potential=np.ascontiguousarray(potential),
+            gamma=np.float32(self.gamma),
+            guided_column=bool(self.guided_column),
+        )
+
 
 def build_rewards(
     scheme: str, scenarios: Sequence[Any], max_steps: Sequence[int], potential: torch.Tensor,
@@ -209,6 +231,7 @@ __all__ = [
     "REWARD_COLUMNS",
     "REWARD_SCHEMES",
     "SHAPED_SCHEMES",
+    "RewardTables",
     "Rewards",
     "build_rewards",
     "STEP_COL",

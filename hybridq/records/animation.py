@@ -40,7 +40,7 @@ from hybridq.records.plots import (
     sensor_rays,
 )
 from hybridq.records.run_files import ROUTE_JSON, CheckpointError
-from hybridq.world.batched import SENSOR_RANGE
+from hybridq.world.frame import SENSOR_RANGE
 
 GIF_NAME = "route.gif"
 GIF_DPI = 80

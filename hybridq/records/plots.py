@@ -48,7 +48,7 @@ from hybridq.records.run_files import (
     read_curves,
     read_episodes,
 )
-from hybridq.world.batched import SENSOR_RANGE, action_tables
+from hybridq.world.frame import SENSOR_RANGE, action_tables
 from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS
 
 PLOTS_DIR = "plots"

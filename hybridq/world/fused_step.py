@@ -1,0 +1,291 @@
+"""`World.step` as compiled loops (Numba), for `World(backend="fused")` (the default).
+
+The torch step (`world/batched.py`) costs about 45 tensor calls whatever B, and at B <= 1024
+their fixed dispatch cost is most of the tick. Here the same tick runs as compiled loops over the
+envs, reading the world's `WorldTables` (`world/tables.py`) and numpy views of its state:
+
+- the rules of SPEC 2, one implementation each for this backend: `sense_code` (sensing),
+  `mover_rule` (the mover rule), `step_env` (one env's tick), `reset_finished` (auto-reset, with
+  the mover phases drawn by torch from the world's generator: same draws, same order as the
+  torch step) and `mover_ahead` (the one-tick prediction);
+- `WorldStep`: `World.step` of a fused world, writing new tensors as the torch step does.
+
+The training tick (`learning/fused_tick.py`) calls the same functions. Same semantics, same
+random stream: `tests/test_fused.py` asserts that results are bit-identical to the torch step.
+This module imports only numpy, numba, torch and the world's lower modules (never
+`world/batched.py`: it is the one importing this).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from hybridq.world.kernels import (
+    DirectCalls,
+    FusedUnavailable,
+    KernelChoice,
+    jit,
+    numba,
+    prange,
+    serial_and_parallel,
+)
+from hybridq.world.state import Observation, StepResult
+from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
+
+if TYPE_CHECKING:
+    from hybridq.world.batched import World
+
+
+@jit
+def pack_code(s, b):
+    return s[b, 0] * 16 + s[b, 1] * 4 + s[b, 2]
+
+
+@jit
+def sense_code(w, b, cell, heading, along):
+    """Sensor code at (cell, heading) of env b: the static hits OR the movers' cells."""
+    mask = w.static_mask[(w.frame_offset[b] + cell) * 4 + heading]
+    reach = w.ray_bits.shape[1] // 2
+    for m in range(along.shape[1]):
+        base = w.mover_base[b, m]
+        if base < 0:
+            continue
+        d = base + along[b, m] * w.mover_stride[b, m] - cell  # the mover's offset from the robot
+        if -reach <= d <= reach:
+            mask |= w.ray_bits[heading, d + reach]
+    return w.mask_code[mask]
+
+
+@jit
+def mover_rule(lo, hi, a, d):
+    """SPEC 2's mover rule: (next position, direction) of a mover at `a` moving `d` in its
+    patrol lo..hi: step; leaving the patrol, reverse and step; a one-cell patrol stays."""
+    if not lo <= a + d <= hi:
+        d = -d
+    return (a + d if lo <= a + d <= hi else a), d
+
+
+@jit
+def mover_ahead(w, b, cell, heading, along, direction):
+    """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
+    2 a mover on or next to the cell ahead that stays clear, 0 none."""
+    x = cell + w.ahead_offset[heading]
+    W = w.frame_width
+    xr, xc = x // W, x % W
+    out = 0
+    for m in range(along.shape[1]):
+        base = w.mover_base[b, m]
+        if base < 0:
+            continue
+        a = along[b, m]
+        nxt, _ = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], a, direction[b, m])
+        stride = w.mover_stride[b, m]
+        now_c, next_c = base + a * stride, base + nxt * stride
+        if next_c == x or (now_c == x and next_c == cell):
+            return 1
+        if now_c != cell and abs(now_c // W - xr) + abs(now_c % W - xc) <= 1:
+            out = 2
+    return out
+
+
+@jit
+def step_env(w, A, b, a, c, h, steps, along, direction):
+    """SPEC 2 for env b taking action a at (cell c, heading h): the movers of row b advance
+    in place; returns (new cell, new heading, episode steps, status), where status = cell
+    kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing stays a separate call:
+    folded in here, this function was no longer inlined and the tick ran 3x slower.)"""
+    ha = h * A + a
+    new_h = w.new_heading[ha]
+    cand = c + w.move_offset[ha]
+    n_steps = steps + 1
+    status = w.kind[w.frame_offset[b] + cand]
+    if n_steps >= w.max_steps[b]:
+        status += 6
+    hit = False
+    for m in range(along.shape[1]):
+        old = along[b, m]
+        new, d = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], old, direction[b, m])
+        along[b, m], direction[b, m] = new, d
+        base = w.mover_base[b, m]
+        if base >= 0:
+            stride = w.mover_stride[b, m]
+            old_cell, new_cell = base + old * stride, base + new * stride
+            # takes the candidate cell, or swaps cells with the robot
+            if new_cell == cand or (old_cell == cand and new_cell == c):
+                hit = True
+    if hit:
+        status += 3
+    new_c = c if w.status_lut[COLLIDED, status] != 0 else cand  # a collision leaves it on its cell
+    return new_c, new_h, n_steps, status
+
+
+@jit
+def reset_finished(
+    w, n_done, done_envs, draw_u, draw_up, random_phase,
+    cell, heading, sensors, prev, steps, along, direction,
+    state_table, sensor_mul, next_states, ahead_mul, ahead,
+):  # fmt: skip
+    """Put the finished envs at their start with fresh mover phases (and, given a state
+    table, write their next state; given `ahead`, their mover_ahead)."""
+    M = along.shape[1]
+    for j in range(n_done):
+        b = done_envs[j]
+        for m in range(M):
+            if random_phase:  # as World.step: along = lo + min(int(u * span), span - 1)
+                span = w.mover_hi[b, m] - w.mover_lo[b, m] + 1
+                t = min(int(draw_u[j, m] * np.float32(span)), span - 1)
+                along[b, m] = w.mover_lo[b, m] + t
+                direction[b, m] = 1 if draw_up[j, m] >= 0.5 else -1
+            else:
+                along[b, m], direction[b, m] = w.mover_start[b, m], w.mover_start_dir[b, m]
+        c, h = w.start_cell[b], w.start_heading[b]
+        cell[b], heading[b], steps[b] = c, h, 0
+        scode = sense_code(w, b, c, h, along)
+        sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
+        prev[b, 0], prev[b, 1], prev[b, 2] = 0, 0, 0
+        if w.predict_ahead:
+            pa = mover_ahead(w, b, c, h, along, direction)
+            if ahead.shape[0]:
+                ahead[b] = pa
+        else:
+            pa = 0
+        if state_table.shape[0]:
+            s0 = state_table[(w.frame_offset[b] + c) * 4 + h] + sensor_mul * scode
+            next_states[b] = s0 + ahead_mul * pa
+
+
+def _world_step(
+    w, actions, cell, heading, sensors, steps, along, direction,
+    next_cell, next_heading, next_sensors, obs_cell, obs_heading, obs_sensors, obs_prev,
+    obs_steps, terminated, truncated, collided, outcome, episode_steps, done_flag, done_envs,
+    next_ahead, obs_ahead,
+):  # fmt: skip
+    """`World.step` without the resets: reads the state, writes new arrays (`along` and
+    `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
+    Returns the number of finished envs, or -1 - b for the first env b with a bad action."""
+    B = cell.shape[0]
+    A = w.new_heading.shape[0] // 4
+    for b in range(B):
+        if not 0 <= actions[b] < A:
+            return -1 - b
+    for b in prange(B):
+        new_c, new_h, n_steps, status = step_env(
+            w, A, b, actions[b], cell[b], heading[b], steps[b], along, direction
+        )
+        scode = sense_code(w, b, new_c, new_h, along)
+        next_cell[b], next_heading[b], episode_steps[b] = new_c, new_h, n_steps
+        s0, s1, s2 = scode // 16, scode // 4 % 4, scode % 4
+        next_sensors[b, 0], next_sensors[b, 1], next_sensors[b, 2] = s0, s1, s2
+        collided[b] = w.status_lut[COLLIDED, status] != 0
+        terminated[b] = w.status_lut[TERMINATED, status] != 0
+        truncated[b] = w.status_lut[TRUNCATED, status] != 0
+        outcome[b] = w.status_lut[OUTCOME, status]
+        obs_cell[b], obs_heading[b], obs_steps[b] = new_c, new_h, n_steps
+        obs_sensors[b, 0], obs_sensors[b, 1], obs_sensors[b, 2] = s0, s1, s2
+        for k in range(3):
+            obs_prev[b, k] = sensors[b, k]
+        if w.predict_ahead:
+            next_ahead[b] = obs_ahead[b] = mover_ahead(w, b, new_c, new_h, along, direction)
+        done_flag[b] = w.status_lut[DONE, status] != 0
+    n_done = 0
+    for b in range(B):
+        if done_flag[b]:
+            done_envs[n_done] = b
+            n_done += 1
+    return n_done
+
+
+_WORLD_STEP = serial_and_parallel(_world_step)
+
+
+def phase_draws(world: World, n: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Mover phases for `n` resets: the draws of `World.step`'s auto-reset, in its order."""
+    M = world.num_movers
+    if M and world.mover_phase == "random":
+        u = torch.rand(n, M, generator=world.generator).numpy()
+        up = torch.rand(n, M, generator=world.generator).numpy()
+        return u, up, True
+    none = np.zeros((n, M), dtype=np.float32)
+    return none, none, False
+
+
+class WorldStep:
+    """`World.step` as compiled loops (`World(backend="fused")`): the same `StepResult`, with
+    new tensors for the new state as the torch step makes (earlier results stay valid)."""
+
+    def __init__(self, world: World) -> None:
+        if numba is None:
+            raise FusedUnavailable("backend=fused needs numba (pip install numba)")
+        self.world = world
+        self.w = world.tables
+        self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)
+        self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
+        self._no_states = np.zeros(0, dtype=np.int64)
+        self._choice = KernelChoice(one_thread_parallel=False)
+        self._call = DirectCalls()
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        world, st = self.world, self.world.state
+        B = world.num_envs
+        if actions.dtype != torch.int64 or not actions.is_contiguous():
+            actions = actions.to(torch.int64).contiguous()
+        if tuple(actions.shape) != (B,):
+            raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
+        # New arrays for the new state (numpy-allocated: cheaper than torch.empty + .numpy())
+        e, i64 = np.empty, np.int64
+        along, direction = st.mover_along.numpy().copy(), st.mover_dir.numpy().copy()
+        next_cell, next_heading, next_sensors = e(B, i64), e(B, i64), e((B, 3), i64)
+        cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
+        steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
+        terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
+        ahead_n = B if world.predict_ahead else 0
+        next_ahead, obs_ahead = np.zeros(ahead_n, i64), np.zeros(ahead_n, i64)
+        kernel = _WORLD_STEP[self._choice.pick(B)]
+        args = (
+            self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
+            st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
+            cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
+            episode_steps, self._done_flag, self._done_envs, next_ahead, obs_ahead,
+        )  # fmt: skip
+        t0 = time.perf_counter()
+        n_done = self._call(kernel, args)
+        self._choice.record(time.perf_counter() - t0)
+        if n_done < 0:
+            b = -1 - n_done
+            raise ValueError(
+                f"action {int(actions[b])} of env {b} is out of range 0..{world.num_actions - 1}"
+            )
+        if n_done:
+            reset_finished(
+                self.w, n_done, self._done_envs, *phase_draws(world, n_done),
+                cell, heading, sensors, prev, steps, along, direction,
+                self._no_states, 0, self._no_states, 0, obs_ahead,
+            )  # fmt: skip
+        t = torch.from_numpy
+        next_obs = Observation(t(next_cell), t(next_heading), t(next_sensors), st.sensors)
+        obs = Observation(t(cell), t(heading), t(sensors), t(prev))
+        if world.predict_ahead:
+            next_obs.mover_ahead, obs.mover_ahead = t(next_ahead), t(obs_ahead)
+        st.cell, st.heading, st.sensors, st.prev_sensors = (
+            obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
+        )  # fmt: skip
+        st.steps, st.mover_along, st.mover_dir = t(steps), t(along), t(direction)
+        return StepResult(
+            obs, next_obs, t(terminated), t(truncated), t(outcome), t(collided), t(episode_steps)
+        )
+
+
+__all__ = [
+    "WorldStep",
+    "mover_ahead",
+    "mover_rule",
+    "pack_code",
+    "phase_draws",
+    "reset_finished",
+    "sense_code",
+    "step_env",
+]

@@ -1,0 +1,230 @@
+"""Numba plumbing of the compiled kernels (`world/fused_step.py`, `learning/fused_tick.py`).
+
+Each kernel is compiled twice: serial, and with its per-env loop as a `prange` (each env writes
+only its own entries, so the results do not depend on the thread count). `KernelChoice` runs,
+tick by tick, the variant that measures fastest: the serial kernel, the parallel one on one
+thread (for the training tick numba's separate loop-body function measured 2x faster here), or,
+with `num_threads` > 1 and B >= `PARALLEL_MIN_ENVS`, the parallel one on all threads, left when
+another process holds a core. `DirectCalls` calls a compiled kernel without numba's dispatch.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import types
+
+import torch
+
+try:  # numba is a dependency; without it `backend=torch` still works
+    import numba
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    numba = None
+
+
+class FusedUnavailable(RuntimeError):
+    """The fused tick cannot run this setup (numba missing, or a custom encoder/agent)."""
+
+
+def jit(fn):
+    """`numba.njit` (cached, no GIL); the plain function where numba is missing."""
+    return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
+
+
+def serial_and_parallel(fn) -> dict[bool, object]:
+    """`{False: serial, True: parallel}` compilations of `fn`, whose `prange` loops run on
+    `numba.get_num_threads()` threads in the parallel one. The parallel copy gets its own name:
+    numba's cache files are keyed by function name and signature, not by compile flags."""
+    if numba is None:
+        return {False: fn, True: fn}
+    twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel")
+    twin.__qualname__ = twin.__name__
+    return {
+        False: numba.njit(cache=True, nogil=True)(fn),
+        True: numba.njit(cache=True, nogil=True, parallel=True)(twin),
+    }
+
+
+prange = numba.prange if numba is not None else range
+
+
+# Below this many envs the parallel kernels were slower than the serial ones on this 2-core
+# machine (thread wake-ups cost more than the split saves; break-even measured at 768-1024).
+PARALLEL_MIN_ENVS = 1024
+
+
+# True: each tick runs the fastest measured of the kernel variants (`KernelChoice`); False: the
+# parallel kernel whenever more than one thread is allowed, else the serial one (tests).
+MEASURED_CHOICE = True
+
+
+def max_threads(num_envs: int) -> int:
+    """Threads a tick may use: torch's count (`num_threads`) for batches of at least
+    `PARALLEL_MIN_ENVS` envs, else 1."""
+    n = torch.get_num_threads()
+    if n <= 1 or num_envs < PARALLEL_MIN_ENVS or numba is None:
+        return 1
+    return min(n, numba.config.NUMBA_NUM_THREADS)
+
+
+_numba_threads: dict[int, int] = {}  # calling thread -> the numba thread count set for it
+
+
+def _set_numba_threads(n: int) -> None:
+    """`numba.set_num_threads(n)` (per calling thread), skipped when already set (~1 us)."""
+    me = threading.get_ident()
+    if _numba_threads.get(me) != n:
+        # numba's first call starts its OpenMP layer, which sets the OpenMP thread count that
+        # torch shares (the same libgomp) to NUMBA_NUM_THREADS: keep torch's `num_threads`
+        torch_threads = torch.get_num_threads()
+        numba.set_num_threads(n)
+        if torch.get_num_threads() != torch_threads:
+            torch.set_num_threads(torch_threads)
+        _numba_threads[me] = n
+
+
+class KernelChoice:
+    """Which compiled variant runs a tick, by measured time: the results are the same for all
+    (each env writes only its own entries), so the choice is a matter of speed only.
+
+    Variants `(parallel, threads)`: the serial kernel; the parallel (`prange`) kernel on one
+    thread, which numba compiles into a separate loop-body function (measured here 2x faster
+    than the serial kernel for the training tick, the same for `World.step`); and, with more
+    threads allowed, the parallel kernel on all of them, which pays off at large B on free cores
+    and costs up to 20x when another process holds a core (a parallel tick waits for a thread
+    the scheduler does not run). The serial kernel runs first; each other variant is tried for
+    `PROBE` ticks, and the fastest (by median) runs on. A variant's next try comes `period`
+    ticks later: the period doubles each time it loses, and is long enough to keep the tries
+    near 1 % of the time (up to `MAX_PERIOD`). When the running variant gets 1.5x slower than
+    its best (another process took a core), the variants that measured less than twice its new
+    time are tried at once.
+    """
+
+    PROBE = 3
+    FIRST_PERIOD = 8
+    MAX_PERIOD = 8192
+
+    def __init__(self, *, one_thread_parallel: bool = True) -> None:
+        """`one_thread_parallel`: the parallel kernel on one thread is a variant (not for
+        `World.step`, where it measured the same as the serial one)."""
+        self.one_thread_parallel = one_thread_parallel
+        self.variants: list[tuple[bool, int]] = [(False, 1)]
+        self.best = (False, 1)
+        self.best_times: list[float] = []  # the best variant's last seconds per tick
+        self.best_ref = math.inf  # its lowest median of 5 ticks since it won
+        self.period: dict[tuple[bool, int], int] = {}
+        self.next_probe: dict[tuple[bool, int], int] = {}
+        self.last: dict[tuple[bool, int], float] = {}  # each variant's last median
+        self.probe: tuple[bool, int] | None = None  # the variant being tried
+        self.probe_times: list[float] = []
+        self.current = self.best
+        self.ticks = 0
+        self._threads = 0
+
+    def _set_variants(self, threads: int) -> None:
+        self._threads = threads
+        variants = [(False, 1)] + ([(True, 1)] if self.one_thread_parallel else [])
+        self.variants = variants + ([(True, threads)] if threads > 1 else [])
+        for k, v in enumerate(self.variants):
+            if v not in self.period:
+                self.period[v] = self.FIRST_PERIOD
+                self.next_probe[v] = self.ticks + self.FIRST_PERIOD * k
+        if self.best not in self.variants:  # the thread count changed
+            self.best, self.best_times, self.best_ref = (False, 1), [], math.inf
+        if self.probe not in self.variants:
+            self.probe, self.probe_times = None, []
+
+    def pick(self, num_envs: int) -> bool:
+        """This tick's kernel, True: the parallel one (numba's thread count is set for it)."""
+        threads = max_threads(num_envs)
+        if not MEASURED_CHOICE:
+            if threads > 1:
+                _set_numba_threads(threads)
+            return threads > 1
+        if threads != self._threads:
+            self._set_variants(threads)
+        if self.probe is None:
+            for v in self.variants:
+                if v != self.best and self.ticks >= self.next_probe[v]:
+                    self.probe = v
+                    break
+        self.current = self.best if self.probe is None else self.probe
+        parallel, n = self.current
+        if parallel:
+            _set_numba_threads(n)
+        return parallel
+
+    def record(self, seconds: float) -> None:
+        """The seconds the picked kernel took."""
+        if not MEASURED_CHOICE:
+            return
+        self.ticks += 1
+        if self.current == self.best:
+            self.best_times = [*self.best_times[-15:], seconds]
+            if len(self.best_times) >= 5:
+                now = _median(self.best_times[-5:])
+                if now > 1.5 * self.best_ref:  # got slower: try the ones that may win now
+                    for v in self.variants:
+                        if v != self.best and self.last.get(v, 0.0) < 2 * now:
+                            self.next_probe[v] = min(self.next_probe[v], self.ticks)
+                    self.best_ref, self.best_times = now, self.best_times[-5:]
+                self.best_ref = min(self.best_ref, now)
+            return
+        self.probe_times.append(seconds)
+        if len(self.probe_times) < self.PROBE:
+            return
+        v, self.probe = self.probe, None
+        other = self.last[v] = _median(self.probe_times)
+        mine = _median(self.best_times) if self.best_times else math.inf
+        if other < 0.95 * mine:
+            winner, loser, ratio = v, self.best, mine / other
+            self.last[self.best] = mine
+            self.best, self.best_times, self.best_ref = v, self.probe_times, other
+        else:
+            winner, loser, ratio = self.best, v, other / max(mine, 1e-12)
+        self.period[winner] = self.FIRST_PERIOD
+        # the loser's next try: later each time it loses, and late enough to cost ~1 %
+        cost = min(ratio, 1e3) * self.PROBE * 100
+        self.period[loser] = int(min(max(2 * self.period[loser], cost), self.MAX_PERIOD))
+        self.next_probe[loser] = self.ticks + self.period[loser]
+        self.probe_times = []
+
+
+class DirectCalls:
+    """Calls of compiled kernels without numba's per-call dispatch (resolving the types of
+    some 50 arguments: ~4 us of an 8 us B=1 kernel call): after a first call through the
+    dispatcher, the compiled entry point for those argument types is called directly. The
+    owner passes arguments of the same types on every call (its own arrays, the world's int64
+    state, the table's dtype), so the entry point stays the right one; the dispatcher is kept
+    where numba has none at hand."""
+
+    def __init__(self) -> None:
+        self._entry: dict[int, object] = {}
+
+    def __call__(self, kernel, args: tuple):
+        entry = self._entry.get(id(kernel))
+        if entry is not None:
+            return entry(*args)
+        out = kernel(*args)
+        sig = tuple(numba.typeof(a) for a in args)
+        compiled = kernel.overloads.get(sig)
+        self._entry[id(kernel)] = getattr(compiled, "entry_point", None) or kernel
+        return out
+
+
+def _median(xs: list[float]) -> float:
+    return sorted(xs)[len(xs) // 2]
+
+
+__all__ = [
+    "MEASURED_CHOICE",
+    "PARALLEL_MIN_ENVS",
+    "DirectCalls",
+    "FusedUnavailable",
+    "KernelChoice",
+    "jit",
+    "max_threads",
+    "numba",
+    "prange",
+    "serial_and_parallel",
+]

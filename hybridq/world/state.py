@@ -1,0 +1,52 @@
+"""What the batched world hands out: its per-env state, observations and a tick's result."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class WorldState:
+    """Per-env dynamic state; `World.step` updates it in place."""
+
+    cell: torch.Tensor  # int64 [B] frame index of the robot
+    heading: torch.Tensor  # int64 [B]
+    sensors: torch.Tensor  # int64 [B, 3] current readings (forward, left, right)
+    prev_sensors: torch.Tensor  # int64 [B, 3] readings of the previous tick
+    steps: torch.Tensor  # int64 [B] ticks into the episode
+    mover_along: torch.Tensor  # int64 [B, M] position along each mover's axis
+    mover_dir: torch.Tensor  # int64 [B, M] +1 / -1
+
+    def clone(self) -> WorldState:
+        return WorldState(**{k: v.clone() for k, v in self.__dict__.items()})
+
+
+@dataclass
+class Observation:
+    """The robot's pose and readings; per-cell features come from `World.features`."""
+
+    cell: torch.Tensor
+    heading: torch.Tensor
+    sensors: torch.Tensor
+    prev_sensors: torch.Tensor
+    # int64 [B] `mover_ahead` (World.predict_ahead): 0 no mover on or next to the cell ahead,
+    # 1 moving forward collides with one this tick, 2 movers there but forward is clear.
+    # None when the world does not predict (no encoder asks for it).
+    mover_ahead: torch.Tensor | None = None
+
+
+@dataclass
+class StepResult:
+    obs: Observation  # after auto-reset: what the agent acts on next
+    next_obs: Observation  # before auto-reset: the tick's true successor (for bootstrapping)
+    terminated: torch.Tensor  # bool [B]
+    truncated: torch.Tensor  # bool [B]
+    outcome: torch.Tensor  # int64 [B]: RUNNING, SUCCESS, COLLISION, TIMEOUT
+    collided: torch.Tensor  # bool [B] (also when collisions do not end the episode)
+    episode_steps: torch.Tensor  # int64 [B] ticks of the episode including this one
+
+    @property
+    def done(self) -> torch.Tensor:
+        return self.terminated | self.truncated
