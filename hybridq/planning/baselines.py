@@ -14,7 +14,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario
+from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario, advance_mover
 
 
 def bfs_distances(blocked: np.ndarray, sources: Iterable[Cell]) -> np.ndarray:
@@ -118,6 +118,21 @@ def optimal_steps_batch(
     return _wavefront(scenario, along, direction, limit, result)
 
 
+def _mover_transitions(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The mover rule (`scenario.advance_mover`) as a table: for mover k in state (a, d), code
+    `first[k] + 2 * (a - lo[k]) + (d > 0)` indexes its next along and direction."""
+    sizes = 2 * (hi - lo + 1)
+    first = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    next_along = np.zeros(int(sizes.sum()), dtype=np.int64)
+    next_dir = np.zeros(int(sizes.sum()), dtype=np.int64)
+    for k, (a_lo, a_hi) in enumerate(zip(lo.tolist(), hi.tolist(), strict=True)):
+        for a in range(a_lo, a_hi + 1):
+            for d in (-1, 1):
+                code = first[k] + 2 * (a - a_lo) + (d > 0)
+                next_along[code], next_dir[code] = advance_mover(a, d, a_lo, a_hi)
+    return next_along, next_dir, first
+
+
 def _wavefront(
     scenario: Scenario,
     along: np.ndarray,
@@ -156,14 +171,12 @@ def _wavefront(
     checkpoint: np.ndarray | None = None
     old_cells = base + along * stride  # [B, M] flat mover cells at tick t
 
+    next_along, next_dir, first = _mover_transitions(lo, hi)
+
     for t in range(limit):
-        # movers advance (vectorised advance_mover)
-        step = along + direction
-        ok = (step >= lo) & (step <= hi)
-        direction = np.where(ok, direction, -direction)
-        step = along + direction
-        ok = (step >= lo) & (step <= hi)
-        along = np.where(ok, step, along)
+        # movers advance: the mover rule's table, one gather
+        code = first + 2 * (along - lo) + (direction > 0)
+        along, direction = next_along[code], next_dir[code]
         new_cells = base + along * stride
         n = len(active)
         row_start = (np.arange(n) * size)[:, None]  # [n, 1] offset of each episode's row
