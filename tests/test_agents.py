@@ -328,6 +328,12 @@ def test_hybrid_reacts_to_a_mover_in_range(danger_source):
     assert d.learn.tolist() == [True, True, True, False]
 
 
+def mover_danger(world: World, obs: Observation) -> torch.Tensor:
+    """Readings `[B, 3]` where a mover is the first thing the ray hits (0 elsewhere)."""
+    static = world.static_sensors[(world.frame_offset + obs.cell) * 4 + obs.heading]
+    return torch.where(obs.sensors > static, obs.sensors, 0)
+
+
 def test_hybrid_movers_ignores_static_readings():
     # a one-cell corridor along row 4 (walls on rows 3 and 5): on the path at (4, 4) facing
     # east the forward-left and forward-right rays hit the corridor walls at distance 1
@@ -339,7 +345,7 @@ def test_hybrid_movers_ignores_static_readings():
         assert bool(world.on_path[frame_cell(world, 4, 4)])
         obs = place(world, [(4, 4)], [EAST])
         assert obs.sensors.tolist() == [[0, 3, 3]]
-        assert world.mover_danger(obs).abs().sum() == 0  # the static map explains both
+        assert mover_danger(world, obs).abs().sum() == 0  # the static map explains both
         table.values[:, WAIT] = 1.0
         d = act(agent, obs)
         decisions[source] = (d.actions.tolist(), d.guided.tolist(), d.learn.tolist())
@@ -356,7 +362,7 @@ def test_hybrid_movers_mover_behind_a_wall_is_explained():
     # (8,5) facing north: forward-right ray (7,6) (6,7)=wall -> 2 for both; the second env's
     # mover at (5, 8) is on the same ray at distance 3, behind the wall: explained, no danger
     assert obs.sensors.tolist() == [[0, 0, 2], [0, 0, 2]]
-    assert world.mover_danger(obs).abs().sum() == 0
+    assert mover_danger(world, obs).abs().sum() == 0
     d = act(agent, obs)
     assert d.guided.tolist() == [True, True]
 

@@ -190,15 +190,11 @@ def test_describe_round_trip_and_equality():
         "radices": [4, 64, 64, 8, 4],
         "num_states": 4 * 64 * 64 * 8 * 4,
     }
-    again = StateEncoder.from_description(json.loads(json.dumps(d)))
+    assert json.loads(json.dumps(d)) == d  # plain types: it goes into checkpoints
+    again = StateEncoder(d["features"], dict(zip(d["features"], d["radices"], strict=True)))
     assert again == enc and hash(again) == hash(enc)
-    assert StateEncoder.from_description({"features": ["heading"], "radices": {"heading": 4}}) == (
-        StateEncoder(["heading"], {"heading": 4})
-    )
     swapped = StateEncoder(["sensors", "heading"], feature_radices(35, 35))
     assert swapped != StateEncoder(["heading", "sensors"], feature_radices(35, 35))
     assert StateEncoder(["position"], feature_radices(5, 5)) != StateEncoder(
         ["position"], feature_radices(5, 6)
     )
-    with pytest.raises(ValueError):
-        StateEncoder.from_description({"features": ["heading"], "radices": [4], "num_states": 5})

@@ -247,8 +247,9 @@ def test_fused_tick_continues_from_a_restored_state():
 
 
 def test_fused_tick_leaves_the_torch_world_consistent():
-    """After fused ticks, the torch World.step sees the state the kernel wrote in place (it
-    keeps no caches of the state's codes)."""
+    """After fused ticks, the torch World.step sees the state the kernel wrote in place (the
+    kernel bumps the tensors' versions, so the step's caches of the state's codes are not
+    trusted)."""
     overrides = ["env=dynamic35", "agent=hybrid"]
     a, b = loop_of(overrides, 16, "torch"), loop_of(overrides, 16, "fused")
     b.world.backend = "torch"  # World.step of both loops' worlds: the torch step

@@ -196,7 +196,8 @@ def test_threats_hand_a_guided_turn_to_the_table_only_into_a_lane_cell():
         for source, expect in (("threats", guided), ("movers", False)):
             world, _, agent = build(scen, 1, danger_source=source, blind_moves="take")
             obs = place(world, [(2, 2)], [EAST], mover_rows=[along])
-            assert max(world.mover_danger(obs)[0].tolist()) > 0  # the mover is seen
+            static = world.static_sensors[(world.frame_offset + obs.cell) * 4 + obs.heading]
+            assert bool((obs.sensors > static).any())  # the mover is seen
             decision = act(agent, obs)
             assert bool(decision.guided[0]) == expect, (lane["axis"], source)
             if expect:

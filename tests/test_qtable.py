@@ -248,8 +248,6 @@ def test_state_dict_round_trip_and_mean_abs_change():
     other = QTable(3, 2)
     other.load_state_dict(saved)
     assert torch.equal(other.values, q.values)
-    clone = QTable.from_state_dict(saved)
-    assert torch.equal(clone.values, q.values) and clone.num_actions == 2
     with pytest.raises(ValueError, match="shape"):
         QTable(4, 2).load_state_dict(saved)
     assert q.nbytes == 7 * 4

@@ -317,7 +317,6 @@ def test_run_writes_every_record(dynamic_run):
     ckpt = load_checkpoint(run)
     world = World([load_scenario("dynamic5x16", movers=OmegaConf.to_container(cfg.env.movers))], 1)
     encoder = StateEncoder(list(cfg.agent.features), world.feature_radices())
-    assert StateEncoder.from_description(ckpt["encoder"]) == encoder
     assert ckpt["encoder"] == encoder.describe()
     assert ckpt["config"] == OmegaConf.to_container(cfg, resolve=True)
     assert tuple(ckpt["q_table"].shape) == (encoder.num_states, 5)

@@ -199,23 +199,6 @@ class StateEncoder:
             "num_states": self.num_states,
         }
 
-    @classmethod
-    def from_description(cls, d: Mapping[str, Any]) -> StateEncoder:
-        """Rebuild from `describe()` output (`radices` may be a list in feature order or a dict)."""
-        feats = list(d["features"])
-        rads = d["radices"]
-        if not isinstance(rads, Mapping):
-            rads = list(rads)
-            if len(rads) != len(feats):
-                raise ValueError(f"{len(feats)} features but {len(rads)} radices in {dict(d)}")
-            rads = dict(zip(feats, rads, strict=True))
-        enc = cls(feats, rads)
-        if "num_states" in d and int(d["num_states"]) != enc.num_states:
-            raise ValueError(
-                f"description says {d['num_states']} states but the radices give {enc.num_states}"
-            )
-        return enc
-
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, StateEncoder):
             return NotImplemented

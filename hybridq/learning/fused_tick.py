@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 import torch
+from torch.autograd.graph import increment_version
 
 from hybridq.learning.agents import Agent
 from hybridq.learning.qtable import QTable
@@ -210,9 +211,9 @@ _TRAIN_TICK = serial_and_parallel(_train_tick)
 class FusedTick:
     """The fused training tick of one world + agent + table, on their own memory.
 
-    `tick` reads and writes `world.state` in place (its tensors keep their identity), and the
-    Q-table storage in place. Outputs of the last tick are the `[B]` tensors `actions`,
-    `reward`, `outcome`, `episode_steps`.
+    `tick` reads and writes `world.state` in place (its tensors keep their identity, their
+    version counters are bumped), and the Q-table storage in place. Outputs of the last tick
+    are the `[B]` tensors `actions`, `reward`, `outcome`, `episode_steps`.
     """
 
     def __init__(
@@ -333,6 +334,12 @@ class FusedTick:
         if n_done:
             draws = phase_draws(world, n_done)
             self._call(reset_finished, self._reset_args(n_done, draws, next_states))
+        # written in place behind torch's back: bump the version counters (torch's protocol),
+        # so caches keyed on them (the torch step's, observations' codes) see the change
+        st = world.state
+        increment_version(
+            (st.cell, st.heading, st.sensors, st.prev_sensors, st.mover_along, st.mover_dir)
+        )
         return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
 
     def _acc_view(self) -> np.ndarray:

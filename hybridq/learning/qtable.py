@@ -253,14 +253,6 @@ class QTable:
             )
         self.values.copy_(v)
 
-    @classmethod
-    def from_state_dict(cls, state: dict[str, Any], *, limit_bytes: int | None = None) -> QTable:
-        """A new table shaped and filled from `state["values"]`."""
-        v = state["values"]
-        q = cls(v.shape[0], v.shape[1], dtype=v.dtype, limit_bytes=limit_bytes)
-        q.values.copy_(v)
-        return q
-
     def snapshot(self) -> torch.Tensor:
         """A copy of the values, for `mean_abs_change` at the next logging point."""
         return self.values.clone()

@@ -25,6 +25,12 @@ Termination (SPEC 2):
     Collision (candidate cell is a wall/obstacle, equals a mover's new cell, or the robot and a
     mover swapped cells) or success (candidate cell is the goal) terminate; `max_steps` truncates.
     Finished envs reset in the same tick; `StepResult.next_obs` keeps the pre-reset observation.
+
+Backends (one implementation of each rule apiece): `fused` (the default) runs `step` as
+compiled loops (`world/fused_step.py`); `torch` as tensor ops here: sensing is `_sense_code`
+over the static hit masks, the mover rule is the `MoverCodes` next-code table, auto-reset is
+`_restart` (also behind `reset`). Both read the same `WorldTables` (`world/tables.py`); frame
+geometry is in `world/frame.py`, the state and result records in `world/state.py`.
 """
 
 from __future__ import annotations
@@ -290,6 +296,11 @@ class World:
         self._start_cell_one = self._env_start_cell[:1]
         self._start_mask_one = int(self._env_start_mask[0])
         self._start_code_one = self._env_start_code[:1]
+        # The state's codes as the last step left them, kept while the state's tensors are the
+        # same and unmodified (identity and version counter: a kernel writing them in place
+        # bumps their versions, torch's protocol for writes it does not see).
+        self._mc = None  # mover codes: see _mover_codes
+        self._sc = None  # sensor code: see _state_sensor_code
         if not self.num_movers:
             return
         codes = mover_codes(
@@ -307,7 +318,17 @@ class World:
         self._start_context_one = self._env_start_context[:1]
 
     def _mover_codes(self, st: WorldState) -> torch.Tensor:
-        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b)."""
+        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b),
+        cached while its tensors are unchanged."""
+        c = self._mc
+        if (
+            c is not None
+            and c[0] is st.mover_along
+            and c[1] is st.mover_dir
+            and c[2] == (_version(st.mover_along), _version(st.mover_dir))
+            and c[2][0] is not None
+        ):
+            return c[3]
         code = torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir)
         return code.t().reshape(-1).to(torch.int32)
 
@@ -333,6 +354,13 @@ class World:
         d1 = self._m_clamp
         v = torch.sub(cx, cell.to(torch.int32)).clamp_(-d1, d1)
         return v.add_(region).add_(context.to(torch.int32))
+
+    def _state_sensor_code(self, st: WorldState) -> torch.Tensor:
+        """Packed code of `st.sensors`, cached while the tensor is unchanged."""
+        c = self._sc
+        if c is not None and c[0] is st.sensors and c[1] == _version(st.sensors) is not None:
+            return c[2]
+        return _pack(st.sensors)
 
     def _sense_code(self, mask: torch.Tensor, mover_index: torch.Tensor) -> torch.Tensor:
         """Sensor codes `[n]` from fresh static hit masks `[n]` (modified) and the movers'
@@ -558,7 +586,7 @@ class World:
         else:
             scode = self._static_code.index_select(0, key)
         sensors = self._code_readings.index_select(0, scode)
-        prev, prev_code = st.sensors, _pack(st.sensors)
+        prev, prev_code = st.sensors, self._state_sensor_code(st)
         next_obs = Observation(new_cell, new_heading, sensors, prev)
         _attach_codes(next_obs, key, scode, prev_code)
         if self.predict_ahead:
@@ -589,15 +617,18 @@ class World:
             _attach_codes(obs, torch.where(done, self._env_start_key, key), obs_code, obs_prev_code)
             st.steps = steps.masked_fill(done, 0)
         else:
-            obs = Observation(new_cell, new_heading, sensors, prev)
+            obs, obs_code = Observation(new_cell, new_heading, sensors, prev), scode
             obs.__dict__.update(_codes=next_obs.__dict__.get("_codes"))
             obs.mover_ahead = next_obs.mover_ahead
             st.steps = steps
         st.cell, st.heading, st.sensors, st.prev_sensors = (
             obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
         )  # fmt: skip
+        self._sc = (st.sensors, _version(st.sensors), obs_code)
         if M:
             self._set_movers(st, mcode)
+            versions = (_version(st.mover_along), _version(st.mover_dir))
+            self._mc = (st.mover_along, st.mover_dir, versions, mcode)
         if self.predict_ahead and n:
             obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
         return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
@@ -666,11 +697,6 @@ class World:
             else:
                 raise KeyError(f"unknown feature {name!r}")
         return out
-
-    def mover_danger(self, obs: Observation) -> torch.Tensor:
-        """Readings `[B, 3]` where a mover is the first thing the ray hits (0 elsewhere)."""
-        static = self.static_sensors[(self.frame_offset + obs.cell) * 4 + obs.heading]
-        return torch.where(obs.sensors > static, obs.sensors, 0)
 
     # -- inspection ------------------------------------------------------------------------------
 
