@@ -36,7 +36,7 @@ from hybridq.records.plots import (
     run_scenario,
 )
 from hybridq.records.run_files import ROUTE_JSON
-from hybridq.world.batched import SENSOR_RANGE
+from hybridq.world.frame import SENSOR_RANGE
 
 GIF_NAME = "route.gif"
 GIF_DPI = 80
