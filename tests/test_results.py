@@ -25,7 +25,7 @@ from hybridq.maps.scenario import SENSOR_DIRECTIONS
 from hybridq.records import animation as animate
 from hybridq.records import plots as plot
 from hybridq.train import train
-from hybridq.world.batched import SENSOR_RANGE
+from hybridq.world.frame import SENSOR_RANGE
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "reproduce_report.ipynb"

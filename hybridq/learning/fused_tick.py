@@ -129,7 +129,7 @@ def _train_tick(
             a = _shield(w, g, A, b, a, cell[b], heading[b], along)
         learn = g.learn_guided or not guided
 
-        # -- step (world.py, SPEC 2)
+        # -- step (world/fused_step.py, SPEC 2)
         new_c, new_h, n_steps, status = step_env(
             w, A, b, a, cell[b], heading[b], steps[b], along, direction
         )

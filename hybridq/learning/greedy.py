@@ -29,8 +29,9 @@ from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.learning.rewards import Rewards
 from hybridq.maps.scenario import Scenario, advance_mover
 from hybridq.planning import optimal_steps, optimal_steps_batch
-from hybridq.world.batched import StepResult, World
+from hybridq.world.batched import World
 from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
+from hybridq.world.state import StepResult
 
 # State features that depend on the world state only (not on time): with these, a state seen
 # again under the greedy policy means a loop. A feature not listed here turns the cut off.
