@@ -1,4 +1,4 @@
-"""The batched tick (World + agent + rewards + QTable, as in train.py's loop) against the
+"""The batched tick (World + agent + rewards + QTable, as in TrainLoop) against the
 plain-Python per-env reference (`hybridq/learning/reference.py`), tick by tick.
 
 Both sides get the same random numbers: before each batched call the harness saves the torch
