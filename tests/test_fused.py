@@ -246,6 +246,18 @@ def test_fused_tick_continues_from_a_restored_state():
     run_both(whole, second, 150)
 
 
+def test_fused_loop_observation_is_the_torch_loops():
+    """The fused loop builds `obs` only when asked (its kernel encodes the next states): asked
+    after any number of ticks, it is the torch loop's observation, `mover_ahead` included."""
+    overrides = ["env=dynamic35", "agent=hybrid"]
+    a, b = loop_of(overrides, 24, "torch"), loop_of(overrides, 24, "fused")
+    for ticks in (1, 7, 40):
+        tick_together([a, b], ticks, 0.4)
+        for key in ("cell", "heading", "sensors", "prev_sensors", "mover_ahead"):
+            assert torch.equal(getattr(a.obs, key), getattr(b.obs, key)), (ticks, key)
+        assert torch.equal(a.agent.encode(b.obs), b.states)
+
+
 def test_fused_tick_leaves_the_torch_world_consistent():
     """After fused ticks, the torch World.step sees the state the kernel wrote in place (the
     kernel bumps the tensors' versions, so the step's caches of the state's codes are not

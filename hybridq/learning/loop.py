@@ -20,6 +20,7 @@ from omegaconf import DictConfig
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.qlog import WriteLog
 from hybridq.world.choices import DEFAULT_BACKEND
+from hybridq.world.state import Observation
 
 if TYPE_CHECKING:
     from hybridq.config.build import Components
@@ -80,6 +81,19 @@ class TrainLoop:
         if track_writes:  # beyond 1/4 of the table, the readers scan the whole table anyway
             limit = max(self.table.values.numel() // 4, 1 << 16)
             self.writes = WriteLog(self.world.num_envs, limit)
+
+    @property
+    def obs(self) -> Observation:
+        """The world's observation of now. The fused tick does not need it (its kernel encodes
+        the next states itself) and with `mover_ahead` it costs tens of microseconds at B=1, so
+        after a fused tick it is built only when something asks for it."""
+        if self._obs is None:
+            self._obs = self.world.observation()
+        return self._obs
+
+    @obs.setter
+    def obs(self, value: Observation) -> None:
+        self._obs = value
 
     def tick(self, epsilon: float) -> Finished | None:
         """One tick of every env; the episodes that ended on it (None if none). The seconds
@@ -147,7 +161,7 @@ class TrainLoop:
         self.env_steps += B
         self.ticks += 1
         self.states, self._next_states = self._next_states, self.states
-        self.obs = self.world.observation()
+        self._obs = None  # the kernel encoded the next states itself; `obs` builds it if asked
         if not len(ended):
             return None
         finished = Finished(
