@@ -97,7 +97,7 @@ def guided_moves(agent) -> dict[tuple[int, int, int], int]:
     """The guide table of a hybrid as {(row, col, heading): action} (guided keys only)."""
     world = agent.world
     out = {}
-    t = agent._guide_key // 64 % 5
+    t = torch.from_numpy(agent.kernel_tables().guide_key) // 64 % 5  # the public baked guide
     for k in t.nonzero().squeeze(1).tolist():
         fc, h = k // 4 % world.frame_size, k % 4
         r, c = fc // world.frame_width - 3, fc % world.frame_width - 3
