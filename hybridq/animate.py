@@ -17,7 +17,7 @@ from pathlib import Path
 from hybridq.evaluate import evaluation_route
 from hybridq.records.animation import DEFAULT_FPS, DEFAULT_MAX_FRAMES, GIF_NAME, write_route_gif
 from hybridq.records.plots import RouteRecordError, RunRecordsError
-from hybridq.records.run_files import CheckpointError
+from hybridq.records.run_folder import CheckpointError
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,15 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridq.records.plots import DPI, ma_window, moving_average, new_figure
-from hybridq.records.run_files import (
-    CURVES_CSV,
-    EPISODES_CSV,
-    EVAL_JSON,
-    CheckpointError,
-    load_checkpoint,
-    read_curves,
-    read_episodes,
-)
+from hybridq.records.run_files import load_checkpoint, read_curves, read_episodes
+from hybridq.records.run_folder import CURVES_CSV, EPISODES_CSV, EVAL_JSON, CheckpointError
 
 DEFAULT_MAPS = ("static8", "static35", "dynamic5x16", "dynamic35")
 DEFAULT_AGENTS = ("q", "hybrid")
@@ -683,9 +676,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # config composition/validation errors from Hydra or train()
-        from hybridq.train import USER_ERRORS
+        from hybridq.train import user_errors
 
-        if isinstance(exc, USER_ERRORS) or type(exc).__module__.startswith(("hydra", "omegaconf")):
+        if isinstance(exc, user_errors()) or type(exc).__module__.startswith(
+            ("hydra", "omegaconf")
+        ):
             print(f"error: {str(exc).splitlines()[0]}", file=sys.stderr)
             return 2
         raise

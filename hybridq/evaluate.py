@@ -30,15 +30,12 @@ from hybridq.learning.qtable import QTable, TableTooLarge
 from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
 from hybridq.records.run_files import (
-    EVAL_JSON,
-    CheckpointError,
     check_checkpoint_fits,
     load_checkpoint,
-    run_folder_of,
     scenario_fingerprint,
-    write_error,
     write_json,
 )
+from hybridq.records.run_folder import EVAL_JSON, CheckpointError, run_folder_of, write_error
 
 # EVAL_SEED_OFFSET (hybridq.config.schema): evaluation draws mover phases from its own stream
 # eval.json fields that describe the run the checkpoint came from (kept from the old eval.json

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from hybridq.evaluate import evaluation_route
 from hybridq.records.plots import RouteRecordError, RunRecordsError, write_run_plots
-from hybridq.records.run_files import CheckpointError
+from hybridq.records.run_folder import CheckpointError
 
 
 def main(argv: list[str] | None = None) -> int:

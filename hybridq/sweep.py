@@ -37,6 +37,8 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
+from hybridq.records.run_folder import EVAL_JSON
+
 SEED_KEY = "seed"
 METRICS = ("success_rate", "mean_steps", "optimality_ratio", "train_seconds")
 FORMATS = {
@@ -48,7 +50,6 @@ FORMATS = {
 }
 SWEEP_MD, SWEEP_CSV, SWEEP_PNG = "sweep.md", "sweep.csv", "sweep.png"
 MULTIRUN_YAML = "multirun.yaml"
-EVAL_JSON = "eval.json"  # hybridq.records.run_files.EVAL_JSON (not imported: that pulls in torch)
 
 
 class SweepError(RuntimeError):

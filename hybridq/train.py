@@ -17,7 +17,7 @@ Reliability (see the README's "When things go wrong"):
   periodic checkpoint.
 - A Q-value that becomes inf or NaN stops training (exit 3) with the state, action, tick and
   episode where it happened; the last checkpoint (all finite) is kept.
-- The run folder is locked (`records.run_files.lock_run_folder`) for the whole run, resume
+- The run folder is locked (`records.run_folder.lock_run_folder`) for the whole run, resume
   included: a second run on it is refused at once. A write into it that fails (read-only, full
   disk, a file in the way) is one `error:` line, exit 2, with the resume command when a
   checkpoint exists.
@@ -42,9 +42,9 @@ import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
 from hydra.types import RunMode
@@ -52,34 +52,42 @@ from hydra.utils import get_original_cwd
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
-from hybridq.config.build import Components, build
 from hybridq.config.schema import CONF_DIR, ConfigError, validate
-from hybridq.evaluate import evaluate, forget_eval_parts
-from hybridq.learning.loop import NonFiniteQ, TrainLoop
-from hybridq.learning.qlog import TableWatch
-from hybridq.learning.qtable import TableTooLarge, epsilon_at
 from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
-from hybridq.records.checkpoints import Checkpointer, resumed_config, warn_edited_hydra_config
 from hybridq.records.error_lines import hydra_error_line, one_line
-from hybridq.records.run_files import (
+from hybridq.records.run_folder import (
     CHECKPOINT,
     CheckpointError,
     RunFolderBusy,
     RunFolderUnwritable,
-    load_checkpoint,
     lock_run_folder,
     run_folder_of,
     unlock_run_folder,
     write_error,
 )
-from hybridq.records.train_records import TrainProgress, TrainRecords, run_hparams
+
+# The training machinery (and with it torch, 1.2 s) is imported by the functions that run
+# training, not here: `--help`, a wrong override and a busy run folder are answered without it.
+if TYPE_CHECKING:
+    from hybridq.config.build import Components
+    from hybridq.records.checkpoints import Checkpointer
+    from hybridq.records.train_records import TrainRecords
 
 log = logging.getLogger("hybridq.train")
-USER_ERRORS = (
-    MapError, ConfigError, GoalUnreachable, CheckpointError, TableTooLarge, RunFolderBusy,
-    RunFolderUnwritable,
-)  # fmt: skip
+
+
+def user_errors() -> tuple[type[Exception], ...]:
+    """The errors that mean bad input (a map, a config value, a checkpoint, a busy or unwritable
+    run folder, a table too large): one `error:` line and exit 2, not a traceback."""
+    from hybridq.learning.qtable import TableTooLarge
+
+    return (
+        MapError, ConfigError, GoalUnreachable, CheckpointError, TableTooLarge, RunFolderBusy,
+        RunFolderUnwritable,
+    )  # fmt: skip
+
+
 EXIT_USER_ERROR = 2
 # errno values that mean "the run folder cannot take this write" (not a bug): reported in one
 # line; the checkpoint on disk is whole (atomic writes), so the run can be resumed from it
@@ -142,6 +150,8 @@ def stop_on_signals() -> Iterator[_StopFlag]:
 
 
 def _build(cfg: DictConfig) -> Components:
+    from hybridq.config.build import build
+
     try:
         return build(cfg)
     except GoalUnreachable as exc:
@@ -162,13 +172,16 @@ def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
 
     With `cfg.resume` (a run folder or its `q_table.pt`), continue from its checkpoint; `cfg`
     must match the checkpoint's config in `records.checkpoints.RUN_IDENTITY`. Raises one of
-    `USER_ERRORS` for bad input before anything is written to `run_dir` (`RunFolderBusy` if
+    `user_errors()` for bad input before anything is written to `run_dir` (`RunFolderBusy` if
     another process trains there: the folder is locked for the whole run),
     `RunFolderUnwritable` if a write into it fails (the last checkpoint stays whole),
     `NonFiniteQ` if a Q-value becomes inf/NaN, and `KeyboardInterrupt` (`Interrupted` after a
     clean stop with a checkpoint) on Ctrl-C.
     `timing`, if given, receives `tick_seconds`: the seconds spent in the ticks (the bench).
     """
+    from hybridq.records.checkpoints import warn_edited_hydra_config
+    from hybridq.records.run_files import load_checkpoint
+
     validate(cfg)
     if cfg.num_envs > cfg.agent.episodes:
         # more envs than episodes would train on (and count only agent.episodes of) the
@@ -198,6 +211,15 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     """`train` once the run folder is locked and the checkpoint (if resuming) is loaded: build
     the parts, resume, then the loop (act, step, learn; record; periodic evaluation; checkpoint),
     then the final evaluation and plots."""
+    import torch
+
+    from hybridq.evaluate import evaluate, forget_eval_parts
+    from hybridq.learning.loop import TrainLoop
+    from hybridq.learning.qlog import TableWatch
+    from hybridq.learning.qtable import epsilon_at
+    from hybridq.records.checkpoints import Checkpointer
+    from hybridq.records.train_records import TrainProgress, TrainRecords, run_hparams
+
     torch.set_num_threads(int(cfg.num_threads))
     parts = _build(cfg)
     eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
@@ -272,6 +294,8 @@ def _ending_early(checkpoints: Checkpointer, records: TrainRecords) -> Iterator[
     a checkpoint of now; a stop mid-tick (a second Ctrl-C, `NonFiniteQ`) keeps the last periodic
     one, its state not being consistent. Either way the records are flushed, and on any way out
     a checkpoint still being written is waited for."""
+    from hybridq.learning.loop import NonFiniteQ
+
     try:
         yield
     except Interrupted:
@@ -397,6 +421,9 @@ def resume_hint(run_dir: Path) -> str:
 
 
 def _main(cfg: DictConfig) -> float:
+    from hybridq.learning.loop import NonFiniteQ
+    from hybridq.records.checkpoints import resumed_config
+
     resolve_launch_paths(cfg)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
@@ -410,7 +437,7 @@ def _main(cfg: DictConfig) -> float:
         if (run_dir / CHECKPOINT).is_file():
             exc = f"{exc}; its last checkpoint is intact: fix that, then {resume_hint(run_dir)}"
         _fail(exc, EXIT_USER_ERROR)
-    except USER_ERRORS as exc:
+    except user_errors() as exc:
         _fail(exc, EXIT_USER_ERROR)
     except NonFiniteQ as exc:
         _fail(exc, EXIT_NON_FINITE)

@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from hybridq.config.schema import ConfigError
     from hybridq.maps.scenario import MapError
-    from hybridq.records.run_files import CheckpointError
+    from hybridq.records.run_folder import CheckpointError
 
     out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@
 - the module import graph has no cycle, lazy imports inside functions included;
 - no module reads another's private attributes (`obj._name` only on `self`/`cls`, or on a name
   the same module defines), and no module imports a private name from another;
-- the config schema imports no torch.
+- the config schema and the `train` and `sweep` commands import no torch at start.
 
 Imports under `if TYPE_CHECKING:` are type hints only and do not count.
 """
@@ -163,7 +163,9 @@ def test_no_module_reads_another_modules_private_attributes():
     assert not wrong, "private reads across modules:\n" + "\n".join(wrong)
 
 
-def test_the_config_schema_imports_no_torch():
-    code = "import sys, hybridq.config.schema; print('torch' in sys.modules)"
+@pytest.mark.parametrize("module", ["hybridq.config.schema", "hybridq.train", "hybridq.sweep"])
+def test_the_command_line_imports_no_torch(module):
+    # `--help`, config errors and a busy run folder are answered before torch (1.2 s) loads.
+    code = f"import sys, {module}; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

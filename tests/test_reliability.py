@@ -45,13 +45,8 @@ from hybridq.maps.scenario import (
     parse_movingai_map,
 )
 from hybridq.planning import GoalUnreachable
-from hybridq.records.run_files import (
-    CHECKPOINT,
-    CheckpointError,
-    atomic_write_bytes,
-    load_checkpoint,
-    save_checkpoint,
-)
+from hybridq.records.run_files import atomic_write_bytes, load_checkpoint, save_checkpoint
+from hybridq.records.run_folder import CHECKPOINT, CheckpointError
 from hybridq.train import Interrupted, train
 from hybridq.world.batched import World
 from hybridq.world.env_configs import scenario_from_env_config

@@ -48,12 +48,12 @@ from hybridq.config.schema import (
     validate,
 )
 from hybridq.maps.scenario import make_scenario, parse_movingai_map
-from hybridq.records.run_files import (
+from hybridq.records.run_files import load_checkpoint
+from hybridq.records.run_folder import (
     CHECKPOINT,
     CheckpointError,
     RunFolderBusy,
     RunFolderUnwritable,
-    load_checkpoint,
     lock_run_folder,
     unlock_run_folder,
 )
@@ -99,6 +99,7 @@ def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None
 HOLD = """
 import os, time
 from pathlib import Path
+import hybridq.evaluate as ev
 import hybridq.learning.loop as loop
 import hybridq.train as t
 
@@ -561,7 +562,7 @@ def test_multirun_keeps_going_past_a_failing_job_and_the_report_names_it(tmp_pat
 def test_sigterm_during_startup_and_evaluation_is_one_line_exit_143(tmp_path):
     run = tmp_path / "a run"
     startup, started, _ = held_cli("t._build", tmp_path, *TINY, f"hydra.run.dir={tmp_path / 's'}")
-    evaluating, eval_started, _ = held_cli("t.evaluate", tmp_path, *TINY, f"hydra.run.dir={run}")
+    evaluating, eval_started, _ = held_cli("ev.evaluate", tmp_path, *TINY, f"hydra.run.dir={run}")
     wait_for(started, startup)
     startup.send_signal(signal.SIGTERM)
     wait_for(eval_started, evaluating)

@@ -32,12 +32,8 @@ from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import epsilon_at
 from hybridq.maps.scenario import load_scenario
 from hybridq.planning import optimal_steps
-from hybridq.records.run_files import (
-    CheckpointError,
-    load_checkpoint,
-    read_curves,
-    read_episodes,
-)
+from hybridq.records.run_files import load_checkpoint, read_curves, read_episodes
+from hybridq.records.run_folder import CheckpointError
 from hybridq.train import train
 from hybridq.world.batched import World
 

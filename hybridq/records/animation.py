@@ -35,7 +35,7 @@ from hybridq.records.plots import (
     run_config,
     run_scenario,
 )
-from hybridq.records.run_files import ROUTE_JSON
+from hybridq.records.run_folder import ROUTE_JSON
 from hybridq.world.frame import SENSOR_RANGE
 
 GIF_NAME = "route.gif"

@@ -25,8 +25,6 @@ from hybridq.learning.loop import LoopStateMismatch, NonFiniteQ, TrainLoop
 from hybridq.learning.qlog import TableWatch
 from hybridq.records.error_lines import one_line
 from hybridq.records.run_files import (
-    CHECKPOINT,
-    CheckpointError,
     CheckpointWriter,
     Packed,
     check_checkpoint_fits,
@@ -34,6 +32,7 @@ from hybridq.records.run_files import (
     save_checkpoint,
     scenario_fingerprint,
 )
+from hybridq.records.run_folder import CHECKPOINT, CheckpointError
 from hybridq.records.train_records import TrainProgress, TrainRecords
 
 log = logging.getLogger(__name__)

@@ -40,15 +40,13 @@ from omegaconf import DictConfig, OmegaConf
 from hybridq.config.build import build
 from hybridq.learning.greedy import BRANCHES
 from hybridq.maps.scenario import Scenario
-from hybridq.records.run_files import (
+from hybridq.records.run_files import load_checkpoint, read_curves, read_episodes
+from hybridq.records.run_folder import (
     CHECKPOINT,
     CURVES_CSV,
     EPISODES_CSV,
     ROUTE_JSON,
     CheckpointError,
-    load_checkpoint,
-    read_curves,
-    read_episodes,
 )
 from hybridq.world.outcomes import OUTCOME_NAMES
 

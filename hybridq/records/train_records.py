@@ -23,16 +23,13 @@ from tqdm import tqdm
 from hybridq.learning.loop import Finished
 from hybridq.learning.qlog import TableWatch
 from hybridq.records.run_files import (
-    CURVES_CSV,
-    EPISODES_CSV,
-    EVAL_JSON,
-    ROUTE_JSON,
     CurveLog,
     EpisodeLog,
     TensorBoardLog,
     prepare_run_folder,
     write_json,
 )
+from hybridq.records.run_folder import CURVES_CSV, EPISODES_CSV, EVAL_JSON, ROUTE_JSON
 from hybridq.world.outcomes import COLLISION, SUCCESS
 
 
