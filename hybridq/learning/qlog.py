@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hybridq.learning.qtable import lazy_zeros
+
 _CHUNK_TICKS = 64  # ticks per buffer chunk
 
 
@@ -98,10 +100,17 @@ class QChange:
     previous logging point (`measure` moves it on). `pending`: the entries written since then
     (None: unknown, the whole table is compared)."""
 
-    def __init__(self, values: torch.Tensor, before: torch.Tensor | None = None) -> None:
+    def __init__(
+        self, values: torch.Tensor, before: torch.Tensor | None = None, *, zero: bool = False
+    ) -> None:
+        """`zero`: `values` is the all-zero table of a fresh run, so Q_before is zeros that need
+        no copy (pages mapped only where written, `lazy_zeros`)."""
         self.values = values  # the live [S, A] table
         self.numel = values.numel()
-        self.before = (values if before is None else before).clone()
+        if zero:
+            self.before = lazy_zeros(self.numel, values.dtype).view_as(values)
+        else:
+            self.before = (values if before is None else before).clone()
         self.pending: np.ndarray | None = np.empty(0, dtype=np.int64)
         if before is not None:
             self.pending = None
@@ -201,7 +210,7 @@ class TableWatch:
     @classmethod
     def fresh(cls, writes: WriteLog, values: torch.Tensor) -> TableWatch:
         """For a run that starts from the all-zero table `values`."""
-        return cls(writes, QChange(values), PackedTable(values, zero=True))
+        return cls(writes, QChange(values, zero=True), PackedTable(values, zero=True))
 
     @classmethod
     def resumed(cls, writes: WriteLog, values: torch.Tensor, ckpt: dict) -> TableWatch:

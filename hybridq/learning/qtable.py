@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import numpy as np
 import torch
 
 GIB = 2**30
@@ -110,6 +111,13 @@ def epsilon_at(
     return eps_start * ratio**frac
 
 
+def lazy_zeros(n: int, dtype: torch.dtype) -> torch.Tensor:
+    """An all-zero `[n]` tensor whose memory the OS maps only where it is written (numpy's zeros
+    is calloc: fresh zero pages). A large table written sparsely (corridor20's 150 MiB) then
+    costs the pages it touches, not a memset of all of them (0.1-0.2 s per table here)."""
+    return torch.from_numpy(np.zeros(n, dtype=torch.empty(0, dtype=dtype).numpy().dtype))
+
+
 class QTable:
     """Dense `[num_states, num_actions]` Q-values, zero-initialised (SPEC 7).
 
@@ -130,7 +138,7 @@ class QTable:
         self.num_actions = a
         self.dtype = dtype
         self._trash = n * a  # flat index of the scratch slot masked-out envs write to
-        self._storage = torch.zeros(n * a + 1, dtype=dtype)
+        self._storage = lazy_zeros(n * a + 1, dtype)
         self.values = self._storage[: n * a].view(n, a)
         self._acc: torch.Tensor | None = None  # complex: sums (real) and counts (imag)
         self._sum: torch.Tensor | None = None
@@ -180,7 +188,7 @@ class QTable:
         fused tick share it; allocated on first use."""
         if self._acc is None:
             ctype = torch.complex64 if self.dtype == torch.float32 else torch.complex128
-            self._acc = torch.zeros(self._storage.numel(), dtype=ctype)
+            self._acc = lazy_zeros(self._storage.numel(), ctype)
             self._sum, self._count = self._acc.real, self._acc.imag
         return self._acc
 
