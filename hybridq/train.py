@@ -52,7 +52,8 @@ from hydra.utils import get_original_cwd
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
-from hybridq.config.schema import CONF_DIR, ConfigError, validate
+from hybridq.conf import CONF_DIR
+from hybridq.config.schema import ConfigError, validate
 from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
 from hybridq.records.error_lines import hydra_error_line, one_line

@@ -102,8 +102,8 @@ def test_sdist_builds_the_same_package(tmp_path, wheel_names):
 
 def test_configs_are_found_through_the_package():
     import hybridq.conf
+    from hybridq.conf import CONF_DIR
 
-    from hybridq.config.schema import CONF_DIR
     from hybridq.world.env_configs import ENV_CONF_DIR, env_names
 
     assert CONF_DIR == Path(hybridq.conf.__file__).resolve().parent

@@ -14,10 +14,10 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from hybridq.conf import CONF_DIR
 from omegaconf import OmegaConf
 
 from hybridq import sweep as sweep_mod
-from hybridq.config.schema import CONF_DIR
 from hybridq.train import objective
 
 SMALL = ["agent.episodes=200", "eval_episodes=8", "progress_bar=false"]

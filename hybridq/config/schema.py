@@ -66,7 +66,6 @@ from hybridq.world.generator import STYLES
 # world/generator.py): the schema types below are their Enums, so OmegaConf checks them at
 # compose time, and validate() checks plain mappings (e.g. a checkpoint's saved config) against
 # the same tuples.
-__all__ = ["BACKENDS", "CONF_DIR", "MOVER_AXES", "MOVER_PHASES"]
 
 # Seeds: torch.manual_seed takes [-2**63, 2**64 - 1]; evaluation seeds its own stream with
 # seed + EVAL_SEED_OFFSET, so a training seed must leave room for that.
