@@ -45,6 +45,7 @@ from hybridq.world.kernels import (
     FusedUnavailable,
     KernelChoice,
     jit,
+    jit_inline,
     numba,
     prange,
     serial_and_parallel,
@@ -53,28 +54,27 @@ from hybridq.world.outcomes import COLLISION, SUCCESS
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
 
 
-@jit
-def _mover_beside(w, b, target, along, frame_width):
+@jit_inline
+def _mover_beside(w, b, target, along):
     """A mover of env b stands on frame cell `target` or next to it (agents.py: `check`)."""
-    tr, tc = target // frame_width, target % frame_width
+    row, col = w.cell_row, w.cell_col
+    tr, tc = row[target], col[target]
     for m in range(along.shape[1]):
         base = w.mover_base[b, m]
         if base >= 0:
             c = base + along[b, m] * w.mover_stride[b, m]
-            if abs(c // frame_width - tr) + abs(c % frame_width - tc) <= 1:
+            if abs(row[c] - tr) + abs(col[c] - tc) <= 1:
                 return True
     return False
 
 
-@jit
+@jit_inline
 def _threatened(w, g, b, target, along):
     """Frame cell `target` of env b is a lane cell with a mover on it or next to it."""
-    return w.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(
-        w, b, target, along, w.frame_width
-    )
+    return w.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(w, b, target, along)
 
 
-@jit
+@jit_inline
 def _shield(w, g, A, b, a, c, h, along):
     """agents.py `_hold_blind_moves`: a blind move into a threatened lane cell, or a move into
     a wall, becomes the first of (hold, 0, 1, ...) whose cell is free and not threatened; else
@@ -252,11 +252,17 @@ class FusedTick:
         self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
-        self._numpy_cache: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+        self._args_cache: dict[tuple, tuple] = {}
         self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
         self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
         self._r = torch.empty(B, dtype=torch.int64)
+        self._u_np, self._r_np = self._u.numpy(), self._r.numpy()
+        self._outputs = tuple(
+            t.numpy() for t in (self.actions, self.reward, self.outcome, self.episode_steps)
+        )
         self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
+        self._epsilon, self._epsilon32 = None, np.float32(0)
+        self._done = (self._done_flag, self._done_envs, self._done_return)
         self._choice = KernelChoice()
         self._call = DirectCalls()
         self._warm_up()
@@ -264,49 +270,51 @@ class FusedTick:
     def _warm_up(self) -> None:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
-        tick_args = self._tick_args(0.0, self._r, self._r, self._u)
+        head, middle, reset = self._views(self._r, self._r, self._u)
+        tick_args = (*head, np.float32(0), *middle, self.update_index, *self._done)
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
-        kernels.append((reset_finished, self._reset_args(0, phase_draws(self.world, 0), self._r)))
+        draws = phase_draws(self.world, 0)
+        kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
         for kernel, args in kernels:
             kernel.compile(tuple(numba.typeof(a) for a in args))
 
     def _numpy(self, t: torch.Tensor) -> np.ndarray:
-        """`t.numpy()`, cached per tensor (the loop passes the same few tensors every tick: the
-        world state, the state and return buffers, the outputs)."""
-        hit = self._numpy_cache.get(id(t))
-        if hit is None or hit[0] is not t:
-            if not t.is_contiguous():
-                raise FusedUnavailable("the fused tick needs contiguous tensors")
-            if len(self._numpy_cache) > 32:  # tensors replaced over time: start afresh
-                self._numpy_cache.clear()
-            hit = self._numpy_cache[id(t)] = (t, t.numpy())
-        return hit[1]
+        if not t.is_contiguous():
+            raise FusedUnavailable("the fused tick needs contiguous tensors")
+        return t.numpy()
 
-    def _state_views(self) -> tuple:
-        """numpy views of the world state (cell, heading, sensors, prev, steps, movers)."""
-        st, n = self.world.state, self._numpy
-        return (
-            n(st.cell), n(st.heading), n(st.sensors), n(st.prev_sensors), n(st.steps),
-            n(st.mover_along), n(st.mover_dir),
+    def _views(self, states, next_states, episode_return) -> tuple[tuple, tuple, tuple]:
+        """The kernels' arguments but for the per-tick ones: the tick's `head` and `middle`
+        around epsilon (`update_index` and the done outputs follow), and the reset's state part.
+        Cached on the identity of the tensors behind them: the loop passes the same few every
+        tick (the world state, the two state buffers it swaps, the returns), and building ~30
+        numpy views cost 3 us a tick, most of a B=1 kernel call."""
+        st, table = self.world.state, self.table
+        tensors = (
+            st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
+            st.mover_dir, states, next_states, episode_return, table.storage, table.scratch(),
         )  # fmt: skip
-
-    def _tick_args(self, epsilon, states, next_states, episode_return) -> tuple:
-        n, table = self._numpy, self.table
-        return (
-            self.w, self.g, self.rw, n(table.storage), self._acc_view(), table.num_actions,
-            self._alpha, self._gamma, np.float32(epsilon), n(self._u), n(self._r),
-            *self._state_views(), n(states), n(next_states), n(episode_return),
-            n(self.actions), n(self.reward), n(self.outcome), n(self.episode_steps),
-            self._target, self.update_index, self._done_flag, self._done_envs,
-            self._done_return,
+        key = tuple(map(id, tensors))
+        hit = self._args_cache.get(key)
+        if hit is not None:
+            return hit[1]
+        if len(self._args_cache) > 8:  # tensors replaced over time (a restore): start afresh
+            self._args_cache.clear()
+        n = self._numpy
+        state = tuple(n(t) for t in tensors[:7])
+        head = (self.w, self.g, self.rw, n(table.storage), self._acc_view(), table.num_actions,
+                self._alpha, self._gamma)  # fmt: skip
+        middle = (
+            self._u_np, self._r_np, *state, n(states), n(next_states), n(episode_return),
+            *self._outputs, self._target,
         )  # fmt: skip
-
-    def _reset_args(self, n_done, draws, next_states) -> tuple:
-        return (
-            self.w, n_done, self._done_envs, *draws, *self._state_views(),
-            self.g.state_table, self.g.sensor_mul, self._numpy(next_states),
-            self.g.ahead_mul, self._no_ahead,
+        reset = (
+            *state, self.g.state_table, self.g.sensor_mul, n(next_states), self.g.ahead_mul,
+            self._no_ahead,
         )  # fmt: skip
+        views = head, middle, reset
+        self._args_cache[key] = (tensors, views)  # the tensors kept alive: their ids stay theirs
+        return views
 
     def tick(
         self,
@@ -327,13 +335,16 @@ class FusedTick:
         torch.rand(B, generator=generator, out=self._u)
         torch.randint(0, self.table.num_actions, (B,), generator=generator, out=self._r)
         kernel = _TRAIN_TICK[self._choice.pick(B)]
-        args = self._tick_args(epsilon, states, next_states, episode_return)
+        head, middle, reset = self._views(states, next_states, episode_return)
+        if epsilon != self._epsilon:
+            self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
+        args = (*head, self._epsilon32, *middle, self.update_index, *self._done)
         t0 = time.perf_counter()
         n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)
         if n_done:
             draws = phase_draws(world, n_done)
-            self._call(reset_finished, self._reset_args(n_done, draws, next_states))
+            self._call(reset_finished, (self.w, n_done, self._done_envs, *draws, *reset))
         # written in place behind torch's back: bump the version counters (torch's protocol),
         # so caches keyed on them (the torch step's, observations' codes) see the change
         st = world.state

@@ -262,6 +262,8 @@ class World:
             mover_hi=movers.hi[scen],
             mover_start=movers.start[scen],
             mover_start_dir=movers.direction[scen],
+            cell_row=np.arange(F, dtype=np.int64) // Wf,
+            cell_col=np.arange(F, dtype=np.int64) % Wf,
             frame_width=int(Wf),
             predict_ahead=self.predict_ahead,
         )

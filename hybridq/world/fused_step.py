@@ -74,8 +74,8 @@ def mover_ahead(w, b, cell, heading, along, direction):
     """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
     2 a mover on or next to the cell ahead that stays clear, 0 none."""
     x = cell + w.ahead_offset[heading]
-    W = w.frame_width
-    xr, xc = x // W, x % W
+    row, col = w.cell_row, w.cell_col
+    xr, xc = row[x], col[x]
     out = 0
     for m in range(along.shape[1]):
         base = w.mover_base[b, m]
@@ -87,7 +87,7 @@ def mover_ahead(w, b, cell, heading, along, direction):
         now_c, next_c = base + a * stride, base + nxt * stride
         if next_c == x or (now_c == x and next_c == cell):
             return 1
-        if now_c != cell and abs(now_c // W - xr) + abs(now_c % W - xc) <= 1:
+        if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
             out = 2
     return out
 
@@ -206,8 +206,9 @@ def phase_draws(world: World, n: int) -> tuple[np.ndarray, np.ndarray, bool]:
     """Mover phases for `n` resets: the draws of `World.step`'s auto-reset, in its order."""
     M = world.num_movers
     if M and world.mover_phase == "random":
-        u = torch.rand(n, M, generator=world.generator).numpy()
-        up = torch.rand(n, M, generator=world.generator).numpy()
+        # one call for the torch step's two `rand(n, M)`: the same numbers (torch fills the
+        # [2, n, M] tensor in order from the same stream), one dispatch less per reset
+        u, up = torch.rand(2, n, M, generator=world.generator).numpy()
         return u, up, True
     none = np.zeros((n, M), dtype=np.float32)
     return none, none, False

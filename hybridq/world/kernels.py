@@ -31,6 +31,13 @@ def jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
 
 
+def jit_inline(fn):
+    """`jit`, inlined into its callers at numba IR level."""
+    if numba is None:
+        return fn
+    return numba.njit(cache=True, nogil=True, inline="always")(fn)
+
+
 def serial_and_parallel(fn) -> dict[bool, object]:
     """`{False: serial, True: parallel}` compilations of `fn`, whose `prange` loops run on
     `numba.get_num_threads()` threads in the parallel one. The parallel copy gets its own name:

@@ -55,6 +55,8 @@ class WorldTables(NamedTuple):
     mover_hi: np.ndarray  # [B, M]
     mover_start: np.ndarray  # [B, M]: fixed-phase start
     mover_start_dir: np.ndarray  # [B, M]
+    cell_row: np.ndarray  # [F]: row of each frame cell (kernels look it up: no division)
+    cell_col: np.ndarray  # [F]: its column
     frame_width: int
     predict_ahead: bool  # observations carry mover_ahead (World.predict_ahead)
 
