@@ -44,7 +44,6 @@ from hybridq.world.kernels import (
     DirectCalls,
     FusedUnavailable,
     KernelChoice,
-    jit,
     jit_inline,
     numba,
     prange,
