@@ -27,6 +27,10 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+# Entries up to which a table is compared whole at each logging point rather than through the
+# log of its writes (35k entries: ~30 us a compare; the log's upkeep took ~100 us a point).
+SMALL_TABLE = 1 << 16
+
 
 class NonFiniteQ(FloatingPointError):
     """A Q-value became inf or NaN; the message names the state, action, tick and episode."""
@@ -56,7 +60,8 @@ class TrainLoop:
 
     def __init__(self, cfg: DictConfig, parts: Components, *, track_writes: bool = False) -> None:
         """`track_writes`: log the table entries each tick writes (`writes`, a `WriteLog`), for
-        the Q-change curve and the checkpoints of `train`."""
+        the Q-change curve and the checkpoints of `train`; not for a table of at most
+        `SMALL_TABLE` entries."""
         self.parts = parts
         self.world, self.agent, self.table = parts.world, parts.agent, parts.table
         self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
@@ -78,9 +83,11 @@ class TrainLoop:
         self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
         self.tick_seconds = 0.0
         self.writes: WriteLog | None = None
-        if track_writes:  # beyond 1/4 of the table, the readers scan the whole table anyway
-            limit = max(self.table.values.numel() // 4, 1 << 16)
-            self.writes = WriteLog(self.world.num_envs, limit)
+        numel = self.table.values.numel()
+        # A small table is compared whole (`writes` None), in less time than the log's upkeep;
+        # beyond 1/4 of the table, the log's readers scan the whole table anyway.
+        if track_writes and numel > SMALL_TABLE:
+            self.writes = WriteLog(self.world.num_envs, max(numel // 4, SMALL_TABLE))
 
     @property
     def obs(self) -> Observation:

@@ -44,10 +44,25 @@ def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.
     return {"shape": list(table.shape), "index": index, "values": values}
 
 
+def _distinct(x: np.ndarray, kind: str = "quicksort") -> np.ndarray:
+    """The sorted distinct values of `x`. By sort and compare: numpy 2's `np.unique` hashes,
+    10x slower on a few thousand indices (130 us against 13 us), and `np.union1d` calls it."""
+    s = np.sort(x, kind=kind)
+    if len(s) < 2:
+        return s
+    keep = np.empty(len(s), dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
 def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
+    """Union of two sorted distinct index arrays (None: unknown, all entries)."""
     if a is None or b is None:
         return None
-    return np.union1d(a, b) if len(a) else b
+    if not len(a):
+        return b
+    return _distinct(np.concatenate([a, b]), kind="stable")  # two sorted runs: a merge
 
 
 def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
@@ -84,7 +99,7 @@ class WriteLog:
     def _compact(self) -> None:
         if self._done is not None and self._used:
             raw = self._chunk[: self._used * self.num_envs]
-            self._done = _union(self._done, np.unique(raw[raw >= 0]))
+            self._done = _union(self._done, _distinct(raw[raw >= 0]))
             if len(self._done) > self.limit:
                 self._done = None  # overflow: every entry may have changed
         self._used = 0
@@ -204,22 +219,23 @@ class TableWatch:
     """The two readers of a training loop's `WriteLog`: the Q-change curve (`q_delta`) and the
     checkpoint's packed table (`pack`); each call first hands them the entries written since."""
 
-    def __init__(self, writes: WriteLog, q_change: QChange, packed: PackedTable) -> None:
+    def __init__(self, writes: WriteLog | None, q_change: QChange, packed: PackedTable) -> None:
+        """`writes` None: no log, every call compares the whole table."""
         self.writes, self.q_change, self.packed = writes, q_change, packed
 
     @classmethod
-    def fresh(cls, writes: WriteLog, values: torch.Tensor) -> TableWatch:
+    def fresh(cls, writes: WriteLog | None, values: torch.Tensor) -> TableWatch:
         """For a run that starts from the all-zero table `values`."""
         return cls(writes, QChange(values, zero=True), PackedTable(values, zero=True))
 
     @classmethod
-    def resumed(cls, writes: WriteLog, values: torch.Tensor, ckpt: dict) -> TableWatch:
+    def resumed(cls, writes: WriteLog | None, values: torch.Tensor, ckpt: dict) -> TableWatch:
         """For a run resumed from `ckpt` (`values` already holds its table); raises what
         `QChange.from_checkpoint` raises on a damaged `q_before`."""
         return cls(writes, QChange.from_checkpoint(values, ckpt), PackedTable(values, zero=False))
 
     def _drain(self) -> None:
-        written = self.writes.drain()
+        written = None if self.writes is None else self.writes.drain()  # None: compare all
         self.q_change.add(written)
         self.packed.add(written)
 

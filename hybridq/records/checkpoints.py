@@ -28,6 +28,7 @@ from hybridq.records.run_files import (
     CheckpointWriter,
     Packed,
     check_checkpoint_fits,
+    checkpoint_bytes,
     load_checkpoint,
     save_checkpoint,
     scenario_fingerprint,
@@ -40,6 +41,18 @@ log = logging.getLogger(__name__)
 # What a resumed run must share with its checkpoint to continue it exactly (the other keys, e.g.
 # log_every, eval_episodes, progress_bar, num_threads, backend, may change on resume).
 RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
+
+# Checkpoints whose table is at most this big are made into bytes on the training thread (a
+# copy in memory); bigger ones are streamed to disk by the writer's thread.
+SERIALIZE_HERE_BYTES = 32 << 20
+
+
+def _table_bytes(q_table: torch.Tensor | dict) -> int:
+    if isinstance(q_table, torch.Tensor):
+        return q_table.numel() * q_table.element_size()
+    return sum(
+        v.numel() * v.element_size() for v in q_table.values() if isinstance(v, torch.Tensor)
+    )
 
 
 def _diff(a: Any, b: Any, prefix: str) -> list[str]:
@@ -135,6 +148,7 @@ class Checkpointer:
         self.cfg, self.parts, self.loop, self.progress = cfg, parts, loop, progress
         self.fingerprint = scenario_fingerprint(parts.scenarios)
         self.writer = CheckpointWriter()
+        self._identity: dict | None = None  # the parts of a checkpoint that stay as they are
 
     def restore(self, ckpt: dict, where: str | Path) -> None:
         """Continue from `ckpt` (loaded from `where`): the loop's state, the Q-table and the
@@ -169,14 +183,22 @@ class Checkpointer:
         if isinstance(q_table, torch.Tensor):  # dense: the live table; the write runs on
             q_table = q_table.clone()
         records.flush()
+        if self._identity is None:  # a plain config costs 1.5 ms: made once per run
+            self._identity = {
+                "encoder": self.parts.encoder.describe(),
+                "config": plain_config(self.cfg),
+                "fingerprint": self.fingerprint,
+            }
         payload = {
             "q_table": Packed(q_table),
-            "encoder": self.parts.encoder.describe(),
-            "config": plain_config(self.cfg),
-            "fingerprint": self.fingerprint,
+            **self._identity,
             **self.progress.state_dict(),
             **self.loop.state_dict(),
         }
+        if _table_bytes(q_table) <= SERIALIZE_HERE_BYTES:
+            # Pickled here, written and fsynced on the writer's thread: pickling holds the GIL
+            # (~1 ms), and done on that thread it stalled the ticks twice as long as it took.
+            payload = checkpoint_bytes(payload)
         self.writer.save(self.path, payload, save=save_checkpoint)  # looked up now: tests patch it
 
     def wait(self, *, raise_error: bool = True) -> None:

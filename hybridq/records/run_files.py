@@ -168,20 +168,35 @@ class _WriteErrorKeeper:
         self.file.flush()
 
 
-def save_checkpoint(path: Path, payload: dict) -> None:
-    """`torch.save` the payload (plus the format number) atomically, streamed to disk; the
-    tables of `SPARSE_KEYS` packed (`pack_table`) unless given as `Packed`.
-
-    A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
-    """
+def _checkpoint_content(payload: dict) -> dict:
     packed = {
         k: v.value if isinstance(v, Packed) else pack_table(v) if k in SPARSE_KEYS else v
         for k, v in payload.items()
     }
+    return {"format": CHECKPOINT_FORMAT, **packed}
+
+
+def checkpoint_bytes(payload: dict) -> bytes:
+    """The checkpoint file `save_checkpoint` writes for `payload`, in memory."""
+    buf = io.BytesIO()
+    torch.save(_checkpoint_content(payload), buf)
+    return buf.getvalue()
+
+
+def save_checkpoint(path: Path, payload: dict | bytes) -> None:
+    """`torch.save` the payload (plus the format number) atomically, streamed to disk; the
+    tables of `SPARSE_KEYS` packed (`pack_table`) unless given as `Packed`. `bytes`: a
+    payload already made into the file's content by `checkpoint_bytes`.
+
+    A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
+    """
+    if isinstance(payload, bytes):
+        atomic_write_bytes(path, payload)
+        return
     with atomic_open(path) as f:
         out = _WriteErrorKeeper(f)
         try:
-            torch.save({"format": CHECKPOINT_FORMAT, **packed}, out)
+            torch.save(_checkpoint_content(payload), out)
         except RuntimeError:
             if out.error is not None:
                 raise out.error from None
@@ -189,36 +204,55 @@ def save_checkpoint(path: Path, payload: dict) -> None:
 
 
 class CheckpointWriter:
-    """`save_checkpoint` on a background thread, one at a time, so the training loop goes on
-    while a checkpoint is written and fsynced (the file appears whole or not at all, as
-    before). The payload must not share memory that changes afterwards. `save` waits for the
-    previous write first; `wait` blocks until the last one is on disk and raises its error."""
+    """`save_checkpoint` on a background thread, so the training loop goes on while a checkpoint
+    is written and fsynced (the file appears whole or not at all, as before). One write at a
+    time; a checkpoint saved while one is being written waits for it and replaces any other
+    still waiting (the latest state wins: the loop never blocks on the disk). The payload must
+    not share memory that changes afterwards. A write error is raised by the next `save` or by
+    `wait`, which blocks until the last checkpoint is on disk."""
 
     def __init__(self) -> None:
+        self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
+        self._pending: tuple | None = None
         self._error: BaseException | None = None
 
     def save(self, path: Path, payload: dict, save=None) -> None:
         """Write `payload` to `path` with `save` (default `save_checkpoint`)."""
-        self.wait()
-        save = save_checkpoint if save is None else save
+        self._raise_error()
+        job = (path, payload, save_checkpoint if save is None else save)
+        with self._lock:
+            self._pending = job
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="hybridq-checkpoint")
+                self._thread.start()
 
-        def write() -> None:
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                job, self._pending = self._pending, None
+                if job is None or self._error is not None:
+                    self._thread = None
+                    return
+            path, payload, save = job
             try:
                 save(path, payload)
-            except BaseException as exc:  # handed to the next wait()
+            except BaseException as exc:  # handed to the next save() or wait()
                 self._error = exc
 
-        self._thread = threading.Thread(target=write, name="hybridq-checkpoint")
-        self._thread.start()
+    def _raise_error(self) -> None:
+        error, self._error = self._error, None
+        if error is not None:
+            raise error
 
     def wait(self, *, raise_error: bool = True) -> None:
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
-        error, self._error = self._error, None
-        if error is not None and raise_error:
-            raise error
+        thread = self._thread
+        if thread is not None:
+            thread.join()
+        if raise_error:
+            self._raise_error()
+        else:
+            self._error = None
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -346,8 +380,12 @@ class EpisodeLog:
             self._writer.writerow(self.FIELDS)
 
     def write(self, first_index: int, returns, steps, outcomes) -> None:
-        for k, (r, n, o) in enumerate(zip(returns, steps, outcomes, strict=True)):
-            self._writer.writerow((first_index + k, f"{r:.6g}", n, OUTCOME_NAMES[o]))
+        # the rows csv.writer would write (plain numbers and names: nothing to quote), built as
+        # one string: half the cost of a writerow per episode
+        names = OUTCOME_NAMES
+        index = range(first_index, first_index + len(returns))
+        rows = zip(index, returns, steps, outcomes, strict=True)
+        self._file.write("".join(f"{i},{r:.6g},{n},{names[o]}\r\n" for i, r, n, o in rows))
 
     def flush(self) -> None:
         if not self._file.closed:
@@ -431,8 +469,14 @@ class TensorBoardLog:
         self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD_DIR), purge_step=purge_step)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
-        for k, v in values.items():
-            self.writer.add_scalar(k, v, step)
+        """One event holding all of `values` (as `add_scalar` would write each: a float32
+        `simple_value` under its tag), not an event per scalar: a tenth of the cost."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        summary = Summary(
+            value=[Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()]
+        )
+        self.writer.file_writer.add_summary(summary, step)
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
         clean = {
