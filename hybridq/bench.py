@@ -105,30 +105,59 @@ def machine_info() -> dict:
 # timing
 
 
+def _window(fn: Callable[[], int], seconds: float) -> tuple[float, float]:
+    """Units per wall second of `fn` run for about `seconds`, and CPU seconds per wall second."""
+    units, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while True:
+        units += fn()
+        dt = time.perf_counter() - t0
+        if dt >= seconds:
+            break
+    return units / dt, (time.process_time() - c0) / dt
+
+
+def _warm_up(fn: Callable[[], int], seconds: float) -> None:
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < min(seconds, 0.1):  # caches, allocator, pools
+        fn()
+
+
+def _rates(rates: list[float], cpu: list[float]) -> dict:
+    return {
+        "best": max(rates),
+        "median": float(np.median(rates)),
+        "cpu_per_wall": float(np.median(cpu)),
+    }
+
+
 def best_rate(fn: Callable[[], int], seconds: float, repeats: int) -> dict:
     """Run `fn` (returns work units done) in `repeats` windows of about `seconds` each.
 
     Returns the best and median units per wall second, and CPU seconds per wall second (1.0
     per busy thread; lower means the process waited for a CPU).
     """
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < min(seconds, 0.1):  # warm-up: caches, allocator, pools
-        fn()
-    rates, cpu = [], []
+    _warm_up(fn, seconds)
+    windows = [_window(fn, seconds) for _ in range(repeats)]
+    return _rates([w[0] for w in windows], [w[1] for w in windows])
+
+
+def interleaved_rates(
+    fns: dict[str, Callable[[], int]], threads: Sequence[int], seconds: float, repeats: int
+) -> dict[tuple[str, int], dict]:
+    """`best_rate` of each fn at each thread count, their windows taken in turn (fn 1 on 1
+    thread, fn 1 on 2 threads, fn 2 ..., then again): what else runs on the machine then
+    weighs on every setting alike, and the ratios between them compare like with like."""
+    windows: dict[tuple[str, int], list[tuple[float, float]]] = {}
+    for t in threads:
+        torch.set_num_threads(t)
+        for fn in fns.values():
+            _warm_up(fn, seconds)
     for _ in range(repeats):
-        units, t0, c0 = 0, time.perf_counter(), time.process_time()
-        while True:
-            units += fn()
-            dt = time.perf_counter() - t0
-            if dt >= seconds:
-                break
-        rates.append(units / dt)
-        cpu.append((time.process_time() - c0) / dt)
-    return {
-        "best": max(rates),
-        "median": float(np.median(rates)),
-        "cpu_per_wall": float(np.median(cpu)),
-    }
+        for key, fn in fns.items():
+            for t in threads:
+                torch.set_num_threads(t)
+                windows.setdefault((key, t), []).append(_window(fn, seconds))
+    return {k: _rates([w[0] for w in v], [w[1] for w in v]) for k, v in windows.items()}
 
 
 def _config(env: str, agent: str, num_envs: int, extra: Sequence[str] = ()):
@@ -398,11 +427,10 @@ def run(args: argparse.Namespace) -> dict:
                 full_fn, qbytes = train_tick(env, agent, b, ticks, "fused")
                 torch_fn, _ = train_tick(env, agent, b, ticks, "torch")
                 memory[f"{env}/{agent}"] = qbytes
+                fns = {"env": env_fn, "fused": full_fn, "torch": torch_fn}
+                measured = interleaved_rates(fns, args.threads, seconds, repeats)
                 for t in args.threads:
-                    torch.set_num_threads(t)
-                    e = best_rate(env_fn, seconds, repeats)
-                    f = best_rate(full_fn, seconds, repeats)
-                    ft = best_rate(torch_fn, seconds, repeats)
+                    e, f, ft = (measured[k, t] for k in ("env", "fused", "torch"))
                     results.append(
                         {
                             "env": env,

@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             if finished is not None:
                 previous, done = done, done + len(finished.returns)
                 if done // log_every > previous // log_every:  # as train(): q_delta
-                    q_change.add(loop.writes.drain())
+                    q_change.add(None if loop.writes is None else loop.writes.drain())
                     q_change.measure()
     except NonFiniteQ as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)

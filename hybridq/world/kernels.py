@@ -136,8 +136,10 @@ class KernelChoice:
             if v not in self.period:
                 self.period[v] = self.FIRST_PERIOD
                 self.next_probe[v] = self.ticks + self.FIRST_PERIOD * k
-        if self.best not in self.variants:  # the thread count changed
-            self.best, self.best_times, self.best_ref = (False, 1), [], math.inf
+        if self.best not in self.variants:  # the thread count changed: the fastest measured
+            known = [v for v in self.variants if v in self.last]
+            best = min(known, key=self.last.__getitem__) if known else (False, 1)
+            self.best, self.best_times, self.best_ref = best, [], math.inf
         if self.probe not in self.variants:
             self.probe, self.probe_times = None, []
 
