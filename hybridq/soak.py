@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{table.num_actions} actions, {args.minutes:g} min; RSS at start {rss_start / MIB:.1f} MiB"
     )
 
-    done, q_change = 0, QChange(table.values)
+    done, q_change = 0, QChange(table.values, logged=loop.writes is not None)
     t0 = time.perf_counter()
     deadline = t0 + 60.0 * args.minutes
     baseline: int | None = None

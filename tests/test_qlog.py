@@ -5,8 +5,8 @@ it gives must be the ones a scan of the whole table gives.
   log unknown: `pending` None), and the float64 mean |Q_now - Q_before| to rounding;
 - `PackedTable.pack` equals `pack_table` of the whole table (sparse and dense), and its finite check
   sees a non-finite value written since the last pack;
-- `WriteLog` returns the distinct written indices (-1 dropped), across chunk compactions, and None
-  once more than its limit were written;
+- `WriteLog` returns the distinct written indices (-1 dropped) with each entry's value before its
+  first write, across chunk compactions;
 - a checkpoint's `q_before_entries` restores the Q-change state exactly.
 """
 
@@ -20,13 +20,18 @@ from hybridq.learning.qlog import PackedTable, QChange, WriteLog, pack_table
 
 
 def _write_ticks(rng, values: torch.Tensor, log: WriteLog, ticks: int, zero_some: bool = False):
+    """Random ticks' writes as the training ticks log them; returns {index: value before its
+    first write} (a reference kept here, independent of the log)."""
     flat = values.reshape(-1).numpy()
-    written = []
+    first: dict[int, float] = {}
     for _ in range(ticks):
-        slot = log.slot()
+        index, before = log.slot()
         idx = rng.integers(0, flat.size, log.num_envs)
         idx[rng.random(log.num_envs) < 0.3] = -1  # envs that did not learn
-        slot[:] = idx
+        index[:] = idx
+        before[:] = flat[np.maximum(idx, 0)]  # all envs read the table before the tick's update
+        for i in idx[idx >= 0]:
+            first.setdefault(int(i), float(flat[i]))
         for i in idx[idx >= 0]:
             # some writes put back the old value or write a zero: they must not count
             r = rng.random()
@@ -34,8 +39,7 @@ def _write_ticks(rng, values: torch.Tensor, log: WriteLog, ticks: int, zero_some
                 flat[i] = 0.0
             elif r > 0.2:
                 flat[i] = np.float32(rng.normal())
-        written.append(idx[idx >= 0])
-    return np.unique(np.concatenate(written)) if written else np.empty(0, np.int64)
+    return first
 
 
 def _same_pack(a, b) -> bool:
@@ -48,37 +52,33 @@ def _same_pack(a, b) -> bool:
     )
 
 
-def test_write_log_gives_distinct_indices_across_compactions() -> None:
+def test_write_log_gives_first_writes_across_compactions() -> None:
     rng = np.random.default_rng(0)
-    values = torch.zeros(500, 4)
-    log = WriteLog(16, limit=10_000)
+    values = torch.from_numpy(rng.normal(size=(500, 4)).astype(np.float32))
+    log = WriteLog(16)
     want = _write_ticks(rng, values, log, 150)  # > 64 ticks: compacted twice
     got = log.drain()
-    assert got is not None and np.array_equal(got, want)
-    assert len(log.drain()) == 0  # drained
-    _write_ticks(rng, values, log, 300)
-    small = WriteLog(16, limit=50)
-    _write_ticks(rng, values, small, 10)
-    assert small.drain() is None  # over the limit: unknown
-    assert small.drain() is not None  # and known again after the drain
+    assert got.index.tolist() == sorted(want)
+    assert got.before.tolist() == [want[i] for i in sorted(want)]
+    assert len(log.drain().index) == 0  # drained
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_q_change_over_written_entries_equals_the_whole_table(seed: int) -> None:
     rng = np.random.default_rng(seed)
     values = torch.from_numpy(rng.normal(size=(300, 5)).astype(np.float32))
-    tracked, full = QChange(values), QChange(values)
-    log = WriteLog(32, limit=100_000)
+    tracked, full = QChange(values), QChange(values, logged=False)
+    log = WriteLog(32)
     for window in range(4):
-        before = tracked.before.clone()
+        before = values.clone()
         _write_ticks(rng, values, log, 20 + 30 * window)
         tracked.add(log.drain())
-        full.add(None)  # unknown: scans the whole table
+        full.add(None)  # no log: compares the whole table with its copy
         a, b = tracked.measure(), full.measure()
         assert a == b  # bit for bit
         want = (values.double() - before.double()).abs().mean().item()
         assert a == pytest.approx(want, rel=1e-12, abs=0)
-        assert torch.equal(tracked.before, values) and torch.equal(full.before, values)
+        assert torch.equal(full.before, values)  # the copy moved on
     assert tracked.measure() == 0.0  # nothing written since
 
 
@@ -86,30 +86,36 @@ def test_q_change_restores_from_checkpoint_state() -> None:
     rng = np.random.default_rng(3)
     values = torch.zeros(200, 5)
     q = QChange(values)
-    log = WriteLog(8, limit=100_000)
+    log = WriteLog(8)
     _write_ticks(rng, values, log, 10)
     q.add(log.drain())
     q.measure()
-    _write_ticks(rng, values, log, 10)  # a checkpoint between logging points
+    _write_ticks(rng, values, log, 10)  # a checkpoint between logging points...
     q.add(log.drain())
     state = q.state()
     assert set(state) == {"q_before_entries"}
     resumed = QChange.from_checkpoint(values, state)
-    assert torch.equal(resumed.before, q.before)
+    unlogged = QChange.from_checkpoint(values, state, logged=False)  # ... read without a log
     _write_ticks(rng, values, log, 10)
     written = log.drain()
     q.add(written)
     resumed.add(written)
-    assert resumed.measure() == q.measure()
+    unlogged.add(None)
+    figure = q.measure()
+    assert figure > 0 and resumed.measure() == figure and unlogged.measure() == figure
     old_style = QChange.from_checkpoint(values, {"q_before": torch.zeros(200, 5)})
-    assert old_style.pending is None  # a full q_before: the next figure scans the table
+    assert old_style.before is not None  # a whole q_before: the next figure compares all
+    old_style.add(log.drain())
+    want = (values.double().abs().sum() / values.numel()).item()
+    assert old_style.measure() == pytest.approx(want, rel=1e-12, abs=0)
+    assert old_style.before is None  # then the log feeds it
 
 
 def test_packed_table_equals_a_full_pack() -> None:
     rng = np.random.default_rng(4)
     values = torch.zeros(2000, 5)
     packed = PackedTable(values, zero=True)
-    log = WriteLog(16, limit=100_000)
+    log = WriteLog(16)
     for ticks in (5, 40, 0, 700):  # sparse, sparse, unchanged, then dense
         _write_ticks(rng, values, log, ticks, zero_some=True)
         packed.add(log.drain())
@@ -118,9 +124,10 @@ def test_packed_table_equals_a_full_pack() -> None:
     assert isinstance(got, torch.Tensor)  # the last one: more than a third nonzero, dense
     rescanned = PackedTable(values, zero=False)  # a resumed run: the first pack scans
     assert _same_pack(rescanned.pack()[0], pack_table(values))
-    slot = log.slot()
-    slot[:] = -1
-    slot[3] = 17
+    index, before = log.slot()
+    index[:] = -1
+    index[3] = 17
+    before[3] = values.reshape(-1)[17]
     values.reshape(-1)[17] = float("inf")
     packed.add(log.drain())
     assert packed.pack()[1] is False

@@ -96,7 +96,7 @@ def _train_tick(
     w, g, rw, q, acc, num_actions, alpha, gamma, epsilon, u, r,
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
-    actions, reward, outcome, episode_steps, target, update_index,
+    actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, done_return,
 ):  # fmt: skip
     """One training tick of every env; returns (finished envs, first env with a non-finite
@@ -164,7 +164,11 @@ def _train_tick(
             target[b] = boot * gamma + rew
         else:  # 1 * boot == boot: QTable.update skips the multiply too
             target[b] = boot + rew
-        update_index[b] = s * A + a if learn else -1
+        if learn:  # the entry this env updates, and its value before (the write log's)
+            update_index[b] = s * A + a
+            update_before[b] = q[s * A + a]
+        else:
+            update_index[b] = -1
 
         # -- records and the env's new state (resets finish in reset_finished)
         actions[b], reward[b], outcome[b], episode_steps[b] = a, rew, out, n_steps
@@ -246,8 +250,10 @@ class FusedTick:
         self.outcome = torch.zeros(B, dtype=torch.int64)
         self.episode_steps = torch.zeros(B, dtype=torch.int64)
         self._target = np.zeros(B, dtype=self.np_dtype)
-        # flat Q index each env updates (-1: none); a caller may swap in its own [B] int64 array
+        # flat Q index each env updates (-1: none) and that entry's value before the update; a
+        # caller may swap in its own [B] arrays (a write log's slot)
         self.update_index = np.zeros(B, dtype=np.int64)
+        self.update_before = np.zeros(B, dtype=self.np_dtype)
         self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
@@ -270,7 +276,14 @@ class FusedTick:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
         head, middle, reset = self._views(self._r, self._r, self._u)
-        tick_args = (*head, np.float32(0), *middle, self.update_index, *self._done)
+        tick_args = (
+            *head,
+            np.float32(0),
+            *middle,
+            self.update_index,
+            self.update_before,
+            *self._done,
+        )
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
         draws = phase_draws(self.world, 0)
         kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
@@ -284,10 +297,10 @@ class FusedTick:
 
     def _views(self, states, next_states, episode_return) -> tuple[tuple, tuple, tuple]:
         """The kernels' arguments but for the per-tick ones: the tick's `head` and `middle`
-        around epsilon (`update_index` and the done outputs follow), and the reset's state part.
-        Cached on the identity of the tensors behind them: the loop passes the same few every
-        tick (the world state, the two state buffers it swaps, the returns), and building ~30
-        numpy views cost 3 us a tick, most of a B=1 kernel call."""
+        around epsilon (`update_index`, `update_before` and the done outputs follow), and the
+        reset's state part. Cached on the identity of the tensors behind them: the loop passes
+        the same few every tick (the world state, the two state buffers it swaps, the returns),
+        and building ~30 numpy views cost 3 us a tick, most of a B=1 kernel call."""
         st, table = self.world.state, self.table
         tensors = (
             st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
@@ -337,7 +350,7 @@ class FusedTick:
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:
             self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
-        args = (*head, self._epsilon32, *middle, self.update_index, *self._done)
+        args = (*head, self._epsilon32, *middle, self.update_index, self.update_before, *self._done)
         t0 = time.perf_counter()
         n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)

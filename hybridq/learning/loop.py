@@ -84,10 +84,9 @@ class TrainLoop:
         self.tick_seconds = 0.0
         self.writes: WriteLog | None = None
         numel = self.table.values.numel()
-        # A small table is compared whole (`writes` None), in less time than the log's upkeep;
-        # beyond 1/4 of the table, the log's readers scan the whole table anyway.
+        # A small table is compared whole (`writes` None), in less time than the log's upkeep.
         if track_writes and numel > SMALL_TABLE:
-            self.writes = WriteLog(self.world.num_envs, max(numel // 4, SMALL_TABLE))
+            self.writes = WriteLog(self.world.num_envs, self.table.dtype)
 
     @property
     def obs(self) -> Observation:
@@ -122,13 +121,16 @@ class TrainLoop:
             world.frame_offset + self.obs.cell, world.frame_offset + res.next_obs.cell,
         )  # fmt: skip
         next_states = agent.encode(res.next_obs)
+        if self.writes is not None:  # the entries this update writes, and their values before
+            index, before = self.writes.slot()
+            written = torch.add(decision.actions, self.states, alpha=table.num_actions)
+            written.masked_fill_(~decision.learn, -1)
+            index[:] = written.numpy()
+            before[:] = table.values.reshape(-1)[written.clamp(min=0)].numpy()
         table.update(
             self.states, decision.actions, reward, next_states, res.terminated, decision.learn,
             self.alpha, self.gamma,
         )  # fmt: skip
-        if self.writes is not None:
-            written = torch.add(decision.actions, self.states, alpha=table.num_actions)
-            self.writes.slot()[:] = written.masked_fill_(~decision.learn, -1).numpy()
         # Finite check of the table rows of this tick's states (they hold the entries it wrote):
         # one gather, one sum, one sync, ~5 us on 256 envs against a ~500 us tick (dynamic35).
         rows = table.values.index_select(0, self.states)
@@ -157,8 +159,8 @@ class TrainLoop:
     def _fused_tick(self, epsilon: float) -> Finished | None:
         """`tick` as one compiled loop (`FusedTick`): the same draws, updates and records."""
         fused, B = self.fused, self.world.num_envs
-        if self.writes is not None:  # the kernel writes the tick's Q indices into the log
-            fused.update_index = self.writes.slot()
+        if self.writes is not None:  # the kernel writes the tick's entries into the log
+            fused.update_index, fused.update_before = self.writes.slot()
         ended, returns, bad = fused.tick(
             epsilon, self.generator, self.states, self._next_states, self.episode_return
         )

@@ -2,31 +2,32 @@
 
 A training tick writes at most one entry per env, so between two logging points (or two
 checkpoints) a run touches a few thousand entries of a table that can hold 40M (corridor20:
-150 MiB). `WriteLog` collects the flat indices the ticks wrote (the fused kernel writes them
-straight into its buffer; -1: the env did not learn); its two readers look at those entries only:
+150 MiB). `WriteLog` collects the flat indices the ticks wrote (-1: the env did not learn), each
+with the value it held before that tick wrote it (the fused kernel writes both straight into its
+buffers); its two readers look at those entries only:
 
 - `QChange`, the Q-change curve (`train/q_delta`, SPEC 8): mean |Q_now - Q_before| over the
-  whole table since the last logging point. Only written entries can differ, so the sum runs over
-  them: in float64, in ascending index order, one addition at a time. An entry written back to
-  its old value adds exactly 0, so the figure is the same whichever superset of the changed
-  entries is summed (the whole table after a resume from an old checkpoint, or after the log
-  overflowed): a resumed run logs the same numbers as an uninterrupted one.
+  whole table since the last logging point. Only written entries can differ, and Q_before of
+  each is the value before its first write since that point, so neither a copy of the table nor
+  a look at the rest of it is needed. The sum runs over the written entries in float64, in
+  ascending index order, one addition at a time. An entry written back to its old value adds
+  exactly 0, so the figure is the same whichever superset of the changed entries is summed (the
+  whole table when there is no log: a small table, or the first window after a resume from a
+  checkpoint with a whole Q_before): a resumed run logs the same numbers as an uninterrupted one.
 - `PackedTable`, the checkpoint's form of the table (`pack_table`: its nonzero entries when
   that is smaller), kept up to date from the written entries instead of scanning the table at
   every checkpoint; with the finite check of the entries written since the last checkpoint.
 
-`TableWatch` hands each drained batch of written entries to both readers.
-
-Both fall back to the whole table when the log is unknown (`None`): more entries than `limit`
-were written (a long window on a small table), or the state before the window is not known.
+`TableWatch` hands each drained batch of written entries to both readers; without a log (None)
+both compare or scan the whole table.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
-
-from hybridq.learning.qtable import lazy_zeros
 
 _CHUNK_TICKS = 64  # ticks per buffer chunk
 
@@ -44,16 +45,20 @@ def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.
     return {"shape": list(table.shape), "index": index, "values": values}
 
 
-def _distinct(x: np.ndarray, kind: str = "quicksort") -> np.ndarray:
+def _runs_start(s: np.ndarray) -> np.ndarray:
+    """Where each run of equal values of the sorted `s` starts (a bool mask)."""
+    keep = np.empty(len(s), dtype=bool)
+    if len(s):
+        keep[0] = True
+        np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return keep
+
+
+def _distinct(x: np.ndarray) -> np.ndarray:
     """The sorted distinct values of `x`. By sort and compare: numpy 2's `np.unique` hashes,
     10x slower on a few thousand indices (130 us against 13 us), and `np.union1d` calls it."""
-    s = np.sort(x, kind=kind)
-    if len(s) < 2:
-        return s
-    keep = np.empty(len(s), dtype=bool)
-    keep[0] = True
-    np.not_equal(s[1:], s[:-1], out=keep[1:])
-    return s[keep]
+    s = np.sort(x)
+    return s[_runs_start(s)]
 
 
 def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
@@ -62,7 +67,7 @@ def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
         return None
     if not len(a):
         return b
-    return _distinct(np.concatenate([a, b]), kind="stable")  # two sorted runs: a merge
+    return _distinct(np.concatenate([a, b]))
 
 
 def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
@@ -73,107 +78,161 @@ def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
     return sorted_b[pos] == a
 
 
-class WriteLog:
-    """Flat indices of the table entries the training ticks wrote, since the last `drain`.
+class Written(NamedTuple):
+    """Entries written in a window: sorted distinct flat indices, and the value each held
+    before its first write in the window."""
 
-    `slot()` is the int64 `[num_envs]` array the next tick writes its indices into (-1: none);
-    `drain()` returns the sorted distinct indices written since the last drain, or None if they
-    were more than `limit` (then every entry may have changed).
+    index: np.ndarray
+    before: np.ndarray
+
+
+def _first_writes(
+    index: np.ndarray, before: np.ndarray, more_index: np.ndarray, more_before: np.ndarray
+) -> Written:
+    """`Written` of (index, before) pairs in write order (`index`, `before` first): for an
+    entry written more than once, its earliest value before."""
+    idx = np.concatenate([index, more_index])
+    values = np.concatenate([before, more_before])
+    n = len(idx)
+    if n and int(idx.max()) < (1 << 62) // n:
+        # (index, position) as one int64 key: a plain sort, 5x faster than a stable argsort
+        s, order = np.divmod(np.sort(idx * n + np.arange(n)), n)
+    else:
+        order = np.argsort(idx, kind="stable")  # stable: the earliest write first in each run
+        s = idx[order]
+    first = _runs_start(s)
+    return Written(s[first], values[order[first]])
+
+
+class WriteLog:
+    """The table entries the training ticks wrote since the last `drain`, with their values
+    before.
+
+    `slot()` is the pair of `[num_envs]` arrays the next tick writes into: the flat index of the
+    entry each env writes (int64, -1: none) and that entry's value before the tick (the table's
+    dtype). `drain()` returns the `Written` since the last drain. It holds 12-16 bytes per
+    distinct entry written in a window (at most a few times the table, were every entry written
+    between two logging points).
     """
 
-    def __init__(self, num_envs: int, limit: int) -> None:
+    def __init__(self, num_envs: int, dtype: torch.dtype = torch.float32) -> None:
         self.num_envs = int(num_envs)
-        self.limit = int(limit)
-        self._chunk = np.empty(_CHUNK_TICKS * self.num_envs, dtype=np.int64)
+        np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+        self._index = np.empty(_CHUNK_TICKS * self.num_envs, dtype=np.int64)
+        self._before = np.empty(_CHUNK_TICKS * self.num_envs, dtype=np_dtype)
         self._used = 0  # slots handed out of the current chunk
-        self._done: np.ndarray | None = np.empty(0, dtype=np.int64)  # compacted: sorted distinct
+        self._empty = Written(np.empty(0, dtype=np.int64), np.empty(0, dtype=np_dtype))
+        self._done = self._empty  # compacted
 
-    def slot(self) -> np.ndarray:
+    def slot(self) -> tuple[np.ndarray, np.ndarray]:
         B = self.num_envs
         if self._used == _CHUNK_TICKS:
             self._compact()
-        s = self._chunk[self._used * B : (self._used + 1) * B]
+        a, b = self._used * B, (self._used + 1) * B
         self._used += 1
-        return s
+        return self._index[a:b], self._before[a:b]
 
     def _compact(self) -> None:
-        if self._done is not None and self._used:
-            raw = self._chunk[: self._used * self.num_envs]
-            self._done = _union(self._done, _distinct(raw[raw >= 0]))
-            if len(self._done) > self.limit:
-                self._done = None  # overflow: every entry may have changed
+        if self._used:
+            n = self._used * self.num_envs
+            idx, before = self._index[:n], self._before[:n]
+            mine = idx >= 0
+            self._done = _first_writes(*self._done, idx[mine], before[mine])
         self._used = 0
 
-    def drain(self) -> np.ndarray | None:
+    def drain(self) -> Written:
         self._compact()
-        out, self._done = self._done, np.empty(0, dtype=np.int64)
+        out, self._done = self._done, self._empty
         return out
 
 
 class QChange:
     """`train/q_delta`: mean |Q_now - Q_before| over the table, Q_before = the table at the
-    previous logging point (`measure` moves it on). `pending`: the entries written since then
-    (None: unknown, the whole table is compared)."""
+    previous logging point (`measure` moves it on).
+
+    Q_before is known one of two ways: only where the table was written since that point
+    (`pending`, `pending_before`: the written entries and their values before their first
+    write), fed by a `WriteLog` through `add`; or as a whole copy (`before`) when no log feeds it
+    (`logged` False) or for the first window of a run resumed from a whole Q_before.
+    """
 
     def __init__(
-        self, values: torch.Tensor, before: torch.Tensor | None = None, *, zero: bool = False
+        self, values: torch.Tensor, before: torch.Tensor | None = None, *, logged: bool = True
     ) -> None:
-        """`zero`: `values` is the all-zero table of a fresh run, so Q_before is zeros that need
-        no copy (pages mapped only where written, `lazy_zeros`)."""
+        """`before`: Q_before as a whole table (None: the table now is Q_before)."""
         self.values = values  # the live [S, A] table
         self.numel = values.numel()
-        if zero:
-            self.before = lazy_zeros(self.numel, values.dtype).view_as(values)
-        else:
-            self.before = (values if before is None else before).clone()
-        self.pending: np.ndarray | None = np.empty(0, dtype=np.int64)
-        if before is not None:
-            self.pending = None
+        self.logged = logged
+        if before is None and not logged:
+            before = values
+        self.before: torch.Tensor | None = None if before is None else before.clone()
+        self._empty = Written(np.empty(0, dtype=np.int64), self._now()[:0].copy())
+        self.pending, self.pending_before = self._empty
 
     def _now(self) -> np.ndarray:
         return self.values.reshape(-1).numpy()
 
-    def add(self, written: np.ndarray | None) -> None:
-        self.pending = _union(self.pending, written)
+    def add(self, written: Written | None) -> None:
+        """Entries written since the last call (None: no log; the next figure compares the
+        whole table)."""
+        if written is None:
+            if self.before is None:
+                raise ValueError("QChange fed by a write log was handed none")
+            return
+        if self.before is None:
+            if len(self.pending):
+                written = _first_writes(self.pending, self.pending_before, *written)
+            self.pending, self.pending_before = written
 
     def measure(self) -> float:
-        now, before = self._now(), self.before.reshape(-1).numpy()
-        idx = self.pending
-        if idx is None:
+        now = self._now()
+        if self.before is not None:  # the whole table against its copy
+            before = self.before.reshape(-1).numpy()
             idx = np.flatnonzero(now != before)
+            old = before[idx]
+        else:
+            idx, old = self.pending, self.pending_before
         new = now[idx]
-        d = np.abs(new.astype(np.float64) - before[idx].astype(np.float64))
+        d = np.abs(new.astype(np.float64) - old.astype(np.float64))
         total = float(np.cumsum(d)[-1]) if len(d) else 0.0  # cumsum: one addition at a time
-        before[idx] = new
-        self.pending = np.empty(0, dtype=np.int64)
+        if self.before is not None and not self.logged:
+            self.before.reshape(-1).numpy()[idx] = new
+        else:  # a log feeds the next window
+            self.before = None
+        self.pending, self.pending_before = self._empty
         return total / self.numel
 
     def state(self) -> dict:
         """For a checkpoint: Q_before as the entries where it may differ from the table."""
-        if self.pending is None:
+        if self.before is not None:
             return {"q_before": self.before.clone()}
-        idx = self.pending
         return {
             "q_before_entries": {
-                "index": torch.from_numpy(idx.copy()),
-                "values": torch.from_numpy(self.before.reshape(-1).numpy()[idx].copy()),
+                "index": torch.from_numpy(self.pending.copy()),
+                "values": torch.from_numpy(self.pending_before.copy()),
             }
         }
 
     @classmethod
-    def from_checkpoint(cls, values: torch.Tensor, ckpt: dict) -> QChange:
+    def from_checkpoint(cls, values: torch.Tensor, ckpt: dict, *, logged: bool = True) -> QChange:
         """The Q-change of a resumed run (`values` already holds the checkpoint's table)."""
         entries = ckpt.get("q_before_entries")
         if entries is not None:
-            q = cls(values)
             idx = entries["index"].numpy().astype(np.int64)
-            q.before.reshape(-1)[entries["index"]] = entries["values"].to(values.dtype)
-            q.pending = idx
+            old = entries["values"].to(values.dtype).numpy()
+            if not logged:  # a whole copy, with the entries' values
+                before = values.clone()
+                before.reshape(-1)[entries["index"]] = entries["values"].to(values.dtype)
+                return cls(values, before, logged=False)
+            q = cls(values, logged=True)
+            if len(idx) and not (np.all(idx[1:] > idx[:-1]) and 0 <= idx[0] and idx[-1] < q.numel):
+                raise ValueError("q_before_entries: indices not sorted, distinct and in range")
+            q.pending, q.pending_before = Written(idx, old.copy())
             return q
         before = ckpt.get("q_before")
         if before is None:  # an early checkpoint without one: the run started from zeros
             before = torch.zeros_like(values)
-        return cls(values, before.to(values.dtype))
+        return cls(values, before.to(values.dtype), logged=logged)
 
 
 class PackedTable:
@@ -189,9 +248,9 @@ class PackedTable:
         self.nonzero: np.ndarray | None = empty if zero else None
         self.pending: np.ndarray | None = empty if zero else None
 
-    def add(self, written: np.ndarray | None) -> None:
+    def add(self, written: Written | None) -> None:
         if self.nonzero is not None:
-            self.pending = _union(self.pending, written)
+            self.pending = _union(self.pending, None if written is None else written.index)
 
     def pack(self) -> tuple[torch.Tensor | dict, bool]:
         """The packed table and whether the entries written since the last pack are finite (all
@@ -220,22 +279,24 @@ class TableWatch:
     checkpoint's packed table (`pack`); each call first hands them the entries written since."""
 
     def __init__(self, writes: WriteLog | None, q_change: QChange, packed: PackedTable) -> None:
-        """`writes` None: no log, every call compares the whole table."""
+        """`writes` None: no log, every call compares or scans the whole table."""
         self.writes, self.q_change, self.packed = writes, q_change, packed
 
     @classmethod
     def fresh(cls, writes: WriteLog | None, values: torch.Tensor) -> TableWatch:
         """For a run that starts from the all-zero table `values`."""
-        return cls(writes, QChange(values, zero=True), PackedTable(values, zero=True))
+        q_change = QChange(values, logged=writes is not None)
+        return cls(writes, q_change, PackedTable(values, zero=True))
 
     @classmethod
     def resumed(cls, writes: WriteLog | None, values: torch.Tensor, ckpt: dict) -> TableWatch:
         """For a run resumed from `ckpt` (`values` already holds its table); raises what
         `QChange.from_checkpoint` raises on a damaged `q_before`."""
-        return cls(writes, QChange.from_checkpoint(values, ckpt), PackedTable(values, zero=False))
+        q_change = QChange.from_checkpoint(values, ckpt, logged=writes is not None)
+        return cls(writes, q_change, PackedTable(values, zero=False))
 
     def _drain(self) -> None:
-        written = None if self.writes is None else self.writes.drain()  # None: compare all
+        written = None if self.writes is None else self.writes.drain()
         self.q_change.add(written)
         self.packed.add(written)
 
@@ -254,4 +315,4 @@ class TableWatch:
         return self.q_change.state()
 
 
-__all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "pack_table"]
+__all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "Written", "pack_table"]
