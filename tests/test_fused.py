@@ -303,11 +303,13 @@ WORLD_CASES = [
 
 
 @pytest.mark.parametrize(
-    ("overrides", "threads"),
-    [(o, 1) for o in WORLD_CASES] + [(WORLD_CASES[0], 2)],  # 2: the parallel kernel
-    ids=lambda v: "-".join(v) if isinstance(v, list) else f"T{v}",
+    ("overrides", "threads", "num_envs"),
+    [(o, 1, 48) for o in WORLD_CASES]
+    + [(WORLD_CASES[0], 2, 48)]  # 2: the parallel kernel
+    + [(o, 1, 1) for o in WORLD_CASES[:2]],  # one env: most ticks reset none
+    ids=lambda v: "-".join(v) if isinstance(v, list) else str(v),
 )
-def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, monkeypatch):
+def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, num_envs, monkeypatch):
     """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
     from hybridq.world import kernels
 
@@ -316,41 +318,50 @@ def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, monkeypa
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        check_world_steps(overrides)
+        check_world_steps(overrides, num_envs)
     finally:
         torch.set_num_threads(before)
 
 
-def check_world_steps(overrides: list[str]) -> None:
+def _result_fields(res) -> dict:
+    out = {k: getattr(res, k) for k in ("terminated", "truncated", "outcome", "collided")}
+    out["episode_steps"] = res.episode_steps
+    for o in ("obs", "next_obs"):
+        for k in ("cell", "heading", "sensors", "prev_sensors", "mover_ahead"):
+            out[f"{o}.{k}"] = getattr(getattr(res, o), k)
+    return out
+
+
+def check_world_steps(overrides: list[str], num_envs: int = 48) -> None:
     worlds = {}
     for backend in ("torch", "fused"):
-        cfg = compose_config([*overrides, "num_envs=48", f"backend={backend}"])
+        cfg = compose_config([*overrides, f"num_envs={num_envs}", f"backend={backend}"])
         worlds[backend] = build(cfg).world
         worlds[backend].reset()
     a, b = worlds["torch"], worlds["fused"]
     assert (a.backend, b.backend) == ("torch", "fused")
     g = torch.Generator().manual_seed(1)
-    first = None
-    resets = 0
+    kept = []
+    resets = quiet = 0
     for t in range(400):
-        actions = torch.randint(0, a.num_actions, (48,), generator=g)
+        actions = torch.randint(0, a.num_actions, (num_envs,), generator=g)
         ra, rb = a.step(actions), b.step(actions)
-        for o in ("obs", "next_obs"):
-            for k in ("cell", "heading", "sensors", "prev_sensors"):
-                assert torch.equal(getattr(getattr(ra, o), k), getattr(getattr(rb, o), k)), t
-        for k in ("terminated", "truncated", "outcome", "collided", "episode_steps"):
-            assert torch.equal(getattr(ra, k), getattr(rb, k)), (t, k)
+        fa, fb = _result_fields(ra), _result_fields(rb)
+        for k, v in fa.items():
+            w = fb[k]
+            assert (v is None and w is None) or torch.equal(v, w), (t, k)
         for k, v in a.state.__dict__.items():
             assert torch.equal(v, getattr(b.state, k)), (t, k)
         assert torch.equal(a.generator.get_state(), b.generator.get_state()), t
-        resets += int(ra.done.sum())
-        if first is None:
-            first = (rb, rb.obs.cell.clone(), rb.next_obs.sensors.clone())
-    assert resets > 0
+        n = int(ra.done.sum())
+        resets, quiet = resets + n, quiet + (n == 0)
+        if t % 37 == 0:
+            kept.append((fb, {k: None if v is None else v.clone() for k, v in fb.items()}))
+    assert resets > 0 and (num_envs > 1 or quiet > 0)
     # a result is a snapshot: later steps make new tensors, as the torch step does
-    assert torch.equal(first[0].obs.cell, first[1]) and torch.equal(
-        first[0].next_obs.sensors, first[2]
-    )
+    for fields, copies in kept:
+        for k, v in fields.items():
+            assert (v is None and copies[k] is None) or torch.equal(v, copies[k]), k
 
 
 def test_fused_world_step_rejects_out_of_range_actions():

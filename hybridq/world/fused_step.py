@@ -159,10 +159,9 @@ def reset_finished(
 
 
 def _world_step(
-    w, actions, cell, heading, sensors, steps, along, direction,
-    next_cell, next_heading, next_sensors, obs_cell, obs_heading, obs_sensors, obs_prev,
-    obs_steps, terminated, truncated, collided, outcome, episode_steps, done_flag, done_envs,
-    next_ahead, obs_ahead,
+    w, actions, cell, heading, steps, along, direction,
+    next_cell, next_heading, next_sensors, terminated, truncated, collided, outcome,
+    episode_steps, done_flag, done_envs, next_ahead,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state, writes new arrays (`along` and
     `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
@@ -178,18 +177,15 @@ def _world_step(
         )
         scode = sense_code(w, b, new_c, new_h, along)
         next_cell[b], next_heading[b], episode_steps[b] = new_c, new_h, n_steps
-        s0, s1, s2 = scode // 16, scode // 4 % 4, scode % 4
-        next_sensors[b, 0], next_sensors[b, 1], next_sensors[b, 2] = s0, s1, s2
+        next_sensors[b, 0], next_sensors[b, 1], next_sensors[b, 2] = (
+            scode // 16, scode // 4 % 4, scode % 4,
+        )  # fmt: skip
         collided[b] = w.status_lut[COLLIDED, status] != 0
         terminated[b] = w.status_lut[TERMINATED, status] != 0
         truncated[b] = w.status_lut[TRUNCATED, status] != 0
         outcome[b] = w.status_lut[OUTCOME, status]
-        obs_cell[b], obs_heading[b], obs_steps[b] = new_c, new_h, n_steps
-        obs_sensors[b, 0], obs_sensors[b, 1], obs_sensors[b, 2] = s0, s1, s2
-        for k in range(3):
-            obs_prev[b, k] = sensors[b, k]
         if w.predict_ahead:
-            next_ahead[b] = obs_ahead[b] = mover_ahead(w, b, new_c, new_h, along, direction)
+            next_ahead[b] = mover_ahead(w, b, new_c, new_h, along, direction)
         done_flag[b] = w.status_lut[DONE, status] != 0
     n_done = 0
     for b in range(B):
@@ -228,6 +224,7 @@ class WorldStep:
         self._no_states = np.zeros(0, dtype=np.int64)
         self._choice = KernelChoice(one_thread_parallel=False)
         self._call = DirectCalls()
+        self._arrays: tuple[tuple, tuple] = ((None,) * 6, ())  # see _state_arrays
 
     def step(self, actions: torch.Tensor) -> StepResult:
         world, st = self.world, self.world.state
@@ -237,20 +234,18 @@ class WorldStep:
         if tuple(actions.shape) != (B,):
             raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
         # New arrays for the new state (numpy-allocated: cheaper than torch.empty + .numpy())
-        e, i64 = np.empty, np.int64
-        along, direction = st.mover_along.numpy().copy(), st.mover_dir.numpy().copy()
+        e, i64, t = np.empty, np.int64, torch.from_numpy
+        cell, heading, sensors, steps, along, direction = self._state_arrays(st)
+        along, direction = along.copy(), direction.copy()
         next_cell, next_heading, next_sensors = e(B, i64), e(B, i64), e((B, 3), i64)
-        cell, heading, sensors, prev = e(B, i64), e(B, i64), e((B, 3), i64), e((B, 3), i64)
-        steps, outcome, episode_steps = e(B, i64), e(B, i64), e(B, i64)
+        episode_steps, outcome = e(B, i64), e(B, i64)
         terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
-        ahead_n = B if world.predict_ahead else 0
-        next_ahead, obs_ahead = np.zeros(ahead_n, i64), np.zeros(ahead_n, i64)
+        next_ahead = e(B if world.predict_ahead else 0, i64)
         kernel = _WORLD_STEP[self._choice.pick(B)]
         args = (
-            self.w, actions.numpy(), st.cell.numpy(), st.heading.numpy(), st.sensors.numpy(),
-            st.steps.numpy(), along, direction, next_cell, next_heading, next_sensors,
-            cell, heading, sensors, prev, steps, terminated, truncated, collided, outcome,
-            episode_steps, self._done_flag, self._done_envs, next_ahead, obs_ahead,
+            self.w, actions.numpy(), cell, heading, steps, along, direction, next_cell,
+            next_heading, next_sensors, terminated, truncated, collided, outcome, episode_steps,
+            self._done_flag, self._done_envs, next_ahead,
         )  # fmt: skip
         t0 = time.perf_counter()
         n_done = self._call(kernel, args)
@@ -260,24 +255,49 @@ class WorldStep:
             raise ValueError(
                 f"action {int(actions[b])} of env {b} is out of range 0..{world.num_actions - 1}"
             )
-        if n_done:
-            reset_finished(
-                self.w, n_done, self._done_envs, *phase_draws(world, n_done),
-                cell, heading, sensors, prev, steps, along, direction,
-                self._no_states, 0, self._no_states, 0, obs_ahead,
-            )  # fmt: skip
-        t = torch.from_numpy
         next_obs = Observation(t(next_cell), t(next_heading), t(next_sensors), st.sensors)
-        obs = Observation(t(cell), t(heading), t(sensors), t(prev))
-        if world.predict_ahead:
-            next_obs.mover_ahead, obs.mover_ahead = t(next_ahead), t(obs_ahead)
+        if n_done == 0:  # no reset: the new state is the successor (shared tensors, read-only)
+            obs = Observation(next_obs.cell, next_obs.heading, next_obs.sensors, st.sensors)
+            new = (next_cell, next_heading, next_sensors, episode_steps)
+            new_steps = t(episode_steps)
+            ahead = next_obs.mover_ahead = t(next_ahead) if world.predict_ahead else None
+        else:  # the finished envs at their start, in copies
+            new = next_cell.copy(), next_heading.copy(), next_sensors.copy(), episode_steps.copy()
+            prev, obs_ahead = sensors.copy(), next_ahead.copy()
+            reset_finished(
+                self.w, n_done, self._done_envs, *phase_draws(world, n_done), *new[:3], prev,
+                new[3], along, direction, self._no_states, 0, self._no_states, 0, obs_ahead,
+            )  # fmt: skip
+            obs = Observation(t(new[0]), t(new[1]), t(new[2]), t(prev))
+            new_steps = t(new[3])
+            if world.predict_ahead:
+                next_obs.mover_ahead, ahead = t(next_ahead), t(obs_ahead)
+            else:
+                ahead = None
+        obs.mover_ahead = ahead
         st.cell, st.heading, st.sensors, st.prev_sensors = (
             obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
         )  # fmt: skip
-        st.steps, st.mover_along, st.mover_dir = t(steps), t(along), t(direction)
+        st.steps, st.mover_along, st.mover_dir = new_steps, t(along), t(direction)
+        self._arrays = (st.cell, st.heading, st.sensors, st.steps, st.mover_along, st.mover_dir), (
+            *new, along, direction,
+        )  # fmt: skip
         return StepResult(
-            obs, next_obs, t(terminated), t(truncated), t(outcome), t(collided), t(episode_steps)
-        )
+            obs, next_obs, t(terminated), t(truncated), t(outcome), t(collided),
+            t(episode_steps) if n_done else new_steps,
+        )  # fmt: skip
+
+    def _state_arrays(self, st) -> tuple[np.ndarray, ...]:
+        """numpy views of the state's cell, heading, sensors, steps and movers: the arrays this
+        step made last time if the state still holds the tensors made of them."""
+        (cell, heading, sensors, steps, along, direction), arrays = self._arrays
+        if (
+            cell is st.cell and heading is st.heading and sensors is st.sensors
+            and steps is st.steps and along is st.mover_along and direction is st.mover_dir
+        ):  # fmt: skip
+            return arrays
+        now = (st.cell, st.heading, st.sensors, st.steps, st.mover_along, st.mover_dir)
+        return tuple(x.numpy() for x in now)
 
 
 __all__ = [

@@ -125,6 +125,7 @@ class KernelChoice:
         self.probe: tuple[bool, int] | None = None  # the variant being tried
         self.probe_times: list[float] = []
         self.current = self.best
+        self.timed = True  # `record` times the current variant (not when it is the only one)
         self.ticks = 0
         self._threads = 0
 
@@ -152,6 +153,10 @@ class KernelChoice:
             return threads > 1
         if threads != self._threads:
             self._set_variants(threads)
+        self.timed = len(self.variants) > 1
+        if not self.timed:  # nothing to choose: nothing to time
+            self.current = self.variants[0]
+            return False
         if self.probe is None:
             for v in self.variants:
                 if v != self.best and self.ticks >= self.next_probe[v]:
@@ -165,7 +170,7 @@ class KernelChoice:
 
     def record(self, seconds: float) -> None:
         """The seconds the picked kernel took."""
-        if not MEASURED_CHOICE:
+        if not MEASURED_CHOICE or not self.timed:
             return
         self.ticks += 1
         if self.current == self.best:
