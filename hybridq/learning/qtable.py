@@ -13,6 +13,7 @@ table's float dtype) and one gather reads both back.
 
 from __future__ import annotations
 
+import mmap
 import os
 from typing import Any
 
@@ -112,10 +113,23 @@ def epsilon_at(
 
 
 def lazy_zeros(n: int, dtype: torch.dtype) -> torch.Tensor:
-    """An all-zero `[n]` tensor whose memory the OS maps only where it is written (numpy's zeros
-    is calloc: fresh zero pages). A large table written sparsely (corridor20's 150 MiB) then
-    costs the pages it touches, not a memset of all of them (0.1-0.2 s per table here)."""
-    return torch.from_numpy(np.zeros(n, dtype=torch.empty(0, dtype=dtype).numpy().dtype))
+    """An all-zero `[n]` tensor whose memory the OS maps only where it is written, in small
+    pages. A large table written sparsely (corridor20's 150 MiB) then costs the 4 KiB pages it
+    touches, not a memset of all of them (0.1-0.2 s per table here). An anonymous mapping, not
+    numpy's zeros: numpy asks for transparent huge pages on large arrays, and a first write
+    then zeroes 2 MiB; corridor20's first training loop in a process ran 0.5 s instead of 0.15
+    in the kernel's page faults."""
+    np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+    nbytes = n * np_dtype.itemsize
+    if nbytes < _LAZY_MIN_BYTES:  # below numpy's huge-page size: calloc is as lazy
+        return torch.from_numpy(np.zeros(n, dtype=np_dtype))
+    buf = mmap.mmap(-1, nbytes)  # zero pages, mapped on first write; lives as long as the array
+    if hasattr(buf, "madvise") and hasattr(mmap, "MADV_NOHUGEPAGE"):
+        buf.madvise(mmap.MADV_NOHUGEPAGE)
+    return torch.from_numpy(np.frombuffer(buf, dtype=np_dtype, count=n))
+
+
+_LAZY_MIN_BYTES = 4 << 20
 
 
 class QTable:
