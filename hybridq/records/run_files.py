@@ -15,6 +15,7 @@ import os
 import shutil
 import tempfile
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -461,12 +462,22 @@ def read_episodes(path: Path) -> dict[str, list]:
 
 
 class TensorBoardLog:
-    """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3)."""
+    """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3).
+
+    The points are kept here and handed to the writer at `flush` (each checkpoint, the end) or
+    once `HANDOFF_SECONDS` have passed: the writer's thread wakes for each event it is given,
+    and on this 2-core machine a wake-up per logging point cost the training loop ~0.3 ms
+    (the two threads taking turns at the GIL). Each point keeps the wall time it was made at.
+    """
+
+    HANDOFF_SECONDS = 5.0
 
     def __init__(self, run_dir: Path, purge_step: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD_DIR), purge_step=purge_step)
+        self._points: list[tuple] = []
+        self._handed = time.time()
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         """One event holding all of `values` (as `add_scalar` would write each: a float32
@@ -476,7 +487,16 @@ class TensorBoardLog:
         summary = Summary(
             value=[Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()]
         )
-        self.writer.file_writer.add_summary(summary, step)
+        now = time.time()
+        self._points.append((summary, step, now))
+        if now - self._handed >= self.HANDOFF_SECONDS:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        points, self._points = self._points, []
+        for summary, step, wall_time in points:
+            self.writer.file_writer.add_summary(summary, step, wall_time)
+        self._handed = time.time()
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
         clean = {
@@ -485,8 +505,10 @@ class TensorBoardLog:
         self.writer.add_hparams(clean, {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
 
     def flush(self) -> None:
+        self._hand_over()
         self.writer.flush()
 
     def close(self) -> None:
+        self._hand_over()
         self.writer.flush()
         self.writer.close()
