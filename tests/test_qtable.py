@@ -16,6 +16,7 @@ from hybridq.learning.qtable import (
     check_table_fits,
     epsilon_at,
     footprint_bytes,
+    lazy_zeros,
     table_bytes,
 )
 
@@ -289,3 +290,14 @@ def test_epsilon_at_equals_the_reports_per_episode_decay(eps_start, eps_end, epi
         [epsilon_at(int(k), eps_start, eps_end, episodes) for k in ns], dtype=torch.float64
     )
     torch.testing.assert_close(epsilon_at(ns, eps_start, eps_end, episodes), ref)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.complex64])
+@pytest.mark.parametrize("n", [10, 3 << 20])  # calloc'd, and an anonymous mapping (>= 4 MiB)
+def test_lazy_zeros_are_writable_zeros_of_the_dtype(n, dtype):
+    t = lazy_zeros(n, dtype)
+    assert t.shape == (n,) and t.dtype == dtype and not bool(t.any())
+    t[n // 2] = 3
+    t[-1] += 1
+    assert int((t != 0).sum()) == 2 and t.real[n // 2] == 3 and t.clone().real[-1] == 1
+    assert torch.equal(torch.from_numpy(t.numpy().copy()), t)

@@ -795,3 +795,37 @@ def test_soak_bad_input(capsys):
     assert "Could not find 'env/nope'" in one_error_line(capsys.readouterr().err)
     assert soak_module.main(["--minutes", "-1"]) == 2
     one_error_line(capsys.readouterr().err)
+
+
+def test_checkpoint_writer_writes_the_latest_waiting_and_reports_errors(tmp_path):
+    """One write at a time; checkpoints saved meanwhile wait, the latest replacing the others
+    (the loop never blocks on the disk); a failed write is raised once, by `wait`."""
+    import threading
+
+    from hybridq.records.run_files import CheckpointWriter
+
+    writer, started, release, written = CheckpointWriter(), threading.Event(), threading.Event(), []
+
+    def slow(path, payload):
+        written.append(payload)
+        started.set()
+        assert release.wait(10)
+
+    writer.save(tmp_path / "c.pt", 1, save=slow)
+    assert started.wait(10)
+    writer.save(tmp_path / "c.pt", 2, save=slow)  # waits behind the first...
+    writer.save(tmp_path / "c.pt", 3, save=slow)  # ... and is replaced
+    release.set()
+    writer.wait()
+    assert written == [1, 3]
+
+    def full_disk(path, payload):
+        raise OSError(28, "No space left on device")
+
+    writer.save(tmp_path / "c.pt", 4, save=full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        writer.wait()
+    writer.wait()  # raised once
+    writer.save(tmp_path / "c.pt", 5, save=slow)
+    writer.wait()
+    assert written == [1, 3, 5]  # and the writer goes on

@@ -56,3 +56,38 @@ def test_train_curves_start_once_every_env_ended_an_episode(tmp_path):
     assert logged[0] >= 64 and logged == [x for x in curves["episodes"] if x >= logged[0]]
     steps = [s for s, _ in tb["train/episode_return"]]
     assert steps == sorted(set(steps)) and all(s % 64 == 0 for s in steps)
+
+
+def test_points_reach_the_file_at_a_flush_with_their_wall_time(tmp_path, monkeypatch):
+    """`TensorBoardLog` keeps a logging point's scalars (one event) until a flush or close, or
+    until `HANDOFF_SECONDS` have passed; each keeps the wall time it was made at."""
+    import time
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from hybridq.records.run_files import TensorBoardLog
+
+    def scalars():
+        acc = EventAccumulator(str(tmp_path / "tb"))
+        acc.Reload()
+        tags = acc.Tags()["scalars"]
+        return {t: [(e.step, e.value, e.wall_time) for e in acc.Scalars(t)] for t in tags}
+
+    log = TensorBoardLog(tmp_path)
+    t0 = time.time()
+    log.scalars(10, {"train/a": 1.5, "train/b": 2})
+    time.sleep(0.02)
+    log.scalars(20, {"train/a": -0.25, "train/b": 3})
+    log.writer.flush()
+    assert scalars() == {}  # not handed to the writer yet
+    log.flush()
+    got = scalars()
+    assert [(s, v) for s, v, _ in got["train/a"]] == [(10, 1.5), (20, -0.25)]
+    assert [(s, v) for s, v, _ in got["train/b"]] == [(10, 2.0), (20, 3.0)]
+    (_, _, w1), (_, _, w2) = got["train/a"]
+    assert t0 <= w1 < w2 - 0.015  # the times they were made at, not the flush's
+    monkeypatch.setattr(TensorBoardLog, "HANDOFF_SECONDS", 0.0)  # handed over at once
+    log.scalars(30, {"train/a": 4.0})
+    log.writer.flush()
+    assert scalars()["train/a"][-1][:2] == (30, 4.0)
+    log.close()

@@ -534,6 +534,43 @@ def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
             assert [v for _, v in tb[tag]] == [v for _, v in ta[tag]], tag
 
 
+@pytest.mark.parametrize("backend", ["fused", "torch"])
+def test_write_log_gives_the_records_of_a_whole_table_compare(tmp_path, monkeypatch, backend):
+    """A table above `SMALL_TABLE` entries keeps a log of its written entries (the kernel's or
+    the torch tick's, with their values before) for the Q-change curve and the checkpoints; a
+    small one is compared whole. Both give the same records bit for bit, also across a resume
+    from a mid-run checkpoint of the logged run."""
+    from hybridq.learning import loop as loop_module
+
+    config = (*RESUME, f"backend={backend}")
+    whole = tmp_path / "whole"
+    monkeypatch.setattr(loop_module, "SMALL_TABLE", 1 << 62)  # no table keeps the log
+    train(cfg_of(*config), whole)
+    monkeypatch.setattr(loop_module, "SMALL_TABLE", 0)  # every table keeps the log
+    first: list[Path] = []
+    real_save = checkpoints_module.save_checkpoint
+
+    def save_and_keep_first(path, payload):
+        real_save(path, payload)
+        if not first:
+            first.append(tmp_path / "first.pt")
+            shutil.copy(path, first[0])
+
+    monkeypatch.setattr(checkpoints_module, "save_checkpoint", save_and_keep_first)
+    logged = tmp_path / "logged"
+    train(cfg_of(*config), logged)
+    assert set(load_checkpoint(first[0])) >= {"q_before_entries"}  # the log's form
+    assert "q_before" in load_checkpoint(whole)  # a whole copy
+    resumed = copy_run(logged, tmp_path / "resumed")
+    shutil.copy(first[0], resumed / "q_table.pt")
+    train(cfg_of(*config, f"resume={resumed}"), resumed)
+    want = without(read_curves(whole / "curves.csv"), "perf/env_steps_per_s")
+    assert len(want["train/q_delta"]) == 6 and min(want["train/q_delta"]) > 0
+    for run in (logged, resumed):
+        assert without(read_curves(run / "curves.csv"), "perf/env_steps_per_s") == want, run
+        assert torch.equal(load_checkpoint(run)["q_table"], load_checkpoint(whole)["q_table"])
+
+
 def test_resume_finished_run_changes_nothing(tmp_path, dynamic_run):
     src = dynamic_run[0]
     run = copy_run(src, tmp_path / "run")
