@@ -35,3 +35,4 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
+	find hybridq -name '*.nbi' -delete -o -name '*.nbc' -delete
