@@ -34,7 +34,7 @@ from omegaconf.errors import OmegaConfBaseException
 from hybridq.config.build import build
 from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.loop import NonFiniteQ, TrainLoop
-from hybridq.learning.qlog import QChange
+from hybridq.learning.qlog import QChange, drain
 from hybridq.learning.qtable import TableTooLarge, epsilon_at, footprint_bytes
 from hybridq.maps.scenario import MapError
 from hybridq.planning import GoalUnreachable
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             if finished is not None:
                 previous, done = done, done + len(finished.returns)
                 if done // log_every > previous // log_every:  # as train(): q_delta
-                    q_change.add(None if loop.writes is None else loop.writes.drain())
+                    q_change.add(drain(loop.writes))
                     q_change.measure()
     except NonFiniteQ as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)

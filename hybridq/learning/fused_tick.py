@@ -276,14 +276,7 @@ class FusedTick:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
         head, middle, reset = self._views(self._r, self._r, self._u)
-        tick_args = (
-            *head,
-            np.float32(0),
-            *middle,
-            self.update_index,
-            self.update_before,
-            *self._done,
-        )
+        tick_args = self._tick_args(head, middle, np.float32(0))
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
         draws = phase_draws(self.world, 0)
         kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
@@ -328,6 +321,9 @@ class FusedTick:
         self._args_cache[key] = (tensors, views)  # the tensors kept alive: their ids stay theirs
         return views
 
+    def _tick_args(self, head: tuple, middle: tuple, epsilon32: np.float32) -> tuple:
+        return (*head, epsilon32, *middle, self.update_index, self.update_before, *self._done)
+
     def tick(
         self,
         epsilon: float,
@@ -350,7 +346,7 @@ class FusedTick:
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:
             self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
-        args = (*head, self._epsilon32, *middle, self.update_index, self.update_before, *self._done)
+        args = self._tick_args(head, middle, self._epsilon32)
         t0 = time.perf_counter()
         n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)

@@ -29,6 +29,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from hybridq.learning.qtable import numpy_dtype
+
 _CHUNK_TICKS = 64  # ticks per buffer chunk
 
 
@@ -117,7 +119,7 @@ class WriteLog:
 
     def __init__(self, num_envs: int, dtype: torch.dtype = torch.float32) -> None:
         self.num_envs = int(num_envs)
-        np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+        np_dtype = numpy_dtype(dtype)
         self._index = np.empty(_CHUNK_TICKS * self.num_envs, dtype=np.int64)
         self._before = np.empty(_CHUNK_TICKS * self.num_envs, dtype=np_dtype)
         self._used = 0  # slots handed out of the current chunk
@@ -144,6 +146,11 @@ class WriteLog:
         self._compact()
         out, self._done = self._done, self._empty
         return out
+
+
+def drain(writes: WriteLog | None) -> Written | None:
+    """`writes.drain()`; None without a log (its readers then compare the whole table)."""
+    return None if writes is None else writes.drain()
 
 
 class QChange:
@@ -219,11 +226,12 @@ class QChange:
         entries = ckpt.get("q_before_entries")
         if entries is not None:
             idx = entries["index"].numpy().astype(np.int64)
-            old = entries["values"].to(values.dtype).numpy()
+            old = entries["values"].to(values.dtype)
             if not logged:  # a whole copy, with the entries' values
                 before = values.clone()
-                before.reshape(-1)[entries["index"]] = entries["values"].to(values.dtype)
+                before.reshape(-1)[entries["index"]] = old
                 return cls(values, before, logged=False)
+            old = old.numpy()
             q = cls(values, logged=True)
             if len(idx) and not (np.all(idx[1:] > idx[:-1]) and 0 <= idx[0] and idx[-1] < q.numel):
                 raise ValueError("q_before_entries: indices not sorted, distinct and in range")
@@ -296,7 +304,7 @@ class TableWatch:
         return cls(writes, q_change, PackedTable(values, zero=False))
 
     def _drain(self) -> None:
-        written = None if self.writes is None else self.writes.drain()
+        written = drain(self.writes)
         self.q_change.add(written)
         self.packed.add(written)
 
@@ -315,4 +323,4 @@ class TableWatch:
         return self.q_change.state()
 
 
-__all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "Written", "pack_table"]
+__all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "Written", "drain", "pack_table"]

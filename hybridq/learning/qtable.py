@@ -112,6 +112,11 @@ def epsilon_at(
     return eps_start * ratio**frac
 
 
+def numpy_dtype(dtype: torch.dtype) -> np.dtype:
+    """The numpy dtype of a torch dtype (a tensor's `.numpy()` view has it)."""
+    return torch.empty(0, dtype=dtype).numpy().dtype
+
+
 def lazy_zeros(n: int, dtype: torch.dtype) -> torch.Tensor:
     """An all-zero `[n]` tensor whose memory the OS maps only where it is written, in small
     pages. A large table written sparsely (corridor20's 150 MiB) then costs the 4 KiB pages it
@@ -119,7 +124,7 @@ def lazy_zeros(n: int, dtype: torch.dtype) -> torch.Tensor:
     numpy's zeros: numpy asks for transparent huge pages on large arrays, and a first write
     then zeroes 2 MiB; corridor20's first training loop in a process ran 0.5 s instead of 0.15
     in the kernel's page faults."""
-    np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+    np_dtype = numpy_dtype(dtype)
     nbytes = n * np_dtype.itemsize
     if nbytes < _LAZY_MIN_BYTES:  # below numpy's huge-page size: calloc is as lazy
         return torch.from_numpy(np.zeros(n, dtype=np_dtype))
