@@ -326,6 +326,12 @@ def _other_encoder(src: Path, dst: Path) -> None:
     save_checkpoint(dst / CHECKPOINT, without(ckpt, "format"))
 
 
+def _bad_small_tensors(src: Path, dst: Path) -> None:
+    content = torch.load(src / CHECKPOINT, weights_only=True)
+    content["small_tensors"]["layout"][0][4] = 1 << 40  # an offset past the data
+    torch.save(content, dst / CHECKPOINT)
+
+
 def _no_checkpoint(src: Path, dst: Path) -> None:
     (dst / CHECKPOINT).unlink()
 
@@ -338,6 +344,7 @@ BAD_CHECKPOINTS = {
     "other-map": (_other_map, r"trained on another map"),
     "other-encoder": (_other_encoder, r"another state encoder"),
     "no-checkpoint": (_no_checkpoint, r"no checkpoint in this run folder"),
+    "bad-small-tensors": (_bad_small_tensors, r"checkpoint's small_tensors is damaged"),
 }
 
 
@@ -532,6 +539,14 @@ def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(
     ckpt = load_checkpoint(run)
     assert ckpt["ticks"] == 150  # the tick that got the signal completed, the next did not
     assert not (run / "eval.json").exists()
+    stored = torch.load(run / CHECKPOINT, weights_only=True)
+    assert stored["format"] == 2 and "world_state" not in stored  # in small_tensors
+    bundle = stored["small_tensors"]
+    (offset,) = [e[4] for e in bundle["layout"] if e[:2] == ["world_state", "cell"]]
+    cells = bundle["data"][offset : offset + 16 * 8].view(torch.int64)
+    assert torch.equal(ckpt["world_state"]["cell"], cells)
+    # a checkpoint of format 1 (a tensor each, the tables dense) resumes the same
+    torch.save({**ckpt, "format": 1}, run / CHECKPOINT)
     monkeypatch.undo()
     train(cfg_of(*CRASH_RUN, f"resume={run}"), run)
     assert_same_as_uninterrupted(run, reference_run)

@@ -78,8 +78,8 @@ def test_points_reach_the_file_at_a_flush_with_their_wall_time(tmp_path, monkeyp
     log.scalars(10, {"train/a": 1.5, "train/b": 2})
     time.sleep(0.02)
     log.scalars(20, {"train/a": -0.25, "train/b": 3})
-    log.writer.flush()
-    assert scalars() == {}  # not handed to the writer yet
+    log.file.flush()
+    assert scalars() == {}  # not written yet
     log.flush()
     got = scalars()
     assert [(s, v) for s, v, _ in got["train/a"]] == [(10, 1.5), (20, -0.25)]
@@ -88,6 +88,86 @@ def test_points_reach_the_file_at_a_flush_with_their_wall_time(tmp_path, monkeyp
     assert t0 <= w1 < w2 - 0.015  # the times they were made at, not the flush's
     monkeypatch.setattr(TensorBoardLog, "HANDOFF_SECONDS", 0.0)  # handed over at once
     log.scalars(30, {"train/a": 4.0})
-    log.writer.flush()
+    log.file.flush()
     assert scalars()["train/a"][-1][:2] == (30, 4.0)
     log.close()
+
+
+def test_event_file_crc_matches_the_reference_and_tensorboard_reads_it(tmp_path, monkeypatch):
+    """`EventFile`'s compiled CRC-32C against the published check value and TensorBoard's own
+    (pure-Python) masked CRC; a file it writes, purge step included, as TensorBoard reads it."""
+    import os
+    import types
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.compat.proto.summary_pb2 import Summary
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c as reference
+
+    from hybridq.records import event_file
+    from hybridq.records.event_file import EventFile, crc32c, masked_crc32c
+
+    assert crc32c(b"123456789") == 0xE3069283  # CRC-32C check value (RFC 3720)
+    assert crc32c(b"") == 0
+    for n in (1, 7, 8, 9, 300, 4097):
+        data = os.urandom(n)
+        assert masked_crc32c(data) == reference(data), n
+
+    def write(step: int, value: float, purge_step=None) -> None:
+        # one file a "second" (as separate runs), so that the file names sort as written
+        stamp = 1e9 + len(list(tmp_path.iterdir()))
+        monkeypatch.setattr(event_file, "time", types.SimpleNamespace(time=lambda: stamp))
+        f = EventFile(tmp_path, purge_step=purge_step)
+        f.add_summary(Summary(value=[Summary.Value(tag="x", simple_value=value)]), step, 1.0)
+        f.close()
+
+    for step in (10, 20, 30):
+        write(step, step / 10)
+    write(25, 9.0, purge_step=20)  # a resumed run from step 20: points >= 20 hidden
+    acc = EventAccumulator(str(tmp_path))
+    acc.Reload()
+    assert [(e.step, e.value) for e in acc.Scalars("x")] == [(10, 1.0), (25, 9.0)]
+
+
+def test_episode_rows_are_what_csv_writer_writes(tmp_path):
+    """`EpisodeLog` formats each (return, steps, outcome) once and reuses the text: the file
+    is the same as csv.writer gives, -0.0, NaN and repeats included, across calls."""
+    import csv
+    import io
+    import random
+
+    from hybridq.records.run_files import EpisodeLog
+    from hybridq.world.outcomes import OUTCOME_NAMES
+
+    rng = random.Random(0)
+    pool = [0.0, -0.0, float("nan"), 1e-7, -3.25, 123456789.0, 2 / 3]
+    log = EpisodeLog(tmp_path / "episodes.csv")
+    log.MAX_TAILS = 5  # the cache is cleared on the way too
+    want = io.StringIO(newline="")
+    ref = csv.writer(want)
+    ref.writerow(EpisodeLog.FIELDS)
+    first = 0
+    for _ in range(20):
+        n = rng.randrange(0, 30)
+        rets = [rng.choice(pool) for _ in range(n)]
+        steps = [rng.randrange(1, 4) for _ in range(n)]
+        outs = [rng.randrange(len(OUTCOME_NAMES)) for _ in range(n)]
+        log.write(first, rets, steps, outs)
+        for i, r, s, o in zip(range(first, first + n), rets, steps, outs, strict=True):
+            ref.writerow([i, f"{r:.6g}", s, OUTCOME_NAMES[o]])
+        first += n
+    log.close()
+    with (tmp_path / "episodes.csv").open(newline="") as f:
+        assert f.read() == want.getvalue()
+
+
+def test_hparams_summaries_are_torchs():
+    """The HPARAMS tab's summaries, made without torch.utils.tensorboard, byte for byte as
+    `torch.utils.tensorboard.summary.hparams` makes them."""
+    from torch.utils.tensorboard.summary import hparams
+
+    from hybridq.records.event_file import hparams_summaries
+
+    values = {"agent": "hybrid", "alpha": 0.1, "episodes": 10000, "plots": True, "scen": None}
+    metrics = {"hparam/success_rate": 1.0, "hparam/mean_steps": 51.5}
+    mine = [s.SerializeToString() for s in hparams_summaries(values, list(metrics))]
+    assert mine == [s.SerializeToString() for s in hparams(values, metrics)]

@@ -11,6 +11,7 @@ import hashlib
 import io
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -21,6 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
 import torch
 
 from hybridq.learning.qlog import pack_table
@@ -35,7 +37,8 @@ from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: the small state tensors in one (`small_tensors`); 1 is read too
+READ_FORMATS = (1, CHECKPOINT_FORMAT)
 TEMP_SUFFIX = ".tmp"
 # What every checkpoint holds (older or foreign files lacking one are refused by load_checkpoint).
 CHECKPOINT_KEYS = ("q_table", "encoder", "config", "fingerprint", "episodes_done")
@@ -169,12 +172,79 @@ class _WriteErrorKeeper:
         self.file.flush()
 
 
+SMALL_TENSOR_BYTES = 1 << 20  # tensors up to this size are stored together (`_small_tensors`)
+
+
+def _small_tensors(payload: dict) -> tuple[dict, dict | None]:
+    """`payload` with its small tensors (at most `SMALL_TENSOR_BYTES`; at the top level or in a
+    dict there: the world state, RNG states, running returns, a small sparse table's index and
+    values) taken out and stored as one byte tensor and its layout: torch.save costs ~0.13 ms
+    per tensor here, and a checkpoint held 15 of them, most of the time it took to make. A
+    dict keeps its other entries."""
+    rest: dict = {}
+    layout: list[list] = []
+    parts: list[torch.Tensor] = []
+    offset = 0
+
+    def small(v: Any) -> bool:
+        return isinstance(v, torch.Tensor) and v.numel() * v.element_size() <= SMALL_TENSOR_BYTES
+
+    for key, value in payload.items():
+        if small(value):
+            items, rest_value = [(None, value)], None
+        elif isinstance(value, dict) and any(small(v) for v in value.values()):
+            items = [(k, v) for k, v in value.items() if small(v)]
+            rest_value = {k: v for k, v in value.items() if not small(v)}
+        else:
+            rest[key] = value
+            continue
+        if rest_value:
+            rest[key] = rest_value
+        for sub, t in items:
+            # as numpy bytes: a tenth of the cost of the same torch calls on small tensors
+            data = np.ascontiguousarray(t.detach().numpy()).reshape(-1).view(np.uint8)
+            layout.append([key, sub, str(t.dtype).removeprefix("torch."), list(t.shape), offset])
+            parts.append(data)
+            offset += data.size
+    if not layout:
+        return rest, None
+    return rest, {"layout": layout, "data": torch.from_numpy(np.concatenate(parts))}
+
+
+def _restore_small_tensors(payload: dict, path: Path) -> None:
+    """Put the tensors `_small_tensors` bundled back under their keys (copies: each its own
+    storage, as a loaded tensor would be)."""
+    bundle = payload.pop("small_tensors", None)
+    if bundle is None:
+        return
+    try:
+        data = bundle["data"]
+        for key, sub, dtype_name, shape, offset in bundle["layout"]:
+            dtype = getattr(torch, dtype_name)
+            if not isinstance(dtype, torch.dtype):
+                raise TypeError(dtype_name)
+            n = math.prod(shape) * dtype.itemsize
+            if not 0 <= offset <= offset + n <= data.numel():
+                raise ValueError("out of range")
+            t = data[offset : offset + n].clone().view(dtype).reshape(shape)
+            if sub is None:
+                payload[key] = t
+            else:
+                payload.setdefault(key, {})[sub] = t
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError):
+        raise CheckpointError(f"{path}: checkpoint's small_tensors is damaged") from None
+
+
 def _checkpoint_content(payload: dict) -> dict:
     packed = {
         k: v.value if isinstance(v, Packed) else pack_table(v) if k in SPARSE_KEYS else v
         for k, v in payload.items()
     }
-    return {"format": CHECKPOINT_FORMAT, **packed}
+    rest, small = _small_tensors(packed)
+    content = {"format": CHECKPOINT_FORMAT, **rest}
+    if small is not None:
+        content["small_tensors"] = small
+    return content
 
 
 def checkpoint_bytes(payload: dict) -> bytes:
@@ -210,36 +280,49 @@ class CheckpointWriter:
     time; a checkpoint saved while one is being written waits for it and replaces any other
     still waiting (the latest state wins: the loop never blocks on the disk). The payload must
     not share memory that changes afterwards. A write error is raised by the next `save` or by
-    `wait`, which blocks until the last checkpoint is on disk."""
+    `wait`, which blocks until the last checkpoint is on disk. The thread stays for the next
+    checkpoint (starting one per checkpoint cost the loop ~0.4 ms each); it is a daemon: call
+    `wait` before the process ends."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self._cond = threading.Condition()
         self._thread: threading.Thread | None = None
         self._pending: tuple | None = None
+        self._busy = False  # a write is running
         self._error: BaseException | None = None
 
     def save(self, path: Path, payload: dict, save=None) -> None:
         """Write `payload` to `path` with `save` (default `save_checkpoint`)."""
         self._raise_error()
         job = (path, payload, save_checkpoint if save is None else save)
-        with self._lock:
+        with self._cond:
             self._pending = job
             if self._thread is None:
-                self._thread = threading.Thread(target=self._run, name="hybridq-checkpoint")
+                self._thread = threading.Thread(
+                    target=self._run, name="hybridq-checkpoint", daemon=True
+                )
                 self._thread.start()
+            self._cond.notify_all()
 
     def _run(self) -> None:
         while True:
-            with self._lock:
+            with self._cond:
+                while self._pending is None:
+                    self._cond.wait()
                 job, self._pending = self._pending, None
-                if job is None or self._error is not None:
-                    self._thread = None
-                    return
+                if self._error is not None:  # not written over an error not yet reported
+                    self._cond.notify_all()
+                    continue
+                self._busy = True
             path, payload, save = job
             try:
                 save(path, payload)
             except BaseException as exc:  # handed to the next save() or wait()
                 self._error = exc
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
 
     def _raise_error(self) -> None:
         error, self._error = self._error, None
@@ -247,9 +330,9 @@ class CheckpointWriter:
             raise error
 
     def wait(self, *, raise_error: bool = True) -> None:
-        thread = self._thread
-        if thread is not None:
-            thread.join()
+        with self._cond:
+            while self._pending is not None or self._busy:
+                self._cond.wait()
         if raise_error:
             self._raise_error()
         else:
@@ -282,8 +365,9 @@ def load_checkpoint(path: Path) -> dict:
             f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}); it cannot be "
             "resumed or evaluated: start the run again"
         ) from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(payload, dict) or payload.get("format") not in READ_FORMATS:
         raise CheckpointError(f"{path}: not a hybridq checkpoint (format {CHECKPOINT_FORMAT})")
+    _restore_small_tensors(payload, path)
     missing = [k for k in CHECKPOINT_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{path}: incomplete checkpoint (lacks {', '.join(missing)})")
@@ -355,6 +439,7 @@ class EpisodeLog:
     """`episodes.csv`: one row per completed episode (index, return, steps, outcome)."""
 
     FIELDS = ("episode", "return", "steps", "outcome")
+    MAX_TAILS = 1 << 16  # formatted (return, steps, outcome) triples kept
 
     def __init__(self, path: Path, keep_rows: int | None = None) -> None:
         self.path = Path(path)
@@ -377,16 +462,27 @@ class EpisodeLog:
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._file = self.path.open("a", newline="")
         self._writer = csv.writer(self._file)
+        self._tails: dict[tuple, str] = {}
         if new:
             self._writer.writerow(self.FIELDS)
 
     def write(self, first_index: int, returns, steps, outcomes) -> None:
-        # the rows csv.writer would write (plain numbers and names: nothing to quote), built as
-        # one string: half the cost of a writerow per episode
-        names = OUTCOME_NAMES
-        index = range(first_index, first_index + len(returns))
-        rows = zip(index, returns, steps, outcomes, strict=True)
-        self._file.write("".join(f"{i},{r:.6g},{n},{names[o]}\r\n" for i, r, n, o in rows))
+        # The rows csv.writer would write (plain numbers and names: nothing to quote), built as
+        # one string. A run's episodes repeat a few hundred (return, steps, outcome) triples
+        # (a static map's hybrid runs: often one), so each triple's text is formatted once:
+        # %.6g of a float was most of the ~1.1 us a row took.
+        tails, names, parts = self._tails, OUTCOME_NAMES, []
+        for i, r, n, o in zip(
+            range(first_index, first_index + len(returns)), returns, steps, outcomes, strict=True
+        ):
+            tail = tails.get((r, n, o)) if r else None  # 0.0 and -0.0: one key, two texts
+            if tail is None:
+                if len(tails) >= self.MAX_TAILS:
+                    tails.clear()
+                tail = tails[r, n, o] = f",{r:.6g},{n},{names[o]}\r\n"
+            parts.append(str(i))
+            parts.append(tail)
+        self._file.write("".join(parts))
 
     def flush(self) -> None:
         if not self._file.closed:
@@ -462,53 +558,68 @@ def read_episodes(path: Path) -> dict[str, list]:
 
 
 class TensorBoardLog:
-    """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3).
+    """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3),
+    written by `EventFile` on this thread (no writer thread, whose wake-ups and flushes cost the
+    training loop 1-3 ms a checkpoint on this 2-core machine).
 
-    The points are kept here and handed to the writer at `flush` (each checkpoint, the end) or
-    once `HANDOFF_SECONDS` have passed: the writer's thread wakes for each event it is given,
-    and on this 2-core machine a wake-up per logging point cost the training loop ~0.3 ms
-    (the two threads taking turns at the GIL). Each point keeps the wall time it was made at.
+    The points are kept here and written at `flush` (each checkpoint, the end) or once
+    `HANDOFF_SECONDS` have passed: all of them in one pass cost the loop a fraction of one
+    write per logging point. Each point keeps the wall time it was made at.
     """
 
     HANDOFF_SECONDS = 5.0
 
     def __init__(self, run_dir: Path, purge_step: int | None = None) -> None:
-        from torch.utils.tensorboard import SummaryWriter
+        from hybridq.records.event_file import EventFile
 
-        self.writer = SummaryWriter(str(Path(run_dir) / TENSORBOARD_DIR), purge_step=purge_step)
-        self._points: list[tuple] = []
+        self.log_dir = Path(run_dir) / TENSORBOARD_DIR
+        self.file = EventFile(self.log_dir, purge_step=purge_step)
+        self._points: list[tuple[int, dict[str, float], float]] = []
         self._handed = time.time()
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         """One event holding all of `values` (as `add_scalar` would write each: a float32
         `simple_value` under its tag), not an event per scalar: a tenth of the cost."""
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
-        summary = Summary(
-            value=[Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()]
-        )
         now = time.time()
-        self._points.append((summary, step, now))
+        self._points.append((step, values, now))
         if now - self._handed >= self.HANDOFF_SECONDS:
             self._hand_over()
+            self.file.flush()
 
     def _hand_over(self) -> None:
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
         points, self._points = self._points, []
-        for summary, step, wall_time in points:
-            self.writer.file_writer.add_summary(summary, step, wall_time)
+        for step, values, wall_time in points:
+            tags = [Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()]
+            self.file.add_summary(Summary(value=tags), step, wall_time)
         self._handed = time.time()
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
+        """The run's hyperparameters and final metrics for TensorBoard's HPARAMS tab, in a
+        second event file of `tb/` (as `SummaryWriter.add_hparams(run_name=".")` writes them)."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        from hybridq.records.event_file import EventFile, hparams_summaries
+
         clean = {
             k: v if isinstance(v, int | float | str | bool) else str(v) for k, v in hparams.items()
         }
-        self.writer.add_hparams(clean, {f"hparam/{k}": v for k, v in metrics.items()}, run_name=".")
+        named = {f"hparam/{k}": float(v) for k, v in metrics.items()}
+        hp_file = EventFile(self.log_dir)
+        try:
+            for summary in hparams_summaries(clean, list(named)):
+                hp_file.add_summary(summary, None, time.time())
+            for k, v in named.items():
+                scalar = Summary(value=[Summary.Value(tag=k, simple_value=v)])
+                hp_file.add_summary(scalar, None, time.time())
+        finally:
+            hp_file.close()
 
     def flush(self) -> None:
         self._hand_over()
-        self.writer.flush()
+        self.file.flush()
 
     def close(self) -> None:
         self._hand_over()
-        self.writer.flush()
-        self.writer.close()
+        self.file.close()

@@ -84,20 +84,32 @@ class TrainProgress:
     def done(self) -> bool:
         return self.episodes >= self.total
 
-    def add(self, finished: Finished) -> tuple[list[float], list[int], list[int]]:
-        """Count the episodes that ended on a tick, up to `total`; their returns, steps and
-        outcomes (the counted ones)."""
+    def count(self, finished: Finished) -> int:
+        """Count the episodes that ended on a tick, up to `total`: how many of them count."""
         k = min(len(finished.returns), self.total - self.episodes)
-        rets, lens, outs = finished.returns[:k], finished.steps[:k], finished.outcomes[:k]
+        self.episodes += k
+        return k
+
+    def add(self, ticks: list[tuple[Finished, int]]) -> tuple[list[float], list[int], list[int]]:
+        """Add counted episodes (each tick's `Finished` and how many of it `count` counted) to
+        the window; their returns, steps and outcomes, in order."""
         w = self.window
-        w["return"] += sum(rets)
-        w["steps"] += sum(lens)
-        w["n"] += len(rets)
-        w["success"] += outs.count(SUCCESS)
-        w["collision"] += outs.count(COLLISION)
-        self.episodes += len(rets)
+        rets: list[float] = []
+        lens: list[int] = []
+        outs: list[int] = []
+        for finished, k in ticks:  # sums per tick: the same float additions as tick by tick
+            r, n, o = finished.returns[:k], finished.steps[:k], finished.outcomes[:k]
+            w["return"] += sum(r)
+            w["steps"] += sum(n)
+            w["n"] += len(r)
+            w["success"] += o.count(SUCCESS)
+            w["collision"] += o.count(COLLISION)
+            rets += r
+            lens += n
+            outs += o
         if not self.all_ended_once:
-            self.ended_once[finished.envs[:k]] = True
+            envs = [e for finished, k in ticks for e in finished.envs[:k]]
+            self.ended_once[envs] = True
             self.all_ended_once = bool(self.ended_once.all())
         return rets, lens, outs
 
@@ -160,6 +172,8 @@ class TrainRecords:
     checkpoint's episode and hides the TensorBoard points logged after it.
     """
 
+    SETTLE_TICKS = 64  # ticks with ended episodes that may wait for their rows
+
     def __init__(
         self,
         run_dir: Path,
@@ -188,21 +202,35 @@ class TrainRecords:
             dynamic_ncols=True,
             mininterval=0.5,  # a log file (no tty) gets a line per refresh
         )
+        self._unsettled: list[tuple[Finished, int]] = []  # counted, not yet written
         # where the last logging point was: env steps and training seconds (for steps/s)
         self.steps_at_log, self.seconds_at_log = env_steps, progress.clock.seconds()
 
     def add_episodes(self, finished: Finished) -> tuple[int, int]:
-        """Count and write the episodes that ended on a tick; the episodes done before and
-        after them."""
+        """Count the episodes that ended on a tick; the episodes done before and after them.
+        Their rows, window sums and progress-bar steps wait until the next logging point or
+        flush, or `SETTLE_TICKS` ticks: one pass over many ticks' episodes costs a fraction of
+        one per tick (4 episodes a tick took ~45 us on dynamic35, most of it per call)."""
         before = self.progress.episodes
-        rets, lens, outs = self.progress.add(finished)
-        self.episodes.write(before, rets, lens, outs)
-        self.bar.update(len(rets))
+        k = self.progress.count(finished)
+        if k:
+            self._unsettled.append((finished, k))
+            if len(self._unsettled) >= self.SETTLE_TICKS:
+                self._settle()
         return before, self.progress.episodes
+
+    def _settle(self) -> None:
+        """Write the counted episodes' rows and add them to the window and the progress bar."""
+        ticks, self._unsettled = self._unsettled, []
+        if ticks:
+            rets, lens, outs = self.progress.add(ticks)
+            self.episodes.write(self.progress.episodes - len(rets), rets, lens, outs)
+            self.bar.update(len(rets))
 
     def log_point(self, env_steps: int, epsilon: float) -> None:
         """A logging point: the window's means, the Q-change and the speed since the last one,
         to `curves.csv`, TensorBoard and the progress bar; the window starts again."""
+        self._settle()
         p = self.progress
         seconds = p.clock.seconds()
         n = p.window["n"]
@@ -232,12 +260,14 @@ class TrainRecords:
     def flush(self) -> None:
         """Put what is written so far on disk (before a checkpoint: the records of a resumed
         run must reach its checkpoint's episode)."""
+        self._settle()
         self.episodes.flush()
         self.curves.flush()
         self.tb.flush()
 
     def stop(self) -> None:
         """Training stopped early (a signal, an error): flush and close what the loop writes."""
+        self._settle()
         self.episodes.flush()
         self.curves.flush()
         self.tb.close()
@@ -246,6 +276,7 @@ class TrainRecords:
     def end_training(self) -> None:
         """Training is complete: close the bar and the CSV files (TensorBoard stays open for the
         final evaluation)."""
+        self._settle()
         self.bar.close()
         self.episodes.close()
         self.curves.close()

@@ -1,0 +1,178 @@
+"""TensorBoard event files, written on the calling thread.
+
+The format TensorBoard reads (tfrecord framing around serialized `Event` protobufs): per
+record, the length as little-endian uint64, the masked CRC-32C of those 8 bytes, the data and
+the masked CRC-32C of the data. The file is named as `SummaryWriter` names it and starts with
+the same `file_version` event.
+
+`torch.utils.tensorboard.SummaryWriter` hands every event to a writer thread and computes the
+CRCs in pure Python (~100 ns a byte); a flush then waits for that thread, and in a training
+run each checkpoint's flush cost the loop 1.3-3 ms on this 2-core machine. The records here
+are small (a logging point's scalars: ~300 bytes), so they are written where they are made,
+with the CRC compiled.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hybridq.world.kernels import jit
+
+_CASTAGNOLI = 0x82F63B78  # CRC-32C, reflected polynomial
+
+
+def _crc_table() -> np.ndarray:
+    table = np.zeros(256, dtype=np.uint32)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ _CASTAGNOLI if c & 1 else c >> 1
+        table[i] = c
+    return table
+
+
+_TABLE = _crc_table()
+
+
+@jit
+def _crc32c_kernel(data: np.ndarray, table: np.ndarray) -> int:
+    crc = np.uint32(0xFFFFFFFF)
+    for b in data:
+        crc = table[(crc ^ b) & 0xFF] ^ (crc >> np.uint32(8))
+    return crc ^ np.uint32(0xFFFFFFFF)
+
+
+def crc32c(data: bytes) -> int:
+    """CRC-32C (Castagnoli) of `data`."""
+    return int(_crc32c_kernel(np.frombuffer(data, dtype=np.uint8), _TABLE))
+
+
+def masked_crc32c(data: bytes) -> int:
+    """The CRC tfrecord stores: CRC-32C rotated right by 15 bits plus a constant."""
+    x = crc32c(data)
+    return (((x >> 15) | (x << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def frame_record(data: bytes) -> bytes:
+    """One tfrecord: length, its masked CRC, the data, its masked CRC."""
+    header = len(data).to_bytes(8, "little")
+    return b"".join(
+        (
+            header,
+            masked_crc32c(header).to_bytes(4, "little"),
+            data,
+            masked_crc32c(data).to_bytes(4, "little"),
+        )
+    )
+
+
+_file_numbers = itertools.count()  # two files of one process in one second get two names
+
+
+class EventFile:
+    """A new TensorBoard event file in `log_dir`, written synchronously: `add_summary` writes
+    into the file's buffer, `flush` puts it on disk. `purge_step`: a resumed run's first step,
+    the points a killed run logged from it on being hidden (as `SummaryWriter(purge_step=)`)."""
+
+    def __init__(self, log_dir: str | Path, purge_step: int | None = None) -> None:
+        from tensorboard.compat.proto.event_pb2 import Event, SessionLog, SourceMetadata
+
+        self._event = Event
+        log_dir = Path(log_dir)
+        log_dir.mkdir(parents=True, exist_ok=True)
+        stamp, host, pid = int(time.time()), socket.gethostname(), os.getpid()
+        name = f"events.out.tfevents.{stamp:010d}.{host}.{pid}.{next(_file_numbers)}"
+        self.path = log_dir / name
+        self._file = self.path.open("wb")
+        source = SourceMetadata(writer="hybridq.records.event_file")
+        self.add_event(
+            Event(wall_time=time.time(), file_version="brain.Event:2", source_metadata=source)
+        )
+        if purge_step is not None:
+            wall = time.time()
+            self.add_event(Event(wall_time=wall, step=purge_step, file_version="brain.Event:2"))
+            start = SessionLog(status=SessionLog.START)
+            self.add_event(Event(wall_time=wall, step=purge_step, session_log=start))
+        self.flush()
+
+    def add_event(self, event) -> None:
+        self._file.write(frame_record(event.SerializeToString()))
+
+    def add_summary(self, summary, step: int | None, wall_time: float) -> None:
+        """One `Event` holding `summary` at `step` (None: no step, as for hparams)."""
+        event = self._event(wall_time=wall_time, summary=summary)
+        if step is not None:
+            event.step = int(step)
+        self.add_event(event)
+
+    def flush(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+# the hparams plugin's names (tensorboard.plugins.hparams.metadata; importing that module
+# takes ~0.7 s, the protos alone ~0.05 s)
+_HPARAMS_PLUGIN, _HPARAMS_VERSION = "hparams", 0
+_EXPERIMENT_TAG = "_hparams_/experiment"
+_SESSION_START_TAG = "_hparams_/session_start_info"
+_SESSION_END_TAG = "_hparams_/session_end_info"
+
+
+def hparams_summaries(hparams: dict[str, int | float | str | bool], metrics: list[str]) -> list:
+    """The three summaries of TensorBoard's HPARAMS tab, as
+    `torch.utils.tensorboard.summary.hparams` makes them (numbers and bools as numbers,
+    strings as strings; None skipped): the experiment (hyperparameter and metric names), the
+    session start (the values) and its end (success). Without importing
+    `torch.utils.tensorboard` (~0.2 s of a short run's start-up)."""
+    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
+    from tensorboard.plugins.hparams.api_pb2 import (
+        DataType,
+        Experiment,
+        HParamInfo,
+        MetricInfo,
+        MetricName,
+        Status,
+    )
+    from tensorboard.plugins.hparams.plugin_data_pb2 import (
+        HParamsPluginData,
+        SessionEndInfo,
+        SessionStartInfo,
+    )
+
+    start = SessionStartInfo()
+    infos = []
+    for k, v in hparams.items():
+        if v is None:
+            continue
+        if isinstance(v, int | float):  # bool too, as torch does
+            start.hparams[k].number_value = v
+            infos.append(HParamInfo(name=k, type=DataType.Value("DATA_TYPE_FLOAT64")))
+        elif isinstance(v, str):
+            start.hparams[k].string_value = v
+            infos.append(HParamInfo(name=k, type=DataType.Value("DATA_TYPE_STRING")))
+        else:
+            raise ValueError(f"hparam {k}: {type(v).__name__}, not int, float, str or bool")
+    experiment = Experiment(
+        hparam_infos=infos, metric_infos=[MetricInfo(name=MetricName(tag=k)) for k in metrics]
+    )
+    end = SessionEndInfo(status=Status.Value("STATUS_SUCCESS"))
+
+    def summary(tag: str, **data) -> Summary:
+        content = HParamsPluginData(version=_HPARAMS_VERSION, **data).SerializeToString()
+        plugin = SummaryMetadata.PluginData(plugin_name=_HPARAMS_PLUGIN, content=content)
+        return Summary(value=[Summary.Value(tag=tag, metadata=SummaryMetadata(plugin_data=plugin))])
+
+    return [
+        summary(_EXPERIMENT_TAG, experiment=experiment),
+        summary(_SESSION_START_TAG, session_start_info=start),
+        summary(_SESSION_END_TAG, session_end_info=end),
+    ]
