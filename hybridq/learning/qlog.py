@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from hybridq.learning.qtable import numpy_dtype
+from hybridq.world.kernels import jit
 
 _CHUNK_TICKS = 64  # ticks per buffer chunk
 
@@ -39,8 +40,8 @@ def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.
     found here): a 6.5M-state corridor table is 157 MB dense but a few MB sparse, and a
     checkpoint holds it every `checkpoint_every` episodes. Dense when that is smaller."""
     flat = table.reshape(-1)
-    if index is None:
-        index = flat.nonzero().squeeze(1)
+    if index is None:  # numpy's nonzero of a bool mask: 8x its float path, 40x torch's here
+        index = torch.from_numpy(np.flatnonzero(flat.numpy() != 0))
     if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
         return table
     values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
@@ -78,6 +79,23 @@ def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
         return np.zeros(len(a), dtype=bool)
     pos = np.minimum(np.searchsorted(sorted_b, a), len(sorted_b) - 1)
     return sorted_b[pos] == a
+
+
+@jit
+def _changed_sum(now: np.ndarray, before: np.ndarray, copy_back: bool) -> float:
+    """Sum of |now - before| in float64 over the entries that differ, in ascending index order,
+    one addition at a time (as the cumsum over the changed entries); `copy_back`: `before`
+    takes the new values. One pass over a whole small table, in less than half the time of
+    numpy's many passes (a 35k-entry table: ~240 us a logging point in a run)."""
+    total = 0.0
+    for i in range(now.size):
+        a = now[i]
+        b = before[i]
+        if a != b:
+            total += abs(np.float64(a) - np.float64(b))
+            if copy_back:
+                before[i] = a
+    return total
 
 
 class Written(NamedTuple):
@@ -194,18 +212,13 @@ class QChange:
     def measure(self) -> float:
         now = self._now()
         if self.before is not None:  # the whole table against its copy
-            before = self.before.reshape(-1).numpy()
-            idx = np.flatnonzero(now != before)
-            old = before[idx]
+            total = _changed_sum(now, self.before.reshape(-1).numpy(), not self.logged)
+            if self.logged:  # a log feeds the next window
+                self.before = None
         else:
-            idx, old = self.pending, self.pending_before
-        new = now[idx]
-        d = np.abs(new.astype(np.float64) - old.astype(np.float64))
-        total = float(np.cumsum(d)[-1]) if len(d) else 0.0  # cumsum: one addition at a time
-        if self.before is not None and not self.logged:
-            self.before.reshape(-1).numpy()[idx] = new
-        else:  # a log feeds the next window
-            self.before = None
+            new = now[self.pending]
+            d = np.abs(new.astype(np.float64) - self.pending_before.astype(np.float64))
+            total = float(np.cumsum(d)[-1]) if len(d) else 0.0  # cumsum: one addition at a time
         self.pending, self.pending_before = self._empty
         return total / self.numel
 
@@ -267,7 +280,7 @@ class PackedTable:
         now = flat.numpy()
         if self.nonzero is None or self.pending is None:
             finite = bool(np.isfinite(now).all())
-            index = np.flatnonzero(now)
+            index = np.flatnonzero(now != 0)
         else:  # only the written entries can have become zero or nonzero
             pending, nonzero = self.pending, self.nonzero
             written = now[pending]

@@ -99,8 +99,11 @@ class KernelChoice:
     than the serial kernel for the training tick, the same for `World.step`); and, with more
     threads allowed, the parallel kernel on all of them, which pays off at large B on free cores
     and costs up to 20x when another process holds a core (a parallel tick waits for a thread
-    the scheduler does not run). The serial kernel runs first; each other variant is tried for
-    `PROBE` ticks, and the fastest (by median) runs on. A variant's next try comes `period`
+    the scheduler does not run). The parallel kernel on one thread runs first where it is a
+    variant (for the training tick it measured 2-12x faster than the serial one here, and a
+    first tick on the slower variant cost a short run a tenth of its kernel time), else the
+    serial one; each other variant is tried for `PROBE` ticks, and the fastest (by median)
+    runs on. A variant's next try comes `period`
     ticks later: the period doubles each time it loses, and is long enough to keep the tries
     near 1 % of the time (up to `MAX_PERIOD`). When the running variant gets 1.5x slower than
     its best (another process took a core), the variants that measured less than twice its new
@@ -115,8 +118,10 @@ class KernelChoice:
         """`one_thread_parallel`: the parallel kernel on one thread is a variant (not for
         `World.step`, where it measured the same as the serial one)."""
         self.one_thread_parallel = one_thread_parallel
-        self.variants: list[tuple[bool, int]] = [(False, 1)]
-        self.best = (False, 1)
+        # the variant that runs first: the one that usually wins (its rivals are tried later)
+        self.first = (True, 1) if one_thread_parallel else (False, 1)
+        self.variants: list[tuple[bool, int]] = [self.first]
+        self.best = self.first
         self.best_times: list[float] = []  # the best variant's last seconds per tick
         self.best_ref = math.inf  # its lowest median of 5 ticks since it won
         self.period: dict[tuple[bool, int], int] = {}
@@ -133,13 +138,16 @@ class KernelChoice:
         self._threads = threads
         variants = [(False, 1)] + ([(True, 1)] if self.one_thread_parallel else [])
         self.variants = variants + ([(True, threads)] if threads > 1 else [])
-        for k, v in enumerate(self.variants):
+        rivals = [v for v in self.variants if v != self.first]
+        for k, v in enumerate(rivals, start=1):
             if v not in self.period:
                 self.period[v] = self.FIRST_PERIOD
                 self.next_probe[v] = self.ticks + self.FIRST_PERIOD * k
+        self.period.setdefault(self.first, self.FIRST_PERIOD)
+        self.next_probe.setdefault(self.first, self.ticks)
         if self.best not in self.variants:  # the thread count changed: the fastest measured
             known = [v for v in self.variants if v in self.last]
-            best = min(known, key=self.last.__getitem__) if known else (False, 1)
+            best = min(known, key=self.last.__getitem__) if known else self.first
             self.best, self.best_times, self.best_ref = best, [], math.inf
         if self.probe not in self.variants:
             self.probe, self.probe_times = None, []
