@@ -355,13 +355,17 @@ def threads_under_load(env: str, agent: str, num_envs: int, seconds: float, repe
 
 
 def _wall(argv: Sequence[str]) -> float:
+    # bytecode caching on, as for a user: with PYTHONDONTWRITEBYTECODE set (some sandboxes and
+    # containers set it) every run compiles hybridq's modules again (~0.3 s here)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     t0 = time.perf_counter()
-    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     return time.perf_counter() - t0
 
 
 def startup_times(repeats: int = 2) -> dict:
-    """Process wall seconds (best of `repeats`) of the start-up figures."""
+    """Process wall seconds (best of `repeats`, after one run that fills the bytecode and
+    kernel caches) of the start-up figures."""
     py = sys.executable
     out = {}
     with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as tmp:
@@ -372,6 +376,7 @@ def startup_times(repeats: int = 2) -> dict:
             "static35_hybrid_run": [*run, f"hydra.run.dir={tmp}/a"],
             "static35_hybrid_run_no_plots": [*run, "plots=false", f"hydra.run.dir={tmp}/b"],
         }
+        _wall([*run, "plots=false", f"hydra.run.dir={tmp}/warm"])
         for name, argv in cases.items():
             out[name] = min(_wall(argv) for _ in range(repeats))
     return out

@@ -504,6 +504,31 @@ def prepare_argv(argv: list[str]) -> list[str]:
     return argv
 
 
+def _sets_hydra_mode(argv: Sequence[str]) -> bool:
+    """Whether the command line may set `hydra.mode`: an override of it, or an experiment (a
+    `# @package _global_` file, which could). No shipped config sets it."""
+    keys = (a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a)
+    return any(k.startswith(("hydra.mode", "experiment")) for k in keys)
+
+
+@contextmanager
+def _mode_from_flags(argv: Sequence[str]) -> Iterator[None]:
+    """Hydra composes the whole config once only to read `hydra.mode` before composing it again
+    for the run (~0.4 s of a short run's start-up here). Where nothing can set it, it is unset,
+    and Hydra then runs or sweeps by `-m` exactly as after that compose: skip it."""
+    from hydra._internal.hydra import Hydra
+
+    original = getattr(Hydra, "get_mode", None)
+    if original is None or _sets_hydra_mode(argv):
+        yield
+        return
+    Hydra.get_mode = lambda self, config_name, overrides: None
+    try:
+        yield
+    finally:
+        Hydra.get_mode = original
+
+
 def cli() -> None:
     """`python -m hybridq.train`: `main()`, with Hydra's composition errors (unknown config group
     option, wrong override key or type, bad override syntax) as one `error:` line and exit 2.
@@ -522,11 +547,13 @@ def cli() -> None:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
-        main()
+        with _mode_from_flags(sys.argv[1:]):
+            main()
         return
     os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
-        main()
+        with _mode_from_flags(sys.argv[1:]):
+            main()
     except JobFailed as exc:  # the sweeper re-raises the first failed job after all jobs ran
         print(
             f"error: multirun: at least one job failed (first: {exc}); the other jobs ran: "

@@ -206,6 +206,21 @@ def test_sweep_report_lists_failed_and_missing_jobs(basic_sweep, tmp_path, capsy
     assert "Best setting" in capsys.readouterr().out
 
 
+def test_hydra_mode_override_still_sweeps_without_the_mode_compose(tmp_path):
+    """`train` skips Hydra's extra compose that only reads `hydra.mode` unless the command line
+    may set it: `hydra.mode=MULTIRUN` (no -m) still sweeps, a plain run still runs once."""
+    from hybridq.train import _sets_hydra_mode
+
+    assert not _sets_hydra_mode(["env=static8", "agent.alpha=0.2", "hydra.run.dir=x"])
+    assert _sets_hydra_mode(["hydra.mode=MULTIRUN"]) and _sets_hydra_mode(["+experiment=a"])
+    sweep_dir = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "hybridq.train", "env=static8", "seed=0,1", *SMALL]
+    cmd += ["hydra.mode=MULTIRUN", f"hydra.sweep.dir={sweep_dir}"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert [overrides_of(j)["seed"] for j in job_dirs(sweep_dir)] == ["0", "1"]
+
+
 def test_sweep_without_jobs_is_a_one_line_error(tmp_path, capsys):
     assert sweep_mod.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err

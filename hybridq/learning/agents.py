@@ -8,6 +8,7 @@ not depend on which branch an env took (an independent reference can replay it).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -230,30 +231,9 @@ class HybridAgent(Agent):
             lanes = torch.where(t > 1, world.mover_lanes[target].long(), lanes)
         self._guide_key = (lanes * _GUIDE_VALUES + t) * SENSOR_CODES + _pack3(world.static_sensors)
         # index = value + span * sensor code (lane bits only matter, and take room, for threats)
-        lane_values = 16 if self.danger_source == "threats" else 1
-        self._guide_mul = span = lane_values * _GUIDE_VALUES * SENSOR_CODES
-        code = torch.arange(SENSOR_CODES).repeat_interleave(span)
-        value = torch.arange(span).repeat(SENSOR_CODES)
-        readings, static = _unpack3(code), _unpack3(value % SENSOR_CODES)
-        guided_action = value // SENSOR_CODES % _GUIDE_VALUES - 1
-        if self.danger_source in ("movers", "threats"):
-            readings = torch.where(readings > static, readings, 0)
-        danger = readings.amax(1) >= self.danger_threshold
-        if self.danger_source == "threats" and world.actions == "relative5":
-            # a guided step ahead is in danger only where a seen mover can enter its cell this
-            # tick: on it while it may step toward the robot, one beyond on a lane along the
-            # heading, or beside it on a lane across the heading
-            bits = value // (_GUIDE_VALUES * SENSOR_CODES)
-            threat = (
-                ((readings[:, 0] == 3) & (bits & 1 > 0))
-                | ((readings[:, 0] == 2) & (bits & 2 > 0))
-                | ((readings[:, 1] == 3) & (bits & 4 > 0))
-                | ((readings[:, 2] == 3) & (bits & 8 > 0))
-            )
-            danger = torch.where(
-                guided_action == 0, threat, danger & ((guided_action < 0) | (bits & 1 > 0))
-            )
-        self._guide_lut = torch.where(~danger & (guided_action >= 0), guided_action, -1)
+        lut = _guide_lut(self.danger_source, world.actions, self.danger_threshold)
+        self._guide_mul = lut.numel() // SENSOR_CODES
+        self._guide_lut = lut
 
     def _guard_blind_moves(
         self, world: World, t: torch.Tensor, toward: torch.Tensor, heading: torch.Tensor
@@ -443,6 +423,39 @@ class RegionsAgent(Agent):
         actions = torch.where(guided, region, greedy)
         # Algorithm 2 observes the real reward on region ticks too.
         return Decision(actions, guided, torch.ones_like(guided), torch.zeros_like(guided))
+
+
+@functools.cache
+def _guide_lut(danger_source: str, actions: str, danger_threshold: int) -> torch.Tensor:
+    """The hybrid agent's guided action per (sensor code, key value), -1 where the agent is in
+    danger or has no guidance (index = value + span * code, span = the key values). It does not
+    depend on the map, so it is made once per process (a build made it in 0.1-0.5 s), and over
+    [codes, values] by broadcasting: no division of the 393k indices. Read only."""
+    lane_values = 16 if danger_source == "threats" else 1
+    span = lane_values * _GUIDE_VALUES * SENSOR_CODES
+    readings = _unpack3(torch.arange(SENSOR_CODES))[:, None, :]  # [code, 1, ray]
+    value = torch.arange(span)
+    static = _unpack3(value % SENSOR_CODES)[None, :, :]  # [1, value, ray]
+    guided_action = (value // SENSOR_CODES % _GUIDE_VALUES - 1)[None, :]
+    if danger_source in ("movers", "threats"):
+        readings = torch.where(readings > static, readings, 0)
+    danger = readings.amax(2) >= danger_threshold  # [code, value]
+    if danger_source == "threats" and actions == "relative5":
+        # a guided step ahead is in danger only where a seen mover can enter its cell this
+        # tick: on it while it may step toward the robot, one beyond on a lane along the
+        # heading, or beside it on a lane across the heading
+        bits = (value // (_GUIDE_VALUES * SENSOR_CODES))[None, :]
+        threat = (
+            ((readings[..., 0] == 3) & (bits & 1 > 0))
+            | ((readings[..., 0] == 2) & (bits & 2 > 0))
+            | ((readings[..., 1] == 3) & (bits & 4 > 0))
+            | ((readings[..., 2] == 3) & (bits & 8 > 0))
+        )
+        danger = torch.where(
+            guided_action == 0, threat, danger & ((guided_action < 0) | (bits & 1 > 0))
+        )
+    lut = torch.where(~danger & (guided_action >= 0), guided_action, -1).reshape(-1)
+    return lut
 
 
 def _threat_bits(world: World, heading: torch.Tensor) -> torch.Tensor:
