@@ -505,8 +505,11 @@ def prepare_argv(argv: list[str]) -> list[str]:
 
 
 def _sets_hydra_mode(argv: Sequence[str]) -> bool:
-    """Whether the command line may set `hydra.mode`: an override of it, or an experiment (a
-    `# @package _global_` file, which could). No shipped config sets it."""
+    """Whether the command line may set `hydra.mode`: an override of it, an experiment (a
+    `# @package _global_` file, which could) or another primary config (`--config-name`,
+    `--config-dir`, `-cn` ...). No shipped config sets it."""
+    if any(a.startswith(("--config", "-c")) for a in argv):
+        return True
     keys = (a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a)
     return any(k.startswith(("hydra.mode", "experiment")) for k in keys)
 

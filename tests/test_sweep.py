@@ -213,6 +213,7 @@ def test_hydra_mode_override_still_sweeps_without_the_mode_compose(tmp_path):
 
     assert not _sets_hydra_mode(["env=static8", "agent.alpha=0.2", "hydra.run.dir=x"])
     assert _sets_hydra_mode(["hydra.mode=MULTIRUN"]) and _sets_hydra_mode(["+experiment=a"])
+    assert _sets_hydra_mode(["--config-name=mine"]) and _sets_hydra_mode(["-cd", "my_conf"])
     sweep_dir = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "hybridq.train", "env=static8", "seed=0,1", *SMALL]
     cmd += ["hydra.mode=MULTIRUN", f"hydra.sweep.dir={sweep_dir}"]
