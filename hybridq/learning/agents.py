@@ -454,8 +454,7 @@ def _guide_lut(danger_source: str, actions: str, danger_threshold: int) -> torch
         danger = torch.where(
             guided_action == 0, threat, danger & ((guided_action < 0) | (bits & 1 > 0))
         )
-    lut = torch.where(~danger & (guided_action >= 0), guided_action, -1).reshape(-1)
-    return lut
+    return torch.where(~danger & (guided_action >= 0), guided_action, -1).reshape(-1)
 
 
 def _threat_bits(world: World, heading: torch.Tensor) -> torch.Tensor:

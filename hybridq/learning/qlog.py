@@ -35,13 +35,19 @@ from hybridq.world.kernels import jit
 _CHUNK_TICKS = 64  # ticks per buffer chunk
 
 
+def nonzero_index(flat: np.ndarray) -> np.ndarray:
+    """The flat indices of the nonzero entries; numpy's nonzero of a bool mask, 8x its float
+    path and 40x torch's nonzero on a 35k-entry table here."""
+    return np.flatnonzero(flat != 0)
+
+
 def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor | dict:
     """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices; None:
     found here): a 6.5M-state corridor table is 157 MB dense but a few MB sparse, and a
     checkpoint holds it every `checkpoint_every` episodes. Dense when that is smaller."""
     flat = table.reshape(-1)
-    if index is None:  # numpy's nonzero of a bool mask: 8x its float path, 40x torch's here
-        index = torch.from_numpy(np.flatnonzero(flat.numpy() != 0))
+    if index is None:
+        index = torch.from_numpy(nonzero_index(flat.numpy()))
     if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
         return table
     values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
@@ -280,7 +286,7 @@ class PackedTable:
         now = flat.numpy()
         if self.nonzero is None or self.pending is None:
             finite = bool(np.isfinite(now).all())
-            index = np.flatnonzero(now != 0)
+            index = nonzero_index(now)
         else:  # only the written entries can have become zero or nonzero
             pending, nonzero = self.pending, self.nonzero
             written = now[pending]

@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tensorboard.compat.proto.event_pb2 import Event, SessionLog, SourceMetadata
+from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
 
 from hybridq.world.kernels import jit
 
@@ -72,6 +74,11 @@ def frame_record(data: bytes) -> bytes:
     )
 
 
+def scalar_summary(values: dict[str, float]) -> Summary:
+    """One `Summary` of scalars, each as `add_scalar` writes it: a float32 `simple_value`."""
+    return Summary(value=[Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()])
+
+
 _file_numbers = itertools.count()  # two files of one process in one second get two names
 
 
@@ -81,9 +88,6 @@ class EventFile:
     the points a killed run logged from it on being hidden (as `SummaryWriter(purge_step=)`)."""
 
     def __init__(self, log_dir: str | Path, purge_step: int | None = None) -> None:
-        from tensorboard.compat.proto.event_pb2 import Event, SessionLog, SourceMetadata
-
-        self._event = Event
         log_dir = Path(log_dir)
         log_dir.mkdir(parents=True, exist_ok=True)
         stamp, host, pid = int(time.time()), socket.gethostname(), os.getpid()
@@ -106,7 +110,7 @@ class EventFile:
 
     def add_summary(self, summary, step: int | None, wall_time: float) -> None:
         """One `Event` holding `summary` at `step` (None: no step, as for hparams)."""
-        event = self._event(wall_time=wall_time, summary=summary)
+        event = Event(wall_time=wall_time, summary=summary)
         if step is not None:
             event.step = int(step)
         self.add_event(event)
@@ -133,7 +137,6 @@ def hparams_summaries(hparams: dict[str, int | float | str | bool], metrics: lis
     strings as strings; None skipped): the experiment (hyperparameter and metric names), the
     session start (the values) and its end (success). Without importing
     `torch.utils.tensorboard` (~0.2 s of a short run's start-up)."""
-    from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
     from tensorboard.plugins.hparams.api_pb2 import (
         DataType,
         Experiment,

@@ -191,15 +191,14 @@ def _small_tensors(payload: dict) -> tuple[dict, dict | None]:
 
     for key, value in payload.items():
         if small(value):
-            items, rest_value = [(None, value)], None
+            items = [(None, value)]
         elif isinstance(value, dict) and any(small(v) for v in value.values()):
             items = [(k, v) for k, v in value.items() if small(v)]
-            rest_value = {k: v for k, v in value.items() if not small(v)}
+            if other := {k: v for k, v in value.items() if not small(v)}:
+                rest[key] = other
         else:
             rest[key] = value
             continue
-        if rest_value:
-            rest[key] = rest_value
         for sub, t in items:
             # as numpy bytes: a tenth of the cost of the same torch calls on small tensors
             data = np.ascontiguousarray(t.detach().numpy()).reshape(-1).view(np.uint8)
@@ -587,20 +586,17 @@ class TensorBoardLog:
             self.file.flush()
 
     def _hand_over(self) -> None:
-        from tensorboard.compat.proto.summary_pb2 import Summary
+        from hybridq.records.event_file import scalar_summary
 
         points, self._points = self._points, []
         for step, values, wall_time in points:
-            tags = [Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()]
-            self.file.add_summary(Summary(value=tags), step, wall_time)
+            self.file.add_summary(scalar_summary(values), step, wall_time)
         self._handed = time.time()
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
         """The run's hyperparameters and final metrics for TensorBoard's HPARAMS tab, in a
         second event file of `tb/` (as `SummaryWriter.add_hparams(run_name=".")` writes them)."""
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
-        from hybridq.records.event_file import EventFile, hparams_summaries
+        from hybridq.records.event_file import EventFile, hparams_summaries, scalar_summary
 
         clean = {
             k: v if isinstance(v, int | float | str | bool) else str(v) for k, v in hparams.items()
@@ -610,9 +606,8 @@ class TensorBoardLog:
         try:
             for summary in hparams_summaries(clean, list(named)):
                 hp_file.add_summary(summary, None, time.time())
-            for k, v in named.items():
-                scalar = Summary(value=[Summary.Value(tag=k, simple_value=v)])
-                hp_file.add_summary(scalar, None, time.time())
+            for k, v in named.items():  # an event each, as add_scalar writes them
+                hp_file.add_summary(scalar_summary({k: v}), None, time.time())
         finally:
             hp_file.close()
 

@@ -138,13 +138,12 @@ class KernelChoice:
         self._threads = threads
         variants = [(False, 1)] + ([(True, 1)] if self.one_thread_parallel else [])
         self.variants = variants + ([(True, threads)] if threads > 1 else [])
-        rivals = [v for v in self.variants if v != self.first]
-        for k, v in enumerate(rivals, start=1):
+        # first tries in turn, `first` before its rivals
+        in_turn = [self.first] + [v for v in self.variants if v != self.first]
+        for k, v in enumerate(in_turn):
             if v not in self.period:
                 self.period[v] = self.FIRST_PERIOD
                 self.next_probe[v] = self.ticks + self.FIRST_PERIOD * k
-        self.period.setdefault(self.first, self.FIRST_PERIOD)
-        self.next_probe.setdefault(self.first, self.ticks)
         if self.best not in self.variants:  # the thread count changed: the fastest measured
             known = [v for v in self.variants if v in self.last]
             best = min(known, key=self.last.__getitem__) if known else self.first
