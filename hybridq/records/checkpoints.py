@@ -29,6 +29,7 @@ from hybridq.records.run_files import (
     Packed,
     check_checkpoint_fits,
     checkpoint_bytes,
+    json_text,
     load_checkpoint,
     save_checkpoint,
     scenario_fingerprint,
@@ -185,8 +186,8 @@ class Checkpointer:
         records.flush()
         if self._identity is None:  # a plain config costs 1.5 ms: made once per run
             self._identity = {
-                "encoder": self.parts.encoder.describe(),
-                "config": plain_config(self.cfg),
+                "encoder": json_text(self.parts.encoder.describe()),
+                "config": json_text(plain_config(self.cfg)),
                 "fingerprint": self.fingerprint,
             }
         payload = {

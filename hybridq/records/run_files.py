@@ -37,8 +37,12 @@ from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
 
-CHECKPOINT_FORMAT = 2  # 2: the small state tensors in one (`small_tensors`); 1 is read too
-READ_FORMATS = (1, CHECKPOINT_FORMAT)
+# 2: the small state tensors in one (`small_tensors`); 3: the config, the encoder and that
+# bundle's layout as JSON text (`JSON_KEYS`): torch.save's pickler calls back into Python for
+# each object, 20-30 % of a checkpoint's making. 1 and 2 are read too.
+CHECKPOINT_FORMAT = 3
+READ_FORMATS = (1, 2, CHECKPOINT_FORMAT)
+JSON_KEYS = ("config", "encoder")
 TEMP_SUFFIX = ".tmp"
 # What every checkpoint holds (older or foreign files lacking one are refused by load_checkpoint).
 CHECKPOINT_KEYS = ("q_table", "encoder", "config", "fingerprint", "episodes_done")
@@ -207,7 +211,8 @@ def _small_tensors(payload: dict) -> tuple[dict, dict | None]:
             offset += data.size
     if not layout:
         return rest, None
-    return rest, {"layout": layout, "data": torch.from_numpy(np.concatenate(parts))}
+    # the layout as JSON text: torch.save's pickler calls back into Python for every object
+    return rest, {"layout": json.dumps(layout), "data": torch.from_numpy(np.concatenate(parts))}
 
 
 def _restore_small_tensors(payload: dict, path: Path) -> None:
@@ -217,8 +222,10 @@ def _restore_small_tensors(payload: dict, path: Path) -> None:
     if bundle is None:
         return
     try:
-        data = bundle["data"]
-        for key, sub, dtype_name, shape, offset in bundle["layout"]:
+        data, layout = bundle["data"], bundle["layout"]
+        if isinstance(layout, str):  # format 3 (2: a list)
+            layout = json.loads(layout)
+        for key, sub, dtype_name, shape, offset in layout:
             dtype = getattr(torch, dtype_name)
             if not isinstance(dtype, torch.dtype):
                 raise TypeError(dtype_name)
@@ -234,11 +241,29 @@ def _restore_small_tensors(payload: dict, path: Path) -> None:
         raise CheckpointError(f"{path}: checkpoint's small_tensors is damaged") from None
 
 
+def json_text(value: Any) -> Any:
+    """`value` as JSON text if it reads back equal (a plain config or encoder description),
+    else `value` itself (load_checkpoint takes either)."""
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        return value
+    return text if json.loads(text) == value else value
+
+
+def _stored(key: str, value: Any) -> Any:
+    """A payload entry as the checkpoint stores it: tables packed, config and encoder as JSON."""
+    if isinstance(value, Packed):
+        return value.value
+    if key in SPARSE_KEYS:
+        return pack_table(value)
+    if key in JSON_KEYS and not isinstance(value, str):
+        return json_text(value)
+    return value
+
+
 def _checkpoint_content(payload: dict) -> dict:
-    packed = {
-        k: v.value if isinstance(v, Packed) else pack_table(v) if k in SPARSE_KEYS else v
-        for k, v in payload.items()
-    }
+    packed = {k: _stored(k, v) for k, v in payload.items()}
     rest, small = _small_tensors(packed)
     content = {"format": CHECKPOINT_FORMAT, **rest}
     if small is not None:
@@ -367,6 +392,12 @@ def load_checkpoint(path: Path) -> dict:
     if not isinstance(payload, dict) or payload.get("format") not in READ_FORMATS:
         raise CheckpointError(f"{path}: not a hybridq checkpoint (format {CHECKPOINT_FORMAT})")
     _restore_small_tensors(payload, path)
+    for key in JSON_KEYS:
+        if isinstance(payload.get(key), str):  # format 3
+            try:
+                payload[key] = json.loads(payload[key])
+            except ValueError:
+                raise CheckpointError(f"{path}: checkpoint's {key} is damaged") from None
     missing = [k for k in CHECKPOINT_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{path}: incomplete checkpoint (lacks {', '.join(missing)})")
