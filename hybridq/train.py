@@ -277,7 +277,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     if timing is not None:  # not recorded: timing of this process
         timing["tick_seconds"] = loop.tick_seconds
     if cfg.plots:
-        _write_plots(run_dir)
+        _write_plots(run_dir, cfg, parts)
     return result
 
 
@@ -316,11 +316,11 @@ def _ending_early(checkpoints: Checkpointer, records: TrainRecords) -> Iterator[
         checkpoints.wait(raise_error=False)
 
 
-def _write_plots(run_dir: Path) -> None:
+def _write_plots(run_dir: Path, cfg: DictConfig, parts: Components) -> None:
     from hybridq.records.plots import write_run_plots  # matplotlib is imported only here
 
-    try:
-        write_run_plots(run_dir)
+    try:  # the run's config and map as built: not read from the checkpoint, not built again
+        write_run_plots(run_dir, config=cfg, parts=parts)
     except Exception as exc:  # pictures must never fail a run whose records are written
         log.warning("plots not written: %s", exc)
 

@@ -105,8 +105,9 @@ class Run:
     curves: dict[str, list]
 
 
-def load_run(run_dir: Path) -> Run:
-    """Read a run folder's records; raises `RunRecordsError` if it has none."""
+def load_run(run_dir: Path, config=None) -> Run:
+    """Read a run folder's records and (unless given as `config`) the config of its checkpoint;
+    raises `RunRecordsError` if it has no records."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunRecordsError(f"{run_dir}: not a folder")
@@ -119,8 +120,7 @@ def load_run(run_dir: Path) -> Run:
     episodes = read_episodes(ep_path)
     if not episodes["episode"]:
         raise RunRecordsError(f"{ep_path}: no completed episodes recorded")
-    config = None
-    if (run_dir / CHECKPOINT).is_file():
+    if config is None and (run_dir / CHECKPOINT).is_file():
         config = OmegaConf.create(load_checkpoint(run_dir)["config"])
     return Run(run_dir, config, episodes, read_curves(cv_path))
 
@@ -167,7 +167,11 @@ def run_config(run_dir: Path) -> DictConfig:
 
 def run_scenario(cfg: DictConfig) -> tuple[Scenario, list[tuple[int, int]]]:
     """The run's (first) scenario and its A* path, rebuilt from the config."""
-    parts = build(cfg, num_envs=1)
+    return scenario_and_path(build(cfg, num_envs=1))
+
+
+def scenario_and_path(parts) -> tuple[Scenario, list[tuple[int, int]]]:
+    """The (first) scenario of built `parts` (`config.build.Components`) and its A* path."""
     return parts.scenarios[0], [tuple(c) for c in parts.world.fields[0].path]
 
 
@@ -235,6 +239,14 @@ def new_figure(figsize=FIGSIZE) -> Figure:
     return fig
 
 
+def save_figure(fig: Figure, out: Path) -> None:
+    """`fig` as a PNG at `DPI`, laid out already (`tight_layout`). `tight_layout` leaves a
+    placeholder layout engine on the figure, and savefig then runs a layout pass of its own
+    (a draw without rendering, a third of a figure's time here): the figure gets none."""
+    fig.set_layout_engine(None)
+    fig.savefig(out, dpi=DPI)
+
+
 def _title(run: Run) -> str:
     if run.config is None:
         return run.run_dir.name
@@ -265,7 +277,7 @@ def plot_episode_series(run: Run, key: str, ylabel: str, title: str, colour: str
     ax.set_ylabel(ylabel)
     ax.set_title(f"{title}: {_title(run)}")
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
+    save_figure(fig, out)
     return out
 
 
@@ -281,7 +293,7 @@ def plot_q_change(run: Run, out: Path) -> Path:
     ax.set_ylabel(f"mean |Q_now - Q_before|\n(reward units, per {interval} episodes)")
     ax.set_title(f"Q-value change: {_title(run)}")
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
+    save_figure(fig, out)
     return out
 
 
@@ -298,7 +310,7 @@ def plot_epsilon(run: Run, out: Path) -> Path:
     ax.set_ylabel("epsilon (probability of a random action)")
     ax.set_title(f"Exploration rate: {_title(run)}")
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
+    save_figure(fig, out)
     return out
 
 
@@ -331,7 +343,7 @@ def plot_outcomes(run: Run, out: Path) -> Path:
     ax.set_ylabel(f"share of the last {w} episodes (%)")
     ax.set_title(f"Episode outcomes: {_title(run)}")
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
+    save_figure(fig, out)
     return out
 
 
@@ -385,15 +397,27 @@ def plot_route(
     fig = new_figure(route_figsize(scenario))
     ax = fig.add_subplot()
     draw_map(ax, scenario, path)
-    used = set()
+    # each move a segment, each tick without one a dot, coloured by branch: one collection
+    # and a line of dots per branch (an artist per tick made long routes slow to draw)
+    used, segments, colours, dots = set(), [], [], {}
     for a, b in zip(frames, frames[1:], strict=False):
         colour = BRANCH_STYLE[a["branch"]][0]
         used.add(a["branch"])
         (r0, c0), (r1, c1) = a["cell"], b["cell"]
         if (r0, c0) == (r1, c1):
-            ax.plot(c0, r0, "o", color=colour, markersize=5, zorder=5, alpha=0.8)
+            dots.setdefault(colour, []).append((c0, r0))
         else:
-            ax.plot([c0, c1], [r0, r1], color=colour, linewidth=2.0, zorder=5)
+            segments.append([(c0, r0), (c1, r1)])
+            colours.append(colour)
+    if segments:
+        ax.add_collection(
+            LineCollection(
+                segments, colors=colours, linewidths=2.0, zorder=5, capstyle="projecting"
+            )
+        )
+    for colour, cells in dots.items():
+        xs, ys = zip(*cells, strict=True)
+        ax.plot(xs, ys, "o", color=colour, markersize=5, zorder=5, alpha=0.8, linestyle="")
     if frames:
         last = frames[-1]
         r, c = last["cell"]
@@ -426,18 +450,21 @@ def plot_route(
         f"{end}"
     )
     fig.tight_layout(rect=(0, LEGEND_INCHES / fig.get_figheight(), 1, 1))
-    fig.savefig(out, dpi=DPI)
+    save_figure(fig, out)
     return out
 
 
-def write_run_plots(run_dir: Path, route: list[dict] | None = None) -> list[Path]:
+def write_run_plots(
+    run_dir: Path, route: list[dict] | None = None, *, config=None, parts=None
+) -> list[Path]:
     """Write the run's PNGs into `run_dir/plots/`; returns their paths (route.png last).
 
-    `route.png` needs the config (checkpoint) and draws `route` (default: the run's
-    `route.json`, read before anything is drawn). Raises `RunRecordsError` for a folder without
-    records, `RouteRecordError` for a missing or older route.json.
+    `route.png` needs the config (the checkpoint's, or `config`) and draws `route` (default:
+    the run's `route.json`, read before anything is drawn) on the map of `parts` (the run's
+    built `Components`; default: built again from the config). Raises `RunRecordsError` for a
+    folder without records, `RouteRecordError` for a missing or older route.json.
     """
-    run = load_run(run_dir)
+    run = load_run(run_dir, config=config)
     if run.config is not None and route is None:
         route = read_route(Path(run_dir) / ROUTE_JSON)
     out = Path(run_dir) / PLOTS_DIR
@@ -456,5 +483,6 @@ def write_run_plots(run_dir: Path, route: list[dict] | None = None) -> list[Path
         plot_outcomes(run, out / "outcomes.png"),
     ]  # fmt: skip
     if run.config is not None:
-        paths.append(plot_route(run.config, route, out / "route.png"))
+        scenario, path = scenario_and_path(parts) if parts is not None else (None, None)
+        paths.append(plot_route(run.config, route, out / "route.png", scenario, path))
     return paths
