@@ -37,7 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from omegaconf import DictConfig, OmegaConf
 
-from hybridq.config.build import build
+from hybridq.config.build import Components, build
 from hybridq.learning.greedy import BRANCHES
 from hybridq.maps.scenario import Scenario
 from hybridq.records.run_files import load_checkpoint, read_curves, read_episodes
@@ -105,7 +105,7 @@ class Run:
     curves: dict[str, list]
 
 
-def load_run(run_dir: Path, config=None) -> Run:
+def load_run(run_dir: Path, config: DictConfig | None = None) -> Run:
     """Read a run folder's records and (unless given as `config`) the config of its checkpoint;
     raises `RunRecordsError` if it has no records."""
     run_dir = Path(run_dir)
@@ -170,8 +170,8 @@ def run_scenario(cfg: DictConfig) -> tuple[Scenario, list[tuple[int, int]]]:
     return scenario_and_path(build(cfg, num_envs=1))
 
 
-def scenario_and_path(parts) -> tuple[Scenario, list[tuple[int, int]]]:
-    """The (first) scenario of built `parts` (`config.build.Components`) and its A* path."""
+def scenario_and_path(parts: Components) -> tuple[Scenario, list[tuple[int, int]]]:
+    """The (first) scenario of built `parts` and its A* path."""
     return parts.scenarios[0], [tuple(c) for c in parts.world.fields[0].path]
 
 
@@ -242,7 +242,7 @@ def new_figure(figsize=FIGSIZE) -> Figure:
 def save_figure(fig: Figure, out: Path) -> None:
     """`fig` as a PNG at `DPI`, laid out already (`tight_layout`). `tight_layout` leaves a
     placeholder layout engine on the figure, and savefig then runs a layout pass of its own
-    (a draw without rendering, a third of a figure's time here): the figure gets none."""
+    (a draw without rendering: up to a third of a figure's time here); the figure gets none."""
     fig.set_layout_engine(None)
     fig.savefig(out, dpi=DPI)
 
@@ -455,7 +455,11 @@ def plot_route(
 
 
 def write_run_plots(
-    run_dir: Path, route: list[dict] | None = None, *, config=None, parts=None
+    run_dir: Path,
+    route: list[dict] | None = None,
+    *,
+    config: DictConfig | None = None,
+    parts: Components | None = None,
 ) -> list[Path]:
     """Write the run's PNGs into `run_dir/plots/`; returns their paths (route.png last).
 
