@@ -131,3 +131,16 @@ def test_packed_table_equals_a_full_pack() -> None:
     values.reshape(-1)[17] = float("inf")
     packed.add(log.drain())
     assert packed.pack()[1] is False
+
+
+def test_union_of_sorted_distinct_indices_is_numpys() -> None:
+    """`_union` (a linear merge) against `np.union1d`: overlaps, one side empty, equal sides."""
+    from hybridq.learning.qlog import _union
+
+    rng = np.random.default_rng(5)
+    for size_a, size_b, high in [(0, 7, 10), (7, 0, 10), (50, 50, 60), (300, 20, 10**9), (5, 5, 5)]:
+        a = np.unique(rng.integers(0, high, size_a))
+        b = np.unique(rng.integers(0, high, size_b))
+        got = _union(a, b)
+        assert got.dtype == np.int64 and got.tolist() == np.union1d(a, b).tolist()
+    assert _union(None, b) is None and _union(a, None) is None

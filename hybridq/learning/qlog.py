@@ -63,20 +63,37 @@ def _runs_start(s: np.ndarray) -> np.ndarray:
     return keep
 
 
-def _distinct(x: np.ndarray) -> np.ndarray:
-    """The sorted distinct values of `x`. By sort and compare: numpy 2's `np.unique` hashes,
-    10x slower on a few thousand indices (130 us against 13 us), and `np.union1d` calls it."""
-    s = np.sort(x)
-    return s[_runs_start(s)]
-
-
 def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
     """Union of two sorted distinct index arrays (None: unknown, all entries)."""
     if a is None or b is None:
         return None
     if not len(a):
         return b
-    return _distinct(np.concatenate([a, b]))
+    out = np.empty(len(a) + len(b), dtype=np.int64)
+    return out[: _merge_distinct(a, b, out)]
+
+
+@jit
+def _merge_distinct(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> int:
+    """Merge the sorted distinct `a` and `b` into `out` (sorted, distinct); returns its length.
+    One linear pass: sorting the two together took 3x as long on ~17k pending entries (and
+    numpy's `np.union1d` hashes, slower still)."""
+    i = j = m = 0
+    while i < a.size and j < b.size:
+        x, y = a[i], b[j]
+        out[m] = min(x, y)
+        i += x <= y
+        j += y <= x
+        m += 1
+    while i < a.size:
+        out[m] = a[i]
+        i += 1
+        m += 1
+    while j < b.size:
+        out[m] = b[j]
+        j += 1
+        m += 1
+    return m
 
 
 def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
@@ -104,6 +121,16 @@ def _changed_sum(now: np.ndarray, before: np.ndarray, copy_back: bool) -> float:
     return total
 
 
+@jit
+def _written_change(now: np.ndarray, index: np.ndarray, before: np.ndarray) -> float:
+    """Sum of |now[index[k]] - before[k]| in float64, in the order of `index` (ascending), one
+    addition at a time: what numpy's gather, subtract, abs and cumsum gave, in one pass."""
+    total = 0.0
+    for k in range(index.size):
+        total += abs(np.float64(now[index[k]]) - np.float64(before[k]))
+    return total
+
+
 class Written(NamedTuple):
     """Entries written in a window: sorted distinct flat indices, and the value each held
     before its first write in the window."""
@@ -121,13 +148,39 @@ def _first_writes(
     values = np.concatenate([before, more_before])
     n = len(idx)
     if n and int(idx.max()) < (1 << 62) // n:
-        # (index, position) as one int64 key: a plain sort, 5x faster than a stable argsort
-        s, order = np.divmod(np.sort(idx * n + np.arange(n)), n)
-    else:
-        order = np.argsort(idx, kind="stable")  # stable: the earliest write first in each run
-        s = idx[order]
+        # (index, position) as one int64 key: a plain sort, 5x faster than a stable argsort;
+        # the runs' first entries in one compiled pass (numpy took ~8 calls)
+        keys = np.sort(idx * n + np.arange(n))
+        out_index, out_values = np.empty(n, dtype=np.int64), np.empty_like(values)
+        m = _first_of_runs(keys, n, values, out_index, out_values)
+        return Written(out_index[:m], out_values[:m])
+    order = np.argsort(idx, kind="stable")  # stable: the earliest write first in each run
+    s = idx[order]
     first = _runs_start(s)
     return Written(s[first], values[order[first]])
+
+
+@jit
+def _first_of_runs(keys, n: int, values, out_index, out_values) -> int:
+    """From sorted keys `index * n + position`: each distinct index once, with the value at its
+    earliest position, into `out_index`, `out_values`; returns how many."""
+    m = 0
+    for k in range(keys.size):
+        i = keys[k] // n
+        if m == 0 or i != out_index[m - 1]:
+            out_index[m] = i
+            out_values[m] = values[keys[k] - i * n]
+            m += 1
+    return m
+
+
+def _load_kernels(dtype: np.dtype) -> None:
+    """Compile (or load from numba's cache: ~10 ms here) the log's readers' kernels for a table
+    of `dtype` now, before the training loop's clock runs, not at its first logging point."""
+    one, idx = np.zeros(1, dtype=dtype), np.zeros(1, dtype=np.int64)
+    _first_of_runs(idx, 1, one, idx.copy(), one.copy())
+    _merge_distinct(idx, idx, np.zeros(2, dtype=np.int64))
+    _written_change(one, idx, one)
 
 
 class WriteLog:
@@ -149,6 +202,7 @@ class WriteLog:
         self._used = 0  # slots handed out of the current chunk
         self._empty = Written(np.empty(0, dtype=np.int64), np.empty(0, dtype=np_dtype))
         self._done = self._empty  # compacted
+        _load_kernels(np_dtype)
 
     def slot(self) -> tuple[np.ndarray, np.ndarray]:
         B = self.num_envs
@@ -222,9 +276,7 @@ class QChange:
             if self.logged:  # a log feeds the next window
                 self.before = None
         else:
-            new = now[self.pending]
-            d = np.abs(new.astype(np.float64) - self.pending_before.astype(np.float64))
-            total = float(np.cumsum(d)[-1]) if len(d) else 0.0  # cumsum: one addition at a time
+            total = _written_change(now, self.pending, self.pending_before)
         self.pending, self.pending_before = self._empty
         return total / self.numel
 
