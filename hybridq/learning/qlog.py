@@ -253,6 +253,9 @@ class QChange:
         self.before: torch.Tensor | None = None if before is None else before.clone()
         self._empty = Written(np.empty(0, dtype=np.int64), self._now()[:0].copy())
         self.pending, self.pending_before = self._empty
+        if not logged:  # load its kernel now, not at the first logging point (~4 ms here)
+            one = np.zeros(1, dtype=self._empty.before.dtype)
+            _changed_sum(one, one.copy(), False)
 
     def _now(self) -> np.ndarray:
         return self.values.reshape(-1).numpy()

@@ -149,7 +149,13 @@ class Checkpointer:
         self.cfg, self.parts, self.loop, self.progress = cfg, parts, loop, progress
         self.fingerprint = scenario_fingerprint(parts.scenarios)
         self.writer = CheckpointWriter()
-        self._identity: dict | None = None  # the parts of a checkpoint that stay as they are
+        # The parts of a checkpoint that stay as they are, made now (a plain config costs
+        # 1.5 ms), not in the training loop at its first checkpoint
+        self._identity = {
+            "encoder": json_text(parts.encoder.describe()),
+            "config": json_text(plain_config(cfg)),
+            "fingerprint": self.fingerprint,
+        }
 
     def restore(self, ckpt: dict, where: str | Path) -> None:
         """Continue from `ckpt` (loaded from `where`): the loop's state, the Q-table and the
@@ -184,12 +190,6 @@ class Checkpointer:
         if isinstance(q_table, torch.Tensor):  # dense: the live table; the write runs on
             q_table = q_table.clone()
         records.flush()
-        if self._identity is None:  # a plain config costs 1.5 ms: made once per run
-            self._identity = {
-                "encoder": json_text(self.parts.encoder.describe()),
-                "config": json_text(plain_config(self.cfg)),
-                "fingerprint": self.fingerprint,
-            }
         payload = {
             "q_table": Packed(q_table),
             **self._identity,
