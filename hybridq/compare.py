@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridq.records.plots import DPI, ma_window, moving_average, new_figure
+from hybridq.records.plots import ma_window, moving_average, new_figure, save_figure
 from hybridq.records.run_files import load_checkpoint, read_curves, read_episodes
 from hybridq.records.run_folder import CURVES_CSV, EPISODES_CSV, EVAL_JSON, CheckpointError
 
@@ -488,7 +488,7 @@ def plot_map(env: str, runs: list[dict], out: Path) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
+    save_figure(fig, out)
     return out
 
 
