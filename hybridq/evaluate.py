@@ -28,7 +28,7 @@ from hybridq.config.schema import EVAL_SEED_OFFSET, ConfigError, check_seed, pla
 from hybridq.learning.greedy import run_greedy
 from hybridq.learning.qtable import QTable, TableTooLarge
 from hybridq.maps.scenario import MapError
-from hybridq.planning import GoalUnreachable
+from hybridq.planning.astar import GoalUnreachable
 from hybridq.records.run_files import (
     check_checkpoint_fits,
     load_checkpoint,

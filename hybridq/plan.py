@@ -21,7 +21,7 @@ from hybridq.maps.scenario import (
     make_scenario,
     resolve_map_path,
 )
-from hybridq.planning import astar, path_cost
+from hybridq.planning.astar import astar, path_cost
 
 EXIT_ERROR = 2
 

@@ -37,7 +37,7 @@ from hybridq.learning.loop import NonFiniteQ, TrainLoop
 from hybridq.learning.qlog import QChange, drain
 from hybridq.learning.qtable import TableTooLarge, epsilon_at, footprint_bytes
 from hybridq.maps.scenario import MapError
-from hybridq.planning import GoalUnreachable
+from hybridq.planning.astar import GoalUnreachable
 from hybridq.records.error_lines import hydra_error_line, one_line
 
 MIB = 2**20

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.core.object_type import ObjectType
 from hydra.errors import HydraException
 from hydra.types import RunMode
 from hydra.utils import get_original_cwd
@@ -54,8 +55,6 @@ from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.conf import CONF_DIR
 from hybridq.config.schema import ConfigError, validate
-from hybridq.maps.scenario import MapError
-from hybridq.planning import GoalUnreachable
 from hybridq.records.error_lines import hydra_error_line, one_line
 from hybridq.records.run_folder import (
     CHECKPOINT,
@@ -68,8 +67,8 @@ from hybridq.records.run_folder import (
     write_error,
 )
 
-# The training machinery (and with it torch, 1.2 s) is imported by the functions that run
-# training, not here: `--help`, a wrong override and a busy run folder are answered without it.
+# The training machinery (and with it torch, 1.2 s, and numpy) is imported by the functions that
+# run training, not here: `--help`, a wrong override and a busy run folder are answered without.
 if TYPE_CHECKING:
     from hybridq.config.build import Components
     from hybridq.records.checkpoints import Checkpointer
@@ -82,6 +81,8 @@ def user_errors() -> tuple[type[Exception], ...]:
     """The errors that mean bad input (a map, a config value, a checkpoint, a busy or unwritable
     run folder, a table too large): one `error:` line and exit 2, not a traceback."""
     from hybridq.learning.qtable import TableTooLarge
+    from hybridq.maps.scenario import MapError
+    from hybridq.planning.astar import GoalUnreachable
 
     return (
         MapError, ConfigError, GoalUnreachable, CheckpointError, TableTooLarge, RunFolderBusy,
@@ -152,6 +153,7 @@ def stop_on_signals() -> Iterator[_StopFlag]:
 
 def _build(cfg: DictConfig) -> Components:
     from hybridq.config.build import build
+    from hybridq.planning.astar import GoalUnreachable
 
     try:
         return build(cfg)
@@ -532,6 +534,38 @@ def _mode_from_flags(argv: Sequence[str]) -> Iterator[None]:
         Hydra.get_mode = original
 
 
+HELP_FLAGS = ("--help", "-h", "--hydra-help")
+
+
+@contextmanager
+def _one_group_listing(argv: Sequence[str]) -> Iterator[None]:
+    """Hydra's help lists the config groups through ~64 `get_group_options` calls, each of which
+    deep-copies the whole config repository again (~1 s of `--help` here). The help's calls all
+    ask for the primary search path (no config name, no overrides), so with a help flag those
+    share one copy: the same listing, built once."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    original = getattr(ConfigLoaderImpl, "get_group_options", None)
+    if original is None or not any(a in HELP_FLAGS for a in argv):
+        yield
+        return
+    shared: dict[int, object] = {}
+
+    def get_group_options(self, group_name, results_filter=ObjectType.CONFIG,
+                          config_name=None, overrides=None):  # fmt: skip
+        if config_name is not None or overrides:
+            return original(self, group_name, results_filter, config_name, overrides)
+        if id(self) not in shared:
+            shared[id(self)] = self._parse_overrides_and_create_caching_repo(None, [])[1]
+        return shared[id(self)].get_group_options(group_name, results_filter)
+
+    ConfigLoaderImpl.get_group_options = get_group_options
+    try:
+        yield
+    finally:
+        ConfigLoaderImpl.get_group_options = original
+
+
 def cli() -> None:
     """`python -m hybridq.train`: `main()`, with Hydra's composition errors (unknown config group
     option, wrong override key or type, bad override syntax) as one `error:` line and exit 2.
@@ -550,12 +584,12 @@ def cli() -> None:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
-        with _mode_from_flags(sys.argv[1:]):
+        with _mode_from_flags(sys.argv[1:]), _one_group_listing(sys.argv[1:]):
             main()
         return
     os.environ["HYDRA_FULL_ERROR"] = "1"
     try:
-        with _mode_from_flags(sys.argv[1:]):
+        with _mode_from_flags(sys.argv[1:]), _one_group_listing(sys.argv[1:]):
             main()
     except JobFailed as exc:  # the sweeper re-raises the first failed job after all jobs ran
         print(

@@ -66,3 +66,25 @@ def test_help_offers_no_schema_as_a_choice(tmp_path):
     assert "static8" in done.stdout and "hybrid" in done.stdout
     assert "_schema" not in done.stdout
     assert "device" not in done.stdout
+
+
+def _plain_hydra(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """The same command through `main()` alone: Hydra without the command line's shortcuts."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    argv = [str(REPO / "hybridq" / "train.py"), *args]  # sys.argv of `python -m hybridq.train`
+    code = f"import sys; sys.argv = {argv!r}; from hybridq import train; train.main()"
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+
+
+def test_help_lists_what_plain_hydra_lists(tmp_path):
+    # `--help` builds Hydra's group listing from one copy of the config repository, not ~64
+    shown = {}
+    for args in (["--help"], ["--hydra-help"], ["env=static8", "agent=q", "--help"]):
+        fast, plain = _train(args, tmp_path), _plain_hydra(args, tmp_path)
+        assert fast.returncode == plain.returncode == 0, (fast.stderr, plain.stderr)
+        assert fast.stdout == plain.stdout
+        shown[args[0]] = fast.stdout
+    assert "env: corridor20, dynamic35," in shown["--help"]
+    assert "launcher: basic" in shown["--hydra-help"]
+    assert "name: static8" in shown["env=static8"]

@@ -165,7 +165,8 @@ def test_no_module_reads_another_modules_private_attributes():
 
 @pytest.mark.parametrize("module", ["hybridq.config.schema", "hybridq.train", "hybridq.sweep"])
 def test_the_command_line_imports_no_torch(module):
-    # `--help`, config errors and a busy run folder are answered before torch (1.2 s) loads.
-    code = f"import sys, {module}; print('torch' in sys.modules)"
+    # `--help`, config errors and a busy run folder are answered before torch (1.2 s) and numpy
+    # load: the schema reads the choices.py modules, which import neither.
+    code = f"import sys, {module}; print('torch' in sys.modules, 'numpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "False False"

@@ -16,7 +16,7 @@ from hybridq.evaluate import evaluate
 from hybridq.learning.qtable import QTable
 from hybridq.learning.rewards import build_rewards, reward_values
 from hybridq.maps.scenario import HEADING_DELTAS, make_scenario
-from hybridq.planning import astar
+from hybridq.planning.astar import astar
 from hybridq.world.batched import World
 from hybridq.world.env_configs import load_env
 from hybridq.world.frame import action_tables

@@ -26,16 +26,9 @@ from hybridq.maps.scenario import (
     read_scen,
     shipped_maps,
 )
-from hybridq.planning import (
-    GoalUnreachable,
-    astar,
-    bfs_distances,
-    direction_field,
-    optimal_steps,
-    optimal_steps_batch,
-    path_cost,
-    stack_fields,
-)
+from hybridq.planning.astar import GoalUnreachable, astar, path_cost
+from hybridq.planning.baselines import bfs_distances, optimal_steps, optimal_steps_batch
+from hybridq.planning.direction_field import direction_field, stack_fields
 from hybridq.world.env_configs import load_env
 
 REPO = Path(__file__).resolve().parents[1]

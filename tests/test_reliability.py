@@ -44,7 +44,7 @@ from hybridq.maps.scenario import (
     make_scenario,
     parse_movingai_map,
 )
-from hybridq.planning import GoalUnreachable
+from hybridq.planning.astar import GoalUnreachable
 from hybridq.records.run_files import atomic_write_bytes, load_checkpoint, save_checkpoint
 from hybridq.records.run_folder import CHECKPOINT, CheckpointError
 from hybridq.train import Interrupted, train

@@ -31,7 +31,7 @@ from hybridq.evaluate import main as evaluate_main
 from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import epsilon_at
 from hybridq.maps.scenario import load_scenario
-from hybridq.planning import optimal_steps
+from hybridq.planning.baselines import optimal_steps
 from hybridq.records.run_files import load_checkpoint, read_curves, read_episodes
 from hybridq.records.run_folder import CheckpointError
 from hybridq.train import train

@@ -10,10 +10,12 @@ import pytest
 
 from hybridq import evaluate as evaluate_cli
 from hybridq.config.schema import ConfigError, compose_config, validate
-from hybridq.planning import astar, bfs_distances
+from hybridq.planning.astar import astar
+from hybridq.planning.baselines import bfs_distances
 from hybridq.train import train
+from hybridq.world.choices import STYLES
 from hybridq.world.env_configs import load_env, scenario_from_env_config
-from hybridq.world.generator import STYLES, generate_scenarios
+from hybridq.world.generator import generate_scenarios
 
 FAST = ["progress_bar=false", "plots=false", "eval_every=0"]
 

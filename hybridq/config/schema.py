@@ -42,30 +42,29 @@ from hybridq.learning.choices import (
     Feature,
     RewardScheme,
 )
-from hybridq.maps.scenario import (
+from hybridq.maps.choices import (
     ACTION_NAMES_ABSOLUTE,
     MOVER_AXES,
     MOVER_DIRECTIONS,
     MoverAxis,
     RegionAction,
 )
-from hybridq.planning.direction_field import RULES, FreeSpaceRule
+from hybridq.planning.choices import RULES, FreeSpaceRule
 from hybridq.world.choices import (
     ACTION_SETS,
     BACKENDS,
     DEFAULT_BACKEND,
     MOVER_PHASES,
+    STYLES,
     ActionSet,
     Backend,
     MoverPhase,
 )
-from hybridq.world.generator import STYLES
 
-# Enumerated values (SPEC 2-7) are each defined once, by the module that owns the choice
-# (world/choices.py, learning/choices.py, maps/scenario.py, planning/direction_field.py,
-# world/generator.py): the schema types below are their Enums, so OmegaConf checks them at
-# compose time, and validate() checks plain mappings (e.g. a checkpoint's saved config) against
-# the same tuples.
+# Enumerated values (SPEC 2-7) are each defined once, by the layer that owns the choice, in its
+# numpy-free choices.py (maps/, planning/, world/, learning/): the schema types below are their
+# Enums, so OmegaConf checks them at compose time, and validate() checks plain mappings (e.g. a
+# checkpoint's saved config) against the same tuples.
 
 # Seeds: torch.manual_seed takes [-2**63, 2**64 - 1]; evaluation seeds its own stream with
 # seed + EVAL_SEED_OFFSET, so a training seed must leave room for that.

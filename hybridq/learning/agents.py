@@ -18,7 +18,8 @@ import torch
 from hybridq.learning.choices import AGENTS, BLIND_MOVES, DANGER_SOURCES
 from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import QTable
-from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS
+from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
+from hybridq.maps.scenario import HEADING_DELTAS
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.world.batched import World
 from hybridq.world.frame import PAD, SENSOR_CODES, action_tables

@@ -28,7 +28,7 @@ import torch
 from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.learning.rewards import Rewards
 from hybridq.maps.scenario import Scenario, advance_mover
-from hybridq.planning import optimal_steps, optimal_steps_batch
+from hybridq.planning.baselines import optimal_steps, optimal_steps_batch
 from hybridq.world.batched import World
 from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 from hybridq.world.state import StepResult

@@ -38,8 +38,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hybridq.maps.scenario import ACTION_NAMES_ABSOLUTE, HEADING_DELTAS, Scenario, advance_mover
-from hybridq.planning import direction_field
+from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
+from hybridq.maps.scenario import HEADING_DELTAS, Scenario, advance_mover
+from hybridq.planning.direction_field import direction_field
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 

@@ -12,10 +12,11 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
+
+from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE, MOVER_AXES
 
 _log = logging.getLogger("hybridq.maps.scenario")
 
@@ -34,9 +35,6 @@ SENSOR_DIRECTIONS: tuple[tuple[tuple[int, int], ...], ...] = tuple(
     )
     for h, f in enumerate(HEADING_DELTAS)
 )
-MOVER_AXES = ("h", "v")  # h: a mover changes column | v: changes row
-MOVER_DIRECTIONS = (1, -1)  # a mover's initial step along its axis
-MoverAxis = StrEnum("MoverAxis", {a: a for a in MOVER_AXES})  # typed config key
 HEADING_NAMES = ("east", "north", "west", "south")
 
 PLAIN_FREE = ".SG"
@@ -430,10 +428,6 @@ def _build_mover(spec: dict, blocked: np.ndarray, source: str, k: int) -> Mover:
     if lo == hi:
         raise MapError(f"{where}: at {(r, c)} it can never move (no free cell along axis {axis})")
     return Mover(axis=axis, fixed=fixed, lo=lo, hi=hi, start=along, direction=direction)
-
-
-ACTION_NAMES_ABSOLUTE = ("up", "down", "left", "right", "turn_left", "turn_right")
-RegionAction = StrEnum("RegionAction", {a: a for a in ACTION_NAMES_ABSOLUTE})  # typed config key
 
 
 def _build_region(spec: dict, shape: tuple[int, int], source: str, k: int) -> Region:

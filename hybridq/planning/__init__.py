@@ -1,27 +1,8 @@
 """Planning: A* paths, optimal-step baselines and direction fields (SPEC 7, 8).
 
-Everything here works on numpy arrays in scenario coordinates; `stack_fields` hands the world
-`[num_scenarios, H, W]` torch tensors.
+`astar.py` (A*, `GoalUnreachable`), `baselines.py` (BFS distances, optimal steps among movers),
+`direction_field.py` (the per-cell guidance tables, `stack_fields`), `lane_safe.py` (the lane
+safety tables) and `choices.py` (the configurable rule). Everything works on numpy arrays in
+scenario coordinates; `stack_fields` hands the world `[num_scenarios, H, W]` torch tensors.
+This file imports nothing, so the config schema reads `choices.py` without numpy.
 """
-
-from hybridq.planning.astar import GoalUnreachable, astar, path_cost
-from hybridq.planning.baselines import bfs_distances, optimal_steps, optimal_steps_batch
-from hybridq.planning.direction_field import (
-    DirectionField,
-    direction_field,
-    field_from_path,
-    stack_fields,
-)
-
-__all__ = [
-    "DirectionField",
-    "GoalUnreachable",
-    "astar",
-    "bfs_distances",
-    "direction_field",
-    "field_from_path",
-    "optimal_steps",
-    "optimal_steps_batch",
-    "path_cost",
-    "stack_fields",
-]

@@ -12,7 +12,6 @@ All arrays are numpy `[H, W]` in scenario coordinates; `stack_fields` pads and s
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,12 +19,10 @@ import numpy as np
 from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario
 from hybridq.planning.astar import astar
 from hybridq.planning.baselines import bfs_distances
+from hybridq.planning.choices import RULES
 
 if TYPE_CHECKING:
     import torch
-
-RULES = ("nearest_node", "rejoin")
-FreeSpaceRule = StrEnum("FreeSpaceRule", {r: r for r in RULES})  # typed config key
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,7 +41,8 @@ import numpy as np
 import torch
 
 from hybridq.maps.scenario import Scenario
-from hybridq.planning import bfs_distances, direction_field
+from hybridq.planning.baselines import bfs_distances
+from hybridq.planning.direction_field import direction_field
 from hybridq.world.choices import ACTION_SETS, BACKENDS, DEFAULT_BACKEND, MOVER_PHASES
 from hybridq.world.frame import (
     PAD,

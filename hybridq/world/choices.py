@@ -14,6 +14,7 @@ from enum import StrEnum
 BACKENDS = ("fused", "torch")
 DEFAULT_BACKEND = "fused"
 MOVER_PHASES = ("random", "fixed")  # movers start at random or at their configured phase
+STYLES = ("rooms", "aisles", "scatter", "open", "maze")  # env=generated: the worlds' styles
 ACTION_SETS: dict[str, tuple[str, ...]] = {
     "relative5": ("forward", "backward", "turn_left", "turn_right", "wait"),
     "absolute6": ("up", "down", "left", "right", "turn_left", "turn_right"),

@@ -30,7 +30,8 @@ from hybridq.maps.scenario import (
     resolve_map_path,
     resolve_scen_path,
 )
-from hybridq.world.generator import STYLES, generate_scenarios
+from hybridq.world.choices import STYLES
+from hybridq.world.generator import generate_scenarios
 
 ENV_CONF_DIR = CONF_DIR / "env"
 MISSING_VALUE = "???"

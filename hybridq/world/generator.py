@@ -13,6 +13,7 @@ import numpy as np
 
 from hybridq.maps.scenario import Cell
 from hybridq.planning.astar import astar
+from hybridq.world.choices import STYLES
 
 
 def _free_run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> tuple[int, int]:
@@ -103,8 +104,6 @@ def movers_across_route(
 
 # ---------------------------------------------------------------------------------------------
 # Generated worlds (env=generated): maps of several styles with movers across their routes
-
-STYLES: tuple[str, ...] = ("rooms", "aisles", "scatter", "open", "maze")
 
 
 def _rooms(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
