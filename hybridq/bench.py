@@ -20,8 +20,9 @@ Measures, in one process:
 - 2 threads against 1 with another process holding a core (a busy-loop child process);
 - start-up: the process wall time of `python -m hybridq.train --help`, of a default static35
   hybrid run (with and without plots) and of `import torch` alone (the floor);
-- greedy evaluation (`eval_episodes`, the default agent): seconds with and without the cut of
-  looping episodes, on a table whose policy loops (dynamic35, q, waiting).
+- greedy evaluation (`eval_episodes`): seconds with and without the cut of looping episodes,
+  compiled (backend fused) and on tensors (backend torch), on a table whose policy loops
+  (dynamic35, q, waiting).
 
 Rates are wall-clock: each is the best of a few short timing windows, which keeps bursts of
 load from other processes out of the number; the load average is printed next to the machine.
@@ -383,20 +384,25 @@ def startup_times(repeats: int = 2) -> dict:
 
 
 def eval_times() -> dict:
-    """Greedy evaluation (`eval_episodes`) with and without the loop cut, on dynamic35 with
-    agent q and a table that waits (the policy never reaches the goal)."""
+    """Greedy evaluation (`eval_episodes`) with and without the loop cut, compiled
+    (`backend=fused`) and tick by tick on tensors (`backend=torch`), on dynamic35 with agent q
+    and a table that waits (the policy never reaches the goal). Each after a first evaluation
+    that builds the parts (kept between evaluations, as training's periodic ones)."""
     from hybridq.evaluate import evaluate
 
-    cfg = compose_config(["env=dynamic35", "agent=q"])
-    table = build(cfg).table
-    table.values[:, 4] = 1.0  # relative5 action 4: wait
-    out = {"env": "dynamic35", "agent": "q", "episodes": int(cfg.eval_episodes)}
-    for cut in (True, False):
-        t0 = time.perf_counter()
-        ev = evaluate(cfg, table, cut_loops=cut)
-        out["seconds_cut" if cut else "seconds_uncut"] = time.perf_counter() - t0
-        if cut:
-            out["cut_episodes"] = ev["cut_episodes"]
+    out: dict = {"env": "dynamic35", "agent": "q"}
+    for backend in ("fused", "torch"):
+        cfg = compose_config(["env=dynamic35", "agent=q", f"backend={backend}"])
+        table = build(cfg).table
+        table.values[:, 4] = 1.0  # relative5 action 4: wait
+        out["episodes"] = int(cfg.eval_episodes)
+        evaluate(cfg, table)  # builds the evaluation's parts (and loads the kernels)
+        for cut in (True, False):
+            t0 = time.perf_counter()
+            ev = evaluate(cfg, table, cut_loops=cut)
+            out[f"{backend}_seconds_{'cut' if cut else 'uncut'}"] = time.perf_counter() - t0
+            if cut:
+                out["cut_episodes"] = ev["cut_episodes"]
     return out
 
 
@@ -614,10 +620,16 @@ def format_report(doc: dict) -> str:
         lines += [
             "",
             f"greedy evaluation, {ev['env']} {ev['agent']} waiting ({ev['episodes']} episodes that "
-            f"time out): {ev['seconds_cut']:.2f} s with the loop cut ({ev['cut_episodes']} cut), "
-            f"{ev['seconds_uncut']:.2f} s run to max_steps "
-            f"({ev['seconds_uncut'] / ev['seconds_cut']:.1f}x)",
+            f"time out; {ev['cut_episodes']} cut):",
         ]
+        for backend, how in (("fused", "compiled"), ("torch", "tensor ops")):
+            cut, uncut = ev[f"{backend}_seconds_cut"], ev[f"{backend}_seconds_uncut"]
+            lines.append(
+                f"  backend={backend} ({how}): {cut:.3f} s with the loop cut, {uncut:.3f} s run "
+                f"to max_steps ({uncut / cut:.1f}x)"
+            )
+        fused, torch_cut = ev["fused_seconds_cut"], ev["torch_seconds_cut"]
+        lines.append(f"  compiled vs tensor ops, with the cut: {torch_cut / fused:.1f}x faster")
     lines += _summary_lines(doc)
     mem = doc["memory"]
     lines += ["", "memory:"]

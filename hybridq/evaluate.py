@@ -45,28 +45,33 @@ TRAINING_FIELDS = ("train_seconds", "env_steps", "episodes")
 
 
 _PARTS: dict[tuple, Components] = {}  # the last evaluations' built parts (see _eval_parts)
+_OPTIMAL: dict[tuple, dict] = {}  # per kept parts (same keys): run_greedy's optimal_memo
 
 
-def _eval_parts(cfg: DictConfig, n: int, seed: int, table: QTable) -> Components:
+def _eval_parts(cfg: DictConfig, n: int, seed: int, table: QTable) -> tuple[Components, dict]:
     """`build(cfg, num_envs=n, seed=seed, table=table)`, reused for the same config, size,
     seed and table (training's periodic evaluations): the world's generator is seeded again,
     so the evaluation is the one a fresh build gives. Planning and baking cost 0.1-0.5 s a
-    build; the last two are kept."""
+    build; the last two are kept, each with its `run_greedy` optimal-steps memo."""
     key = (json.dumps(plain_config(cfg), sort_keys=True, default=str), n, seed, id(table))
     parts = _PARTS.get(key)
     if parts is None or parts.table is not table:
         parts = build(cfg, num_envs=n, seed=seed, table=table)
         while len(_PARTS) >= 2:
-            _PARTS.pop(next(iter(_PARTS)))
+            oldest = next(iter(_PARTS))
+            del _PARTS[oldest]
+            _OPTIMAL.pop(oldest, None)
         _PARTS[key] = parts
+        _OPTIMAL[key] = {}
     else:
         parts.world.generator.manual_seed(int(seed))
-    return parts
+    return parts, _OPTIMAL[key]
 
 
 def forget_eval_parts() -> None:
     """Drop the kept parts (and the tables they hold)."""
     _PARTS.clear()
+    _OPTIMAL.clear()
 
 
 def evaluate(
@@ -87,10 +92,10 @@ def evaluate(
     """
     n = int(episodes or cfg.eval_episodes)
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
-    parts = _eval_parts(cfg, n, seed, table)
+    parts, optimal_memo = _eval_parts(cfg, n, seed, table)
     metrics = run_greedy(
         parts.world, parts.agent, parts.rewards, parts.scenarios,
-        seed=seed, record_env=record_env, cut_loops=cut_loops,
+        seed=seed, record_env=record_env, cut_loops=cut_loops, optimal_memo=optimal_memo,
     )  # fmt: skip
     return {"eval_episodes": n, "eval_seed": seed, **metrics}
 

@@ -76,3 +76,25 @@ def test_evaluate_is_the_library_run_on_the_parts_a_config_builds() -> None:
     assert evaluate(cfg, table, seed=7, record_env=3) == {
         "eval_episodes": 30, "eval_seed": 7, **direct
     }  # fmt: skip
+
+
+def test_evaluating_again_reuses_the_parts_and_their_optimal_steps(monkeypatch) -> None:
+    """Training's periodic evaluations: the second one reuses the built parts and the optimal
+    steps searched for the same starts, and gives what a fresh build gives."""
+    from hybridq import evaluate as evaluate_module
+    from hybridq.learning import greedy
+
+    searches = []
+    search = greedy._optimal_steps
+    monkeypatch.setattr(greedy, "_optimal_steps", lambda *a: searches.append(1) or search(*a))
+    cfg, table = _biased_table(["env=dynamic35", "agent=hybrid", "eval_episodes=12"], 0, 0.3)
+    evaluate_module.forget_eval_parts()
+    first = evaluate(cfg, table, record_env=0)
+    table.values[:, 0] -= 0.6  # training went on: another policy, the same starts
+    again = evaluate(cfg, table, record_env=0)
+    assert len(searches) == 1
+    evaluate_module.forget_eval_parts()
+    fresh = evaluate(cfg, table, record_env=0)
+    assert len(searches) == 2
+    assert again == fresh and again != first
+    assert max(again["optimal_steps_per_episode"]) > 0

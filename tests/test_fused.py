@@ -185,19 +185,6 @@ def test_fused_tick_is_bit_identical_to_torch(case):
         assert seen["writes"] > 0  # the table really changes under both
 
 
-@pytest.fixture
-def two_threads(monkeypatch):
-    """num_threads=2, and the parallel kernels for any batch size (not only B >= 1024)."""
-    from hybridq.world import kernels
-
-    monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)
-    monkeypatch.setattr(kernels, "MEASURED_CHOICE", False)  # the parallel kernel on every tick
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.mark.parametrize("case", ["dynamic35-hybrid", "corridor20-regions"])
 def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
     from hybridq.world import kernels
@@ -207,17 +194,19 @@ def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
     run_both(loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused"), ticks)
 
 
+# A Moving AI map with four start/goal pairs and a mover (per-env frame offsets)
+ROOM32_FOUR_STARTS = [
+    "env=movingai",
+    f"env.map={MOVINGAI / 'room-32-32-4.map'}",
+    f"env.scen={MOVINGAI / 'room-32-32-4-even-1.scen'}",
+    "env.scen_lines=[0,3,7,11]",
+    "env.movers=[{cell: [5, 2], axis: h, direction: 1, patrol: [1, 7]}]",
+]
+
+
 def test_fused_tick_with_several_scenarios():
     """Moving AI map, four start/goal pairs trained together: per-env frame offsets."""
-    overrides = [
-        "env=movingai",
-        f"env.map={MOVINGAI / 'room-32-32-4.map'}",
-        f"env.scen={MOVINGAI / 'room-32-32-4-even-1.scen'}",
-        "env.scen_lines=[0,3,7,11]",
-        "env.movers=[{cell: [5, 2], axis: h, direction: 1, patrol: [1, 7]}]",
-        "agent=hybrid",
-        "agent.danger_source=any",
-    ]
+    overrides = [*ROOM32_FOUR_STARTS, "agent=hybrid", "agent.danger_source=any"]
     seen = run_both(loop_of(overrides, 40, "torch"), loop_of(overrides, 40, "fused"), 500)
     assert seen["episodes"] > 0 and seen["writes"] > 0
 

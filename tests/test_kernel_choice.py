@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(kernels.numba is None, reason="needs numba")
 def two_threads(monkeypatch):
     monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)
     monkeypatch.setattr(kernels.numba.config, "NUMBA_NUM_THREADS", 2)
-    monkeypatch.setattr(kernels, "_set_numba_threads", lambda n: None)
+    monkeypatch.setattr(kernels, "set_numba_threads", lambda n: None)
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     yield

@@ -92,6 +92,58 @@ def _shield(w, g, A, b, a, c, h, along):
     return a
 
 
+@jit_inline
+def act_env(w, g, q, A, b, s, code, c, h, along, explore, explore_action):
+    """agents.py `act` for env b in state s (sensor code `code`) at cell c, heading h: the
+    baked guidance where it holds, else the table's first maximum (`explore_action` where
+    `explore`, epsilon-greedy's random pick); then the shield. Returns (action, guided)."""
+    guided = False
+    a = -1
+    if g.guide_key.shape[0] > 0:
+        a = g.guide_lut[g.guide_key[(w.frame_offset[b] + c) * 4 + h] + g.guide_mul * code]
+        guided = a >= 0
+    if not guided:
+        if explore:
+            a = explore_action
+        else:  # argmax: the first maximum
+            row = s * A
+            a, best = 0, q[row]
+            for k in range(1, A):
+                if q[row + k] > best:
+                    a, best = k, q[row + k]
+    if g.blind_move.shape[0] > 0:  # agents.py `check`: the shield on blind lane entries
+        a = _shield(w, g, A, b, a, c, h, along)
+    return a, guided
+
+
+@jit_inline
+def reward_env(w, g, rw, b, guided, collided, out, c, new_c):
+    """rewards.py `Rewards` for env b's move from frame cell c to new_c (float32)."""
+    col = STEP_COL
+    if collided or out == COLLISION:
+        col = COLLISION_COL
+    if out == SUCCESS:
+        col = GOAL_COL
+    if guided and g.reward_guided and rw.guided_column:
+        col = GUIDED_COL
+    rew = rw.table[w.scenario[b] * rw.columns + col]
+    if rw.potential.shape[0] > 0 and not (collided or out == COLLISION):
+        # + d(s) - gamma * d(s'), float32, in that order
+        off = w.frame_offset[b]
+        rew = rew + (rw.potential[off + c] - rw.gamma * rw.potential[off + new_c])
+    return rew
+
+
+@jit_inline
+def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
+    """The state code env b reaches (encoding.py): pose, sensor code `scode`, previous code."""
+    s2 = g.state_table[(w.frame_offset[b] + new_c) * 4 + new_h]
+    s2 += g.sensor_mul * scode + g.prev_mul * code
+    if g.ahead_mul != 0:
+        s2 += g.ahead_mul * mover_ahead(w, b, new_c, new_h, along, direction)
+    return s2
+
+
 def _train_tick(
     w, g, rw, q, acc, num_actions, alpha, gamma, epsilon, u, r,
     cell, heading, sensors, prev, steps, along, direction,
@@ -103,29 +155,14 @@ def _train_tick(
     written Q-value or -1). Finished envs are left for `reset_finished`."""
     B = cell.shape[0]
     A = num_actions
-    guided_agent = g.guide_key.shape[0] > 0
     # Envs are independent until the update (which reads nothing they write): prange.
     for b in prange(B):
         # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
         s = states[b]
         code = pack_code(sensors, b)
-        key = (w.frame_offset[b] + cell[b]) * 4 + heading[b]
-        guided = False
-        a = -1
-        if guided_agent:
-            a = g.guide_lut[g.guide_key[key] + g.guide_mul * code]
-            guided = a >= 0
-        if not guided:
-            if u[b] < epsilon:
-                a = r[b]
-            else:  # argmax: the first maximum
-                row = s * A
-                a, best = 0, q[row]
-                for k in range(1, A):
-                    if q[row + k] > best:
-                        a, best = k, q[row + k]
-        if g.blind_move.shape[0] > 0:  # agents.py `check`: the shield on blind lane entries
-            a = _shield(w, g, A, b, a, cell[b], heading[b], along)
+        a, guided = act_env(
+            w, g, q, A, b, s, code, cell[b], heading[b], along, u[b] < epsilon, r[b]
+        )
         learn = g.learn_guided or not guided
 
         # -- step (world/fused_step.py, SPEC 2)
@@ -139,22 +176,8 @@ def _train_tick(
         out = w.status_lut[OUTCOME, status]
 
         # -- reward (rewards.py) and Q target (qtable.py), against the pre-update table
-        col = STEP_COL
-        if collided or out == COLLISION:
-            col = COLLISION_COL
-        if out == SUCCESS:
-            col = GOAL_COL
-        if guided and g.reward_guided and rw.guided_column:
-            col = GUIDED_COL
-        rew = rw.table[w.scenario[b] * rw.columns + col]
-        if rw.potential.shape[0] > 0 and not (collided or out == COLLISION):
-            # rewards.Rewards: + d(s) - gamma * d(s'), float32, in that order
-            off = w.frame_offset[b]
-            rew = rew + (rw.potential[off + cell[b]] - rw.gamma * rw.potential[off + new_c])
-        s2 = g.state_table[(w.frame_offset[b] + new_c) * 4 + new_h]
-        s2 += g.sensor_mul * scode + g.prev_mul * code
-        if g.ahead_mul != 0:
-            s2 += g.ahead_mul * mover_ahead(w, b, new_c, new_h, along, direction)
+        rew = reward_env(w, g, rw, b, guided, collided, out, cell[b], new_c)
+        s2 = next_state(w, g, b, new_c, new_h, scode, code, along, direction)
         boot = q[s2 * A]
         for k in range(1, A):
             boot = max(boot, q[s2 * A + k])
@@ -369,4 +392,4 @@ class FusedTick:
         return self._acc
 
 
-__all__ = ["FusedTick", "FusedUnavailable"]
+__all__ = ["FusedTick", "FusedUnavailable", "act_env", "next_state", "reward_env"]

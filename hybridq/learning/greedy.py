@@ -25,11 +25,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hybridq.learning import fused_greedy as fg
 from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.learning.rewards import Rewards
 from hybridq.maps.scenario import Scenario, advance_mover
 from hybridq.planning.baselines import optimal_steps, optimal_steps_batch
 from hybridq.world.batched import World
+from hybridq.world.kernels import FusedUnavailable
 from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 from hybridq.world.state import StepResult
 
@@ -58,12 +60,17 @@ class LoopCut:
 
     def __init__(self, world: World, n: int) -> None:
         self.world = world
-        self.ring = max(64, min(CUT_RING, (1 << 24) // max(n, 1)))
+        self.ring = self.ring_size(n)
         self.rewards = np.zeros((n, self.ring), dtype=np.float32)
         self.saved = self._key()
         self.power = torch.ones(n, dtype=torch.int64)
         self.lam = torch.zeros(n, dtype=torch.int64)
         self.loops: dict[int, tuple[int, int, np.ndarray]] = {}  # env -> (tick, length, rewards)
+
+    @staticmethod
+    def ring_size(n: int) -> int:
+        """Ticks of rewards kept per env (the longest loop cut) for `n` envs: up to 16M."""
+        return max(64, min(CUT_RING, (1 << 24) // max(n, 1)))
 
     def _key(self) -> torch.Tensor:
         st = self.world.state
@@ -154,9 +161,17 @@ class RouteRecorder:
 
     def end(self, res: StepResult) -> None:
         """After the step that ended the episode: its last pose, before the auto-reset."""
+        b, obs = self.env, res.next_obs
+        self._end(
+            obs.cell[b : b + 1], int(obs.heading[b]), tuple(int(v) for v in obs.sensors[b]),
+            tuple(int(v) for v in obs.prev_sensors[b]), int(res.episode_steps[b]),
+            int(res.outcome[b]),
+        )  # fmt: skip
+
+    def _end(self, cell: torch.Tensor, heading: int, sensors: tuple, prev_sensors: tuple,
+             steps: int, outcome: int) -> None:  # fmt: skip
         world, b, last = self.world, self.env, self.route[-1]
-        obs = res.next_obs
-        r, c = world.row_col(obs.cell[b : b + 1])
+        r, c = world.row_col(cell)
         scen = self.scenarios[int(world.scenario_of_env[b])]
         # The world has already reset the movers: the pose's movers are the last tick's, one
         # tick on by the mover rule (SPEC 2)
@@ -167,18 +182,67 @@ class RouteRecorder:
             dirs.append(d)
         entry = {
             "cell": (int(r), int(c)),
-            "heading": int(obs.heading[b]),
-            "sensors": tuple(int(v) for v in obs.sensors[b]),
-            "prev_sensors": tuple(int(v) for v in obs.prev_sensors[b]),
-            "steps": int(res.episode_steps[b]),
+            "heading": heading,
+            "sensors": sensors,
+            "prev_sensors": prev_sensors,
+            "steps": steps,
             "movers": movers,
             "mover_dir": dirs,
-            "end": int(res.outcome[b]),
+            "end": outcome,
         }
         if entry["end"] == COLLISION:  # the robot stayed where it was
             hr, hc = world.row_col(self._target)
             entry["collision_at"] = (int(hr), int(hc))
         self.route.append(entry)
+
+    @classmethod
+    def from_trace(
+        cls, world: World, scenarios: list[Scenario], agent_name: str, env: int,
+        played: fg.GreedyEpisodes,
+    ) -> list[dict]:  # fmt: skip
+        """The route of env `env` from the compiled evaluation's trace of it: the entries
+        `tick`, `end` and `loop_to` make when the episode is played tick by tick."""
+        rec = cls(world, scenarios, agent_name, env)
+        rows = played.trace[: played.traced_ticks(env)]
+        n, M = len(rows), world.num_movers
+        m = len(scenarios[int(world.scenario_of_env[env])].movers)
+        cells = torch.from_numpy(rows[:, fg.T_CELL].copy())
+        r, c = world.row_col(cells)
+        along = torch.from_numpy(rows[:, fg.T_MOVERS : fg.T_MOVERS + m].copy())
+        mr, mc = world.row_col(world.mover_base[env, :m] + along * world.mover_stride[env, :m])
+        on_path = world.on_path[world.frame_offset[env] + cells].tolist()
+        ints = rows.tolist()
+        mr, mc, r, c = mr.tolist(), mc.tolist(), r.tolist(), c.tolist()
+        for k in range(n):
+            row = ints[k]
+            guided = bool(row[fg.T_GUIDED])
+            rec.route.append({  # World.snapshot's entries, then the policy's choice
+                "cell": (r[k], c[k]),
+                "heading": row[fg.T_HEADING],
+                "sensors": tuple(row[fg.T_SENSORS : fg.T_SENSORS + 3]),
+                "prev_sensors": tuple(row[fg.T_PREV : fg.T_PREV + 3]),
+                "steps": row[fg.T_STEPS],
+                "movers": list(zip(mr[k], mc[k], strict=True)),
+                "mover_dir": row[fg.T_MOVERS + M : fg.T_MOVERS + M + m],
+                "action": row[fg.T_ACTION],
+                "guided": guided,
+                "on_path": bool(on_path[k]),
+                "branch": branch_of(agent_name, guided, bool(on_path[k])),
+            })  # fmt: skip
+        last = ints[n - 1]
+        ha = last[fg.T_HEADING] * world.num_actions + last[fg.T_ACTION]
+        rec._target = cells[n - 1 : n] + world.move_offset[ha]
+        t, lam = (int(v) for v in played.loop[env])
+        if t >= 0:
+            rec.loop_to(t, lam, int(world.env_max_steps[env]))
+        else:
+            e = played.end.tolist()
+            sensors, prev = e[fg.E_SENSORS : fg.E_SENSORS + 3], e[fg.E_PREV : fg.E_PREV + 3]
+            rec._end(
+                torch.tensor([e[fg.E_CELL]]), e[fg.E_HEADING], tuple(sensors), tuple(prev),
+                e[fg.E_STEPS], e[fg.E_OUTCOME],
+            )  # fmt: skip
+        return rec.route
 
     def loop_to(self, t: int, lam: int, max_steps: int) -> None:
         """The route of an episode cut after tick `t` in a loop of `lam` ticks, as running it
@@ -202,19 +266,78 @@ def run_greedy(
     seed: int,
     record_env: int | None = None,
     cut_loops: bool = True,
+    optimal_memo: dict | None = None,
 ) -> dict:
     """Run one greedy episode in each of the world's envs from a fresh `world.reset()`; returns
     the metrics (rates, steps, returns, optimal steps per episode, cut episodes; per scenario
     with more than one).
 
     `seed` seeds the policy's generator. `record_env`: the result also holds that env's `route`
-    (the module docstring). `cut_loops`: stop the episodes that loop (same results).
+    (the module docstring). `cut_loops`: stop the episodes that loop (same results). With the
+    world's `backend` fused, the episodes run compiled (`learning/fused_greedy.py`; the same
+    numbers), else tick by tick on tensors. `optimal_memo`: a dict kept across evaluations of
+    this world, holding the optimal steps per start (mover phases) it has searched.
     """
-    n = world.num_envs
     obs = world.reset()
     along0, dir0 = world.state.mover_along.clone(), world.state.mover_dir.clone()
-    generator = torch.Generator().manual_seed(seed)
+    cut = cut_loops and loop_cut_applies(agent)
+    played = None
+    if world.backend == "fused":
+        played = _fused_episodes(world, agent, rewards, scenarios, obs, cut, record_env)
+    if played is None:
+        played = _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut, record_env)
+    steps, outcome, returns, hit, cut_envs, route = played
+    if optimal_memo is None:
+        optimal = _optimal_steps(world, scenarios, along0, dir0)
+    else:  # the same starts again (a periodic evaluation): the same search, done once
+        start = (along0.numpy().tobytes(), dir0.numpy().tobytes())
+        if start not in optimal_memo:
+            optimal_memo.clear()
+            optimal_memo[start] = _optimal_steps(world, scenarios, along0, dir0)
+        optimal = optimal_memo[start]
+    success = (outcome == SUCCESS).numpy()
+    collided = ((outcome == COLLISION) | hit).numpy()
+    st = steps.numpy()
+    # steps, optimal steps and their ratio over the same episodes: the successful ones
+    ok = success & (optimal > 0)
+    result = {
+        "success_rate": float(success.mean()),
+        # episodes with a collision: the ones it ended, or (collision_ends_episode false) any hit
+        "collision_rate": float(collided.mean()),
+        "timeout_rate": float((outcome == TIMEOUT).float().mean()),
+        "mean_steps": float(st[ok].mean()) if ok.any() else None,
+        "mean_return": float(returns.mean()),
+        "optimal_steps": float(optimal[ok].mean()) if ok.any() else None,
+        "optimal_steps_all": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
+        "optimal_steps_per_episode": optimal.tolist(),
+        "steps_per_episode": st.tolist(),
+        "outcome_per_episode": [OUTCOME_NAMES[o] for o in outcome.tolist()],
+        "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
+        "cut_episodes": int(cut_envs.sum()),
+        "cut_rule": CUT_RULE if cut else "off",
+    }
+    if len(scenarios) > 1:
+        scen = world.scenario_of_env.numpy()
+        result["per_scenario"] = [
+            {
+                "scenario": s.name,
+                "episodes": int((scen == i).sum()),
+                # None for a world no evaluation episode ran on (more worlds than episodes)
+                "success_rate": float(success[scen == i].mean()) if (scen == i).any() else None,
+                "collision_rate": float(collided[scen == i].mean()) if (scen == i).any() else None,
+            }
+            for i, s in enumerate(scenarios)
+        ]
+    if route is not None:
+        result["route"] = route
+    return result
 
+
+def _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut_loops, record_env):
+    """The greedy episodes tick by tick on tensors: (steps, outcome, returns, hit, cut envs,
+    route or None)."""
+    n = world.num_envs
+    generator = torch.Generator().manual_seed(seed)
     finished = torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n, dtype=torch.int64)
     outcome = torch.zeros(n, dtype=torch.int64)
@@ -223,7 +346,7 @@ def run_greedy(
     recorder = None
     if record_env is not None:
         recorder = RouteRecorder(world, scenarios, agent.name, record_env)
-    cut = LoopCut(world, n) if cut_loops and loop_cut_applies(agent) else None
+    cut = LoopCut(world, n) if cut_loops else None
     cut_envs = torch.zeros(n, dtype=torch.bool)
     t = 0
     while not bool(finished.all()):
@@ -258,44 +381,28 @@ def run_greedy(
         t += 1
     if cut is not None:
         cut.fill_returns(returns, world.env_max_steps)
+    route = recorder.route if recorder is not None else None
+    return steps, outcome, returns, hit, cut_envs, route
 
-    optimal = _optimal_steps(world, scenarios, along0, dir0)
-    success = (outcome == SUCCESS).numpy()
-    collided = ((outcome == COLLISION) | hit).numpy()
-    st = steps.numpy()
-    # steps, optimal steps and their ratio over the same episodes: the successful ones
-    ok = success & (optimal > 0)
-    result = {
-        "success_rate": float(success.mean()),
-        # episodes with a collision: the ones it ended, or (collision_ends_episode false) any hit
-        "collision_rate": float(collided.mean()),
-        "timeout_rate": float((outcome == TIMEOUT).float().mean()),
-        "mean_steps": float(st[ok].mean()) if ok.any() else None,
-        "mean_return": float(returns.mean()),
-        "optimal_steps": float(optimal[ok].mean()) if ok.any() else None,
-        "optimal_steps_all": float(optimal[optimal > 0].mean()) if (optimal > 0).any() else None,
-        "optimal_steps_per_episode": optimal.tolist(),
-        "steps_per_episode": st.tolist(),
-        "outcome_per_episode": [OUTCOME_NAMES[o] for o in outcome.tolist()],
-        "optimality_ratio": float((st[ok] / optimal[ok]).mean()) if ok.any() else None,
-        "cut_episodes": int(cut_envs.sum()),
-        "cut_rule": CUT_RULE if cut is not None else "off",
-    }
-    if len(scenarios) > 1:
-        scen = world.scenario_of_env.numpy()
-        result["per_scenario"] = [
-            {
-                "scenario": s.name,
-                "episodes": int((scen == i).sum()),
-                # None for a world no evaluation episode ran on (more worlds than episodes)
-                "success_rate": float(success[scen == i].mean()) if (scen == i).any() else None,
-                "collision_rate": float(collided[scen == i].mean()) if (scen == i).any() else None,
-            }
-            for i, s in enumerate(scenarios)
-        ]
-    if recorder is not None:
-        result["route"] = recorder.route
-    return result
+
+def _fused_episodes(world, agent, rewards, scenarios, obs, cut_loops, record_env):
+    """The greedy episodes compiled (`fused_greedy.greedy_episodes`), as `_torch_episodes`
+    returns them; None where the compiled tick does not know the agent."""
+    try:
+        played = fg.greedy_episodes(
+            world, agent, rewards, agent.encode(obs), cut=cut_loops,
+            ring=LoopCut.ring_size(world.num_envs), record_env=record_env,
+        )  # fmt: skip
+    except FusedUnavailable:
+        return None
+    route = None
+    if record_env is not None:
+        route = RouteRecorder.from_trace(world, scenarios, agent.name, record_env, played)
+    t = torch.from_numpy
+    return (
+        t(played.steps), t(played.outcome), t(played.returns), t(played.hit),
+        t(played.loop[:, 0] >= 0), route,
+    )  # fmt: skip
 
 
 def _optimal_steps(

@@ -77,7 +77,7 @@ def max_threads(num_envs: int) -> int:
 _numba_threads: dict[int, int] = {}  # calling thread -> the numba thread count set for it
 
 
-def _set_numba_threads(n: int) -> None:
+def set_numba_threads(n: int) -> None:
     """`numba.set_num_threads(n)` (per calling thread), skipped when already set (~1 us)."""
     me = threading.get_ident()
     if _numba_threads.get(me) != n:
@@ -156,7 +156,7 @@ class KernelChoice:
         threads = max_threads(num_envs)
         if not MEASURED_CHOICE:
             if threads > 1:
-                _set_numba_threads(threads)
+                set_numba_threads(threads)
             return threads > 1
         if threads != self._threads:
             self._set_variants(threads)
@@ -172,7 +172,7 @@ class KernelChoice:
         self.current = self.best if self.probe is None else self.probe
         parallel, n = self.current
         if parallel:
-            _set_numba_threads(n)
+            set_numba_threads(n)
         return parallel
 
     def record(self, seconds: float) -> None:
@@ -246,6 +246,7 @@ __all__ = [
     "jit",
     "max_threads",
     "numba",
+    "set_numba_threads",
     "prange",
     "serial_and_parallel",
 ]
