@@ -217,6 +217,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     import torch
 
     from hybridq.evaluate import evaluate, forget_eval_parts
+    from hybridq.learning.fused_greedy import load_kernel
     from hybridq.learning.loop import TrainLoop
     from hybridq.learning.qlog import TableWatch
     from hybridq.learning.qtable import epsilon_at
@@ -228,6 +229,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
     check_rising_epsilon(eps_start, eps_end)
     loop = TrainLoop(cfg, parts, track_writes=True)
+    if loop.fused is not None:  # the evaluations' kernel too, before the progress bar starts
+        load_kernel(parts.world, parts.agent, parts.rewards)
     table_writes = TableWatch.fresh(loop.writes, parts.table.values)
     progress = TrainProgress(int(cfg.agent.episodes), loop.world.num_envs, table_writes)
     checkpoints = Checkpointer(run_dir, cfg, parts, loop, progress)

@@ -145,3 +145,26 @@ def test_an_agent_the_kernel_does_not_know_is_evaluated_by_torch():
     assert {k: v for k, v in mine.items() if not k.startswith("cut_")} == {
         k: v for k, v in fused.items() if not k.startswith("cut_")
     }
+
+
+def test_a_run_loads_the_kernel_its_evaluations_call(monkeypatch):
+    """`train` compiles (or loads) the evaluation kernel before training for the training
+    world; the evaluations' worlds (other sizes) must call that same compilation."""
+    from hybridq.learning import fused_greedy as fg
+
+    signatures = []
+    make_args = fg._kernel_args
+
+    def kernel_args(*args):
+        out = make_args(*args)
+        signatures.append(tuple(fg.numba.typeof(a) for a in out[0]))
+        return out
+
+    monkeypatch.setattr(fg, "_kernel_args", kernel_args)
+    cfg = compose_config(["env=dynamic35", "agent=hybrid", "num_envs=16", "eval_episodes=8"])
+    parts = build(cfg)
+    parts.world.reset()  # as TrainLoop does
+    fg.load_kernel(parts.world, parts.agent, parts.rewards)
+    evaluate(cfg, parts.table, record_env=0)
+    evaluate(cfg, parts.table, episodes=5)
+    assert len(signatures) == 3 and len(set(signatures)) == 1

@@ -210,15 +210,41 @@ def greedy_episodes(
     """One greedy episode per env of `world` from its state now (fresh from `reset`), whose
     state codes are `states`; `cut`: Brent's loop cut with a ring of `ring` rewards. Raises
     `FusedUnavailable` where the compiled tick does not know the agent."""
+    record = -1 if record_env is None else int(record_env)
+    rows = int(world.env_max_steps[record]) if record >= 0 else 1
+    out = GreedyEpisodes(world.num_envs, rows, world.num_movers)
+    args, state = _kernel_args(world, agent, rewards, states, cut, ring, record, out)
+    set_numba_threads(max_threads(world.num_envs))
+    _GREEDY(*args)  # through numba's dispatcher: the argument types change with the world
+    # written in place behind torch's back: bump the version counters (as the fused tick)
+    increment_version(state)
+    return out
+
+
+def load_kernel(world: World, agent: Agent, rewards: Rewards) -> None:
+    """Compile (or load from numba's cache) the kernel for the evaluations of a run on
+    `world`'s kind of world (reset: its state's types are the kernel's) now, before training:
+    the first run compiles it (~30 s here), and at the first periodic evaluation it stalled
+    the progress bar. Nothing where the compiled tick does not know the agent."""
+    if world.state is None:
+        raise ValueError("load_kernel needs a world after reset()")
+    try:
+        out = GreedyEpisodes(1, 1, world.num_movers)
+        states = torch.zeros(world.num_envs, dtype=torch.int64)
+        args, _ = _kernel_args(world, agent, rewards, states, True, 1, -1, out)
+    except FusedUnavailable:
+        return
+    _GREEDY.compile(tuple(numba.typeof(a) for a in args))
+
+
+def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple[tuple, tuple]:
+    """The kernel's arguments, and the world-state tensors it writes."""
     if numba is None:
         raise FusedUnavailable("backend=fused needs numba (pip install numba)")
     g = agent.kernel_tables()
     if g is None:
         raise FusedUnavailable(f"the fused tick does not know agent {type(agent).__name__}")
-    st, n = world.state, world.num_envs
-    record = -1 if record_env is None else int(record_env)
-    rows = int(world.env_max_steps[record]) if record >= 0 else 1
-    out = GreedyEpisodes(n, rows, world.num_movers)
+    st = world.state
     tensors = (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
                st.mover_dir, states.to(torch.int64).contiguous())  # fmt: skip
     if not all(t.is_contiguous() for t in tensors):
@@ -229,11 +255,7 @@ def greedy_episodes(
         bool(cut), int(ring), *(t.numpy() for t in tensors), out.steps, out.outcome,
         out.returns, out.hit, out.loop, record, out.trace, out.end,
     )  # fmt: skip
-    set_numba_threads(max_threads(n))
-    _GREEDY(*args)  # through numba's dispatcher: the argument types change with the world
-    # written in place behind torch's back: bump the version counters (as the fused tick)
-    increment_version(tensors[:7])
-    return out
+    return args, tensors[:7]
 
 
-__all__ = ["GreedyEpisodes", "greedy_episodes"]
+__all__ = ["GreedyEpisodes", "greedy_episodes", "load_kernel"]
