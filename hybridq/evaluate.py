@@ -44,8 +44,8 @@ RUN_LABELS = ("agent", "env", "seed")
 TRAINING_FIELDS = ("train_seconds", "env_steps", "episodes")
 
 
-_PARTS: dict[tuple, Components] = {}  # the last evaluations' built parts (see _eval_parts)
-_OPTIMAL: dict[tuple, dict] = {}  # per kept parts (same keys): run_greedy's optimal_memo
+# the last evaluations' built parts, each with its run_greedy optimal_memo (see _eval_parts)
+_PARTS: dict[tuple, tuple[Components, dict]] = {}
 
 
 def _eval_parts(cfg: DictConfig, n: int, seed: int, table: QTable) -> tuple[Components, dict]:
@@ -54,24 +54,20 @@ def _eval_parts(cfg: DictConfig, n: int, seed: int, table: QTable) -> tuple[Comp
     so the evaluation is the one a fresh build gives. Planning and baking cost 0.1-0.5 s a
     build; the last two are kept, each with its `run_greedy` optimal-steps memo."""
     key = (json.dumps(plain_config(cfg), sort_keys=True, default=str), n, seed, id(table))
-    parts = _PARTS.get(key)
-    if parts is None or parts.table is not table:
+    kept = _PARTS.get(key)
+    if kept is None or kept[0].table is not table:
         parts = build(cfg, num_envs=n, seed=seed, table=table)
         while len(_PARTS) >= 2:
-            oldest = next(iter(_PARTS))
-            del _PARTS[oldest]
-            _OPTIMAL.pop(oldest, None)
-        _PARTS[key] = parts
-        _OPTIMAL[key] = {}
+            _PARTS.pop(next(iter(_PARTS)))
+        kept = _PARTS[key] = (parts, {})
     else:
-        parts.world.generator.manual_seed(int(seed))
-    return parts, _OPTIMAL[key]
+        kept[0].world.generator.manual_seed(int(seed))
+    return kept
 
 
 def forget_eval_parts() -> None:
     """Drop the kept parts (and the tables they hold)."""
     _PARTS.clear()
-    _OPTIMAL.clear()
 
 
 def evaluate(

@@ -79,9 +79,8 @@ def _greedy_episodes(
     return (float32), whether any tick collided, and `out_loop` (the tick the loop cut it
     after and the loop's length; -1: not cut). Env `record` (-1: none) is traced.
 
-    Tick by tick over the envs still running, as the torch loop: consecutive envs are
-    independent, so the CPU overlaps their table reads (one env's episode to its end, each
-    tick waiting for the last, ran 3x slower)."""
+    Tick by tick over the envs still running, as the torch loop (tick `t` is the same for
+    all, as `LoopCut` counts it), the envs of a tick in a `prange` loop."""
     B = cell.shape[0]
     A = num_actions
     M = along.shape[1]
