@@ -3,6 +3,8 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+# pytest-xdist workers: one per CPU (the suite takes about half as long on 2 cores as on 1)
+TEST_WORKERS ?= auto
 STAMP := $(VENV)/.installed
 
 .PHONY: train test lint format bench clean venv
@@ -21,7 +23,7 @@ train: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check hybridq tests
 	$(PY) -m ruff format --check hybridq tests
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check hybridq tests

@@ -58,6 +58,8 @@ def transfer(
     from hybridq.train import train
 
     quiet = ["progress_bar=false", "plots=false", *overrides]
+    for target in targets:  # a wrong target or override fails now, not after the training
+        compose_config([f"env={target}", *quiet])
     rows = []
     for seed in seeds:
         gen_dir = Path(out) / "generated" / f"seed{seed}"
@@ -128,7 +130,6 @@ def main(argv: list[str] | None = None) -> int:
     from hybridq.records.run_folder import CheckpointError
 
     out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
-    out.mkdir(parents=True, exist_ok=True)
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
         targets = [t for t in args.targets.split(",") if t.strip()]
@@ -142,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         f"on env=generated only; seeds {', '.join(map(str, seeds))}; "
         f"{time.perf_counter() - t:.0f} s in all."
     )
+    out.mkdir(parents=True, exist_ok=True)
     print(f"wrote {write_transfer(rows, out, info)}")
     return 0
 

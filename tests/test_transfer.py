@@ -120,4 +120,9 @@ def test_transfer_command_table(tmp_path, capsys):
     assert f"{own['success_rate']:.1%}" in rows[0]  # the map's own run, from its eval.json
     with (out / "transfer.csv").open() as f:
         assert len(f.read().splitlines()) == 3
-    assert transfer.main(["--targets", "nowhere", "--out", str(tmp_path / "x")]) == 2
+    capsys.readouterr()
+    # a wrong target is refused before the (default: minutes-long) training on generated worlds
+    assert transfer.main(["--targets", "dynamic35,nowhere", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "nowhere" in err and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
