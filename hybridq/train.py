@@ -223,15 +223,17 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     from hybridq.learning.qtable import epsilon_at
     from hybridq.records.checkpoints import Checkpointer
     from hybridq.records.train_records import TrainProgress, TrainRecords, run_hparams
+    from hybridq.world.kernels import compile_notice
 
     torch.set_num_threads(int(cfg.num_threads))
-    parts = _build(cfg)
-    eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
-    check_rising_epsilon(eps_start, eps_end)
-    loop = TrainLoop(cfg, parts, track_writes=True)
-    if loop.fused is not None:  # the evaluations' kernel too, before the progress bar starts
-        load_kernel(parts.world, parts.agent, parts.rewards)
-    table_writes = TableWatch.fresh(loop.writes, parts.table.values)
+    with compile_notice(log.info):
+        parts = _build(cfg)
+        eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
+        check_rising_epsilon(eps_start, eps_end)
+        loop = TrainLoop(cfg, parts, track_writes=True)
+        if loop.fused is not None:  # the evaluations' kernel too, before the progress bar
+            load_kernel(parts.world, parts.agent, parts.rewards)
+        table_writes = TableWatch.fresh(loop.writes, parts.table.values)
     progress = TrainProgress(int(cfg.agent.episodes), loop.world.num_envs, table_writes)
     checkpoints = Checkpointer(run_dir, cfg, parts, loop, progress)
     if ckpt is not None:

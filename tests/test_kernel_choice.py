@@ -75,3 +75,22 @@ def test_one_thread_allowed_never_runs_the_threaded_variant() -> None:
         torch.set_num_threads(before)
     assert set(ran) == {(False, 1), (True, 1)} and choice.best == (True, 1)
     assert set(world_ran) == {(False, 1)}
+
+
+def test_compile_notice_speaks_only_when_loading_is_slow() -> None:
+    import time
+
+    said: list[str] = []
+    with kernels.compile_notice(said.append, after=0.05):
+        time.sleep(0.3)  # a compile, as the timer sees it
+    assert said[0] == kernels.COMPILING and said[1].startswith("kernels ready after ")
+    assert len(said) == 2
+    said.clear()
+    with kernels.compile_notice(said.append, after=5.0):
+        pass  # the kernels came from numba's cache
+    time.sleep(0.05)
+    assert said == []
+    with pytest.raises(ValueError), kernels.compile_notice(said.append, after=0.05):
+        time.sleep(0.2)
+        raise ValueError("a bad map")  # an error is reported as itself, not as a ready line
+    assert said == [kernels.COMPILING]

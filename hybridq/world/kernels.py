@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 import types
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import torch
 
@@ -237,12 +240,39 @@ def _median(xs: list[float]) -> float:
     return sorted(xs)[len(xs) // 2]
 
 
+COMPILING = (
+    "loading the compiled kernels (the first run after an install or an update compiles them: "
+    "about a minute on 2 cores; later runs load them from numba's cache)"
+)
+
+
+@contextmanager
+def compile_notice(say: Callable[[str], None], after: float = 3.0) -> Iterator[None]:
+    """Say `COMPILING` if the block still runs `after` seconds in, and afterwards how long it
+    took: loading the kernels from numba's cache takes well under a second here, compiling them
+    a minute, silently. (Compiling leaves the GIL free in LLVM's calls, so the timer's thread
+    gets to speak.)"""
+    t0 = time.perf_counter()
+    timer = threading.Timer(after, say, args=(COMPILING,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+    seconds = time.perf_counter() - t0
+    if seconds >= after:
+        say(f"kernels ready after {seconds:.0f} s")
+
+
 __all__ = [
+    "COMPILING",
     "MEASURED_CHOICE",
     "PARALLEL_MIN_ENVS",
     "DirectCalls",
     "FusedUnavailable",
     "KernelChoice",
+    "compile_notice",
     "jit",
     "max_threads",
     "numba",
