@@ -29,6 +29,7 @@ from hybridq.learning.greedy import run_greedy
 from hybridq.learning.qtable import QTable, TableTooLarge
 from hybridq.maps.scenario import MapError
 from hybridq.planning.astar import GoalUnreachable
+from hybridq.records.error_lines import hydra_error_line
 from hybridq.records.run_files import (
     check_checkpoint_fits,
     load_checkpoint,
@@ -239,7 +240,7 @@ def _evaluate_run(args: argparse.Namespace) -> int:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except (HydraException, OmegaConfBaseException) as exc:
-        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"error: {hydra_error_line(exc)}", file=sys.stderr)
         return 2
     if args.env_overrides:
         return _write_other_worlds(run_dir, cfg, result)

@@ -127,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from hybridq.config.schema import ConfigError
     from hybridq.maps.scenario import MapError
+    from hybridq.records.error_lines import hydra_error_line
     from hybridq.records.run_folder import CheckpointError
 
     out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
@@ -135,7 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         targets = [t for t in args.targets.split(",") if t.strip()]
         t = time.perf_counter()
         rows = transfer(targets, seeds, out=out, overrides=args.overrides)
-    except (ValueError, ConfigError, MapError, CheckpointError, HydraException) as exc:
+    except HydraException as exc:
+        print(f"error: {hydra_error_line(exc)}", file=sys.stderr)
+        return 2
+    except (ValueError, ConfigError, MapError, CheckpointError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     info = (

@@ -101,6 +101,10 @@ def test_evaluate_refuses_tables_bound_to_their_map(generated_run, tmp_path, cap
     assert not (q_run / "eval-dynamic35.json").exists()
     assert evaluate_cli.main([str(generated_run), "seed=3"]) == 2  # not an env override
     assert "only env overrides" in capsys.readouterr().err
+    assert evaluate_cli.main([str(generated_run), "env=nowhere"]) == 2  # Hydra's error, one line
+    err = capsys.readouterr().err
+    assert err.startswith("error: Could not find 'env/nowhere' (available env options: ")
+    assert err.count("\n") == 1 and "search path" not in err
 
 
 def test_transfer_command_table(tmp_path, capsys):
@@ -124,5 +128,6 @@ def test_transfer_command_table(tmp_path, capsys):
     # a wrong target is refused before the (default: minutes-long) training on generated worlds
     assert transfer.main(["--targets", "dynamic35,nowhere", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "nowhere" in err and err.count("\n") == 1
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert "Could not find 'env/nowhere' (available env options: corridor20," in err
     assert not (tmp_path / "x").exists()
