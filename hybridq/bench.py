@@ -53,6 +53,7 @@ from hybridq.config.build import build, build_world
 from hybridq.config.schema import compose_config
 from hybridq.learning.reference import RefBatch, ref_config
 from hybridq.world.env_configs import scenario_from_env_config
+from hybridq.world.kernels import PARALLEL_MIN_ENVS
 
 SHIPPED_ENVS = ("static8", "static35", "dynamic5x16", "dynamic35", "corridor20")
 DEFAULT_AGENT = {"corridor20": "regions"}  # the rest: hybrid
@@ -650,6 +651,17 @@ def _threads_lines(doc: dict) -> list[str]:
             f"2 threads / 1 thread (full tick), same run: {len(pairs)} pairs, lowest "
             f"{worst[2]:.2f}x ({worst[0]} B={worst[1]}), highest {max(p[2] for p in pairs):.2f}x",
         ]
+        threaded, same = _split_pairs(pairs)
+        if threaded:
+            lines.append(
+                f"  B >= {PARALLEL_MIN_ENVS} (2 threads may run the threaded kernels): lowest "
+                f"{min(threaded):.2f}x, highest {max(threaded):.2f}x"
+            )
+        if same:
+            lines.append(
+                f"  B < {PARALLEL_MIN_ENVS} (both run the same one-thread kernels, so the spread "
+                f"is this run's noise): {min(same):.2f}x to {max(same):.2f}x"
+            )
     load = doc.get("threads_under_load")
     if load:
         lines.append(
@@ -669,6 +681,13 @@ def _thread_pairs(doc: dict) -> list[tuple[str, int, float]]:
     ]
 
 
+def _split_pairs(pairs: list[tuple[str, int, float]]) -> tuple[list[float], list[float]]:
+    """The 2-thread/1-thread ratios where 2 threads may run threaded kernels, and where both
+    settings run the same one-thread kernels (`max_threads`: B < `PARALLEL_MIN_ENVS`)."""
+    threaded = [p[2] for p in pairs if p[1] >= PARALLEL_MIN_ENVS]
+    return threaded, [p[2] for p in pairs if p[1] < PARALLEL_MIN_ENVS]
+
+
 def _summary_lines(doc: dict) -> list[str]:
     """The speed targets' figures in one place (ratios of this run)."""
     out = []
@@ -685,7 +704,10 @@ def _summary_lines(doc: dict) -> list[str]:
         out.append(f"  loop/tick lowest: {worst['loop_vs_tick']:.2f} ({worst['env']})")
     pairs = _thread_pairs(doc)
     if pairs:
-        out.append(f"  2 threads / 1 thread lowest: {min(p[2] for p in pairs):.2f}x")
+        threaded, same = _split_pairs(pairs)
+        noise = f"; same-kernel rows (noise) {min(same):.2f}-{max(same):.2f}x" if same else ""
+        low = f" (B >= {PARALLEL_MIN_ENVS}: {min(threaded):.2f}x{noise})" if threaded else ""
+        out.append(f"  2 threads / 1 thread lowest: {min(p[2] for p in pairs):.2f}x{low}")
     if doc.get("threads_under_load"):
         out.append(f"  ... with a core busy: {doc['threads_under_load']['two_vs_one']:.2f}x")
     return ["", "summary:", *out] if out else []
