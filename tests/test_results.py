@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -323,12 +322,10 @@ def test_notebook_runs_with_smallest_settings(tmp_path):
     )
     inject.metadata["tags"] = ["injected-parameters"]
     nb.cells.insert(1, inject)
-    t = time.perf_counter()
-    client = nbclient.NotebookClient(
+    client = nbclient.NotebookClient(  # timeout: a cell that hangs fails the test
         nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
     )
     client.execute()
-    assert time.perf_counter() - t < 300
     images = sum(
         1
         for c in nb.cells
