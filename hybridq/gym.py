@@ -46,6 +46,7 @@ from hybridq.config.build import build_world
 from hybridq.config.schema import compose_config, validate
 from hybridq.learning.rewards import compute_rewards, reward_table
 from hybridq.world.env_configs import env_names, scenario_from_env_config
+from hybridq.world.frame import PAD
 from hybridq.world.outcomes import OUTCOME_NAMES
 
 OBS_FIELDS = (
@@ -103,20 +104,45 @@ class HybridQVectorEnv(VectorEnv):
         self.single_action_space = spaces.Discrete(self.world.num_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._unguided = torch.zeros(self.num_envs, dtype=torch.bool)
         self._started = False
         self._renderer: _Renderer | None = None
+        # What a step reads, as numpy (a torch op costs 5-10 us at B=1, more than the numpy
+        # work): each frame cell's goal sector, each env's base in the frame tables, and each
+        # (env's scenario, outcome, collided) reward, made by `compute_rewards` itself
+        w = self.world
+        self._goal_sector = w.goal_direction.numpy()
+        self._frame_base = w.frame_offset.numpy()
+        self._reward_base = w.scenario_of_env.numpy() * (2 * len(OUTCOME_NAMES))
+        self._reward_of = self._reward_lut()
+
+    def _reward_lut(self) -> np.ndarray:
+        """float64 `[S * outcomes * 2]`: the reward of an unguided tick per (scenario, outcome
+        code, collided), from `compute_rewards` (so its precedence rules live in one place)."""
+        S, O = self.reward_table.shape[0], len(OUTCOME_NAMES)
+        key = torch.arange(S * O * 2)
+        rewards = compute_rewards(
+            self.reward_table, key // (2 * O), key // 2 % O, key % 2 == 1,
+            torch.zeros(S * O * 2, dtype=torch.bool),
+        )  # fmt: skip
+        return rewards.numpy().astype(np.float64)
+
+    def _rewards(self, res) -> np.ndarray:
+        """The step's rewards (float64 `[B]`), as `compute_rewards` gives them."""
+        key = self._reward_base + res.outcome.numpy() * 2 + res.collided.numpy()
+        return self._reward_of[key]
 
     def _encode(self, obs) -> np.ndarray:
-        """The observations `[B, 10]` (`OBS_FIELDS`) of a world observation."""
+        """The observations `[B, 10]` (`OBS_FIELDS`) of a world observation: `World.row_col`
+        of the cell and the `goal_direction` feature, read from the same tables in numpy."""
         out = np.empty((self.num_envs, len(OBS_FIELDS)), dtype=np.int64)
-        row, col = self.world.row_col(obs.cell)
-        out[:, 0] = row.numpy()
-        out[:, 1] = col.numpy()
+        cell = obs.cell.numpy()
+        width = self.world.frame_width
+        out[:, 0] = cell // width - PAD
+        out[:, 1] = cell % width - PAD
         out[:, 2] = obs.heading.numpy()
         out[:, 3:6] = obs.sensors.numpy()
         out[:, 6:9] = obs.prev_sensors.numpy()
-        out[:, 9] = self.world.features(obs, ["goal_direction"])["goal_direction"].numpy()
+        out[:, 9] = self._goal_sector[self._frame_base + cell]
         return out
 
     def reset(
@@ -139,10 +165,7 @@ class HybridQVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         acts = torch.as_tensor(np.asarray(actions, dtype=np.int64).reshape(self.num_envs))
         res = self.world.step(acts)
-        reward = compute_rewards(
-            self.reward_table, self.world.scenario_of_env, res.outcome, res.collided,
-            self._unguided,
-        )  # fmt: skip
+        reward = self._rewards(res)
         terminated = res.terminated.numpy().copy()
         truncated = res.truncated.numpy().copy()
         obs = self._encode(res.obs)
@@ -167,7 +190,7 @@ class HybridQVectorEnv(VectorEnv):
                 },
                 "_final_info": done,
             }
-        return obs, reward.numpy().astype(np.float64), terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         """Env 0 as an RGB array (a 1-tuple, as `VectorEnv.render` returns one frame per env

@@ -151,3 +151,48 @@ def test_tabular_q_learning_through_the_vector_env_learns_static8():
         o, _, terminated, truncated, info = env.step(int(q[state(o)].argmax()))
         steps += 1
     assert info["outcome"] == "success" and steps == 18
+
+
+@pytest.mark.parametrize(
+    ("env", "overrides"),
+    [("multi", ["agent.reward=area"]), ("dynamic35", []), ("generated", ["env.num_maps=3"])],
+)
+def test_vector_env_obs_and_rewards_are_the_worlds_own(env, overrides):
+    """The numpy observations and rewards equal the world's torch ones (`World.row_col`, the
+    `goal_direction` feature, `compute_rewards`) step by step, resets and collisions included."""
+    import torch
+
+    from hybridq.learning.rewards import compute_rewards
+
+    envs = hg.HybridQVectorEnv(env, 48, overrides=overrides)
+    obs, _ = envs.reset(seed=3)
+    world, rng = envs.world, np.random.default_rng(3)
+    scenarios = set(world.scenario_of_env.tolist())
+    outcomes, step = set(), world.step
+
+    def checked(actions):
+        res = step(actions)
+        want = compute_rewards(envs.reward_table, world.scenario_of_env, res.outcome,
+                               res.collided, torch.zeros(48, dtype=torch.bool))  # fmt: skip
+        checked.want = want.numpy().astype(np.float64)
+        outcomes.update(res.outcome.tolist())
+        return res
+
+    world.step = checked
+    for _ in range(600):  # until both were seen (a few hundred steps at most)
+        if {1, 2} <= outcomes:
+            break
+        state = world.observation()
+        row, col = world.row_col(state.cell)
+        goal = world.features(state, ["goal_direction"])["goal_direction"]
+        assert (obs[:, 0] == row.numpy()).all() and (obs[:, 1] == col.numpy()).all()
+        assert (obs[:, 9] == goal.numpy()).all()
+        assert (obs[:, 3:6] == state.sensors.numpy()).all()
+        actions = rng.integers(0, envs.single_action_space.n, 48)
+        turn = world.features(state, ["path_heading"])["path_heading"].numpy()[:24]
+        actions[:24] = np.array([0, 2, 2, 3])[turn]  # half the envs follow their A* path
+        obs, reward, *_ = envs.step(actions)
+        assert reward.dtype == np.float64 and (reward == checked.want).all()
+    assert {1, 2} <= outcomes  # successes and collisions were among the rewards compared
+    if env != "dynamic35":
+        assert len(scenarios) > 1  # envs on several maps: each its own reward row and tables
