@@ -81,8 +81,14 @@ def test_compile_notice_speaks_only_when_loading_is_slow() -> None:
     import time
 
     said: list[str] = []
+
+    def compiling(seconds: float = 10.0) -> None:  # a compile, as the timer sees it
+        end = time.monotonic() + seconds
+        while not said and time.monotonic() < end:
+            time.sleep(0.01)
+
     with kernels.compile_notice(said.append, after=0.05):
-        time.sleep(0.3)  # a compile, as the timer sees it
+        compiling()
     assert said[0] == kernels.COMPILING and said[1].startswith("kernels ready after ")
     assert len(said) == 2
     said.clear()
@@ -91,6 +97,6 @@ def test_compile_notice_speaks_only_when_loading_is_slow() -> None:
     time.sleep(0.05)
     assert said == []
     with pytest.raises(ValueError), kernels.compile_notice(said.append, after=0.05):
-        time.sleep(0.2)
+        compiling()
         raise ValueError("a bad map")  # an error is reported as itself, not as a ready line
     assert said == [kernels.COMPILING]
