@@ -490,3 +490,62 @@ def test_hybrid_rollout_on_open_map_follows_path_without_learning(danger_source)
     assert int(res.outcome[0]) == SUCCESS
     assert visited == path
     assert len(path) - 1 == 12  # Manhattan = BFS optimum on an open map
+
+
+def _least_cost_moves_loop(t, scen, base, Wf, lanes, cost, penalty, new_heading, move, A):
+    """The per-cell loop `agents._least_cost_moves` replaced (the reference it must equal)."""
+    from hybridq.maps.scenario import HEADING_DELTAS
+
+    step = [dr * Wf + dc for dr, dc in HEADING_DELTAS]
+    for r, c in zip(*np.nonzero(~scen.blocked), strict=True):
+        fi = base + (int(r) + PAD) * Wf + int(c) + PAD
+        for h in range(4):
+            options = []
+            for a in range(A):
+                mh = int(move[h, a])
+                if mh < 0:
+                    continue
+                nr, nc = r + HEADING_DELTAS[mh][0], c + HEADING_DELTAS[mh][1]
+                if not (0 <= nr < scen.height and 0 <= nc < scen.width) or scen.blocked[nr, nc]:
+                    continue
+                blind = mh != h and lanes[fi + step[mh]]
+                total = 1.0 + (penalty if blind else 0.0)
+                total += cost[nr, nc, int(new_heading[h, a])]
+                options.append((total, mh != h, a))  # ties: forward first
+            if not options:
+                continue
+            best = min(options)
+            k = fi * 4 + h
+            own = int(t[k]) - 1
+            if not (own >= 0 and any(o[2] == own and o[0] == best[0] for o in options)):
+                t[k] = best[2] + 1 if np.isfinite(best[0]) else 0
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["env=dynamic5x16", "agent.blind_moves=avoid"],
+        ["env=generated", "env.num_maps=6", "agent.blind_moves=avoid"],
+        ["env=generated", "env.num_maps=6", "agent.blind_moves=check", "agent.actions=absolute6"],
+        ["env=dynamic35", "agent.blind_moves=check"],
+    ],
+)
+def test_least_cost_moves_equal_the_per_cell_loop(overrides, monkeypatch):
+    """The arrays version of `blind_moves` avoid/check planning gives the per-cell loop's guide
+    values on every scenario with movers (real lanes, costs and field moves)."""
+    from hybridq.config.build import build
+    from hybridq.config.schema import compose_config
+    from hybridq.learning import agents
+
+    arrays, calls = agents._least_cost_moves, []
+
+    def both(t, *args):
+        before, want = t.copy(), t.copy()
+        _least_cost_moves_loop(want, *args)
+        arrays(t, *args)
+        np.testing.assert_array_equal(t, want)
+        calls.append(int((want != before).sum()))
+
+    monkeypatch.setattr(agents, "_least_cost_moves", both)
+    build(compose_config(["agent=hybrid", "num_envs=4", *overrides]))
+    assert calls and sum(calls) > 0  # scenarios with movers were planned, moves replaced

@@ -19,7 +19,7 @@ from hybridq.learning.choices import AGENTS, BLIND_MOVES, DANGER_SOURCES
 from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import QTable
 from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
-from hybridq.maps.scenario import HEADING_DELTAS
+from hybridq.maps.scenario import HEADING_DELTAS, Scenario
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.world.batched import World
 from hybridq.world.frame import PAD, SENSOR_CODES, action_tables
@@ -259,7 +259,6 @@ class HybridAgent(Agent):
             return torch.where(risky, 0, t)  # `avoid` and `check` plan around them
         t = t.clone()
         F, Hf, Wf = world.frame_size, world.frame_height, world.frame_width
-        lane_list = lanes.tolist()
         for s, scen in enumerate(world.scenarios):
             if not scen.movers:
                 continue
@@ -278,31 +277,10 @@ class HybridAgent(Agent):
                 axes,
                 ALONG_LANE_COST,
             )
-            for r, c in zip(*np.nonzero(~scen.blocked), strict=True):
-                fi = s * F + (int(r) + PAD) * Wf + int(c) + PAD
-                for h in range(4):
-                    options = []
-                    for a in range(world.num_actions):
-                        mh = int(move[h, a])
-                        if mh < 0:
-                            continue
-                        nr, nc = r + HEADING_DELTAS[mh][0], c + HEADING_DELTAS[mh][1]
-                        if not (0 <= nr < scen.height and 0 <= nc < scen.width):
-                            continue
-                        if scen.blocked[nr, nc]:
-                            continue
-                        blind = mh != h and lane_list[fi + step[mh]]
-                        total = 1.0 + (penalty if blind else 0.0)
-                        total += cost[nr, nc, int(new_heading[h, a])]
-                        options.append((total, mh != h, a))  # ties: forward first
-                    if not options:
-                        continue
-                    best = min(options)
-                    k = fi * 4 + h
-                    own = int(t[k]) - 1
-                    keep = own >= 0 and any(o[2] == own and o[0] == best[0] for o in options)
-                    if not keep:
-                        t[k] = best[2] + 1 if np.isfinite(best[0]) else 0
+            _least_cost_moves(
+                t.numpy(), scen, s * F, Wf, lanes.numpy(), cost, penalty, new_heading, move,
+                world.num_actions,
+            )  # fmt: skip
         return t
 
     def _hold_blind_moves(self, obs: Observation, actions: torch.Tensor) -> torch.Tensor:
@@ -480,6 +458,56 @@ def _threat_bits(world: World, heading: torch.Tensor) -> torch.Tensor:
         | lane(ahead + step[(heading + 1) % 4], 3 - along).long() * 4
         | lane(ahead + step[(heading + 3) % 4], 3 - along).long() * 8
     )
+
+
+def _least_cost_moves(
+    t: np.ndarray,
+    scen: Scenario,
+    base: int,
+    Wf: int,
+    lanes: np.ndarray,
+    cost: np.ndarray,
+    penalty: float,
+    new_heading: np.ndarray,
+    move: np.ndarray,
+    num_actions: int,
+) -> None:
+    """`blind_moves` `avoid` / `check` planning of one scenario, in place on the guide values
+    `t` (1 + action, 0 none; keys `(frame index) * 4 + heading` from `base`): per free cell
+    and heading, the move of least 1 + blind-entry penalty + lane-safe cost to go of the cell
+    it leads to (ties: a forward move, then the lower action), unless the key's own move is
+    among the best; no finite cost: no guidance. Keys without a move into a free in-grid cell
+    stay as they are. Arrays over (cell, heading, action): a plain loop over them took 28.6 s
+    for the 512 generated worlds here, this 1.1-1.3 s."""
+    A = num_actions
+    rows, cols = np.nonzero(~scen.blocked)
+    mh = move[:4, :A]  # [4, A] the move's direction, -1 none
+    go = np.clip(mh, 0, 3)
+    dr = np.array([d[0] for d in HEADING_DELTAS])[go]
+    dc = np.array([d[1] for d in HEADING_DELTAS])[go]
+    nr, nc = rows[:, None, None] + dr, cols[:, None, None] + dc  # [n, 4, A]
+    valid = (mh >= 0) & (nr >= 0) & (nr < scen.height) & (nc >= 0) & (nc < scen.width)
+    nr, nc = np.clip(nr, 0, scen.height - 1), np.clip(nc, 0, scen.width - 1)
+    valid &= ~scen.blocked[nr, nc]
+    fi = base + (rows + PAD) * Wf + cols + PAD  # [n] frame index of each free cell
+    turned = mh != np.arange(4)[:, None]  # [4, A] not a move ahead: no sensor covers it
+    step = np.array([d[0] * Wf + d[1] for d in HEADING_DELTAS])[go]
+    blind = turned & lanes[fi[:, None, None] + step]
+    total = (1.0 + np.where(blind, penalty, 0.0)) + cost[nr, nc, new_heading[:4, :A]]
+    total = np.where(valid, total, np.inf)
+    best = total.min(axis=2)  # [n, 4]
+    ties = valid & (total == best[..., None])
+    best_action = np.where(ties, turned * A + np.arange(A), 2 * A).argmin(axis=2)
+    keys = fi[:, None] * 4 + np.arange(4)  # [n, 4]
+    own = t[keys] - 1
+    pick = np.clip(own, 0, A - 1)[..., None]
+    own_best = (
+        (own >= 0)
+        & np.take_along_axis(valid, pick, axis=2)[..., 0]
+        & (np.take_along_axis(total, pick, axis=2)[..., 0] == best)
+    )
+    change = valid.any(axis=2) & ~own_best
+    t[keys[change]] = np.where(np.isfinite(best), best_action + 1, 0)[change]
 
 
 def _blind_move_tables(world: World) -> tuple[torch.Tensor, torch.Tensor]:
