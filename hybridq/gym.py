@@ -46,7 +46,6 @@ from hybridq.config.build import build_world
 from hybridq.config.schema import compose_config, validate
 from hybridq.learning.rewards import compute_rewards, reward_table
 from hybridq.world.env_configs import env_names, scenario_from_env_config
-from hybridq.world.frame import PAD
 from hybridq.world.outcomes import OUTCOME_NAMES
 
 OBS_FIELDS = (
@@ -136,9 +135,7 @@ class HybridQVectorEnv(VectorEnv):
         of the cell and the `goal_direction` feature, read from the same tables in numpy."""
         out = np.empty((self.num_envs, len(OBS_FIELDS)), dtype=np.int64)
         cell = obs.cell.numpy()
-        width = self.world.frame_width
-        out[:, 0] = cell // width - PAD
-        out[:, 1] = cell % width - PAD
+        out[:, 0], out[:, 1] = self.world.row_col(cell)
         out[:, 2] = obs.heading.numpy()
         out[:, 3:6] = obs.sensors.numpy()
         out[:, 6:9] = obs.prev_sensors.numpy()

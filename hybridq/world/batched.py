@@ -402,7 +402,8 @@ class World:
         """Stack per-scenario `[H_s, W_s]` arrays into one flat `[S * Hf * Wf]` frame table."""
         return torch.as_tensor(frame_table(arrays, self.frame_height, self.frame_width, fill))
 
-    def row_col(self, cell: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def row_col(self, cell: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """Grid row and column of frame cells (a tensor's or a numpy array's, as given)."""
         return cell // self.frame_width - PAD, cell % self.frame_width - PAD
 
     def mover_cells(self, state: WorldState) -> torch.Tensor:
