@@ -47,6 +47,7 @@ from hybridq.config.schema import compose_config, validate
 from hybridq.learning.rewards import compute_rewards, reward_table
 from hybridq.world.env_configs import env_names, scenario_from_env_config
 from hybridq.world.outcomes import OUTCOME_NAMES
+from hybridq.world.state import field_array
 
 OBS_FIELDS = (
     "row",
@@ -127,18 +128,18 @@ class HybridQVectorEnv(VectorEnv):
 
     def _rewards(self, res) -> np.ndarray:
         """The step's rewards (float64 `[B]`), as `compute_rewards` gives them."""
-        key = self._reward_base + res.outcome.numpy() * 2 + res.collided.numpy()
+        key = self._reward_base + field_array(res, "outcome") * 2 + field_array(res, "collided")
         return self._reward_of[key]
 
     def _encode(self, obs) -> np.ndarray:
         """The observations `[B, 10]` (`OBS_FIELDS`) of a world observation: `World.row_col`
         of the cell and the `goal_direction` feature, read from the same tables in numpy."""
         out = np.empty((self.num_envs, len(OBS_FIELDS)), dtype=np.int64)
-        cell = obs.cell.numpy()
+        cell = field_array(obs, "cell")
         out[:, 0], out[:, 1] = self.world.row_col(cell)
-        out[:, 2] = obs.heading.numpy()
-        out[:, 3:6] = obs.sensors.numpy()
-        out[:, 6:9] = obs.prev_sensors.numpy()
+        out[:, 2] = field_array(obs, "heading")
+        out[:, 3:6] = field_array(obs, "sensors")
+        out[:, 6:9] = field_array(obs, "prev_sensors")
         out[:, 9] = self._goal_sector[self._frame_base + cell]
         return out
 
@@ -160,11 +161,10 @@ class HybridQVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        acts = torch.as_tensor(np.asarray(actions, dtype=np.int64).reshape(self.num_envs))
-        res = self.world.step(acts)
+        res = self.world.step(np.asarray(actions, dtype=np.int64).reshape(self.num_envs))
         reward = self._rewards(res)
-        terminated = res.terminated.numpy().copy()
-        truncated = res.truncated.numpy().copy()
+        terminated = field_array(res, "terminated").copy()
+        truncated = field_array(res, "truncated").copy()
         obs = self._encode(res.obs)
         info: dict[str, Any] = {}
         done = terminated | truncated
@@ -173,7 +173,7 @@ class HybridQVectorEnv(VectorEnv):
             final_obs = np.full(self.num_envs, None, dtype=object)
             for i in np.flatnonzero(done):
                 final_obs[i] = last[i]
-            outcome = res.outcome.numpy().copy()
+            outcome = field_array(res, "outcome").copy()
             info = {
                 "final_obs": final_obs,
                 "_final_obs": done,
@@ -182,7 +182,7 @@ class HybridQVectorEnv(VectorEnv):
                     "_outcome": done,
                     "outcome_name": _OUTCOME_NAMES[outcome],
                     "_outcome_name": done,
-                    "episode_steps": res.episode_steps.numpy().copy(),
+                    "episode_steps": field_array(res, "episode_steps").copy(),
                     "_episode_steps": done,
                 },
                 "_final_info": done,

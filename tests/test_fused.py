@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -20,6 +21,7 @@ from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.loop import TrainLoop
 from hybridq.learning.qtable import QTable
+from hybridq.world.state import STATE_FIELDS, field_array
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
@@ -138,8 +140,8 @@ def loop_of(overrides: list[str], envs: int, backend: str, table: QTable | None 
 
 
 def assert_same(a: TrainLoop, b: TrainLoop, where: str) -> None:
-    for key, value in a.world.state.__dict__.items():
-        assert torch.equal(value, getattr(b.world.state, key)), (where, key)
+    for key in STATE_FIELDS:
+        assert torch.equal(getattr(a.world.state, key), getattr(b.world.state, key)), (where, key)
     assert torch.equal(a.world.generator.get_state(), b.world.generator.get_state()), where
     assert torch.equal(a.generator.get_state(), b.generator.get_state()), where
     assert torch.equal(a.states, b.states), where
@@ -330,17 +332,21 @@ def check_world_steps(overrides: list[str], num_envs: int = 48) -> None:
     a, b = worlds["torch"], worlds["fused"]
     assert (a.backend, b.backend) == ("torch", "fused")
     g = torch.Generator().manual_seed(1)
-    kept = []
+    kept, unread = [], []
     resets = quiet = 0
     for t in range(400):
         actions = torch.randint(0, a.num_actions, (num_envs,), generator=g)
         ra, rb = a.step(actions), b.step(actions)
-        fa, fb = _result_fields(ra), _result_fields(rb)
+        fa = _result_fields(ra)
+        if t % 41 == 5:  # read only after later steps: a deferred field is still this step's
+            unread.append((rb, {k: None if v is None else v.clone() for k, v in fa.items()}))
+            continue
+        fb = _result_fields(rb)
         for k, v in fa.items():
             w = fb[k]
             assert (v is None and w is None) or torch.equal(v, w), (t, k)
-        for k, v in a.state.__dict__.items():
-            assert torch.equal(v, getattr(b.state, k)), (t, k)
+        for k in STATE_FIELDS:  # fields the fused step defers are read (and made) here
+            assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
         assert torch.equal(a.generator.get_state(), b.generator.get_state()), t
         n = int(ra.done.sum())
         resets, quiet = resets + n, quiet + (n == 0)
@@ -351,6 +357,40 @@ def check_world_steps(overrides: list[str], num_envs: int = 48) -> None:
     for fields, copies in kept:
         for k, v in fields.items():
             assert (v is None and copies[k] is None) or torch.equal(v, copies[k]), k
+    for res, torch_fields in unread:
+        for k, v in _result_fields(res).items():
+            w = torch_fields[k]
+            assert (v is None and w is None) or torch.equal(v, w), k
+
+
+def test_fused_world_step_defers_its_tensors_and_follows_a_state_set_by_hand():
+    """The fused step hands out numpy-backed fields made tensors when first read; a state
+    changed by hand (a field set, or written in place) is what the next step starts from."""
+    worlds = []
+    for backend in ("torch", "fused"):
+        cfg = compose_config(["env=dynamic35", "agent=q", "num_envs=4", f"backend={backend}"])
+        worlds.append(build(cfg).world)
+        worlds[-1].reset()
+    a, b = worlds
+    actions = np.array([1, 2, 0, 1])  # numpy actions, as the Gymnasium wrapper passes them
+    ra, rb = a.step(actions), b.step(torch.from_numpy(actions))
+    assert "outcome" not in rb.__dict__  # not made yet
+    raw = field_array(rb, "outcome")
+    assert isinstance(raw, np.ndarray) and "outcome" not in rb.__dict__
+    assert torch.equal(rb.outcome, ra.outcome) and rb.outcome is rb.outcome
+    assert np.shares_memory(field_array(rb, "outcome"), raw)
+    assert rb.obs.mover_ahead is None and ra.obs.mover_ahead is None
+    for world in (a, b):  # by hand: one field set, one written in place
+        world.state.cell = world.state.cell.clone().fill_(int(world.state.cell[0]))
+        world.state.heading[1:] = 3
+    for t in range(30):
+        acts = torch.tensor([(t + k) % 5 for k in range(4)])
+        ra, rb = a.step(acts), b.step(acts.numpy())
+        fb = _result_fields(rb)
+        for k, v in _result_fields(ra).items():
+            assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
+        for k in STATE_FIELDS:
+            assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
 
 
 def test_fused_world_step_rejects_out_of_range_actions():
@@ -360,8 +400,8 @@ def test_fused_world_step_rejects_out_of_range_actions():
     before = world.state.clone()
     with pytest.raises(ValueError, match="action 7 of env 1 is out of range 0..4"):
         world.step(torch.tensor([0, 7, 1]))
-    for k, v in before.__dict__.items():  # nothing half-done
-        assert torch.equal(v, getattr(world.state, k)), k
+    for k in STATE_FIELDS:  # nothing half-done
+        assert torch.equal(getattr(before, k), getattr(world.state, k)), k
 
 
 def test_backend_is_validated():

@@ -535,13 +535,15 @@ class World:
         near = valid & (dist <= 1) & (now_c != here)
         return torch.where(hits.any(1), 1, torch.where(near.any(1), 2, 0))
 
-    def step(self, actions: torch.Tensor) -> StepResult:
+    def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         """Advance every env one tick (SPEC 2) and auto-reset the ones that finished.
+        `actions`: int64 `[B]`, a tensor or a numpy array.
 
         About 45 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
         gathers from `tables` and `MoverCodes` and elementwise ops on `[B]` / `[B, M]` tensors.
         With `backend="fused"`, compiled loops over the envs (`world/fused_step.py`) give the
-        same result.
+        same result, its fields (and the new state's) made tensors when first read
+        (`state.deferred`; `state.field_array` reads one as numpy).
         """
         st = self.state
         if st is None:
@@ -550,6 +552,8 @@ class World:
             if self._fused_step is None:
                 self._fused_step = WorldStep(self)
             return self._fused_step.step(actions)
+        if isinstance(actions, np.ndarray):
+            actions = torch.from_numpy(np.ascontiguousarray(actions, dtype=np.int64))
         B, M = self.num_envs, self.num_movers
         one = self._one_scenario
         cell, heading = st.cell, st.heading

@@ -33,7 +33,7 @@ from hybridq.world.kernels import (
     prange,
     serial_and_parallel,
 )
-from hybridq.world.state import Observation, StepResult
+from hybridq.world.state import Observation, StepResult, WorldState, deferred
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
 
 if TYPE_CHECKING:
@@ -212,7 +212,8 @@ def phase_draws(world: World, n: int) -> tuple[np.ndarray, np.ndarray, bool]:
 
 class WorldStep:
     """`World.step` as compiled loops (`World(backend="fused")`): the same `StepResult`, with
-    new tensors for the new state as the torch step makes (earlier results stay valid)."""
+    new arrays for the new state (earlier results stay valid), its fields and the state's
+    deferred (made tensors when first read)."""
 
     def __init__(self, world: World) -> None:
         if numba is None:
@@ -224,80 +225,111 @@ class WorldStep:
         self._no_states = np.zeros(0, dtype=np.int64)
         self._choice = KernelChoice(one_thread_parallel=False)
         self._call = DirectCalls()
-        self._arrays: tuple[tuple, tuple] = ((None,) * 6, ())  # see _state_arrays
+        self._deferred: tuple[dict | None, tuple] = (None, ())  # see step
 
-    def step(self, actions: torch.Tensor) -> StepResult:
+    def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         world, st = self.world, self.world.state
         B = world.num_envs
-        if actions.dtype != torch.int64 or not actions.is_contiguous():
-            actions = actions.to(torch.int64).contiguous()
-        if tuple(actions.shape) != (B,):
+        if type(actions) is np.ndarray:  # as it is: `.numpy()` of a tensor costs ~2 us
+            if actions.dtype != np.int64 or not actions.flags.c_contiguous:
+                actions = np.ascontiguousarray(actions, dtype=np.int64)
+            acts = actions
+        else:
+            if actions.dtype != torch.int64 or not actions.is_contiguous():
+                actions = actions.to(torch.int64).contiguous()
+            acts = actions.numpy()
+        if actions.shape != (B,):
             raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
-        # New arrays for the new state (numpy-allocated: cheaper than torch.empty + .numpy())
-        e, i64, t = np.empty, np.int64, torch.from_numpy
-        cell, heading, sensors, steps, along, direction = self._state_arrays(st)
+        d = st.__dict__
+        if len(d) == 1 and d["_arrays"] is self._deferred[0]:  # as this step left it
+            cell, heading, sensors, steps, along, direction = self._deferred[1]
+        else:
+            cell, heading, sensors, steps, along, direction = _state_arrays(st)
         along, direction = along.copy(), direction.copy()
-        next_cell, next_heading, next_sensors = e(B, i64), e(B, i64), e((B, 3), i64)
-        episode_steps, outcome = e(B, i64), e(B, i64)
-        terminated, truncated, collided = e(B, np.bool_), e(B, np.bool_), e(B, np.bool_)
-        next_ahead = e(B if world.predict_ahead else 0, i64)
-        kernel = _WORLD_STEP[self._choice.pick(B)]
-        args = (
-            self.w, actions.numpy(), cell, heading, steps, along, direction, next_cell,
-            next_heading, next_sensors, terminated, truncated, collided, outcome, episode_steps,
-            self._done_flag, self._done_envs, next_ahead,
+        # The results' arrays, cut from two buffers (one allocation each) and handed out
+        # deferred (`state.deferred`): a field becomes a tensor when it is first read.
+        ints, flags = np.empty(8 * B, np.int64), np.empty(3 * B, np.bool_)
+        next_cell, next_heading, episode_steps, outcome = (
+            ints[:B], ints[B : 2 * B], ints[2 * B : 3 * B], ints[3 * B : 4 * B],
         )  # fmt: skip
-        t0 = time.perf_counter()
-        n_done = self._call(kernel, args)
-        self._choice.record(time.perf_counter() - t0)
+        next_sensors = ints[4 * B : 7 * B].reshape(B, 3)
+        next_ahead = ints[7 * B :] if world.predict_ahead else None
+        terminated, truncated, collided = flags[:B], flags[B : 2 * B], flags[2 * B :]
+        choice = self._choice
+        kernel = _WORLD_STEP[choice.pick(B)]
+        args = (
+            self.w, acts, cell, heading, steps, along, direction, next_cell,
+            next_heading, next_sensors, terminated, truncated, collided, outcome, episode_steps,
+            self._done_flag, self._done_envs, self._no_states if next_ahead is None else next_ahead,
+        )  # fmt: skip
+        if choice.timed:
+            t0 = time.perf_counter()
+            n_done = self._call(kernel, args)
+            choice.record(time.perf_counter() - t0)
+        else:  # one variant (B below the threaded kernels' size): nothing to time
+            n_done = self._call(kernel, args)
         if n_done < 0:
             b = -1 - n_done
             raise ValueError(
                 f"action {int(actions[b])} of env {b} is out of range 0..{world.num_actions - 1}"
             )
-        next_obs = Observation(t(next_cell), t(next_heading), t(next_sensors), st.sensors)
-        if n_done == 0:  # no reset: the new state is the successor (shared tensors, read-only)
-            obs = Observation(next_obs.cell, next_obs.heading, next_obs.sensors, st.sensors)
-            new = (next_cell, next_heading, next_sensors, episode_steps)
-            new_steps = t(episode_steps)
-            ahead = next_obs.mover_ahead = t(next_ahead) if world.predict_ahead else None
+        successor = {
+            "cell": next_cell, "heading": next_heading, "sensors": next_sensors,
+            "prev_sensors": sensors, "mover_ahead": next_ahead,
+        }  # fmt: skip
+        if n_done == 0:  # no reset: the new state is the successor (the same arrays)
+            now = successor.copy()
+            new_steps = episode_steps
         else:  # the finished envs at their start, in copies
-            new = next_cell.copy(), next_heading.copy(), next_sensors.copy(), episode_steps.copy()
-            prev, obs_ahead = sensors.copy(), next_ahead.copy()
-            reset_finished(
-                self.w, n_done, self._done_envs, *phase_draws(world, n_done), *new[:3], prev,
-                new[3], along, direction, self._no_states, 0, self._no_states, 0, obs_ahead,
+            now = {k: None if v is None else v.copy() for k, v in successor.items()}
+            new_steps = episode_steps.copy()
+            self._call(
+                reset_finished,
+                (
+                    self.w, n_done, self._done_envs, *phase_draws(world, n_done), now["cell"],
+                    now["heading"], now["sensors"], now["prev_sensors"], new_steps, along,
+                    direction, self._no_states, 0, self._no_states, 0,
+                    self._no_states if next_ahead is None else now["mover_ahead"],
+                ),
             )  # fmt: skip
-            obs = Observation(t(new[0]), t(new[1]), t(new[2]), t(prev))
-            new_steps = t(new[3])
-            if world.predict_ahead:
-                next_obs.mover_ahead, ahead = t(next_ahead), t(obs_ahead)
-            else:
-                ahead = None
-        obs.mover_ahead = ahead
-        st.cell, st.heading, st.sensors, st.prev_sensors = (
-            obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
+        state = {
+            "cell": now["cell"], "heading": now["heading"], "sensors": now["sensors"],
+            "prev_sensors": now["prev_sensors"], "steps": new_steps, "mover_along": along,
+            "mover_dir": direction,
+        }  # fmt: skip
+        st.defer(state)
+        # the next step reads these unless a field was read (made a tensor) or set meanwhile
+        self._deferred = state, (
+            state["cell"], state["heading"], state["sensors"], new_steps, along, direction,
         )  # fmt: skip
-        st.steps, st.mover_along, st.mover_dir = new_steps, t(along), t(direction)
-        self._arrays = (st.cell, st.heading, st.sensors, st.steps, st.mover_along, st.mover_dir), (
-            *new, along, direction,
-        )  # fmt: skip
-        return StepResult(
-            obs, next_obs, t(terminated), t(truncated), t(outcome), t(collided),
-            t(episode_steps) if n_done else new_steps,
+        if next_ahead is None:  # a None field is a value, not a deferred array
+            del successor["mover_ahead"], now["mover_ahead"]
+            no_ahead = {"mover_ahead": None}
+            next_obs, obs = (
+                deferred(Observation, no_ahead, successor),
+                deferred(Observation, no_ahead.copy(), now),
+            )
+        else:
+            next_obs, obs = deferred(Observation, {}, successor), deferred(Observation, {}, now)
+        return deferred(
+            StepResult,
+            {"obs": obs, "next_obs": next_obs},
+            {
+                "terminated": terminated, "truncated": truncated, "outcome": outcome,
+                "collided": collided, "episode_steps": episode_steps,
+            },
         )  # fmt: skip
 
-    def _state_arrays(self, st) -> tuple[np.ndarray, ...]:
-        """numpy views of the state's cell, heading, sensors, steps and movers: the arrays this
-        step made last time if the state still holds the tensors made of them."""
-        (cell, heading, sensors, steps, along, direction), arrays = self._arrays
-        if (
-            cell is st.cell and heading is st.heading and sensors is st.sensors
-            and steps is st.steps and along is st.mover_along and direction is st.mover_dir
-        ):  # fmt: skip
-            return arrays
-        now = (st.cell, st.heading, st.sensors, st.steps, st.mover_along, st.mover_dir)
-        return tuple(x.numpy() for x in now)
+
+_STATE_READ = ("cell", "heading", "sensors", "steps", "mover_along", "mover_dir")
+
+
+def _state_arrays(st: WorldState) -> tuple[np.ndarray, ...]:
+    """numpy views of the state's cell, heading, sensors, steps and movers: the arrays of its
+    deferred fields, or its tensors' memory."""
+    d = st.__dict__
+    arrays = d.get("_arrays") or {}
+    return tuple(arrays[n] if n not in d else d[n].numpy() for n in _STATE_READ)
 
 
 __all__ = [

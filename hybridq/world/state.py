@@ -1,14 +1,52 @@
-"""What the batched world hands out: its per-env state, observations and a tick's result."""
+"""What the batched world hands out: its per-env state, observations and a tick's result.
+
+The fused step (`world/fused_step.py`) writes its results into numpy arrays and hands them out
+*deferred*: each field becomes a tensor (`torch.from_numpy`, the same memory) the first time
+it is read. At B=1 making a tensor and freeing it cost ~3 us each, and a step has ~20 of them,
+most of which a caller never reads; `field_array` reads a field as numpy without one.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
+import numpy as np
 import torch
 
 
+class _Deferred:
+    """Fields held as numpy arrays in `_arrays` until first read, then as tensors."""
+
+    def __getattr__(self, name: str) -> Any:  # only called for a name not set on the object
+        arrays = self.__dict__.get("_arrays")
+        if arrays is not None and name in arrays:
+            value = self.__dict__[name] = torch.from_numpy(arrays.pop(name))
+            return value
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+
+def deferred(cls: type, values: dict[str, Any], arrays: dict[str, np.ndarray]) -> Any:
+    """An instance of the dataclass `cls` with `values` set and `arrays` (numpy) wrapped as
+    tensors when first read. Together they give every field."""
+    obj = object.__new__(cls)
+    d = obj.__dict__
+    d.update(values)
+    d["_arrays"] = arrays
+    return obj
+
+
+def field_array(obj: Any, name: str) -> np.ndarray | None:
+    """A field as numpy (the same memory), without making a tensor of a deferred one."""
+    d = obj.__dict__
+    if name in d:
+        value = d[name]
+        return None if value is None else value.numpy()
+    return d["_arrays"][name]
+
+
 @dataclass
-class WorldState:
+class WorldState(_Deferred):
     """Per-env dynamic state; `World.step` updates it in place."""
 
     cell: torch.Tensor  # int64 [B] frame index of the robot
@@ -20,11 +58,21 @@ class WorldState:
     mover_dir: torch.Tensor  # int64 [B, M] +1 / -1
 
     def clone(self) -> WorldState:
-        return WorldState(**{k: v.clone() for k, v in self.__dict__.items()})
+        return WorldState(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
+
+    def defer(self, arrays: dict[str, np.ndarray]) -> None:
+        """Replace every field by the given numpy arrays, wrapped when first read."""
+        d = self.__dict__
+        for name in STATE_FIELDS:
+            d.pop(name, None)
+        d["_arrays"] = arrays
+
+
+STATE_FIELDS = tuple(f.name for f in fields(WorldState))
 
 
 @dataclass
-class Observation:
+class Observation(_Deferred):
     """The robot's pose and readings; per-cell features come from `World.features`."""
 
     cell: torch.Tensor
@@ -37,8 +85,13 @@ class Observation:
     mover_ahead: torch.Tensor | None = None
 
 
+# A default is a class attribute, which would be found before `__getattr__` looks at the
+# deferred arrays; the generated `__init__` keeps its own copy of the default.
+del Observation.mover_ahead
+
+
 @dataclass
-class StepResult:
+class StepResult(_Deferred):
     obs: Observation  # after auto-reset: what the agent acts on next
     next_obs: Observation  # before auto-reset: the tick's true successor (for bootstrapping)
     terminated: torch.Tensor  # bool [B]
