@@ -51,6 +51,7 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.outcomes import COLLISION, SUCCESS
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
+from hybridq.world.torch_draws import MAX_RANGE, TorchDraws, fill_below, fill_uniform
 
 
 @jit_inline
@@ -145,16 +146,20 @@ def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
 
 
 def _train_tick(
-    w, g, rw, q, acc, num_actions, alpha, gamma, epsilon, u, r,
+    w, g, rw, q, acc, num_actions, alpha, gamma, epsilon, words, left, nxt, u, r,
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, done_return,
 ):  # fmt: skip
     """One training tick of every env; returns (finished envs, first env with a non-finite
-    written Q-value or -1). Finished envs are left for `reset_finished`."""
+    written Q-value or -1). Finished envs are left for `reset_finished`. The epsilon-greedy
+    numbers `u`, `r` are drawn first from the generator state `words`, `left`, `nxt`
+    (`world/torch_draws.py`), as `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`."""
     B = cell.shape[0]
     A = num_actions
+    fill_uniform(words, left, nxt, u)
+    fill_below(words, left, nxt, A, r)
     # Envs are independent until the update (which reads nothing they write): prange.
     for b in prange(B):
         # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
@@ -255,6 +260,8 @@ class FusedTick:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
         if table.num_actions != world.num_actions:
             raise ValueError("table and world disagree on the number of actions")
+        if table.num_actions > MAX_RANGE:  # the kernel's draws are torch's up to that
+            raise FusedUnavailable(f"the fused tick draws for at most {MAX_RANGE} actions")
         self.world, self.agent, self.table = world, agent, table
         self.alpha, self.gamma = float(alpha), float(gamma)
         self.w = world.tables
@@ -282,9 +289,9 @@ class FusedTick:
         self._done_return = np.zeros(B, dtype=np.float32)
         self._args_cache: dict[tuple, tuple] = {}
         self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
-        self._u = torch.empty(B, dtype=torch.float32)  # this tick's epsilon-greedy draws
-        self._r = torch.empty(B, dtype=torch.int64)
-        self._u_np, self._r_np = self._u.numpy(), self._r.numpy()
+        # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
+        self._u_np, self._r_np = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
+        self._draws: TorchDraws | None = None
         self._outputs = tuple(
             t.numpy() for t in (self.actions, self.reward, self.outcome, self.episode_steps)
         )
@@ -298,8 +305,11 @@ class FusedTick:
     def _warm_up(self) -> None:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
-        head, middle, reset = self._views(self._r, self._r, self._u)
-        tick_args = self._tick_args(head, middle, np.float32(0))
+        B = self.world.num_envs
+        ints, floats = torch.empty(B, dtype=torch.int64), torch.empty(B, dtype=torch.float32)
+        head, middle, reset = self._views(ints, ints, floats)
+        words = TorchDraws(torch.Generator()).arrays
+        tick_args = self._tick_args(head, middle, np.float32(0), words)
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
         draws = phase_draws(self.world, 0)
         kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
@@ -344,8 +354,10 @@ class FusedTick:
         self._args_cache[key] = (tensors, views)  # the tensors kept alive: their ids stay theirs
         return views
 
-    def _tick_args(self, head: tuple, middle: tuple, epsilon32: np.float32) -> tuple:
-        return (*head, epsilon32, *middle, self.update_index, self.update_before, *self._done)
+    def _tick_args(self, head: tuple, middle: tuple, epsilon32: np.float32, words: tuple) -> tuple:
+        return (
+            *head, epsilon32, *words, *middle, self.update_index, self.update_before, *self._done,
+        )  # fmt: skip
 
     def tick(
         self,
@@ -358,21 +370,26 @@ class FusedTick:
         """One tick; `(finished envs, their returns, first env with a non-finite Q or -1)`.
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
-        does (`rand(B)` then `randint(A, (B,))`, whatever each env then does); `next_states`
+        does (`rand(B)` then `randint(A, (B,))`, whatever each env then does; in the kernel,
+        `world/torch_draws.py`); `next_states`
         receives every env's next state (after the reset, for finished envs); `episode_return`
         is updated in place and zeroed for the finished envs.
         """
         world, B = self.world, self.world.num_envs
-        torch.rand(B, generator=generator, out=self._u)
-        torch.randint(0, self.table.num_actions, (B,), generator=generator, out=self._r)
+        draws = self._draws
+        if draws is None or draws.generator is not generator:
+            draws = self._draws = TorchDraws(generator)
+        else:
+            draws.pull()  # the state now (it may have drawn elsewhere since)
         kernel = _TRAIN_TICK[self._choice.pick(B)]
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:
             self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
-        args = self._tick_args(head, middle, self._epsilon32)
+        args = self._tick_args(head, middle, self._epsilon32, draws.arrays)
         t0 = time.perf_counter()
         n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)
+        draws.push()  # where torch's rand(B) and randint(A, (B,)) would have left it
         if n_done:
             draws = phase_draws(world, n_done)
             self._call(reset_finished, (self.w, n_done, self._done_envs, *draws, *reset))
