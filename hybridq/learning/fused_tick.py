@@ -33,9 +33,9 @@ from hybridq.learning.qtable import QTable
 from hybridq.learning.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL, Rewards
 from hybridq.world.batched import World
 from hybridq.world.fused_step import (
+    PhaseDraws,
     mover_ahead,
     pack_code,
-    phase_draws,
     reset_finished,
     sense_code,
     step_env,
@@ -292,6 +292,7 @@ class FusedTick:
         # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
         self._u_np, self._r_np = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
         self._draws: TorchDraws | None = None
+        self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's generator
         self._outputs = tuple(
             t.numpy() for t in (self.actions, self.reward, self.outcome, self.episode_steps)
         )
@@ -311,7 +312,7 @@ class FusedTick:
         words = TorchDraws(torch.Generator()).arrays
         tick_args = self._tick_args(head, middle, np.float32(0), words)
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
-        draws = phase_draws(self.world, 0)
+        draws = self._phases.before()
         kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
         for kernel, args in kernels:
             kernel.compile(tuple(numba.typeof(a) for a in args))
@@ -391,8 +392,9 @@ class FusedTick:
         self._choice.record(time.perf_counter() - t0)
         draws.push()  # where torch's rand(B) and randint(A, (B,)) would have left it
         if n_done:
-            draws = phase_draws(world, n_done)
+            draws = self._phases.before()
             self._call(reset_finished, (self.w, n_done, self._done_envs, *draws, *reset))
+            self._phases.after()
         # written in place behind torch's back: bump the version counters (torch's protocol),
         # so caches keyed on them (the torch step's, observations' codes) see the change
         st = world.state

@@ -6,8 +6,8 @@ envs, reading the world's `WorldTables` (`world/tables.py`) and numpy views of i
 
 - the rules of SPEC 2, one implementation each for this backend: `sense_code` (sensing),
   `mover_rule` (the mover rule), `step_env` (one env's tick), `reset_finished` (auto-reset, with
-  the mover phases drawn by torch from the world's generator: same draws, same order as the
-  torch step) and `mover_ahead` (the one-tick prediction);
+  the mover phases drawn from the world's torch generator, `PhaseDraws`: same numbers, same
+  order as the torch step) and `mover_ahead` (the one-tick prediction);
 - `WorldStep`: `World.step` of a fused world, writing new tensors as the torch step does.
 
 The training tick (`learning/fused_tick.py`) calls the same functions. Same semantics, same
@@ -35,6 +35,7 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.state import Observation, StepResult, WorldState, deferred
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
+from hybridq.world.torch_draws import TorchDraws, fill_uniform
 
 if TYPE_CHECKING:
     from hybridq.world.batched import World
@@ -125,21 +126,25 @@ def step_env(w, A, b, a, c, h, steps, along, direction):
 
 @jit
 def reset_finished(
-    w, n_done, done_envs, draw_u, draw_up, random_phase,
+    w, n_done, done_envs, words, left, nxt, phases, random_phase,
     cell, heading, sensors, prev, steps, along, direction,
     state_table, sensor_mul, next_states, ahead_mul, ahead,
 ):  # fmt: skip
     """Put the finished envs at their start with fresh mover phases (and, given a state
-    table, write their next state; given `ahead`, their mover_ahead)."""
+    table, write their next state; given `ahead`, their mover_ahead). Random phases are drawn
+    first from the world's generator state `words`, `left`, `nxt` (`PhaseDraws`) into
+    `phases`: the torch step's `rand(n, M)` twice (phase, then direction), in order."""
     M = along.shape[1]
+    if random_phase and n_done:
+        fill_uniform(words, left, nxt, phases[: 2 * n_done * M])
     for j in range(n_done):
         b = done_envs[j]
         for m in range(M):
             if random_phase:  # as World.step: along = lo + min(int(u * span), span - 1)
                 span = w.mover_hi[b, m] - w.mover_lo[b, m] + 1
-                t = min(int(draw_u[j, m] * np.float32(span)), span - 1)
+                t = min(int(phases[j * M + m] * np.float32(span)), span - 1)
                 along[b, m] = w.mover_lo[b, m] + t
-                direction[b, m] = 1 if draw_up[j, m] >= 0.5 else -1
+                direction[b, m] = 1 if phases[(n_done + j) * M + m] >= 0.5 else -1
             else:
                 along[b, m], direction[b, m] = w.mover_start[b, m], w.mover_start_dir[b, m]
         c, h = w.start_cell[b], w.start_heading[b]
@@ -198,16 +203,34 @@ def _world_step(
 _WORLD_STEP = serial_and_parallel(_world_step)
 
 
-def phase_draws(world: World, n: int) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Mover phases for `n` resets: the draws of `World.step`'s auto-reset, in its order."""
-    M = world.num_movers
-    if M and world.mover_phase == "random":
-        # one call for the torch step's two `rand(n, M)`: the same numbers (torch fills the
-        # [2, n, M] tensor in order from the same stream), one dispatch less per reset
-        u, up = torch.rand(2, n, M, generator=world.generator).numpy()
-        return u, up, True
-    none = np.zeros((n, M), dtype=np.float32)
-    return none, none, False
+class PhaseDraws:
+    """The arguments `reset_finished` draws the resets' mover phases with: the world
+    generator's state (`TorchDraws`: copied in by `before`, set back by `after`) and a scratch
+    buffer; nothing to draw without movers or with fixed phases."""
+
+    _NO_STATE = (np.zeros(624, np.uint64), np.ones(1, np.int32), np.zeros(1, np.uint64))
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.random = bool(world.num_movers) and world.mover_phase == "random"
+        self.phases = np.zeros(2 * world.num_envs * world.num_movers, dtype=np.float32)
+        self._draws: TorchDraws | None = None
+
+    def before(self) -> tuple:
+        """`words, left, nxt, phases, random_phase` for this tick's resets."""
+        if not self.random:
+            return (*self._NO_STATE, self.phases, False)
+        draws, generator = self._draws, self.world.generator
+        if draws is None or draws.generator is not generator:
+            draws = self._draws = TorchDraws(generator)
+        else:
+            draws.pull()  # torch code draws from it too (World.reset)
+        return (*draws.arrays, self.phases, True)
+
+    def after(self) -> None:
+        """Set the generator where the torch step's draws would have left it."""
+        if self.random:
+            self._draws.push()
 
 
 class WorldStep:
@@ -226,6 +249,7 @@ class WorldStep:
         self._choice = KernelChoice(one_thread_parallel=False)
         self._call = DirectCalls()
         self._deferred: tuple[dict | None, tuple] = (None, ())  # see step
+        self._phases = PhaseDraws(world)
 
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         world, st = self.world, self.world.state
@@ -286,12 +310,13 @@ class WorldStep:
             self._call(
                 reset_finished,
                 (
-                    self.w, n_done, self._done_envs, *phase_draws(world, n_done), now["cell"],
+                    self.w, n_done, self._done_envs, *self._phases.before(), now["cell"],
                     now["heading"], now["sensors"], now["prev_sensors"], new_steps, along,
                     direction, self._no_states, 0, self._no_states, 0,
                     self._no_states if next_ahead is None else now["mover_ahead"],
                 ),
             )  # fmt: skip
+            self._phases.after()
         state = {
             "cell": now["cell"], "heading": now["heading"], "sensors": now["sensors"],
             "prev_sensors": now["prev_sensors"], "steps": new_steps, "mover_along": along,
@@ -337,7 +362,7 @@ __all__ = [
     "mover_ahead",
     "mover_rule",
     "pack_code",
-    "phase_draws",
+    "PhaseDraws",
     "reset_finished",
     "sense_code",
     "step_env",
