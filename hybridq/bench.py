@@ -166,8 +166,12 @@ def _config(env: str, agent: str, num_envs: int, extra: Sequence[str] = ()):
     return compose_config([f"env={env}", f"agent={agent}", f"num_envs={num_envs}", *extra])
 
 
-def env_only_tick(env: str, agent: str, num_envs: int, ticks: int) -> Callable[[], int]:
-    """`ticks` world steps per call with random actions drawn up front."""
+def env_only_tick(
+    env: str, agent: str, num_envs: int, ticks: int, read: bool = False
+) -> Callable[[], int]:
+    """`ticks` world steps per call with random actions drawn up front; `read`: each step's
+    `obs.cell`, `obs.sensors` and `done` read as tensors too (the fused step makes its tensors
+    when first read)."""
     cfg = _config(env, agent, num_envs)
     world = build_world(cfg, scenario_from_env_config(cfg.env), num_envs, 0, None)
     world.reset()
@@ -181,7 +185,14 @@ def env_only_tick(env: str, agent: str, num_envs: int, ticks: int) -> Callable[[
             k[0] += 1
         return ticks
 
-    return run
+    def run_read() -> int:
+        for _ in range(ticks):
+            res = world.step(actions[k[0] % 64])
+            res.obs.cell, res.obs.sensors, res.done  # noqa: B018 - read: made as tensors
+            k[0] += 1
+        return ticks
+
+    return run_read if read else run
 
 
 def train_tick(
@@ -440,9 +451,16 @@ def run(args: argparse.Namespace) -> dict:
                 torch_fn, _ = train_tick(env, agent, b, ticks, "torch")
                 memory[f"{env}/{agent}"] = qbytes
                 fns = {"env": env_fn, "fused": full_fn, "torch": torch_fn}
+                if b == 1:
+                    fns["env_read"] = env_only_tick(env, agent, b, ticks, read=True)
                 measured = interleaved_rates(fns, args.threads, seconds, repeats)
                 for t in args.threads:
                     e, f, ft = (measured[k, t] for k in ("env", "fused", "torch"))
+                    read = {}
+                    if b == 1:
+                        read["env_read_vs_reference"] = (
+                            measured["env_read", t]["best"] / ref_env["best"]
+                        )
                     results.append(
                         {
                             "env": env,
@@ -459,6 +477,7 @@ def run(args: argparse.Namespace) -> dict:
                             "env_vs_reference": e["best"] * b / ref_env["best"],
                             "train_vs_reference": f["best"] * b / ref_full["best"],
                             "torch_train_vs_reference": ft["best"] * b / ref_full["best"],
+                            **read,
                         }
                     )
                     if args.progress:
@@ -698,6 +717,12 @@ def _summary_lines(doc: dict) -> list[str]:
                 f"{r['train_vs_reference']:.1f}x the reference "
                 f"({1e9 / r['train_steps_per_s']:.0f} ns/env-step), World.step "
                 f"{r['env_vs_reference']:.1f}x"
+                + (
+                    f" ({r['env_read_vs_reference']:.2f}x reading obs.cell, obs.sensors and "
+                    "done as tensors)"
+                    if "env_read_vs_reference" in r
+                    else ""
+                )
             )
     if doc.get("loops"):
         worst = min(doc["loops"], key=lambda r: r["loop_vs_tick"])

@@ -26,3 +26,15 @@ def test_thread_ratios_split_where_both_settings_run_the_same_kernels() -> None:
         f"  2 threads / 1 thread lowest: 0.85x (B >= {large}: 1.20x; same-kernel rows (noise) "
         "0.85-0.85x)"
     )
+
+
+def test_summary_gives_world_step_with_and_without_reading_its_tensors() -> None:
+    row = {"env": "dynamic35", "agent": "hybrid", "num_envs": 1, "threads": 1,
+           "train_steps_per_s": 25000.0, "train_vs_reference": 2.5, "env_vs_reference": 0.7,
+           "env_read_vs_reference": 0.41}  # fmt: skip
+    assert bench._summary_lines({"results": [row]})[-1] == (
+        "  dynamic35 hybrid B=1: full tick 2.5x the reference (40000 ns/env-step), World.step "
+        "0.7x (0.41x reading obs.cell, obs.sensors and done as tensors)"
+    )
+    del row["env_read_vs_reference"]  # a document without it (an older bench's JSON)
+    assert bench._summary_lines({"results": [row]})[-1].endswith("World.step 0.7x")
