@@ -5,6 +5,10 @@ keeps the tries of a slow one near 1 % of the ticks, and moves off a variant tha
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -100,3 +104,34 @@ def test_compile_notice_speaks_only_when_loading_is_slow() -> None:
         compiling()
         raise ValueError("a bad map")  # an error is reported as itself, not as a ready line
     assert said == [kernels.COMPILING]
+
+
+_THREADS_AFTER_LOADING = """
+import torch
+torch.set_num_threads(1)
+from hybridq.config.build import build
+from hybridq.config.schema import compose_config
+from hybridq.evaluate import evaluate
+from hybridq.learning.fused_greedy import load_kernel
+from hybridq.learning.loop import TrainLoop
+cfg = compose_config(["env=dynamic5x16", "agent=hybrid", "num_envs=8"])
+parts = build(cfg)
+loop = TrainLoop(cfg, parts, track_writes=True)  # loads the parallel training kernels
+load_kernel(parts.world, parts.agent, parts.rewards)
+for _ in range(20):
+    loop.tick(0.2)
+evaluate(cfg, parts.table, episodes=2)
+print(torch.get_num_threads())
+"""
+
+
+def test_loading_the_kernels_keeps_torchs_thread_count() -> None:
+    """Starting numba's threading layer sets the OpenMP thread count torch shares to
+    NUMBA_NUM_THREADS: a run's `num_threads=1` must survive it (a fresh process: the layer
+    starts once per process)."""
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2"}
+    out = subprocess.run(
+        [sys.executable, "-c", _THREADS_AFTER_LOADING], capture_output=True, text=True, env=env,
+        timeout=600, check=True,
+    )  # fmt: skip
+    assert out.stdout.split()[-1] == "1", out.stderr[-2000:]

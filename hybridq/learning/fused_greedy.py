@@ -34,6 +34,7 @@ from hybridq.world.kernels import (
     prange,
     serial_and_parallel,
     set_numba_threads,
+    start_numba_threads,
 )
 from hybridq.world.outcomes import TIMEOUT
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME
@@ -233,6 +234,7 @@ def load_kernel(world: World, agent: Agent, rewards: Rewards) -> None:
         args, _ = _kernel_args(world, agent, rewards, states, True, 1, -1, out)
     except FusedUnavailable:
         return
+    start_numba_threads()  # before loading a parallel kernel: keeps torch's thread count
     _GREEDY.compile(tuple(numba.typeof(a) for a in args))
 
 

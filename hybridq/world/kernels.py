@@ -78,17 +78,33 @@ def max_threads(num_envs: int) -> int:
 
 
 _numba_threads: dict[int, int] = {}  # calling thread -> the numba thread count set for it
+_layer_started = False
+
+
+def start_numba_threads() -> None:
+    """Start numba's threading layer now (once), keeping torch's thread count. Starting it
+    (the first load or call of a parallel kernel) sets the OpenMP thread count that torch
+    shares (one libgomp) to NUMBA_NUM_THREADS: a run with `num_threads=1` went on with torch
+    on 2 threads, and with the other core busy a 138 KiB clone at a checkpoint took 5 ms
+    instead of 0.05 (OpenMP threads waiting for a core). Called before kernels are loaded."""
+    global _layer_started
+    if _layer_started or numba is None:
+        return
+    torch_threads = torch.get_num_threads()
+    numba.get_num_threads()  # starts the layer
+    if torch.get_num_threads() != torch_threads:
+        torch.set_num_threads(torch_threads)
+    _layer_started = True
 
 
 def set_numba_threads(n: int) -> None:
     """`numba.set_num_threads(n)` (per calling thread), skipped when already set (~1 us)."""
     me = threading.get_ident()
     if _numba_threads.get(me) != n:
-        # numba's first call starts its OpenMP layer, which sets the OpenMP thread count that
-        # torch shares (the same libgomp) to NUMBA_NUM_THREADS: keep torch's `num_threads`
+        start_numba_threads()
         torch_threads = torch.get_num_threads()
         numba.set_num_threads(n)
-        if torch.get_num_threads() != torch_threads:
+        if torch.get_num_threads() != torch_threads:  # as starting the layer did
             torch.set_num_threads(torch_threads)
         _numba_threads[me] = n
 
@@ -118,6 +134,7 @@ class KernelChoice:
     MAX_PERIOD = 8192
 
     def __init__(self, *, one_thread_parallel: bool = True) -> None:
+        start_numba_threads()  # before its owner loads the parallel kernels
         """`one_thread_parallel`: the parallel kernel on one thread is a variant (not for
         `World.step`, where it measured the same as the serial one)."""
         self.one_thread_parallel = one_thread_parallel
@@ -277,6 +294,7 @@ __all__ = [
     "max_threads",
     "numba",
     "set_numba_threads",
+    "start_numba_threads",
     "prange",
     "serial_and_parallel",
 ]
