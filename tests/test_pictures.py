@@ -1,6 +1,10 @@
-"""Picture details that can mislead a reader: the GIF's sensor legend and its rays."""
+"""Picture details that can mislead a reader (the GIF's sensor legend and its rays), and how
+the figures are drawn."""
 
 from __future__ import annotations
+
+import os
+import sys
 
 import pytest
 
@@ -68,3 +72,35 @@ def test_comparison_of_two_reward_schemes_has_no_twin_axes_and_no_nan(tmp_path, 
     assert len(boxes) == len(set(boxes)) == 4  # return q, return hybrid, steps, success
     labels = [ax.get_ylabel() for ax in fig.axes[:2]]
     assert "unit" in labels[0] and "area" in labels[1]
+
+
+def _writer(path, fail_in_child=False, fail=False):
+    """A figure's drawing that writes the pid that drew it."""
+    parent = os.getpid()
+
+    def draw():
+        if fail or (fail_in_child and os.getpid() != parent):
+            raise ValueError(f"cannot draw {path.name}")
+        path.write_text(str(os.getpid()))
+
+    return draw
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the figures are split by a fork on Linux")
+def test_figures_are_drawn_on_two_cores_and_a_failed_child_is_drawn_again(tmp_path, monkeypatch):
+    from hybridq.records import plots
+
+    monkeypatch.setattr(plots, "_cores", lambda: 2)  # the split also where CI has one core
+    pngs = [tmp_path / f"f{k}.png" for k in range(5)]
+    plots.draw_figures([_writer(p) for p in pngs])
+    pids = [int(p.read_text()) for p in pngs]
+    assert pids[1::2] == [os.getpid()] * 2 and os.getpid() not in pids[0::2]
+    # a figure the child cannot draw is drawn here again; one that cannot be drawn raises here
+    again = [tmp_path / f"g{k}.png" for k in range(3)]
+    plots.draw_figures([_writer(p, fail_in_child=True) for p in again])
+    assert [int(p.read_text()) for p in again] == [os.getpid()] * 3
+    with pytest.raises(ValueError, match="cannot draw h0.png"):
+        plots.draw_figures([_writer(tmp_path / "h0.png", fail=True), _writer(tmp_path / "h1")])
+    monkeypatch.setattr(plots, "_cores", lambda: 1)  # one core: all drawn here, in order
+    plots.draw_figures([_writer(p) for p in pngs])
+    assert [int(p.read_text()) for p in pngs] == [os.getpid()] * 5

@@ -27,7 +27,11 @@ Every figure is drawn on a matplotlib `Figure` with the Agg canvas (no pyplot st
 from __future__ import annotations
 
 import json
+import os
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -466,27 +470,74 @@ def write_run_plots(
     `route.png` needs the config (the checkpoint's, or `config`) and draws `route` (default:
     the run's `route.json`, read before anything is drawn) on the map of `parts` (the run's
     built `Components`; default: built again from the config). Raises `RunRecordsError` for a
-    folder without records, `RouteRecordError` for a missing or older route.json.
+    folder without records, `RouteRecordError` for a missing or older route.json. The figures
+    are drawn on two cores where there are two (`draw_figures`).
     """
     run = load_run(run_dir, config=config)
     if run.config is not None and route is None:
         route = read_route(Path(run_dir) / ROUTE_JSON)
     out = Path(run_dir) / PLOTS_DIR
     out.mkdir(exist_ok=True)
-    paths = [
-        plot_episode_series(
-            run, "return", "total reward per episode (reward units)", "Return", "tab:blue",
-            out / "reward.png",
-        ),
-        plot_episode_series(
-            run, "steps", "steps per episode (ticks)", "Episode length", "tab:brown",
-            out / "steps.png",
-        ),
-        plot_q_change(run, out / "q_change.png"),
-        plot_epsilon(run, out / "epsilon.png"),
-        plot_outcomes(run, out / "outcomes.png"),
+    figures = [
+        (out / "reward.png", partial(
+            plot_episode_series, run, "return", "total reward per episode (reward units)",
+            "Return", "tab:blue", out / "reward.png",
+        )),
+        (out / "steps.png", partial(
+            plot_episode_series, run, "steps", "steps per episode (ticks)", "Episode length",
+            "tab:brown", out / "steps.png",
+        )),
+        (out / "q_change.png", partial(plot_q_change, run, out / "q_change.png")),
+        (out / "epsilon.png", partial(plot_epsilon, run, out / "epsilon.png")),
+        (out / "outcomes.png", partial(plot_outcomes, run, out / "outcomes.png")),
     ]  # fmt: skip
     if run.config is not None:
-        scenario, path = scenario_and_path(parts) if parts is not None else (None, None)
-        paths.append(plot_route(run.config, route, out / "route.png", scenario, path))
-    return paths
+        # the map before any drawing: built here, never in a forked child (torch, numba)
+        scenario, path = scenario_and_path(parts) if parts is not None else run_scenario(run.config)
+        route_png = out / "route.png"
+        figures.append(
+            (route_png, partial(plot_route, run.config, route, route_png, scenario, path))
+        )
+    draw_figures([draw for _, draw in figures])
+    return [png for png, _ in figures]
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def draw_figures(figures: list[Callable[[], object]]) -> None:
+    """Call each figure's drawing.
+
+    A figure takes ~0.3-0.7 s here (matplotlib's layout and text, in Python), 2-4 s for a
+    run's six: on Linux with two cores free to this process, a forked child draws every other
+    figure while this process draws the rest. The child only draws (matplotlib and numpy: the
+    data and the map are made before the fork) and leaves with `os._exit`. If it fails in any
+    way, its figures are drawn here again, so an error is raised here as it would be without
+    the child.
+    """
+    if len(figures) < 2 or sys.platform != "linux" or _cores() < 2:
+        for draw in figures:
+            draw()
+        return
+    theirs, mine = figures[0::2], figures[1::2]
+    pid = os.fork()
+    if pid == 0:  # the child: draw, then leave without running the parent's exit handlers
+        code = 1
+        try:
+            for draw in theirs:
+                draw()
+            code = 0
+        finally:
+            os._exit(code)
+    try:
+        for draw in mine:
+            draw()
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0):
+        for draw in theirs:  # raises what the child met
+            draw()
