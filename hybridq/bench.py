@@ -6,7 +6,8 @@ Measures, in one process:
   bookkeeping: `hybridq.learning.loop.TrainLoop.tick`, the loop `train` runs), the latter with
   both tick backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
 - the plain-Python per-env reference (`hybridq.learning.reference`) on the same env and agent,
-  env-only and full, and the ratio batched / reference;
+  env-only and full, timed before and after the env's rows (the best of both, so a slow spell
+  of the machine during one timing cannot lift the ratios), and the ratio batched / reference;
 - the Gymnasium `VectorEnv` (`hybridq.gym`, if gymnasium is installed) at `GYM_NUM_ENVS` robots:
   env-steps/s of its `step` (encoding observations, rewards, autoreset infos) next to
   `World.step` alone on the same env;
@@ -432,18 +433,15 @@ def run(args: argparse.Namespace) -> dict:
         agents = args.agents or [DEFAULT_AGENT.get(env, "hybrid")]
         for agent in agents:
             torch.set_num_threads(1)
-            # the reference is cheap to time: more windows, so one slow window cannot skew it
+            # the reference is cheap to time: more windows, so one slow window cannot skew it;
+            # timed before and after the env's rows, the best of both (a reference timed in a
+            # slow spell of this shared machine would lift every ratio of the env)
             ref_repeats = max(repeats, 5)
-            ref_env = best_rate(reference_ticks(env, agent, full=False), seconds, ref_repeats)
-            ref_full = best_rate(reference_ticks(env, agent, full=True), seconds, ref_repeats)
-            reference.append(
-                {
-                    "env": env,
-                    "agent": agent,
-                    "env_only_steps_per_s": ref_env["best"],
-                    "train_steps_per_s": ref_full["best"],
-                }
-            )
+            ref_env_fn = reference_ticks(env, agent, full=False)
+            ref_full_fn = reference_ticks(env, agent, full=True)
+            ref_env = best_rate(ref_env_fn, seconds, ref_repeats)["best"]
+            ref_full = best_rate(ref_full_fn, seconds, ref_repeats)["best"]
+            rows = []
             for b in args.batch_sizes:
                 ticks = max(1, min(200, 4096 // b))  # per call: calls stay ~0.1-10 ms
                 env_fn = env_only_tick(env, agent, b, ticks)
@@ -456,38 +454,47 @@ def run(args: argparse.Namespace) -> dict:
                 measured = interleaved_rates(fns, args.threads, seconds, repeats)
                 for t in args.threads:
                     e, f, ft = (measured[k, t] for k in ("env", "fused", "torch"))
-                    read = {}
+                    row = {
+                        "env": env,
+                        "agent": agent,
+                        "num_envs": b,
+                        "threads": t,
+                        "env_ticks_per_s": e["best"],
+                        "env_steps_per_s": e["best"] * b,
+                        "train_ticks_per_s": f["best"],
+                        "train_steps_per_s": f["best"] * b,
+                        "train_ticks_per_s_median": f["median"],
+                        "cpu_per_wall": f["cpu_per_wall"],
+                        "torch_train_steps_per_s": ft["best"] * b,
+                    }
                     if b == 1:
-                        read["env_read_vs_reference"] = (
-                            measured["env_read", t]["best"] / ref_env["best"]
-                        )
-                    results.append(
-                        {
-                            "env": env,
-                            "agent": agent,
-                            "num_envs": b,
-                            "threads": t,
-                            "env_ticks_per_s": e["best"],
-                            "env_steps_per_s": e["best"] * b,
-                            "train_ticks_per_s": f["best"],
-                            "train_steps_per_s": f["best"] * b,
-                            "train_ticks_per_s_median": f["median"],
-                            "cpu_per_wall": f["cpu_per_wall"],
-                            "torch_train_steps_per_s": ft["best"] * b,
-                            "env_vs_reference": e["best"] * b / ref_env["best"],
-                            "train_vs_reference": f["best"] * b / ref_full["best"],
-                            "torch_train_vs_reference": ft["best"] * b / ref_full["best"],
-                            **read,
-                        }
-                    )
+                        row["env_read_steps_per_s"] = measured["env_read", t]["best"]
+                    rows.append(row)
                     if args.progress:
-                        r = results[-1]
                         print(
-                            f"  {env} {agent} B={b} T={t}: {r['train_steps_per_s']:,.0f} "
+                            f"  {env} {agent} B={b} T={t}: {row['train_steps_per_s']:,.0f} "
                             "train env-steps/s",
                             file=sys.stderr,
                             flush=True,
                         )
+            torch.set_num_threads(1)
+            ref_env = max(ref_env, best_rate(ref_env_fn, seconds, ref_repeats)["best"])
+            ref_full = max(ref_full, best_rate(ref_full_fn, seconds, ref_repeats)["best"])
+            reference.append(
+                {
+                    "env": env,
+                    "agent": agent,
+                    "env_only_steps_per_s": ref_env,
+                    "train_steps_per_s": ref_full,
+                }
+            )
+            for row in rows:
+                row["env_vs_reference"] = row["env_steps_per_s"] / ref_env
+                row["train_vs_reference"] = row["train_steps_per_s"] / ref_full
+                row["torch_train_vs_reference"] = row["torch_train_steps_per_s"] / ref_full
+                if "env_read_steps_per_s" in row:
+                    row["env_read_vs_reference"] = row["env_read_steps_per_s"] / ref_env
+            results += rows
     gym = gym_rates(GYM_ENVS, seconds, repeats)
     torch.set_num_threads(threads_before)
     train_runs = []
@@ -582,7 +589,11 @@ def format_report(doc: dict) -> str:
             f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
             f"{r['torch_train_vs_reference']:>11.1f}x"
         )
-    lines += ["", "reference (plain Python, one env at a time; env-steps/s = per-env ticks/s):"]
+    lines += [
+        "",
+        "reference (plain Python, one env at a time; env-steps/s = per-env ticks/s; the best "
+        "of its timings before and after the env's rows):",
+    ]
     for r in doc["reference"]:
         lines.append(
             f"  {r['env']:<12}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
