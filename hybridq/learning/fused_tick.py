@@ -371,10 +371,10 @@ class FusedTick:
         """One tick; `(finished envs, their returns, first env with a non-finite Q or -1)`.
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
-        does (`rand(B)` then `randint(A, (B,))`, whatever each env then does; in the kernel,
-        `world/torch_draws.py`); `next_states`
-        receives every env's next state (after the reset, for finished envs); `episode_return`
-        is updated in place and zeroed for the finished envs.
+        does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
+        (`world/torch_draws.py`); `next_states` receives every env's next state (after the
+        reset, for finished envs); `episode_return` is updated in place and zeroed for the
+        finished envs.
         """
         world, B = self.world, self.world.num_envs
         draws = self._draws
