@@ -145,6 +145,10 @@ def _private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
 
 
+# documented public names of the standard library that start with an underscore
+STDLIB_PUBLIC = {("os", "_exit")}
+
+
 def test_no_module_reads_another_modules_private_attributes():
     wrong = []
     for name, path in MODULES.items():
@@ -154,6 +158,8 @@ def test_no_module_reads_another_modules_private_attributes():
             if isinstance(node, ast.Attribute) and _private(node.attr):
                 base = node.value
                 if isinstance(base, ast.Name) and base.id in ("self", "cls"):
+                    continue
+                if isinstance(base, ast.Name) and (base.id, node.attr) in STDLIB_PUBLIC:
                     continue
                 if node.attr in own:
                     continue
