@@ -70,3 +70,25 @@ def test_remainder_is_exact_next_to_the_multiples():
         ws = np.concatenate([m * k - 1, m * k, m * k + 1, [2**32 - 1, 2**32 - 2, 0]])
         ws = ws[(ws >= 0) & (ws < 2**32)]
         assert np.array_equal(remainders(ws, k), ws % k), k
+
+
+def test_a_generator_that_draws_otherwise_leaves_the_fused_tick_for_torchs(monkeypatch, caplog):
+    """Were torch's generator layout to change, the fused backends must not draw other numbers:
+    the check refuses, and the training loop takes the torch tick (same numbers, slower)."""
+    from hybridq.config.build import build
+    from hybridq.config.schema import compose_config
+    from hybridq.learning.loop import TrainLoop
+    from hybridq.world import torch_draws
+    from hybridq.world.kernels import FusedUnavailable
+
+    torch_draws.check_torch_generator()  # this torch: passes
+    monkeypatch.setattr(torch_draws, "_checked", False)
+    monkeypatch.setattr(torch_draws, "WORDS_AT", torch_draws.WORDS_AT + 8)  # another layout
+    with pytest.raises(FusedUnavailable, match="does not draw as the fused backend's kernels"):
+        torch_draws.check_torch_generator()
+    cfg = compose_config(["env=static8", "agent=hybrid", "num_envs=4"])
+    with caplog.at_level("WARNING"):
+        loop = TrainLoop(cfg, build(cfg))
+        loop.tick(0.5)  # and it trains, World.step as tensor ops too
+    assert loop.fused is None and loop.world.backend == "torch"
+    assert "using the torch tick" in caplog.text and "World.step runs as tensor ops" in caplog.text

@@ -51,7 +51,13 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.outcomes import COLLISION, SUCCESS
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
-from hybridq.world.torch_draws import MAX_RANGE, TorchDraws, fill_below, fill_uniform
+from hybridq.world.torch_draws import (
+    MAX_RANGE,
+    TorchDraws,
+    check_torch_generator,
+    fill_below,
+    fill_uniform,
+)
 
 
 @jit_inline
@@ -262,6 +268,7 @@ class FusedTick:
             raise ValueError("table and world disagree on the number of actions")
         if table.num_actions > MAX_RANGE:  # the kernel's draws are torch's up to that
             raise FusedUnavailable(f"the fused tick draws for at most {MAX_RANGE} actions")
+        check_torch_generator()
         self.world, self.agent, self.table = world, agent, table
         self.alpha, self.gamma = float(alpha), float(gamma)
         self.w = world.tables

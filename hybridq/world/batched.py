@@ -35,6 +35,7 @@ geometry is in `world/frame.py`, the state and result records in `world/state.py
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 
 import numpy as np
@@ -56,6 +57,7 @@ from hybridq.world.frame import (
     step_offsets,
 )
 from hybridq.world.fused_step import WorldStep
+from hybridq.world.kernels import FusedUnavailable
 from hybridq.world.state import Observation, StepResult, WorldState
 from hybridq.world.tables import (
     COLLIDED,
@@ -71,6 +73,8 @@ from hybridq.world.tables import (
     static_masks,
     status_table,
 )
+
+_log = logging.getLogger(__name__)
 
 
 def _pack(readings: torch.Tensor) -> torch.Tensor:
@@ -550,8 +554,13 @@ class World:
             raise RuntimeError("call reset() before step()")
         if self.backend == "fused":
             if self._fused_step is None:
-                self._fused_step = WorldStep(self)
-            return self._fused_step.step(actions)
+                try:
+                    self._fused_step = WorldStep(self)
+                except FusedUnavailable as exc:  # the same results as tensor ops
+                    _log.warning("backend=fused: %s; World.step runs as tensor ops", exc)
+                    self.backend = "torch"
+            if self._fused_step is not None:
+                return self._fused_step.step(actions)
         if isinstance(actions, np.ndarray):
             actions = torch.from_numpy(np.ascontiguousarray(actions, dtype=np.int64))
         B, M = self.num_envs, self.num_movers

@@ -36,7 +36,7 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.state import Observation, StepResult, WorldState, deferred
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
-from hybridq.world.torch_draws import TorchDraws, fill_uniform
+from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform
 
 if TYPE_CHECKING:
     from hybridq.world.batched import World
@@ -242,6 +242,7 @@ class WorldStep:
     def __init__(self, world: World) -> None:
         if numba is None:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
+        check_torch_generator()
         self.world = world
         self.w = world.tables
         self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hybridq.world.kernels import jit, jit_inline
+from hybridq.world.kernels import FusedUnavailable, jit, jit_inline
 
 MT_N, MT_M = 624, 397
 MAX_RANGE = 2**28 - 1  # the largest k for which `torch.randint(0, k)` is `word % k` (measured)
@@ -98,6 +98,35 @@ def fill_below(words, left, nxt, k, out):
     left[0], nxt[0] = n_left, n_next
 
 
+_checked = False
+
+
+def check_torch_generator() -> None:
+    """Raise `FusedUnavailable` unless this torch's CPU generator draws what this module draws
+    (its numbers and its state, across a twist): checked once per process, before a fused
+    backend relies on it (the layout is torch's, stable for years, but not a promise)."""
+    global _checked
+    if _checked:
+        return
+    theirs, mine = torch.Generator().manual_seed(12345), torch.Generator().manual_seed(12345)
+    u, r = torch.rand(700, generator=theirs), torch.randint(0, 5, (9,), generator=theirs)
+    try:
+        draws = TorchDraws(mine)
+    except ValueError as exc:
+        raise FusedUnavailable(f"{exc} (torch {torch.__version__}): use backend=torch") from None
+    my_u, my_r = np.empty(700, np.float32), np.empty(9, np.int64)
+    fill_uniform(*draws.arrays, my_u)
+    fill_below(*draws.arrays, 5, my_r)
+    draws.push()
+    same = np.array_equal(my_u, u.numpy()) and np.array_equal(my_r, r.numpy())
+    if not (same and torch.equal(mine.get_state(), theirs.get_state())):
+        raise FusedUnavailable(
+            f"torch {torch.__version__}'s CPU generator does not draw as the fused backend's "
+            "kernels do (world/torch_draws.py): use backend=torch"
+        )
+    _checked = True
+
+
 class TorchDraws:
     """A generator's state as arrays the kernels draw from: `pull` before, `push` after."""
 
@@ -128,4 +157,11 @@ class TorchDraws:
         return self.words, self.left, self.next
 
 
-__all__ = ["MAX_RANGE", "TorchDraws", "fill_below", "fill_uniform", "remainder"]
+__all__ = [
+    "MAX_RANGE",
+    "TorchDraws",
+    "check_torch_generator",
+    "fill_below",
+    "fill_uniform",
+    "remainder",
+]
