@@ -482,17 +482,15 @@ def _least_cost_moves(
     A = num_actions
     rows, cols = np.nonzero(~scen.blocked)
     mh = move[:4, :A]  # [4, A] the move's direction, -1 none
-    go = np.clip(mh, 0, 3)
-    dr = np.array([d[0] for d in HEADING_DELTAS])[go]
-    dc = np.array([d[1] for d in HEADING_DELTAS])[go]
+    delta = np.asarray(HEADING_DELTAS)[np.clip(mh, 0, 3)]  # [4, A, 2] the move's (dr, dc)
+    dr, dc = delta[..., 0], delta[..., 1]
     nr, nc = rows[:, None, None] + dr, cols[:, None, None] + dc  # [n, 4, A]
     valid = (mh >= 0) & (nr >= 0) & (nr < scen.height) & (nc >= 0) & (nc < scen.width)
     nr, nc = np.clip(nr, 0, scen.height - 1), np.clip(nc, 0, scen.width - 1)
     valid &= ~scen.blocked[nr, nc]
     fi = base + (rows + PAD) * Wf + cols + PAD  # [n] frame index of each free cell
     turned = mh != np.arange(4)[:, None]  # [4, A] not a move ahead: no sensor covers it
-    step = np.array([d[0] * Wf + d[1] for d in HEADING_DELTAS])[go]
-    blind = turned & lanes[fi[:, None, None] + step]
+    blind = turned & lanes[fi[:, None, None] + dr * Wf + dc]
     total = (1.0 + np.where(blind, penalty, 0.0)) + cost[nr, nc, new_heading[:4, :A]]
     total = np.where(valid, total, np.inf)
     best = total.min(axis=2)  # [n, 4]

@@ -57,6 +57,7 @@ from hybridq.world.torch_draws import (
     check_torch_generator,
     fill_below,
     fill_uniform,
+    pulled,
 )
 
 
@@ -384,11 +385,7 @@ class FusedTick:
         finished envs.
         """
         world, B = self.world, self.world.num_envs
-        draws = self._draws
-        if draws is None or draws.generator is not generator:
-            draws = self._draws = TorchDraws(generator)
-        else:
-            draws.pull()  # the state now (it may have drawn elsewhere since)
+        draws = self._draws = pulled(self._draws, generator)
         kernel = _TRAIN_TICK[self._choice.pick(B)]
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:

@@ -478,28 +478,24 @@ def write_run_plots(
         route = read_route(Path(run_dir) / ROUTE_JSON)
     out = Path(run_dir) / PLOTS_DIR
     out.mkdir(exist_ok=True)
-    figures = [
-        (out / "reward.png", partial(
-            plot_episode_series, run, "return", "total reward per episode (reward units)",
-            "Return", "tab:blue", out / "reward.png",
-        )),
-        (out / "steps.png", partial(
-            plot_episode_series, run, "steps", "steps per episode (ticks)", "Episode length",
-            "tab:brown", out / "steps.png",
-        )),
-        (out / "q_change.png", partial(plot_q_change, run, out / "q_change.png")),
-        (out / "epsilon.png", partial(plot_epsilon, run, out / "epsilon.png")),
-        (out / "outcomes.png", partial(plot_outcomes, run, out / "outcomes.png")),
+    figures = [  # (file name, drawing function, its arguments before `out`)
+        ("reward.png", plot_episode_series,
+         (run, "return", "total reward per episode (reward units)", "Return", "tab:blue")),
+        ("steps.png", plot_episode_series,
+         (run, "steps", "steps per episode (ticks)", "Episode length", "tab:brown")),
+        ("q_change.png", plot_q_change, (run,)),
+        ("epsilon.png", plot_epsilon, (run,)),
+        ("outcomes.png", plot_outcomes, (run,)),
     ]  # fmt: skip
+    pngs = [out / name for name, _, _ in figures]
+    draws = [partial(draw, *args, png) for (_, draw, args), png in zip(figures, pngs, strict=True)]
     if run.config is not None:
         # the map before any drawing: built here, never in a forked child (torch, numba)
         scenario, path = scenario_and_path(parts) if parts is not None else run_scenario(run.config)
-        route_png = out / "route.png"
-        figures.append(
-            (route_png, partial(plot_route, run.config, route, route_png, scenario, path))
-        )
-    draw_figures([draw for _, draw in figures])
-    return [png for png, _ in figures]
+        pngs.append(out / "route.png")
+        draws.append(partial(plot_route, run.config, route, pngs[-1], scenario, path))
+    draw_figures(draws)
+    return pngs
 
 
 def _cores() -> int:

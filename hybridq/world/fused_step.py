@@ -36,7 +36,7 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.state import Observation, StepResult, WorldState, deferred
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
-from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform
+from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform, pulled
 
 if TYPE_CHECKING:
     from hybridq.world.batched import World
@@ -221,12 +221,8 @@ class PhaseDraws:
         """`words, left, nxt, phases, random_phase` for this tick's resets."""
         if not self.random:
             return (*self._NO_STATE, self.phases, False)
-        draws, generator = self._draws, self.world.generator
-        if draws is None or draws.generator is not generator:
-            draws = self._draws = TorchDraws(generator)
-        else:
-            draws.pull()  # torch code draws from it too (World.reset)
-        return (*draws.arrays, self.phases, True)
+        self._draws = pulled(self._draws, self.world.generator)  # World.reset draws too
+        return (*self._draws.arrays, self.phases, True)
 
     def after(self) -> None:
         """Set the generator where the torch step's draws would have left it."""
@@ -301,13 +297,15 @@ class WorldStep:
             )
         successor = {
             "cell": next_cell, "heading": next_heading, "sensors": next_sensors,
-            "prev_sensors": sensors, "mover_ahead": next_ahead,
+            "prev_sensors": sensors,
         }  # fmt: skip
+        if next_ahead is not None:
+            successor["mover_ahead"] = next_ahead
         if n_done == 0:  # no reset: the new state is the successor (the same arrays)
             now = successor.copy()
             new_steps = episode_steps
         else:  # the finished envs at their start, in copies
-            now = {k: None if v is None else v.copy() for k, v in successor.items()}
+            now = {k: v.copy() for k, v in successor.items()}
             new_steps = episode_steps.copy()
             self._call(
                 reset_finished,
@@ -315,7 +313,7 @@ class WorldStep:
                     self.w, n_done, self._done_envs, *self._phases.before(), now["cell"],
                     now["heading"], now["sensors"], now["prev_sensors"], new_steps, along,
                     direction, self._no_states, 0, self._no_states, 0,
-                    self._no_states if next_ahead is None else now["mover_ahead"],
+                    now.get("mover_ahead", self._no_states),
                 ),
             )  # fmt: skip
             self._phases.after()
@@ -329,15 +327,9 @@ class WorldStep:
         self._deferred = state, (
             state["cell"], state["heading"], state["sensors"], new_steps, along, direction,
         )  # fmt: skip
-        if next_ahead is None:  # a None field is a value, not a deferred array
-            del successor["mover_ahead"], now["mover_ahead"]
-            no_ahead = {"mover_ahead": None}
-            next_obs, obs = (
-                deferred(Observation, no_ahead, successor),
-                deferred(Observation, no_ahead.copy(), now),
-            )
-        else:
-            next_obs, obs = deferred(Observation, {}, successor), deferred(Observation, {}, now)
+        values = {} if next_ahead is not None else {"mover_ahead": None}  # None: not deferred
+        next_obs = deferred(Observation, values, successor)
+        obs = deferred(Observation, dict(values), now)
         return deferred(
             StepResult,
             {"obs": obs, "next_obs": next_obs},

@@ -157,11 +157,21 @@ class TorchDraws:
         return self.words, self.left, self.next
 
 
+def pulled(draws: TorchDraws | None, generator: torch.Generator) -> TorchDraws:
+    """`draws` holding `generator`'s state now (`pull`; it may have drawn elsewhere since), or
+    a new `TorchDraws` where `draws` is None or of another generator."""
+    if draws is None or draws.generator is not generator:
+        return TorchDraws(generator)
+    draws.pull()
+    return draws
+
+
 __all__ = [
     "MAX_RANGE",
     "TorchDraws",
     "check_torch_generator",
     "fill_below",
     "fill_uniform",
+    "pulled",
     "remainder",
 ]
