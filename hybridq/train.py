@@ -222,7 +222,12 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     from hybridq.learning.qlog import TableWatch
     from hybridq.learning.qtable import epsilon_at
     from hybridq.records.checkpoints import Checkpointer
-    from hybridq.records.train_records import TrainProgress, TrainRecords, run_hparams
+    from hybridq.records.train_records import (
+        TrainProgress,
+        TrainRecords,
+        load_kernels,
+        run_hparams,
+    )
     from hybridq.world.kernels import compile_notice
 
     torch.set_num_threads(int(cfg.num_threads))
@@ -234,6 +239,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
         if loop.fused is not None:  # the evaluations' kernel too, before the progress bar
             load_kernel(parts.world, parts.agent, parts.rewards)
         table_writes = TableWatch.fresh(loop.writes, parts.table.values)
+        load_kernels()  # the records' too: not at the first logging point
     progress = TrainProgress(int(cfg.agent.episodes), loop.world.num_envs, table_writes)
     checkpoints = Checkpointer(run_dir, cfg, parts, loop, progress)
     if ckpt is not None:
@@ -262,8 +268,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
                     records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
-            if now // ckpt_every > before // ckpt_every:
-                checkpoints.save(records)
+            if now // ckpt_every > before // ckpt_every and not progress.done:
+                checkpoints.save(records)  # (at the end: the final one, just below)
         progress.clock.stop()
         checkpoints.save(records)
         checkpoints.wait()

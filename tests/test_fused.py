@@ -165,9 +165,11 @@ def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
         fa, fb = a.tick(eps), b.tick(eps)
         assert (fa is None) == (fb is None), t
         if fa is not None:
-            assert (fa.returns, fa.steps, fa.outcomes) == (fb.returns, fb.steps, fb.outcomes), t
+            for field in ("returns", "steps", "outcomes", "envs"):
+                x, y = getattr(fa, field), getattr(fb, field)
+                assert x.dtype == y.dtype and x.tolist() == y.tolist(), (t, field)
             seen["episodes"] += len(fa.returns)
-            seen["outcomes"].update(fa.outcomes)
+            seen["outcomes"].update(fa.outcomes.tolist())
         if before is not None:
             seen["writes"] += int((b.table.values != before).sum())
         if t % 100 == 99:

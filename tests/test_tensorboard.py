@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import pytest
 import torch
 
 from hybridq.config.schema import compose_config
@@ -128,7 +130,8 @@ def test_event_file_crc_matches_the_reference_and_tensorboard_reads_it(tmp_path,
     assert [(e.step, e.value) for e in acc.Scalars("x")] == [(10, 1.0), (25, 9.0)]
 
 
-def test_episode_rows_are_what_csv_writer_writes(tmp_path):
+@pytest.mark.parametrize("as_arrays", [False, True])
+def test_episode_rows_are_what_csv_writer_writes(tmp_path, monkeypatch, as_arrays):
     """`EpisodeLog` formats each (return, steps, outcome) once and reuses the text: the file
     is the same as csv.writer gives, -0.0, NaN and repeats included, across calls."""
     import csv
@@ -140,8 +143,8 @@ def test_episode_rows_are_what_csv_writer_writes(tmp_path):
 
     rng = random.Random(0)
     pool = [0.0, -0.0, float("nan"), 1e-7, -3.25, 123456789.0, 2 / 3]
+    monkeypatch.setattr(EpisodeLog, "MAX_TAILS", 5)  # the cache is cleared on the way too
     log = EpisodeLog(tmp_path / "episodes.csv")
-    log.MAX_TAILS = 5  # the cache is cleared on the way too
     want = io.StringIO(newline="")
     ref = csv.writer(want)
     ref.writerow(EpisodeLog.FIELDS)
@@ -151,7 +154,10 @@ def test_episode_rows_are_what_csv_writer_writes(tmp_path):
         rets = [rng.choice(pool) for _ in range(n)]
         steps = [rng.randrange(1, 4) for _ in range(n)]
         outs = [rng.randrange(len(OUTCOME_NAMES)) for _ in range(n)]
-        log.write(first, rets, steps, outs)
+        if as_arrays:
+            log.write(first, np.array(rets), np.array(steps), np.array(outs))
+        else:
+            log.write(first, rets, steps, outs)
         for i, r, s, o in zip(range(first, first + n), rets, steps, outs, strict=True):
             ref.writerow([i, f"{r:.6g}", s, OUTCOME_NAMES[o]])
         first += n

@@ -608,3 +608,19 @@ def test_resume_refuses_another_map_or_encoder(tmp_path, dynamic_run):
 def test_resume_without_checkpoint_is_a_checkpoint_error(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         train(cfg_of("env=static8", "agent=q", f"resume={tmp_path}"), tmp_path)
+
+
+def test_a_checkpoint_per_checkpoint_every_and_one_at_the_end(tmp_path, monkeypatch):
+    """600 episodes, checkpoint_every 200: checkpoints at 200 and 400 and the final one at 600,
+    not a periodic one at 600 as well (the same state, written twice)."""
+    saved: list[int] = []
+    real_save = checkpoints_module.Checkpointer.save
+
+    def counting_save(self, records):
+        saved.append(self.progress.episodes)
+        real_save(self, records)
+
+    monkeypatch.setattr(checkpoints_module.Checkpointer, "save", counting_save)
+    train(cfg_of(*RESUME), tmp_path)
+    assert len(saved) == 3 and 200 <= saved[0] < 400 <= saved[1] < 600 == saved[2], saved
+    assert load_checkpoint(tmp_path)["episodes_done"] == 600

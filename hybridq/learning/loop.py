@@ -11,9 +11,10 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from omegaconf import DictConfig
 
@@ -43,12 +44,13 @@ class LoopStateMismatch(ValueError):
 
 @dataclass
 class Finished:
-    """The episodes that ended on one tick, in env order."""
+    """The episodes that ended on one tick, in env order: their returns (float64), steps,
+    outcomes and envs (int64), numpy arrays of their own (the records keep them a while)."""
 
-    returns: list[float]
-    steps: list[int]
-    outcomes: list[int]
-    envs: list[int] = field(default_factory=list)  # which envs they ran in
+    returns: np.ndarray
+    steps: np.ndarray
+    outcomes: np.ndarray
+    envs: np.ndarray
 
 
 class TrainLoop:
@@ -147,10 +149,10 @@ class TrainLoop:
         self.states = agent.encode(self.obs)
         ended = done.nonzero().squeeze(1)
         finished = Finished(
-            self.episode_return[ended].tolist(),
-            res.episode_steps[ended].tolist(),
-            res.outcome[ended].tolist(),
-            ended.tolist(),
+            self.episode_return[ended].numpy().astype(np.float64),
+            res.episode_steps[ended].numpy().astype(np.int64),
+            res.outcome[ended].numpy().astype(np.int64),
+            ended.numpy(),
         )
         self.episode_return.masked_fill_(done, 0.0)
         self.episodes_ended += len(finished.returns)
@@ -174,10 +176,10 @@ class TrainLoop:
         if not len(ended):
             return None
         finished = Finished(
-            returns.tolist(),
-            fused.episode_steps.numpy()[ended].tolist(),
-            fused.outcome.numpy()[ended].tolist(),
-            ended.tolist(),
+            returns.astype(np.float64),
+            fused.episode_steps.numpy()[ended].astype(np.int64),
+            fused.outcome.numpy()[ended].astype(np.int64),
+            ended.copy(),  # a view of the kernel's buffer
         )
         self.episodes_ended += len(finished.returns)
         return finished

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from hybridq.learning.qlog import pack_table
+from hybridq.records.episode_rows import EpisodeRows
 from hybridq.records.run_folder import (
     CHECKPOINT,
     RUN_RECORDS,
@@ -33,7 +34,6 @@ from hybridq.records.run_folder import (
     CheckpointError,
     lock_run_folder,
 )
-from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
 
@@ -469,7 +469,7 @@ class EpisodeLog:
     """`episodes.csv`: one row per completed episode (index, return, steps, outcome)."""
 
     FIELDS = ("episode", "return", "steps", "outcome")
-    MAX_TAILS = 1 << 16  # formatted (return, steps, outcome) triples kept
+    MAX_TAILS = 1 << 16  # formatted (return, steps, outcome) triples kept (`EpisodeRows`)
 
     def __init__(self, path: Path, keep_rows: int | None = None) -> None:
         self.path = Path(path)
@@ -490,29 +490,15 @@ class EpisodeLog:
                 )  # fmt: skip
             atomic_write_bytes(self.path, _csv_bytes(rows))
         new = not self.path.exists() or self.path.stat().st_size == 0
-        self._file = self.path.open("a", newline="")
-        self._writer = csv.writer(self._file)
-        self._tails: dict[tuple, str] = {}
+        self._file = self.path.open("ab")
+        self._rows = EpisodeRows(self.MAX_TAILS)
         if new:
-            self._writer.writerow(self.FIELDS)
+            self._file.write(_csv_bytes([self.FIELDS]))
 
     def write(self, first_index: int, returns, steps, outcomes) -> None:
-        # The rows csv.writer would write (plain numbers and names: nothing to quote), built as
-        # one string. A run's episodes repeat a few hundred (return, steps, outcome) triples
-        # (a static map's hybrid runs: often one), so each triple's text is formatted once:
-        # %.6g of a float was most of the ~1.1 us a row took.
-        tails, names, parts = self._tails, OUTCOME_NAMES, []
-        for i, r, n, o in zip(
-            range(first_index, first_index + len(returns)), returns, steps, outcomes, strict=True
-        ):
-            tail = tails.get((r, n, o)) if r else None  # 0.0 and -0.0: one key, two texts
-            if tail is None:
-                if len(tails) >= self.MAX_TAILS:
-                    tails.clear()
-                tail = tails[r, n, o] = f",{r:.6g},{n},{names[o]}\r\n"
-            parts.append(str(i))
-            parts.append(tail)
-        self._file.write("".join(parts))
+        """The rows of episodes `first_index, ...` (arrays or lists of returns, steps and
+        outcomes), as csv.writer writes `[index, f"{return:.6g}", steps, outcome name]`."""
+        self._file.write(self._rows.rows(first_index, returns, steps, outcomes))
 
     def flush(self) -> None:
         if not self._file.closed:

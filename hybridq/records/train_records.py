@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
@@ -30,6 +31,7 @@ from hybridq.records.run_files import (
     write_json,
 )
 from hybridq.records.run_folder import CURVES_CSV, EPISODES_CSV, EVAL_JSON, ROUTE_JSON
+from hybridq.world.kernels import jit
 from hybridq.world.outcomes import COLLISION, SUCCESS
 
 
@@ -61,6 +63,69 @@ class TrainClock:
             self.start()
 
 
+@jit
+def _window_sums(
+    w_return, returns, steps, outcomes, envs, tick_ends, first_tick, ticks, first, ended_once,
+    success, collision,
+):  # fmt: skip
+    """The window's sums over the buffered episodes of ticks `first_tick..ticks` (from episode
+    `first`): the return sum as the loop added it, tick by tick (each tick's sum, in env order,
+    added to `w_return`), the steps, successes and collisions, and how many envs ended their
+    first episode (marked in `ended_once`)."""
+    steps_sum = n_success = n_collision = newly = 0
+    a = first
+    for t in range(first_tick, ticks):
+        b = tick_ends[t]
+        tick_sum = 0.0
+        for i in range(a, b):
+            tick_sum += returns[i]
+            steps_sum += steps[i]
+            n_success += outcomes[i] == success
+            n_collision += outcomes[i] == collision
+            if not ended_once[envs[i]]:
+                ended_once[envs[i]] = True
+                newly += 1
+        w_return += tick_sum
+        a = b
+    return w_return, steps_sum, n_success, n_collision, newly
+
+
+class EpisodeBuffer:
+    """The episodes counted since their rows were last written (returns, steps, outcomes,
+    envs; numpy), with where each tick's end, for the window's tick-by-tick sums. Episodes
+    `[0, windowed)` are in the window (`TrainProgress.add`)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.returns = np.empty(capacity, dtype=np.float64)
+        self.steps = np.empty(capacity, dtype=np.int64)
+        self.outcomes = np.empty(capacity, dtype=np.int64)
+        self.envs = np.empty(capacity, dtype=np.int64)
+        self.tick_ends = np.empty(capacity, dtype=np.int64)  # a tick adds at least one
+        self.clear()
+
+    def clear(self) -> None:
+        self.n = self.ticks = self.windowed = self.ticks_windowed = 0
+
+    def add(self, finished: Finished, k: int) -> None:
+        """The first `k` episodes of a tick's `finished`."""
+        a, b = self.n, self.n + k
+        self.returns[a:b] = finished.returns[:k]
+        self.steps[a:b] = finished.steps[:k]
+        self.outcomes[a:b] = finished.outcomes[:k]
+        self.envs[a:b] = finished.envs[:k]
+        self.tick_ends[self.ticks] = b
+        self.n, self.ticks = b, self.ticks + 1
+
+
+def load_kernels() -> None:
+    """Compile (or load from numba's cache) the records' kernels now, not in the loop."""
+    from hybridq.records.episode_rows import load_kernels as load_row_kernels
+
+    load_row_kernels()
+    one = np.zeros(1, dtype=np.int64)
+    _window_sums(0.0, np.zeros(1), one, one, one, one, 0, 0, 0, np.zeros(1, bool), 0, 1)
+
+
 class TrainProgress:
     """The counters of a training run that its checkpoint keeps (`state_dict`), so that a
     resumed run logs and checkpoints exactly as an uninterrupted one."""
@@ -90,28 +155,24 @@ class TrainProgress:
         self.episodes += k
         return k
 
-    def add(self, ticks: list[tuple[Finished, int]]) -> tuple[list[float], list[int], list[int]]:
-        """Add counted episodes (each tick's `Finished` and how many of it `count` counted) to
-        the window; their returns, steps and outcomes, in order."""
-        w = self.window
-        rets: list[float] = []
-        lens: list[int] = []
-        outs: list[int] = []
-        for finished, k in ticks:  # sums per tick: the same float additions as tick by tick
-            r, n, o = finished.returns[:k], finished.steps[:k], finished.outcomes[:k]
-            w["return"] += sum(r)
-            w["steps"] += sum(n)
-            w["n"] += len(r)
-            w["success"] += o.count(SUCCESS)
-            w["collision"] += o.count(COLLISION)
-            rets += r
-            lens += n
-            outs += o
-        if not self.all_ended_once:
-            envs = [e for finished, k in ticks for e in finished.envs[:k]]
-            self.ended_once[envs] = True
+    def add(self, episodes: EpisodeBuffer) -> int:
+        """Add the buffer's episodes not yet in the window to it; how many that was."""
+        w, first = self.window, episodes.windowed
+        total, steps, success, collision, newly = _window_sums(
+            float(w["return"]), episodes.returns, episodes.steps, episodes.outcomes,
+            episodes.envs, episodes.tick_ends, episodes.ticks_windowed, episodes.ticks, first,
+            self.ended_once.numpy(), SUCCESS, COLLISION,
+        )  # fmt: skip
+        added = episodes.n - first
+        w["return"] = total
+        w["steps"] += steps
+        w["n"] += added
+        w["success"] += success
+        w["collision"] += collision
+        if newly:
             self.all_ended_once = bool(self.ended_once.all())
-        return rets, lens, outs
+        episodes.windowed, episodes.ticks_windowed = episodes.n, episodes.ticks
+        return added
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -172,7 +233,7 @@ class TrainRecords:
     checkpoint's episode and hides the TensorBoard points logged after it.
     """
 
-    SETTLE_TICKS = 64  # ticks with ended episodes that may wait for their rows
+    WRITE_ROWS = 4096  # episodes whose rows may wait (written together: one call each)
 
     def __init__(
         self,
@@ -202,30 +263,38 @@ class TrainRecords:
             dynamic_ncols=True,
             mininterval=0.5,  # a log file (no tty) gets a line per refresh
         )
-        self._unsettled: list[tuple[Finished, int]] = []  # counted, not yet written
+        # the episodes since their rows were last written (at most WRITE_ROWS, then a tick's)
+        self._episodes = EpisodeBuffer(self.WRITE_ROWS + len(progress.ended_once))
         # where the last logging point was: env steps and training seconds (for steps/s)
         self.steps_at_log, self.seconds_at_log = env_steps, progress.clock.seconds()
 
     def add_episodes(self, finished: Finished) -> tuple[int, int]:
         """Count the episodes that ended on a tick; the episodes done before and after them.
-        Their rows, window sums and progress-bar steps wait until the next logging point or
-        flush, or `SETTLE_TICKS` ticks: one pass over many ticks' episodes costs a fraction of
-        one per tick (4 episodes a tick took ~45 us on dynamic35, most of it per call)."""
+        They go into a buffer; the window's sums and the progress bar take them at the next
+        logging point or flush, their rows wait for `WRITE_ROWS` of them or a flush: one
+        compiled pass over many ticks' episodes costs a fraction of the Python a tick took
+        (~45 us for 4 episodes on dynamic35, most of it per call)."""
         before = self.progress.episodes
         k = self.progress.count(finished)
         if k:
-            self._unsettled.append((finished, k))
-            if len(self._unsettled) >= self.SETTLE_TICKS:
-                self._settle()
+            self._episodes.add(finished, k)
+            if self._episodes.n >= self.WRITE_ROWS:
+                self._write_rows()
         return before, self.progress.episodes
 
     def _settle(self) -> None:
-        """Write the counted episodes' rows and add them to the window and the progress bar."""
-        ticks, self._unsettled = self._unsettled, []
-        if ticks:
-            rets, lens, outs = self.progress.add(ticks)
-            self.episodes.write(self.progress.episodes - len(rets), rets, lens, outs)
-            self.bar.update(len(rets))
+        """Add the buffered episodes not yet in the window to it and to the progress bar."""
+        if self._episodes.n > self._episodes.windowed:
+            self.bar.update(self.progress.add(self._episodes))
+
+    def _write_rows(self) -> None:
+        """Write the buffered episodes' rows to `episodes.csv` (settled first) and empty it."""
+        self._settle()
+        e = self._episodes
+        if e.n:
+            first = self.progress.episodes - e.n
+            self.episodes.write(first, e.returns[: e.n], e.steps[: e.n], e.outcomes[: e.n])
+            e.clear()
 
     def log_point(self, env_steps: int, epsilon: float) -> None:
         """A logging point: the window's means, the Q-change and the speed since the last one,
@@ -260,14 +329,14 @@ class TrainRecords:
     def flush(self) -> None:
         """Put what is written so far on disk (before a checkpoint: the records of a resumed
         run must reach its checkpoint's episode)."""
-        self._settle()
+        self._write_rows()
         self.episodes.flush()
         self.curves.flush()
         self.tb.flush()
 
     def stop(self) -> None:
         """Training stopped early (a signal, an error): flush and close what the loop writes."""
-        self._settle()
+        self._write_rows()
         self.episodes.flush()
         self.curves.flush()
         self.tb.close()
@@ -276,7 +345,7 @@ class TrainRecords:
     def end_training(self) -> None:
         """Training is complete: close the bar and the CSV files (TensorBoard stays open for the
         final evaluation)."""
-        self._settle()
+        self._write_rows()
         self.bar.close()
         self.episodes.close()
         self.curves.close()
