@@ -66,6 +66,17 @@ def test_moves_to_threads_when_cores_free_up_and_back_when_one_is_taken(two_thre
     assert ran[(True, 2)] < 20
 
 
+def test_a_clear_loser_is_tried_for_one_tick_a_close_one_for_three(two_threads) -> None:
+    """A variant over `CLEAR_LOSS` times the best's median on its first tick has lost there;
+    one within it gets its `PROBE` ticks (and may win)."""
+    for slow, tries in ((5.0, 1), (3.0, kernels.KernelChoice.PROBE)):
+        times = {(False, 1): slow, (True, 1): 1.0, (True, 2): 0.5}
+        choice = kernels.KernelChoice()
+        ran = run(choice, lambda v, t, times=times: times[v], 40)
+        assert ran[(False, 1)] == tries, slow
+        assert choice.best == (True, 2)
+
+
 def test_one_thread_allowed_never_runs_the_threaded_variant() -> None:
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -135,3 +146,26 @@ def test_loading_the_kernels_keeps_torchs_thread_count() -> None:
         timeout=600, check=True,
     )  # fmt: skip
     assert out.stdout.split()[-1] == "1", out.stderr[-2000:]
+
+
+def test_direct_calls_take_the_entry_point_of_the_arguments_types():
+    """`DirectCalls` calls the compiled entry point after a first call through the dispatcher:
+    the only overload, or with several the one of the arguments' types (a wrong one would read
+    the int64 array as floats)."""
+    import numpy as np
+
+    @kernels.numba.njit
+    def total(a, scale):
+        s = 0.0
+        for x in a:
+            s += x * scale
+        return s
+
+    ints, floats = np.arange(5, dtype=np.int64), np.arange(5, dtype=np.float64) / 2
+    only = kernels.DirectCalls()
+    assert [only(total, (floats, 2.0)) for _ in range(3)] == [10.0] * 3
+    assert len(total.overloads) == 1
+    total(ints, 2.0)  # a second overload, compiled outside `calls`
+    calls = kernels.DirectCalls()
+    assert [calls(total, (ints, 3.0)) for _ in range(3)] == [30.0] * 3
+    assert [only(total, (floats, 2.0)) for _ in range(2)] == [10.0] * 2

@@ -177,3 +177,34 @@ def test_hparams_summaries_are_torchs():
     metrics = {"hparam/success_rate": 1.0, "hparam/mean_steps": 51.5}
     mine = [s.SerializeToString() for s in hparams_summaries(values, list(metrics))]
     assert mine == [s.SerializeToString() for s in hparams(values, metrics)]
+
+
+def test_scalar_events_are_protobufs_bytes():
+    """`scalar_event` writes the bytes protobuf serializes for the same `Event`: zero and
+    negative steps, zero and -0.0 wall times, an empty tag, non-ASCII and 200-byte tags
+    (two-byte lengths), values beyond float32 (inf), NaN, -0.0 and subnormals."""
+    import random
+    import warnings
+
+    from tensorboard.compat.proto.event_pb2 import Event
+
+    from hybridq.records.event_file import scalar_event, scalar_summary
+
+    rng = random.Random(0)
+    edge = [0.0, -0.0, 1.5, 1e300, -1e39, 3.4028235e38, float("nan"), float("inf"), 1e-50, 1e-40]
+    cases = [
+        ({"train/a": 1.5, "": 3.0, "é/ü": 1e300, "k" * 200: -0.0}, 123456, 1734500000.123),
+        ({"a": 0.0}, 0, 0.0),
+        ({"a": 2.0}, -5, -0.0),
+        ({}, 7, 1.0),
+        ({f"v{i}": x for i, x in enumerate(edge)}, 2**62, 5.5),
+    ]
+    for _ in range(50):
+        values = {f"train/m{i}": rng.choice(edge + [rng.uniform(-1e6, 1e6)]) for i in range(8)}
+        cases.append((values, rng.randrange(0, 10**9), rng.uniform(1e9, 2e9)))
+    for values, step, wall in cases:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # numpy's overflowing cast must stay quiet
+            mine = scalar_event(values, step, wall)
+        event = Event(wall_time=wall, step=step, summary=scalar_summary(values))
+        assert mine == event.SerializeToString(), (values, step, wall)

@@ -14,9 +14,12 @@ with the CRC compiled.
 
 from __future__ import annotations
 
+import functools
 import itertools
+import math
 import os
 import socket
+import struct
 import time
 from pathlib import Path
 
@@ -79,6 +82,54 @@ def scalar_summary(values: dict[str, float]) -> Summary:
     return Summary(value=[Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()])
 
 
+def _varint(n: int) -> bytes:
+    """Protobuf's base-128 varint of `n` (a negative int64 as its 64-bit two's complement)."""
+    n &= (1 << 64) - 1
+    out = bytearray()
+    while n > 0x7F:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _scalar_value_prefix(tag: str) -> bytes:
+    """`Summary.value` entry for `tag` up to its float: field 1 (length-delimited) holding a
+    `Summary.Value` of 5 bytes more than its tag field (field 2: fixed32 key and 4 bytes)."""
+    name = tag.encode()
+    field = (b"\x0a" + _varint(len(name)) + name) if name else b""  # "" is not written
+    return b"\x0a" + _varint(len(field) + 5) + field + b"\x15"
+
+
+@functools.lru_cache(maxsize=64)
+def _summary_layout(tags: tuple[str, ...]) -> tuple[struct.Struct, tuple[bytes, ...]]:
+    """A `Summary` of scalars under `tags` as one struct: each entry's prefix, then its float."""
+    prefixes = tuple(_scalar_value_prefix(t) for t in tags)
+    return struct.Struct("<" + "".join(f"{len(p)}sf" for p in prefixes)), prefixes
+
+
+def scalar_event(values: dict[str, float], step: int, wall_time: float) -> bytes:
+    """`Event(wall_time=, step=, summary=scalar_summary(values)).SerializeToString()`, made
+    directly: the protobuf objects took ~90 us a logging point in a run, ~10 ms of a short
+    one. Fields in number order, as protobuf writes them; zero `wall_time` and `step` left
+    out (proto3), the summary and each float (both in a oneof) always written."""
+    layout, prefixes = _summary_layout(tuple(values))
+    floats = [float(v) for v in values.values()]
+    try:
+        summary = layout.pack(*(x for pair in zip(prefixes, floats, strict=True) for x in pair))
+    except OverflowError:  # beyond float32: protobuf stores inf, as numpy's cast does
+        with np.errstate(over="ignore"):
+            as_float32 = np.array(floats).astype(np.float32)
+        summary = b"".join(p + v.tobytes() for p, v in zip(prefixes, as_float32, strict=True))
+    parts = []
+    if wall_time != 0 or math.copysign(1.0, wall_time) < 0:
+        parts.append(b"\x09" + struct.pack("<d", wall_time))
+    if step:
+        parts.append(b"\x10" + _varint(int(step)))
+    parts.append(b"\x2a" + _varint(len(summary)) + summary)
+    return b"".join(parts)
+
+
 _file_numbers = itertools.count()  # two files of one process in one second get two names
 
 
@@ -114,6 +165,10 @@ class EventFile:
         if step is not None:
             event.step = int(step)
         self.add_event(event)
+
+    def add_scalars(self, values: dict[str, float], step: int, wall_time: float) -> None:
+        """One `Event` of `scalar_summary(values)` at `step` (`scalar_event`)."""
+        self._file.write(frame_record(scalar_event(values, step, wall_time)))
 
     def flush(self) -> None:
         if not self._file.closed:

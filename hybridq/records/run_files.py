@@ -603,11 +603,9 @@ class TensorBoardLog:
             self.file.flush()
 
     def _hand_over(self) -> None:
-        from hybridq.records.event_file import scalar_summary
-
         points, self._points = self._points, []
         for step, values, wall_time in points:
-            self.file.add_summary(scalar_summary(values), step, wall_time)
+            self.file.add_scalars(values, step, wall_time)
         self._handed = time.time()
 
     def hparams(self, hparams: dict, metrics: dict) -> None:

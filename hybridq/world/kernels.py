@@ -121,15 +121,16 @@ class KernelChoice:
     the scheduler does not run). The parallel kernel on one thread runs first where it is a
     variant (for the training tick it measured 2-12x faster than the serial one here, and a
     first tick on the slower variant cost a short run a tenth of its kernel time), else the
-    serial one; each other variant is tried for `PROBE` ticks, and the fastest (by median)
-    runs on. A variant's next try comes `period`
-    ticks later: the period doubles each time it loses, and is long enough to keep the tries
-    near 1 % of the time (up to `MAX_PERIOD`). When the running variant gets 1.5x slower than
-    its best (another process took a core), the variants that measured less than twice its new
-    time are tried at once.
+    serial one; each other variant is tried for `PROBE` ticks (one if it takes over
+    `CLEAR_LOSS` times the best's median), and the fastest (by median) runs on. A variant's
+    next try comes `period` ticks later: the period doubles each time it loses, and is long
+    enough to keep the tries near 1 % of the time (up to `MAX_PERIOD`). When the running
+    variant gets 1.5x slower than its best (another process took a core), the variants that
+    measured less than twice its new time are tried at once.
     """
 
     PROBE = 3
+    CLEAR_LOSS = 4.0
     FIRST_PERIOD = 8
     MAX_PERIOD = 8192
 
@@ -212,7 +213,15 @@ class KernelChoice:
                 self.best_ref = min(self.best_ref, now)
             return
         self.probe_times.append(seconds)
-        if len(self.probe_times) < self.PROBE:
+        # a variant that takes over `CLEAR_LOSS` times the best's median on its first tick has
+        # lost (the serial training tick measured 6-10x the parallel one here: two more ticks
+        # of it cost a short run ~1.2 ms)
+        clear_loss = (
+            len(self.probe_times) == 1
+            and len(self.best_times) >= self.PROBE
+            and seconds > self.CLEAR_LOSS * _median(self.best_times)
+        )
+        if len(self.probe_times) < self.PROBE and not clear_loss:
             return
         v, self.probe = self.probe, None
         other = self.last[v] = _median(self.probe_times)
@@ -247,8 +256,14 @@ class DirectCalls:
         if entry is not None:
             return entry(*args)
         out = kernel(*args)
-        sig = tuple(numba.typeof(a) for a in args)
-        compiled = kernel.overloads.get(sig)
+        overloads = getattr(kernel, "overloads", {})
+        if len(overloads) == 1:
+            # the dispatcher ran an exact match of these arguments' types (or compiled one):
+            # the only one. numba.typeof of some 30 arguments, tuples among them, took 0.7-6 ms
+            # here, in a short run's first ticks.
+            (compiled,) = overloads.values()
+        else:
+            compiled = overloads.get(tuple(numba.typeof(a) for a in args))
         self._entry[id(kernel)] = getattr(compiled, "entry_point", None) or kernel
         return out
 
