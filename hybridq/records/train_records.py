@@ -92,8 +92,8 @@ def _window_sums(
 
 class EpisodeBuffer:
     """The episodes counted since their rows were last written (returns, steps, outcomes,
-    envs; numpy), with where each tick's end, for the window's tick-by-tick sums. Episodes
-    `[0, windowed)` are in the window (`TrainProgress.add`)."""
+    envs; numpy) and where each tick's episodes end (the window adds them tick by tick).
+    Episodes `[0, windowed)` are in the window (`TrainProgress.add`)."""
 
     def __init__(self, capacity: int) -> None:
         self.returns = np.empty(capacity, dtype=np.float64)
@@ -233,6 +233,7 @@ class TrainRecords:
     checkpoint's episode and hides the TensorBoard points logged after it.
     """
 
+    SETTLE_TICKS = 64  # ticks with ended episodes that may wait for the window and the bar
     WRITE_ROWS = 4096  # episodes whose rows may wait (written together: one call each)
 
     def __init__(
@@ -271,15 +272,19 @@ class TrainRecords:
     def add_episodes(self, finished: Finished) -> tuple[int, int]:
         """Count the episodes that ended on a tick; the episodes done before and after them.
         They go into a buffer; the window's sums and the progress bar take them at the next
-        logging point or flush, their rows wait for `WRITE_ROWS` of them or a flush: one
-        compiled pass over many ticks' episodes costs a fraction of the Python a tick took
-        (~45 us for 4 episodes on dynamic35, most of it per call)."""
+        logging point or flush, or after `SETTLE_TICKS` ticks, their rows wait for
+        `WRITE_ROWS` of them or a flush: one compiled pass over many ticks' episodes costs a
+        fraction of the Python a tick took (~45 us for 4 episodes on dynamic35, most of it
+        per call)."""
         before = self.progress.episodes
         k = self.progress.count(finished)
         if k:
-            self._episodes.add(finished, k)
-            if self._episodes.n >= self.WRITE_ROWS:
+            episodes = self._episodes
+            episodes.add(finished, k)
+            if episodes.n >= self.WRITE_ROWS:
                 self._write_rows()
+            elif episodes.ticks - episodes.ticks_windowed >= self.SETTLE_TICKS:
+                self._settle()  # the progress bar moves on between sparse logging points
         return before, self.progress.episodes
 
     def _settle(self) -> None:
