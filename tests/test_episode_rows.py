@@ -56,6 +56,14 @@ def test_rows_take_lists_and_refuse_bad_input():
         rows.rows(0, [1.0], [-1], [0])
     with pytest.raises(ValueError, match="2 returns, 1 steps"):
         rows.rows(0, [1.0, 2.0], [1], [0, 0])
+    # a refused call leaves nothing behind: the same triples come out right afterwards
+    assert rows.rows(9, [1.5, 2.5], [3, 1], [0, 1]) == csv_rows(9, [1.5, 2.5], [3, 1], [0, 1])
+    with pytest.raises(ValueError, match="outcome outside"):
+        rows.rows(0, [4.5, 5.5], [2, 2], [1, len(OUTCOME_NAMES)])
+    assert rows.rows(3, [4.5], [2], [1]) == csv_rows(3, [4.5], [2], [1])
+    with pytest.raises(ValueError, match="negative"):
+        rows.rows(0, [6.5, 7.0], [2, -1], [0, 0])
+    assert rows.rows(5, [6.5], [2], [0]) == csv_rows(5, [6.5], [2], [0])
 
 
 def test_window_sums_add_tick_by_tick_as_python_does():

@@ -26,18 +26,21 @@ _INDEX_DIGITS = 20  # digits of the largest int64
 
 
 @jit
-def _find_texts(key_return, key_rest, text_of_slot, return_bits, steps, outcomes, ids, new_rows):
+def _find_texts(
+    key_return, key_rest, text_of_slot, return_bits, steps, outcomes, max_outcome, ids, new_rows
+):
     """The text id of each row's triple, `(return bits, steps * 4 + outcome)`, in the
     open-addressing table (`text_of_slot` -1: empty); a triple not in it gets the next id
     (`new_rows[0]` holds the first free one) and its row goes to `new_rows[1:]`. Returns how
-    many are new, or -1 for a negative steps or an outcome past 3. The table has room for all
-    of them (the caller's check)."""
+    many are new, or -1 (nothing inserted) for a negative steps or an outcome outside
+    0..`max_outcome`. The table has room for all of them (the caller's check)."""
+    for i in range(return_bits.size):
+        if steps[i] < 0 or outcomes[i] < 0 or outcomes[i] > max_outcome:
+            return -1
     mask = np.uint64(key_return.size - 1)
     next_id = new_rows[0]
     new = 0
     for i in range(return_bits.size):
-        if steps[i] < 0 or outcomes[i] < 0 or outcomes[i] > 3:
-            return -1
         a, b = return_bits[i], np.uint64(steps[i] * 4 + outcomes[i])
         h = a * np.uint64(0x9E3779B97F4A7C15) ^ b * np.uint64(0xC2B2AE3D27D4EB4F)
         j = (h ^ (h >> np.uint64(29))) & mask
@@ -102,15 +105,16 @@ class EpisodeRows:
         self._clear(1 << 12)  # slots: room for 2048 texts before it grows
 
     def _clear(self, slots: int) -> None:
+        self._new_table(slots)
+        self._texts = np.empty(slots * 16, dtype=np.uint8)
+        self._text_start = np.zeros(slots // 2 + 1, dtype=np.int64)  # k: [start[k], start[k+1])
+        self._count = 0
+        self._longest = 0
+
+    def _new_table(self, slots: int) -> None:
         self._key_return = np.zeros(slots, dtype=np.uint64)
         self._key_rest = np.zeros(slots, dtype=np.uint64)
         self._text_of_slot = np.full(slots, _EMPTY, dtype=np.int64)
-        self._texts = np.empty(slots * 16, dtype=np.uint8)
-        self._text_start = np.zeros(
-            slots // 2 + 1, dtype=np.int64
-        )  # text k: [start[k], start[k + 1])
-        self._count = 0
-        self._longest = 0
 
     def _make_room(self, rows: int) -> None:
         """Start again past `max_texts`; grow the table to keep it at most half full, and the
@@ -128,15 +132,13 @@ class EpisodeRows:
         kept = self._text_of_slot != _EMPTY  # the triples kept, inserted again in id order
         order = np.argsort(self._text_of_slot[kept])
         key_return, key_rest = self._key_return[kept][order], self._key_rest[kept][order]
-        self._key_return = np.zeros(slots, dtype=np.uint64)
-        self._key_rest = np.zeros(slots, dtype=np.uint64)
-        self._text_of_slot = np.full(slots, _EMPTY, dtype=np.int64)
+        self._new_table(slots)
         steps, outcomes = (key_rest // 4).view(np.int64), (key_rest % 4).view(np.int64)
         new_rows = np.zeros(len(key_return) + 1, dtype=np.int64)
         with _wrapping():
             _find_texts(
                 self._key_return, self._key_rest, self._text_of_slot, key_return, steps,
-                outcomes, np.empty(len(key_return), np.int64), new_rows,
+                outcomes, 3, np.empty(len(key_return), np.int64), new_rows,
             )  # fmt: skip
 
     def _add_texts(self, texts: list[bytes]) -> None:
@@ -163,7 +165,6 @@ class EpisodeRows:
     def rows(self, first_index: int, returns, steps, outcomes) -> bytes:
         """The rows of episodes `first_index, first_index + 1, ...`: what csv.writer writes for
         `[index, f"{return:.6g}", steps, OUTCOME_NAMES[outcome]]` each."""
-        # (a call is a logging point's ~100 episodes: its cost is the numpy calls, kept few)
         returns = np.ascontiguousarray(returns, dtype=np.float64)
         steps = np.ascontiguousarray(steps, dtype=np.int64)
         outcomes = np.ascontiguousarray(outcomes, dtype=np.int64)
@@ -177,28 +178,25 @@ class EpisodeRows:
         self._make_room(n)
         ids, new_rows = self._ids[:n], self._new_rows
         new_rows[0] = self._count
+        names = OUTCOME_NAMES
         with _wrapping():
             new = _find_texts(
                 self._key_return, self._key_rest, self._text_of_slot, returns.view(np.uint64),
-                steps, outcomes, ids, new_rows,
+                steps, outcomes, len(names) - 1, ids, new_rows,
             )  # fmt: skip
         if new < 0:
-            raise ValueError(f"negative steps or an outcome outside 0..{len(OUTCOME_NAMES) - 1}")
+            raise ValueError(f"negative steps or an outcome outside 0..{len(names) - 1}")
         if new:
-            names = OUTCOME_NAMES
             rows = new_rows[1 : new + 1]
-            outs = outcomes[rows].tolist()
-            if max(outs) >= len(names):
-                self._clear(len(self._key_return))  # its key went in: start again
-                raise ValueError(f"an outcome outside 0..{len(names) - 1}: {max(outs)}")
             self._add_texts(
                 [
                     f",{r:.6g},{k},{names[o]}\r\n".encode()
                     for r, k, o in zip(
-                        returns[rows].tolist(), steps[rows].tolist(), outs, strict=True
+                        returns[rows].tolist(), steps[rows].tolist(), outcomes[rows].tolist(),
+                        strict=True,
                     )
                 ]
-            )
+            )  # fmt: skip
         size = n * (_INDEX_DIGITS + self._longest)
         if size > len(self._out):
             self._out = np.empty(2 * size, dtype=np.uint8)
