@@ -34,6 +34,7 @@ from hybridq.records.run_folder import (
     CheckpointError,
     lock_run_folder,
 )
+from hybridq.records.torch_file import torch_file_bytes, write_torch_file
 
 _log = logging.getLogger("hybridq.records.run_files")
 
@@ -158,8 +159,9 @@ def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
 
 
 class _WriteErrorKeeper:
-    """A file's `write`/`flush` that remembers the first OSError: torch.save's zip writer turns
-    a failed write (a full disk) into a RuntimeError that no longer says why."""
+    """A file's `write`/`flush` that remembers the first OSError: torch.save's zip writer (which
+    `write_torch_file` uses past 4 GiB) turns a failed write (a full disk) into a RuntimeError
+    that no longer says why."""
 
     def __init__(self, file: BinaryIO) -> None:
         self.file = file
@@ -182,37 +184,46 @@ SMALL_TENSOR_BYTES = 1 << 20  # tensors up to this size are stored together (`_s
 def _small_tensors(payload: dict) -> tuple[dict, dict | None]:
     """`payload` with its small tensors (at most `SMALL_TENSOR_BYTES`; at the top level or in a
     dict there: the world state, RNG states, running returns, a small sparse table's index and
-    values) taken out and stored as one byte tensor and its layout: torch.save costs ~0.13 ms
-    per tensor here, and a checkpoint held 15 of them, most of the time it took to make. A
-    dict keeps its other entries."""
+    values) taken out and stored as one byte tensor and its layout: each tensor stored on its
+    own costs a record and a callback in the pickle, and a checkpoint holds 15 of them. A dict
+    keeps its other entries."""
     rest: dict = {}
     layout: list[list] = []
-    parts: list[torch.Tensor] = []
+    parts: list[np.ndarray] = []
     offset = 0
-
-    def small(v: Any) -> bool:
-        return isinstance(v, torch.Tensor) and v.numel() * v.element_size() <= SMALL_TENSOR_BYTES
-
     for key, value in payload.items():
-        if small(value):
-            items = [(None, value)]
-        elif isinstance(value, dict) and any(small(v) for v in value.values()):
-            items = [(k, v) for k, v in value.items() if small(v)]
-            if other := {k: v for k, v in value.items() if not small(v)}:
+        if type(value) is dict:
+            items, other = [], {}
+            for sub, t in value.items():
+                if isinstance(t, torch.Tensor) and t.nbytes <= SMALL_TENSOR_BYTES:
+                    items.append((sub, t))
+                else:
+                    other[sub] = t
+            if not items:
+                rest[key] = value
+                continue
+            if other:
                 rest[key] = other
+        elif isinstance(value, torch.Tensor) and value.nbytes <= SMALL_TENSOR_BYTES:
+            items = [(None, value)]
         else:
             rest[key] = value
             continue
         for sub, t in items:
             # as numpy bytes: a tenth of the cost of the same torch calls on small tensors
             data = np.ascontiguousarray(t.detach().numpy()).reshape(-1).view(np.uint8)
-            layout.append([key, sub, str(t.dtype).removeprefix("torch."), list(t.shape), offset])
+            layout.append([key, sub, _DTYPE_NAMES[t.dtype], list(t.shape), offset])
             parts.append(data)
             offset += data.size
     if not layout:
         return rest, None
-    # the layout as JSON text: torch.save's pickler calls back into Python for every object
+    # the layout as JSON text: one string in the pickle, not a callback per object
     return rest, {"layout": json.dumps(layout), "data": torch.from_numpy(np.concatenate(parts))}
+
+
+_DTYPE_NAMES = {
+    d: str(d).removeprefix("torch.") for d in vars(torch).values() if isinstance(d, torch.dtype)
+}
 
 
 def _restore_small_tensors(payload: dict, path: Path) -> None:
@@ -273,13 +284,12 @@ def _checkpoint_content(payload: dict) -> dict:
 
 def checkpoint_bytes(payload: dict) -> bytes:
     """The checkpoint file `save_checkpoint` writes for `payload`, in memory."""
-    buf = io.BytesIO()
-    torch.save(_checkpoint_content(payload), buf)
-    return buf.getvalue()
+    return torch_file_bytes(_checkpoint_content(payload))
 
 
 def save_checkpoint(path: Path, payload: dict | bytes) -> None:
-    """`torch.save` the payload (plus the format number) atomically, streamed to disk; the
+    """Write the payload (plus the format number) atomically as a file `torch.load` reads
+    (`records/torch_file.py`), streamed to disk; the
     tables of `SPARSE_KEYS` packed (`pack_table`) unless given as `Packed`. `bytes`: a
     payload already made into the file's content by `checkpoint_bytes`.
 
@@ -291,7 +301,7 @@ def save_checkpoint(path: Path, payload: dict | bytes) -> None:
     with atomic_open(path) as f:
         out = _WriteErrorKeeper(f)
         try:
-            torch.save(_checkpoint_content(payload), out)
+            write_torch_file(out, _checkpoint_content(payload))
         except RuntimeError:
             if out.error is not None:
                 raise out.error from None

@@ -321,9 +321,10 @@ class TrainRecords:
         if p.all_ended_once or p.done:
             self.tb.scalars(env_steps, {**point, "train/episodes": p.episodes})
         self.curves.write(p.episodes, point)
-        self.bar.set_postfix(
-            success=f"{p.window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
-        )
+        if not self.bar.disable:  # (formatting it costs ~30 us a point, shown or not)
+            self.bar.set_postfix(
+                success=f"{p.window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
+            )
         p.window = dict.fromkeys(p.window, 0)
         self.steps_at_log, self.seconds_at_log = env_steps, seconds
 
