@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridq.learning.qlog import PackedTable, QChange, WriteLog, pack_table
+from hybridq.learning.qlog import PackedTable, QChange, WriteLog, _first_writes, pack_table
 
 
 def _write_ticks(rng, values: torch.Tensor, log: WriteLog, ticks: int, zero_some: bool = False):
@@ -61,6 +61,23 @@ def test_write_log_gives_first_writes_across_compactions() -> None:
     assert got.index.tolist() == sorted(want)
     assert got.before.tolist() == [want[i] for i in sorted(want)]
     assert len(log.drain().index) == 0  # drained
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 255, 256, 257, 4096])
+@pytest.mark.parametrize("top", [10, 1 << 40, 1 << 61])  # 1 << 61: keys too big, the argsort
+def test_first_writes_keep_each_entry_earliest_value(n: int, top: int) -> None:
+    rng = np.random.default_rng(n)
+    done_index = np.unique(rng.integers(0, top, max(n // 3, 1)))
+    done_before = rng.normal(size=len(done_index)).astype(np.float32)
+    index = rng.integers(0, top, n)
+    index[: n // 2] = rng.choice(done_index, n // 2)  # entries written before and again
+    before = rng.normal(size=n).astype(np.float32)
+    want: dict[int, float] = {}
+    for i, b in zip([*done_index, *index], [*done_before, *before], strict=True):
+        want.setdefault(int(i), float(b))
+    got = _first_writes(done_index, done_before, index, before)
+    assert got.index.tolist() == sorted(want)
+    assert got.before.tolist() == [want[i] for i in sorted(want)]
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -147,12 +147,14 @@ def _first_writes(
     idx = np.concatenate([index, more_index])
     values = np.concatenate([before, more_before])
     n = len(idx)
-    if n and int(idx.max()) < (1 << 62) // n:
+    shift = max(n - 1, 1).bit_length()  # positions take the key's low `shift` bits
+    if n and int(idx.max()) < 1 << (62 - shift):
         # (index, position) as one int64 key: a plain sort, 5x faster than a stable argsort;
-        # the runs' first entries in one compiled pass (numpy took ~8 calls)
-        keys = np.sort(idx * n + np.arange(n))
+        # the runs' first entries in one compiled pass (numpy took ~8 calls), the key split
+        # by shifts (a division per entry took twice the sort)
+        keys = np.sort((idx << shift) | np.arange(n))
         out_index, out_values = np.empty(n, dtype=np.int64), np.empty_like(values)
-        m = _first_of_runs(keys, n, values, out_index, out_values)
+        m = _first_of_runs(keys, shift, values, out_index, out_values)
         return Written(out_index[:m], out_values[:m])
     order = np.argsort(idx, kind="stable")  # stable: the earliest write first in each run
     s = idx[order]
@@ -161,15 +163,16 @@ def _first_writes(
 
 
 @jit
-def _first_of_runs(keys, n: int, values, out_index, out_values) -> int:
-    """From sorted keys `index * n + position`: each distinct index once, with the value at its
-    earliest position, into `out_index`, `out_values`; returns how many."""
+def _first_of_runs(keys, shift: int, values, out_index, out_values) -> int:
+    """From sorted keys `index << shift | position`: each distinct index once, with the value at
+    its earliest position, into `out_index`, `out_values`; returns how many."""
     m = 0
+    low = (1 << shift) - 1
     for k in range(keys.size):
-        i = keys[k] // n
+        i = keys[k] >> shift
         if m == 0 or i != out_index[m - 1]:
             out_index[m] = i
-            out_values[m] = values[keys[k] - i * n]
+            out_values[m] = values[keys[k] & low]
             m += 1
     return m
 
