@@ -2,11 +2,12 @@
 `(index, f"{return:.6g}", steps, outcome name)`, at a few tens of nanoseconds a row.
 
 A run writes one row per episode, 10000 in a default run, in a few hundred batches. A batch
-repeats few `(return, steps, outcome)` triples (a static map's hybrid run: often one), so each
-triple's text (the row after its index) is formatted once in Python and kept; a hash table
-over the triples' bits finds it again, and a second kernel writes the indices' digits and
-the texts into one byte buffer. Written row by row in Python, a row took ~1-2 us, 10-25 ms of a
-0.2-0.4 s training loop.
+repeats few returns (a static map's hybrid run: often one; corridor20: ~1300 distinct returns
+in 10000 episodes), so each return's text is formatted once in Python (`%.6g`: Python's own
+correctly rounded formatting) and kept; a hash table over the returns' bits finds it again, and
+a second kernel writes each row's index, return text, steps and outcome name into one byte
+buffer. Written row by row in Python, a row took ~1-2 us, 10-25 ms of a 0.2-0.4 s training
+loop.
 """
 
 from __future__ import annotations
@@ -17,23 +18,21 @@ from itertools import accumulate
 import numpy as np
 
 from hybridq.world import kernels
-from hybridq.world.kernels import jit
+from hybridq.world.kernels import jit, jit_inline
 from hybridq.world.outcomes import OUTCOME_NAMES
 
 _EMPTY = -1
-assert len(OUTCOME_NAMES) <= 4  # an outcome takes 2 bits of a triple's key
 _INDEX_DIGITS = 20  # digits of the largest int64
+_ROW_BYTES = 2 * _INDEX_DIGITS + 5  # a row but its return text and outcome name: 3 commas, CRLF
 
 
 @jit
-def _find_texts(
-    key_return, key_rest, text_of_slot, return_bits, steps, outcomes, max_outcome, ids, new_rows
-):
-    """The text id of each row's triple, `(return bits, steps * 4 + outcome)`, in the
-    open-addressing table (`text_of_slot` -1: empty); a triple not in it gets the next id
-    (`new_rows[0]` holds the first free one) and its row goes to `new_rows[1:]`. Returns how
-    many are new, or -1 (nothing inserted) for a negative steps or an outcome outside
-    0..`max_outcome`. The table has room for all of them (the caller's check)."""
+def _find_texts(key_return, text_of_slot, return_bits, steps, outcomes, max_outcome, ids, new_rows):
+    """The text id of each row's return (by its bits) in the open-addressing table
+    (`text_of_slot` -1: empty); a return not in it gets the next id (`new_rows[0]` holds the
+    first free one) and its row goes to `new_rows[1:]`. Returns how many are new, or -1
+    (nothing inserted) for a negative steps or an outcome outside 0..`max_outcome`. The table
+    has room for all of them (the caller's check)."""
     for i in range(return_bits.size):
         if steps[i] < 0 or outcomes[i] < 0 or outcomes[i] > max_outcome:
             return -1
@@ -41,47 +40,66 @@ def _find_texts(
     next_id = new_rows[0]
     new = 0
     for i in range(return_bits.size):
-        a, b = return_bits[i], np.uint64(steps[i] * 4 + outcomes[i])
-        h = a * np.uint64(0x9E3779B97F4A7C15) ^ b * np.uint64(0xC2B2AE3D27D4EB4F)
+        a = return_bits[i]
+        h = a * np.uint64(0x9E3779B97F4A7C15)
         j = (h ^ (h >> np.uint64(29))) & mask
         while True:
             found = text_of_slot[j]
             if found == _EMPTY:
-                key_return[j], key_rest[j] = a, b
+                key_return[j] = a
                 text_of_slot[j] = ids[i] = next_id + new
                 new += 1
                 new_rows[new] = i
                 break
-            if key_return[j] == a and key_rest[j] == b:
+            if key_return[j] == a:
                 ids[i] = found
                 break
             j = (j + np.uint64(1)) & mask
     return new
 
 
+@jit_inline
+def _put_digits(v, out, p):
+    """The decimal digits of `v` >= 0 at `out[p:]`; returns the position after them."""
+    digits = 1
+    t = v // 10
+    while t > 0:
+        digits += 1
+        t //= 10
+    q = p + digits
+    while True:
+        q -= 1
+        out[q] = 48 + v % 10
+        v //= 10
+        if q == p:
+            break
+    return p + digits
+
+
+@jit_inline
+def _put_text(texts, start, k, out, p):
+    for c in range(start[k], start[k + 1]):
+        out[p] = texts[c]
+        p += 1
+    return p
+
+
 @jit
-def _write_rows(first_index, ids, texts, text_start, out):
-    """Row i: the digits of `first_index + i`, then text `ids[i]`; returns the bytes written."""
+def _write_rows(first_index, ids, steps, outcomes, texts, text_start, names, name_start, out):
+    """Row i: `first_index + i`, return text `ids[i]`, `steps[i]`, outcome name `outcomes[i]`,
+    comma-separated, CRLF-ended; returns the bytes written."""
     p = 0
     for i in range(ids.size):
-        v = first_index + i
-        digits = 1
-        t = v // 10
-        while t > 0:
-            digits += 1
-            t //= 10
-        q = p + digits
-        while True:
-            q -= 1
-            out[q] = 48 + v % 10
-            v //= 10
-            if q == p:
-                break
-        p += digits
-        k = ids[i]
-        for c in range(text_start[k], text_start[k + 1]):
-            out[p] = texts[c]
-            p += 1
+        p = _put_digits(first_index + i, out, p)
+        out[p] = 44  # ,
+        p = _put_text(texts, text_start, ids[i], out, p + 1)
+        out[p] = 44
+        p = _put_digits(steps[i], out, p + 1)
+        out[p] = 44
+        p = _put_text(names, name_start, outcomes[i], out, p + 1)
+        out[p] = 13  # \r
+        out[p + 1] = 10  # \n
+        p += 2
     return p
 
 
@@ -95,25 +113,28 @@ def _wrapping() -> contextlib.AbstractContextManager:
 
 class EpisodeRows:
     """Makes `episodes.csv` rows (bytes) from arrays of returns, steps and outcomes; keeps up
-    to `max_texts` triples' texts between calls (then starts again)."""
+    to `max_texts` returns' texts between calls (then starts again)."""
 
     def __init__(self, max_texts: int = 1 << 16) -> None:
         self.max_texts = max_texts
         self._ids = np.empty(256, dtype=np.int64)  # per row of a call; grown as needed
         self._new_rows = np.empty(257, dtype=np.int64)
         self._out = np.empty(1 << 14, dtype=np.uint8)
+        names = [name.encode() for name in OUTCOME_NAMES]
+        self._names = np.frombuffer(b"".join(names), dtype=np.uint8)
+        self._name_start = np.cumsum([0] + [len(n) for n in names], dtype=np.int64)
+        self._longest_name = max(len(n) for n in names)
         self._clear(1 << 12)  # slots: room for 2048 texts before it grows
 
     def _clear(self, slots: int) -> None:
         self._new_table(slots)
-        self._texts = np.empty(slots * 16, dtype=np.uint8)
+        self._texts = np.empty(slots * 8, dtype=np.uint8)
         self._text_start = np.zeros(slots // 2 + 1, dtype=np.int64)  # k: [start[k], start[k+1])
         self._count = 0
         self._longest = 0
 
     def _new_table(self, slots: int) -> None:
         self._key_return = np.zeros(slots, dtype=np.uint64)
-        self._key_rest = np.zeros(slots, dtype=np.uint64)
         self._text_of_slot = np.full(slots, _EMPTY, dtype=np.int64)
 
     def _make_room(self, rows: int) -> None:
@@ -129,16 +150,15 @@ class EpisodeRows:
             return
         while 2 * (self._count + rows) > slots:
             slots *= 2
-        kept = self._text_of_slot != _EMPTY  # the triples kept, inserted again in id order
-        order = np.argsort(self._text_of_slot[kept])
-        key_return, key_rest = self._key_return[kept][order], self._key_rest[kept][order]
+        kept = self._text_of_slot != _EMPTY  # the returns kept, inserted again in id order
+        key_return = self._key_return[kept][np.argsort(self._text_of_slot[kept])]
         self._new_table(slots)
-        steps, outcomes = (key_rest // 4).view(np.int64), (key_rest % 4).view(np.int64)
+        zeros = np.zeros(len(key_return), dtype=np.int64)
         new_rows = np.zeros(len(key_return) + 1, dtype=np.int64)
         with _wrapping():
             _find_texts(
-                self._key_return, self._key_rest, self._text_of_slot, key_return, steps,
-                outcomes, 3, np.empty(len(key_return), np.int64), new_rows,
+                self._key_return, self._text_of_slot, key_return, zeros, zeros, 0,
+                np.empty(len(key_return), np.int64), new_rows,
             )  # fmt: skip
 
     def _add_texts(self, texts: list[bytes]) -> None:
@@ -178,29 +198,23 @@ class EpisodeRows:
         self._make_room(n)
         ids, new_rows = self._ids[:n], self._new_rows
         new_rows[0] = self._count
-        names = OUTCOME_NAMES
+        max_outcome = len(OUTCOME_NAMES) - 1
         with _wrapping():
             new = _find_texts(
-                self._key_return, self._key_rest, self._text_of_slot, returns.view(np.uint64),
-                steps, outcomes, len(names) - 1, ids, new_rows,
+                self._key_return, self._text_of_slot, returns.view(np.uint64), steps, outcomes,
+                max_outcome, ids, new_rows,
             )  # fmt: skip
         if new < 0:
-            raise ValueError(f"negative steps or an outcome outside 0..{len(names) - 1}")
+            raise ValueError(f"negative steps or an outcome outside 0..{max_outcome}")
         if new:
-            rows = new_rows[1 : new + 1]
-            self._add_texts(
-                [
-                    f",{r:.6g},{k},{names[o]}\r\n".encode()
-                    for r, k, o in zip(
-                        returns[rows].tolist(), steps[rows].tolist(), outcomes[rows].tolist(),
-                        strict=True,
-                    )
-                ]
-            )  # fmt: skip
-        size = n * (_INDEX_DIGITS + self._longest)
+            self._add_texts([b"%.6g" % r for r in returns[new_rows[1 : new + 1]].tolist()])
+        size = n * (_ROW_BYTES + self._longest + self._longest_name)
         if size > len(self._out):
             self._out = np.empty(2 * size, dtype=np.uint8)
-        size = _write_rows(first_index, ids, self._texts, self._text_start, self._out)
+        size = _write_rows(
+            first_index, ids, steps, outcomes, self._texts, self._text_start, self._names,
+            self._name_start, self._out,
+        )  # fmt: skip
         return self._out[:size].tobytes()
 
 
