@@ -45,13 +45,16 @@ def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.
     """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices; None:
     found here): a 6.5M-state corridor table is 157 MB dense but a few MB sparse, and a
     checkpoint holds it every `checkpoint_every` episodes. Dense when that is smaller."""
-    flat = table.reshape(-1)
-    if index is None:
-        index = torch.from_numpy(nonzero_index(flat.numpy()))
-    if index.numel() * 3 > flat.numel():  # int64 index + float32 value: dense is smaller
+    flat = table.reshape(-1).numpy()
+    return _packed(table, flat, nonzero_index(flat) if index is None else index.numpy())
+
+
+def _packed(table: torch.Tensor, flat: np.ndarray, index: np.ndarray) -> torch.Tensor | dict:
+    """`pack_table` of `table` (`flat`: its memory as numpy) with its nonzero entries `index`."""
+    if index.size * 3 > flat.size:  # int64 index + float32 value: dense is smaller
         return table
-    values = torch.from_numpy(flat.numpy()[index.numpy()])  # a copy (numpy: faster here)
-    return {"shape": list(table.shape), "index": index, "values": values}
+    values = torch.from_numpy(flat[index])  # a copy (numpy: faster here)
+    return {"shape": list(table.shape), "index": torch.from_numpy(index), "values": values}
 
 
 def _runs_start(s: np.ndarray) -> np.ndarray:
@@ -249,11 +252,15 @@ class QChange:
     ) -> None:
         """`before`: Q_before as a whole table (None: the table now is Q_before)."""
         self.values = values  # the live [S, A] table
+        # its memory as numpy, made once: a tensor's `.numpy()` after a tick costs ~50 us here
+        # (the tick leaves the caches cold), and a run has ~100 logging points
+        self._flat = values.reshape(-1).numpy()
         self.numel = values.numel()
         self.logged = logged
         if before is None and not logged:
             before = values
         self.before: torch.Tensor | None = None if before is None else before.clone()
+        self._before_flat = None if self.before is None else self.before.reshape(-1).numpy()
         self._empty = Written(np.empty(0, dtype=np.int64), self._now()[:0].copy())
         self.pending, self.pending_before = self._empty
         if not logged:  # load its kernel now, not at the first logging point (~4 ms here)
@@ -261,7 +268,7 @@ class QChange:
             _changed_sum(one, one.copy(), False)
 
     def _now(self) -> np.ndarray:
-        return self.values.reshape(-1).numpy()
+        return self._flat
 
     def add(self, written: Written | None) -> None:
         """Entries written since the last call (None: no log; the next figure compares the
@@ -278,9 +285,9 @@ class QChange:
     def measure(self) -> float:
         now = self._now()
         if self.before is not None:  # the whole table against its copy
-            total = _changed_sum(now, self.before.reshape(-1).numpy(), not self.logged)
+            total = _changed_sum(now, self._before_flat, not self.logged)
             if self.logged:  # a log feeds the next window
-                self.before = None
+                self.before = self._before_flat = None
         else:
             total = _written_change(now, self.pending, self.pending_before)
         self.pending, self.pending_before = self._empty
@@ -327,6 +334,7 @@ class PackedTable:
     def __init__(self, values: torch.Tensor, *, zero: bool) -> None:
         """`zero`: the table is all zero now (a fresh run); else the first `pack` scans it."""
         self.values = values
+        self._flat = values.reshape(-1).numpy()  # (made once, as `QChange`'s)
         # sorted indices of the nonzero entries and the entries written since the last pack
         # (None: unknown)
         empty = np.empty(0, dtype=np.int64)
@@ -340,8 +348,7 @@ class PackedTable:
     def pack(self) -> tuple[torch.Tensor | dict, bool]:
         """The packed table and whether the entries written since the last pack are finite (all
         entries, the first time or after an overflow)."""
-        flat = self.values.reshape(-1)
-        now = flat.numpy()
+        now = self._flat
         if self.nonzero is None or self.pending is None:
             finite = bool(np.isfinite(now).all())
             index = nonzero_index(now)
@@ -356,7 +363,7 @@ class PackedTable:
             index = np.concatenate([nonzero, pending[~known & (written != 0)]])
             index.sort(kind="stable")  # two sorted runs: a merge
         self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
-        return pack_table(self.values, torch.from_numpy(index)), finite
+        return _packed(self.values, now, index), finite
 
 
 class TableWatch:
