@@ -140,7 +140,7 @@ class TrainProgress:
         # The first episodes to end are the short ones (completion order), so TensorBoard's
         # train/* curves start once every env has ended one episode (curves.csv keeps every
         # logging point).
-        self.ended_once = torch.zeros(num_envs, dtype=torch.bool)
+        self.ended_once = torch.zeros(num_envs, dtype=torch.bool)  # (and its numpy view)
         self.all_ended_once = False
         self.clock = TrainClock()
         self.table_writes = table_writes  # the Q-change curve and the checkpoint's table
@@ -148,6 +148,16 @@ class TrainProgress:
     @property
     def done(self) -> bool:
         return self.episodes >= self.total
+
+    @property
+    def ended_once(self) -> torch.Tensor:
+        return self._ended_once
+
+    @ended_once.setter
+    def ended_once(self, value: torch.Tensor) -> None:
+        # the numpy view made once: `.numpy()` after a tick cost tens of us (caches cold), and
+        # the window takes it at every logging point
+        self._ended_once, self._ended_once_np = value, value.numpy()
 
     def count(self, finished: Finished) -> int:
         """Count the episodes that ended on a tick, up to `total`: how many of them count."""
@@ -161,7 +171,7 @@ class TrainProgress:
         total, steps, success, collision, newly = _window_sums(
             float(w["return"]), episodes.returns, episodes.steps, episodes.outcomes,
             episodes.envs, episodes.tick_ends, episodes.ticks_windowed, episodes.ticks, first,
-            self.ended_once.numpy(), SUCCESS, COLLISION,
+            self._ended_once_np, SUCCESS, COLLISION,
         )  # fmt: skip
         added = episodes.n - first
         w["return"] = total
