@@ -311,6 +311,13 @@ class FusedTick:
         self._call = DirectCalls()
         self._warm_up()
 
+    def ended(self, ended: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The last tick's episode steps and outcomes of the envs `ended` (int64, new arrays),
+        read through numpy views made once (a tensor's `.numpy()` right after the kernel cost
+        several microseconds a tick)."""
+        _, _, outcome, episode_steps = self._outputs
+        return episode_steps[ended], outcome[ended]
+
     def _warm_up(self) -> None:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""

@@ -175,11 +175,12 @@ class TrainLoop:
         self._obs = None  # the kernel encoded the next states itself; `obs` builds it if asked
         if not len(ended):
             return None
+        steps, outcomes = fused.ended(ended)
         finished = Finished(
             returns.astype(np.float64),
-            fused.episode_steps.numpy()[ended].astype(np.int64),
-            fused.outcome.numpy()[ended].astype(np.int64),
-            ended.copy(),  # a view of the kernel's buffer
+            steps,
+            outcomes,
+            ended.copy(),  # ended: the kernel's buffer
         )
         self.episodes_ended += len(finished.returns)
         return finished
