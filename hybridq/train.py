@@ -31,6 +31,7 @@ behind them) in `records.train_records`, greedy evaluation in `hybridq.evaluate`
 from __future__ import annotations
 
 import errno
+import gc
 import logging
 import math
 import os
@@ -253,6 +254,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
     total, log_every, ckpt_every = progress.total, int(cfg.log_every), int(cfg.checkpoint_every)
     eval_every, eval_n = int(cfg.get("eval_every", 0)), int(cfg.get("periodic_eval_episodes", 1))
+    _collect_before_loop()
     progress.clock.start()
     with stop_on_signals() as stop, _ending_early(checkpoints, records):
         while not progress.done:
@@ -434,9 +436,43 @@ def resume_hint(run_dir: Path) -> str:
     return f"python -m hybridq.train {shlex.quote(f'resume={value}')}"
 
 
+# The command line's collector state: the imports frozen (`_imports_out_of_gc`), and whether
+# the first run still owes the full pass that `_collect_before_loop` makes.
+_gc_state = {"frozen": False, "collect": False}
+
+
+@contextmanager
+def _imports_out_of_gc() -> Iterator[None]:
+    """The training machinery's imports without the cyclic collector, then out of its reach for
+    good (`gc.freeze`; refcounting still frees them). Its full passes over torch's objects were
+    0.45-0.7 s of a default run's process here: three during `import torch`, one at the
+    kernels' loading, one at exit. Once per process, from the command line only (`train()`
+    called from Python leaves the collector as it is)."""
+    if _gc_state["frozen"] or not gc.isenabled():
+        yield
+        return
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        gc.enable()
+        _gc_state.update(frozen=True, collect=True)
+
+
+def _collect_before_loop() -> None:
+    """After `_imports_out_of_gc`: one full pass over what the run built (~30 ms), before the
+    training loop's clock starts, not inside the loop (the collector's count since the freeze
+    had it due within the first ticks)."""
+    if _gc_state["collect"]:
+        _gc_state["collect"] = False
+        gc.collect()
+
+
 def _main(cfg: DictConfig) -> float:
-    from hybridq.learning.loop import NonFiniteQ
-    from hybridq.records.checkpoints import resumed_config
+    with _imports_out_of_gc():
+        from hybridq.learning.loop import NonFiniteQ
+        from hybridq.records.checkpoints import resumed_config
 
     resolve_launch_paths(cfg)
     run_dir = Path(HydraConfig.get().runtime.output_dir)

@@ -612,3 +612,23 @@ def test_evaluate_into_an_unwritable_run_folder_is_one_line(
         == f"error: cannot write the run folder {run}: {run / 'eval.json'}: Read-only file system"
     )
     assert (run / "eval.json").read_bytes() == before
+
+
+def test_cli_freezes_the_imports_out_of_the_cyclic_collector(tmp_path):
+    """From the command line the training machinery's imports (torch's objects) are frozen out
+    of the cyclic collector, whose full passes over them cost a default run ~0.5 s here (three
+    during `import torch`, one at the kernels' loading, one at exit): the run makes at most two
+    full passes before it exits (one before the training loop)."""
+    patch = """
+    import atexit, gc, sys
+    full = []
+    gc.callbacks.append(lambda phase, info: phase == "start" and info["generation"] == 2
+                        and full.append(1))
+    atexit.register(lambda: print(f"GC {gc.get_freeze_count()} {len(full)}", file=sys.stderr))
+    """
+    proc = patched_cli(patch, *TINY, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    frozen, passes = (int(x) for x in err.split("GC ")[-1].split()[:2])
+    assert frozen > 100_000, err  # torch alone is several hundred thousand objects
+    assert passes <= 2, err
