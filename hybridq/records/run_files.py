@@ -289,9 +289,9 @@ def checkpoint_bytes(payload: dict) -> bytes:
 
 def save_checkpoint(path: Path, payload: dict | bytes) -> None:
     """Write the payload (plus the format number) atomically as a file `torch.load` reads
-    (`records/torch_file.py`), streamed to disk; the
-    tables of `SPARSE_KEYS` packed (`pack_table`) unless given as `Packed`. `bytes`: a
-    payload already made into the file's content by `checkpoint_bytes`.
+    (`records/torch_file.py`), streamed to disk; the tables of `SPARSE_KEYS` packed
+    (`pack_table`) unless given as `Packed`. `bytes`: a payload already made into the file's
+    content by `checkpoint_bytes`.
 
     A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
     """
@@ -479,7 +479,7 @@ class EpisodeLog:
     """`episodes.csv`: one row per completed episode (index, return, steps, outcome)."""
 
     FIELDS = ("episode", "return", "steps", "outcome")
-    MAX_TAILS = 1 << 16  # formatted (return, steps, outcome) triples kept (`EpisodeRows`)
+    MAX_TAILS = 1 << 16  # formatted returns kept (`EpisodeRows`)
 
     def __init__(self, path: Path, keep_rows: int | None = None) -> None:
         self.path = Path(path)

@@ -130,33 +130,16 @@ def _pieces(records: list[tuple[bytes, Any]]) -> list[Any] | None:
         crc = zlib.crc32(data)
         pad = (-(offset + 30 + len(name) + 4)) % ALIGNMENT  # data on an ALIGNMENT boundary
         extra = b"FB" + struct.pack("<H", pad) + b"Z" * pad  # torch.save's padding field
-        head = struct.pack(
-            "<IHHHHHIIIHH", 0x04034B50, 20, _UTF8_NAMES, 0, 0, _DOS_DATE, crc, size, size,
-            len(name), len(extra),
-        ) + name + extra  # fmt: skip
-        central.append(
-            struct.pack(
-                "<IHHHHHHIIIHHHHHII",
-                0x02014B50,
-                20,
-                20,
-                _UTF8_NAMES,
-                0,
-                0,
-                _DOS_DATE,
-                crc,
-                size,
-                size,
-                len(name),
-                0,
-                0,
-                0,
-                0,
-                0,
-                offset,
-            )
-            + name  # fmt: skip
+        # the fields the local header and the central directory's entry share
+        common = struct.pack(
+            "<HHHHHIIIH", 20, _UTF8_NAMES, 0, 0, _DOS_DATE, crc, size, size, len(name)
         )
+        head = struct.pack("<I", 0x04034B50) + common + struct.pack("<H", len(extra)) + name
+        head += extra
+        central.append(
+            struct.pack("<IH", 0x02014B50, 20) + common
+            + struct.pack("<HHHHII", 0, 0, 0, 0, 0, offset) + name
+        )  # fmt: skip
         pieces += (head, data)
         offset += len(head) + size
         if offset > ZIP32_LIMIT:
