@@ -145,20 +145,22 @@ class Written(NamedTuple):
 def _first_writes(
     index: np.ndarray, before: np.ndarray, more_index: np.ndarray, more_before: np.ndarray
 ) -> Written:
-    """`Written` of (index, before) pairs in write order (`index`, `before` first): for an
+    """`Written` of `index`, `before` (a `Written`: sorted, distinct) followed by the pairs
+    `more_index`, `more_before` in write order (negative indices: no write, skipped): for an
     entry written more than once, its earliest value before."""
-    idx = np.concatenate([index, more_index])
-    values = np.concatenate([before, more_before])
-    n = len(idx)
+    n = len(more_index)
     shift = max(n - 1, 1).bit_length()  # positions take the key's low `shift` bits
-    if n and int(idx.max()) < 1 << (62 - shift):
-        # (index, position) as one int64 key: a plain sort, 5x faster than a stable argsort;
-        # the runs' first entries in one compiled pass (numpy took ~8 calls), the key split
-        # by shifts (a division per entry took twice the sort)
-        keys = np.sort((idx << shift) | np.arange(n))
-        out_index, out_values = np.empty(n, dtype=np.int64), np.empty_like(values)
-        m = _first_of_runs(keys, shift, values, out_index, out_values)
-        return Written(out_index[:m], out_values[:m])
+    # (index, position) as one int64 key, made and checked in one compiled pass; a plain sort
+    # (numpy's: 9x numba's), 5x faster than a stable argsort; then one compiled merge with the
+    # earlier writes. In a run, each numpy call of the ~14 this took cost 10-40 us (the ticks
+    # leave the caches cold): ~200 us a logging point on corridor20.
+    keys, fits = _write_keys(more_index, shift, 1 << (62 - shift))
+    if fits:
+        keys.sort()
+        return Written(*_merge_first(index, before, keys, shift, more_before))
+    mine = more_index >= 0
+    idx = np.concatenate([index, more_index[mine]])
+    values = np.concatenate([before, more_before[mine]])
     order = np.argsort(idx, kind="stable")  # stable: the earliest write first in each run
     s = idx[order]
     first = _runs_start(s)
@@ -166,25 +168,55 @@ def _first_writes(
 
 
 @jit
-def _first_of_runs(keys, shift: int, values, out_index, out_values) -> int:
-    """From sorted keys `index << shift | position`: each distinct index once, with the value at
-    its earliest position, into `out_index`, `out_values`; returns how many."""
+def _write_keys(index: np.ndarray, shift: int, limit: int) -> tuple[np.ndarray, bool]:
+    """The keys `index[k] << shift | k` of the nonnegative entries, in order; False (and no
+    keys) if an index is at least `limit` (the key would overflow)."""
+    keys = np.empty(index.size, dtype=np.int64)
     m = 0
+    for k in range(index.size):
+        i = index[k]
+        if i >= 0:
+            if i >= limit:
+                return keys[:0], False
+            keys[m] = (i << shift) | k
+            m += 1
+    return keys[:m], True
+
+
+@jit
+def _merge_first(index, before, keys, shift: int, more_before) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the sorted distinct `index` (values `before`) with the sorted keys `i << shift |
+    position` (values `more_before[position]`): each distinct index once, with the value of its
+    earliest write (`index`'s, then the lowest position's)."""
+    out_index = np.empty(index.size + keys.size, dtype=np.int64)
+    out_values = np.empty(index.size + keys.size, dtype=before.dtype)
     low = (1 << shift) - 1
+    j = m = 0
     for k in range(keys.size):
         i = keys[k] >> shift
-        if m == 0 or i != out_index[m - 1]:
-            out_index[m] = i
-            out_values[m] = values[keys[k] & low]
+        if m and i == out_index[m - 1]:
+            continue  # a later write of an entry already taken
+        while j < index.size and index[j] <= i:
+            out_index[m], out_values[m] = index[j], before[j]
+            j += 1
             m += 1
-    return m
+        if m and i == out_index[m - 1]:
+            continue  # written before: that value is the earliest
+        out_index[m], out_values[m] = i, more_before[keys[k] & low]
+        m += 1
+    while j < index.size:
+        out_index[m], out_values[m] = index[j], before[j]
+        j += 1
+        m += 1
+    return out_index[:m], out_values[:m]
 
 
 def _load_kernels(dtype: np.dtype) -> None:
     """Compile (or load from numba's cache: ~10 ms here) the log's readers' kernels for a table
     of `dtype` now, before the training loop's clock runs, not at its first logging point."""
     one, idx = np.zeros(1, dtype=dtype), np.zeros(1, dtype=np.int64)
-    _first_of_runs(idx, 1, one, idx.copy(), one.copy())
+    keys, _ = _write_keys(idx, 1, 1 << 61)
+    _merge_first(idx, one, keys, 1, one)
     _merge_distinct(idx, idx, np.zeros(2, dtype=np.int64))
     _written_change(one, idx, one)
 
@@ -221,9 +253,7 @@ class WriteLog:
     def _compact(self) -> None:
         if self._used:
             n = self._used * self.num_envs
-            idx, before = self._index[:n], self._before[:n]
-            mine = idx >= 0
-            self._done = _first_writes(*self._done, idx[mine], before[mine])
+            self._done = _first_writes(*self._done, self._index[:n], self._before[:n])
         self._used = 0
 
     def drain(self) -> Written:
@@ -293,10 +323,11 @@ class QChange:
         self.pending, self.pending_before = self._empty
         return total / self.numel
 
-    def state(self) -> dict:
-        """For a checkpoint: Q_before as the entries where it may differ from the table."""
+    def state(self, copy: bool = True) -> dict:
+        """For a checkpoint: Q_before as the entries where it may differ from the table (`copy`
+        False: a whole Q_before is the live copy, which the next logging point changes)."""
         if self.before is not None:
-            return {"q_before": self.before.clone()}
+            return {"q_before": self.before.clone() if copy else self.before}
         return {
             "q_before_entries": {
                 "index": torch.from_numpy(self.pending.copy()),
@@ -402,9 +433,9 @@ class TableWatch:
         self._drain()
         return self.packed.pack()
 
-    def state(self) -> dict:
+    def state(self, copy: bool = True) -> dict:
         """For a checkpoint: `QChange.state` (the packed table is rebuilt from the table)."""
-        return self.q_change.state()
+        return self.q_change.state(copy)
 
 
 __all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "Written", "drain", "pack_table"]
