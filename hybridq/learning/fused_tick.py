@@ -157,10 +157,12 @@ def _train_tick(
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
-    done_flag, done_envs, done_return,
+    done_flag, done_envs, done_return, done_steps, done_outcome,
 ):  # fmt: skip
-    """One training tick of every env; returns (finished envs, first env with a non-finite
-    written Q-value or -1). Finished envs are left for `reset_finished`. The epsilon-greedy
+    """One training tick of every env; returns (how many envs finished, first env with a
+    non-finite written Q-value or -1). The finished envs, their returns, steps and outcomes go
+    to the front of `done_envs`, `done_return`, `done_steps`, `done_outcome`, in env order;
+    the envs are left for `reset_finished`. The epsilon-greedy
     numbers `u`, `r` are drawn first from the generator state `words`, `left`, `nxt`
     (`world/torch_draws.py`), as `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`."""
     B = cell.shape[0]
@@ -221,6 +223,8 @@ def _train_tick(
         if done_flag[b]:
             done_envs[n_done] = b
             done_return[n_done] = episode_return[b]
+            done_steps[n_done] = episode_steps[b]
+            done_outcome[n_done] = outcome[b]
             n_done += 1
             episode_return[b] = 0
     # -- the batched update: sums and counts per (s, a) in env order, then one write each
@@ -295,6 +299,8 @@ class FusedTick:
         self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._done_return = np.zeros(B, dtype=np.float32)
+        self._done_steps = np.zeros(B, dtype=np.int64)
+        self._done_outcome = np.zeros(B, dtype=np.int64)
         self._args_cache: dict[tuple, tuple] = {}
         self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
         # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
@@ -306,17 +312,23 @@ class FusedTick:
         )
         self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
         self._epsilon, self._epsilon32 = None, np.float32(0)
-        self._done = (self._done_flag, self._done_envs, self._done_return)
+        self._done = (
+            self._done_flag, self._done_envs, self._done_return, self._done_steps,
+            self._done_outcome,
+        )  # fmt: skip
         self._choice = KernelChoice()
         self._call = DirectCalls()
         self._warm_up()
 
-    def ended(self, ended: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The last tick's episode steps and outcomes of the envs `ended` (int64, new arrays),
-        read through numpy views made once (a tensor's `.numpy()` right after the kernel cost
-        several microseconds a tick)."""
-        _, _, outcome, episode_steps = self._outputs
-        return episode_steps[ended], outcome[ended]
+    def finished(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The `n` episodes that ended on the last tick (as `tick` counted them), in env order:
+        their envs, returns (float32), steps and outcomes (int64). Views of the kernel's
+        buffers, valid until the next tick: the kernel wrote them, so no gather or copy here
+        (those cost ~10 us a tick with ended episodes, the caches cold after the kernel)."""
+        return (
+            self._done_envs[:n], self._done_return[:n], self._done_steps[:n],
+            self._done_outcome[:n],
+        )  # fmt: skip
 
     def _warm_up(self) -> None:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
@@ -382,8 +394,9 @@ class FusedTick:
         states: torch.Tensor,
         next_states: torch.Tensor,
         episode_return: torch.Tensor,
-    ) -> tuple[np.ndarray, np.ndarray, int]:
-        """One tick; `(finished envs, their returns, first env with a non-finite Q or -1)`.
+    ) -> tuple[int, int]:
+        """One tick; `(how many envs finished (`finished`), first env with a non-finite Q or
+        -1)`.
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
         does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
@@ -412,7 +425,7 @@ class FusedTick:
         increment_version(
             (st.cell, st.heading, st.sensors, st.prev_sensors, st.mover_along, st.mover_dir)
         )
-        return self._done_envs[:n_done], self._done_return[:n_done], int(bad)
+        return n_done, int(bad)
 
     def _acc_view(self) -> np.ndarray:
         """The Q-table's update accumulator as interleaved (sum, count) pairs."""

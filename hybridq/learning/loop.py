@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.qlog import WriteLog
 from hybridq.world.choices import DEFAULT_BACKEND
-from hybridq.world.state import Observation
+from hybridq.world.state import STATE_FIELDS, Observation
 
 if TYPE_CHECKING:
     from hybridq.config.build import Components
@@ -42,10 +42,11 @@ class LoopStateMismatch(ValueError):
     of envs, or damaged."""
 
 
-@dataclass
+@dataclass(slots=True)
 class Finished:
-    """The episodes that ended on one tick, in env order: their returns (float64), steps,
-    outcomes and envs (int64), numpy arrays of their own (the records keep them a while)."""
+    """The episodes that ended on one tick, in env order: their returns (float32), steps,
+    outcomes and envs (int64), as numpy arrays valid until the next tick (the fused tick's are
+    views of its buffers; the records copy them)."""
 
     returns: np.ndarray
     steps: np.ndarray
@@ -149,7 +150,7 @@ class TrainLoop:
         self.states = agent.encode(self.obs)
         ended = done.nonzero().squeeze(1)
         finished = Finished(
-            self.episode_return[ended].numpy().astype(np.float64),
+            self.episode_return[ended].numpy(),
             res.episode_steps[ended].numpy().astype(np.int64),
             res.outcome[ended].numpy().astype(np.int64),
             ended.numpy(),
@@ -163,7 +164,7 @@ class TrainLoop:
         fused, B = self.fused, self.world.num_envs
         if self.writes is not None:  # the kernel writes the tick's entries into the log
             fused.update_index, fused.update_before = self.writes.slot()
-        ended, returns, bad = fused.tick(
+        n_done, bad = fused.tick(
             epsilon, self.generator, self.states, self._next_states, self.episode_return
         )
         if bad >= 0:
@@ -173,17 +174,11 @@ class TrainLoop:
         self.ticks += 1
         self.states, self._next_states = self._next_states, self.states
         self._obs = None  # the kernel encoded the next states itself; `obs` builds it if asked
-        if not len(ended):
+        if not n_done:
             return None
-        steps, outcomes = fused.ended(ended)
-        finished = Finished(
-            returns.astype(np.float64),
-            steps,
-            outcomes,
-            ended.copy(),  # ended: the kernel's buffer
-        )
-        self.episodes_ended += len(finished.returns)
-        return finished
+        envs, returns, steps, outcomes = fused.finished(n_done)
+        self.episodes_ended += n_done
+        return Finished(returns, steps, outcomes, envs)
 
     def _non_finite(self, rows, actions, reward, episode_steps) -> None:
         """Raise `NonFiniteQ` naming the first env whose state's Q-values went inf/NaN."""
@@ -209,13 +204,18 @@ class TrainLoop:
             f"{float(reward[env]):g}); check agent.alpha, agent.gamma and the reward scheme"
         )
 
-    def state_dict(self) -> dict[str, Any]:
-        """The world state and RNG, the agent RNG, the running returns and the counters."""
+    def state_dict(self, copy: bool = True) -> dict[str, Any]:
+        """The world state and RNG, the agent RNG, the running returns and the counters.
+        `copy` False: the world state and returns are the live tensors (the next tick changes
+        them), for a caller that copies them at once."""
+        state = self.world.state
         return {
-            "world_state": self.world.state.clone().__dict__,
+            "world_state": state.clone().__dict__
+            if copy
+            else {name: getattr(state, name) for name in STATE_FIELDS},
             "world_rng": self.world.generator.get_state(),
             "agent_rng": self.generator.get_state(),
-            "episode_return": self.episode_return.clone(),
+            "episode_return": self.episode_return.clone() if copy else self.episode_return,
             "env_steps": self.env_steps,
             "ticks": self.ticks,
         }

@@ -107,7 +107,7 @@ class EpisodeBuffer:
         self.n = self.ticks = self.windowed = self.ticks_windowed = 0
 
     def add(self, finished: Finished, k: int) -> None:
-        """The first `k` episodes of a tick's `finished`."""
+        """The first `k` episodes of a tick's `finished` (copied: its arrays last one tick)."""
         a, b = self.n, self.n + k
         self.returns[a:b] = finished.returns[:k]
         self.steps[a:b] = finished.steps[:k]
@@ -184,13 +184,15 @@ class TrainProgress:
         episodes.windowed, episodes.ticks_windowed = episodes.n, episodes.ticks
         return added
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, copy: bool = True) -> dict[str, Any]:
+        """The counters; `copy` False: their tensors are the live ones (for a caller that
+        copies them at once)."""
         return {
             "episodes_done": self.episodes,
             "train_seconds": self.clock.seconds(),
-            **self.table_writes.state(),
+            **self.table_writes.state(copy),
             "window": dict(self.window),
-            "ended_once": self.ended_once.clone(),
+            "ended_once": self.ended_once.clone() if copy else self.ended_once,
         }
 
     def load_state_dict(self, ckpt: dict[str, Any]) -> None:
