@@ -113,6 +113,15 @@ def test_event_file_crc_matches_the_reference_and_tensorboard_reads_it(tmp_path,
     for n in (1, 7, 8, 9, 300, 4097):
         data = os.urandom(n)
         assert masked_crc32c(data) == reference(data), n
+    # tfrecord framing of several records at once (their CRCs in one kernel call)
+    records = [os.urandom(n) for n in (0, 1, 300, 4097, 9)]
+    want = b"".join(
+        len(d).to_bytes(8, "little") + reference(len(d).to_bytes(8, "little")).to_bytes(4, "little")
+        + d + reference(d).to_bytes(4, "little")
+        for d in records
+    )  # fmt: skip
+    assert event_file.frame_records(records) == want
+    assert event_file.frame_records([]) == b""
 
     def write(step: int, value: float, purge_step=None) -> None:
         # one file a "second" (as separate runs), so that the file names sort as written

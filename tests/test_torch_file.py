@@ -157,3 +157,43 @@ def test_past_the_zip32_limit_torch_save_writes_it(monkeypatch):
         "archive/.data/serialization_id"
         not in zipfile.ZipFile(io.BytesIO(torch_file_bytes(small))).namelist()
     )
+
+
+def test_checkpoint_bytes_of_live_tensors_with_kept_views_are_those_of_copies():
+    """`Checkpointer.save` hands `checkpoint_bytes` the loop's live tensors and a `ByteViews`
+    kept from one checkpoint to the next: after the tensors change in place, are replaced, or
+    change shape, and past the views' limit, each file is byte for byte the one made from
+    copies with fresh views."""
+    from hybridq.records.run_files import ByteViews, Packed, checkpoint_bytes
+
+    g = torch.Generator().manual_seed(0)
+    cell, heading = torch.arange(16), torch.zeros(16, 3, dtype=torch.int64)
+    returns, table = torch.zeros(16), torch.zeros(50, 4)
+    views = ByteViews()
+    for k in range(ByteViews.LIMIT + 5):
+        cell.add_(k)  # in place: the kept view sees it
+        heading[k % 16] = k
+        returns.uniform_(generator=g)
+        table[k % 50, k % 4] = k + 0.5
+        if k % 7 == 3:  # a new tensor object (a restore), sometimes of another shape
+            heading = torch.full((16, 3 + k % 2), k, dtype=torch.int64)
+        live = {
+            "q_table": Packed(table),
+            "config": '{"seed": 0}',
+            "episodes_done": k,
+            "world_state": {"cell": cell, "heading": heading},
+            "world_rng": g.get_state(),
+            "episode_return": returns,
+            "big": torch.zeros(300_000),  # past the bundle's size: its own record
+        }
+        copies = {
+            key: Packed(v.value.clone())
+            if isinstance(v, Packed)
+            else {s: t.clone() for s, t in v.items()}
+            if isinstance(v, dict)
+            else v.clone()
+            if isinstance(v, torch.Tensor)
+            else v
+            for key, v in live.items()
+        }
+        assert checkpoint_bytes(live, views) == checkpoint_bytes(copies), k

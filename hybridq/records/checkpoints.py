@@ -25,6 +25,7 @@ from hybridq.learning.loop import LoopStateMismatch, NonFiniteQ, TrainLoop
 from hybridq.learning.qlog import TableWatch
 from hybridq.records.error_lines import one_line
 from hybridq.records.run_files import (
+    ByteViews,
     CheckpointWriter,
     Packed,
     check_checkpoint_fits,
@@ -149,6 +150,7 @@ class Checkpointer:
         self.cfg, self.parts, self.loop, self.progress = cfg, parts, loop, progress
         self.fingerprint = scenario_fingerprint(parts.scenarios)
         self.writer = CheckpointWriter()
+        self._views = ByteViews()  # the small tensors' byte views, from one save to the next
         # The parts of a checkpoint that stay as they are, made now (a plain config costs
         # 1.5 ms), not in the training loop at its first checkpoint
         self._identity = {
@@ -187,19 +189,21 @@ class Checkpointer:
         q_table, finite = self.progress.table_writes.pack()
         if not finite:
             raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {self.progress.episodes}")
-        if isinstance(q_table, torch.Tensor):  # dense: the live table; the write runs on
+        # Pickled here, written and fsynced on the writer's thread: pickling holds the GIL
+        # (~1 ms), and done on that thread it stalled the ticks twice as long as it took. Made
+        # into bytes here, the payload may hold the live tensors (the bytes are the copy).
+        here = _table_bytes(q_table) <= SERIALIZE_HERE_BYTES
+        if isinstance(q_table, torch.Tensor) and not here:  # dense: the live table
             q_table = q_table.clone()
         records.flush()
         payload = {
             "q_table": Packed(q_table),
             **self._identity,
-            **self.progress.state_dict(),
-            **self.loop.state_dict(),
+            **self.progress.state_dict(copy=not here),
+            **self.loop.state_dict(copy=not here),
         }
-        if _table_bytes(q_table) <= SERIALIZE_HERE_BYTES:
-            # Pickled here, written and fsynced on the writer's thread: pickling holds the GIL
-            # (~1 ms), and done on that thread it stalled the ticks twice as long as it took.
-            payload = checkpoint_bytes(payload)
+        if here:
+            payload = checkpoint_bytes(payload, self._views)
         self.writer.save(self.path, payload, save=save_checkpoint)  # looked up now: tests patch it
 
     def wait(self, *, raise_error: bool = True) -> None:

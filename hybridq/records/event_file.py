@@ -64,17 +64,35 @@ def masked_crc32c(data: bytes) -> int:
     return (((x >> 15) | (x << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
 
+@jit
+def _masked_crcs_kernel(data: np.ndarray, bounds: np.ndarray, table: np.ndarray, out: np.ndarray):
+    """`masked_crc32c` of each piece `data[bounds[k]:bounds[k + 1]]` into `out[k]`."""
+    for k in range(out.size):
+        crc = np.uint32(0xFFFFFFFF)
+        for i in range(bounds[k], bounds[k + 1]):
+            crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> np.uint32(8))
+        x = np.uint64(crc ^ np.uint32(0xFFFFFFFF))
+        out[k] = (
+            ((x >> np.uint64(15)) | (x << np.uint64(17))) + np.uint64(0xA282EAD8)
+        ) & np.uint64(0xFFFFFFFF)
+
+
+def frame_records(records: list[bytes]) -> bytes:
+    """`frame_record` of each record, joined: their CRCs in one compiled call (a call per CRC
+    cost ~4 us each in a run, two a record)."""
+    pieces = [p for data in records for p in (len(data).to_bytes(8, "little"), data)]
+    bounds = np.zeros(len(pieces) + 1, dtype=np.int64)
+    np.cumsum([len(p) for p in pieces], out=bounds[1:])
+    crcs = np.empty(len(pieces), dtype=np.uint64)
+    _masked_crcs_kernel(np.frombuffer(b"".join(pieces), dtype=np.uint8), bounds, _TABLE, crcs)
+    return b"".join(
+        x for p, c in zip(pieces, crcs.tolist(), strict=True) for x in (p, c.to_bytes(4, "little"))
+    )
+
+
 def frame_record(data: bytes) -> bytes:
     """One tfrecord: length, its masked CRC, the data, its masked CRC."""
-    header = len(data).to_bytes(8, "little")
-    return b"".join(
-        (
-            header,
-            masked_crc32c(header).to_bytes(4, "little"),
-            data,
-            masked_crc32c(data).to_bytes(4, "little"),
-        )
-    )
+    return frame_records([data])
 
 
 def scalar_summary(values: dict[str, float]) -> Summary:
@@ -169,6 +187,12 @@ class EventFile:
     def add_scalars(self, values: dict[str, float], step: int, wall_time: float) -> None:
         """One `Event` of `scalar_summary(values)` at `step` (`scalar_event`)."""
         self._file.write(frame_record(scalar_event(values, step, wall_time)))
+
+    def add_scalar_points(self, points: list[tuple[int, dict[str, float], float]]) -> None:
+        """`add_scalars` of each `(step, values, wall_time)`, framed together."""
+        if points:
+            events = [scalar_event(values, step, wall) for step, values, wall in points]
+            self._file.write(frame_records(events))
 
     def flush(self) -> None:
         if not self._file.closed:

@@ -181,44 +181,80 @@ class _WriteErrorKeeper:
 SMALL_TENSOR_BYTES = 1 << 20  # tensors up to this size are stored together (`_small_tensors`)
 
 
-def _small_tensors(payload: dict) -> tuple[dict, dict | None]:
+def _small_tensors(payload: dict, views: ByteViews | None = None) -> tuple[dict, dict | None]:
     """`payload` with its small tensors (at most `SMALL_TENSOR_BYTES`; at the top level or in a
     dict there: the world state, RNG states, running returns, a small sparse table's index and
     values) taken out and stored as one byte tensor and its layout: each tensor stored on its
     own costs a record and a callback in the pickle, and a checkpoint holds 15 of them. A dict
-    keeps its other entries."""
+    keeps its other entries. `views`: the byte views of tensors seen before, kept there."""
     rest: dict = {}
-    layout: list[list] = []
-    parts: list[np.ndarray] = []
-    offset = 0
+    items: list[tuple[str, str | None, torch.Tensor]] = []
     for key, value in payload.items():
         if type(value) is dict:
-            items, other = [], {}
+            small, other = [], {}
             for sub, t in value.items():
                 if isinstance(t, torch.Tensor) and t.nbytes <= SMALL_TENSOR_BYTES:
-                    items.append((sub, t))
+                    small.append((key, sub, t))
                 else:
                     other[sub] = t
-            if not items:
+            if not small:
                 rest[key] = value
                 continue
             if other:
                 rest[key] = other
+            items += small
         elif isinstance(value, torch.Tensor) and value.nbytes <= SMALL_TENSOR_BYTES:
-            items = [(None, value)]
+            items.append((key, None, value))
         else:
             rest[key] = value
-            continue
-        for sub, t in items:
-            # as numpy bytes: a tenth of the cost of the same torch calls on small tensors
-            data = np.ascontiguousarray(t.detach().numpy()).reshape(-1).view(np.uint8)
-            layout.append([key, sub, _DTYPE_NAMES[t.dtype], list(t.shape), offset])
-            parts.append(data)
-            offset += data.size
-    if not layout:
+    if not items:
         return rest, None
+    views = views or ByteViews()
+    layout: list[list] = []
+    parts: list[np.ndarray] = []
+    offset = 0
+    for key, sub, t in items:
+        data, dtype_name, shape = views(t)
+        layout.append([key, sub, dtype_name, shape, offset])
+        parts.append(data)
+        offset += data.size
     # the layout as JSON text: one string in the pickle, not a callback per object
-    return rest, {"layout": json.dumps(layout), "data": torch.from_numpy(np.concatenate(parts))}
+    return rest, {
+        "layout": views.layout_text(layout),
+        "data": torch.from_numpy(np.concatenate(parts)),
+    }
+
+
+class ByteViews:
+    """Tensors' elements as uint8 numpy views (with their dtype name and shape), made once per
+    tensor object: a checkpoint's small tensors are mostly the same objects every time (the
+    world state and running returns, written in place), and the torch and numpy calls that
+    make a view cost ~20 us a tensor in a run (caches cold after the ticks). A view stays right
+    while its tensor's memory stays put (no `resize_`/`set_`: nothing here does that). Also
+    the layout's JSON text, made again only when the layout changes."""
+
+    LIMIT = 64  # tensors kept (the new RNG states of every checkpoint fill it, then it restarts)
+
+    def __init__(self) -> None:
+        self._views: dict[int, tuple] = {}
+        self._layout: tuple[list, str] | None = None
+
+    def __call__(self, t: torch.Tensor) -> tuple[np.ndarray, str, list[int]]:
+        hit = self._views.get(id(t))
+        if hit is not None and hit[0] is t:  # (the tensor kept alive: its id stays its own)
+            return hit[1]
+        # as numpy bytes: a tenth of the cost of the same torch calls on small tensors
+        data = np.ascontiguousarray(t.detach().numpy()).reshape(-1).view(np.uint8)
+        view = (data, _DTYPE_NAMES[t.dtype], list(t.shape))
+        if len(self._views) >= self.LIMIT:
+            self._views.clear()
+        self._views[id(t)] = (t, view)
+        return view
+
+    def layout_text(self, layout: list) -> str:
+        if self._layout is None or self._layout[0] != layout:
+            self._layout = (layout, json.dumps(layout))
+        return self._layout[1]
 
 
 _DTYPE_NAMES = {
@@ -273,18 +309,19 @@ def _stored(key: str, value: Any) -> Any:
     return value
 
 
-def _checkpoint_content(payload: dict) -> dict:
+def _checkpoint_content(payload: dict, views: ByteViews | None = None) -> dict:
     packed = {k: _stored(k, v) for k, v in payload.items()}
-    rest, small = _small_tensors(packed)
+    rest, small = _small_tensors(packed, views)
     content = {"format": CHECKPOINT_FORMAT, **rest}
     if small is not None:
         content["small_tensors"] = small
     return content
 
 
-def checkpoint_bytes(payload: dict) -> bytes:
-    """The checkpoint file `save_checkpoint` writes for `payload`, in memory."""
-    return torch_file_bytes(_checkpoint_content(payload))
+def checkpoint_bytes(payload: dict, views: ByteViews | None = None) -> bytes:
+    """The checkpoint file `save_checkpoint` writes for `payload`, in memory (`views`: a
+    `ByteViews` kept from one checkpoint to the next; the same bytes, made faster)."""
+    return torch_file_bytes(_checkpoint_content(payload, views))
 
 
 def save_checkpoint(path: Path, payload: dict | bytes) -> None:
@@ -524,6 +561,7 @@ class CurveLog:
     def __init__(self, path: Path, resume_at: int | None = None) -> None:
         self.path = Path(path)
         self._fields: list[str] | None = None
+        self._rows: list[tuple[int, dict[str, float]]] = []  # written at the next flush
         if resume_at and not self.path.exists():
             _log.warning(
                 "%s is missing, but the checkpoint is at episode %d: the file restarts there",
@@ -547,18 +585,33 @@ class CurveLog:
             self._file = self.path.open("w", newline="")
 
     def write(self, episodes: int, values: dict[str, float]) -> None:
+        """A row of `values` (the first row's keys are the columns), written at `flush`: rows
+        formatted together cost the loop a fraction of one formatted per logging point (~35 us
+        in a run, the caches cold after the ticks)."""
         if self._fields is None:
             self._fields = list(values)
             self._writer = csv.writer(self._file)
             if self._file.tell() == 0:
                 self._writer.writerow(["episodes", *self._fields])
-        self._writer.writerow([episodes, *(f"{values[k]:.6g}" for k in self._fields)])
+        self._rows.append((episodes, values))
+
+    def _write_rows(self) -> None:
+        if not self._rows:
+            return
+        rows, self._rows = self._rows, []
+        fields = self._fields
+        self._writer.writerows(
+            [episodes, *(f"{values[k]:.6g}" for k in fields)] for episodes, values in rows
+        )
 
     def flush(self) -> None:
         if not self._file.closed:
+            self._write_rows()
             self._file.flush()
 
     def close(self) -> None:
+        if not self._file.closed:
+            self._write_rows()
         self._file.close()
 
 
@@ -614,8 +667,7 @@ class TensorBoardLog:
 
     def _hand_over(self) -> None:
         points, self._points = self._points, []
-        for step, values, wall_time in points:
-            self.file.add_scalars(values, step, wall_time)
+        self.file.add_scalar_points(points)
         self._handed = time.time()
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
