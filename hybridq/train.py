@@ -261,10 +261,10 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
             if stop.signum is not None:
                 raise Interrupted(stop.signum)
             epsilon = epsilon_at(progress.episodes, eps_start, eps_end, total)
-            finished = loop.tick(epsilon)  # act, step, learn
-            if finished is None:
+            ended = loop.tick_into(epsilon, records.episode_sink)  # act, step, learn
+            if not ended:
                 continue
-            before, now = records.add_episodes(finished)
+            before, now = records.add_ended(ended)
             if now // log_every > before // log_every or progress.done:
                 records.log_point(loop.env_steps, epsilon)
             if eval_every and now // eval_every > before // eval_every:

@@ -90,7 +90,7 @@ def test_window_sums_add_tick_by_tick_as_python_does():
         f = Finished(
             returns.astype(np.float64), rng.integers(1, 500, k), rng.integers(1, 4, k), envs
         )
-        buffer.add(f, progress.count(f))
+        buffer.add(f, progress.count(len(f.returns)))
         want["return"] += sum(f.returns.tolist())
         want["steps"] += int(f.steps.sum())
         want["n"] += k

@@ -198,6 +198,41 @@ def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
     run_both(loop_of(overrides, envs, "torch"), loop_of(overrides, envs, "fused"), ticks)
 
 
+@pytest.mark.parametrize("backend", ["torch", "fused"])
+def test_tick_into_writes_the_episodes_tick_returns(backend):
+    """`tick_into` (what `train` runs) writes each tick's ended episodes into the records'
+    buffer from its fill mark on, and leaves the mark: the same episodes, in the same order,
+    as `tick` returns for the same run; the loops stay identical."""
+    from hybridq.records.train_records import EpisodeBuffer
+
+    overrides = ["env=dynamic5x16", "agent=hybrid"]
+    a, b = loop_of(overrides, 24, backend), loop_of(overrides, 24, backend)
+    sink = EpisodeBuffer(100 + 24)
+    sink.n = 7  # episodes before: untouched
+    sink.returns[:7] = -1.0
+    seen, cleared = 0, False
+    for t in range(400):
+        eps = 0.9 if t < 200 else 0.05
+        want, n = a.tick(eps), b.tick_into(eps, sink)
+        assert n == (0 if want is None else len(want.returns)), t
+        assert cleared or sink.returns[:7].tolist() == [-1.0] * 7, t
+        if n:
+            at = sink.n
+            for field in ("returns", "steps", "outcomes", "envs"):
+                got = getattr(sink, field)[at : at + n]
+                assert got.tolist() == getattr(want, field).tolist(), (t, field)
+            sink.took(n - (t % 2))  # a caller may take fewer (the run's last episodes)
+            seen += n
+            if sink.n > 100:
+                sink.clear()
+                cleared = True
+    assert seen > 100 and cleared
+    assert_same(a, b, "end")
+    sink.n = len(sink.returns) - 23  # no room for a tick's 24 episodes
+    with pytest.raises(ValueError, match="no room for 24 episodes"):
+        b.tick_into(0.5, sink)
+
+
 # A Moving AI map with four start/goal pairs and a mover (per-env frame offsets)
 ROOM32_FOUR_STARTS = [
     "env=movingai",

@@ -524,16 +524,16 @@ def test_sigint_checkpoints_flushes_and_exits_130(tmp_path, reference_run):
 
 def _signal_on_tick(monkeypatch, tick: int, *signals: int) -> None:
     """Make the training tick number `tick` send `signals` to this very process."""
-    real = TrainLoop.tick
+    real = TrainLoop.tick_into
 
-    def tick_and_signal(self, epsilon):
-        out = real(self, epsilon)
+    def tick_and_signal(self, epsilon, sink):
+        out = real(self, epsilon, sink)
         if self.ticks == tick:
             for sig in signals:
                 os.kill(os.getpid(), sig)
         return out
 
-    monkeypatch.setattr(TrainLoop, "tick", tick_and_signal)
+    monkeypatch.setattr(TrainLoop, "tick_into", tick_and_signal)
 
 
 def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(

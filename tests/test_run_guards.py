@@ -131,7 +131,7 @@ def held_cli(where: str, tmp_path: Path, *args: str) -> tuple[subprocess.Popen, 
 def test_second_run_on_a_busy_folder_is_refused_and_the_first_finishes_untouched(tmp_path):
     run = tmp_path / "run"
     first, started, go = held_cli(
-        "loop.TrainLoop.tick", tmp_path, *TINY, "seed=1", f"hydra.run.dir={run}"
+        "loop.TrainLoop.tick_into", tmp_path, *TINY, "seed=1", f"hydra.run.dir={run}"
     )
     wait_for(started, first)  # training: the folder is locked, .hydra/ written
     hydra_config = (run / ".hydra" / "config.yaml").read_bytes()

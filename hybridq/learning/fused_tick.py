@@ -157,12 +157,12 @@ def _train_tick(
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
-    done_flag, done_envs, done_return, done_steps, done_outcome,
+    done_flag, done_envs, ep_returns, ep_steps, ep_outcomes, ep_envs, ep_at,
 ):  # fmt: skip
     """One training tick of every env; returns (how many envs finished, first env with a
-    non-finite written Q-value or -1). The finished envs, their returns, steps and outcomes go
-    to the front of `done_envs`, `done_return`, `done_steps`, `done_outcome`, in env order;
-    the envs are left for `reset_finished`. The epsilon-greedy
+    non-finite written Q-value or -1). The finished envs go to the front of `done_envs` (left
+    for `reset_finished`), and their episodes (return, steps, outcome, env), in env order, into
+    `ep_returns`, `ep_steps`, `ep_outcomes`, `ep_envs` from position `ep_at` on. The epsilon-greedy
     numbers `u`, `r` are drawn first from the generator state `words`, `left`, `nxt`
     (`world/torch_draws.py`), as `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`."""
     B = cell.shape[0]
@@ -222,9 +222,13 @@ def _train_tick(
     for b in range(B):
         if done_flag[b]:
             done_envs[n_done] = b
-            done_return[n_done] = episode_return[b]
-            done_steps[n_done] = episode_steps[b]
-            done_outcome[n_done] = outcome[b]
+            e = ep_at + n_done
+            ep_returns[e], ep_steps[e], ep_outcomes[e], ep_envs[e] = (
+                episode_return[b],
+                episode_steps[b],
+                outcome[b],
+                b,
+            )
             n_done += 1
             episode_return[b] = 0
     # -- the batched update: sums and counts per (s, a) in env order, then one write each
@@ -298,9 +302,12 @@ class FusedTick:
         self.update_before = np.zeros(B, dtype=self.np_dtype)
         self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
-        self._done_return = np.zeros(B, dtype=np.float32)
-        self._done_steps = np.zeros(B, dtype=np.int64)
-        self._done_outcome = np.zeros(B, dtype=np.int64)
+        # the ended episodes' return, steps, outcome and env; a caller may hand in its own
+        # arrays to `tick` (the records' buffer), written from a position on
+        self.episodes = (
+            np.zeros(B, dtype=np.float64), np.zeros(B, dtype=np.int64),
+            np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64),
+        )  # fmt: skip
         self._args_cache: dict[tuple, tuple] = {}
         self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
         # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
@@ -312,23 +319,18 @@ class FusedTick:
         )
         self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
         self._epsilon, self._epsilon32 = None, np.float32(0)
-        self._done = (
-            self._done_flag, self._done_envs, self._done_return, self._done_steps,
-            self._done_outcome,
-        )  # fmt: skip
+        self._done = (self._done_flag, self._done_envs)
         self._choice = KernelChoice()
         self._call = DirectCalls()
         self._warm_up()
 
     def finished(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The `n` episodes that ended on the last tick (as `tick` counted them), in env order:
-        their envs, returns (float32), steps and outcomes (int64). Views of the kernel's
-        buffers, valid until the next tick: the kernel wrote them, so no gather or copy here
-        (those cost ~10 us a tick with ended episodes, the caches cold after the kernel)."""
-        return (
-            self._done_envs[:n], self._done_return[:n], self._done_steps[:n],
-            self._done_outcome[:n],
-        )  # fmt: skip
+        """The `n` episodes that ended on the last `tick` into `episodes` (its own arrays), in
+        env order: their returns (float64), steps, outcomes and envs (int64). Views of the
+        kernel's buffers, valid until the next tick: the kernel wrote them, so no gather or
+        copy here (those cost ~10 us a tick with ended episodes, the caches cold after it)."""
+        returns, steps, outcomes, envs = self.episodes
+        return returns[:n], steps[:n], outcomes[:n], envs[:n]
 
     def _warm_up(self) -> None:
         """Compile (or load from Numba's cache) the kernels for this run's argument types now,
@@ -337,7 +339,7 @@ class FusedTick:
         ints, floats = torch.empty(B, dtype=torch.int64), torch.empty(B, dtype=torch.float32)
         head, middle, reset = self._views(ints, ints, floats)
         words = TorchDraws(torch.Generator()).arrays
-        tick_args = self._tick_args(head, middle, np.float32(0), words)
+        tick_args = self._tick_args(head, middle, np.float32(0), words, self.episodes, 0)
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
         draws = self._phases.before()
         kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
@@ -382,9 +384,13 @@ class FusedTick:
         self._args_cache[key] = (tensors, views)  # the tensors kept alive: their ids stay theirs
         return views
 
-    def _tick_args(self, head: tuple, middle: tuple, epsilon32: np.float32, words: tuple) -> tuple:
+    def _tick_args(
+        self, head: tuple, middle: tuple, epsilon32: np.float32, words: tuple, episodes: tuple,
+        at: int,
+    ) -> tuple:  # fmt: skip
         return (
             *head, epsilon32, *words, *middle, self.update_index, self.update_before, *self._done,
+            *episodes, at,
         )  # fmt: skip
 
     def tick(
@@ -394,9 +400,12 @@ class FusedTick:
         states: torch.Tensor,
         next_states: torch.Tensor,
         episode_return: torch.Tensor,
+        episodes: tuple[np.ndarray, ...] | None = None,
+        at: int = 0,
     ) -> tuple[int, int]:
-        """One tick; `(how many envs finished (`finished`), first env with a non-finite Q or
-        -1)`.
+        """One tick; `(how many envs finished, first env with a non-finite Q or -1)`. The
+        ended episodes go into `episodes` (return, steps, outcome and env arrays with room for
+        `num_envs` more) from position `at` on; None: into `self.episodes` from 0 (`finished`).
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
         does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
@@ -410,7 +419,9 @@ class FusedTick:
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:
             self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
-        args = self._tick_args(head, middle, self._epsilon32, draws.arrays)
+        if episodes is None:
+            episodes, at = self.episodes, 0
+        args = self._tick_args(head, middle, self._epsilon32, draws.arrays, episodes, at)
         t0 = time.perf_counter()
         n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)

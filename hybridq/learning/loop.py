@@ -12,7 +12,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
@@ -44,7 +44,7 @@ class LoopStateMismatch(ValueError):
 
 @dataclass(slots=True)
 class Finished:
-    """The episodes that ended on one tick, in env order: their returns (float32), steps,
+    """The episodes that ended on one tick, in env order: their returns (float64), steps,
     outcomes and envs (int64), as numpy arrays valid until the next tick (the fused tick's are
     views of its buffers; the records copy them)."""
 
@@ -52,6 +52,17 @@ class Finished:
     steps: np.ndarray
     outcomes: np.ndarray
     envs: np.ndarray
+
+
+class EpisodeSink(Protocol):
+    """Where `TrainLoop.tick_into` writes the ended episodes (the records' `EpisodeBuffer`):
+    `arrays` (returns float64, steps, outcomes, envs int64), filled up to `n`."""
+
+    n: int
+    arrays: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+    def put(self, finished: Finished) -> None:
+        """Write `finished` at `n` (not counted: the caller moves `n` on)."""
 
 
 class TrainLoop:
@@ -110,8 +121,29 @@ class TrainLoop:
         t0 = time.perf_counter()
         try:
             if self.fused is not None:
-                return self._fused_tick(epsilon)
+                n = self._fused_tick(epsilon, None, 0)
+                return Finished(*self.fused.finished(n)) if n else None
             return self._torch_tick(epsilon)
+        finally:
+            self.tick_seconds += time.perf_counter() - t0
+
+    def tick_into(self, epsilon: float, sink: EpisodeSink) -> int:
+        """`tick`, the episodes that ended on it written into `sink` from `sink.n` on (which
+        stays: the caller counts what it takes); how many ended. The fused kernel writes them
+        there itself: no per-tick arrays and copies (~10 us a tick with ended episodes in a
+        run, most ticks on dynamic5x16)."""
+        t0 = time.perf_counter()
+        try:
+            at = sink.n
+            if at + self.world.num_envs > len(sink.arrays[0]):
+                raise ValueError(f"no room for {self.world.num_envs} episodes after {at}")
+            if self.fused is not None:
+                return self._fused_tick(epsilon, sink.arrays, at)
+            finished = self._torch_tick(epsilon)
+            if finished is None:
+                return 0
+            sink.put(finished)
+            return len(finished.returns)
         finally:
             self.tick_seconds += time.perf_counter() - t0
 
@@ -150,7 +182,7 @@ class TrainLoop:
         self.states = agent.encode(self.obs)
         ended = done.nonzero().squeeze(1)
         finished = Finished(
-            self.episode_return[ended].numpy(),
+            self.episode_return[ended].numpy().astype(np.float64),
             res.episode_steps[ended].numpy().astype(np.int64),
             res.outcome[ended].numpy().astype(np.int64),
             ended.numpy(),
@@ -159,14 +191,16 @@ class TrainLoop:
         self.episodes_ended += len(finished.returns)
         return finished
 
-    def _fused_tick(self, epsilon: float) -> Finished | None:
-        """`tick` as one compiled loop (`FusedTick`): the same draws, updates and records."""
+    def _fused_tick(self, epsilon: float, episodes: tuple | None, at: int) -> int:
+        """`tick` as one compiled loop (`FusedTick`): the same draws, updates and records; the
+        ended episodes into `episodes` from `at` (None: the kernel's own); how many ended."""
         fused, B = self.fused, self.world.num_envs
         if self.writes is not None:  # the kernel writes the tick's entries into the log
             fused.update_index, fused.update_before = self.writes.slot()
         n_done, bad = fused.tick(
-            epsilon, self.generator, self.states, self._next_states, self.episode_return
-        )
+            epsilon, self.generator, self.states, self._next_states, self.episode_return,
+            episodes, at,
+        )  # fmt: skip
         if bad >= 0:
             rows = self.table.values.index_select(0, self.states)
             self._non_finite(rows, fused.actions, fused.reward, fused.episode_steps)
@@ -174,11 +208,8 @@ class TrainLoop:
         self.ticks += 1
         self.states, self._next_states = self._next_states, self.states
         self._obs = None  # the kernel encoded the next states itself; `obs` builds it if asked
-        if not n_done:
-            return None
-        envs, returns, steps, outcomes = fused.finished(n_done)
         self.episodes_ended += n_done
-        return Finished(returns, steps, outcomes, envs)
+        return n_done
 
     def _non_finite(self, rows, actions, reward, episode_steps) -> None:
         """Raise `NonFiniteQ` naming the first env whose state's Q-values went inf/NaN."""

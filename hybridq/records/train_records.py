@@ -101,6 +101,8 @@ class EpisodeBuffer:
         self.outcomes = np.empty(capacity, dtype=np.int64)
         self.envs = np.empty(capacity, dtype=np.int64)
         self.tick_ends = np.empty(capacity, dtype=np.int64)  # a tick adds at least one
+        # what `TrainLoop.tick_into` writes into (an `EpisodeSink`)
+        self.arrays = (self.returns, self.steps, self.outcomes, self.envs)
         self.clear()
 
     def clear(self) -> None:
@@ -108,13 +110,23 @@ class EpisodeBuffer:
 
     def add(self, finished: Finished, k: int) -> None:
         """The first `k` episodes of a tick's `finished` (copied: its arrays last one tick)."""
-        a, b = self.n, self.n + k
-        self.returns[a:b] = finished.returns[:k]
-        self.steps[a:b] = finished.steps[:k]
-        self.outcomes[a:b] = finished.outcomes[:k]
-        self.envs[a:b] = finished.envs[:k]
-        self.tick_ends[self.ticks] = b
-        self.n, self.ticks = b, self.ticks + 1
+        self.put(finished)
+        self.took(k)
+
+    def put(self, finished: Finished) -> None:
+        """Write a tick's `finished` from `n` on, not yet counted (`took`)."""
+        a, b = self.n, self.n + len(finished.returns)
+        self.returns[a:b] = finished.returns
+        self.steps[a:b] = finished.steps
+        self.outcomes[a:b] = finished.outcomes
+        self.envs[a:b] = finished.envs
+
+    def took(self, k: int) -> None:
+        """Count the first `k` episodes written from `n` on (by `put` or `tick_into`) as one
+        tick's."""
+        self.n += k
+        self.tick_ends[self.ticks] = self.n
+        self.ticks += 1
 
 
 def load_kernels() -> None:
@@ -159,9 +171,9 @@ class TrainProgress:
         # the window takes it at every logging point
         self._ended_once, self._ended_once_np = value, value.numpy()
 
-    def count(self, finished: Finished) -> int:
-        """Count the episodes that ended on a tick, up to `total`: how many of them count."""
-        k = min(len(finished.returns), self.total - self.episodes)
+    def count(self, n: int) -> int:
+        """Count `n` episodes that ended on a tick, up to `total`: how many of them count."""
+        k = min(n, self.total - self.episodes)
         self.episodes += k
         return k
 
@@ -281,18 +293,24 @@ class TrainRecords:
         # where the last logging point was: env steps and training seconds (for steps/s)
         self.steps_at_log, self.seconds_at_log = env_steps, progress.clock.seconds()
 
-    def add_episodes(self, finished: Finished) -> tuple[int, int]:
-        """Count the episodes that ended on a tick; the episodes done before and after them.
-        They go into a buffer; the window's sums and the progress bar take them at the next
-        logging point or flush, or after `SETTLE_TICKS` ticks, their rows wait for
-        `WRITE_ROWS` of them or a flush: one compiled pass over many ticks' episodes costs a
-        fraction of the Python a tick took (~45 us for 4 episodes on dynamic35, most of it
-        per call)."""
+    @property
+    def episode_sink(self) -> EpisodeBuffer:
+        """Where `TrainLoop.tick_into` writes the next tick's ended episodes (`add_ended`
+        counts them)."""
+        return self._episodes
+
+    def add_ended(self, n: int) -> tuple[int, int]:
+        """Count the `n` episodes that ended on a tick (`TrainLoop.tick_into` wrote them into
+        `episode_sink`); the episodes done before and after them. The window's sums and the
+        progress bar take them at the next logging point or flush, or after `SETTLE_TICKS`
+        ticks; their rows wait for `WRITE_ROWS` of them or a flush: one compiled pass over many
+        ticks' episodes costs a fraction of the Python a tick took (~45 us for 4 episodes on
+        dynamic35, most of it per call)."""
         before = self.progress.episodes
-        k = self.progress.count(finished)
+        k = self.progress.count(n)
         if k:
             episodes = self._episodes
-            episodes.add(finished, k)
+            episodes.took(k)
             if episodes.n >= self.WRITE_ROWS:
                 self._write_rows()
             elif episodes.ticks - episodes.ticks_windowed >= self.SETTLE_TICKS:
