@@ -12,6 +12,8 @@ it gives must be the ones a scan of the whole table gives.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -99,6 +101,33 @@ def test_q_change_over_written_entries_equals_the_whole_table(seed: int) -> None
     assert tracked.measure() == 0.0  # nothing written since
 
 
+def test_whole_copy_is_checkpointed_as_the_entries_whose_bits_differ() -> None:
+    """Without a log, Q_before is a whole copy; a checkpoint keeps only the entries whose bits
+    differ from the table (none right after a logging point), and a run resumed from them has
+    the same copy bit for bit (-0.0 against 0.0 and NaN included) and the same next figure."""
+    rng = np.random.default_rng(5)
+    values = torch.from_numpy(rng.normal(size=(300, 4)).astype(np.float32))
+    q = QChange(values, logged=False)
+    values[:10] = 0.0
+    q.add(None)
+    q.measure()
+    values[0, 0], values[1, 1] = -0.0, float("nan")  # -0.0 == 0.0: not copied back
+    q.add(None)
+    q.measure()
+    state = q.state()
+    assert state["q_before_entries"]["index"].tolist() == [0]  # -0.0 vs 0.0 (NaN: copied)
+    values[50:60] += 1.0  # a checkpoint between logging points
+    state = q.state()
+    assert state["q_before_entries"]["index"].tolist() == [0, *range(200, 240)]
+    resumed = QChange.from_checkpoint(values, state, logged=False)
+    assert torch.equal(resumed.before.view(torch.int32), q.before.view(torch.int32))
+    values[100:110] -= 2.0
+    q.add(None)
+    resumed.add(None)
+    a, b = q.measure(), resumed.measure()
+    assert math.isnan(a) and math.isnan(b)  # (the NaN entry counts in both)
+
+
 def test_q_change_restores_from_checkpoint_state() -> None:
     rng = np.random.default_rng(3)
     values = torch.zeros(200, 5)
@@ -133,9 +162,12 @@ def test_packed_table_equals_a_full_pack() -> None:
     values = torch.zeros(2000, 5)
     packed = PackedTable(values, zero=True)
     log = WriteLog(16)
-    for ticks in (5, 40, 0, 700):  # sparse, sparse, unchanged, then dense
-        _write_ticks(rng, values, log, ticks, zero_some=True)
-        packed.add(log.drain())
+    # (ticks, logging windows) between packs: sparse, sparse, unchanged, more windows than
+    # PackedTable.MERGE_AFTER, then dense
+    for ticks, windows in ((5, 1), (40, 3), (0, 1), (3, 20), (700, 2)):
+        for _ in range(windows):
+            _write_ticks(rng, values, log, ticks, zero_some=True)
+            packed.add(log.drain())
         got, finite = packed.pack()
         assert finite and _same_pack(got, pack_table(values))
     assert isinstance(got, torch.Tensor)  # the last one: more than a third nonzero, dense

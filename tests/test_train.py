@@ -560,7 +560,7 @@ def test_write_log_gives_the_records_of_a_whole_table_compare(tmp_path, monkeypa
     logged = tmp_path / "logged"
     train(cfg_of(*config), logged)
     assert set(load_checkpoint(first[0])) >= {"q_before_entries"}  # the log's form
-    assert "q_before" in load_checkpoint(whole)  # a whole copy
+    assert "q_before_entries" in load_checkpoint(whole)  # where its whole copy differs
     resumed = copy_run(logged, tmp_path / "resumed")
     shutil.copy(first[0], resumed / "q_table.pt")
     train(cfg_of(*config, f"resume={resumed}"), resumed)

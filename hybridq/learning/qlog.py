@@ -124,6 +124,21 @@ def _changed_sum(now: np.ndarray, before: np.ndarray, copy_back: bool) -> float:
     return total
 
 
+_BITS = {4: np.uint32, 8: np.uint64}  # a table entry's bits, by its size
+
+
+@jit
+def _differing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The indices where `a` and `b` (the same size) differ, ascending."""
+    out = np.empty(a.size, dtype=np.int64)
+    m = 0
+    for i in range(a.size):
+        if a[i] != b[i]:
+            out[m] = i
+            m += 1
+    return out[:m].copy()
+
+
 @jit
 def _written_change(now: np.ndarray, index: np.ndarray, before: np.ndarray) -> float:
     """Sum of |now[index[k]] - before[k]| in float64, in the order of `index` (ascending), one
@@ -293,9 +308,11 @@ class QChange:
         self._before_flat = None if self.before is None else self.before.reshape(-1).numpy()
         self._empty = Written(np.empty(0, dtype=np.int64), self._now()[:0].copy())
         self.pending, self.pending_before = self._empty
-        if not logged:  # load its kernel now, not at the first logging point (~4 ms here)
+        if not logged:  # load its kernels now, not at the first logging point (~4 ms here)
             one = np.zeros(1, dtype=self._empty.before.dtype)
             _changed_sum(one, one.copy(), False)
+            bits = one.view(_BITS[one.itemsize])
+            _differing(bits, bits)
 
     def _now(self) -> np.ndarray:
         return self._flat
@@ -324,8 +341,20 @@ class QChange:
         return total / self.numel
 
     def state(self, copy: bool = True) -> dict:
-        """For a checkpoint: Q_before as the entries where it may differ from the table (`copy`
-        False: a whole Q_before is the live copy, which the next logging point changes)."""
+        """For a checkpoint: Q_before as the entries where it may differ from the table (those
+        whose bits differ, for a whole copy kept without a log: none at a checkpoint on a
+        logging point, so no copy or scan of a second table in the checkpoint). `copy` False:
+        a whole Q_before of a logged table (the first window after a resume from one) is the
+        live copy, which the next logging point changes."""
+        if self.before is not None and not self.logged:
+            bits = _BITS[self._flat.itemsize]
+            index = _differing(self._flat.view(bits), self._before_flat.view(bits))
+            return {
+                "q_before_entries": {
+                    "index": torch.from_numpy(index),
+                    "values": torch.from_numpy(self._before_flat[index]),
+                }
+            }
         if self.before is not None:
             return {"q_before": self.before.clone() if copy else self.before}
         return {
@@ -371,15 +400,32 @@ class PackedTable:
         empty = np.empty(0, dtype=np.int64)
         self.nonzero: np.ndarray | None = empty if zero else None
         self.pending: np.ndarray | None = empty if zero else None
+        # the windows' written entries not yet merged into `pending`: merged at `pack` (or
+        # every `MERGE_AFTER` windows), not at each logging point (~25 us each in a run)
+        self._windows: list[np.ndarray] = []
+
+    MERGE_AFTER = 16
 
     def add(self, written: Written | None) -> None:
-        if self.nonzero is not None:
-            self.pending = _union(self.pending, None if written is None else written.index)
+        if self.nonzero is None or self.pending is None:
+            return
+        if written is None:  # unknown: the next pack scans the table
+            self.pending, self._windows = None, []
+            return
+        self._windows.append(written.index)
+        if len(self._windows) >= self.MERGE_AFTER:
+            self._merge()
+
+    def _merge(self) -> None:
+        for index in self._windows:
+            self.pending = _union(self.pending, index)
+        self._windows = []
 
     def pack(self) -> tuple[torch.Tensor | dict, bool]:
         """The packed table and whether the entries written since the last pack are finite (all
         entries, the first time or after an overflow)."""
         now = self._flat
+        self._merge()
         if self.nonzero is None or self.pending is None:
             finite = bool(np.isfinite(now).all())
             index = nonzero_index(now)

@@ -215,6 +215,9 @@ def _small_tensors(payload: dict, views: ByteViews | None = None) -> tuple[dict,
     offset = 0
     for key, sub, t in items:
         data, dtype_name, shape = views(t)
+        if offset % 8:  # each tensor at an 8-byte boundary: a view of the bundle reads it
+            parts.append(_PADDING[: 8 - offset % 8])
+            offset += 8 - offset % 8
         layout.append([key, sub, dtype_name, shape, offset])
         parts.append(data)
         offset += data.size
@@ -223,6 +226,9 @@ def _small_tensors(payload: dict, views: ByteViews | None = None) -> tuple[dict,
         "layout": views.layout_text(layout),
         "data": torch.from_numpy(np.concatenate(parts)),
     }
+
+
+_PADDING = np.zeros(8, dtype=np.uint8)
 
 
 class ByteViews:
