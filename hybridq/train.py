@@ -254,24 +254,28 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
     total, log_every, ckpt_every = progress.total, int(cfg.log_every), int(cfg.checkpoint_every)
     eval_every, eval_n = int(cfg.get("eval_every", 0)), int(cfg.get("periodic_eval_episodes", 1))
+    sink, done = records.episode_sink, progress.done
+    # epsilon follows the episodes done, which change only on a tick where some ended
+    epsilon = epsilon_at(progress.episodes, eps_start, eps_end, total)
     _collect_before_loop()
     progress.clock.start()
     with stop_on_signals() as stop, _ending_early(checkpoints, records):
-        while not progress.done:
+        while not done:
             if stop.signum is not None:
                 raise Interrupted(stop.signum)
-            epsilon = epsilon_at(progress.episodes, eps_start, eps_end, total)
-            ended = loop.tick_into(epsilon, records.episode_sink)  # act, step, learn
+            ended = loop.tick_into(epsilon, sink)  # act, step, learn
             if not ended:
                 continue
             before, now = records.add_ended(ended)
-            if now // log_every > before // log_every or progress.done:
+            done = now >= total
+            if now // log_every > before // log_every or done:
                 records.log_point(loop.env_steps, epsilon)
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
                     records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
-            if now // ckpt_every > before // ckpt_every and not progress.done:
+            if now // ckpt_every > before // ckpt_every and not done:
                 checkpoints.save(records)  # (at the end: the final one, just below)
+            epsilon = epsilon_at(now, eps_start, eps_end, total)
         progress.clock.stop()
         checkpoints.save(records)
         checkpoints.wait()

@@ -99,14 +99,6 @@ def _merge_distinct(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> int:
     return m
 
 
-def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
-    """`np.isin(a, sorted_b)` for a sorted `sorted_b`, by binary search."""
-    if not len(sorted_b):
-        return np.zeros(len(a), dtype=bool)
-    pos = np.minimum(np.searchsorted(sorted_b, a), len(sorted_b) - 1)
-    return sorted_b[pos] == a
-
-
 @jit
 def _changed_sum(now: np.ndarray, before: np.ndarray, copy_back: bool) -> float:
     """Sum of |now - before| in float64 over the entries that differ, in ascending index order,
@@ -234,6 +226,7 @@ def _load_kernels(dtype: np.dtype) -> None:
     _merge_first(idx, one, keys, 1, one)
     _merge_distinct(idx, idx, np.zeros(2, dtype=np.int64))
     _written_change(one, idx, one)
+    _repacked(one, idx, idx)
 
 
 class WriteLog:
@@ -387,6 +380,33 @@ class QChange:
         return cls(values, before.to(values.dtype), logged=logged)
 
 
+@jit
+def _repacked(now: np.ndarray, nonzero: np.ndarray, pending: np.ndarray):
+    """The nonzero entries of `now` (sorted flat indices, their values) from those of the last
+    pack (`nonzero`) and the entries written since (`pending`; both sorted, distinct): one merge
+    that reads each entry once (in a run, the ~10 numpy calls this took cost ~0.5 ms a
+    checkpoint on corridor20); and whether the written entries are finite."""
+    out_index = np.empty(nonzero.size + pending.size, dtype=np.int64)
+    out_values = np.empty(nonzero.size + pending.size, dtype=now.dtype)
+    i = j = m = 0
+    finite = True
+    while i < nonzero.size or j < pending.size:
+        if j == pending.size or (i < nonzero.size and nonzero[i] < pending[j]):
+            x = nonzero[i]  # not written since: still nonzero
+            i += 1
+        else:
+            x = pending[j]
+            i += i < nonzero.size and nonzero[i] == x
+            j += 1
+            v = now[x]
+            finite = finite and np.isfinite(v)
+            if v == 0:
+                continue
+        out_index[m], out_values[m] = x, now[x]
+        m += 1
+    return out_index[:m], out_values[:m], finite
+
+
 class PackedTable:
     """`pack_table` of the live table, refreshed from the entries written since the last
     `pack` (`add`), so a checkpoint does not scan the whole table."""
@@ -430,15 +450,14 @@ class PackedTable:
             finite = bool(np.isfinite(now).all())
             index = nonzero_index(now)
         else:  # only the written entries can have become zero or nonzero
-            pending, nonzero = self.pending, self.nonzero
-            written = now[pending]
-            finite = bool(np.isfinite(written).all())
-            known = _isin_sorted(pending, nonzero)
-            zeroed = pending[known & (written == 0)]
-            if len(zeroed):
-                nonzero = nonzero[~_isin_sorted(nonzero, zeroed)]
-            index = np.concatenate([nonzero, pending[~known & (written != 0)]])
-            index.sort(kind="stable")  # two sorted runs: a merge
+            index, values, finite = _repacked(now, self.nonzero, self.pending)
+            self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
+            if index.size * 3 > now.size:
+                return self.values, finite
+            shape = list(self.values.shape)
+            return {
+                "shape": shape, "index": torch.from_numpy(index), "values": torch.from_numpy(values)
+            }, finite  # fmt: skip
         self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
         return _packed(self.values, now, index), finite
 
