@@ -180,6 +180,7 @@ def test_packed_table_equals_a_full_pack() -> None:
     values.reshape(-1)[17] = float("inf")
     packed.add(log.drain())
     assert packed.pack()[1] is False
+    assert PackedTable(values, zero=False).pack()[1] is False  # a whole scan sees it too
 
 
 def test_union_of_sorted_distinct_indices_is_numpys() -> None:

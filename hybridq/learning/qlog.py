@@ -407,6 +407,23 @@ def _repacked(now: np.ndarray, nonzero: np.ndarray, pending: np.ndarray):
     return out_index[:m], out_values[:m], finite
 
 
+@jit
+def _scanned(now: np.ndarray):
+    """The nonzero entries of `now` (sorted flat indices, their values) and whether all are
+    finite, in one pass (numpy took five over the table)."""
+    out_index = np.empty(now.size, dtype=np.int64)
+    out_values = np.empty(now.size, dtype=now.dtype)
+    m = 0
+    finite = True
+    for i in range(now.size):
+        v = now[i]
+        finite = finite and np.isfinite(v)
+        if v != 0:
+            out_index[m], out_values[m] = i, v
+            m += 1
+    return out_index[:m], out_values[:m], finite
+
+
 class PackedTable:
     """`pack_table` of the live table, refreshed from the entries written since the last
     `pack` (`add`), so a checkpoint does not scan the whole table."""
@@ -420,6 +437,10 @@ class PackedTable:
         empty = np.empty(0, dtype=np.int64)
         self.nonzero: np.ndarray | None = empty if zero else None
         self.pending: np.ndarray | None = empty if zero else None
+        # load the packs' kernels now, not at the first checkpoint (~10 ms from numba's cache)
+        one = self._flat[:1]
+        _scanned(one)
+        _repacked(one, empty, empty)
         # the windows' written entries not yet merged into `pending`: merged at `pack` (or
         # every `MERGE_AFTER` windows), not at each logging point (~25 us each in a run)
         self._windows: list[np.ndarray] = []
@@ -447,19 +468,16 @@ class PackedTable:
         now = self._flat
         self._merge()
         if self.nonzero is None or self.pending is None:
-            finite = bool(np.isfinite(now).all())
-            index = nonzero_index(now)
+            index, values, finite = _scanned(now)
         else:  # only the written entries can have become zero or nonzero
             index, values, finite = _repacked(now, self.nonzero, self.pending)
-            self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
-            if index.size * 3 > now.size:
-                return self.values, finite
-            shape = list(self.values.shape)
-            return {
-                "shape": shape, "index": torch.from_numpy(index), "values": torch.from_numpy(values)
-            }, finite  # fmt: skip
         self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
-        return _packed(self.values, now, index), finite
+        if index.size * 3 > now.size:  # int64 index + float32 value: dense is smaller
+            return self.values, finite
+        shape = list(self.values.shape)
+        return {
+            "shape": shape, "index": torch.from_numpy(index), "values": torch.from_numpy(values)
+        }, finite  # fmt: skip
 
 
 class TableWatch:

@@ -65,29 +65,47 @@ def masked_crc32c(data: bytes) -> int:
 
 
 @jit
-def _masked_crcs_kernel(data: np.ndarray, bounds: np.ndarray, table: np.ndarray, out: np.ndarray):
-    """`masked_crc32c` of each piece `data[bounds[k]:bounds[k + 1]]` into `out[k]`."""
-    for k in range(out.size):
-        crc = np.uint32(0xFFFFFFFF)
-        for i in range(bounds[k], bounds[k + 1]):
-            crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> np.uint32(8))
-        x = np.uint64(crc ^ np.uint32(0xFFFFFFFF))
-        out[k] = (
-            ((x >> np.uint64(15)) | (x << np.uint64(17))) + np.uint64(0xA282EAD8)
-        ) & np.uint64(0xFFFFFFFF)
+def _masked_crc(data: np.ndarray, start: int, end: int, table: np.ndarray) -> np.uint32:
+    """`masked_crc32c` of `data[start:end]`."""
+    crc = np.uint32(0xFFFFFFFF)
+    for i in range(start, end):
+        crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> np.uint32(8))
+    x = np.uint64(crc ^ np.uint32(0xFFFFFFFF))
+    return np.uint32(
+        (((x >> np.uint64(15)) | (x << np.uint64(17))) + np.uint64(0xA282EAD8))
+        & np.uint64(0xFFFFFFFF)
+    )
+
+
+@jit
+def _frame_kernel(data: np.ndarray, lengths: np.ndarray, table: np.ndarray, out: np.ndarray):
+    """The records `data` holds one after another (`lengths`), each framed into `out`: its
+    length (uint64), that field's masked CRC, the record, its masked CRC (little-endian)."""
+    a = p = 0
+    for k in range(lengths.size):
+        n = lengths[k]
+        for b in range(8):
+            out[p + b] = (n >> (8 * b)) & 0xFF
+        crc = _masked_crc(out, p, p + 8, table)
+        for b in range(4):
+            out[p + 8 + b] = (crc >> np.uint32(8 * b)) & np.uint32(0xFF)
+        p += 12
+        out[p : p + n] = data[a : a + n]
+        crc = _masked_crc(data, a, a + n, table)
+        for b in range(4):
+            out[p + n + b] = (crc >> np.uint32(8 * b)) & np.uint32(0xFF)
+        p += n + 4
+        a += n
 
 
 def frame_records(records: list[bytes]) -> bytes:
-    """`frame_record` of each record, joined: their CRCs in one compiled call (a call per CRC
-    cost ~4 us each in a run, two a record)."""
-    pieces = [p for data in records for p in (len(data).to_bytes(8, "little"), data)]
-    bounds = np.zeros(len(pieces) + 1, dtype=np.int64)
-    np.cumsum([len(p) for p in pieces], out=bounds[1:])
-    crcs = np.empty(len(pieces), dtype=np.uint64)
-    _masked_crcs_kernel(np.frombuffer(b"".join(pieces), dtype=np.uint8), bounds, _TABLE, crcs)
-    return b"".join(
-        x for p, c in zip(pieces, crcs.tolist(), strict=True) for x in (p, c.to_bytes(4, "little"))
-    )
+    """`frame_record` of each record, joined, in one compiled call (a call per CRC cost ~4 us
+    each in a run, two a record)."""
+    data = b"".join(records)
+    lengths = np.fromiter(map(len, records), dtype=np.int64, count=len(records))
+    out = np.empty(len(data) + 16 * len(records), dtype=np.uint8)
+    _frame_kernel(np.frombuffer(data, dtype=np.uint8), lengths, _TABLE, out)
+    return out.tobytes()
 
 
 def frame_record(data: bytes) -> bytes:
@@ -120,10 +138,12 @@ def _scalar_value_prefix(tag: str) -> bytes:
 
 
 @functools.lru_cache(maxsize=64)
-def _summary_layout(tags: tuple[str, ...]) -> tuple[struct.Struct, tuple[bytes, ...]]:
-    """A `Summary` of scalars under `tags` as one struct: each entry's prefix, then its float."""
+def _summary_layout(tags: tuple[str, ...]) -> tuple[struct.Struct, tuple[bytes, ...], list]:
+    """A `Summary` of scalars under `tags` as one struct: each entry's prefix, then its float;
+    and the struct's arguments with the prefixes in place (the floats go between them)."""
     prefixes = tuple(_scalar_value_prefix(t) for t in tags)
-    return struct.Struct("<" + "".join(f"{len(p)}sf" for p in prefixes)), prefixes
+    layout = struct.Struct("<" + "".join(f"{len(p)}sf" for p in prefixes))
+    return layout, prefixes, [x for p in prefixes for x in (p, 0.0)]
 
 
 def scalar_event(values: dict[str, float], step: int, wall_time: float) -> bytes:
@@ -131,10 +151,12 @@ def scalar_event(values: dict[str, float], step: int, wall_time: float) -> bytes
     directly: the protobuf objects took ~90 us a logging point in a run, ~10 ms of a short
     one. Fields in number order, as protobuf writes them; zero `wall_time` and `step` left
     out (proto3), the summary and each float (both in a oneof) always written."""
-    layout, prefixes = _summary_layout(tuple(values))
-    floats = [float(v) for v in values.values()]
+    layout, prefixes, template = _summary_layout(tuple(values))
+    floats = list(map(float, values.values()))
+    args = template.copy()
+    args[1::2] = floats  # (an argument list filled in one step: a generator took half the time)
     try:
-        summary = layout.pack(*(x for pair in zip(prefixes, floats, strict=True) for x in pair))
+        summary = layout.pack(*args)
     except OverflowError:  # beyond float32: protobuf stores inf, as numpy's cast does
         with np.errstate(over="ignore"):
             as_float32 = np.array(floats).astype(np.float32)
