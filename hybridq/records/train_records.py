@@ -306,16 +306,20 @@ class TrainRecords:
         ticks; their rows wait for `WRITE_ROWS` of them or a flush: one compiled pass over many
         ticks' episodes costs a fraction of the Python a tick took (~45 us for 4 episodes on
         dynamic35, most of it per call)."""
-        before = self.progress.episodes
-        k = self.progress.count(n)
+        progress = self.progress
+        before = progress.episodes
+        k = min(n, progress.total - before)  # (`count` and `took` inlined: ~700 calls a run)
         if k:
+            progress.episodes = before + k
             episodes = self._episodes
-            episodes.took(k)
+            episodes.n += k
+            episodes.tick_ends[episodes.ticks] = episodes.n
+            episodes.ticks += 1
             if episodes.n >= self.WRITE_ROWS:
                 self._write_rows()
             elif episodes.ticks - episodes.ticks_windowed >= self.SETTLE_TICKS:
                 self._settle()  # the progress bar moves on between sparse logging points
-        return before, self.progress.episodes
+        return before, progress.episodes
 
     def _settle(self) -> None:
         """Add the buffered episodes not yet in the window to it and to the progress bar."""
