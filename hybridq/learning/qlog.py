@@ -226,7 +226,7 @@ def _load_kernels(dtype: np.dtype) -> None:
     _merge_first(idx, one, keys, 1, one)
     _merge_distinct(idx, idx, np.zeros(2, dtype=np.int64))
     _written_change(one, idx, one)
-    _repacked(one, idx, idx)
+    _repacked(one, idx, one, idx)
 
 
 class WriteLog:
@@ -381,18 +381,20 @@ class QChange:
 
 
 @jit
-def _repacked(now: np.ndarray, nonzero: np.ndarray, pending: np.ndarray):
+def _repacked(now: np.ndarray, nonzero: np.ndarray, kept: np.ndarray, pending: np.ndarray):
     """The nonzero entries of `now` (sorted flat indices, their values) from those of the last
-    pack (`nonzero`) and the entries written since (`pending`; both sorted, distinct): one merge
-    that reads each entry once (in a run, the ~10 numpy calls this took cost ~0.5 ms a
-    checkpoint on corridor20); and whether the written entries are finite."""
+    pack (`nonzero`, their values then `kept`) and the entries written since (`pending`; both
+    sorted, distinct): one merge that reads only the written entries from the table (the others
+    still hold their kept values: in a big table each read is a cache miss), where ~10 numpy
+    calls took ~0.5 ms a checkpoint on corridor20; and whether the written entries are
+    finite."""
     out_index = np.empty(nonzero.size + pending.size, dtype=np.int64)
     out_values = np.empty(nonzero.size + pending.size, dtype=now.dtype)
     i = j = m = 0
     finite = True
     while i < nonzero.size or j < pending.size:
         if j == pending.size or (i < nonzero.size and nonzero[i] < pending[j]):
-            x = nonzero[i]  # not written since: still nonzero
+            x, v = nonzero[i], kept[i]  # not written since: as it was, nonzero
             i += 1
         else:
             x = pending[j]
@@ -402,7 +404,7 @@ def _repacked(now: np.ndarray, nonzero: np.ndarray, pending: np.ndarray):
             finite = finite and np.isfinite(v)
             if v == 0:
                 continue
-        out_index[m], out_values[m] = x, now[x]
+        out_index[m], out_values[m] = x, v
         m += 1
     return out_index[:m], out_values[:m], finite
 
@@ -432,15 +434,16 @@ class PackedTable:
         """`zero`: the table is all zero now (a fresh run); else the first `pack` scans it."""
         self.values = values
         self._flat = values.reshape(-1).numpy()  # (made once, as `QChange`'s)
-        # sorted indices of the nonzero entries and the entries written since the last pack
-        # (None: unknown)
+        # sorted indices of the nonzero entries (and their values then) and the entries written
+        # since the last pack (None: unknown)
         empty = np.empty(0, dtype=np.int64)
         self.nonzero: np.ndarray | None = empty if zero else None
+        self._kept = self._flat[:0].copy()
         self.pending: np.ndarray | None = empty if zero else None
         # load the packs' kernels now, not at the first checkpoint (~10 ms from numba's cache)
         one = self._flat[:1]
         _scanned(one)
-        _repacked(one, empty, empty)
+        _repacked(one, empty, one[:0], empty)
         # the windows' written entries not yet merged into `pending`: merged at `pack` (or
         # every `MERGE_AFTER` windows), not at each logging point (~25 us each in a run)
         self._windows: list[np.ndarray] = []
@@ -470,8 +473,8 @@ class PackedTable:
         if self.nonzero is None or self.pending is None:
             index, values, finite = _scanned(now)
         else:  # only the written entries can have become zero or nonzero
-            index, values, finite = _repacked(now, self.nonzero, self.pending)
-        self.nonzero, self.pending = index, np.empty(0, dtype=np.int64)
+            index, values, finite = _repacked(now, self.nonzero, self._kept, self.pending)
+        self.nonzero, self._kept, self.pending = index, values, np.empty(0, dtype=np.int64)
         if index.size * 3 > now.size:  # int64 index + float32 value: dense is smaller
             return self.values, finite
         shape = list(self.values.shape)
