@@ -3,7 +3,7 @@
 Measures, in one process:
 - per shipped env, at batch sizes B and torch thread counts T: env-only ticks/s (`World.step`
   with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
-  bookkeeping: `hybridq.learning.loop.TrainLoop.tick`, the loop `train` runs), the latter with
+  bookkeeping: `hybridq.learning.loop.TrainLoop.tick_into`, the tick `train` runs), the latter with
   both tick backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
 - the plain-Python per-env reference (`hybridq.learning.reference`) on the same env and agent,
   env-only and full, timed before and after the env's rows (the best of both, so a slow spell
@@ -199,17 +199,20 @@ def env_only_tick(
 def train_tick(
     env: str, agent: str, num_envs: int, ticks: int, backend: str = "fused"
 ) -> tuple[Callable[[], int], int]:
-    """`ticks` full training ticks per call (`TrainLoop.tick`, the loop `train` runs) with the
-    given tick backend; also returns the Q-table bytes."""
+    """`ticks` full training ticks per call (`TrainLoop.tick_into`, the tick `train` runs: the
+    ended episodes into a records' buffer, emptied here after each tick) with the given tick
+    backend; also returns the Q-table bytes."""
     from hybridq.learning.loop import TrainLoop
+    from hybridq.records.train_records import EpisodeBuffer
 
     cfg = _config(env, agent, num_envs, [f"backend={backend}"])
     parts = build(cfg)
     loop = TrainLoop(cfg, parts)
+    sink = EpisodeBuffer(parts.world.num_envs)
 
     def run() -> int:
         for _ in range(ticks):
-            loop.tick(EPSILON)
+            loop.tick_into(EPSILON, sink)
         return ticks
 
     return run, parts.table.nbytes
@@ -572,7 +575,7 @@ def format_report(doc: dict) -> str:
         f"{m.get('load_average_end', [float('nan')])[0]:.2f} at end; rates: best of "
         f"{doc['settings']['windows']} windows of {doc['settings']['window_seconds']} s",
         "",
-        "train = the full training tick (TrainLoop.tick) with backend=fused (the default);",
+        "train = the full training tick (TrainLoop.tick_into) with backend=fused (the default);",
         "torch train = the same tick with backend=torch; env = World.step alone (fused)",
         "",
         f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env ticks/s':>13}{'env steps/s':>13}"
