@@ -162,8 +162,8 @@ def _train_tick(
     """One training tick of every env; returns (how many envs finished, first env with a
     non-finite written Q-value or -1). The finished envs go to the front of `done_envs` (left
     for `reset_finished`), and their episodes (return, steps, outcome, env), in env order, into
-    `ep_returns`, `ep_steps`, `ep_outcomes`, `ep_envs` from position `ep_at` on. The epsilon-greedy
-    numbers `u`, `r` are drawn first from the generator state `words`, `left`, `nxt`
+    `ep_returns`, `ep_steps`, `ep_outcomes`, `ep_envs` from position `ep_at` on. The
+    epsilon-greedy numbers `u`, `r` are drawn first from the generator state `words`, `left`, `nxt`
     (`world/torch_draws.py`), as `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`."""
     B = cell.shape[0]
     A = num_actions

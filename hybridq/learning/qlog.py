@@ -49,12 +49,19 @@ def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.
     return _packed(table, flat, nonzero_index(flat) if index is None else index.numpy())
 
 
-def _packed(table: torch.Tensor, flat: np.ndarray, index: np.ndarray) -> torch.Tensor | dict:
-    """`pack_table` of `table` (`flat`: its memory as numpy) with its nonzero entries `index`."""
+def _packed(
+    table: torch.Tensor, flat: np.ndarray, index: np.ndarray, values: np.ndarray | None = None
+) -> torch.Tensor | dict:
+    """`pack_table` of `table` (`flat`: its memory as numpy) with its nonzero entries `index`
+    (`values`: theirs, if known)."""
     if index.size * 3 > flat.size:  # int64 index + float32 value: dense is smaller
         return table
-    values = torch.from_numpy(flat[index])  # a copy (numpy: faster here)
-    return {"shape": list(table.shape), "index": torch.from_numpy(index), "values": values}
+    if values is None:
+        values = flat[index]  # a copy (numpy: faster here)
+    return {
+        "shape": list(table.shape), "index": torch.from_numpy(index),
+        "values": torch.from_numpy(values),
+    }  # fmt: skip
 
 
 def _runs_start(s: np.ndarray) -> np.ndarray:
@@ -475,12 +482,7 @@ class PackedTable:
         else:  # only the written entries can have become zero or nonzero
             index, values, finite = _repacked(now, self.nonzero, self._kept, self.pending)
         self.nonzero, self._kept, self.pending = index, values, np.empty(0, dtype=np.int64)
-        if index.size * 3 > now.size:  # int64 index + float32 value: dense is smaller
-            return self.values, finite
-        shape = list(self.values.shape)
-        return {
-            "shape": shape, "index": torch.from_numpy(index), "values": torch.from_numpy(values)
-        }, finite  # fmt: skip
+        return _packed(self.values, now, index, values), finite
 
 
 class TableWatch:

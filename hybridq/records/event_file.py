@@ -46,35 +46,33 @@ _TABLE = _crc_table()
 
 
 @jit
-def _crc32c_kernel(data: np.ndarray, table: np.ndarray) -> int:
+def _crc32c(data: np.ndarray, start: int, end: int, table: np.ndarray) -> np.uint32:
+    """CRC-32C of `data[start:end]`."""
     crc = np.uint32(0xFFFFFFFF)
-    for b in data:
-        crc = table[(crc ^ b) & 0xFF] ^ (crc >> np.uint32(8))
+    for i in range(start, end):
+        crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> np.uint32(8))
     return crc ^ np.uint32(0xFFFFFFFF)
-
-
-def crc32c(data: bytes) -> int:
-    """CRC-32C (Castagnoli) of `data`."""
-    return int(_crc32c_kernel(np.frombuffer(data, dtype=np.uint8), _TABLE))
-
-
-def masked_crc32c(data: bytes) -> int:
-    """The CRC tfrecord stores: CRC-32C rotated right by 15 bits plus a constant."""
-    x = crc32c(data)
-    return (((x >> 15) | (x << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
 
 @jit
 def _masked_crc(data: np.ndarray, start: int, end: int, table: np.ndarray) -> np.uint32:
-    """`masked_crc32c` of `data[start:end]`."""
-    crc = np.uint32(0xFFFFFFFF)
-    for i in range(start, end):
-        crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> np.uint32(8))
-    x = np.uint64(crc ^ np.uint32(0xFFFFFFFF))
+    """The CRC tfrecord stores for `data[start:end]`: CRC-32C rotated right by 15 bits plus a
+    constant."""
+    x = np.uint64(_crc32c(data, start, end, table))
     return np.uint32(
         (((x >> np.uint64(15)) | (x << np.uint64(17))) + np.uint64(0xA282EAD8))
         & np.uint64(0xFFFFFFFF)
     )
+
+
+def crc32c(data: bytes) -> int:
+    """CRC-32C (Castagnoli) of `data`."""
+    return int(_crc32c(np.frombuffer(data, dtype=np.uint8), 0, len(data), _TABLE))
+
+
+def masked_crc32c(data: bytes) -> int:
+    """The CRC tfrecord stores (`_masked_crc`) of `data`."""
+    return int(_masked_crc(np.frombuffer(data, dtype=np.uint8), 0, len(data), _TABLE))
 
 
 @jit

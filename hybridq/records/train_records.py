@@ -308,7 +308,9 @@ class TrainRecords:
         dynamic35, most of it per call)."""
         progress = self.progress
         before = progress.episodes
-        k = min(n, progress.total - before)  # (`count` and `took` inlined: ~700 calls a run)
+        # `TrainProgress.count` and `EpisodeBuffer.took`, inlined: ~700 calls a run, ~0.6 ms
+        # of a dynamic5x16 run's loop as method calls (eight runs each, taking turns)
+        k = min(n, progress.total - before)
         if k:
             progress.episodes = before + k
             episodes = self._episodes
