@@ -5,6 +5,9 @@ Measures, in one process:
   with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
   bookkeeping: `hybridq.learning.loop.TrainLoop.tick_into`, the tick `train` runs), the latter with
   both tick backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
+- at B = 1024 and 4096, the full tick against its floor (`hybridq.tick_floor`: a compiled
+  loop of only the work no tick can skip, timed in turn with the tick): ns per env-step and
+  their ratio;
 - the plain-Python per-env reference (`hybridq.learning.reference`) on the same env and agent,
   env-only and full, timed before and after the env's rows (the best of both, so a slow spell
   of the machine during one timing cannot lift the ratios), and the ratio batched / reference;
@@ -53,6 +56,7 @@ import torch
 from hybridq.config.build import build, build_world
 from hybridq.config.schema import compose_config
 from hybridq.learning.reference import RefBatch, ref_config
+from hybridq.tick_floor import FLOOR_TABLE_BYTES, floor_ticks
 from hybridq.world.env_configs import scenario_from_env_config
 from hybridq.world.kernels import PARALLEL_MIN_ENVS
 
@@ -62,6 +66,7 @@ BATCH_SIZES = (1, 64, 256, 1024, 4096)
 THREADS = (1, 2)
 EPSILON = 0.2  # a mid-schedule epsilon for the full tick (the cost barely depends on it)
 REF_ENVS = 32  # reference envs per tick (the joint update needs a batch, as in training)
+FLOOR_BATCH_SIZES = (1024, 4096)  # the tick timed against its floor (`tick_floor`) at these B
 GYM_ENVS = ("dynamic35",)
 GYM_NUM_ENVS = 1024
 
@@ -454,6 +459,8 @@ def run(args: argparse.Namespace) -> dict:
                 fns = {"env": env_fn, "fused": full_fn, "torch": torch_fn}
                 if b == 1:
                     fns["env_read"] = env_only_tick(env, agent, b, ticks, read=True)
+                if b in FLOOR_BATCH_SIZES:
+                    fns["floor"] = floor_ticks(b, ticks)
                 measured = interleaved_rates(fns, args.threads, seconds, repeats)
                 for t in args.threads:
                     e, f, ft = (measured[k, t] for k in ("env", "fused", "torch"))
@@ -472,6 +479,10 @@ def run(args: argparse.Namespace) -> dict:
                     }
                     if b == 1:
                         row["env_read_steps_per_s"] = measured["env_read", t]["best"]
+                    if "floor" in fns:  # one-thread work: its 1-thread windows are the floor
+                        floor = measured["floor", 1]["best"] * b
+                        row["floor_steps_per_s"] = floor
+                        row["train_vs_floor"] = floor / row["train_steps_per_s"]
                     rows.append(row)
                     if args.progress:
                         print(
@@ -592,6 +603,7 @@ def format_report(doc: dict) -> str:
             f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
             f"{r['torch_train_vs_reference']:>11.1f}x"
         )
+    lines += _floor_lines(doc)
     lines += [
         "",
         "reference (plain Python, one env at a time; env-steps/s = per-env ticks/s; the best "
@@ -674,6 +686,29 @@ def format_report(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def _floor_rows(doc: dict) -> list[dict]:
+    return [r for r in doc["results"] if r["threads"] == 1 and "train_vs_floor" in r]
+
+
+def _floor_lines(doc: dict) -> list[str]:
+    rows = _floor_rows(doc)
+    if not rows:
+        return []
+    lines = [
+        "",
+        f"the full tick (fused, 1 thread) against its floor (hybridq/tick_floor.py: per env two "
+        f"random {FLOOR_TABLE_BYTES // 2**20} MiB-table row reads, one write, six mover updates; "
+        "timed in turn with the tick):",
+    ]
+    for r in rows:
+        lines.append(
+            f"  {r['env']:<12}{r['agent']:<8} B={r['num_envs']:<5} tick "
+            f"{1e9 / r['train_steps_per_s']:.0f} ns/env-step, floor "
+            f"{1e9 / r['floor_steps_per_s']:.0f} ns: {r['train_vs_floor']:.2f}x the floor"
+        )
+    return lines
+
+
 def _threads_lines(doc: dict) -> list[str]:
     pairs = _thread_pairs(doc)
     lines = []
@@ -738,6 +773,16 @@ def _summary_lines(doc: dict) -> list[str]:
                     else ""
                 )
             )
+    floors = [r for r in _floor_rows(doc) if r["env"] == "dynamic35"]
+    if floors:
+        out.append(
+            "  dynamic35 full tick / its floor (1 thread): "
+            + ", ".join(
+                f"B={r['num_envs']} {r['train_vs_floor']:.2f}x ({1e9 / r['train_steps_per_s']:.0f}"
+                f" vs {1e9 / r['floor_steps_per_s']:.0f} ns)"
+                for r in floors
+            )
+        )
     if doc.get("loops"):
         worst = min(doc["loops"], key=lambda r: r["loop_vs_tick"])
         out.append(f"  loop/tick lowest: {worst['loop_vs_tick']:.2f} ({worst['env']})")

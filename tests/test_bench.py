@@ -38,3 +38,57 @@ def test_summary_gives_world_step_with_and_without_reading_its_tensors() -> None
     )
     del row["env_read_vs_reference"]  # a document without it (an older bench's JSON)
     assert bench._summary_lines({"results": [row]})[-1].endswith("World.step 0.7x")
+
+
+def test_floor_tick_does_the_work_it_names() -> None:
+    """The floor kernel against a plain-Python tick: both rows' maxima, the update of the
+    state's first maximum (a repeated state sees its earlier write), and SPEC 2's mover rule
+    (`advance_mover`), including a one-cell patrol."""
+    import numpy as np
+
+    from hybridq.maps.scenario import advance_mover
+    from hybridq.tick_floor import floor_tick
+
+    rng = np.random.default_rng(3)
+    q = rng.standard_normal((7, 5)).astype(np.float32)
+    q[2, 1] = q[2, 3] = q[2].max() + 1  # a tie: the first maximum is updated
+    states, next_states = np.array([2, 4, 2, 0]), np.array([6, 2, 5, 0])  # (2, 1) falls
+    lo = np.array([[0, 3, 2]] * 4)
+    hi = np.array([[4, 3, 5]] * 4)
+    along = np.array([[4, 3, 2], [0, 3, 5], [2, 3, 3], [1, 3, 4]])
+    direction = np.array([[1, 1, -1], [-1, -1, 1], [1, 1, -1], [-1, 1, 1]])
+    q0, want_q, want_along, want_dir = q.copy(), q.copy(), along.copy(), direction.copy()
+    alpha, gamma = np.float32(0.1), np.float32(0.99)
+    for b in range(4):
+        s, s2 = states[b], next_states[b]
+        a = int(np.argmax(want_q[s]))
+        best, boot = want_q[s, a], want_q[s2].max()
+        want_q[s, a] = best + alpha * (gamma * boot - best)
+        for m in range(3):
+            want_along[b, m], want_dir[b, m] = advance_mover(
+                int(want_along[b, m]), int(want_dir[b, m]), int(lo[b, m]), int(hi[b, m])
+            )
+    floor_tick(q, states, next_states, lo, hi, along, direction, alpha, gamma)
+    assert np.array_equal(q, want_q) and (q != q0).sum() == 4  # 2, 1 then 2, 3; 4; 0
+    assert np.array_equal(along, want_along) and np.array_equal(direction, want_dir)
+
+
+def test_floor_lines_and_summary_give_the_tick_over_its_floor() -> None:
+    rows = [
+        {"env": "dynamic35", "agent": "hybrid", "num_envs": b, "threads": t,
+         "train_steps_per_s": 4e6, "floor_steps_per_s": 8e6, "train_vs_floor": 2.0,
+         "train_vs_reference": 300.0, "env_vs_reference": 60.0}
+        for b in (1024, 4096) for t in (1, 2)
+    ]  # fmt: skip
+    rows.append({"env": "static8", "agent": "hybrid", "num_envs": 64, "threads": 1,
+                 "train_steps_per_s": 1e6})  # fmt: skip
+    lines = bench._floor_lines({"results": rows})
+    assert len(lines) == 4  # a blank, the heading, the two 1-thread rows with a floor
+    assert lines[2] == (
+        "  dynamic35   hybrid   B=1024  tick 250 ns/env-step, floor 125 ns: 2.00x the floor"
+    )
+    assert (
+        "  dynamic35 full tick / its floor (1 thread): B=1024 2.00x (250 vs 125 ns), "
+        "B=4096 2.00x (250 vs 125 ns)"
+    ) in bench._summary_lines({"results": rows})
+    assert bench._floor_lines({"results": rows[-1:]}) == []
