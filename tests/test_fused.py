@@ -158,7 +158,8 @@ def tick_together(loops: list[TrainLoop], ticks: int, epsilon: float) -> None:
 
 def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
     """Tick both loops `ticks` times (epsilon 0.9 -> 0.05); returns counts to check coverage."""
-    seen = {"episodes": 0, "outcomes": set(), "writes": 0}
+    # ticks whose resets the fused kernel did itself, and ticks that reset in a call of their own
+    seen = {"episodes": 0, "outcomes": set(), "writes": 0, "folded": 0, "separate": 0}
     for t in range(ticks):
         eps = 0.05 + 0.85 * max(0.0, 1 - 2 * t / ticks)  # the second half is nearly greedy
         before = b.table.values.clone() if t % 50 == 0 else None
@@ -169,6 +170,7 @@ def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
                 x, y = getattr(fa, field), getattr(fb, field)
                 assert x.dtype == y.dtype and x.tolist() == y.tolist(), (t, field)
             seen["episodes"] += len(fa.returns)
+            seen["folded" if b.fused.resets_in_kernel else "separate"] += 1
             seen["outcomes"].update(fa.outcomes.tolist())
         if before is not None:
             seen["writes"] += int((b.table.values != before).sum())
@@ -185,6 +187,8 @@ def test_fused_tick_is_bit_identical_to_torch(case):
     assert torch_loop.fused is None and fused_loop.fused is not None
     seen = run_both(torch_loop, fused_loop, ticks)
     assert seen["episodes"] > 0
+    if seen["folded"] + seen["separate"] >= 10:  # both ways of resetting ran, identically
+        assert seen["folded"] > 0 and seen["separate"] > 0, seen
     if case != "static35-hybrid-any":
         assert seen["writes"] > 0  # the table really changes under both
 

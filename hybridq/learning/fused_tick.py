@@ -11,7 +11,9 @@ the rewards' `RewardTables` (`rewards.kernel_tables()`).
 action (epsilon-greedy on the pre-update table, or the baked guidance), the world step of SPEC 2
 (`world/fused_step.py`: `step_env`, `sense_code`), the reward, the Q target and the next state;
 then the batched Q update with duplicate `(s, a)` targets averaged, in env order, as
-`QTable.update` does. `reset_finished` then puts the finished envs at their start.
+`QTable.update` does. `reset_finished` then puts the finished envs at their start: inside the
+kernel when the last tick had finished envs (large B: most ticks do), else in a call of its own
+(B=1: most ticks then need no copy of the world generator's state).
 
 Same semantics, same random stream, same float32 rounding order: `tests/test_fused.py` asserts
 that world states, Q-tables and episode records are bit-identical to the torch tick. Random
@@ -158,13 +160,16 @@ def _train_tick(
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, ep_returns, ep_steps, ep_outcomes, ep_envs, ep_at,
+    resets, reset_words, reset_left, reset_nxt, phases, random_phase,
 ):  # fmt: skip
     """One training tick of every env; returns (how many envs finished, first env with a
-    non-finite written Q-value or -1). The finished envs go to the front of `done_envs` (left
-    for `reset_finished`), and their episodes (return, steps, outcome, env), in env order, into
-    `ep_returns`, `ep_steps`, `ep_outcomes`, `ep_envs` from position `ep_at` on. The
-    epsilon-greedy numbers `u`, `r` are drawn first from the generator state `words`, `left`, `nxt`
-    (`world/torch_draws.py`), as `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`."""
+    non-finite written Q-value or -1). The finished envs go to the front of `done_envs`, and
+    their episodes (return, steps, outcome, env), in env order, into `ep_returns`, `ep_steps`,
+    `ep_outcomes`, `ep_envs` from position `ep_at` on. The epsilon-greedy numbers `u`, `r` are
+    drawn first from the generator state `words`, `left`, `nxt` (`world/torch_draws.py`), as
+    `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`. `resets`: the finished envs
+    are reset here too (`reset_finished`, its phases drawn from the world generator's state
+    `reset_words`, ...), else left for the caller's `reset_finished`."""
     B = cell.shape[0]
     A = num_actions
     fill_uniform(words, left, nxt, u)
@@ -248,6 +253,12 @@ def _train_tick(
             acc[2 * i + 1] = 0
             if bad < 0 and not np.isfinite(new):
                 bad = b
+    if resets and n_done:  # here, not in a call of its own: that call cost ~11 us a tick
+        reset_finished(
+            w, n_done, done_envs, reset_words, reset_left, reset_nxt, phases, random_phase,
+            cell, heading, sensors, prev, steps, along, direction,
+            g.state_table, g.sensor_mul, next_states, g.ahead_mul, done_envs[:0],
+        )  # fmt: skip
     return n_done, bad
 
 
@@ -314,6 +325,9 @@ class FusedTick:
         self._u_np, self._r_np = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
         self._draws: TorchDraws | None = None
         self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's generator
+        self._no_resets = (False, *PhaseDraws.NO_STATE, self._phases.phases, False)
+        self._resets_last = False  # whether the last tick had envs to reset
+        self.resets_in_kernel = False  # whether the last tick's kernel was to reset them too
         self._outputs = tuple(
             t.numpy() for t in (self.actions, self.reward, self.outcome, self.episode_steps)
         )
@@ -339,9 +353,11 @@ class FusedTick:
         ints, floats = torch.empty(B, dtype=torch.int64), torch.empty(B, dtype=torch.float32)
         head, middle, reset = self._views(ints, ints, floats)
         words = TorchDraws(torch.Generator()).arrays
-        tick_args = self._tick_args(head, middle, np.float32(0), words, self.episodes, 0)
-        kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
         draws = self._phases.before()
+        tick_args = self._tick_args(
+            head, middle, np.float32(0), words, self.episodes, 0, (True, *draws)
+        )
+        kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
         kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
         for kernel, args in kernels:
             kernel.compile(tuple(numba.typeof(a) for a in args))
@@ -386,11 +402,11 @@ class FusedTick:
 
     def _tick_args(
         self, head: tuple, middle: tuple, epsilon32: np.float32, words: tuple, episodes: tuple,
-        at: int,
+        at: int, resets: tuple,
     ) -> tuple:  # fmt: skip
         return (
             *head, epsilon32, *words, *middle, self.update_index, self.update_before, *self._done,
-            *episodes, at,
+            *episodes, at, *resets,
         )  # fmt: skip
 
     def tick(
@@ -421,15 +437,23 @@ class FusedTick:
             self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
         if episodes is None:
             episodes, at = self.episodes, 0
-        args = self._tick_args(head, middle, self._epsilon32, draws.arrays, episodes, at)
+        # The kernel resets the finished envs itself when the last tick had some (then most
+        # ticks do: large B); else they cost a call of their own, and most ticks (B=1) no
+        # pull and push of the world generator. Either way the same draws, in the same order.
+        fold = self.resets_in_kernel = self._resets_last
+        resets = (True, *self._phases.before()) if fold else self._no_resets
+        args = self._tick_args(head, middle, self._epsilon32, draws.arrays, episodes, at, resets)
         t0 = time.perf_counter()
         n_done, bad = self._call(kernel, args)
         self._choice.record(time.perf_counter() - t0)
         draws.push()  # where torch's rand(B) and randint(A, (B,)) would have left it
-        if n_done:
+        if fold:
+            self._phases.after()
+        elif n_done:
             draws = self._phases.before()
             self._call(reset_finished, (self.w, n_done, self._done_envs, *draws, *reset))
             self._phases.after()
+        self._resets_last = n_done > 0
         # written in place behind torch's back: bump the version counters (torch's protocol),
         # so caches keyed on them (the torch step's, observations' codes) see the change
         st = world.state

@@ -209,7 +209,8 @@ class PhaseDraws:
     generator's state (`TorchDraws`: copied in by `before`, set back by `after`) and a scratch
     buffer; nothing to draw without movers or with fixed phases."""
 
-    _NO_STATE = (np.zeros(624, np.uint64), np.ones(1, np.int32), np.zeros(1, np.uint64))
+    # a generator state for kernels that draw nothing
+    NO_STATE = (np.zeros(624, np.uint64), np.ones(1, np.int32), np.zeros(1, np.uint64))
 
     def __init__(self, world: World) -> None:
         self.world = world
@@ -220,7 +221,7 @@ class PhaseDraws:
     def before(self) -> tuple:
         """`words, left, nxt, phases, random_phase` for this tick's resets."""
         if not self.random:
-            return (*self._NO_STATE, self.phases, False)
+            return (*self.NO_STATE, self.phases, False)
         self._draws = pulled(self._draws, self.world.generator)  # World.reset draws too
         return (*self._draws.arrays, self.phases, True)
 
