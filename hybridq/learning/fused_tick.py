@@ -39,6 +39,7 @@ from hybridq.world.fused_step import (
     mover_ahead,
     pack_code,
     reset_finished,
+    reset_finished_flat,
     sense_code,
     step_env,
 )
@@ -52,7 +53,7 @@ from hybridq.world.kernels import (
     serial_and_parallel,
 )
 from hybridq.world.outcomes import COLLISION, SUCCESS
-from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
+from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, world_tables
 from hybridq.world.torch_draws import (
     MAX_RANGE,
     TorchDraws,
@@ -155,7 +156,8 @@ def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
 
 
 def _train_tick(
-    w, g, rw, q, acc, num_actions, alpha, gamma, epsilon, words, left, nxt, u, r,
+    tables_buffer, tables_layout, g, rw, q, acc, num_actions, alpha, gamma, epsilon,
+    words, left, nxt, u, r,
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
@@ -169,7 +171,9 @@ def _train_tick(
     drawn first from the generator state `words`, `left`, `nxt` (`world/torch_draws.py`), as
     `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`. `resets`: the finished envs
     are reset here too (`reset_finished`, its phases drawn from the world generator's state
-    `reset_words`, ...), else left for the caller's `reset_finished`."""
+    `reset_words`, ...), else left for the caller's `reset_finished`. The world's tables come
+    as `FlatTables`' buffer and layout."""
+    w = world_tables(tables_buffer, tables_layout)
     B = cell.shape[0]
     A = num_actions
     fill_uniform(words, left, nxt, u)
@@ -292,6 +296,7 @@ class FusedTick:
         self.world, self.agent, self.table = world, agent, table
         self.alpha, self.gamma = float(alpha), float(gamma)
         self.w = world.tables
+        self._flat = (world.flat_tables.buffer, world.flat_tables.layout)  # the kernels' `w`
         g = agent.kernel_tables()
         if g is None:
             raise FusedUnavailable(
@@ -358,7 +363,7 @@ class FusedTick:
             head, middle, np.float32(0), words, self.episodes, 0, (True, *draws)
         )
         kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
-        kernels.append((reset_finished, (self.w, 0, self._done_envs, *draws, *reset)))
+        kernels.append((reset_finished_flat, (*self._flat, 0, self._done_envs, *draws, *reset)))
         for kernel, args in kernels:
             kernel.compile(tuple(numba.typeof(a) for a in args))
 
@@ -386,7 +391,7 @@ class FusedTick:
             self._args_cache.clear()
         n = self._numpy
         state = tuple(n(t) for t in tensors[:7])
-        head = (self.w, self.g, self.rw, n(table.storage), self._acc_view(), table.num_actions,
+        head = (*self._flat, self.g, self.rw, n(table.storage), self._acc_view(), table.num_actions,
                 self._alpha, self._gamma)  # fmt: skip
         middle = (
             self._u_np, self._r_np, *state, n(states), n(next_states), n(episode_return),
@@ -451,7 +456,7 @@ class FusedTick:
             self._phases.after()
         elif n_done:
             draws = self._phases.before()
-            self._call(reset_finished, (self.w, n_done, self._done_envs, *draws, *reset))
+            self._call(reset_finished_flat, (*self._flat, n_done, self._done_envs, *draws, *reset))
             self._phases.after()
         self._resets_last = n_done > 0
         # written in place behind torch's back: bump the version counters (torch's protocol),

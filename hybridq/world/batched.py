@@ -66,6 +66,7 @@ from hybridq.world.tables import (
     TERMINATED,
     TRUNCATED,
     WorldTables,
+    flat_tables,
     mask_codes,
     mover_codes,
     mover_rows,
@@ -216,7 +217,9 @@ class World:
         self.max_steps = torch.tensor(steps, dtype=torch.int64)
         self.env_goal = self.goal_cell[scen]
 
-        self.tables = self._world_tables()
+        # the record's arrays in one buffer, which the kernels take in its place (`FlatTables`)
+        self.flat_tables = flat_tables(self._world_tables())
+        self.tables = self.flat_tables.tables
         t = torch.from_numpy  # the torch step reads the record's memory
         tb = self.tables
         self.frame_offset = t(tb.frame_offset)  # [B] base of each env's scenario in the tables

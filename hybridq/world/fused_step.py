@@ -35,7 +35,14 @@ from hybridq.world.kernels import (
     serial_and_parallel,
 )
 from hybridq.world.state import Observation, StepResult, WorldState, deferred
-from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
+from hybridq.world.tables import (
+    COLLIDED,
+    DONE,
+    OUTCOME,
+    TERMINATED,
+    TRUNCATED,
+    world_tables,
+)
 from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform, pulled
 
 if TYPE_CHECKING:
@@ -164,14 +171,31 @@ def reset_finished(
             next_states[b] = s0 + ahead_mul * pa
 
 
+@jit
+def reset_finished_flat(
+    tables_buffer, tables_layout, n_done, done_envs, words, left, nxt, phases, random_phase,
+    cell, heading, sensors, prev, steps, along, direction,
+    state_table, sensor_mul, next_states, ahead_mul, ahead,
+):  # fmt: skip
+    """`reset_finished` called from Python: the world's tables as `FlatTables`' buffer and
+    layout, not the record (whose 22 arrays numba would unbox one by one)."""
+    reset_finished(
+        world_tables(tables_buffer, tables_layout), n_done, done_envs, words, left, nxt, phases,
+        random_phase, cell, heading, sensors, prev, steps, along, direction,
+        state_table, sensor_mul, next_states, ahead_mul, ahead,
+    )  # fmt: skip
+
+
 def _world_step(
-    w, actions, cell, heading, steps, along, direction,
+    tables_buffer, tables_layout, actions, cell, heading, steps, along, direction,
     next_cell, next_heading, next_sensors, terminated, truncated, collided, outcome,
     episode_steps, done_flag, done_envs, next_ahead,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state, writes new arrays (`along` and
     `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
-    Returns the number of finished envs, or -1 - b for the first env b with a bad action."""
+    Returns the number of finished envs, or -1 - b for the first env b with a bad action.
+    The world's tables come as `FlatTables`' buffer and layout."""
+    w = world_tables(tables_buffer, tables_layout)
     B = cell.shape[0]
     A = w.new_heading.shape[0] // 4
     for b in range(B):
@@ -242,6 +266,7 @@ class WorldStep:
         check_torch_generator()
         self.world = world
         self.w = world.tables
+        self._flat = (world.flat_tables.buffer, world.flat_tables.layout)  # the kernels' `w`
         self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)
         self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
@@ -281,7 +306,7 @@ class WorldStep:
         choice = self._choice
         kernel = _WORLD_STEP[choice.pick(B)]
         args = (
-            self.w, acts, cell, heading, steps, along, direction, next_cell,
+            *self._flat, acts, cell, heading, steps, along, direction, next_cell,
             next_heading, next_sensors, terminated, truncated, collided, outcome, episode_steps,
             self._done_flag, self._done_envs, self._no_states if next_ahead is None else next_ahead,
         )  # fmt: skip
@@ -309,9 +334,9 @@ class WorldStep:
             now = {k: v.copy() for k, v in successor.items()}
             new_steps = episode_steps.copy()
             self._call(
-                reset_finished,
+                reset_finished_flat,
                 (
-                    self.w, n_done, self._done_envs, *self._phases.before(), now["cell"],
+                    *self._flat, n_done, self._done_envs, *self._phases.before(), now["cell"],
                     now["heading"], now["sensors"], now["prev_sensors"], new_steps, along,
                     direction, self._no_states, 0, self._no_states, 0,
                     now.get("mover_ahead", self._no_states),

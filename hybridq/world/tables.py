@@ -23,6 +23,7 @@ import torch
 
 from hybridq.maps.scenario import Scenario, advance_mover
 from hybridq.world.frame import SENSOR_RANGE, frame_cell, step_offsets
+from hybridq.world.kernels import jit_inline
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
 # Rows of `WorldTables.status_lut`.
@@ -59,6 +60,75 @@ class WorldTables(NamedTuple):
     cell_col: np.ndarray  # [F]: its column
     frame_width: int
     predict_ahead: bool  # observations carry mover_ahead (World.predict_ahead)
+
+
+_ARRAY_FIELDS = 22  # WorldTables' fields before frame_width: its arrays
+_MATRICES = (4, 7, 14, 15, 16, 17, 18, 19)  # the two-dimensional ones (`world_tables`)
+
+
+class FlatTables(NamedTuple):
+    """A `WorldTables` whose arrays are views of one int64 buffer, and that buffer's layout:
+    per array field `(offset, rows, columns)` (columns 0: one dimension), then a row
+    `(frame_width, predict_ahead, 0)`. Kernels called from Python take `buffer, layout` and
+    rebuild the record with `world_tables` (a few ns): numba unboxes a record's 22 arrays
+    one by one on every call, ~3 us of a B=1 step or tick here, two arrays in under 1 us."""
+
+    tables: WorldTables
+    buffer: np.ndarray
+    layout: np.ndarray
+
+
+def flat_tables(w: WorldTables) -> FlatTables:
+    """`w`'s arrays copied into one buffer; the record returned reads that buffer."""
+    fields = list(WorldTables.__annotations__)  # in order (a NamedTuple's fields)
+    names = fields[:_ARRAY_FIELDS]
+    arrays = [getattr(w, name) for name in names]
+    for k, (name, a) in enumerate(zip(names, arrays, strict=True)):
+        if a.dtype != np.int64 or a.ndim != (2 if k in _MATRICES else 1):
+            raise TypeError(
+                f"WorldTables.{name}: {a.ndim}-d {a.dtype}, not what world_tables reads"
+            )
+    layout = np.zeros((_ARRAY_FIELDS + 1, 3), dtype=np.int64)
+    offset = 0
+    for k, a in enumerate(arrays):
+        layout[k] = offset, a.shape[0], a.shape[1] if a.ndim == 2 else 0
+        offset += a.size
+    layout[-1, :2] = w.frame_width, w.predict_ahead
+    buffer = np.empty(offset, dtype=np.int64)
+    views = {}
+    for name, a, (start, _, _) in zip(names, arrays, layout[:-1], strict=True):
+        view = buffer[start : start + a.size].reshape(a.shape)
+        view[...] = a
+        views[name] = view
+    tables = WorldTables(**{name: views.get(name, getattr(w, name)) for name in fields})
+    return FlatTables(tables, buffer, layout)
+
+
+@jit_inline
+def _vector(buffer, layout, k):
+    start = layout[k, 0]
+    return buffer[start : start + layout[k, 1]]
+
+
+@jit_inline
+def _matrix(buffer, layout, k):
+    start, rows, cols = layout[k, 0], layout[k, 1], layout[k, 2]
+    return buffer[start : start + rows * cols].reshape((rows, cols))
+
+
+@jit_inline
+def world_tables(buffer, layout):
+    """The `WorldTables` of a `FlatTables`' buffer and layout, in a kernel (views: no copy)."""
+    v, m = _vector, _matrix
+    return WorldTables(
+        v(buffer, layout, 0), v(buffer, layout, 1), v(buffer, layout, 2), v(buffer, layout, 3),
+        m(buffer, layout, 4), v(buffer, layout, 5), v(buffer, layout, 6), m(buffer, layout, 7),
+        v(buffer, layout, 8), v(buffer, layout, 9), v(buffer, layout, 10), v(buffer, layout, 11),
+        v(buffer, layout, 12), v(buffer, layout, 13), m(buffer, layout, 14),
+        m(buffer, layout, 15), m(buffer, layout, 16), m(buffer, layout, 17),
+        m(buffer, layout, 18), m(buffer, layout, 19), v(buffer, layout, 20),
+        v(buffer, layout, 21), layout[22, 0], layout[22, 1] != 0,
+    )  # fmt: skip
 
 
 def status_table(collision_ends_episode: bool) -> np.ndarray:
