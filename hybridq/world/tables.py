@@ -71,7 +71,8 @@ class FlatTables(NamedTuple):
     per array field `(offset, rows, columns)` (columns 0: one dimension), then a row
     `(frame_width, predict_ahead, 0)`. Kernels called from Python take `buffer, layout` and
     rebuild the record with `world_tables` (a few ns): numba unboxes a record's 22 arrays
-    one by one on every call, ~3 us of a B=1 step or tick here, two arrays in under 1 us."""
+    one by one on every call (a call with the record measured 4.9-6.8 us here, the same call
+    with buffer and layout 1.5-3.6 us: ~3 us of a B=1 step or tick)."""
 
     tables: WorldTables
     buffer: np.ndarray
@@ -119,7 +120,7 @@ def _matrix(buffer, layout, k):
 @jit_inline
 def world_tables(buffer, layout):
     """The `WorldTables` of a `FlatTables`' buffer and layout, in a kernel (views: no copy)."""
-    v, m = _vector, _matrix
+    v, m = _vector, _matrix  # the fields in WorldTables' order; row 22: the scalars
     return WorldTables(
         v(buffer, layout, 0), v(buffer, layout, 1), v(buffer, layout, 2), v(buffer, layout, 3),
         m(buffer, layout, 4), v(buffer, layout, 5), v(buffer, layout, 6), m(buffer, layout, 7),
