@@ -47,7 +47,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -150,11 +150,17 @@ def best_rate(fn: Callable[[], int], seconds: float, repeats: int) -> dict:
 
 
 def interleaved_rates(
-    fns: dict[str, Callable[[], int]], threads: Sequence[int], seconds: float, repeats: int
+    fns: dict[str, Callable[[], int]],
+    threads: Sequence[int],
+    seconds: float,
+    repeats: int,
+    one_thread: Collection[str] = (),
 ) -> dict[tuple[str, int], dict]:
     """`best_rate` of each fn at each thread count, their windows taken in turn (fn 1 on 1
     thread, fn 1 on 2 threads, fn 2 ..., then again): what else runs on the machine then
-    weighs on every setting alike, and the ratios between them compare like with like."""
+    weighs on every setting alike, and the ratios between them compare like with like. The fns
+    named in `one_thread` run one thread whatever the setting: one window a round, under
+    key `(name, 1)`."""
     windows: dict[tuple[str, int], list[tuple[float, float]]] = {}
     for t in threads:
         torch.set_num_threads(t)
@@ -162,7 +168,7 @@ def interleaved_rates(
             _warm_up(fn, seconds)
     for _ in range(repeats):
         for key, fn in fns.items():
-            for t in threads:
+            for t in (1,) if key in one_thread else threads:
                 torch.set_num_threads(t)
                 windows.setdefault((key, t), []).append(_window(fn, seconds))
     return {k: _rates([w[0] for w in v], [w[1] for w in v]) for k, v in windows.items()}
@@ -459,9 +465,9 @@ def run(args: argparse.Namespace) -> dict:
                 fns = {"env": env_fn, "fused": full_fn, "torch": torch_fn}
                 if b == 1:
                     fns["env_read"] = env_only_tick(env, agent, b, ticks, read=True)
-                if b in FLOOR_BATCH_SIZES:
+                if b in FLOOR_BATCH_SIZES and 1 in args.threads:  # against the 1-thread tick
                     fns["floor"] = floor_ticks(b, ticks)
-                measured = interleaved_rates(fns, args.threads, seconds, repeats)
+                measured = interleaved_rates(fns, args.threads, seconds, repeats, ("floor",))
                 for t in args.threads:
                     e, f, ft = (measured[k, t] for k in ("env", "fused", "torch"))
                     row = {
@@ -479,7 +485,7 @@ def run(args: argparse.Namespace) -> dict:
                     }
                     if b == 1:
                         row["env_read_steps_per_s"] = measured["env_read", t]["best"]
-                    if "floor" in fns:  # one-thread work: its 1-thread windows are the floor
+                    if "floor" in fns:  # one-thread work, timed once a round
                         floor = measured["floor", 1]["best"] * b
                         row["floor_steps_per_s"] = floor
                         row["train_vs_floor"] = floor / row["train_steps_per_s"]

@@ -92,3 +92,28 @@ def test_floor_lines_and_summary_give_the_tick_over_its_floor() -> None:
         "B=4096 2.00x (250 vs 125 ns)"
     ) in bench._summary_lines({"results": rows})
     assert bench._floor_lines({"results": rows[-1:]}) == []
+
+
+def test_one_thread_fns_are_timed_once_a_round_whatever_the_thread_counts() -> None:
+    """The floor runs one thread: one window a round under `(name, 1)`, also in a run of
+    `--threads 2` alone (where it used to be looked up under a thread count never timed)."""
+    import torch
+
+    calls = {"tick": 0, "floor": 0}
+
+    def counting(name):
+        def run() -> int:
+            calls[name] += 1
+            return 1
+
+        return run
+
+    threads = torch.get_num_threads()
+    try:
+        rates = bench.interleaved_rates(
+            {k: counting(k) for k in calls}, [2], 0.001, 3, one_thread=("floor",)
+        )
+    finally:
+        torch.set_num_threads(threads)
+    assert set(rates) == {("tick", 2), ("floor", 1)}
+    assert all(r["best"] > 0 for r in rates.values())

@@ -295,8 +295,7 @@ class FusedTick:
         check_torch_generator()
         self.world, self.agent, self.table = world, agent, table
         self.alpha, self.gamma = float(alpha), float(gamma)
-        self.w = world.tables
-        self._flat = (world.flat_tables.buffer, world.flat_tables.layout)  # the kernels' `w`
+        self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
         g = agent.kernel_tables()
         if g is None:
             raise FusedUnavailable(

@@ -265,8 +265,7 @@ class WorldStep:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
         check_torch_generator()
         self.world = world
-        self.w = world.tables
-        self._flat = (world.flat_tables.buffer, world.flat_tables.layout)  # the kernels' `w`
+        self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
         self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)
         self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)

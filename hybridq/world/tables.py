@@ -78,6 +78,11 @@ class FlatTables(NamedTuple):
     buffer: np.ndarray
     layout: np.ndarray
 
+    @property
+    def kernel_args(self) -> tuple[np.ndarray, np.ndarray]:
+        """`(buffer, layout)`: what a kernel takes in the record's place."""
+        return self.buffer, self.layout
+
 
 def flat_tables(w: WorldTables) -> FlatTables:
     """`w`'s arrays copied into one buffer; the record returned reads that buffer."""
