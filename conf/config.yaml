@@ -15,6 +15,7 @@ num_threads: 1           # torch.set_num_threads; > 1: the fused kernels run in 
 backend: fused           # training tick: fused (one compiled loop over envs, numba) | torch; same numbers
 log_every: 100           # episodes between logging points (TensorBoard, q_delta)
 checkpoint_every: 1000   # episodes between checkpoints
+checkpoint_min_seconds: 1.0  # and at least this much training time between two of them (0: none skipped)
 eval_episodes: 200       # greedy evaluation episodes after training
 eval_every: 2000         # episodes between greedy evaluations during training (eval/* in TensorBoard); 0: none
 periodic_eval_episodes: 50  # greedy episodes of each evaluation during training

@@ -10,8 +10,9 @@ Reliability (see the README's "When things go wrong"):
   stderr and exit code 2, before the run folder gets any record: records are created only after
   the config is validated and every part (maps, planner, Q-table) is built.
 - A checkpoint (Q-table, world state, both RNG states, counters) is written atomically every
-  `checkpoint_every` episodes, so a run killed at any instant (even SIGKILL) can be resumed and
-  ends exactly as an uninterrupted run with the same seed would have.
+  `checkpoint_every` episodes (at most one per `checkpoint_min_seconds` of training), so a run
+  killed at any instant (even SIGKILL) can be resumed and ends exactly as an uninterrupted run
+  with the same seed would have.
 - Ctrl-C (SIGINT) or SIGTERM stops at the next tick boundary, writes a checkpoint, flushes the
   records and exits with 130 (143 for SIGTERM); a second Ctrl-C stops at once, keeping the last
   periodic checkpoint.
@@ -222,7 +223,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     from hybridq.learning.loop import TrainLoop
     from hybridq.learning.qlog import TableWatch
     from hybridq.learning.qtable import epsilon_at
-    from hybridq.records.checkpoints import Checkpointer
+    from hybridq.records.checkpoints import Checkpointer, CheckpointSpacing
     from hybridq.records.train_records import (
         TrainProgress,
         TrainRecords,
@@ -259,6 +260,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     epsilon = epsilon_at(progress.episodes, eps_start, eps_end, total)
     _collect_before_loop()
     progress.clock.start()
+    # (a config saved before the key existed checkpoints every checkpoint_every episodes)
+    spacing = CheckpointSpacing(cfg.get("checkpoint_min_seconds", 0.0), progress.clock.seconds())
     with stop_on_signals() as stop, _ending_early(checkpoints, records):
         while not done:
             if stop.signum is not None:
@@ -273,8 +276,12 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
                     records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
-            if now // ckpt_every > before // ckpt_every and not done:
-                checkpoints.save(records)  # (at the end: the final one, just below)
+            if (
+                now // ckpt_every > before // ckpt_every
+                and not done  # (at the end: the final one, just below)
+                and spacing.due(progress.clock.seconds())
+            ):
+                checkpoints.save(records)
             epsilon = epsilon_at(now, eps_start, eps_end, total)
         progress.clock.stop()
         checkpoints.save(records)

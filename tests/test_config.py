@@ -271,6 +271,7 @@ def test_default_composition_on_stub_conf(stub_conf):
     assert (cfg.seed, cfg.num_envs, cfg.num_threads) == (0, 256, 1)
     assert "device" not in cfg  # nothing read it: CPU is the target
     assert (cfg.log_every, cfg.checkpoint_every, cfg.eval_episodes) == (100, 1000, 200)
+    assert cfg.checkpoint_min_seconds == 1.0
     assert cfg.resume is None and cfg.progress_bar is True and cfg.objective == "success_rate"
     validate(cfg)
 

@@ -17,6 +17,7 @@ SMALL = [
     "agent.episodes=64",
     "num_envs=16",
     "checkpoint_every=32",
+    "checkpoint_min_seconds=0",
     "eval_episodes=4",
     "backend=torch",
     "progress_bar=false",

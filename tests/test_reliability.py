@@ -67,6 +67,7 @@ CRASH_RUN = (
     "num_envs=16",
     "num_threads=1",
     "checkpoint_every=100",
+    "checkpoint_min_seconds=0",
     "log_every=50",
     "eval_episodes=16",
     "progress_bar=false",
@@ -276,9 +277,11 @@ def test_table_too_large_is_refused_before_allocating(tmp_path):
         (("agent.alpha=0",), r"agent.alpha: 0.0 is not allowed; must be in \(0.0, 1.0\]"),
         (("agent=regions", "env=corridor20", "agent.actions=relative5"), r"needs absolute6"),
         (("eval_episodes=0",), r"eval_episodes: 0 is not allowed; must be >= 1"),
+        (("checkpoint_min_seconds=-1",), r"checkpoint_min_seconds: -1.0 is not allowed"),
+        (("checkpoint_min_seconds=nan",), r"checkpoint_min_seconds: nan is not allowed"),
     ],
     # (enumerated values such as agent.reward=foo fail earlier, at compose: tests/test_config.py)
-    ids=["added-key", "range", "regions-actions", "eval-episodes"],
+    ids=["added-key", "range", "regions-actions", "eval-episodes", "gap", "gap-nan"],
 )
 def test_bad_config_value_fails_before_records(tmp_path, overrides, message):
     run = tmp_path / "run"

@@ -262,7 +262,13 @@ def _failing_checkpoint_writes(monkeypatch, fail_from: int, err: int = errno.ENO
 def test_write_failure_mid_run_keeps_the_last_checkpoint_and_resumes_exactly(
     tmp_path, monkeypatch, err
 ):
-    config = (*TINY, "agent.episodes=400", "checkpoint_every=100", "log_every=50")
+    config = (
+        *TINY,
+        "agent.episodes=400",
+        "checkpoint_every=100",
+        "checkpoint_min_seconds=0",
+        "log_every=50",
+    )
     ref = tmp_path / "ref"
     train(cfg_of(*config), ref)
     run = tmp_path / "run"
@@ -301,7 +307,8 @@ def test_cli_unwritable_run_folders_are_one_line_exit_2(tmp_path):
     c.save_checkpoint = save
     """
     procs["full"] = patched_cli(
-        patch, *TINY, "agent.episodes=400", "checkpoint_every=100", f"hydra.run.dir={full}",
+        patch, *TINY, "agent.episodes=400", "checkpoint_every=100", "checkpoint_min_seconds=0",
+        f"hydra.run.dir={full}",
         cwd=tmp_path,
     )  # fmt: skip
     lines = {}
@@ -351,7 +358,7 @@ def test_read_only_and_full_file_systems(tmp_path):
     {sys.executable} -m hybridq.train {train_args} hydra.run.dir={ro}/run 2> {tmp_path}/ro.err
     echo $? > {tmp_path}/ro.rc
     {sys.executable} -m hybridq.train {train_args} agent.episodes=30000 checkpoint_every=500 \\
-        hydra.run.dir={small}/run 2> {tmp_path}/full.err
+        checkpoint_min_seconds=0 hydra.run.dir={small}/run 2> {tmp_path}/full.err
     echo $? > {tmp_path}/full.rc
     cp -r {small}/run {tmp_path}/full-run
     """

@@ -149,6 +149,7 @@ SMALL_DYNAMIC = (
     "num_envs=32",
     "log_every=100",
     "checkpoint_every=100",
+    "checkpoint_min_seconds=0",
     "eval_episodes=16",
 )
 
@@ -488,6 +489,7 @@ RESUME = (
     "num_envs=32",
     "log_every=100",
     "checkpoint_every=200",
+    "checkpoint_min_seconds=0",
     "eval_episodes=8",
 )
 
@@ -610,9 +612,8 @@ def test_resume_without_checkpoint_is_a_checkpoint_error(tmp_path):
         train(cfg_of("env=static8", "agent=q", f"resume={tmp_path}"), tmp_path)
 
 
-def test_a_checkpoint_per_checkpoint_every_and_one_at_the_end(tmp_path, monkeypatch):
-    """600 episodes, checkpoint_every 200: checkpoints at 200 and 400 and the final one at 600,
-    not a periodic one at 600 as well (the same state, written twice)."""
+def _counted_saves(monkeypatch) -> list[int]:
+    """The episodes done at each checkpoint the run writes (filled as it runs)."""
     saved: list[int] = []
     real_save = checkpoints_module.Checkpointer.save
 
@@ -621,6 +622,33 @@ def test_a_checkpoint_per_checkpoint_every_and_one_at_the_end(tmp_path, monkeypa
         real_save(self, records)
 
     monkeypatch.setattr(checkpoints_module.Checkpointer, "save", counting_save)
+    return saved
+
+
+def test_a_checkpoint_per_checkpoint_every_and_one_at_the_end(tmp_path, monkeypatch):
+    """600 episodes, checkpoint_every 200: checkpoints at 200 and 400 and the final one at 600,
+    not a periodic one at 600 as well (the same state, written twice)."""
+    saved = _counted_saves(monkeypatch)
     train(cfg_of(*RESUME), tmp_path)
     assert len(saved) == 3 and 200 <= saved[0] < 400 <= saved[1] < 600 == saved[2], saved
     assert load_checkpoint(tmp_path)["episodes_done"] == 600
+
+
+def test_periodic_checkpoints_keep_checkpoint_min_seconds_apart(tmp_path, monkeypatch):
+    """With more training time between checkpoints asked than the run takes, only the final
+    checkpoint is written (and it is whole: the run resumes and evaluates from it)."""
+    saved = _counted_saves(monkeypatch)
+    train(cfg_of(*RESUME, "checkpoint_min_seconds=3600"), tmp_path)
+    assert saved == [600]
+    assert load_checkpoint(tmp_path)["episodes_done"] == 600
+
+
+def test_checkpoint_spacing_counts_training_time_since_the_last_checkpoint():
+    spacing = checkpoints_module.CheckpointSpacing(1.0, seconds=5.0)  # a resumed run's clock
+    assert not spacing.due(5.9)  # under a second of this run's training
+    assert spacing.due(6.0)  # exactly the gap: due, and the clock restarts from there
+    assert not spacing.due(6.5)
+    assert not spacing.due(6.99)
+    assert spacing.due(7.5)
+    every = checkpoints_module.CheckpointSpacing(0.0, seconds=0.0)  # 0: every one is due
+    assert all(every.due(t) for t in (0.0, 0.0, 1e-9, 2.0))

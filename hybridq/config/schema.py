@@ -166,6 +166,8 @@ class Config:
     backend: Backend = Backend(DEFAULT_BACKEND)
     log_every: int = 100  # episodes between logging points (TensorBoard, q_delta)
     checkpoint_every: int = 1000  # episodes between checkpoints
+    # and at least this much training time between two periodic ones (0: every checkpoint_every)
+    checkpoint_min_seconds: float = 1.0
     eval_episodes: int = 200
     eval_every: int = 2000  # episodes between greedy evaluations during training (0: none)
     periodic_eval_episodes: int = 50  # greedy episodes of each of those evaluations
@@ -364,6 +366,9 @@ def validate(cfg: Any) -> None:
     for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
         _at_least(key, _get(cfg, key), 1)
     _at_least("eval_every", _get(cfg, "eval_every"), 0)
+    gap = _get(cfg, "checkpoint_min_seconds")  # configs saved before the key existed lack it
+    if gap is not None and not gap >= 0:  # (NaN too: no checkpoint would ever be due)
+        raise ConfigError(f"checkpoint_min_seconds: {gap} is not allowed; must be >= 0")
     _at_least("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
     check_seed("seed", _get(cfg, "seed"), TRAIN_SEED_RANGE)
     if _get(cfg, "objective") is not None:  # configs saved before the key existed lack it

@@ -41,7 +41,8 @@ from hybridq.records.train_records import TrainProgress, TrainRecords
 log = logging.getLogger(__name__)
 
 # What a resumed run must share with its checkpoint to continue it exactly (the other keys, e.g.
-# log_every, eval_episodes, progress_bar, num_threads, backend, may change on resume).
+# log_every, checkpoint_every, checkpoint_min_seconds, eval_episodes, progress_bar, num_threads,
+# backend, may change on resume).
 RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
 
 # Checkpoints whose table is at most this big are made into bytes on the training thread (a
@@ -131,6 +132,26 @@ def resumed_config(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
         return cfg  # an older or foreign config: let train() report what differs
     merged.resume = cfg.resume
     return merged
+
+
+class CheckpointSpacing:
+    """The training time between two periodic checkpoints: on the tick that completes a
+    multiple of `checkpoint_every` episodes a checkpoint is due only if `min_seconds` of
+    training have passed since the last one (or since the run started or resumed). At 1000
+    episodes apart, a default dynamic5x16 run checkpointed ~80 times per second of training,
+    each checkpoint ~1.5 ms of the loop (a sixth of the loop's time) and an fsync, for runs a
+    crash costs a second of. The final checkpoint and a stop's are always written."""
+
+    def __init__(self, min_seconds: float, seconds: float) -> None:
+        """`seconds`: the training clock now, at the start of the loop."""
+        self.min_seconds, self.last = float(min_seconds), float(seconds)
+
+    def due(self, seconds: float) -> bool:
+        """Whether a checkpoint at `seconds` of training is due; if so, it counts as written."""
+        if seconds - self.last < self.min_seconds:
+            return False
+        self.last = seconds
+        return True
 
 
 class Checkpointer:

@@ -429,7 +429,8 @@ def load_checkpoint(path: Path) -> dict:
         if not path.is_file():
             raise CheckpointError(
                 f"{path.parent}: no checkpoint in this run folder (expected {CHECKPOINT}; a run "
-                "writes its first one after checkpoint_every episodes)"
+                "writes its first one after checkpoint_every episodes and checkpoint_min_seconds "
+                "of training)"
             )
     elif not path.exists():
         raise CheckpointError(f"{path}: no such run folder or checkpoint file")
