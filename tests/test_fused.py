@@ -278,6 +278,48 @@ def test_fused_tick_continues_from_a_restored_state():
     run_both(whole, second, 150)
 
 
+def test_fused_tick_follows_draws_from_its_generators_between_ticks():
+    """The fused tick keeps the generators' states between ticks and takes them in again
+    after they were handed out: draws and seeds through `loop.generator` and
+    `world.generator` between ticks (long stretches of ticks without any) come out as the
+    torch tick's."""
+    overrides = ["env=dynamic35", "agent=hybrid"]
+    a, b = loop_of(overrides, 32, "torch"), loop_of(overrides, 32, "fused")
+    for k in range(6):
+        tick_together([a, b], 60, 0.5)
+        for loop in (a, b):
+            if k % 3 == 0:
+                torch.rand(7, generator=loop.generator)
+            elif k % 3 == 1:
+                torch.rand(5, generator=loop.world.generator)
+            else:
+                loop.world.generator.manual_seed(k)
+                loop.generator.manual_seed(100 + k)
+    tick_together([a, b], 60, 0.5)
+    assert_same(a, b, "end")
+
+
+def test_fused_world_step_follows_draws_from_its_generator_between_steps():
+    """`World.step` (fused) keeps the world generator's state between steps (the resets'
+    random phases) and takes it in again after it was handed out."""
+    worlds = []
+    for backend in ("torch", "fused"):
+        cfg = compose_config(["env=dynamic35", "agent=q", "num_envs=8", f"backend={backend}"])
+        worlds.append(build(cfg).world)
+        worlds[-1].reset()
+    g = torch.Generator().manual_seed(2)
+    for t in range(300):
+        actions = torch.randint(0, worlds[0].num_actions, (8,), generator=g)
+        for w in worlds:
+            w.step(actions)
+            if t % 75 == 74:
+                torch.rand(3, generator=w.generator)
+    a, b = worlds
+    for k in STATE_FIELDS:
+        assert torch.equal(getattr(a.state, k), getattr(b.state, k)), k
+    assert torch.equal(a.generator.get_state(), b.generator.get_state())
+
+
 def test_fused_loop_observation_is_the_torch_loops():
     """The fused loop builds `obs` only when asked (its kernel encodes the next states): asked
     after any number of ticks, it is the torch loop's observation, `mover_ahead` included."""

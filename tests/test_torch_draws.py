@@ -9,6 +9,7 @@ import torch
 
 from hybridq.world.torch_draws import (
     MAX_RANGE,
+    GeneratorDraws,
     TorchDraws,
     fill_below,
     fill_uniform,
@@ -37,6 +38,34 @@ def test_draws_equal_torch_rand_and_randint(seed):
     mine = np.empty(3, np.float32)
     fill_uniform(*draws.arrays, mine)
     assert np.array_equal(mine, torch.rand(3, generator=theirs).numpy())
+
+
+def test_generator_draws_copy_the_state_in_only_after_it_was_handed_out(monkeypatch):
+    pulls = []
+    real_pull = TorchDraws.pull
+    monkeypatch.setattr(TorchDraws, "pull", lambda self: (pulls.append(1), real_pull(self)))
+    held, theirs = GeneratorDraws(torch.Generator().manual_seed(3)), torch.Generator()
+    theirs.manual_seed(3)
+
+    def kernel_draw(n: int) -> np.ndarray:
+        draws, out = held.draws(), np.empty(n, np.float32)
+        fill_uniform(*draws.arrays, out)
+        draws.push()
+        return out
+
+    for n in (5, 700, 1):  # the kernel's draws alone: its copy stays current, no pull
+        assert np.array_equal(kernel_draw(n), torch.rand(n, generator=theirs).numpy())
+    assert len(pulls) == 1  # the first draws() only
+    # handed out: torch draws from it (and its state reads as the kernel left it) ...
+    assert torch.equal(held.generator.get_state(), theirs.get_state())
+    torch.rand(10, generator=held.generator), torch.rand(10, generator=theirs)
+    # ... so the next draws() takes the state in again
+    assert np.array_equal(kernel_draw(4), torch.rand(4, generator=theirs).numpy())
+    assert len(pulls) == 2
+    held.generator.manual_seed(9)
+    theirs.manual_seed(9)
+    assert np.array_equal(kernel_draw(6), torch.rand(6, generator=theirs).numpy())
+    assert len(pulls) == 3
 
 
 def test_ranges_up_to_the_largest_are_exact():

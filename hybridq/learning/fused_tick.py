@@ -56,6 +56,7 @@ from hybridq.world.outcomes import COLLISION, SUCCESS
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, world_tables
 from hybridq.world.torch_draws import (
     MAX_RANGE,
+    GeneratorDraws,
     TorchDraws,
     check_torch_generator,
     fill_below,
@@ -416,7 +417,7 @@ class FusedTick:
     def tick(
         self,
         epsilon: float,
-        generator: torch.Generator,
+        generator: torch.Generator | GeneratorDraws,
         states: torch.Tensor,
         next_states: torch.Tensor,
         episode_return: torch.Tensor,
@@ -429,12 +430,16 @@ class FusedTick:
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
         does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
-        (`world/torch_draws.py`); `next_states` receives every env's next state (after the
-        reset, for finished envs); `episode_return` is updated in place and zeroed for the
-        finished envs.
+        (`world/torch_draws.py`; a `GeneratorDraws`: its state copied in only if it was handed
+        out since the last tick, a torch generator: copied in every tick); `next_states`
+        receives every env's next state (after the reset, for finished envs); `episode_return`
+        is updated in place and zeroed for the finished envs.
         """
         world, B = self.world, self.world.num_envs
-        draws = self._draws = pulled(self._draws, generator)
+        if type(generator) is GeneratorDraws:
+            draws = generator.draws()
+        else:
+            draws = self._draws = pulled(self._draws, generator)
         kernel = _TRAIN_TICK[self._choice.pick(B)]
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:

@@ -22,6 +22,7 @@ from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.qlog import WriteLog
 from hybridq.world.choices import DEFAULT_BACKEND
 from hybridq.world.state import STATE_FIELDS, Observation
+from hybridq.world.torch_draws import GeneratorDraws
 
 if TYPE_CHECKING:
     from hybridq.config.build import Components
@@ -79,7 +80,8 @@ class TrainLoop:
         self.parts = parts
         self.world, self.agent, self.table = parts.world, parts.agent, parts.table
         self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
-        self.generator = torch.Generator().manual_seed(int(cfg.seed))
+        # the agent's epsilon-greedy draws; the fused kernel draws from its state (`generator`)
+        self._rng = GeneratorDraws(torch.Generator().manual_seed(int(cfg.seed)))
         self.obs = self.world.reset()
         self.states = self.agent.encode(self.obs)
         self.episode_return = torch.zeros(self.world.num_envs)
@@ -101,6 +103,13 @@ class TrainLoop:
         # A small table is compared whole (`writes` None), in less time than the log's upkeep.
         if track_writes and numel > SMALL_TABLE:
             self.writes = WriteLog(self.world.num_envs, self.table.dtype)
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The agent's torch generator (epsilon-greedy draws). Read it here each time you draw
+        from it or set it: the fused kernel keeps a copy of its state and takes it in again
+        only after it was handed out (`torch_draws.GeneratorDraws`)."""
+        return self._rng.generator
 
     @property
     def obs(self) -> Observation:
@@ -198,7 +207,7 @@ class TrainLoop:
         if self.writes is not None:  # the kernel writes the tick's entries into the log
             fused.update_index, fused.update_before = self.writes.slot()
         n_done, bad = fused.tick(
-            epsilon, self.generator, self.states, self._next_states, self.episode_return,
+            epsilon, self._rng, self.states, self._next_states, self.episode_return,
             episodes, at,
         )  # fmt: skip
         if bad >= 0:

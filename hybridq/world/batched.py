@@ -74,6 +74,7 @@ from hybridq.world.tables import (
     static_masks,
     status_table,
 )
+from hybridq.world.torch_draws import GeneratorDraws, TorchDraws
 
 _log = logging.getLogger(__name__)
 
@@ -166,7 +167,8 @@ class World:
         self.mover_phase = mover_phase
         self.progress_bins = int(progress_bins)
         self.free_space = free_space
-        self.generator = torch.Generator().manual_seed(int(seed))
+        # the resets' mover phases; the fused kernels draw from its state (`generator_draws`)
+        self._rng = GeneratorDraws(torch.Generator().manual_seed(int(seed)))
 
         S = len(self.scenarios)
         self.height = max(s.height for s in self.scenarios)
@@ -497,6 +499,17 @@ class World:
         env_major = mcode.index_select(0, self._m_env_major)
         st.mover_along = self._m_along.index_select(0, env_major).view(B, M)
         st.mover_dir = self._m_dir.index_select(0, env_major).view(B, M)
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The world's torch generator (the resets' mover phases). Read it here each time you
+        draw from it or set it: the fused kernels keep a copy of its state and take it in
+        again only after it was handed out (`torch_draws.GeneratorDraws`)."""
+        return self._rng.generator
+
+    def generator_draws(self) -> TorchDraws:
+        """The generator's state for compiled draws (`push` it after drawing)."""
+        return self._rng.draws()
 
     @property
     def move_offset(self) -> torch.Tensor:

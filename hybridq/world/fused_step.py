@@ -43,7 +43,7 @@ from hybridq.world.tables import (
     TRUNCATED,
     world_tables,
 )
-from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform, pulled
+from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform
 
 if TYPE_CHECKING:
     from hybridq.world.batched import World
@@ -230,8 +230,9 @@ _WORLD_STEP = serial_and_parallel(_world_step)
 
 class PhaseDraws:
     """The arguments `reset_finished` draws the resets' mover phases with: the world
-    generator's state (`TorchDraws`: copied in by `before`, set back by `after`) and a scratch
-    buffer; nothing to draw without movers or with fixed phases."""
+    generator's state (`World.generator_draws`: copied in only if the generator was handed out
+    since, set back by `after`) and a scratch buffer; nothing to draw without movers or with
+    fixed phases."""
 
     # a generator state for kernels that draw nothing
     NO_STATE = (np.zeros(624, np.uint64), np.ones(1, np.int32), np.zeros(1, np.uint64))
@@ -246,7 +247,7 @@ class PhaseDraws:
         """`words, left, nxt, phases, random_phase` for this tick's resets."""
         if not self.random:
             return (*self.NO_STATE, self.phases, False)
-        self._draws = pulled(self._draws, self.world.generator)  # World.reset draws too
+        self._draws = self.world.generator_draws()  # (World.reset draws from it too)
         return (*self._draws.arrays, self.phases, True)
 
     def after(self) -> None:

@@ -157,6 +157,38 @@ class TorchDraws:
         return self.words, self.left, self.next
 
 
+class GeneratorDraws:
+    """A torch generator and the compiled draws' copy of its state (`TorchDraws`), copied in
+    only when the generator may have changed since the kernels last set it.
+
+    `get_state()` costs ~7 us alone and ~20 us between two ticks here (it makes a new tensor):
+    at B=1 one pull was a fifth of a training tick, at B=1024 two were a tenth. The kernels'
+    draws are set back into torch after each call (`TorchDraws.push`), so the generator reads
+    as it should at any time; what may change it is someone drawing from it, seeding it or
+    setting its state, all through `generator`, which therefore counts as a change: the next
+    `draws()` copies the state in again. Draw from the generator through `generator` each
+    time, not through a reference kept from before a kernel drew from it.
+    """
+
+    def __init__(self, generator: torch.Generator) -> None:
+        self._generator = generator
+        self._draws: TorchDraws | None = None
+        self._current = False  # `_draws` holds the generator's state (nothing changed it since)
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The torch generator (handed out: it may change, so the next `draws()` pulls)."""
+        self._current = False
+        return self._generator
+
+    def draws(self) -> TorchDraws:
+        """The state to draw from in compiled code (`push` it after drawing)."""
+        if not self._current:
+            self._draws = pulled(self._draws, self._generator)
+            self._current = True
+        return self._draws
+
+
 def pulled(draws: TorchDraws | None, generator: torch.Generator) -> TorchDraws:
     """`draws` holding `generator`'s state now (`pull`; it may have drawn elsewhere since), or
     a new `TorchDraws` where `draws` is None or of another generator."""
@@ -168,6 +200,7 @@ def pulled(draws: TorchDraws | None, generator: torch.Generator) -> TorchDraws:
 
 __all__ = [
     "MAX_RANGE",
+    "GeneratorDraws",
     "TorchDraws",
     "check_torch_generator",
     "fill_below",
