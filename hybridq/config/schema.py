@@ -226,7 +226,7 @@ def _pair(key: str, value: Any) -> None:
 
 
 def _at_least(key: str, value: Any, low: float) -> None:
-    if value is not None and value < low:
+    if value is not None and not value >= low:  # (NaN fails too)
         raise ConfigError(f"{key}: {value} is not allowed; must be >= {low}")
 
 
@@ -366,9 +366,8 @@ def validate(cfg: Any) -> None:
     for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
         _at_least(key, _get(cfg, key), 1)
     _at_least("eval_every", _get(cfg, "eval_every"), 0)
-    gap = _get(cfg, "checkpoint_min_seconds")  # configs saved before the key existed lack it
-    if gap is not None and not gap >= 0:  # (NaN too: no checkpoint would ever be due)
-        raise ConfigError(f"checkpoint_min_seconds: {gap} is not allowed; must be >= 0")
+    # (None: a config saved before the key existed)
+    _at_least("checkpoint_min_seconds", _get(cfg, "checkpoint_min_seconds"), 0)
     _at_least("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
     check_seed("seed", _get(cfg, "seed"), TRAIN_SEED_RANGE)
     if _get(cfg, "objective") is not None:  # configs saved before the key existed lack it

@@ -61,7 +61,6 @@ from hybridq.world.torch_draws import (
     check_torch_generator,
     fill_below,
     fill_uniform,
-    pulled,
 )
 
 
@@ -328,7 +327,6 @@ class FusedTick:
         self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
         # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
         self._u_np, self._r_np = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
-        self._draws: TorchDraws | None = None
         self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's generator
         self._no_resets = (False, *PhaseDraws.NO_STATE, self._phases.phases, False)
         self._resets_last = False  # whether the last tick had envs to reset
@@ -417,7 +415,7 @@ class FusedTick:
     def tick(
         self,
         epsilon: float,
-        generator: torch.Generator | GeneratorDraws,
+        generator: GeneratorDraws,
         states: torch.Tensor,
         next_states: torch.Tensor,
         episode_return: torch.Tensor,
@@ -430,16 +428,13 @@ class FusedTick:
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
         does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
-        (`world/torch_draws.py`; a `GeneratorDraws`: its state copied in only if it was handed
-        out since the last tick, a torch generator: copied in every tick); `next_states`
-        receives every env's next state (after the reset, for finished envs); `episode_return`
-        is updated in place and zeroed for the finished envs.
+        (`world/torch_draws.py`; its state copied in only if the generator was handed out
+        since the last tick); `next_states` receives every env's next state (after the reset,
+        for finished envs); `episode_return` is updated in place and zeroed for the finished
+        envs.
         """
         world, B = self.world, self.world.num_envs
-        if type(generator) is GeneratorDraws:
-            draws = generator.draws()
-        else:
-            draws = self._draws = pulled(self._draws, generator)
+        draws = generator.draws()
         kernel = _TRAIN_TICK[self._choice.pick(B)]
         head, middle, reset = self._views(states, next_states, episode_return)
         if epsilon != self._epsilon:
