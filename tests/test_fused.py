@@ -21,7 +21,7 @@ from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.loop import TrainLoop
 from hybridq.learning.qtable import QTable
-from hybridq.world.state import STATE_FIELDS, field_array
+from hybridq.world.state import STATE_FIELDS, BufferFields, Observation, deferred, field_array
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
@@ -474,6 +474,24 @@ def test_fused_world_step_defers_its_tensors_and_follows_a_state_set_by_hand():
             assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
         for k in STATE_FIELDS:
             assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
+
+
+def test_buffer_fields_cut_views_when_asked_and_hand_each_out_once():
+    """`BufferFields`, the fused step's deferred fields: slices (reshaped) of its buffers, the
+    same memory; a field popped (made a tensor) is no longer among them."""
+    ints, flags = np.arange(10, dtype=np.int64), np.array([True, False])
+    layout = {"a": (0, 2, 8, (2, 3)), "b": (1, 0, 2, None)}
+    fields = BufferFields((ints, flags), layout)
+    assert "a" in fields and "c" not in fields and fields.get("c", 5) == 5
+    assert fields["a"].tolist() == [[2, 3, 4], [5, 6, 7]]
+    assert np.shares_memory(fields["a"], ints) and fields["b"].tolist() == [True, False]
+    obj = deferred(Observation, {}, fields)
+    assert obj.b.dtype == torch.bool and "b" not in fields and fields.taken == {"b"}
+    with pytest.raises(KeyError):
+        fields["b"]
+    with pytest.raises(AttributeError, match="no attribute 'c'"):
+        obj.c  # noqa: B018
+    assert torch.equal(obj.a, torch.tensor([[2, 3, 4], [5, 6, 7]])) and obj.a is obj.a
 
 
 def test_fused_world_step_rejects_out_of_range_actions():

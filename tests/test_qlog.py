@@ -161,16 +161,21 @@ def test_packed_table_equals_a_full_pack() -> None:
     rng = np.random.default_rng(4)
     values = torch.zeros(2000, 5)
     packed = PackedTable(values, zero=True)
+    packed.MERGE_MIN = 40  # windows merged into `pending` between packs too
     log = WriteLog(16)
     # (ticks, logging windows) between packs: sparse, sparse, unchanged, more windows than
-    # PackedTable.MERGE_AFTER, then dense
+    # one merge holds, then dense
+    merges = 0
     for ticks, windows in ((5, 1), (40, 3), (0, 1), (3, 20), (700, 2)):
         for _ in range(windows):
             _write_ticks(rng, values, log, ticks, zero_some=True)
+            held = len(packed._windows)
             packed.add(log.drain())
+            merges += len(packed._windows) <= held
         got, finite = packed.pack()
         assert finite and _same_pack(got, pack_table(values))
     assert isinstance(got, torch.Tensor)  # the last one: more than a third nonzero, dense
+    assert merges >= 3
     rescanned = PackedTable(values, zero=False)  # a resumed run: the first pack scans
     assert _same_pack(rescanned.pack()[0], pack_table(values))
     index, before = log.slot()

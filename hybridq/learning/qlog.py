@@ -451,26 +451,39 @@ class PackedTable:
         one = self._flat[:1]
         _scanned(one)
         _repacked(one, empty, one[:0], empty)
-        # the windows' written entries not yet merged into `pending`: merged at `pack` (or
-        # every `MERGE_AFTER` windows), not at each logging point (~25 us each in a run)
+        # the windows' written entries not yet merged into `pending`: merged at `pack`, or once
+        # they hold `MERGE_MIN` entries and as many as `pending` (so each merge's pass over
+        # `pending` is paid for by as many new entries, and what waits stays within twice the
+        # table's written entries), in one sort: merged into `pending` one window at a time,
+        # every 16 windows, they took ~4 ms of corridor20's 0.12 s loop
         self._windows: list[np.ndarray] = []
+        self._held = 0
 
-    MERGE_AFTER = 16
+    MERGE_MIN = 1 << 16
 
     def add(self, written: Written | None) -> None:
         if self.nonzero is None or self.pending is None:
             return
         if written is None:  # unknown: the next pack scans the table
-            self.pending, self._windows = None, []
+            self.pending, self._windows, self._held = None, [], 0
             return
         self._windows.append(written.index)
-        if len(self._windows) >= self.MERGE_AFTER:
+        self._held += len(written.index)
+        if self._held >= max(self.MERGE_MIN, len(self.pending)):
             self._merge()
 
     def _merge(self) -> None:
-        for index in self._windows:
-            self.pending = _union(self.pending, index)
-        self._windows = []
+        windows = self._windows
+        if not windows:
+            return
+        if len(windows) == 1:
+            index = windows[0]
+        else:  # the windows' indices, sorted, each once
+            index = np.concatenate(windows)
+            index.sort()
+            index = index[_runs_start(index)]
+        self.pending = _union(self.pending, index)
+        self._windows, self._held = [], 0
 
     def pack(self) -> tuple[torch.Tensor | dict, bool]:
         """The packed table and whether the entries written since the last pack are finite (all

@@ -34,7 +34,7 @@ from hybridq.world.kernels import (
     prange,
     serial_and_parallel,
 )
-from hybridq.world.state import Observation, StepResult, WorldState, deferred
+from hybridq.world.state import BufferFields, Observation, StepResult, WorldState, deferred
 from hybridq.world.tables import (
     COLLIDED,
     DONE,
@@ -186,36 +186,48 @@ def reset_finished_flat(
     )  # fmt: skip
 
 
+# The int64 buffer a fused `World.step` writes a tick into, `STATE_INTS` ints per env: its
+# fields (and the state's) are slices of it (`_FIELDS`); the next step reads the state from it.
+STATE_INTS = 11
+
+
 def _world_step(
-    tables_buffer, tables_layout, actions, cell, heading, steps, along, direction,
-    next_cell, next_heading, next_sensors, terminated, truncated, collided, outcome,
-    episode_steps, done_flag, done_envs, next_ahead,
+    tables_buffer, tables_layout, actions, state, movers_before, out, flags, movers, done_flag,
+    done_envs,
 ):  # fmt: skip
-    """`World.step` without the resets: reads the state, writes new arrays (`along` and
-    `direction` are the new mover arrays, holding a copy of the old ones, advanced in place).
-    Returns the number of finished envs, or -1 - b for the first env b with a bad action.
-    The world's tables come as `FlatTables`' buffer and layout."""
+    """`World.step` without the resets: reads the state (`state`, laid out as `out`, and
+    `movers_before`), writes the tick into new buffers: `out` (per env: cell, heading, episode
+    steps, outcome, 3 sensors, 3 previous sensors, mover_ahead; each a block of B), `flags`
+    (terminated, truncated, collided) and `movers` (along, then direction: the old ones,
+    advanced). Returns the number of finished envs, or -1 - b for the first env b with a bad
+    action. The world's tables come as `FlatTables`' buffer and layout."""
     w = world_tables(tables_buffer, tables_layout)
-    B = cell.shape[0]
+    B = actions.shape[0]
     A = w.new_heading.shape[0] // 4
     for b in range(B):
         if not 0 <= actions[b] < A:
             return -1 - b
+    M = movers.size // (2 * B) if B else 0
+    movers[:] = movers_before
+    along, direction = movers[: B * M].reshape((B, M)), movers[B * M :].reshape((B, M))
+    # (offsets into the buffers, not slices of them: numba's parallel compile lost the
+    # writes into slices of `out`)
     for b in prange(B):
         new_c, new_h, n_steps, status = step_env(
-            w, A, b, actions[b], cell[b], heading[b], steps[b], along, direction
+            w, A, b, actions[b], state[b], state[B + b], state[2 * B + b], along, direction
         )
         scode = sense_code(w, b, new_c, new_h, along)
-        next_cell[b], next_heading[b], episode_steps[b] = new_c, new_h, n_steps
-        next_sensors[b, 0], next_sensors[b, 1], next_sensors[b, 2] = (
-            scode // 16, scode // 4 % 4, scode % 4,
-        )  # fmt: skip
-        collided[b] = w.status_lut[COLLIDED, status] != 0
-        terminated[b] = w.status_lut[TERMINATED, status] != 0
-        truncated[b] = w.status_lut[TRUNCATED, status] != 0
-        outcome[b] = w.status_lut[OUTCOME, status]
-        if w.predict_ahead:
-            next_ahead[b] = mover_ahead(w, b, new_c, new_h, along, direction)
+        out[b], out[B + b], out[2 * B + b] = new_c, new_h, n_steps
+        out[3 * B + b] = w.status_lut[OUTCOME, status]
+        for k in range(3):
+            out[7 * B + 3 * b + k] = state[4 * B + 3 * b + k]
+        at = 4 * B + 3 * b
+        out[at], out[at + 1], out[at + 2] = scode // 16, scode // 4 % 4, scode % 4
+        ahead = mover_ahead(w, b, new_c, new_h, along, direction) if w.predict_ahead else 0
+        out[10 * B + b] = ahead
+        flags[b] = w.status_lut[TERMINATED, status] != 0
+        flags[B + b] = w.status_lut[TRUNCATED, status] != 0
+        flags[2 * B + b] = w.status_lut[COLLIDED, status] != 0
         done_flag[b] = w.status_lut[DONE, status] != 0
     n_done = 0
     for b in range(B):
@@ -223,6 +235,25 @@ def _world_step(
             done_envs[n_done] = b
             n_done += 1
     return n_done
+
+
+@jit
+def _reset_into(
+    tables_buffer, tables_layout, n_done, done_envs, words, left, nxt, phases, random_phase,
+    now, movers, no_states,
+):  # fmt: skip
+    """`reset_finished` of the finished envs, into `now` (a state laid out as `_world_step`'s
+    `out`) and `movers`."""
+    w = world_tables(tables_buffer, tables_layout)
+    B = now.size // STATE_INTS
+    M = movers.size // (2 * B)
+    along, direction = movers[: B * M].reshape((B, M)), movers[B * M :].reshape((B, M))
+    ahead = now[10 * B : 11 * B] if w.predict_ahead else now[:0]
+    reset_finished(
+        w, n_done, done_envs, words, left, nxt, phases, random_phase, now[:B], now[B : 2 * B],
+        now[4 * B : 7 * B].reshape((B, 3)), now[7 * B : 10 * B].reshape((B, 3)),
+        now[2 * B : 3 * B], along, direction, no_states, 0, no_states, 0, ahead,
+    )  # fmt: skip
 
 
 _WORLD_STEP = serial_and_parallel(_world_step)
@@ -256,10 +287,33 @@ class PhaseDraws:
             self._draws.push()
 
 
+def _layouts(B: int, M: int, predict_ahead: bool) -> tuple[dict, dict, dict]:
+    """`BufferFields` layouts of a step's observations (buffer 0: the ints a tick is written
+    into), its state (and buffer 1: the movers) and its `StepResult` (buffer 1: the flags)."""
+    obs = {
+        "cell": (0, 0, B, None), "heading": (0, B, 2 * B, None),
+        "sensors": (0, 4 * B, 7 * B, (B, 3)), "prev_sensors": (0, 7 * B, 10 * B, (B, 3)),
+    }  # fmt: skip
+    if predict_ahead:
+        obs["mover_ahead"] = (0, 10 * B, 11 * B, None)
+    state = {
+        **{k: v for k, v in obs.items() if k != "mover_ahead"}, "steps": (0, 2 * B, 3 * B, None),
+        "mover_along": (1, 0, B * M, (B, M)), "mover_dir": (1, B * M, 2 * B * M, (B, M)),
+    }  # fmt: skip
+    result = {
+        "terminated": (1, 0, B, None), "truncated": (1, B, 2 * B, None),
+        "collided": (1, 2 * B, 3 * B, None), "outcome": (0, 3 * B, 4 * B, None),
+        "episode_steps": (0, 2 * B, 3 * B, None),
+    }  # fmt: skip
+    return obs, state, result
+
+
 class WorldStep:
     """`World.step` as compiled loops (`World(backend="fused")`): the same `StepResult`, with
     new arrays for the new state (earlier results stay valid), its fields and the state's
-    deferred (made tensors when first read)."""
+    deferred (made tensors when first read). A tick is written into three new buffers (ints,
+    flags, movers), its fields slices of them (`BufferFields`), so a step at B=1 makes three
+    arrays, not twenty."""
 
     def __init__(self, world: World) -> None:
         if numba is None:
@@ -267,13 +321,34 @@ class WorldStep:
         check_torch_generator()
         self.world = world
         self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
-        self._done_flag = np.zeros(world.num_envs, dtype=np.bool_)
-        self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
+        B, M = world.num_envs, world.num_movers
+        self._sizes = (STATE_INTS * B, 3 * B, 2 * B * M)
+        self._obs_layout, self._state_layout, self._result_layout = _layouts(
+            B, M, world.predict_ahead
+        )
+        self._no_ahead = {} if world.predict_ahead else {"mover_ahead": None}  # None: not deferred
+        self._done_flag = np.zeros(B, dtype=np.bool_)
+        self._done_envs = np.zeros(B, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
         self._choice = KernelChoice(one_thread_parallel=False)
         self._call = DirectCalls()
-        self._deferred: tuple[dict | None, tuple] = (None, ())  # see step
+        # the state as the last step left it (its fields, its ints and movers), see step
+        self._deferred: tuple[BufferFields | None, tuple] = (None, ())
         self._phases = PhaseDraws(world)
+
+    def _state_buffers(self, st: WorldState) -> tuple[np.ndarray, np.ndarray]:
+        """The state's ints (laid out as a step writes them) and movers: the buffers the last
+        step left, or (a field read or set since, or a reset) packed from its fields."""
+        d = st.__dict__
+        if len(d) == 1 and d["_arrays"] is self._deferred[0]:  # as this step left it
+            return self._deferred[1]
+        cell, heading, sensors, steps, along, direction = _state_arrays(st)
+        B = self.world.num_envs
+        ints = np.empty(self._sizes[0], np.int64)
+        ints[:B], ints[B : 2 * B], ints[2 * B : 3 * B] = cell, heading, steps
+        ints[4 * B : 7 * B] = sensors.reshape(-1)
+        movers = np.concatenate([along.reshape(-1), direction.reshape(-1)], dtype=np.int64)
+        return ints, movers
 
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         world, st = self.world, self.world.state
@@ -288,27 +363,18 @@ class WorldStep:
             acts = actions.numpy()
         if actions.shape != (B,):
             raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
-        d = st.__dict__
-        if len(d) == 1 and d["_arrays"] is self._deferred[0]:  # as this step left it
-            cell, heading, sensors, steps, along, direction = self._deferred[1]
-        else:
-            cell, heading, sensors, steps, along, direction = _state_arrays(st)
-        along, direction = along.copy(), direction.copy()
-        # The results' arrays, cut from two buffers (one allocation each) and handed out
-        # deferred (`state.deferred`): a field becomes a tensor when it is first read.
-        ints, flags = np.empty(8 * B, np.int64), np.empty(3 * B, np.bool_)
-        next_cell, next_heading, episode_steps, outcome = (
-            ints[:B], ints[B : 2 * B], ints[2 * B : 3 * B], ints[3 * B : 4 * B],
-        )  # fmt: skip
-        next_sensors = ints[4 * B : 7 * B].reshape(B, 3)
-        next_ahead = ints[7 * B :] if world.predict_ahead else None
-        terminated, truncated, collided = flags[:B], flags[B : 2 * B], flags[2 * B :]
+        state, movers_before = self._state_buffers(st)
+        n_ints, n_flags, n_movers = self._sizes
+        out, flags, movers = (
+            np.empty(n_ints, np.int64),
+            np.empty(n_flags, np.bool_),
+            np.empty(n_movers, np.int64),
+        )
         choice = self._choice
         kernel = _WORLD_STEP[choice.pick(B)]
         args = (
-            *self._flat, acts, cell, heading, steps, along, direction, next_cell,
-            next_heading, next_sensors, terminated, truncated, collided, outcome, episode_steps,
-            self._done_flag, self._done_envs, self._no_states if next_ahead is None else next_ahead,
+            *self._flat, acts, state, movers_before, out, flags, movers, self._done_flag,
+            self._done_envs,
         )  # fmt: skip
         if choice.timed:
             t0 = time.perf_counter()
@@ -321,49 +387,31 @@ class WorldStep:
             raise ValueError(
                 f"action {int(actions[b])} of env {b} is out of range 0..{world.num_actions - 1}"
             )
-        successor = {
-            "cell": next_cell, "heading": next_heading, "sensors": next_sensors,
-            "prev_sensors": sensors,
-        }  # fmt: skip
-        if next_ahead is not None:
-            successor["mover_ahead"] = next_ahead
-        if n_done == 0:  # no reset: the new state is the successor (the same arrays)
-            now = successor.copy()
-            new_steps = episode_steps
-        else:  # the finished envs at their start, in copies
-            now = {k: v.copy() for k, v in successor.items()}
-            new_steps = episode_steps.copy()
+        if n_done == 0:  # no reset: the new state is the successor (the same buffer)
+            now = out
+        else:  # the finished envs at their start, in a copy
+            now = out.copy()
             self._call(
-                reset_finished_flat,
+                _reset_into,
                 (
-                    *self._flat, n_done, self._done_envs, *self._phases.before(), now["cell"],
-                    now["heading"], now["sensors"], now["prev_sensors"], new_steps, along,
-                    direction, self._no_states, 0, self._no_states, 0,
-                    now.get("mover_ahead", self._no_states),
+                    *self._flat, n_done, self._done_envs, *self._phases.before(), now, movers,
+                    self._no_states,
                 ),
             )  # fmt: skip
             self._phases.after()
-        state = {
-            "cell": now["cell"], "heading": now["heading"], "sensors": now["sensors"],
-            "prev_sensors": now["prev_sensors"], "steps": new_steps, "mover_along": along,
-            "mover_dir": direction,
-        }  # fmt: skip
-        st.defer(state)
+        fields = BufferFields((now, movers), self._state_layout)
+        st.defer(fields)
         # the next step reads these unless a field was read (made a tensor) or set meanwhile
-        self._deferred = state, (
-            state["cell"], state["heading"], state["sensors"], new_steps, along, direction,
-        )  # fmt: skip
-        values = {} if next_ahead is not None else {"mover_ahead": None}  # None: not deferred
-        next_obs = deferred(Observation, values, successor)
-        obs = deferred(Observation, dict(values), now)
+        self._deferred = fields, (now, movers)
+        obs_layout, values = self._obs_layout, self._no_ahead
         return deferred(
             StepResult,
-            {"obs": obs, "next_obs": next_obs},
             {
-                "terminated": terminated, "truncated": truncated, "outcome": outcome,
-                "collided": collided, "episode_steps": episode_steps,
+                "obs": deferred(Observation, values, BufferFields((now,), obs_layout)),
+                "next_obs": deferred(Observation, values, BufferFields((out,), obs_layout)),
             },
-        )  # fmt: skip
+            BufferFields((out, flags), self._result_layout),
+        )
 
 
 _STATE_READ = ("cell", "heading", "sensors", "steps", "mover_along", "mover_dir")

@@ -26,14 +26,50 @@ class _Deferred:
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
 
-def deferred(cls: type, values: dict[str, Any], arrays: dict[str, np.ndarray]) -> Any:
-    """An instance of the dataclass `cls` with `values` set and `arrays` (numpy) wrapped as
-    tensors when first read. Together they give every field."""
+def deferred(
+    cls: type, values: dict[str, Any], arrays: dict[str, np.ndarray] | BufferFields
+) -> Any:
+    """An instance of the dataclass `cls` with `values` set and `arrays` (numpy, or the
+    `BufferFields` that cut them) wrapped as tensors when first read. Together they give every
+    field."""
     obj = object.__new__(cls)
     d = obj.__dict__
     d.update(values)
     d["_arrays"] = arrays
     return obj
+
+
+class BufferFields:
+    """A deferred record's numpy fields as slices of a few buffers, cut when first asked for
+    (`deferred` takes it in place of a dict of arrays): at B=1 a step hands out ~20 fields,
+    most never read, and cutting each costs ~0.3 us. `layout` maps a field to its
+    `(buffer number, start, stop, shape or None)`; it is shared by every step of a world."""
+
+    __slots__ = ("buffers", "layout", "taken")
+
+    def __init__(self, buffers: tuple[np.ndarray, ...], layout: dict[str, tuple]) -> None:
+        self.buffers, self.layout = buffers, layout
+        self.taken: set[str] | None = None  # fields popped (made tensors)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.layout and (self.taken is None or name not in self.taken)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self:
+            raise KeyError(name)
+        k, start, stop, shape = self.layout[name]
+        view = self.buffers[k][start:stop]
+        return view if shape is None else view.reshape(shape)
+
+    def get(self, name: str, default: Any = None) -> Any:
+        return self[name] if name in self else default
+
+    def pop(self, name: str) -> np.ndarray:
+        view = self[name]
+        if self.taken is None:
+            self.taken = set()
+        self.taken.add(name)
+        return view
 
 
 def field_array(obj: Any, name: str) -> np.ndarray | None:
@@ -60,7 +96,7 @@ class WorldState(_Deferred):
     def clone(self) -> WorldState:
         return WorldState(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
 
-    def defer(self, arrays: dict[str, np.ndarray]) -> None:
+    def defer(self, arrays: dict[str, np.ndarray] | BufferFields) -> None:
         """Replace every field by the given numpy arrays, wrapped when first read."""
         d = self.__dict__
         for name in STATE_FIELDS:
