@@ -8,8 +8,9 @@ envs, reading the world's `WorldTables` (`world/tables.py`) and numpy views of i
   `mover_rule` (the mover rule), `step_env` (one env's tick), `reset_finished` (auto-reset, with
   the mover phases drawn from the world's torch generator, `PhaseDraws`: same numbers, same
   order as the torch step) and `mover_ahead` (the one-tick prediction);
-- `WorldStep`: `World.step` of a fused world: new arrays each step, as the torch step makes
-  new tensors, handed out deferred (`state.deferred`: made tensors when first read).
+- `WorldStep`: `World.step` of a fused world: new buffers each step, as the torch step makes
+  new tensors, their fields handed out deferred (`state.deferred`, `state.BufferFields`: cut
+  from the buffers and made tensors when first read).
 
 The training tick (`learning/fused_tick.py`) calls the same functions. Same semantics, same
 random stream: `tests/test_fused.py` asserts that results are bit-identical to the torch step.

@@ -3,7 +3,8 @@
 The fused step (`world/fused_step.py`) writes its results into numpy arrays and hands them out
 *deferred*: each field becomes a tensor (`torch.from_numpy`, the same memory) the first time
 it is read. At B=1 making a tensor and freeing it cost ~3 us each, and a step has ~20 of them,
-most of which a caller never reads; `field_array` reads a field as numpy without one.
+most of which a caller never reads; `field_array` reads a field as numpy without one. The
+fields are cut from the step's few buffers only when asked for (`BufferFields`).
 """
 
 from __future__ import annotations
