@@ -56,14 +56,18 @@ class BufferFields:
         return name in self.layout and (self.taken is None or name not in self.taken)
 
     def __getitem__(self, name: str) -> np.ndarray:
-        if name not in self:
+        taken = self.taken
+        if taken is not None and name in taken:
             raise KeyError(name)
-        k, start, stop, shape = self.layout[name]
+        k, start, stop, shape = self.layout[name]  # (a KeyError for a name not laid out)
         view = self.buffers[k][start:stop]
         return view if shape is None else view.reshape(shape)
 
     def get(self, name: str, default: Any = None) -> Any:
-        return self[name] if name in self else default
+        try:
+            return self[name]
+        except KeyError:
+            return default
 
     def pop(self, name: str) -> np.ndarray:
         view = self[name]
