@@ -494,6 +494,36 @@ def test_buffer_fields_cut_views_when_asked_and_hand_each_out_once():
     assert torch.equal(obj.a, torch.tensor([[2, 3, 4], [5, 6, 7]])) and obj.a is obj.a
 
 
+def test_fused_world_step_reads_actions_of_any_layout_as_the_torch_step():
+    """The fused step reads an int64 CPU tensor's memory in its kernel; other dtypes, strided
+    views and numpy arrays are converted first: every form gives the torch step's results."""
+    worlds = []
+    for backend in ("torch", "fused"):
+        cfg = compose_config(["env=dynamic35", "agent=q", "num_envs=3", f"backend={backend}"])
+        worlds.append(build(cfg).world)
+        worlds[-1].reset()
+    a, b = worlds
+    for t in range(40):
+        plain = torch.tensor([(t * 3 + k) % 5 for k in range(3)])
+        form = t % 5
+        if form == 0:
+            given = plain  # int64, contiguous: read in place
+        elif form == 1:
+            given = torch.stack([plain, plain.flip(0)], 1)[:, 0]  # a strided view
+        elif form == 2:
+            given = plain.to(torch.int32)
+        elif form == 3:
+            given = plain.numpy().astype(np.int32)
+        else:
+            given = torch.cat([torch.tensor([9]), plain])[1:]  # an offset into a storage
+        ra, rb = a.step(plain), b.step(given)
+        fb = _result_fields(rb)
+        for k, v in _result_fields(ra).items():
+            assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
+        unchanged = torch.as_tensor(given).to(torch.int64)
+        assert torch.equal(unchanged, plain), t  # the caller's actions are left as they were
+
+
 def test_fused_world_step_rejects_out_of_range_actions():
     cfg = compose_config(["env=static8", "agent=q", "num_envs=3", "backend=fused"])
     world = build(cfg).world

@@ -26,10 +26,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from hybridq.world import kernels
 from hybridq.world.kernels import (
     DirectCalls,
     FusedUnavailable,
     KernelChoice,
+    int64_array_at,
     jit,
     numba,
     prange,
@@ -193,17 +195,20 @@ STATE_INTS = 11
 
 
 def _world_step(
-    tables_buffer, tables_layout, actions, state, movers_before, out, flags, movers, done_flag,
-    done_envs,
+    tables_buffer, tables_layout, actions, actions_at, state, movers_before, out, flags, movers,
+    done_flag, done_envs,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state (`state`, laid out as `out`, and
     `movers_before`), writes the tick into new buffers: `out` (per env: cell, heading, episode
     steps, outcome, 3 sensors, 3 previous sensors, mover_ahead; each a block of B), `flags`
     (terminated, truncated, collided) and `movers` (along, then direction: the old ones,
     advanced). Returns the number of finished envs, or -1 - b for the first env b with a bad
-    action. The world's tables come as `FlatTables`' buffer and layout."""
+    action. The actions: `actions`, or where `actions_at` is not 0 the B int64s at that address
+    (a tensor's memory). The world's tables come as `FlatTables`' buffer and layout."""
     w = world_tables(tables_buffer, tables_layout)
-    B = actions.shape[0]
+    B = done_flag.shape[0]
+    if actions_at != 0:
+        actions = int64_array_at(actions_at, B)
     A = w.new_heading.shape[0] // 4
     for b in range(B):
         if not 0 <= actions[b] < A:
@@ -258,6 +263,8 @@ def _reset_into(
 
 
 _WORLD_STEP = serial_and_parallel(_world_step)
+# dtype instances: `np.empty(n, np.int64)` converts the type on each call (~0.1-0.3 us here)
+_INT64, _BOOL = np.dtype(np.int64), np.dtype(np.bool_)
 
 
 class PhaseDraws:
@@ -354,35 +361,36 @@ class WorldStep:
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         world, st = self.world, self.world.state
         B = world.num_envs
-        if type(actions) is np.ndarray:  # as it is: `.numpy()` of a tensor costs ~2 us
+        if type(actions) is np.ndarray:
             if actions.dtype != np.int64 or not actions.flags.c_contiguous:
                 actions = np.ascontiguousarray(actions, dtype=np.int64)
-            acts = actions
-        else:
-            if actions.dtype != torch.int64 or not actions.is_contiguous():
-                actions = actions.to(torch.int64).contiguous()
-            acts = actions.numpy()
+            acts, at = actions, 0
+        else:  # the kernel reads the tensor's memory: `.numpy()` of it costs 1-2 us
+            if actions.dtype != torch.int64 or not actions.is_contiguous() or not actions.is_cpu:
+                actions = actions.to("cpu", torch.int64).contiguous()
+            acts, at = self._no_states, actions.data_ptr()
         if actions.shape != (B,):
             raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
         state, movers_before = self._state_buffers(st)
         n_ints, n_flags, n_movers = self._sizes
-        out, flags, movers = (
-            np.empty(n_ints, np.int64),
-            np.empty(n_flags, np.bool_),
-            np.empty(n_movers, np.int64),
-        )
-        choice = self._choice
-        kernel = _WORLD_STEP[choice.pick(B)]
+        out, flags = np.empty(n_ints, _INT64), np.empty(n_flags, _BOOL)
+        # (no movers: one empty buffer serves every step)
+        movers = np.empty(n_movers, _INT64) if n_movers else movers_before
         args = (
-            *self._flat, acts, state, movers_before, out, flags, movers, self._done_flag,
+            *self._flat, acts, at, state, movers_before, out, flags, movers, self._done_flag,
             self._done_envs,
         )  # fmt: skip
-        if choice.timed:
-            t0 = time.perf_counter()
-            n_done = self._call(kernel, args)
-            choice.record(time.perf_counter() - t0)
-        else:  # one variant (B below the threaded kernels' size): nothing to time
-            n_done = self._call(kernel, args)
+        if B < kernels.PARALLEL_MIN_ENVS:  # one thread (`max_threads`): one kernel, no choice
+            n_done = self._call(_WORLD_STEP[False], args)
+        else:
+            choice = self._choice
+            kernel = _WORLD_STEP[choice.pick(B)]
+            if choice.timed:
+                t0 = time.perf_counter()
+                n_done = self._call(kernel, args)
+                choice.record(time.perf_counter() - t0)
+            else:  # one variant: nothing to time
+                n_done = self._call(kernel, args)
         if n_done < 0:
             b = -1 - n_done
             raise ValueError(

@@ -34,6 +34,39 @@ def jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
 
 
+def _int64_pointer_fallback(address: int, n: int):
+    import ctypes
+
+    import numpy as np
+
+    return np.ctypeslib.as_array((ctypes.c_int64 * n).from_address(address))
+
+
+if numba is not None:
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _int64_pointer(typingctx, address):
+        """An int address as a pointer to int64s (LLVM inttoptr)."""
+        sig = numba.types.CPointer(numba.types.int64)(numba.types.intp)
+
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+
+        return sig, codegen
+
+    @numba.njit(cache=True, nogil=True, inline="always")
+    def int64_array_at(address, n):
+        """The `n` int64s at `address` as an array, inside a kernel: a CPU tensor's
+        `data_ptr()`, read without making a numpy view of it (`Tensor.numpy()` costs 1-2 us,
+        most of what a B=1 `World.step` does besides its kernel). The caller keeps the tensor
+        alive and checks that it is int64, contiguous and on the CPU."""
+        return numba.carray(_int64_pointer(address), (n,))
+
+else:  # pragma: no cover - exercised only where numba is missing
+    int64_array_at = _int64_pointer_fallback
+
+
 def jit_inline(fn):
     """`jit`, inlined into its callers at numba IR level."""
     if numba is None:
@@ -305,6 +338,7 @@ __all__ = [
     "FusedUnavailable",
     "KernelChoice",
     "compile_notice",
+    "int64_array_at",
     "jit",
     "max_threads",
     "numba",
