@@ -400,6 +400,7 @@ def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, num_envs
 def _result_fields(res) -> dict:
     out = {k: getattr(res, k) for k in ("terminated", "truncated", "outcome", "collided")}
     out["episode_steps"] = res.episode_steps
+    out["done"] = res.done  # the fused kernel writes it; the torch step ors two fields
     for o in ("obs", "next_obs"):
         for k in ("cell", "heading", "sensors", "prev_sensors", "mover_ahead"):
             out[f"{o}.{k}"] = getattr(getattr(res, o), k)

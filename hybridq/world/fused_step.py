@@ -196,17 +196,17 @@ STATE_INTS = 11
 
 def _world_step(
     tables_buffer, tables_layout, actions, actions_at, state, movers_before, out, flags, movers,
-    done_flag, done_envs,
+    done_envs,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state (`state`, laid out as `out`, and
     `movers_before`), writes the tick into new buffers: `out` (per env: cell, heading, episode
     steps, outcome, 3 sensors, 3 previous sensors, mover_ahead; each a block of B), `flags`
-    (terminated, truncated, collided) and `movers` (along, then direction: the old ones,
+    (terminated, truncated, collided, done) and `movers` (along, then direction: the old ones,
     advanced). Returns the number of finished envs, or -1 - b for the first env b with a bad
     action. The actions: `actions`, or where `actions_at` is not 0 the B int64s at that address
     (a tensor's memory). The world's tables come as `FlatTables`' buffer and layout."""
     w = world_tables(tables_buffer, tables_layout)
-    B = done_flag.shape[0]
+    B = flags.shape[0] // 4
     if actions_at != 0:
         actions = int64_array_at(actions_at, B)
     A = w.new_heading.shape[0] // 4
@@ -234,10 +234,10 @@ def _world_step(
         flags[b] = w.status_lut[TERMINATED, status] != 0
         flags[B + b] = w.status_lut[TRUNCATED, status] != 0
         flags[2 * B + b] = w.status_lut[COLLIDED, status] != 0
-        done_flag[b] = w.status_lut[DONE, status] != 0
+        flags[3 * B + b] = w.status_lut[DONE, status] != 0
     n_done = 0
     for b in range(B):
-        if done_flag[b]:
+        if flags[3 * B + b]:
             done_envs[n_done] = b
             n_done += 1
     return n_done
@@ -310,7 +310,8 @@ def _layouts(B: int, M: int, predict_ahead: bool) -> tuple[dict, dict, dict]:
     }  # fmt: skip
     result = {
         "terminated": (1, 0, B, None), "truncated": (1, B, 2 * B, None),
-        "collided": (1, 2 * B, 3 * B, None), "outcome": (0, 3 * B, 4 * B, None),
+        "collided": (1, 2 * B, 3 * B, None), "done": (1, 3 * B, 4 * B, None),
+        "outcome": (0, 3 * B, 4 * B, None),
         "episode_steps": (0, 2 * B, 3 * B, None),
     }  # fmt: skip
     return obs, state, result
@@ -330,12 +331,11 @@ class WorldStep:
         self.world = world
         self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
         B, M = world.num_envs, world.num_movers
-        self._sizes = (STATE_INTS * B, 3 * B, 2 * B * M)
+        self._sizes = (STATE_INTS * B, 4 * B, 2 * B * M)  # ints, flags, movers
         self._obs_layout, self._state_layout, self._result_layout = _layouts(
             B, M, world.predict_ahead
         )
         self._no_ahead = {} if world.predict_ahead else {"mover_ahead": None}  # None: not deferred
-        self._done_flag = np.zeros(B, dtype=np.bool_)
         self._done_envs = np.zeros(B, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
         self._choice = KernelChoice(one_thread_parallel=False)
@@ -377,8 +377,7 @@ class WorldStep:
         # (no movers: one empty buffer serves every step)
         movers = np.empty(n_movers, _INT64) if n_movers else movers_before
         args = (
-            *self._flat, acts, at, state, movers_before, out, flags, movers, self._done_flag,
-            self._done_envs,
+            *self._flat, acts, at, state, movers_before, out, flags, movers, self._done_envs,
         )  # fmt: skip
         if B < kernels.PARALLEL_MIN_ENVS:  # one thread (`max_threads`): one kernel, no choice
             n_done = self._call(_WORLD_STEP[False], args)

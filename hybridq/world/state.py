@@ -143,4 +143,8 @@ class StepResult(_Deferred):
 
     @property
     def done(self) -> torch.Tensor:
-        return self.terminated | self.truncated
+        """`terminated | truncated`: the envs the step reset. A fused step's kernel writes it
+        (a tensor over that memory: ~3 us at B=1, against ~11 us for two fields and an or)."""
+        arrays = self.__dict__.get("_arrays")
+        done = arrays.get("done") if arrays is not None else None
+        return self.terminated | self.truncated if done is None else torch.from_numpy(done)
