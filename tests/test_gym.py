@@ -196,3 +196,31 @@ def test_vector_env_obs_and_rewards_are_the_worlds_own(env, overrides):
     assert {1, 2} <= outcomes  # successes and collisions were among the rewards compared
     if env != "dynamic35":
         assert len(scenarios) > 1  # envs on several maps: each its own reward row and tables
+
+
+@pytest.mark.parametrize("env", ["dynamic35", "multi"])
+def test_vector_env_reads_a_fused_step_as_it_reads_a_torch_one(env):
+    """The compiled read of a fused step's buffers (observations, rewards, flags) and the numpy
+    read of a torch step's fields give the same outputs, `final_obs` and `final_info` too."""
+    fused = hg.HybridQVectorEnv(env, 16)
+    plain = hg.HybridQVectorEnv(env, 16, overrides=["backend=torch"])
+    assert fused.world.backend == "fused" and plain.world.backend == "torch"
+    a, _ = fused.reset(seed=5)
+    b, _ = plain.reset(seed=5)
+    assert (a == b).all()
+    rng, ended = np.random.default_rng(5), 0
+    for t in range(300):
+        actions = rng.integers(0, fused.single_action_space.n, 16)
+        out_a, out_b = fused.step(actions), plain.step(actions)
+        for x, y in zip(out_a[:4], out_b[:4], strict=True):
+            assert x.dtype == y.dtype and (x == y).all(), t
+        info_a, info_b = out_a[4], out_b[4]
+        assert info_a.keys() == info_b.keys(), t
+        if info_a:
+            ended += int(info_a["_final_obs"].sum())
+            assert (info_a["_final_obs"] == info_b["_final_obs"]).all()
+            for i in np.flatnonzero(info_a["_final_obs"]):
+                assert (info_a["final_obs"][i] == info_b["final_obs"][i]).all(), (t, i)
+            for k, v in info_a["final_info"].items():
+                assert (v == info_b["final_info"][k]).all(), (t, k)
+    assert ended > 20  # episodes ended (successes, collisions, timeouts) along the way
