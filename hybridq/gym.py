@@ -78,17 +78,23 @@ _RESULT_AT = (
 
 
 @jit
-def _encode_rows(ints, at, frame_width, pad, goal_sector, frame_base, obs):
-    """`HybridQVectorEnv._encode` of the observation laid out in `ints` at offsets `at`."""
-    B = obs.shape[0]
-    for b in range(B):
-        cell = ints[at[0] + b]
-        obs[b, 0], obs[b, 1] = cell // frame_width - pad, cell % frame_width - pad
-        obs[b, 2] = ints[at[1] + b]
-        for k in range(3):
-            obs[b, 3 + k] = ints[at[2] + 3 * b + k]
-            obs[b, 6 + k] = ints[at[3] + 3 * b + k]
-        obs[b, 9] = goal_sector[frame_base[b] + cell]
+def _encode_row(ints, at, b, frame_width, pad, goal_sector, frame_base, obs, j):
+    """Row j of `obs`: `HybridQVectorEnv._encode` of env b's observation, laid out in `ints`
+    at offsets `at`."""
+    cell = ints[at[0] + b]
+    obs[j, 0], obs[j, 1] = cell // frame_width - pad, cell % frame_width - pad
+    obs[j, 2] = ints[at[1] + b]
+    for k in range(3):
+        obs[j, 3 + k] = ints[at[2] + 3 * b + k]
+        obs[j, 6 + k] = ints[at[3] + 3 * b + k]
+    obs[j, 9] = goal_sector[frame_base[b] + cell]
+
+
+@jit
+def _encode_envs(ints, at, envs, frame_width, pad, goal_sector, frame_base, obs):
+    """`obs[j]`: the observation of env `envs[j]` (the finished envs' last ones)."""
+    for j in range(envs.shape[0]):
+        _encode_row(ints, at, envs[j], frame_width, pad, goal_sector, frame_base, obs, j)
 
 
 @jit
@@ -99,10 +105,10 @@ def _step_outputs(
     """A fused step's observations (from `now`, after the resets), rewards and flags, read from
     its buffers in one pass (numpy took ~25 us at B=1 for what `HybridQVectorEnv.step` reads);
     returns how many envs finished."""
-    _encode_rows(now, at, frame_width, pad, goal_sector, frame_base, obs)
     B = obs.shape[0]
     n_done = 0
     for b in range(B):
+        _encode_row(now, at, b, frame_width, pad, goal_sector, frame_base, obs, b)
         key = reward_base[b] + out[at[4] + b] * 2 + np.int64(flags[at[6] + b])
         reward[b] = reward_of[key]
         terminated[b], truncated[b] = flags[at[7] + b], flags[at[8] + b]
@@ -273,10 +279,19 @@ class HybridQVectorEnv(VectorEnv):
         info: dict[str, Any] = {}
         if n_done:
             done = terminated | truncated
-            last = self._encode(res.next_obs)
+            ended = np.flatnonzero(done)
+            if buffers is not None:  # only the finished envs' last observations
+                last = np.empty((len(ended), len(OBS_FIELDS)), dtype=np.int64)
+                self._call(
+                    _encode_envs,
+                    (out, at, ended, self.world.frame_width, PAD, self._goal_sector,
+                     self._frame_base, last),
+                )  # fmt: skip
+            else:
+                last = self._encode(res.next_obs)[ended]
             final_obs = np.full(self.num_envs, None, dtype=object)
-            for i in np.flatnonzero(done):
-                final_obs[i] = last[i]
+            for j, i in enumerate(ended.tolist()):
+                final_obs[i] = last[j]
             outcome = field_array(res, "outcome").copy()
             info = {
                 "final_obs": final_obs,
