@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 TEST_WORKERS ?= auto
 STAMP := $(VENV)/.installed
 
-.PHONY: train test lint format bench clean venv
+.PHONY: train test lint format bench clean clean-kernels venv
 
 $(STAMP): pyproject.toml constraints.txt Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m hybridq.bench $(ARGS)
 
-clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+# the compiled kernels' cache only (numba checks a kernel against its own file, not the files of
+# the functions it calls: after editing those, clear it); `clean` also removes the venv
+clean-kernels:
 	find hybridq -name '*.nbi' -delete -o -name '*.nbc' -delete
+
+clean: clean-kernels
+	rm -rf $(VENV) .pytest_cache .ruff_cache
