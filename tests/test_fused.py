@@ -447,15 +447,28 @@ def check_world_steps(overrides: list[str], num_envs: int = 48) -> None:
             assert (v is None and w is None) or torch.equal(v, w), k
 
 
+def _torch_and_fused_dynamic35(num_envs: int) -> tuple:
+    """Two reset dynamic35 worlds (agent q), backend torch and fused."""
+    worlds = []
+    for backend in ("torch", "fused"):
+        cfg = compose_config(
+            ["env=dynamic35", "agent=q", f"num_envs={num_envs}", f"backend={backend}"]
+        )
+        worlds.append(build(cfg).world)
+        worlds[-1].reset()
+    return tuple(worlds)
+
+
+def _assert_same_results(ra, rb, t: int) -> None:
+    fb = _result_fields(rb)
+    for k, v in _result_fields(ra).items():
+        assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
+
+
 def test_fused_world_step_defers_its_tensors_and_follows_a_state_set_by_hand():
     """The fused step hands out numpy-backed fields made tensors when first read; a state
     changed by hand (a field set, or written in place) is what the next step starts from."""
-    worlds = []
-    for backend in ("torch", "fused"):
-        cfg = compose_config(["env=dynamic35", "agent=q", "num_envs=4", f"backend={backend}"])
-        worlds.append(build(cfg).world)
-        worlds[-1].reset()
-    a, b = worlds
+    a, b = _torch_and_fused_dynamic35(4)
     actions = np.array([1, 2, 0, 1])  # numpy actions, as the Gymnasium wrapper passes them
     ra, rb = a.step(actions), b.step(torch.from_numpy(actions))
     assert "outcome" not in rb.__dict__  # not made yet
@@ -470,9 +483,7 @@ def test_fused_world_step_defers_its_tensors_and_follows_a_state_set_by_hand():
     for t in range(30):
         acts = torch.tensor([(t + k) % 5 for k in range(4)])
         ra, rb = a.step(acts), b.step(acts.numpy())
-        fb = _result_fields(rb)
-        for k, v in _result_fields(ra).items():
-            assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
+        _assert_same_results(ra, rb, t)
         for k in STATE_FIELDS:
             assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
 
@@ -498,12 +509,7 @@ def test_buffer_fields_cut_views_when_asked_and_hand_each_out_once():
 def test_fused_world_step_reads_actions_of_any_layout_as_the_torch_step():
     """The fused step reads an int64 CPU tensor's memory in its kernel; other dtypes, strided
     views and numpy arrays are converted first: every form gives the torch step's results."""
-    worlds = []
-    for backend in ("torch", "fused"):
-        cfg = compose_config(["env=dynamic35", "agent=q", "num_envs=3", f"backend={backend}"])
-        worlds.append(build(cfg).world)
-        worlds[-1].reset()
-    a, b = worlds
+    a, b = _torch_and_fused_dynamic35(3)
     for t in range(40):
         plain = torch.tensor([(t * 3 + k) % 5 for k in range(3)])
         form = t % 5
@@ -518,9 +524,7 @@ def test_fused_world_step_reads_actions_of_any_layout_as_the_torch_step():
         else:
             given = torch.cat([torch.tensor([9]), plain])[1:]  # an offset into a storage
         ra, rb = a.step(plain), b.step(given)
-        fb = _result_fields(rb)
-        for k, v in _result_fields(ra).items():
-            assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
+        _assert_same_results(ra, rb, t)
         unchanged = torch.as_tensor(given).to(torch.int64)
         assert torch.equal(unchanged, plain), t  # the caller's actions are left as they were
 

@@ -189,9 +189,14 @@ def reset_finished_flat(
     )  # fmt: skip
 
 
-# The int64 buffer a fused `World.step` writes a tick into, `STATE_INTS` ints per env: its
-# fields (and the state's) are slices of it (`_FIELDS`); the next step reads the state from it.
+# The int64 buffer a fused `World.step` writes a tick into, `STATE_INTS` ints per env in
+# blocks of B: these are the blocks' numbers (sensors and previous sensors take three, env b's
+# reading k at 3 * b + k). Its fields (and the state's) are slices of it (`_layouts`); the next
+# step reads the state from it. The flags buffer: `FLAG_BLOCKS` blocks of B bools.
+IN_CELL, IN_HEADING, IN_STEPS, IN_OUTCOME, IN_SENSORS, IN_PREV, IN_AHEAD = 0, 1, 2, 3, 4, 7, 10
 STATE_INTS = 11
+IN_TERMINATED, IN_TRUNCATED, IN_COLLIDED, IN_DONE = 0, 1, 2, 3
+FLAG_BLOCKS = 4
 
 
 def _world_step(
@@ -206,7 +211,7 @@ def _world_step(
     action. The actions: `actions`, or where `actions_at` is not 0 the B int64s at that address
     (a tensor's memory). The world's tables come as `FlatTables`' buffer and layout."""
     w = world_tables(tables_buffer, tables_layout)
-    B = flags.shape[0] // 4
+    B = flags.shape[0] // FLAG_BLOCKS
     if actions_at != 0:
         actions = int64_array_at(actions_at, B)
     A = w.new_heading.shape[0] // 4
@@ -220,24 +225,33 @@ def _world_step(
     # writes into slices of `out`)
     for b in prange(B):
         new_c, new_h, n_steps, status = step_env(
-            w, A, b, actions[b], state[b], state[B + b], state[2 * B + b], along, direction
+            w,
+            A,
+            b,
+            actions[b],
+            state[IN_CELL * B + b],
+            state[IN_HEADING * B + b],
+            state[IN_STEPS * B + b],
+            along,
+            direction,
         )
         scode = sense_code(w, b, new_c, new_h, along)
-        out[b], out[B + b], out[2 * B + b] = new_c, new_h, n_steps
-        out[3 * B + b] = w.status_lut[OUTCOME, status]
+        out[IN_CELL * B + b], out[IN_HEADING * B + b] = new_c, new_h
+        out[IN_STEPS * B + b] = n_steps
+        out[IN_OUTCOME * B + b] = w.status_lut[OUTCOME, status]
         for k in range(3):
-            out[7 * B + 3 * b + k] = state[4 * B + 3 * b + k]
-        at = 4 * B + 3 * b
+            out[IN_PREV * B + 3 * b + k] = state[IN_SENSORS * B + 3 * b + k]
+        at = IN_SENSORS * B + 3 * b
         out[at], out[at + 1], out[at + 2] = scode // 16, scode // 4 % 4, scode % 4
         ahead = mover_ahead(w, b, new_c, new_h, along, direction) if w.predict_ahead else 0
-        out[10 * B + b] = ahead
-        flags[b] = w.status_lut[TERMINATED, status] != 0
-        flags[B + b] = w.status_lut[TRUNCATED, status] != 0
-        flags[2 * B + b] = w.status_lut[COLLIDED, status] != 0
-        flags[3 * B + b] = w.status_lut[DONE, status] != 0
+        out[IN_AHEAD * B + b] = ahead
+        flags[IN_TERMINATED * B + b] = w.status_lut[TERMINATED, status] != 0
+        flags[IN_TRUNCATED * B + b] = w.status_lut[TRUNCATED, status] != 0
+        flags[IN_COLLIDED * B + b] = w.status_lut[COLLIDED, status] != 0
+        flags[IN_DONE * B + b] = w.status_lut[DONE, status] != 0
     n_done = 0
     for b in range(B):
-        if flags[3 * B + b]:
+        if flags[IN_DONE * B + b]:
             done_envs[n_done] = b
             n_done += 1
     return n_done
@@ -254,11 +268,14 @@ def _reset_into(
     B = now.size // STATE_INTS
     M = movers.size // (2 * B)
     along, direction = movers[: B * M].reshape((B, M)), movers[B * M :].reshape((B, M))
-    ahead = now[10 * B : 11 * B] if w.predict_ahead else now[:0]
+    ahead = now[IN_AHEAD * B : (IN_AHEAD + 1) * B] if w.predict_ahead else now[:0]
     reset_finished(
-        w, n_done, done_envs, words, left, nxt, phases, random_phase, now[:B], now[B : 2 * B],
-        now[4 * B : 7 * B].reshape((B, 3)), now[7 * B : 10 * B].reshape((B, 3)),
-        now[2 * B : 3 * B], along, direction, no_states, 0, no_states, 0, ahead,
+        w, n_done, done_envs, words, left, nxt, phases, random_phase,
+        now[IN_CELL * B : (IN_CELL + 1) * B], now[IN_HEADING * B : (IN_HEADING + 1) * B],
+        now[IN_SENSORS * B : (IN_SENSORS + 3) * B].reshape((B, 3)),
+        now[IN_PREV * B : (IN_PREV + 3) * B].reshape((B, 3)),
+        now[IN_STEPS * B : (IN_STEPS + 1) * B], along, direction, no_states, 0, no_states, 0,
+        ahead,
     )  # fmt: skip
 
 
@@ -298,21 +315,24 @@ class PhaseDraws:
 def _layouts(B: int, M: int, predict_ahead: bool) -> tuple[dict, dict, dict]:
     """`BufferFields` layouts of a step's observations (buffer 0: the ints a tick is written
     into), its state (and buffer 1: the movers) and its `StepResult` (buffer 1: the flags)."""
+
+    def blocks(buffer: int, first: int, count: int = 1) -> tuple:
+        return buffer, first * B, (first + count) * B, (B, 3) if count == 3 else None
+
     obs = {
-        "cell": (0, 0, B, None), "heading": (0, B, 2 * B, None),
-        "sensors": (0, 4 * B, 7 * B, (B, 3)), "prev_sensors": (0, 7 * B, 10 * B, (B, 3)),
+        "cell": blocks(0, IN_CELL), "heading": blocks(0, IN_HEADING),
+        "sensors": blocks(0, IN_SENSORS, 3), "prev_sensors": blocks(0, IN_PREV, 3),
     }  # fmt: skip
     if predict_ahead:
-        obs["mover_ahead"] = (0, 10 * B, 11 * B, None)
+        obs["mover_ahead"] = blocks(0, IN_AHEAD)
     state = {
-        **{k: v for k, v in obs.items() if k != "mover_ahead"}, "steps": (0, 2 * B, 3 * B, None),
+        **{k: v for k, v in obs.items() if k != "mover_ahead"}, "steps": blocks(0, IN_STEPS),
         "mover_along": (1, 0, B * M, (B, M)), "mover_dir": (1, B * M, 2 * B * M, (B, M)),
     }  # fmt: skip
     result = {
-        "terminated": (1, 0, B, None), "truncated": (1, B, 2 * B, None),
-        "collided": (1, 2 * B, 3 * B, None), "done": (1, 3 * B, 4 * B, None),
-        "outcome": (0, 3 * B, 4 * B, None),
-        "episode_steps": (0, 2 * B, 3 * B, None),
+        "terminated": blocks(1, IN_TERMINATED), "truncated": blocks(1, IN_TRUNCATED),
+        "collided": blocks(1, IN_COLLIDED), "done": blocks(1, IN_DONE),
+        "outcome": blocks(0, IN_OUTCOME), "episode_steps": blocks(0, IN_STEPS),
     }  # fmt: skip
     return obs, state, result
 
@@ -331,7 +351,7 @@ class WorldStep:
         self.world = world
         self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
         B, M = world.num_envs, world.num_movers
-        self._sizes = (STATE_INTS * B, 4 * B, 2 * B * M)  # ints, flags, movers
+        self._sizes = (STATE_INTS * B, FLAG_BLOCKS * B, 2 * B * M)  # ints, flags, movers
         self._obs_layout, self._state_layout, self._result_layout = _layouts(
             B, M, world.predict_ahead
         )
@@ -353,8 +373,9 @@ class WorldStep:
         cell, heading, sensors, steps, along, direction = _state_arrays(st)
         B = self.world.num_envs
         ints = np.empty(self._sizes[0], np.int64)
-        ints[:B], ints[B : 2 * B], ints[2 * B : 3 * B] = cell, heading, steps
-        ints[4 * B : 7 * B] = sensors.reshape(-1)
+        for first, values in ((IN_CELL, cell), (IN_HEADING, heading), (IN_STEPS, steps)):
+            ints[first * B : (first + 1) * B] = values
+        ints[IN_SENSORS * B : (IN_SENSORS + 3) * B] = sensors.reshape(-1)
         movers = np.concatenate([along.reshape(-1), direction.reshape(-1)], dtype=np.int64)
         return ints, movers
 

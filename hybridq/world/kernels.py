@@ -34,14 +34,6 @@ def jit(fn):
     return numba.njit(cache=True, nogil=True)(fn) if numba is not None else fn
 
 
-def _int64_pointer_fallback(address: int, n: int):
-    import ctypes
-
-    import numpy as np
-
-    return np.ctypeslib.as_array((ctypes.c_int64 * n).from_address(address))
-
-
 if numba is not None:
     from numba.extending import intrinsic
 
@@ -63,8 +55,8 @@ if numba is not None:
         alive and checks that it is int64, contiguous and on the CPU."""
         return numba.carray(_int64_pointer(address), (n,))
 
-else:  # pragma: no cover - exercised only where numba is missing
-    int64_array_at = _int64_pointer_fallback
+else:  # pragma: no cover - without numba no fused step runs (`FusedUnavailable`)
+    int64_array_at = None
 
 
 def jit_inline(fn):
