@@ -246,16 +246,21 @@ def test_large_setup_reports_progress(monkeypatch, caplog):
 # 3. Run folders that cannot be written
 
 
-def _failing_checkpoint_writes(monkeypatch, fail_from: int, err: int = errno.ENOSPC) -> None:
-    real, calls = checkpoints_module.save_checkpoint, []
+def _failing_checkpoint_writes(monkeypatch, fail_from: int, err: int = errno.ENOSPC) -> list[int]:
+    """Checkpoint writes from the `fail_from`-th on raise `err`; returns the list of the
+    `episodes_done` of the checkpoints written whole (the writer thread keeps only the latest
+    waiting checkpoint, so on a busy machine the first write may be of a later one)."""
+    real, calls, written = checkpoints_module.save_checkpoint, [], []
 
     def save(path, payload):
         calls.append(path)
         if len(calls) >= fail_from:
             raise OSError(err, os.strerror(err))
         real(path, payload)
+        written.append(load_checkpoint(path)["episodes_done"])
 
     monkeypatch.setattr(checkpoints_module, "save_checkpoint", save)
+    return written
 
 
 @pytest.mark.parametrize("err", [errno.ENOSPC, errno.EROFS, errno.EACCES])
@@ -272,11 +277,12 @@ def test_write_failure_mid_run_keeps_the_last_checkpoint_and_resumes_exactly(
     ref = tmp_path / "ref"
     train(cfg_of(*config), ref)
     run = tmp_path / "run"
-    _failing_checkpoint_writes(monkeypatch, fail_from=2, err=err)
+    written = _failing_checkpoint_writes(monkeypatch, fail_from=2, err=err)
     with pytest.raises(RunFolderUnwritable, match=os.strerror(err)) as stop:
         train(cfg_of(*config), run)
     assert str(stop.value).startswith(f"cannot write the run folder {run}")
-    assert 100 <= load_checkpoint(run)["episodes_done"] < 200  # the first one, whole
+    assert len(written) == 1 and 100 <= written[0] < 400  # a periodic one, not the final
+    assert load_checkpoint(run)["episodes_done"] == written[0]  # kept whole
     monkeypatch.undo()
     train(cfg_of(*config, f"resume={run}"), run)
     assert torch.equal(load_checkpoint(run)["q_table"], load_checkpoint(ref)["q_table"])
