@@ -1386,3 +1386,64 @@ def test_flat_tables_rebuild_the_world_tables_in_a_kernel(name):
     odd = world.tables._replace(ray_bits=world.tables.ray_bits.reshape(-1))
     with pytest.raises(TypeError, match="WorldTables.ray_bits: 1-d int64"):
         flat_tables(odd)
+
+
+def _sensed_or_met(dr: int, dc: int) -> bool:
+    """A mover at (dr, dc) from the robot lies on a sensor ray of some heading (the eight
+    compass directions, distance 1..3) or within two steps of it (the cell ahead's prediction
+    and the shield look at a mover on or next to a cell one step away)."""
+    on_ray = max(abs(dr), abs(dc)) <= 3 and (dr == 0 or dc == 0 or abs(dr) == abs(dc))
+    return on_ray or abs(dr) + abs(dc) <= 2
+
+
+def test_mover_near_masks_name_exactly_the_movers_a_cell_can_sense_or_meet():
+    """The kernels skip the movers whose bit `mover_near` leaves clear at the robot's cell: for
+    every free cell of every shipped map with movers (three scenarios in one world, so in its
+    common frame) the bit of mover m is set iff a cell of m's patrol is sensed or met from it,
+    found here from rows and columns."""
+    from hybridq.world.frame import frame_cell
+
+    scens = [s for name in ("dynamic35", "dynamic5x16", "corridor20") for s in load_env(name)]
+    world = World(scens, len(scens), backend="torch", scenario_of_env=torch.arange(len(scens)))
+    tables = world.tables
+    F, Wf = tables.cell_row.shape[0], tables.frame_width
+    culled = 0
+    for i, scen in enumerate(scens):
+        assert int(world.frame_offset[i]) == i * F
+        free = np.argwhere(~scen.blocked)
+        for m, mv in enumerate(scen.movers):
+            patrol = np.array(mv.patrol_cells)
+            for r, c in free:
+                want = any(_sensed_or_met(pr - r, pc - c) for pr, pc in patrol)
+                have = bool((int(tables.mover_near[i * F + frame_cell(r, c, Wf)]) >> m) & 1)
+                assert have == want, (scen.name, m, (r, c))
+                culled += not have
+    assert culled > 0  # the cells far from a patrol skip it
+
+
+def test_world_of_more_than_63_movers_steps_as_the_torch_world():
+    """`mover_near` has 63 usable bits: a world of more movers names them all at every cell
+    (the kernels then look at each), and its fused step is the torch step's, prediction too."""
+    from hybridq.world.tables import mover_near_masks, mover_rows
+
+    movers = [mover((r, 1 + r % 8), "h", 1 if r % 2 else -1, [1, 8]) for r in range(1, 67)]
+    scen = scenario(68, 10, (0, 0), (67, 9), movers=movers)
+    rows = mover_rows([scen], 16)
+    assert rows.base.shape == (1, 66)
+    assert (mover_near_masks(rows, 74 * 16, 16) == -1).all()
+    worlds = [World([scen], 8, backend=b, predict_ahead=True, seed=3) for b in ("torch", "fused")]
+    for w in worlds:
+        w.reset()
+    g = torch.Generator().manual_seed(2)
+    sensed = predicted = 0
+    for t in range(150):
+        actions = torch.randint(0, worlds[0].num_actions, (8,), generator=g)
+        ra, rb = (w.step(actions) for w in worlds)
+        for o in ("obs", "next_obs"):
+            for k in ("cell", "heading", "sensors", "mover_ahead"):
+                a, b = getattr(getattr(ra, o), k), getattr(getattr(rb, o), k)
+                assert torch.equal(a, b), (t, o, k)
+        assert torch.equal(ra.outcome, rb.outcome), t
+        sensed += int(ra.obs.sensors.ne(0).sum())
+        predicted += int(ra.obs.mover_ahead.ne(0).sum())
+    assert sensed > 0 and predicted > 0

@@ -65,23 +65,28 @@ from hybridq.world.torch_draws import (
 
 
 @jit_inline
-def _mover_beside(w, b, target, along):
-    """A mover of env b stands on frame cell `target` or next to it (agents.py: `check`)."""
+def _mover_beside(w, b, c, target, along):
+    """A mover of env b stands on frame cell `target` (a step from cell c) or next to it
+    (agents.py: `check`); of the movers `mover_near` names for c: no other comes that close."""
     row, col = w.cell_row, w.cell_col
     tr, tc = row[target], col[target]
-    for m in range(along.shape[1]):
+    near, m, M = w.mover_near[w.frame_offset[b] + c], 0, along.shape[1]
+    while near != 0 and m < M:
         base = w.mover_base[b, m]
-        if base >= 0:
-            c = base + along[b, m] * w.mover_stride[b, m]
-            if abs(row[c] - tr) + abs(col[c] - tc) <= 1:
+        if near & 1 and base >= 0:
+            x = base + along[b, m] * w.mover_stride[b, m]
+            if abs(row[x] - tr) + abs(col[x] - tc) <= 1:
                 return True
+        near >>= 1
+        m += 1
     return False
 
 
 @jit_inline
-def _threatened(w, g, b, target, along):
-    """Frame cell `target` of env b is a lane cell with a mover on it or next to it."""
-    return w.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(w, b, target, along)
+def _threatened(w, g, b, c, target, along):
+    """Frame cell `target` (a step from cell c) of env b is a lane cell with a mover on it or
+    next to it."""
+    return w.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(w, b, c, target, along)
 
 
 @jit_inline
@@ -92,13 +97,13 @@ def _shield(w, g, A, b, a, c, h, along):
     ha = h * A + a
     into_wall = w.kind[w.frame_offset[b] + c + w.move_offset[ha]] == 1
     if not into_wall and (
-        g.blind_move[ha] == 0 or not _threatened(w, g, b, c + w.move_offset[ha], along)
+        g.blind_move[ha] == 0 or not _threatened(w, g, b, c, c + w.move_offset[ha], along)
     ):
         return a
     for k in range(-1, A):
         cand = g.hold_action[ha] if k < 0 else k
         target = c + w.move_offset[h * A + cand]
-        if w.kind[w.frame_offset[b] + target] != 1 and not _threatened(w, g, b, target, along):
+        if w.kind[w.frame_offset[b] + target] != 1 and not _threatened(w, g, b, c, target, along):
             return cand
     return a
 

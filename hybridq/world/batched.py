@@ -69,6 +69,7 @@ from hybridq.world.tables import (
     flat_tables,
     mask_codes,
     mover_codes,
+    mover_near_masks,
     mover_rows,
     ray_bits,
     static_masks,
@@ -274,6 +275,7 @@ class World:
             mover_start_dir=movers.direction[scen],
             cell_row=np.arange(F, dtype=np.int64) // Wf,
             cell_col=np.arange(F, dtype=np.int64) % Wf,
+            mover_near=mover_near_masks(movers, F, Wf),
             frame_width=int(Wf),
             predict_ahead=self.predict_ahead,
         )

@@ -59,16 +59,19 @@ def pack_code(s, b):
 
 @jit
 def sense_code(w, b, cell, heading, along):
-    """Sensor code at (cell, heading) of env b: the static hits OR the movers' cells."""
+    """Sensor code at (cell, heading) of env b: the static hits OR the movers' cells (of the
+    movers `mover_near` names for the cell: no other can be in a ray)."""
     mask = w.static_mask[(w.frame_offset[b] + cell) * 4 + heading]
     reach = w.ray_bits.shape[1] // 2
-    for m in range(along.shape[1]):
+    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, along.shape[1]
+    while near != 0 and m < M:
         base = w.mover_base[b, m]
-        if base < 0:
-            continue
-        d = base + along[b, m] * w.mover_stride[b, m] - cell  # the mover's offset from the robot
-        if -reach <= d <= reach:
-            mask |= w.ray_bits[heading, d + reach]
+        if near & 1 and base >= 0:
+            d = base + along[b, m] * w.mover_stride[b, m] - cell  # its offset from the robot
+            if -reach <= d <= reach:
+                mask |= w.ray_bits[heading, d + reach]
+        near >>= 1
+        m += 1
     return w.mask_code[mask]
 
 
@@ -84,23 +87,26 @@ def mover_rule(lo, hi, a, d):
 @jit
 def mover_ahead(w, b, cell, heading, along, direction):
     """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
-    2 a mover on or next to the cell ahead that stays clear, 0 none."""
+    2 a mover on or next to the cell ahead that stays clear, 0 none (of the movers
+    `mover_near` names for the cell, in order: no other comes that close)."""
     x = cell + w.ahead_offset[heading]
     row, col = w.cell_row, w.cell_col
     xr, xc = row[x], col[x]
     out = 0
-    for m in range(along.shape[1]):
+    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, along.shape[1]
+    while near != 0 and m < M:
         base = w.mover_base[b, m]
-        if base < 0:
-            continue
-        a = along[b, m]
-        nxt, _ = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], a, direction[b, m])
-        stride = w.mover_stride[b, m]
-        now_c, next_c = base + a * stride, base + nxt * stride
-        if next_c == x or (now_c == x and next_c == cell):
-            return 1
-        if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
-            out = 2
+        if near & 1 and base >= 0:
+            a = along[b, m]
+            nxt, _ = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], a, direction[b, m])
+            stride = w.mover_stride[b, m]
+            now_c, next_c = base + a * stride, base + nxt * stride
+            if next_c == x or (now_c == x and next_c == cell):
+                return 1
+            if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
+                out = 2
+        near >>= 1
+        m += 1
     return out
 
 

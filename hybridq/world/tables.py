@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from hybridq.maps.scenario import Scenario, advance_mover
-from hybridq.world.frame import SENSOR_RANGE, frame_cell, step_offsets
+from hybridq.world.frame import SENSOR_RANGE, frame_cell, ray_offsets, step_offsets
 from hybridq.world.kernels import jit_inline
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
@@ -58,11 +58,12 @@ class WorldTables(NamedTuple):
     mover_start_dir: np.ndarray  # [B, M]
     cell_row: np.ndarray  # [F]: row of each frame cell (kernels look it up: no division)
     cell_col: np.ndarray  # [F]: its column
+    mover_near: np.ndarray  # [S * F]: bit m set if mover m can be sensed or met from the cell
     frame_width: int
     predict_ahead: bool  # observations carry mover_ahead (World.predict_ahead)
 
 
-_ARRAY_FIELDS = 22  # WorldTables' fields before frame_width: its arrays
+_ARRAY_FIELDS = 23  # WorldTables' fields before frame_width: its arrays
 _MATRICES = (4, 7, 14, 15, 16, 17, 18, 19)  # the two-dimensional ones (`world_tables`)
 
 
@@ -125,7 +126,7 @@ def _matrix(buffer, layout, k):
 @jit_inline
 def world_tables(buffer, layout):
     """The `WorldTables` of a `FlatTables`' buffer and layout, in a kernel (views: no copy)."""
-    v, m = _vector, _matrix  # the fields in WorldTables' order; row 22: the scalars
+    v, m = _vector, _matrix  # the fields in WorldTables' order; row 23: the scalars
     return WorldTables(
         v(buffer, layout, 0), v(buffer, layout, 1), v(buffer, layout, 2), v(buffer, layout, 3),
         m(buffer, layout, 4), v(buffer, layout, 5), v(buffer, layout, 6), m(buffer, layout, 7),
@@ -133,7 +134,7 @@ def world_tables(buffer, layout):
         v(buffer, layout, 12), v(buffer, layout, 13), m(buffer, layout, 14),
         m(buffer, layout, 15), m(buffer, layout, 16), m(buffer, layout, 17),
         m(buffer, layout, 18), m(buffer, layout, 19), v(buffer, layout, 20),
-        v(buffer, layout, 21), layout[22, 0], layout[22, 1] != 0,
+        v(buffer, layout, 21), v(buffer, layout, 22), layout[23, 0], layout[23, 1] != 0,
     )  # fmt: skip
 
 
@@ -217,6 +218,31 @@ def mover_rows(scenarios: Sequence[Scenario], frame_width: int) -> MoverRows:
             lo[i, m], hi[i, m] = mv.lo, mv.hi
             start[i, m], direction[i, m] = mv.start, mv.direction
     return MoverRows(base, stride, lo, hi, start, direction)
+
+
+def mover_near_masks(rows: MoverRows, frame_size: int, frame_width: int) -> np.ndarray:
+    """int64 `[S * F]`: per frame cell, bit m set where mover m's patrol has a cell at a
+    sensor ray's offset from it (any heading) or within two steps (a row plus a column step:
+    what the cell ahead's prediction and the shield look at). The kernels' per-mover passes
+    but the movers' own step skip the other movers (a mover elsewhere changes none of
+    their answers). Every bit is set in a world of more than 63 movers."""
+    S, M = rows.base.shape
+    F, Wf = frame_size, frame_width
+    if M > 63:
+        return np.full(S * F, -1, dtype=np.int64)
+    near_offsets = [r * Wf + c for r in range(-2, 3) for c in range(-2, 3) if abs(r) + abs(c) <= 2]
+    offsets = np.unique(np.concatenate([ray_offsets(Wf).reshape(-1), near_offsets]))
+    near = np.zeros(S * F, dtype=np.int64)
+    for i in range(S):
+        for m in range(M):
+            if rows.base[i, m] < 0:  # a padding mover is skipped anyway
+                continue
+            along = np.arange(rows.lo[i, m], rows.hi[i, m] + 1)
+            cells = rows.base[i, m] + along * rows.stride[i, m]
+            seen = np.unique((cells[:, None] - offsets[None]).reshape(-1))
+            seen = seen[(seen >= 0) & (seen < F)]
+            near[i * F + seen] |= 1 << m
+    return near
 
 
 @dataclass(frozen=True)
@@ -344,6 +370,7 @@ __all__ = [
     "WorldTables",
     "mask_codes",
     "mover_codes",
+    "mover_near_masks",
     "mover_rows",
     "ray_bits",
     "static_masks",
