@@ -124,17 +124,18 @@ def step_env(w, A, b, a, c, h, steps, along, direction):
     if n_steps >= w.max_steps[b]:
         status += 6
     hit = False
+    near = w.mover_near[w.frame_offset[b] + c]  # the movers that can hit: the others only move
     for m in range(along.shape[1]):
         old = along[b, m]
         new, d = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], old, direction[b, m])
         along[b, m], direction[b, m] = new, d
-        base = w.mover_base[b, m]
-        if base >= 0:
-            stride = w.mover_stride[b, m]
+        if near & 1 and w.mover_base[b, m] >= 0:
+            base, stride = w.mover_base[b, m], w.mover_stride[b, m]
             old_cell, new_cell = base + old * stride, base + new * stride
             # takes the candidate cell, or swaps cells with the robot
             if new_cell == cand or (old_cell == cand and new_cell == c):
                 hit = True
+        near >>= 1
     if hit:
         status += 3
     new_c = c if w.status_lut[COLLIDED, status] != 0 else cand  # a collision leaves it on its cell
