@@ -21,16 +21,16 @@ train: $(STAMP)
 	$(PY) -m hybridq.train $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m ruff check hybridq tests
-	$(PY) -m ruff format --check hybridq tests
+	$(PY) -m ruff check hybridq tests notebooks
+	$(PY) -m ruff format --check hybridq tests notebooks
 	$(PY) -m pytest -q -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 lint: $(STAMP)
-	$(PY) -m ruff check hybridq tests
+	$(PY) -m ruff check hybridq tests notebooks
 
 format: $(STAMP)
-	$(PY) -m ruff format hybridq tests
-	$(PY) -m ruff check --fix hybridq tests
+	$(PY) -m ruff format hybridq tests notebooks
+	$(PY) -m ruff check --fix hybridq tests notebooks
 
 bench: $(STAMP)
 	$(PY) -m hybridq.bench $(ARGS)
