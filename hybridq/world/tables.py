@@ -63,7 +63,7 @@ class WorldTables(NamedTuple):
     predict_ahead: bool  # observations carry mover_ahead (World.predict_ahead)
 
 
-_ARRAY_FIELDS = 23  # WorldTables' fields before frame_width: its arrays
+_ARRAY_FIELDS = list(WorldTables.__annotations__).index("frame_width")  # before it: arrays
 _MATRICES = (4, 7, 14, 15, 16, 17, 18, 19)  # the two-dimensional ones (`world_tables`)
 
 
@@ -126,7 +126,7 @@ def _matrix(buffer, layout, k):
 @jit_inline
 def world_tables(buffer, layout):
     """The `WorldTables` of a `FlatTables`' buffer and layout, in a kernel (views: no copy)."""
-    v, m = _vector, _matrix  # the fields in WorldTables' order; row 23: the scalars
+    v, m = _vector, _matrix  # the fields in WorldTables' order; the last row: the scalars
     return WorldTables(
         v(buffer, layout, 0), v(buffer, layout, 1), v(buffer, layout, 2), v(buffer, layout, 3),
         m(buffer, layout, 4), v(buffer, layout, 5), v(buffer, layout, 6), m(buffer, layout, 7),
@@ -134,7 +134,7 @@ def world_tables(buffer, layout):
         v(buffer, layout, 12), v(buffer, layout, 13), m(buffer, layout, 14),
         m(buffer, layout, 15), m(buffer, layout, 16), m(buffer, layout, 17),
         m(buffer, layout, 18), m(buffer, layout, 19), v(buffer, layout, 20),
-        v(buffer, layout, 21), v(buffer, layout, 22), layout[23, 0], layout[23, 1] != 0,
+        v(buffer, layout, 21), v(buffer, layout, 22), layout[-1, 0], layout[-1, 1] != 0,
     )  # fmt: skip
 
 
@@ -230,8 +230,9 @@ def mover_near_masks(rows: MoverRows, frame_size: int, frame_width: int) -> np.n
     F, Wf = frame_size, frame_width
     if M > 63:
         return np.full(S * F, -1, dtype=np.int64)
-    near_offsets = [r * Wf + c for r in range(-2, 3) for c in range(-2, 3) if abs(r) + abs(c) <= 2]
-    offsets = np.unique(np.concatenate([ray_offsets(Wf).reshape(-1), near_offsets]))
+    steps = step_offsets(Wf)  # one step per heading, and none
+    two_steps = (steps[:, None] + steps[None, :]).reshape(-1)
+    offsets = np.unique(np.concatenate([ray_offsets(Wf).reshape(-1), two_steps]))
     near = np.zeros(S * F, dtype=np.int64)
     for i in range(S):
         for m in range(M):
