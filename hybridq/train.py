@@ -224,12 +224,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     from hybridq.learning.qlog import TableWatch
     from hybridq.learning.qtable import epsilon_at
     from hybridq.records.checkpoints import Checkpointer, CheckpointSpacing
-    from hybridq.records.train_records import (
-        TrainProgress,
-        TrainRecords,
-        load_kernels,
-        run_hparams,
-    )
+    from hybridq.records.train_records import TrainProgress, TrainRecords, run_hparams
     from hybridq.world.kernels import compile_notice
 
     torch.set_num_threads(int(cfg.num_threads))
@@ -241,7 +236,6 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
         if loop.fused is not None:  # the evaluations' kernel too, before the progress bar
             load_kernel(parts.world, parts.agent, parts.rewards)
         table_writes = TableWatch.fresh(loop.writes, parts.table.values)
-        load_kernels()  # the records' too: not at the first logging point
     progress = TrainProgress(int(cfg.agent.episodes), loop.world.num_envs, table_writes)
     checkpoints = Checkpointer(run_dir, cfg, parts, loop, progress)
     if ckpt is not None:
@@ -252,7 +246,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
         run_dir, progress, resuming=ckpt is not None, env_steps=loop.env_steps,
         progress_bar=bool(cfg.progress_bar),
     )  # fmt: skip
-    # plain Python values: a DictConfig attribute costs ~0.1 ms, too much for every tick
+    # plain Python values: a DictConfig attribute is too slow to read on every tick
     total, log_every, ckpt_every = progress.total, int(cfg.log_every), int(cfg.checkpoint_every)
     eval_every, eval_n = int(cfg.get("eval_every", 0)), int(cfg.get("periodic_eval_episodes", 1))
     sink, done = records.episode_sink, progress.done
@@ -455,10 +449,11 @@ _gc_state = {"frozen": False, "collect": False}
 @contextmanager
 def _imports_out_of_gc() -> Iterator[None]:
     """The training machinery's imports without the cyclic collector, then out of its reach for
-    good (`gc.freeze`; refcounting still frees them). Its full passes over torch's objects were
-    0.45-0.7 s of a default run's process here: three during `import torch`, one at the
-    kernels' loading, one at exit. Once per process, from the command line only (`train()`
-    called from Python leaves the collector as it is)."""
+    good (`gc.freeze`; refcounting still frees them): its full passes over torch's objects
+    otherwise run during the imports, the kernels' loading and at exit. Pays: the collector
+    takes 14-16 % of a default static35 or dynamic35 run's wall time without it, 3 % with it.
+    Once per process, from the command line only
+    (`train()` called from Python leaves the collector as it is)."""
     if _gc_state["frozen"] or not gc.isenabled():
         yield
         return
@@ -472,9 +467,9 @@ def _imports_out_of_gc() -> Iterator[None]:
 
 
 def _collect_before_loop() -> None:
-    """After `_imports_out_of_gc`: one full pass over what the run built (~30 ms), before the
-    training loop's clock starts, not inside the loop (the collector's count since the freeze
-    had it due within the first ticks)."""
+    """After `_imports_out_of_gc`: one full pass over what the run built, before the training
+    loop's clock starts, not inside the loop (the collector's count since the freeze has it due
+    within the first ticks)."""
     if _gc_state["collect"]:
         _gc_state["collect"] = False
         gc.collect()

@@ -329,18 +329,25 @@ def _other_encoder(src: Path, dst: Path) -> None:
     save_checkpoint(dst / CHECKPOINT, without(ckpt, "format"))
 
 
-def _bad_small_tensors(src: Path, dst: Path) -> None:
-    content = torch.load(src / CHECKPOINT, weights_only=True)
-    layout = json.loads(content["small_tensors"]["layout"])
-    layout[0][4] = 1 << 40  # an offset past the data
-    content["small_tensors"]["layout"] = json.dumps(layout)
-    torch.save(content, dst / CHECKPOINT)
+def _old_format(src: Path, dst: Path) -> None:
+    torch.save({**torch.load(src / CHECKPOINT, weights_only=True), "format": 3}, dst / CHECKPOINT)
 
 
-def _bad_config_text(src: Path, dst: Path) -> None:
-    content = torch.load(src / CHECKPOINT, weights_only=True)
-    content["config"] = content["config"][:-7]  # JSON text cut short
-    torch.save(content, dst / CHECKPOINT)
+def _foreign_format(src: Path, dst: Path) -> None:
+    torch.save({**torch.load(src / CHECKPOINT, weights_only=True), "format": 99}, dst / CHECKPOINT)
+
+
+def _sparse_index(index: int):
+    def spoil(src: Path, dst: Path) -> None:
+        content = torch.load(src / CHECKPOINT, weights_only=True)
+        q = load_checkpoint(src)["q_table"]
+        content["q_table"] = {
+            "shape": list(q.shape), "index": torch.tensor([0, index]),
+            "values": torch.tensor([1.0, 2.0]),
+        }  # fmt: skip
+        torch.save(content, dst / CHECKPOINT)
+
+    return spoil
 
 
 def _no_checkpoint(src: Path, dst: Path) -> None:
@@ -355,8 +362,10 @@ BAD_CHECKPOINTS = {
     "other-map": (_other_map, r"trained on another map"),
     "other-encoder": (_other_encoder, r"another state encoder"),
     "no-checkpoint": (_no_checkpoint, r"no checkpoint in this run folder"),
-    "bad-small-tensors": (_bad_small_tensors, r"checkpoint's small_tensors is damaged"),
-    "bad-config-text": (_bad_config_text, r"checkpoint's config is damaged"),
+    "old-format": (_old_format, r"checkpoint format 3 \(written by an earlier hybridq\) is no"),
+    "foreign-format": (_foreign_format, r"not a hybridq checkpoint \(format 99; this hybridq"),
+    "negative-index": (_sparse_index(-1), r"checkpoint's q_table is damaged"),
+    "huge-index": (_sparse_index(1 << 40), r"checkpoint's q_table is damaged"),
 }
 
 
@@ -551,25 +560,9 @@ def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(
     ckpt = load_checkpoint(run)
     assert ckpt["ticks"] == 150  # the tick that got the signal completed, the next did not
     assert not (run / "eval.json").exists()
-    stored = torch.load(run / CHECKPOINT, weights_only=True)
-    assert stored["format"] == 3 and "world_state" not in stored  # in small_tensors
-    assert json.loads(stored["config"]) == ckpt["config"]  # JSON text, read back as a dict
-    bundle = stored["small_tensors"]
-    (offset,) = [e[4] for e in json.loads(bundle["layout"]) if e[:2] == ["world_state", "cell"]]
-    cells = bundle["data"][offset : offset + 16 * 8].view(torch.int64)
-    assert torch.equal(ckpt["world_state"]["cell"], cells)
-    # the same checkpoint as format 2 wrote it (the bundle's layout a list, the config and
-    # encoder dicts) reads the same
-    as_format_2 = {
-        **stored, "format": 2, "config": ckpt["config"], "encoder": ckpt["encoder"],
-        "small_tensors": {"layout": json.loads(bundle["layout"]), "data": bundle["data"]},
-    }  # fmt: skip
-    torch.save(as_format_2, run / CHECKPOINT)
-    again = load_checkpoint(run)
-    assert again["config"] == ckpt["config"] and again["encoder"] == ckpt["encoder"]
-    assert torch.equal(again["world_state"]["cell"], ckpt["world_state"]["cell"])
-    # a checkpoint of format 1 (a tensor each, the tables dense) resumes the same
-    torch.save({**ckpt, "format": 1}, run / CHECKPOINT)
+    stored = torch.load(run / CHECKPOINT, weights_only=True)  # a plain dict of torch.save
+    assert stored["format"] == 4 and stored["config"] == ckpt["config"]
+    assert torch.equal(stored["world_state"]["cell"], ckpt["world_state"]["cell"])
     monkeypatch.undo()
     train(cfg_of(*CRASH_RUN, f"resume={run}"), run)
     assert_same_as_uninterrupted(run, reference_run)

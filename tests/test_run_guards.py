@@ -248,8 +248,7 @@ def test_large_setup_reports_progress(monkeypatch, caplog):
 
 def _failing_checkpoint_writes(monkeypatch, fail_from: int, err: int = errno.ENOSPC) -> list[int]:
     """Checkpoint writes from the `fail_from`-th on raise `err`; returns the list of the
-    `episodes_done` of the checkpoints written whole (the writer thread keeps only the latest
-    waiting checkpoint, so on a busy machine the first write may be of a later one)."""
+    `episodes_done` of the checkpoints written whole."""
     real, calls, written = checkpoints_module.save_checkpoint, [], []
 
     def save(path, payload):
@@ -287,6 +286,22 @@ def test_write_failure_mid_run_keeps_the_last_checkpoint_and_resumes_exactly(
     train(cfg_of(*config, f"resume={run}"), run)
     assert torch.equal(load_checkpoint(run)["q_table"], load_checkpoint(ref)["q_table"])
     assert (run / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()
+    # the raw TensorBoard files: one point per tag and step, as the uninterrupted run's
+    points, ref_points = _raw_scalar_steps(run / "tb"), _raw_scalar_steps(ref / "tb")
+    assert len(points) == len(set(points)) and sorted(points) == sorted(ref_points)
+
+
+def _raw_scalar_steps(log_dir: Path) -> list[tuple[str, int]]:
+    """(tag, step) of every scalar in the event files, read record by record (no purging)."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    return [
+        (value.tag, event.step)
+        for path in sorted(log_dir.glob("events.out.tfevents.*"))
+        for event in EventFileLoader(str(path)).Load()
+        for value in event.summary.value
+        if value.tag.startswith(("train/", "perf/"))
+    ]
 
 
 @pytest.mark.slow

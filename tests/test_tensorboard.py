@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from hybridq.config.schema import compose_config
@@ -60,160 +59,87 @@ def test_train_curves_start_once_every_env_ended_an_episode(tmp_path):
     assert steps == sorted(set(steps)) and all(s % 64 == 0 for s in steps)
 
 
-def test_points_reach_the_file_at_a_flush_with_their_wall_time(tmp_path, monkeypatch):
-    """`TensorBoardLog` keeps a logging point's scalars (one event) until a flush or close, or
-    until `HANDOFF_SECONDS` have passed; each keeps the wall time it was made at."""
+def _raw_points(log_dir: Path) -> list[tuple[str, int, float]]:
+    """Every scalar point in the event files, as any reader sees them (no purging)."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    points = []
+    for path in sorted(log_dir.glob("events.out.tfevents.*")):
+        for event in EventFileLoader(str(path)).Load():
+            for value in event.summary.value:
+                if value.HasField("simple_value"):
+                    points.append((value.tag, event.step, value.simple_value))
+                elif value.HasField("tensor"):  # (a reader's conversion of simple_value)
+                    points.append((value.tag, event.step, value.tensor.float_val[0]))
+    return points
+
+
+def test_points_reach_the_file_at_a_flush_with_their_wall_time(tmp_path):
+    """`TensorBoardLog` writes each scalar under its tag at its step, with the wall time it
+    was logged at; a flush puts them in the file."""
     import time
 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from hybridq.records.run_files import TensorBoardLog
 
-    def scalars():
-        acc = EventAccumulator(str(tmp_path / "tb"))
-        acc.Reload()
-        tags = acc.Tags()["scalars"]
-        return {t: [(e.step, e.value, e.wall_time) for e in acc.Scalars(t)] for t in tags}
-
     log = TensorBoardLog(tmp_path)
     t0 = time.time()
     log.scalars(10, {"train/a": 1.5, "train/b": 2})
     time.sleep(0.02)
     log.scalars(20, {"train/a": -0.25, "train/b": 3})
-    log.file.flush()
-    assert scalars() == {}  # not written yet
     log.flush()
-    got = scalars()
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    got = {
+        t: [(e.step, e.value, e.wall_time) for e in acc.Scalars(t)] for t in ("train/a", "train/b")
+    }
     assert [(s, v) for s, v, _ in got["train/a"]] == [(10, 1.5), (20, -0.25)]
     assert [(s, v) for s, v, _ in got["train/b"]] == [(10, 2.0), (20, 3.0)]
     (_, _, w1), (_, _, w2) = got["train/a"]
-    assert t0 <= w1 < w2 - 0.015  # the times they were made at, not the flush's
-    monkeypatch.setattr(TensorBoardLog, "HANDOFF_SECONDS", 0.0)  # handed over at once
-    log.scalars(30, {"train/a": 4.0})
-    log.file.flush()
-    assert scalars()["train/a"][-1][:2] == (30, 4.0)
+    assert t0 <= w1 < w2 - 0.015  # the times they were logged at
     log.close()
 
 
-def test_event_file_crc_matches_the_reference_and_tensorboard_reads_it(tmp_path, monkeypatch):
-    """`EventFile`'s compiled CRC-32C against the published check value and TensorBoard's own
-    (pure-Python) masked CRC; a file it writes, purge step included, as TensorBoard reads it."""
-    import os
-    import types
+def test_a_resume_leaves_one_point_per_step_in_the_raw_files(tmp_path):
+    """A run killed after its checkpoint had written points past it; the resumed run removes
+    them from the files (not only hides them from TensorBoard's loader), so each tag has one
+    point per step, the resumed run's."""
+    from hybridq.records.run_files import TensorBoardLog
 
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    from tensorboard.compat.proto.summary_pb2 import Summary
-    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c as reference
-
-    from hybridq.records import event_file
-    from hybridq.records.event_file import EventFile, crc32c, masked_crc32c
-
-    assert crc32c(b"123456789") == 0xE3069283  # CRC-32C check value (RFC 3720)
-    assert crc32c(b"") == 0
-    for n in (1, 7, 8, 9, 300, 4097):
-        data = os.urandom(n)
-        assert masked_crc32c(data) == reference(data), n
-    # tfrecord framing of several records at once (their CRCs in one kernel call)
-    records = [os.urandom(n) for n in (0, 1, 300, 4097, 9)]
-    want = b"".join(
-        len(d).to_bytes(8, "little") + reference(len(d).to_bytes(8, "little")).to_bytes(4, "little")
-        + d + reference(d).to_bytes(4, "little")
-        for d in records
-    )  # fmt: skip
-    assert event_file.frame_records(records) == want
-    assert event_file.frame_records([]) == b""
-
-    def write(step: int, value: float, purge_step=None) -> None:
-        # one file a "second" (as separate runs), so that the file names sort as written
-        stamp = 1e9 + len(list(tmp_path.iterdir()))
-        monkeypatch.setattr(event_file, "time", types.SimpleNamespace(time=lambda: stamp))
-        f = EventFile(tmp_path, purge_step=purge_step)
-        f.add_summary(Summary(value=[Summary.Value(tag="x", simple_value=value)]), step, 1.0)
-        f.close()
-
-    for step in (10, 20, 30):
-        write(step, step / 10)
-    write(25, 9.0, purge_step=20)  # a resumed run from step 20: points >= 20 hidden
-    acc = EventAccumulator(str(tmp_path))
-    acc.Reload()
-    assert [(e.step, e.value) for e in acc.Scalars("x")] == [(10, 1.0), (25, 9.0)]
+    killed = TensorBoardLog(tmp_path)
+    for step in (10, 20, 30, 40):
+        killed.scalars(step, {"train/a": step / 10})
+    killed.flush()  # (the checkpoint was at step 20; 30 and 40 reached the file, then a kill)
+    # a partial record at the end, as a kill in mid-write leaves
+    (path,) = (tmp_path / "tb").glob("events.out.tfevents.*")
+    with path.open("ab") as f:
+        f.write(b"\x20\x00\x00")
+    resumed = TensorBoardLog(tmp_path, purge_step=21)
+    for step in (30, 40, 50):
+        resumed.scalars(step, {"train/a": step / 10 + 100})
+    resumed.close()
+    points = _raw_points(tmp_path / "tb")
+    assert sorted(points, key=lambda p: p[1]) == [
+        ("train/a", 10, 1.0), ("train/a", 20, 2.0), ("train/a", 30, 103.0),
+        ("train/a", 40, 104.0), ("train/a", 50, 105.0),
+    ]  # fmt: skip
 
 
-@pytest.mark.parametrize("as_arrays", [False, True])
-def test_episode_rows_are_what_csv_writer_writes(tmp_path, monkeypatch, as_arrays):
-    """`EpisodeLog` formats each (return, steps, outcome) once and reuses the text: the file
-    is the same as csv.writer gives, -0.0, NaN and repeats included, across calls."""
-    import csv
-    import io
-    import random
-
+def test_episode_rows_for_a_hand_worked_case(tmp_path):
+    """`episodes.csv`'s bytes: index, the return as `%.6g`, steps, the outcome's name, CRLF
+    line ends; rows of later calls continue the file."""
     from hybridq.records.run_files import EpisodeLog
-    from hybridq.world.outcomes import OUTCOME_NAMES
 
-    rng = random.Random(0)
-    pool = [0.0, -0.0, float("nan"), 1e-7, -3.25, 123456789.0, 2 / 3]
-    monkeypatch.setattr(EpisodeLog, "MAX_TAILS", 5)  # the cache is cleared on the way too
     log = EpisodeLog(tmp_path / "episodes.csv")
-    want = io.StringIO(newline="")
-    ref = csv.writer(want)
-    ref.writerow(EpisodeLog.FIELDS)
-    first = 0
-    for _ in range(20):
-        n = rng.randrange(0, 30)
-        rets = [rng.choice(pool) for _ in range(n)]
-        steps = [rng.randrange(1, 4) for _ in range(n)]
-        outs = [rng.randrange(len(OUTCOME_NAMES)) for _ in range(n)]
-        if as_arrays:
-            log.write(first, np.array(rets), np.array(steps), np.array(outs))
-        else:
-            log.write(first, rets, steps, outs)
-        for i, r, s, o in zip(range(first, first + n), rets, steps, outs, strict=True):
-            ref.writerow([i, f"{r:.6g}", s, OUTCOME_NAMES[o]])
-        first += n
+    log.write(0, np.array([-1.25, 2 / 3, -0.0]), np.array([3, 40, 7]), np.array([1, 2, 3]))
+    log.write(3, [1234567.0, float("nan")], [1, 2], [1, 1])
     log.close()
-    with (tmp_path / "episodes.csv").open(newline="") as f:
-        assert f.read() == want.getvalue()
-
-
-def test_hparams_summaries_are_torchs():
-    """The HPARAMS tab's summaries, made without torch.utils.tensorboard, byte for byte as
-    `torch.utils.tensorboard.summary.hparams` makes them."""
-    from torch.utils.tensorboard.summary import hparams
-
-    from hybridq.records.event_file import hparams_summaries
-
-    values = {"agent": "hybrid", "alpha": 0.1, "episodes": 10000, "plots": True, "scen": None}
-    metrics = {"hparam/success_rate": 1.0, "hparam/mean_steps": 51.5}
-    mine = [s.SerializeToString() for s in hparams_summaries(values, list(metrics))]
-    assert mine == [s.SerializeToString() for s in hparams(values, metrics)]
-
-
-def test_scalar_events_are_protobufs_bytes():
-    """`scalar_event` writes the bytes protobuf serializes for the same `Event`: zero and
-    negative steps, zero and -0.0 wall times, an empty tag, non-ASCII and 200-byte tags
-    (two-byte lengths), values beyond float32 (inf), NaN, -0.0 and subnormals."""
-    import random
-    import warnings
-
-    from tensorboard.compat.proto.event_pb2 import Event
-
-    from hybridq.records.event_file import scalar_event, scalar_summary
-
-    rng = random.Random(0)
-    edge = [0.0, -0.0, 1.5, 1e300, -1e39, 3.4028235e38, float("nan"), float("inf"), 1e-50, 1e-40]
-    cases = [
-        ({"train/a": 1.5, "": 3.0, "é/ü": 1e300, "k" * 200: -0.0}, 123456, 1734500000.123),
-        ({"a": 0.0}, 0, 0.0),
-        ({"a": 2.0}, -5, -0.0),
-        ({}, 7, 1.0),
-        ({f"v{i}": x for i, x in enumerate(edge)}, 2**62, 5.5),
-    ]
-    for _ in range(50):
-        values = {f"train/m{i}": rng.choice(edge + [rng.uniform(-1e6, 1e6)]) for i in range(8)}
-        cases.append((values, rng.randrange(0, 10**9), rng.uniform(1e9, 2e9)))
-    for values, step, wall in cases:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # numpy's overflowing cast must stay quiet
-            mine = scalar_event(values, step, wall)
-        event = Event(wall_time=wall, step=step, summary=scalar_summary(values))
-        assert mine == event.SerializeToString(), (values, step, wall)
+    assert (tmp_path / "episodes.csv").read_bytes() == (
+        b"episode,return,steps,outcome\r\n"
+        b"0,-1.25,3,success\r\n"
+        b"1,0.666667,40,collision\r\n"
+        b"2,-0,7,timeout\r\n"
+        b"3,1.23457e+06,1,success\r\n"
+        b"4,nan,2,success\r\n"
+    )

@@ -652,3 +652,44 @@ def test_checkpoint_spacing_counts_training_time_since_the_last_checkpoint():
     assert spacing.due(7.5)
     every = checkpoints_module.CheckpointSpacing(0.0, seconds=0.0)  # 0: every one is due
     assert all(every.due(t) for t in (0.0, 0.0, 1e-9, 2.0))
+
+
+def test_window_sums_add_tick_by_tick_as_python_does():
+    """`TrainProgress.add` over an `EpisodeBuffer`: the window's return sum is each tick's sum
+    (Python's `sum` in env order) added to it in turn, bit for bit, whatever ticks a call
+    takes; steps, outcome counts and the envs that ended once as counted directly."""
+    import numpy as np
+
+    from hybridq.learning.loop import Finished
+    from hybridq.records.train_records import EpisodeBuffer, TrainProgress
+    from hybridq.world.outcomes import COLLISION, SUCCESS
+
+    rng = np.random.default_rng(3)
+    envs_n = 16
+    progress = TrainProgress(10**9, envs_n, table_writes=None)
+    buffer = EpisodeBuffer(4096)
+    want = {"return": 0.0, "steps": 0, "n": 0, "success": 0, "collision": 0}
+    ended = set()
+    for tick in range(300):
+        pool = envs_n if tick > 20 else 4  # the first ticks: a few envs end again and again
+        k = int(rng.integers(1, min(6, pool + 1)))
+        envs = np.sort(rng.choice(pool, k, replace=False))
+        returns = (rng.normal(0, 1e3, k) * 10.0 ** rng.integers(-8, 8, k)).astype(np.float32)
+        f = Finished(
+            returns.astype(np.float64), rng.integers(1, 500, k), rng.integers(1, 4, k), envs
+        )
+        buffer.add(f, progress.count(len(f.returns)))
+        want["return"] += sum(f.returns.tolist())
+        want["steps"] += int(f.steps.sum())
+        want["n"] += k
+        want["success"] += int((f.outcomes == SUCCESS).sum())
+        want["collision"] += int((f.outcomes == COLLISION).sum())
+        ended.update(envs.tolist())
+        if rng.random() < 0.2:
+            progress.add(buffer)
+            assert progress.window == want, tick
+            assert progress.ended_once.tolist() == [e in ended for e in range(envs_n)]
+            assert progress.all_ended_once == (len(ended) == envs_n)
+    progress.add(buffer)
+    assert progress.window == want and progress.all_ended_once
+    assert torch.equal(progress.ended_once, torch.ones(envs_n, dtype=torch.bool))

@@ -3,7 +3,7 @@
 A checkpoint (`q_table.pt`, written by `run_files.save_checkpoint`) holds everything to continue
 exactly: the Q-table, the loop's world state and RNG states (`TrainLoop.state_dict`), the
 records' counters and Q-change state (`TrainProgress.state_dict`), the config and a fingerprint
-of the maps. `Checkpointer` writes it on a background thread; `Checkpointer.restore` checks a
+of the maps. `Checkpointer` writes it; `Checkpointer.restore` checks a
 loaded one against this run and continues from it. `resumed_config` and
 `warn_edited_hydra_config` are what `resume=RUN_DIR` on the command line needs before that.
 """
@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -25,12 +24,9 @@ from hybridq.learning.loop import LoopStateMismatch, NonFiniteQ, TrainLoop
 from hybridq.learning.qlog import TableWatch
 from hybridq.records.error_lines import one_line
 from hybridq.records.run_files import (
-    ByteViews,
     CheckpointWriter,
-    Packed,
     check_checkpoint_fits,
     checkpoint_bytes,
-    json_text,
     load_checkpoint,
     save_checkpoint,
     scenario_fingerprint,
@@ -44,18 +40,6 @@ log = logging.getLogger(__name__)
 # log_every, checkpoint_every, checkpoint_min_seconds, eval_episodes, progress_bar, num_threads,
 # backend, may change on resume).
 RUN_IDENTITY = ("env", "agent", "seed", "num_envs")
-
-# Checkpoints whose table is at most this big are made into bytes on the training thread (a
-# copy in memory); bigger ones are streamed to disk by the writer's thread.
-SERIALIZE_HERE_BYTES = 32 << 20
-
-
-def _table_bytes(q_table: torch.Tensor | dict) -> int:
-    if isinstance(q_table, torch.Tensor):
-        return q_table.numel() * q_table.element_size()
-    return sum(
-        v.numel() * v.element_size() for v in q_table.values() if isinstance(v, torch.Tensor)
-    )
 
 
 def _diff(a: Any, b: Any, prefix: str) -> list[str]:
@@ -137,10 +121,9 @@ def resumed_config(cfg: DictConfig, overrides: Sequence[str]) -> DictConfig:
 class CheckpointSpacing:
     """The training time between two periodic checkpoints: on the tick that completes a
     multiple of `checkpoint_every` episodes a checkpoint is due only if `min_seconds` of
-    training have passed since the last one (or since the run started or resumed). At 1000
-    episodes apart, a default dynamic5x16 run checkpointed ~80 times per second of training,
-    each checkpoint ~1.5 ms of the loop (a sixth of the loop's time) and an fsync, for runs a
-    crash costs a second of. The final checkpoint and a stop's are always written."""
+    training have passed since the last one (or since the run started or resumed), so a short
+    `checkpoint_every` on a fast map does not spend the run writing checkpoints. The final
+    checkpoint and a stop's are always written."""
 
     def __init__(self, min_seconds: float, seconds: float) -> None:
         """`seconds`: the training clock now, at the start of the loop."""
@@ -171,12 +154,9 @@ class Checkpointer:
         self.cfg, self.parts, self.loop, self.progress = cfg, parts, loop, progress
         self.fingerprint = scenario_fingerprint(parts.scenarios)
         self.writer = CheckpointWriter()
-        self._views = ByteViews()  # the small tensors' byte views, from one save to the next
-        # The parts of a checkpoint that stay as they are, made now (a plain config costs
-        # 1.5 ms), not in the training loop at its first checkpoint
         self._identity = {
-            "encoder": json_text(parts.encoder.describe()),
-            "config": json_text(plain_config(cfg)),
+            "encoder": parts.encoder.describe(),
+            "config": plain_config(cfg),
             "fingerprint": self.fingerprint,
         }
 
@@ -197,7 +177,7 @@ class Checkpointer:
         try:
             writes = TableWatch.resumed(loop.writes, parts.table.values, ckpt)
         except (KeyError, TypeError, IndexError, ValueError, RuntimeError, AttributeError):
-            raise CheckpointError(f"{where}: checkpoint's q_before is damaged") from None
+            raise CheckpointError(f"{where}: checkpoint's q_before_entries is damaged") from None
         self.progress.table_writes = writes
         self.progress.load_state_dict(ckpt)
         log.info("resumed from %s at episode %d", self.cfg.resume, self.progress.episodes)
@@ -210,22 +190,16 @@ class Checkpointer:
         q_table, finite = self.progress.table_writes.pack()
         if not finite:
             raise NonFiniteQ(f"the Q-table holds inf/NaN at episode {self.progress.episodes}")
-        # Pickled here, written and fsynced on the writer's thread: pickling holds the GIL
-        # (~1 ms), and done on that thread it stalled the ticks twice as long as it took. Made
-        # into bytes here, the payload may hold the live tensors (the bytes are the copy).
-        here = _table_bytes(q_table) <= SERIALIZE_HERE_BYTES
-        if isinstance(q_table, torch.Tensor) and not here:  # dense: the live table
-            q_table = q_table.clone()
         records.flush()
         payload = {
-            "q_table": Packed(q_table),
+            "q_table": q_table,
             **self._identity,
-            **self.progress.state_dict(copy=not here),
-            **self.loop.state_dict(copy=not here),
+            **self.progress.state_dict(copy=False),
+            **self.loop.state_dict(copy=False),
         }
-        if here:
-            payload = checkpoint_bytes(payload, self._views)
-        self.writer.save(self.path, payload, save=save_checkpoint)  # looked up now: tests patch it
+        # made into bytes here (the copy of the live tensors), written on the writer's thread
+        data = checkpoint_bytes(payload)
+        self.writer.save(self.path, data, save=save_checkpoint)  # looked up now: tests patch it
 
     def wait(self, *, raise_error: bool = True) -> None:
         """Block until the last checkpoint is on disk; raise its write error unless told not."""

@@ -11,7 +11,6 @@ import hashlib
 import io
 import json
 import logging
-import math
 import os
 import shutil
 import tempfile
@@ -22,11 +21,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import numpy as np
 import torch
 
-from hybridq.learning.qlog import pack_table
-from hybridq.records.episode_rows import EpisodeRows
 from hybridq.records.run_folder import (
     CHECKPOINT,
     RUN_RECORDS,
@@ -34,16 +30,14 @@ from hybridq.records.run_folder import (
     CheckpointError,
     lock_run_folder,
 )
-from hybridq.records.torch_file import torch_file_bytes, write_torch_file
+from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
 
-# 2: the small state tensors in one (`small_tensors`); 3: the config, the encoder and that
-# bundle's layout as JSON text (`JSON_KEYS`): torch.save's pickler calls back into Python for
-# each object, 20-30 % of a checkpoint's making. 1 and 2 are read too.
-CHECKPOINT_FORMAT = 3
-READ_FORMATS = (1, 2, CHECKPOINT_FORMAT)
-JSON_KEYS = ("config", "encoder")
+# 4: a plain dict written by torch.save. 1-3 (a hand-written torch file, small tensors bundled,
+# JSON text) are refused with what to do.
+CHECKPOINT_FORMAT = 4
+OLD_FORMATS = (1, 2, 3)
 TEMP_SUFFIX = ".tmp"
 # What every checkpoint holds (older or foreign files lacking one are refused by load_checkpoint).
 CHECKPOINT_KEYS = ("q_table", "encoder", "config", "fingerprint", "episodes_done")
@@ -136,230 +130,53 @@ def write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
-SPARSE_KEYS = ("q_table", "q_before")  # tables stored as (flat index, value) when mostly zero
-
-
-class Packed:
-    """A value `save_checkpoint` stores as it is (a table already packed by `pack_table`)."""
-
-    def __init__(self, value: torch.Tensor | dict) -> None:
-        self.value = value
-
-
 def _unpack(stored: torch.Tensor | dict, path: Path, key: str) -> torch.Tensor:
+    """A table as `pack_table` stored it (dense, or its nonzero entries) made whole again;
+    `CheckpointError` if the entries do not fit the table's shape."""
     if isinstance(stored, torch.Tensor):
         return stored
     try:
-        shape, index, values = stored["shape"], stored["index"], stored["values"]
-        table = torch.zeros(int(shape[0]) * int(shape[1]), dtype=values.dtype)
+        rows, cols = (int(n) for n in stored["shape"])
+        index, values = stored["index"], stored["values"]
+        if (
+            index.dtype != torch.int64
+            or index.dim() != 1
+            or values.shape != index.shape
+            or not values.is_floating_point()
+            or min(rows, cols) < 0
+        ):
+            raise ValueError("not a table's entries")
+        if index.numel() and not 0 <= int(index.min()) <= int(index.max()) < rows * cols:
+            raise ValueError("an index outside the table")
+        table = torch.zeros(rows * cols, dtype=values.dtype)
         table[index] = values
-        return table.view(int(shape[0]), int(shape[1]))
+        return table.view(rows, cols)
     except (KeyError, TypeError, IndexError, RuntimeError, ValueError, AttributeError):
         raise CheckpointError(f"{path}: checkpoint's {key} is damaged") from None
 
 
-class _WriteErrorKeeper:
-    """A file's `write`/`flush` that remembers the first OSError: torch.save's zip writer (which
-    `write_torch_file` uses past 4 GiB) turns a failed write (a full disk) into a RuntimeError
-    that no longer says why."""
-
-    def __init__(self, file: BinaryIO) -> None:
-        self.file = file
-        self.error: OSError | None = None
-
-    def write(self, data) -> int:
-        try:
-            return self.file.write(data)
-        except OSError as exc:
-            self.error = self.error or exc
-            raise
-
-    def flush(self) -> None:
-        self.file.flush()
-
-
-SMALL_TENSOR_BYTES = 1 << 20  # tensors up to this size are stored together (`_small_tensors`)
-
-
-def _small_tensors(payload: dict, views: ByteViews | None = None) -> tuple[dict, dict | None]:
-    """`payload` with its small tensors (at most `SMALL_TENSOR_BYTES`; at the top level or in a
-    dict there: the world state, RNG states, running returns, a small sparse table's index and
-    values) taken out and stored as one byte tensor and its layout: each tensor stored on its
-    own costs a record and a callback in the pickle, and a checkpoint holds 15 of them. A dict
-    keeps its other entries. `views`: the byte views of tensors seen before, kept there."""
-    rest: dict = {}
-    items: list[tuple[str, str | None, torch.Tensor]] = []
-    for key, value in payload.items():
-        if type(value) is dict:
-            small, other = [], {}
-            for sub, t in value.items():
-                if isinstance(t, torch.Tensor) and t.nbytes <= SMALL_TENSOR_BYTES:
-                    small.append((key, sub, t))
-                else:
-                    other[sub] = t
-            if not small:
-                rest[key] = value
-                continue
-            if other:
-                rest[key] = other
-            items += small
-        elif isinstance(value, torch.Tensor) and value.nbytes <= SMALL_TENSOR_BYTES:
-            items.append((key, None, value))
-        else:
-            rest[key] = value
-    if not items:
-        return rest, None
-    views = views or ByteViews()
-    layout: list[list] = []
-    parts: list[np.ndarray] = []
-    offset = 0
-    for key, sub, t in items:
-        data, dtype_name, shape = views(t)
-        if offset % 8:  # each tensor at an 8-byte boundary: a view of the bundle reads it
-            parts.append(_PADDING[: 8 - offset % 8])
-            offset += 8 - offset % 8
-        layout.append([key, sub, dtype_name, shape, offset])
-        parts.append(data)
-        offset += data.size
-    # the layout as JSON text: one string in the pickle, not a callback per object
-    return rest, {
-        "layout": views.layout_text(layout),
-        "data": torch.from_numpy(np.concatenate(parts)),
-    }
-
-
-_PADDING = np.zeros(8, dtype=np.uint8)
-
-
-class ByteViews:
-    """Tensors' elements as uint8 numpy views (with their dtype name and shape), made once per
-    tensor object: a checkpoint's small tensors are mostly the same objects every time (the
-    world state and running returns, written in place), and the torch and numpy calls that
-    make a view cost ~20 us a tensor in a run (caches cold after the ticks). A view stays right
-    while its tensor's memory stays put (no `resize_`/`set_`: nothing here does that). Also
-    the layout's JSON text, made again only when the layout changes."""
-
-    LIMIT = 64  # tensors kept (the new RNG states of every checkpoint fill it, then it restarts)
-
-    def __init__(self) -> None:
-        self._views: dict[int, tuple] = {}
-        self._layout: tuple[list, str] | None = None
-
-    def __call__(self, t: torch.Tensor) -> tuple[np.ndarray, str, list[int]]:
-        hit = self._views.get(id(t))
-        if hit is not None and hit[0] is t:  # (the tensor kept alive: its id stays its own)
-            return hit[1]
-        # as numpy bytes: a tenth of the cost of the same torch calls on small tensors
-        data = np.ascontiguousarray(t.detach().numpy()).reshape(-1).view(np.uint8)
-        view = (data, _DTYPE_NAMES[t.dtype], list(t.shape))
-        if len(self._views) >= self.LIMIT:
-            self._views.clear()
-        self._views[id(t)] = (t, view)
-        return view
-
-    def layout_text(self, layout: list) -> str:
-        if self._layout is None or self._layout[0] != layout:
-            self._layout = (layout, json.dumps(layout))
-        return self._layout[1]
-
-
-_DTYPE_NAMES = {
-    d: str(d).removeprefix("torch.") for d in vars(torch).values() if isinstance(d, torch.dtype)
-}
-
-
-def _restore_small_tensors(payload: dict, path: Path) -> None:
-    """Put the tensors `_small_tensors` bundled back under their keys (copies: each its own
-    storage, as a loaded tensor would be)."""
-    bundle = payload.pop("small_tensors", None)
-    if bundle is None:
-        return
-    try:
-        data, layout = bundle["data"], bundle["layout"]
-        if isinstance(layout, str):  # format 3 (2: a list)
-            layout = json.loads(layout)
-        for key, sub, dtype_name, shape, offset in layout:
-            dtype = getattr(torch, dtype_name)
-            if not isinstance(dtype, torch.dtype):
-                raise TypeError(dtype_name)
-            n = math.prod(shape) * dtype.itemsize
-            if not 0 <= offset <= offset + n <= data.numel():
-                raise ValueError("out of range")
-            t = data[offset : offset + n].clone().view(dtype).reshape(shape)
-            if sub is None:
-                payload[key] = t
-            else:
-                payload.setdefault(key, {})[sub] = t
-    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError):
-        raise CheckpointError(f"{path}: checkpoint's small_tensors is damaged") from None
-
-
-def json_text(value: Any) -> Any:
-    """`value` as JSON text if it reads back equal (a plain config or encoder description),
-    else `value` itself (load_checkpoint takes either)."""
-    try:
-        text = json.dumps(value)
-    except (TypeError, ValueError):
-        return value
-    return text if json.loads(text) == value else value
-
-
-def _stored(key: str, value: Any) -> Any:
-    """A payload entry as the checkpoint stores it: tables packed, config and encoder as JSON."""
-    if isinstance(value, Packed):
-        return value.value
-    if key in SPARSE_KEYS:
-        return pack_table(value)
-    if key in JSON_KEYS and not isinstance(value, str):
-        return json_text(value)
-    return value
-
-
-def _checkpoint_content(payload: dict, views: ByteViews | None = None) -> dict:
-    packed = {k: _stored(k, v) for k, v in payload.items()}
-    rest, small = _small_tensors(packed, views)
-    content = {"format": CHECKPOINT_FORMAT, **rest}
-    if small is not None:
-        content["small_tensors"] = small
-    return content
-
-
-def checkpoint_bytes(payload: dict, views: ByteViews | None = None) -> bytes:
-    """The checkpoint file `save_checkpoint` writes for `payload`, in memory (`views`: a
-    `ByteViews` kept from one checkpoint to the next; the same bytes, made faster)."""
-    return torch_file_bytes(_checkpoint_content(payload, views))
+def checkpoint_bytes(payload: dict) -> bytes:
+    """The checkpoint file of `payload` (plus the format number), made by `torch.save`: a dict
+    of tensors and plain values, its `q_table` as `pack_table` gives it."""
+    buf = io.BytesIO()
+    torch.save({"format": CHECKPOINT_FORMAT, **payload}, buf)
+    return buf.getvalue()
 
 
 def save_checkpoint(path: Path, payload: dict | bytes) -> None:
-    """Write the payload (plus the format number) atomically as a file `torch.load` reads
-    (`records/torch_file.py`), streamed to disk; the tables of `SPARSE_KEYS` packed
-    (`pack_table`) unless given as `Packed`. `bytes`: a payload already made into the file's
-    content by `checkpoint_bytes`.
-
-    A failed write raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole.
-    """
-    if isinstance(payload, bytes):
-        atomic_write_bytes(path, payload)
-        return
-    with atomic_open(path) as f:
-        out = _WriteErrorKeeper(f)
-        try:
-            write_torch_file(out, _checkpoint_content(payload))
-        except RuntimeError:
-            if out.error is not None:
-                raise out.error from None
-            raise
+    """Write the checkpoint of `payload` (or its `checkpoint_bytes`) atomically. A failed write
+    raises its OSError (e.g. ENOSPC) and leaves the previous checkpoint whole."""
+    atomic_write_bytes(path, payload if isinstance(payload, bytes) else checkpoint_bytes(payload))
 
 
 class CheckpointWriter:
     """`save_checkpoint` on a background thread, so the training loop goes on while a checkpoint
-    is written and fsynced (the file appears whole or not at all, as before). One write at a
-    time; a checkpoint saved while one is being written waits for it and replaces any other
-    still waiting (the latest state wins: the loop never blocks on the disk). The payload must
-    not share memory that changes afterwards. A write error is raised by the next `save` or by
-    `wait`, which blocks until the last checkpoint is on disk. The thread stays for the next
-    checkpoint (starting one per checkpoint cost the loop ~0.4 ms each); it is a daemon: call
-    `wait` before the process ends."""
+    is written and fsynced (the file appears whole or not at all). Pays: written in the loop,
+    the checkpoints cost a 300k-episode generated run 4.8 % of its training time (58 of them).
+    One write at a time; a checkpoint saved while one is being written waits for it and
+    replaces any other still waiting (the latest state wins). A write error is raised by the
+    next `save` or by `wait`, which blocks until the last checkpoint is on disk. The thread is a
+    daemon: call `wait` before the process ends."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
@@ -368,7 +185,7 @@ class CheckpointWriter:
         self._busy = False  # a write is running
         self._error: BaseException | None = None
 
-    def save(self, path: Path, payload: dict, save=None) -> None:
+    def save(self, path: Path, payload: bytes, save=None) -> None:
         """Write `payload` to `path` with `save` (default `save_checkpoint`)."""
         self._raise_error()
         job = (path, payload, save_checkpoint if save is None else save)
@@ -418,7 +235,8 @@ class CheckpointWriter:
 
 def load_checkpoint(path: Path) -> dict:
     """The checkpoint of a run folder (or a checkpoint file); `CheckpointError` if it is missing,
-    unreadable (corrupt, truncated, not a torch file) or lacks what a hybridq checkpoint holds.
+    unreadable (corrupt, truncated, not a torch file), of another format or lacks what a hybridq
+    checkpoint holds.
 
     Loaded with `weights_only=True`: a checkpoint is tensors and plain containers, so a foreign
     pickle cannot run code here.
@@ -443,23 +261,24 @@ def load_checkpoint(path: Path) -> dict:
             f"{path}: corrupt or truncated checkpoint ({type(exc).__name__}); it cannot be "
             "resumed or evaluated: start the run again"
         ) from None
-    if not isinstance(payload, dict) or payload.get("format") not in READ_FORMATS:
-        raise CheckpointError(f"{path}: not a hybridq checkpoint (format {CHECKPOINT_FORMAT})")
-    _restore_small_tensors(payload, path)
-    for key in JSON_KEYS:
-        if isinstance(payload.get(key), str):  # format 3
-            try:
-                payload[key] = json.loads(payload[key])
-            except ValueError:
-                raise CheckpointError(f"{path}: checkpoint's {key} is damaged") from None
+    found = payload.get("format") if isinstance(payload, dict) else None
+    if found in OLD_FORMATS:
+        raise CheckpointError(
+            f"{path}: checkpoint format {found} (written by an earlier hybridq) is no longer read; "
+            "train the run again, or evaluate it with the hybridq that wrote it"
+        )
+    if found != CHECKPOINT_FORMAT:
+        what = "no format number" if found is None else f"format {found!r}"
+        raise CheckpointError(
+            f"{path}: not a hybridq checkpoint ({what}; this hybridq reads format "
+            f"{CHECKPOINT_FORMAT})"
+        )
     missing = [k for k in CHECKPOINT_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{path}: incomplete checkpoint (lacks {', '.join(missing)})")
-    for key in SPARSE_KEYS:
-        if key in payload:
-            payload[key] = _unpack(payload[key], path, key)
+    payload["q_table"] = _unpack(payload["q_table"], path, "q_table")
     q = payload["q_table"]
-    if not (isinstance(q, torch.Tensor) and q.dim() == 2 and q.is_floating_point()):
+    if not (q.dim() == 2 and q.is_floating_point()):
         raise CheckpointError(f"{path}: checkpoint's q_table is not a 2-D float tensor")
     return payload
 
@@ -523,7 +342,6 @@ class EpisodeLog:
     """`episodes.csv`: one row per completed episode (index, return, steps, outcome)."""
 
     FIELDS = ("episode", "return", "steps", "outcome")
-    MAX_TAILS = 1 << 16  # formatted returns kept (`EpisodeRows`)
 
     def __init__(self, path: Path, keep_rows: int | None = None) -> None:
         self.path = Path(path)
@@ -544,15 +362,24 @@ class EpisodeLog:
                 )  # fmt: skip
             atomic_write_bytes(self.path, _csv_bytes(rows))
         new = not self.path.exists() or self.path.stat().st_size == 0
-        self._file = self.path.open("ab")
-        self._rows = EpisodeRows(self.MAX_TAILS)
+        self._file = self.path.open("a", newline="")
+        self._writer = csv.writer(self._file)
         if new:
-            self._file.write(_csv_bytes([self.FIELDS]))
+            self._writer.writerow(self.FIELDS)
 
     def write(self, first_index: int, returns, steps, outcomes) -> None:
         """The rows of episodes `first_index, ...` (arrays or lists of returns, steps and
-        outcomes), as csv.writer writes `[index, f"{return:.6g}", steps, outcome name]`."""
-        self._file.write(self._rows.rows(first_index, returns, steps, outcomes))
+        outcomes): `[index, f"{return:.6g}", steps, outcome name]`."""
+        self._writer.writerows(
+            (i, f"{r:.6g}", s, OUTCOME_NAMES[o])
+            for i, r, s, o in zip(
+                range(first_index, first_index + len(returns)),
+                _as_list(returns),
+                _as_list(steps),
+                _as_list(outcomes),
+                strict=True,
+            )  # fmt: skip
+        )
 
     def flush(self) -> None:
         if not self._file.closed:
@@ -562,13 +389,17 @@ class EpisodeLog:
         self._file.close()
 
 
+def _as_list(values) -> list:
+    """Python numbers of an array or a list (numpy's floats format as Python's)."""
+    return values.tolist() if hasattr(values, "tolist") else list(values)
+
+
 class CurveLog:
     """`curves.csv`: the logged scalars per logging point (x: episodes completed)."""
 
     def __init__(self, path: Path, resume_at: int | None = None) -> None:
         self.path = Path(path)
         self._fields: list[str] | None = None
-        self._rows: list[tuple[int, dict[str, float]]] = []  # written at the next flush
         if resume_at and not self.path.exists():
             _log.warning(
                 "%s is missing, but the checkpoint is at episode %d: the file restarts there",
@@ -587,38 +418,23 @@ class CurveLog:
             self._file = self.path.open("a", newline="")
             if header:
                 self._fields = header[1:]
-                self._writer = csv.writer(self._file)
         else:
             self._file = self.path.open("w", newline="")
+        self._writer = csv.writer(self._file)
 
     def write(self, episodes: int, values: dict[str, float]) -> None:
-        """A row of `values` (the first row's keys are the columns), written at `flush`: rows
-        formatted together cost the loop a fraction of one formatted per logging point (~35 us
-        in a run, the caches cold after the ticks)."""
+        """A row of `values` (the first row's keys are the columns)."""
         if self._fields is None:
             self._fields = list(values)
-            self._writer = csv.writer(self._file)
             if self._file.tell() == 0:
                 self._writer.writerow(["episodes", *self._fields])
-        self._rows.append((episodes, values))
-
-    def _write_rows(self) -> None:
-        if not self._rows:
-            return
-        rows, self._rows = self._rows, []
-        fields = self._fields
-        self._writer.writerows(
-            [episodes, *(f"{values[k]:.6g}" for k in fields)] for episodes, values in rows
-        )
+        self._writer.writerow([episodes, *(f"{values[k]:.6g}" for k in self._fields)])
 
     def flush(self) -> None:
         if not self._file.closed:
-            self._write_rows()
             self._file.flush()
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._write_rows()
         self._file.close()
 
 
@@ -643,62 +459,65 @@ def read_episodes(path: Path) -> dict[str, list]:
     return cols
 
 
+def trim_events(log_dir: Path, purge_step: int) -> None:
+    """Drop the summaries at `purge_step` and later from the event files in `log_dir` (a run
+    killed after its checkpoint logged them; the resumed run logs them again), each file
+    rewritten atomically: one point per step for every reader, not only TensorBoard's loader
+    (which the `purge_step` of the resumed run's writer tells to hide them)."""
+    from tensorboard.backend.event_processing.event_file_loader import RawEventFileLoader
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    for path in sorted(Path(log_dir).glob("events.out.tfevents.*")):
+        records = list(RawEventFileLoader(str(path)).Load())
+        kept = [r for r in records if _kept(Event.FromString(r), purge_step)]
+        if len(kept) < len(records) or path.stat().st_size > sum(len(r) + 16 for r in kept):
+            with atomic_open(path) as f:
+                writer = RecordWriter(f)
+                for record in kept:
+                    writer.write(record)
+
+
+def _kept(event, purge_step: int) -> bool:
+    return not event.HasField("summary") or event.step < purge_step
+
+
 class TensorBoardLog:
     """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3),
-    written by `EventFile` on this thread (no writer thread, whose wake-ups and flushes cost the
-    training loop 1-3 ms a checkpoint on this 2-core machine).
+    through `torch.utils.tensorboard.SummaryWriter`. Points reach the file at `flush` (each
+    checkpoint, the end) and otherwise every `FLUSH_SECONDS`; each keeps the wall time it was
+    logged at. `purge_step`: a resumed run's first step; the points a killed run logged from
+    it on are removed from the files (`trim_events`)."""
 
-    The points are kept here and written at `flush` (each checkpoint, the end) or once
-    `HANDOFF_SECONDS` have passed: all of them in one pass cost the loop a fraction of one
-    write per logging point. Each point keeps the wall time it was made at.
-    """
-
-    HANDOFF_SECONDS = 5.0
+    FLUSH_SECONDS = 5
 
     def __init__(self, run_dir: Path, purge_step: int | None = None) -> None:
-        from hybridq.records.event_file import EventFile
+        from torch.utils.tensorboard import SummaryWriter
 
         self.log_dir = Path(run_dir) / TENSORBOARD_DIR
-        self.file = EventFile(self.log_dir, purge_step=purge_step)
-        self._points: list[tuple[int, dict[str, float], float]] = []
-        self._handed = time.time()
+        if purge_step is not None and self.log_dir.is_dir():
+            trim_events(self.log_dir, purge_step)
+        self.writer = SummaryWriter(
+            str(self.log_dir), purge_step=purge_step, flush_secs=self.FLUSH_SECONDS
+        )
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
-        """One event holding all of `values` (as `add_scalar` would write each: a float32
-        `simple_value` under its tag), not an event per scalar: a tenth of the cost."""
+        """Each of `values` under its tag at `step`."""
         now = time.time()
-        self._points.append((step, values, now))
-        if now - self._handed >= self.HANDOFF_SECONDS:
-            self._hand_over()
-            self.file.flush()
-
-    def _hand_over(self) -> None:
-        points, self._points = self._points, []
-        self.file.add_scalar_points(points)
-        self._handed = time.time()
+        for tag, value in values.items():
+            self.writer.add_scalar(tag, value, step, walltime=now)
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
         """The run's hyperparameters and final metrics for TensorBoard's HPARAMS tab, in a
-        second event file of `tb/` (as `SummaryWriter.add_hparams(run_name=".")` writes them)."""
-        from hybridq.records.event_file import EventFile, hparams_summaries, scalar_summary
-
+        second event file of `tb/`."""
         clean = {
             k: v if isinstance(v, int | float | str | bool) else str(v) for k, v in hparams.items()
         }
         named = {f"hparam/{k}": float(v) for k, v in metrics.items()}
-        hp_file = EventFile(self.log_dir)
-        try:
-            for summary in hparams_summaries(clean, list(named)):
-                hp_file.add_summary(summary, None, time.time())
-            for k, v in named.items():  # an event each, as add_scalar writes them
-                hp_file.add_summary(scalar_summary({k: v}), None, time.time())
-        finally:
-            hp_file.close()
+        self.writer.add_hparams(clean, named, run_name=".")
 
     def flush(self) -> None:
-        self._hand_over()
-        self.file.flush()
+        self.writer.flush()
 
     def close(self) -> None:
-        self._hand_over()
-        self.file.close()
+        self.writer.close()

@@ -31,7 +31,6 @@ from hybridq.records.run_files import (
     write_json,
 )
 from hybridq.records.run_folder import CURVES_CSV, EPISODES_CSV, EVAL_JSON, ROUTE_JSON
-from hybridq.world.kernels import jit
 from hybridq.world.outcomes import COLLISION, SUCCESS
 
 
@@ -61,33 +60,6 @@ class TrainClock:
             yield
         finally:
             self.start()
-
-
-@jit
-def _window_sums(
-    w_return, returns, steps, outcomes, envs, tick_ends, first_tick, ticks, first, ended_once,
-    success, collision,
-):  # fmt: skip
-    """The window's sums over the buffered episodes of ticks `first_tick..ticks` (from episode
-    `first`): the return sum as the loop added it, tick by tick (each tick's sum, in env order,
-    added to `w_return`), the steps, successes and collisions, and how many envs ended their
-    first episode (marked in `ended_once`)."""
-    steps_sum = n_success = n_collision = newly = 0
-    a = first
-    for t in range(first_tick, ticks):
-        b = tick_ends[t]
-        tick_sum = 0.0
-        for i in range(a, b):
-            tick_sum += returns[i]
-            steps_sum += steps[i]
-            n_success += outcomes[i] == success
-            n_collision += outcomes[i] == collision
-            if not ended_once[envs[i]]:
-                ended_once[envs[i]] = True
-                newly += 1
-        w_return += tick_sum
-        a = b
-    return w_return, steps_sum, n_success, n_collision, newly
 
 
 class EpisodeBuffer:
@@ -129,15 +101,6 @@ class EpisodeBuffer:
         self.ticks += 1
 
 
-def load_kernels() -> None:
-    """Compile (or load from numba's cache) the records' kernels now, not in the loop."""
-    from hybridq.records.episode_rows import load_kernels as load_row_kernels
-
-    load_row_kernels()
-    one = np.zeros(1, dtype=np.int64)
-    _window_sums(0.0, np.zeros(1), one, one, one, one, 0, 0, 0, np.zeros(1, bool), 0, 1)
-
-
 class TrainProgress:
     """The counters of a training run that its checkpoint keeps (`state_dict`), so that a
     resumed run logs and checkpoints exactly as an uninterrupted one."""
@@ -152,7 +115,7 @@ class TrainProgress:
         # The first episodes to end are the short ones (completion order), so TensorBoard's
         # train/* curves start once every env has ended one episode (curves.csv keeps every
         # logging point).
-        self.ended_once = torch.zeros(num_envs, dtype=torch.bool)  # (and its numpy view)
+        self.ended_once = torch.zeros(num_envs, dtype=torch.bool)
         self.all_ended_once = False
         self.clock = TrainClock()
         self.table_writes = table_writes  # the Q-change curve and the checkpoint's table
@@ -161,16 +124,6 @@ class TrainProgress:
     def done(self) -> bool:
         return self.episodes >= self.total
 
-    @property
-    def ended_once(self) -> torch.Tensor:
-        return self._ended_once
-
-    @ended_once.setter
-    def ended_once(self, value: torch.Tensor) -> None:
-        # the numpy view made once: `.numpy()` after a tick cost tens of us (caches cold), and
-        # the window takes it at every logging point
-        self._ended_once, self._ended_once_np = value, value.numpy()
-
     def count(self, n: int) -> int:
         """Count `n` episodes that ended on a tick, up to `total`: how many of them count."""
         k = min(n, self.total - self.episodes)
@@ -178,23 +131,29 @@ class TrainProgress:
         return k
 
     def add(self, episodes: EpisodeBuffer) -> int:
-        """Add the buffer's episodes not yet in the window to it; how many that was."""
-        w, first = self.window, episodes.windowed
-        total, steps, success, collision, newly = _window_sums(
-            float(w["return"]), episodes.returns, episodes.steps, episodes.outcomes,
-            episodes.envs, episodes.tick_ends, episodes.ticks_windowed, episodes.ticks, first,
-            self._ended_once_np, SUCCESS, COLLISION,
-        )  # fmt: skip
-        added = episodes.n - first
+        """Add the buffer's episodes not yet in the window to it; how many that was. The return
+        sum is added tick by tick (each tick's sum in env order), as the loop ends them."""
+        w, first, n = self.window, episodes.windowed, episodes.n
+        total = w["return"]
+        returns = episodes.returns.tolist()
+        a = first
+        for b in episodes.tick_ends[episodes.ticks_windowed : episodes.ticks].tolist():
+            tick_sum = 0.0
+            for r in returns[a:b]:
+                tick_sum += r
+            total += tick_sum
+            a = b
+        outcomes = episodes.outcomes[first:n]
         w["return"] = total
-        w["steps"] += steps
-        w["n"] += added
-        w["success"] += success
-        w["collision"] += collision
-        if newly:
+        w["steps"] += int(episodes.steps[first:n].sum())
+        w["n"] += n - first
+        w["success"] += int((outcomes == SUCCESS).sum())
+        w["collision"] += int((outcomes == COLLISION).sum())
+        if not self.all_ended_once and n > first:
+            self.ended_once[torch.from_numpy(episodes.envs[first:n])] = True
             self.all_ended_once = bool(self.ended_once.all())
-        episodes.windowed, episodes.ticks_windowed = episodes.n, episodes.ticks
-        return added
+        episodes.windowed, episodes.ticks_windowed = n, episodes.ticks
+        return n - first
 
     def state_dict(self, copy: bool = True) -> dict[str, Any]:
         """The counters; `copy` False: their tensors are the live ones (for a caller that
@@ -303,25 +262,17 @@ class TrainRecords:
         """Count the `n` episodes that ended on a tick (`TrainLoop.tick_into` wrote them into
         `episode_sink`); the episodes done before and after them. The window's sums and the
         progress bar take them at the next logging point or flush, or after `SETTLE_TICKS`
-        ticks; their rows wait for `WRITE_ROWS` of them or a flush: one compiled pass over many
-        ticks' episodes costs a fraction of the Python a tick took (~45 us for 4 episodes on
-        dynamic35, most of it per call)."""
-        progress = self.progress
-        before = progress.episodes
-        # `TrainProgress.count` and `EpisodeBuffer.took`, inlined: ~700 calls a run, ~0.6 ms
-        # of a dynamic5x16 run's loop as method calls (eight runs each, taking turns)
-        k = min(n, progress.total - before)
+        ticks; their rows wait for `WRITE_ROWS` of them or a flush."""
+        before = self.progress.episodes
+        k = self.progress.count(n)
         if k:
-            progress.episodes = before + k
             episodes = self._episodes
-            episodes.n += k
-            episodes.tick_ends[episodes.ticks] = episodes.n
-            episodes.ticks += 1
+            episodes.took(k)
             if episodes.n >= self.WRITE_ROWS:
                 self._write_rows()
             elif episodes.ticks - episodes.ticks_windowed >= self.SETTLE_TICKS:
                 self._settle()  # the progress bar moves on between sparse logging points
-        return before, progress.episodes
+        return before, self.progress.episodes
 
     def _settle(self) -> None:
         """Add the buffered episodes not yet in the window to it and to the progress bar."""
@@ -357,7 +308,7 @@ class TrainRecords:
         if p.all_ended_once or p.done:
             self.tb.scalars(env_steps, {**point, "train/episodes": p.episodes})
         self.curves.write(p.episodes, point)
-        if not self.bar.disable:  # (formatting it costs ~30 us a point, shown or not)
+        if not self.bar.disable:
             self.bar.set_postfix(
                 success=f"{p.window['success'] / n:.0%}", sps=f"{sps:,.0f}", refresh=False
             )
