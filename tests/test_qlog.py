@@ -149,12 +149,12 @@ def test_q_change_restores_from_checkpoint_state() -> None:
     unlogged.add(None)
     figure = q.measure()
     assert figure > 0 and resumed.measure() == figure and unlogged.measure() == figure
-    old_style = QChange.from_checkpoint(values, {"q_before": torch.zeros(200, 5)})
-    assert old_style.before is not None  # a whole q_before: the next figure compares all
-    old_style.add(log.drain())
-    want = (values.double().abs().sum() / values.numel()).item()
-    assert old_style.measure() == pytest.approx(want, rel=1e-12, abs=0)
-    assert old_style.before is None  # then the log feeds it
+    # entries outside the table (a negative index too), unsorted or of mismatched length
+    for index, old in (([-1], [0.5]), ([1000], [0.5]), ([3, 2], [0.5, 0.5]), ([1, 2], [0.5])):
+        bad = {"q_before_entries": {"index": torch.tensor(index), "values": torch.tensor(old)}}
+        for logged in (True, False):
+            with pytest.raises(ValueError, match="q_before_entries"):
+                QChange.from_checkpoint(values, bad, logged=logged)
 
 
 def test_packed_table_equals_a_full_pack() -> None:

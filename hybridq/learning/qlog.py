@@ -36,15 +36,14 @@ _CHUNK_TICKS = 64  # ticks per buffer chunk
 
 
 def nonzero_index(flat: np.ndarray) -> np.ndarray:
-    """The flat indices of the nonzero entries; numpy's nonzero of a bool mask, 8x its float
-    path and 40x torch's nonzero on a 35k-entry table here."""
+    """The flat indices of the nonzero entries (numpy's nonzero of a bool mask)."""
     return np.flatnonzero(flat != 0)
 
 
 def pack_table(table: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor | dict:
     """A mostly-zero table as its nonzero entries (`index`: their sorted flat indices; None:
-    found here): a 6.5M-state corridor table is 157 MB dense but a few MB sparse, and a
-    checkpoint holds it every `checkpoint_every` episodes. Dense when that is smaller."""
+    found here), dense when that is smaller. Pays: corridor20's regions table checkpoints as
+    0.2 MB in ~12 ms, dense as 157 MB in ~0.9 s (a default run trains ~1 s)."""
     flat = table.reshape(-1).numpy()
     return _packed(table, flat, nonzero_index(flat) if index is None else index.numpy())
 
@@ -57,7 +56,7 @@ def _packed(
     if index.size * 3 > flat.size:  # int64 index + float32 value: dense is smaller
         return table
     if values is None:
-        values = flat[index]  # a copy (numpy: faster here)
+        values = flat[index]  # a copy
     return {
         "shape": list(table.shape), "index": torch.from_numpy(index),
         "values": torch.from_numpy(values),
@@ -85,9 +84,8 @@ def _union(a: np.ndarray | None, b: np.ndarray | None) -> np.ndarray | None:
 
 @jit
 def _merge_distinct(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> int:
-    """Merge the sorted distinct `a` and `b` into `out` (sorted, distinct); returns its length.
-    One linear pass: sorting the two together took 3x as long on ~17k pending entries (and
-    numpy's `np.union1d` hashes, slower still)."""
+    """Merge the sorted distinct `a` and `b` into `out` (sorted, distinct); returns its length,
+    in one linear pass."""
     i = j = m = 0
     while i < a.size and j < b.size:
         x, y = a[i], b[j]
@@ -110,8 +108,7 @@ def _merge_distinct(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> int:
 def _changed_sum(now: np.ndarray, before: np.ndarray, copy_back: bool) -> float:
     """Sum of |now - before| in float64 over the entries that differ, in ascending index order,
     one addition at a time (as the cumsum over the changed entries); `copy_back`: `before`
-    takes the new values. One pass over a whole small table, in less than half the time of
-    numpy's many passes (a 35k-entry table: ~240 us a logging point in a run)."""
+    takes the new values. One pass over a whole small table."""
     total = 0.0
     for i in range(now.size):
         a = now[i]
@@ -165,9 +162,7 @@ def _first_writes(
     n = len(more_index)
     shift = max(n - 1, 1).bit_length()  # positions take the key's low `shift` bits
     # (index, position) as one int64 key, made and checked in one compiled pass; a plain sort
-    # (numpy's: 9x numba's), 5x faster than a stable argsort; then one compiled merge with the
-    # earlier writes. In a run, each numpy call of the ~14 this took cost 10-40 us (the ticks
-    # leave the caches cold): ~200 us a logging point on corridor20.
+    # of the keys, then one compiled merge with the earlier writes
     keys, fits = _write_keys(more_index, shift, 1 << (62 - shift))
     if fits:
         keys.sort()
@@ -226,8 +221,8 @@ def _merge_first(index, before, keys, shift: int, more_before) -> tuple[np.ndarr
 
 
 def _load_kernels(dtype: np.dtype) -> None:
-    """Compile (or load from numba's cache: ~10 ms here) the log's readers' kernels for a table
-    of `dtype` now, before the training loop's clock runs, not at its first logging point."""
+    """Compile (or load from numba's cache) the log's readers' kernels for a table of `dtype`
+    now, before the training loop's clock runs, not at its first logging point."""
     one, idx = np.zeros(1, dtype=dtype), np.zeros(1, dtype=np.int64)
     keys, _ = _write_keys(idx, 1, 1 << 61)
     _merge_first(idx, one, keys, 1, one)
@@ -297,8 +292,7 @@ class QChange:
     ) -> None:
         """`before`: Q_before as a whole table (None: the table now is Q_before)."""
         self.values = values  # the live [S, A] table
-        # its memory as numpy, made once: a tensor's `.numpy()` after a tick costs ~50 us here
-        # (the tick leaves the caches cold), and a run has ~100 logging points
+        # its memory as numpy, made once
         self._flat = values.reshape(-1).numpy()
         self.numel = values.numel()
         self.logged = logged
@@ -308,7 +302,7 @@ class QChange:
         self._before_flat = None if self.before is None else self.before.reshape(-1).numpy()
         self._empty = Written(np.empty(0, dtype=np.int64), self._now()[:0].copy())
         self.pending, self.pending_before = self._empty
-        if not logged:  # load its kernels now, not at the first logging point (~4 ms here)
+        if not logged:  # load its kernels now, not at the first logging point
             one = np.zeros(1, dtype=self._empty.before.dtype)
             _changed_sum(one, one.copy(), False)
             bits = one.view(_BITS[one.itemsize])
@@ -344,47 +338,40 @@ class QChange:
         """For a checkpoint: Q_before as the entries where it may differ from the table (those
         whose bits differ, for a whole copy kept without a log: none at a checkpoint on a
         logging point, so no copy or scan of a second table in the checkpoint). `copy` False:
-        a whole Q_before of a logged table (the first window after a resume from one) is the
-        live copy, which the next logging point changes."""
-        if self.before is not None and not self.logged:
+        the arrays may be the live ones (for a caller that copies them at once)."""
+        if self.before is not None:
             bits = _BITS[self._flat.itemsize]
             index = _differing(self._flat.view(bits), self._before_flat.view(bits))
-            return {
-                "q_before_entries": {
-                    "index": torch.from_numpy(index),
-                    "values": torch.from_numpy(self._before_flat[index]),
-                }
-            }
-        if self.before is not None:
-            return {"q_before": self.before.clone() if copy else self.before}
+            before = torch.from_numpy(self._before_flat[index])
+            return {"q_before_entries": {"index": torch.from_numpy(index), "values": before}}
+        index, values = self.pending, self.pending_before
         return {
             "q_before_entries": {
-                "index": torch.from_numpy(self.pending.copy()),
-                "values": torch.from_numpy(self.pending_before.copy()),
+                "index": torch.from_numpy(index.copy() if copy else index),
+                "values": torch.from_numpy(values.copy() if copy else values),
             }
         }
 
     @classmethod
     def from_checkpoint(cls, values: torch.Tensor, ckpt: dict, *, logged: bool = True) -> QChange:
-        """The Q-change of a resumed run (`values` already holds the checkpoint's table)."""
-        entries = ckpt.get("q_before_entries")
-        if entries is not None:
-            idx = entries["index"].numpy().astype(np.int64)
-            old = entries["values"].to(values.dtype)
-            if not logged:  # a whole copy, with the entries' values
-                before = values.clone()
-                before.reshape(-1)[entries["index"]] = old
-                return cls(values, before, logged=False)
-            old = old.numpy()
-            q = cls(values, logged=True)
-            if len(idx) and not (np.all(idx[1:] > idx[:-1]) and 0 <= idx[0] and idx[-1] < q.numel):
-                raise ValueError("q_before_entries: indices not sorted, distinct and in range")
-            q.pending, q.pending_before = Written(idx, old.copy())
-            return q
-        before = ckpt.get("q_before")
-        if before is None:  # an early checkpoint without one: the run started from zeros
-            before = torch.zeros_like(values)
-        return cls(values, before.to(values.dtype), logged=logged)
+        """The Q-change of a resumed run (`values` already holds the checkpoint's table); a
+        `ValueError` (or `KeyError`, `TypeError`) if its `q_before_entries` do not fit it."""
+        entries = ckpt["q_before_entries"]
+        idx = entries["index"].numpy().astype(np.int64)
+        old = entries["values"].to(values.dtype).numpy()
+        if idx.ndim != 1 or old.shape != idx.shape:
+            raise ValueError("q_before_entries: index and values of different shapes")
+        if len(idx) and not (
+            np.all(idx[1:] > idx[:-1]) and 0 <= idx[0] and idx[-1] < values.numel()
+        ):
+            raise ValueError("q_before_entries: indices not sorted, distinct and in range")
+        if not logged:  # a whole copy, with the entries' values
+            before = values.clone()
+            before.reshape(-1)[torch.from_numpy(idx)] = torch.from_numpy(old)
+            return cls(values, before, logged=False)
+        q = cls(values, logged=True)
+        q.pending, q.pending_before = Written(idx, old.copy())
+        return q
 
 
 @jit
@@ -392,9 +379,7 @@ def _repacked(now: np.ndarray, nonzero: np.ndarray, kept: np.ndarray, pending: n
     """The nonzero entries of `now` (sorted flat indices, their values) from those of the last
     pack (`nonzero`, their values then `kept`) and the entries written since (`pending`; both
     sorted, distinct): one merge that reads only the written entries from the table (the others
-    still hold their kept values: in a big table each read is a cache miss), where ~10 numpy
-    calls took ~0.5 ms a checkpoint on corridor20; and whether the written entries are
-    finite."""
+    still hold their kept values); and whether the written entries are finite."""
     out_index = np.empty(nonzero.size + pending.size, dtype=np.int64)
     out_values = np.empty(nonzero.size + pending.size, dtype=now.dtype)
     i = j = m = 0
@@ -419,7 +404,7 @@ def _repacked(now: np.ndarray, nonzero: np.ndarray, kept: np.ndarray, pending: n
 @jit
 def _scanned(now: np.ndarray):
     """The nonzero entries of `now` (sorted flat indices, their values) and whether all are
-    finite, in one pass (numpy took five over the table)."""
+    finite, in one pass."""
     out_index = np.empty(now.size, dtype=np.int64)
     out_values = np.empty(now.size, dtype=now.dtype)
     m = 0
@@ -447,15 +432,14 @@ class PackedTable:
         self.nonzero: np.ndarray | None = empty if zero else None
         self._kept = self._flat[:0].copy()
         self.pending: np.ndarray | None = empty if zero else None
-        # load the packs' kernels now, not at the first checkpoint (~10 ms from numba's cache)
+        # load the packs' kernels now, not at the first checkpoint
         one = self._flat[:1]
         _scanned(one)
         _repacked(one, empty, one[:0], empty)
         # the windows' written entries not yet merged into `pending`: merged at `pack`, or once
         # they hold `MERGE_MIN` entries and as many as `pending` (so each merge's pass over
         # `pending` is paid for by as many new entries, and what waits stays within twice the
-        # table's written entries), in one sort: merged into `pending` one window at a time,
-        # every 16 windows, they took ~4 ms of corridor20's 0.12 s loop
+        # table's written entries), in one sort
         self._windows: list[np.ndarray] = []
         self._held = 0
 
@@ -515,7 +499,7 @@ class TableWatch:
     @classmethod
     def resumed(cls, writes: WriteLog | None, values: torch.Tensor, ckpt: dict) -> TableWatch:
         """For a run resumed from `ckpt` (`values` already holds its table); raises what
-        `QChange.from_checkpoint` raises on a damaged `q_before`."""
+        `QChange.from_checkpoint` raises on damaged `q_before_entries`."""
         q_change = QChange.from_checkpoint(values, ckpt, logged=writes is not None)
         return cls(writes, q_change, PackedTable(values, zero=False))
 
