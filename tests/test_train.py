@@ -693,3 +693,29 @@ def test_window_sums_add_tick_by_tick_as_python_does():
     progress.add(buffer)
     assert progress.window == want and progress.all_ended_once
     assert torch.equal(progress.ended_once, torch.ones(envs_n, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("nonzero", [3, 150])
+def test_checkpoint_round_trip_through_torch_load(tmp_path, nonzero):
+    """A checkpoint is a plain dict that `torch.load(weights_only=True)` reads: the format
+    number, the payload as given (a mostly-zero table as its entries, else dense), and
+    `load_checkpoint` gives the table back whole."""
+    from hybridq.learning.qlog import pack_table
+    from hybridq.records.run_files import CHECKPOINT_FORMAT, save_checkpoint
+
+    table = torch.zeros(50, 4)
+    table.view(-1)[torch.randperm(200, generator=torch.Generator().manual_seed(0))[:nonzero]] = 1.5
+    payload = {
+        "q_table": pack_table(table), "encoder": {"features": ["cell"], "radices": [50]},
+        "config": {"seed": 3, "env": {"name": "static8"}}, "fingerprint": "ab" * 8,
+        "episodes_done": 7, "world_state": {"cell": torch.arange(4)},
+    }  # fmt: skip
+    path = tmp_path / "q_table.pt"
+    save_checkpoint(path, payload)
+    raw = torch.load(path, weights_only=True)
+    assert CHECKPOINT_FORMAT == 4 and raw["format"] == 4
+    assert isinstance(raw["q_table"], dict) == (nonzero == 3)  # sparse only where smaller
+    assert raw["config"] == payload["config"] and raw["encoder"] == payload["encoder"]
+    assert torch.equal(raw["world_state"]["cell"], torch.arange(4))
+    loaded = load_checkpoint(path)
+    assert torch.equal(loaded["q_table"], table) and loaded["episodes_done"] == 7
