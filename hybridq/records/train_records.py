@@ -135,14 +135,14 @@ class TrainProgress:
         sum is added tick by tick (each tick's sum in env order), as the loop ends them."""
         w, first, n = self.window, episodes.windowed, episodes.n
         total = w["return"]
-        returns = episodes.returns.tolist()
-        a = first
-        for b in episodes.tick_ends[episodes.ticks_windowed : episodes.ticks].tolist():
+        returns = episodes.returns[first:n].tolist()
+        a = 0
+        for end in episodes.tick_ends[episodes.ticks_windowed : episodes.ticks].tolist():
             tick_sum = 0.0
-            for r in returns[a:b]:
+            for r in returns[a : end - first]:
                 tick_sum += r
             total += tick_sum
-            a = b
+            a = end - first
         outcomes = episodes.outcomes[first:n]
         w["return"] = total
         w["steps"] += int(episodes.steps[first:n].sum())
