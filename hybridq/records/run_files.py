@@ -484,12 +484,14 @@ def _kept(event, purge_step: int) -> bool:
 
 class TensorBoardLog:
     """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3),
-    through `torch.utils.tensorboard.SummaryWriter`. Points reach the file at `flush` (each
-    checkpoint, the end) and otherwise every `FLUSH_SECONDS`; each keeps the wall time it was
-    logged at. `purge_step`: a resumed run's first step; the points a killed run logged from
-    it on are removed from the files (`trim_events`)."""
+    through `torch.utils.tensorboard.SummaryWriter`. The points are kept here and handed to the
+    writer at `flush` (each checkpoint, the end) or once `HANDOFF_SECONDS` have passed. Pays:
+    the writer's thread woken for each point stalls the loop on the GIL, 0.14-0.34 s of a
+    default static35 or dynamic35 run (~4 ms a point). Each point keeps its wall time.
+    `purge_step`: a resumed run's first step; the points a killed run logged from it on are
+    removed from the files (`trim_events`)."""
 
-    FLUSH_SECONDS = 5
+    HANDOFF_SECONDS = 5.0
 
     def __init__(self, run_dir: Path, purge_step: int | None = None) -> None:
         from torch.utils.tensorboard import SummaryWriter
@@ -497,15 +499,27 @@ class TensorBoardLog:
         self.log_dir = Path(run_dir) / TENSORBOARD_DIR
         if purge_step is not None and self.log_dir.is_dir():
             trim_events(self.log_dir, purge_step)
-        self.writer = SummaryWriter(
-            str(self.log_dir), purge_step=purge_step, flush_secs=self.FLUSH_SECONDS
-        )
+        # (a queue the points of one handoff fit in: a full one makes the loop wait)
+        self.writer = SummaryWriter(str(self.log_dir), purge_step=purge_step, max_queue=1 << 16)
+        self._points: list[tuple[int, dict[str, float], float]] = []
+        self._handed = time.time()
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
-        """Each of `values` under its tag at `step`."""
+        """`values` at `step`: one event, each scalar as `add_scalar` writes it (a float32
+        `simple_value` under its tag)."""
         now = time.time()
-        for tag, value in values.items():
-            self.writer.add_scalar(tag, value, step, walltime=now)
+        self._points.append((step, values, now))
+        if now - self._handed >= self.HANDOFF_SECONDS:
+            self.flush()
+
+    def _hand_over(self) -> None:
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        points, self._points = self._points, []
+        for step, values, wall in points:
+            tags = [Summary.Value(tag=k, simple_value=float(v)) for k, v in values.items()]
+            self.writer.file_writer.add_summary(Summary(value=tags), step, wall)
+        self._handed = time.time()
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
         """The run's hyperparameters and final metrics for TensorBoard's HPARAMS tab, in a
@@ -517,7 +531,9 @@ class TensorBoardLog:
         self.writer.add_hparams(clean, named, run_name=".")
 
     def flush(self) -> None:
+        self._hand_over()
         self.writer.flush()
 
     def close(self) -> None:
+        self._hand_over()
         self.writer.close()
