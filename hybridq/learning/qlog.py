@@ -334,23 +334,18 @@ class QChange:
         self.pending, self.pending_before = self._empty
         return total / self.numel
 
-    def state(self, copy: bool = True) -> dict:
+    def state(self) -> dict:
         """For a checkpoint: Q_before as the entries where it may differ from the table (those
         whose bits differ, for a whole copy kept without a log: none at a checkpoint on a
-        logging point, so no copy or scan of a second table in the checkpoint). `copy` False:
-        the arrays may be the live ones (for a caller that copies them at once)."""
+        logging point, so no copy or scan of a second table in the checkpoint). The arrays are
+        not written in place afterwards (a window's entries are replaced, not changed)."""
         if self.before is not None:
             bits = _BITS[self._flat.itemsize]
             index = _differing(self._flat.view(bits), self._before_flat.view(bits))
             before = torch.from_numpy(self._before_flat[index])
             return {"q_before_entries": {"index": torch.from_numpy(index), "values": before}}
-        index, values = self.pending, self.pending_before
-        return {
-            "q_before_entries": {
-                "index": torch.from_numpy(index.copy() if copy else index),
-                "values": torch.from_numpy(values.copy() if copy else values),
-            }
-        }
+        index, values = torch.from_numpy(self.pending), torch.from_numpy(self.pending_before)
+        return {"q_before_entries": {"index": index, "values": values}}
 
     @classmethod
     def from_checkpoint(cls, values: torch.Tensor, ckpt: dict, *, logged: bool = True) -> QChange:
@@ -518,9 +513,9 @@ class TableWatch:
         self._drain()
         return self.packed.pack()
 
-    def state(self, copy: bool = True) -> dict:
+    def state(self) -> dict:
         """For a checkpoint: `QChange.state` (the packed table is rebuilt from the table)."""
-        return self.q_change.state(copy)
+        return self.q_change.state()
 
 
 __all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "Written", "drain", "pack_table"]

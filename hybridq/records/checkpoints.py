@@ -194,7 +194,7 @@ class Checkpointer:
         payload = {
             "q_table": q_table,
             **self._identity,
-            **self.progress.state_dict(copy=False),
+            **self.progress.state_dict(),
             **self.loop.state_dict(copy=False),
         }
         # made into bytes here (the copy of the live tensors), written on the writer's thread

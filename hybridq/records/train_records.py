@@ -155,15 +155,14 @@ class TrainProgress:
         episodes.windowed, episodes.ticks_windowed = n, episodes.ticks
         return n - first
 
-    def state_dict(self, copy: bool = True) -> dict[str, Any]:
-        """The counters; `copy` False: their tensors are the live ones (for a caller that
-        copies them at once)."""
+    def state_dict(self) -> dict[str, Any]:
+        """The counters (`ended_once` the live tensor: the checkpoint's bytes are its copy)."""
         return {
             "episodes_done": self.episodes,
             "train_seconds": self.clock.seconds(),
-            **self.table_writes.state(copy),
+            **self.table_writes.state(),
             "window": dict(self.window),
-            "ended_once": self.ended_once.clone() if copy else self.ended_once,
+            "ended_once": self.ended_once,
         }
 
     def load_state_dict(self, ckpt: dict[str, Any]) -> None:
