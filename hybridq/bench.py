@@ -1,35 +1,27 @@
-"""Throughput benchmark: `python -m hybridq.bench [--json] [--quick] [options]`.
+"""Benchmark: `python -m hybridq.bench [--json] [--quick] [--baseline-python PATH] [options]`.
 
-Measures, in one process:
-- per shipped env, at batch sizes B and torch thread counts T: env-only ticks/s (`World.step`
-  with pre-drawn random actions) and full training ticks/s (act + step + rewards + Q update +
-  bookkeeping: `hybridq.learning.loop.TrainLoop.tick_into`, the tick `train` runs), the latter with
-  both tick backends (`fused`, the default, and `torch`); env-steps/s = ticks/s x B;
-- at B = 1024 and 4096, the full tick against its floor (`hybridq.tick_floor`: a compiled
-  loop of only the work no tick can skip, timed in turn with the tick): ns per env-step and
-  their ratio;
-- the plain-Python per-env reference (`hybridq.learning.reference`) on the same env and agent,
-  env-only and full, timed before and after the env's rows (the best of both, so a slow spell
-  of the machine during one timing cannot lift the ratios), and the ratio batched / reference;
-- the Gymnasium `VectorEnv` (`hybridq.gym`, if gymnasium is installed) at `GYM_NUM_ENVS` robots:
-  env-steps/s of its `step` (encoding observations, rewards, autoreset infos) next to
-  `World.step` alone on the same env;
-- the wall time of `train` (default config, progress bar off, a temporary run folder) for
-  10000 episodes on static35 with `q` and with `hybrid`;
-- Q-table bytes per env/agent and the peak resident memory of the process;
-- the training loop against its ticks: `train` (default config, progress bar and plots off)
-  on every shipped env at its default `num_envs`, env-steps per second of the whole training
-  loop against those of the ticks inside it (`TrainLoop.tick_seconds`) and of this bench's
-  tick at that B;
-- 2 threads against 1 with another process holding a core (a busy-loop child process);
-- start-up: the process wall time of `python -m hybridq.train --help`, of a default static35
-  hybrid run (with and without plots) and of `import torch` alone (the floor);
-- greedy evaluation (`eval_episodes`): seconds with and without the cut of looping episodes,
-  compiled (backend fused) and on tensors (backend torch), on a table whose policy loops
-  (dynamic35, q, waiting).
+The figures a user feels, each from `python -m hybridq.train` run as a subprocess:
+- the wall time of a default `static35` run (progress bar off);
+- the throughput (env-steps/s and episodes/s of the training loop, from its `eval.json`) of a
+  long run, by default the issue's two-million-episode `generated` run (`--long-run`);
+- the first run after the compiled kernels' cache is cleared (the default static35 run with an
+  empty `NUMBA_CACHE_DIR`): its compile time is its wall time minus a warm run's.
+With `--baseline-python` (another checkout's interpreter) those runs alternate between that
+interpreter and this one for `--repeats` rounds, and each figure's ratio new / baseline is the
+median of its rounds' ratios: old and new code on one machine at the same moments.
 
-Rates are wall-clock: each is the best of a few short timing windows, which keeps bursts of
-load from other processes out of the number; the load average is printed next to the machine.
+In this process, unless `--runs-only`:
+- per env, at batch sizes B and torch thread counts T: env-only steps/s (`World.step` with
+  pre-drawn random actions) and full training steps/s (`TrainLoop.tick`: act, step, rewards, Q
+  update, resets), against the plain-Python per-env reference (`hybridq.learning.reference`);
+- at B = 1024 and 4096, the full tick against its floor (`hybridq.tick_floor`, a compiled loop
+  of only the work no tick can skip, timed in turn with the tick);
+- 2 threads against 1, also with another process holding a core (a busy-loop child);
+- start-up (`python -m hybridq.train --help`, `import torch` alone), greedy evaluation with and
+  without the loop cut, the Q-tables' bytes and the peak resident memory.
+
+In-process rates are wall-clock: each is the best of a few short timing windows, which keeps
+bursts of load from other processes out of the number; the load average is printed with them.
 `--soak ...` hands the remaining arguments to `hybridq.soak.main` (the soak test).
 """
 
@@ -43,6 +35,7 @@ import os
 import platform
 import random
 import resource
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -58,7 +51,6 @@ from hybridq.config.schema import compose_config
 from hybridq.learning.reference import RefBatch, ref_config
 from hybridq.tick_floor import FLOOR_TABLE_BYTES, floor_ticks
 from hybridq.world.env_configs import scenario_from_env_config
-from hybridq.world.kernels import PARALLEL_MIN_ENVS
 
 SHIPPED_ENVS = ("static8", "static35", "dynamic5x16", "dynamic35", "corridor20")
 DEFAULT_AGENT = {"corridor20": "regions"}  # the rest: hybrid
@@ -67,8 +59,27 @@ THREADS = (1, 2)
 EPSILON = 0.2  # a mid-schedule epsilon for the full tick (the cost barely depends on it)
 REF_ENVS = 32  # reference envs per tick (the joint update needs a batch, as in training)
 FLOOR_BATCH_SIZES = (1024, 4096)  # the tick timed against its floor (`tick_floor`) at these B
-GYM_ENVS = ("dynamic35",)
-GYM_NUM_ENVS = 1024
+
+DEFAULT_RUN = ("env=static35",)  # figure (a) and, with an empty kernel cache, (c)
+WARM_RUN = ("env=static35", "agent.episodes=1000", "plots=false")  # fills the caches, untimed
+LONG_RUN = "env=generated num_envs=2048 eval_every=0"  # figure (b), issue 34's long run
+LONG_EPISODES = 2_000_000
+QUICK_EPISODES = 1000
+# issue 34's targets for new / baseline (seconds: at most; rates: at least)
+TARGETS = {
+    "default_run_seconds": ("<=", 1.05),
+    "long_run_env_steps_per_s": (">=", 1 / 1.05),
+    "long_run_episodes_per_s": (">=", 1 / 1.05),
+    "first_run_compile_seconds": ("<=", 0.6),
+}
+FIGURE_LABELS = {
+    "default_run_seconds": "default static35 run, wall s",
+    "first_run_compile_seconds": "first run's compile time, s",
+    "first_run_seconds": "first run (empty kernel cache), wall s",
+    "long_run_env_steps_per_s": "long run, env-steps/s",
+    "long_run_episodes_per_s": "long run, episodes/s",
+    "long_run_seconds": "long run, wall s",
+}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -81,6 +92,10 @@ def _numba_version() -> str:
     except ImportError:
         return "not installed"
     return numba.__version__
+
+
+def load_average() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def machine_info() -> dict:
@@ -105,12 +120,12 @@ def machine_info() -> dict:
         "numpy": np.__version__,
         "numba": _numba_version(),
         "platform": platform.platform(),
-        "load_average": [round(x, 2) for x in os.getloadavg()],
+        "load_average": load_average(),
     }
 
 
 # ------------------------------------------------------------------------------------------------
-# timing
+# in-process timing
 
 
 def _window(fn: Callable[[], int], seconds: float) -> tuple[float, float]:
@@ -174,16 +189,12 @@ def interleaved_rates(
     return {k: _rates([w[0] for w in v], [w[1] for w in v]) for k, v in windows.items()}
 
 
-def _config(env: str, agent: str, num_envs: int, extra: Sequence[str] = ()):
-    return compose_config([f"env={env}", f"agent={agent}", f"num_envs={num_envs}", *extra])
+def _config(env: str, agent: str, num_envs: int):
+    return compose_config([f"env={env}", f"agent={agent}", f"num_envs={num_envs}"])
 
 
-def env_only_tick(
-    env: str, agent: str, num_envs: int, ticks: int, read: bool = False
-) -> Callable[[], int]:
-    """`ticks` world steps per call with random actions drawn up front; `read`: each step's
-    `obs.cell`, `obs.sensors` and `done` read as tensors too (the fused step makes its tensors
-    when first read)."""
+def env_only_tick(env: str, agent: str, num_envs: int, ticks: int) -> Callable[[], int]:
+    """`ticks` world steps per call with random actions drawn up front."""
     cfg = _config(env, agent, num_envs)
     world = build_world(cfg, scenario_from_env_config(cfg.env), num_envs, 0, None)
     world.reset()
@@ -197,78 +208,24 @@ def env_only_tick(
             k[0] += 1
         return ticks
 
-    def run_read() -> int:
-        for _ in range(ticks):
-            res = world.step(actions[k[0] % 64])
-            res.obs.cell, res.obs.sensors, res.done  # noqa: B018 - read: made as tensors
-            k[0] += 1
-        return ticks
-
-    return run_read if read else run
-
-
-def train_tick(
-    env: str, agent: str, num_envs: int, ticks: int, backend: str = "fused"
-) -> tuple[Callable[[], int], int]:
-    """`ticks` full training ticks per call (`TrainLoop.tick_into`, the tick `train` runs: the
-    ended episodes into a records' buffer, emptied here after each tick) with the given tick
-    backend; also returns the Q-table bytes."""
-    from hybridq.learning.loop import TrainLoop
-    from hybridq.records.train_records import EpisodeBuffer
-
-    cfg = _config(env, agent, num_envs, [f"backend={backend}"])
-    parts = build(cfg)
-    loop = TrainLoop(cfg, parts)
-    sink = EpisodeBuffer(parts.world.num_envs)
-
-    def run() -> int:
-        for _ in range(ticks):
-            loop.tick_into(EPSILON, sink)
-        return ticks
-
-    return run, parts.table.nbytes
-
-
-def gym_vector_ticks(env: str, num_envs: int, ticks: int) -> Callable[[], int]:
-    """`ticks` steps per call of `hybridq.gym.HybridQVectorEnv` with pre-drawn random actions."""
-    from hybridq.gym import HybridQVectorEnv
-
-    envs = HybridQVectorEnv(env, num_envs)
-    envs.reset(seed=0)
-    rng = np.random.default_rng(0)
-    actions = rng.integers(0, envs.single_action_space.n, (64, num_envs))
-    k = [0]
-
-    def run() -> int:
-        for _ in range(ticks):
-            envs.step(actions[k[0] % 64])
-            k[0] += 1
-        return ticks
-
     return run
 
 
-def gym_rates(envs: Sequence[str], seconds: float, repeats: int) -> list[dict]:
-    """VectorEnv against World.step (agent q, as hybridq.gym composes it), one thread."""
-    try:
-        import gymnasium  # noqa: F401
-    except ImportError:
-        return []
-    torch.set_num_threads(1)
-    out = []
-    for env in envs:
-        world = best_rate(env_only_tick(env, "q", GYM_NUM_ENVS, 4), seconds, repeats)
-        vec = best_rate(gym_vector_ticks(env, GYM_NUM_ENVS, 4), seconds, repeats)
-        out.append(
-            {
-                "env": env,
-                "num_envs": GYM_NUM_ENVS,
-                "world_step_steps_per_s": world["best"] * GYM_NUM_ENVS,
-                "vector_env_steps_per_s": vec["best"] * GYM_NUM_ENVS,
-                "vector_env_vs_world_step": vec["best"] / world["best"],
-            }
-        )
-    return out
+def train_tick(env: str, agent: str, num_envs: int, ticks: int) -> tuple[Callable[[], int], int]:
+    """`ticks` full training ticks per call (`TrainLoop.tick`, the default backend); also
+    returns the Q-table bytes."""
+    from hybridq.learning.loop import TrainLoop
+
+    cfg = _config(env, agent, num_envs)
+    parts = build(cfg)
+    loop = TrainLoop(cfg, parts)
+
+    def run() -> int:
+        for _ in range(ticks):
+            loop.tick(EPSILON)
+        return ticks
+
+    return run, parts.table.nbytes
 
 
 def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
@@ -299,57 +256,6 @@ def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
     return run_env
 
 
-def train_run(env: str, agent: str, episodes: int) -> dict:
-    """`train` with the default config (progress bar off) into a temporary folder."""
-    from hybridq.train import train
-
-    cfg = compose_config(
-        [f"env={env}", f"agent={agent}", f"agent.episodes={episodes}", "progress_bar=false"]
-    )
-    threads = torch.get_num_threads()
-    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as run_dir:
-        t0 = time.perf_counter()
-        result = train(cfg, Path(run_dir))
-        wall = time.perf_counter() - t0
-    torch.set_num_threads(threads)
-    return {
-        "env": env,
-        "agent": agent,
-        "episodes": int(result["episodes"]),
-        "num_envs": int(cfg.num_envs),
-        "num_threads": int(cfg.num_threads),
-        "wall_seconds": wall,
-        "train_seconds": float(result["train_seconds"]),
-        "env_steps": int(result["env_steps"]),
-        "success_rate": float(result["success_rate"]),
-    }
-
-
-def loop_run(env: str, agent: str) -> dict:
-    """`train` (default config, progress bar and plots off) on `env`: the training loop's
-    env-steps/s against those of the ticks inside it."""
-    from hybridq.train import train
-
-    cfg = compose_config([f"env={env}", f"agent={agent}", "progress_bar=false", "plots=false"])
-    threads = torch.get_num_threads()
-    timing: dict = {}
-    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as run_dir:
-        result = train(cfg, Path(run_dir), timing)
-    torch.set_num_threads(threads)
-    steps, loop_s, tick_s = result["env_steps"], result["train_seconds"], timing["tick_seconds"]
-    return {
-        "env": env,
-        "agent": agent,
-        "num_envs": int(cfg.num_envs),
-        "env_steps": int(steps),
-        "train_seconds": float(loop_s),
-        "tick_seconds": float(tick_s),
-        "loop_steps_per_s": steps / loop_s,
-        "tick_steps_per_s": steps / tick_s,
-        "loop_vs_tick": tick_s / loop_s,
-    }
-
-
 def _busy_child() -> subprocess.Popen:
     """A process that keeps one core busy (a Python busy loop) until it is killed."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -364,9 +270,6 @@ def threads_under_load(env: str, agent: str, num_envs: int, seconds: float, repe
         rates = {}
         for t in (1, 2, 1, 2):  # twice each, alternating: the best of each
             torch.set_num_threads(t)
-            settle = time.perf_counter()
-            while time.perf_counter() - settle < 0.3:  # the kernel choice tries its variants
-                fn()
             r = best_rate(fn, seconds, repeats)["best"] * num_envs
             rates[t] = max(rates.get(t, 0.0), r)
     finally:
@@ -380,34 +283,6 @@ def threads_under_load(env: str, agent: str, num_envs: int, seconds: float, repe
         "steps_per_s_2": rates[2],
         "two_vs_one": rates[2] / rates[1],
     }
-
-
-def _wall(argv: Sequence[str]) -> float:
-    # bytecode caching on, as for a user: with PYTHONDONTWRITEBYTECODE set (some sandboxes and
-    # containers set it) every run compiles hybridq's modules again (~0.3 s here)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    t0 = time.perf_counter()
-    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    return time.perf_counter() - t0
-
-
-def startup_times(repeats: int = 2) -> dict:
-    """Process wall seconds (best of `repeats`, after one run that fills the bytecode and
-    kernel caches) of the start-up figures."""
-    py = sys.executable
-    out = {}
-    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as tmp:
-        run = [py, "-m", "hybridq.train", "env=static35", "agent=hybrid", "progress_bar=false"]
-        cases = {
-            "import_torch": [py, "-c", "import torch"],
-            "train_help": [py, "-m", "hybridq.train", "--help"],
-            "static35_hybrid_run": [*run, f"hydra.run.dir={tmp}/a"],
-            "static35_hybrid_run_no_plots": [*run, "plots=false", f"hydra.run.dir={tmp}/b"],
-        }
-        _wall([*run, "plots=false", f"hydra.run.dir={tmp}/warm"])
-        for name, argv in cases.items():
-            out[name] = min(_wall(argv) for _ in range(repeats))
-    return out
 
 
 def eval_times() -> dict:
@@ -434,18 +309,172 @@ def eval_times() -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
+# subprocess figures
+
+
+class RunFailed(RuntimeError):
+    """A timed subprocess exited with an error."""
+
+
+def _child_env(numba_cache_dir: Path | None = None) -> dict[str, str]:
+    # bytecode caching on, as for a user (some sandboxes set PYTHONDONTWRITEBYTECODE, and every
+    # run would compile hybridq's modules again); no PYTHONPATH, so each interpreter imports
+    # its own checkout
+    drop = {"PYTHONDONTWRITEBYTECODE", "PYTHONPATH", "NUMBA_CACHE_DIR"}
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    if numba_cache_dir is not None:
+        env["NUMBA_CACHE_DIR"] = str(numba_cache_dir)
+    return env
+
+
+def timed_process(argv: Sequence[str], cwd: Path, env: dict[str, str] | None = None) -> float:
+    """Wall seconds of one process; `RunFailed` (with its last stderr line) if it fails."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        argv, cwd=cwd, env=env or _child_env(), stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise RunFailed(f"{shlex.join(argv)} exited with {proc.returncode}: {tail}")
+    return wall
+
+
+def train_run(python: str, overrides: Sequence[str], cold_kernels: bool = False) -> dict:
+    """`python -m hybridq.train` (progress bar off, a temporary run folder and working
+    directory, so `python` imports its own installed hybridq): the process's wall seconds and
+    the run's `eval.json` figures. `cold_kernels`: with an empty `NUMBA_CACHE_DIR`, so every
+    kernel the run uses is compiled (as the first run after `make clean-kernels`)."""
+    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as tmp:
+        tmp_path = Path(tmp)
+        run_dir = tmp_path / "run"
+        argv = [
+            python, "-m", "hybridq.train", "progress_bar=false", *overrides,
+            f"hydra.run.dir={run_dir}",
+        ]  # fmt: skip
+        cache = tmp_path / "numba-cache" if cold_kernels else None
+        wall = timed_process(argv, tmp_path, _child_env(cache))
+        ev = json.loads((run_dir / "eval.json").read_text())
+    train_s = float(ev["train_seconds"])
+    return {
+        "wall_seconds": wall,
+        "train_seconds": train_s,
+        "episodes": int(ev["episodes"]),
+        "env_steps": int(ev["env_steps"]),
+        "env_steps_per_s": ev["env_steps"] / train_s if train_s > 0 else math.nan,
+        "episodes_per_s": ev["episodes"] / train_s if train_s > 0 else math.nan,
+    }
+
+
+def run_plan(
+    episodes: int | None, long_run: Sequence[str], long_episodes: int, cold: bool
+) -> dict[str, list[str] | None]:
+    """The subprocess runs of one round, by figure: their train overrides (None: not run).
+    `episodes`: of the static35 runs (None: the config's; 0: none)."""
+    default = [*DEFAULT_RUN] + ([f"agent.episodes={episodes}"] if episodes else [])
+    return {
+        "default": default if episodes != 0 else None,
+        "first": default if episodes != 0 and cold else None,
+        "long": [*long_run, f"agent.episodes={long_episodes}"] if long_episodes > 0 else None,
+    }
+
+
+def round_figures(runs: dict[str, dict]) -> dict[str, float]:
+    """The figures of one interpreter's runs of one round (`runs`: by plan key)."""
+    out = {}
+    if "default" in runs:
+        out["default_run_seconds"] = runs["default"]["wall_seconds"]
+    if "first" in runs:
+        out["first_run_seconds"] = runs["first"]["wall_seconds"]
+        out["first_run_compile_seconds"] = runs["first"]["wall_seconds"] - out.get(
+            "default_run_seconds", math.nan
+        )
+    if "long" in runs:
+        out["long_run_env_steps_per_s"] = runs["long"]["env_steps_per_s"]
+        out["long_run_episodes_per_s"] = runs["long"]["episodes_per_s"]
+        out["long_run_seconds"] = runs["long"]["wall_seconds"]
+    return out
+
+
+def train_figures(
+    pythons: dict[str, str],
+    plan: dict[str, list[str] | None],
+    rounds: int,
+    run: Callable[[str, Sequence[str], bool], dict] = train_run,
+    progress: bool = False,
+) -> dict:
+    """Each planned run with each interpreter (`pythons`: name -> path) in turn, `rounds`
+    times, the order of the interpreters reversed every other round (so a drift of the
+    machine's load weighs on both alike). Before the rounds, one short untimed run per
+    interpreter (`WARM_RUN`) fills its bytecode and kernel caches. With two interpreters,
+    `ratios` holds each figure's median over the rounds of second / first (new / baseline)."""
+    names = list(pythons)
+    for name in names:
+        run(pythons[name], WARM_RUN, False)
+    samples: dict[str, list[dict[str, float]]] = {name: [] for name in names}
+    for r in range(rounds):
+        order = names if r % 2 == 0 else names[::-1]
+        runs: dict[str, dict[str, dict]] = {name: {} for name in names}
+        for key, overrides in plan.items():
+            if overrides is None:
+                continue
+            for name in order:
+                runs[name][key] = run(pythons[name], overrides, key == "first")
+                if progress:
+                    got = runs[name][key]
+                    rate = f", {_si(got['env_steps_per_s'])} env-steps/s" if key == "long" else ""
+                    print(
+                        f"  round {r + 1} {key} {name}: wall {got['wall_seconds']:.2f} s{rate}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+        for name in names:
+            samples[name].append(round_figures(runs[name]))
+    out: dict = {
+        "pythons": dict(pythons),
+        "rounds": rounds,
+        "plan": {k: v for k, v in plan.items() if v is not None},
+        "samples": samples,
+        "median": {
+            name: {f: float(np.median([s[f] for s in rows])) for f in rows[0]}
+            for name, rows in samples.items()
+            if rows
+        },
+    }
+    if len(names) == 2 and rounds > 0:
+        base, new = (samples[n] for n in names)
+        out["ratios"] = {
+            f: float(np.median([n[f] / b[f] for b, n in zip(base, new, strict=True)]))
+            for f in base[0]
+        }
+    return out
+
+
+def startup_times(repeats: int = 2) -> dict:
+    """Process wall seconds (best of `repeats`, after one run that fills the bytecode cache)
+    of `python -m hybridq.train --help` and of `import torch` alone (the floor)."""
+    py = sys.executable
+    cases = {
+        "import_torch": [py, "-c", "import torch"],
+        "train_help": [py, "-m", "hybridq.train", "--help"],
+    }
+    with tempfile.TemporaryDirectory(prefix="hybridq-bench-") as tmp:
+        cwd = Path(tmp)
+        timed_process(cases["train_help"], cwd)
+        return {k: min(timed_process(v, cwd) for _ in range(repeats)) for k, v in cases.items()}
+
+
+# ------------------------------------------------------------------------------------------------
 # the benchmark
 
 
-def run(args: argparse.Namespace) -> dict:
-    t_start = time.perf_counter()
-    machine = machine_info()
-    threads_before = torch.get_num_threads()
-    seconds, repeats = (0.1, 2) if args.quick else (args.seconds, args.repeats)
+def tick_rows(args: argparse.Namespace, seconds: float, repeats: int) -> tuple[list, list, dict]:
+    """The ticks against the reference (and the floor), per env and B; the reference rates;
+    the Q-table bytes."""
     results, reference, memory = [], [], {}
     for env in args.envs:
-        agents = args.agents or [DEFAULT_AGENT.get(env, "hybrid")]
-        for agent in agents:
+        for agent in args.agents or [DEFAULT_AGENT.get(env, "hybrid")]:
             torch.set_num_threads(1)
             # the reference is cheap to time: more windows, so one slow window cannot skew it;
             # timed before and after the env's rows, the best of both (a reference timed in a
@@ -458,37 +487,27 @@ def run(args: argparse.Namespace) -> dict:
             rows = []
             for b in args.batch_sizes:
                 ticks = max(1, min(200, 4096 // b))  # per call: calls stay ~0.1-10 ms
-                env_fn = env_only_tick(env, agent, b, ticks)
-                full_fn, qbytes = train_tick(env, agent, b, ticks, "fused")
-                torch_fn, _ = train_tick(env, agent, b, ticks, "torch")
+                full_fn, qbytes = train_tick(env, agent, b, ticks)
                 memory[f"{env}/{agent}"] = qbytes
-                fns = {"env": env_fn, "fused": full_fn, "torch": torch_fn}
-                if b == 1:
-                    fns["env_read"] = env_only_tick(env, agent, b, ticks, read=True)
+                fns = {"env": env_only_tick(env, agent, b, ticks), "train": full_fn}
                 if b in FLOOR_BATCH_SIZES and 1 in args.threads:  # against the 1-thread tick
                     fns["floor"] = floor_ticks(b, ticks)
                 measured = interleaved_rates(fns, args.threads, seconds, repeats, ("floor",))
                 for t in args.threads:
-                    e, f, ft = (measured[k, t] for k in ("env", "fused", "torch"))
+                    e, f = measured["env", t], measured["train", t]
                     row = {
                         "env": env,
                         "agent": agent,
                         "num_envs": b,
                         "threads": t,
-                        "env_ticks_per_s": e["best"],
                         "env_steps_per_s": e["best"] * b,
-                        "train_ticks_per_s": f["best"],
                         "train_steps_per_s": f["best"] * b,
-                        "train_ticks_per_s_median": f["median"],
+                        "train_steps_per_s_median": f["median"] * b,
                         "cpu_per_wall": f["cpu_per_wall"],
-                        "torch_train_steps_per_s": ft["best"] * b,
                     }
-                    if b == 1:
-                        row["env_read_steps_per_s"] = measured["env_read", t]["best"]
                     if "floor" in fns:  # one-thread work, timed once a round
-                        floor = measured["floor", 1]["best"] * b
-                        row["floor_steps_per_s"] = floor
-                        row["train_vs_floor"] = floor / row["train_steps_per_s"]
+                        row["floor_steps_per_s"] = measured["floor", 1]["best"] * b
+                        row["train_vs_floor"] = row["floor_steps_per_s"] / row["train_steps_per_s"]
                     rows.append(row)
                     if args.progress:
                         print(
@@ -501,49 +520,43 @@ def run(args: argparse.Namespace) -> dict:
             ref_env = max(ref_env, best_rate(ref_env_fn, seconds, ref_repeats)["best"])
             ref_full = max(ref_full, best_rate(ref_full_fn, seconds, ref_repeats)["best"])
             reference.append(
-                {
-                    "env": env,
-                    "agent": agent,
-                    "env_only_steps_per_s": ref_env,
-                    "train_steps_per_s": ref_full,
-                }
-            )
+                {"env": env, "agent": agent, "env_only_steps_per_s": ref_env,
+                 "train_steps_per_s": ref_full}
+            )  # fmt: skip
             for row in rows:
                 row["env_vs_reference"] = row["env_steps_per_s"] / ref_env
                 row["train_vs_reference"] = row["train_steps_per_s"] / ref_full
-                row["torch_train_vs_reference"] = row["torch_train_steps_per_s"] / ref_full
-                if "env_read_steps_per_s" in row:
-                    row["env_read_vs_reference"] = row["env_read_steps_per_s"] / ref_env
             results += rows
-    gym = gym_rates(GYM_ENVS, seconds, repeats)
-    torch.set_num_threads(threads_before)
-    train_runs = []
-    if args.episodes > 0:
-        for agent in ("q", "hybrid"):
-            train_runs.append(train_run("static35", agent, args.episodes))
-    torch.set_num_threads(1)
-    loops = []
-    if args.loops:
-        for env in args.envs:
-            loops.append(loop_run(env, DEFAULT_AGENT.get(env, "hybrid")))
-            tick = [
-                r for r in results
-                if r["env"] == env and r["num_envs"] == loops[-1]["num_envs"] and r["threads"] == 1
-            ]  # fmt: skip
-            if tick:
-                loops[-1]["bench_tick_steps_per_s"] = tick[0]["train_steps_per_s"]
-                loops[-1]["loop_vs_bench_tick"] = (
-                    loops[-1]["loop_steps_per_s"] / tick[0]["train_steps_per_s"]
-                )
-    loaded = None
-    if args.load and 2 in args.threads and (os.cpu_count() or 1) > 1:
-        env = "dynamic35" if "dynamic35" in args.envs else args.envs[0]
-        loaded = threads_under_load(env, DEFAULT_AGENT.get(env, "hybrid"), 4096, seconds, repeats)
-    torch.set_num_threads(threads_before)
-    startup = startup_times() if args.startup else {}
-    evaluation = eval_times() if args.eval else {}
-    torch.set_num_threads(threads_before)
-    machine["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    return results, reference, memory
+
+
+def run(args: argparse.Namespace) -> dict:
+    t_start = time.perf_counter()
+    machine = machine_info()
+    threads_before = torch.get_num_threads()
+    seconds, repeats = (0.1, 2) if args.quick else (args.seconds, args.repeats)
+    results, reference, memory, loaded, startup, evaluation = [], [], {}, None, {}, {}
+    if not args.runs_only:
+        results, reference, memory = tick_rows(args, seconds, repeats)
+        if args.load and 2 in args.threads and (os.cpu_count() or 1) > 1:
+            env = "dynamic35" if "dynamic35" in args.envs else args.envs[0]
+            agent = DEFAULT_AGENT.get(env, "hybrid")
+            loaded = threads_under_load(env, agent, 4096, seconds, repeats)
+        torch.set_num_threads(threads_before)
+        startup = startup_times() if args.startup else {}
+        evaluation = eval_times() if args.eval else {}
+        torch.set_num_threads(threads_before)
+    plan = run_plan(args.episodes, args.long_run, args.long_episodes, args.compile)
+    pythons = {"new": sys.executable}
+    if args.baseline_python:
+        pythons = {"baseline": args.baseline_python, "new": sys.executable}
+    runs = None
+    if any(v is not None for v in plan.values()):
+        load_start = load_average()
+        rounds = args.repeats if args.baseline_python else 1
+        runs = train_figures(pythons, plan, rounds, progress=args.progress)
+        runs["load_average"] = {"start": load_start, "end": load_average()}
+    machine["load_average_end"] = load_average()
     return {
         "machine": machine,
         "settings": {
@@ -559,12 +572,10 @@ def run(args: argparse.Namespace) -> dict:
         },
         "results": results,
         "reference": reference,
-        "gym": gym,
-        "train_runs": train_runs,
-        "loops": loops,
         "threads_under_load": loaded,
         "startup_seconds": startup,
         "evaluation": evaluation,
+        "train_runs": runs,
         "memory": {
             "q_table_bytes": memory,
             "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
@@ -582,6 +593,10 @@ def _si(x: float) -> str:
     return f"{x:.0f}"
 
 
+def _figure(name: str, value: float) -> str:
+    return _si(value) + "/s" if name.endswith("_per_s") else f"{value:.2f} s"
+
+
 def format_report(doc: dict) -> str:
     m = doc["machine"]
     lines = [
@@ -589,83 +604,38 @@ def format_report(doc: dict) -> str:
         f"python {m['python']}, torch {m['torch']}, numpy {m['numpy']}, "
         f"numba {m.get('numba', 'n/a')}",
         f"load average {m['load_average'][0]:.2f} at start, "
-        f"{m.get('load_average_end', [float('nan')])[0]:.2f} at end; rates: best of "
-        f"{doc['settings']['windows']} windows of {doc['settings']['window_seconds']} s",
-        "",
-        "train = the full training tick (TrainLoop.tick_into) with backend=fused (the default);",
-        "torch train = the same tick with backend=torch; env = World.step alone (fused)",
-        "",
-        f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env ticks/s':>13}{'env steps/s':>13}"
-        f"{'train ticks/s':>15}{'train steps/s':>15}{'ns/step':>9}{'torch train':>13}"
-        f"{'x ref env':>11}{'x ref train':>12}{'x ref torch':>12}",
+        f"{m.get('load_average_end', [math.nan])[0]:.2f} at end",
     ]
-    for r in doc["results"]:
-        lines.append(
-            f"{r['env']:<12}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
-            f"{_si(r['env_ticks_per_s']):>13}{_si(r['env_steps_per_s']):>13}"
-            f"{_si(r['train_ticks_per_s']):>15}{_si(r['train_steps_per_s']):>15}"
-            f"{1e9 / r['train_steps_per_s']:>9.0f}"
-            f"{_si(r['torch_train_steps_per_s']):>13}"
-            f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
-            f"{r['torch_train_vs_reference']:>11.1f}x"
-        )
-    lines += _floor_lines(doc)
-    lines += [
-        "",
-        "reference (plain Python, one env at a time; env-steps/s = per-env ticks/s; the best "
-        "of its timings before and after the env's rows):",
-    ]
-    for r in doc["reference"]:
-        lines.append(
-            f"  {r['env']:<12}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
-            f"   full tick {_si(r['train_steps_per_s']):>8}/s"
-        )
-    if doc.get("gym"):
-        lines += ["", "Gymnasium VectorEnv (hybridq.gym, agent q, 1 thread) vs World.step alone:"]
-        for r in doc["gym"]:
+    if doc["results"]:
+        lines += [
+            f"rates: best of {doc['settings']['windows']} windows of "
+            f"{doc['settings']['window_seconds']} s; train = the full training tick "
+            "(TrainLoop.tick, backend fused); env = World.step alone",
+            "",
+            f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env steps/s':>13}{'train steps/s':>15}"
+            f"{'ns/step':>9}{'x ref env':>11}{'x ref train':>12}",
+        ]
+        for r in doc["results"]:
             lines.append(
-                f"  {r['env']:<12} B={r['num_envs']}: VectorEnv.step "
-                f"{_si(r['vector_env_steps_per_s'])} env-steps/s, World.step "
-                f"{_si(r['world_step_steps_per_s'])}/s ({r['vector_env_vs_world_step']:.2f}x)"
+                f"{r['env']:<12}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
+                f"{_si(r['env_steps_per_s']):>13}{_si(r['train_steps_per_s']):>15}"
+                f"{1e9 / r['train_steps_per_s']:>9.0f}"
+                f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
             )
-    if doc["train_runs"]:
-        lines += ["", "train (default config, progress bar off):"]
-        for r in doc["train_runs"]:
+        lines += _floor_lines(doc)
+        lines += ["", "reference (plain Python, one env at a time; best of before and after):"]
+        for r in doc["reference"]:
             lines.append(
-                f"  {r['env']} {r['agent']:<7} {r['episodes']} episodes: wall "
-                f"{r['wall_seconds']:.2f} s (training loop {r['train_seconds']:.2f} s, "
-                f"{r['env_steps']:,} env-steps, {r['num_envs']} envs, "
-                f"{r['num_threads']} threads), eval success {r['success_rate']:.0%}"
+                f"  {r['env']:<12}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
+                f"   full tick {_si(r['train_steps_per_s']):>8}/s"
             )
     lines += _threads_lines(doc)
-    if doc.get("loops"):
-        lines += [
-            "",
-            "training loop vs its ticks (train, default config, progress bar and plots off, 1 "
-            "thread; steps/s = env-steps per second):",
-        ]
-        for r in doc["loops"]:
-            bench = r.get("bench_tick_steps_per_s")
-            vs_bench = (
-                f", bench tick at B={r['num_envs']} {_si(bench)}/s: "
-                f"loop/bench tick {r['loop_vs_bench_tick']:.2f}"
-                if bench
-                else ""
-            )
-            lines.append(
-                f"  {r['env']:<12}{r['agent']:<8} B={r['num_envs']}: loop "
-                f"{_si(r['loop_steps_per_s'])}/s ({r['train_seconds']:.2f} s), its ticks "
-                f"{_si(r['tick_steps_per_s'])}/s "
-                f"({r['tick_seconds']:.2f} s): loop/tick {r['loop_vs_tick']:.2f}{vs_bench}"
-            )
     if doc.get("startup_seconds"):
         st = doc["startup_seconds"]
         lines += [
             "",
-            "start-up (process wall, best of 2): "
-            f"python -m hybridq.train --help {st['train_help']:.2f} s; default static35 hybrid "
-            f"run {st['static35_hybrid_run']:.2f} s ({st['static35_hybrid_run_no_plots']:.2f} s "
-            f"with plots=false); import torch alone {st['import_torch']:.2f} s",
+            f"start-up (process wall, best of 2): python -m hybridq.train --help "
+            f"{st['train_help']:.2f} s; import torch alone {st['import_torch']:.2f} s",
         ]
     if doc.get("evaluation"):
         ev = doc["evaluation"]
@@ -680,30 +650,26 @@ def format_report(doc: dict) -> str:
                 f"  backend={backend} ({how}): {cut:.3f} s with the loop cut, {uncut:.3f} s run "
                 f"to max_steps ({uncut / cut:.1f}x)"
             )
-        fused, torch_cut = ev["fused_seconds_cut"], ev["torch_seconds_cut"]
-        lines.append(f"  compiled vs tensor ops, with the cut: {torch_cut / fused:.1f}x faster")
-    lines += _summary_lines(doc)
-    mem = doc["memory"]
-    lines += ["", "memory:"]
-    for k, v in mem["q_table_bytes"].items():
-        lines.append(f"  Q-table {k}: {v / 2**20:.1f} MiB (update scratch: 2x that)")
-    lines.append(f"  peak RSS of this process: {mem['peak_rss_bytes'] / 2**20:.0f} MiB")
+    lines += _train_run_lines(doc)
+    if doc["memory"]["q_table_bytes"]:
+        lines += ["", "memory:"]
+        for k, v in doc["memory"]["q_table_bytes"].items():
+            lines.append(f"  Q-table {k}: {v / 2**20:.1f} MiB (update scratch: 2x that)")
+        lines.append(
+            f"  peak RSS of this process: {doc['memory']['peak_rss_bytes'] / 2**20:.0f} MiB"
+        )
     lines.append(f"total bench time {doc['seconds']:.0f} s")
     return "\n".join(lines)
 
 
-def _floor_rows(doc: dict) -> list[dict]:
-    return [r for r in doc["results"] if r["threads"] == 1 and "train_vs_floor" in r]
-
-
 def _floor_lines(doc: dict) -> list[str]:
-    rows = _floor_rows(doc)
+    rows = [r for r in doc["results"] if r["threads"] == 1 and "train_vs_floor" in r]
     if not rows:
         return []
     lines = [
         "",
-        f"the full tick (fused, 1 thread) against its floor (hybridq/tick_floor.py: per env two "
-        f"random {FLOOR_TABLE_BYTES // 2**20} MiB-table row reads, one write, six mover updates; "
+        f"the full tick (1 thread) against its floor (hybridq/tick_floor.py: per env two random "
+        f"{FLOOR_TABLE_BYTES // 2**20} MiB-table row reads, one write, six mover updates; "
         "timed in turn with the tick):",
     ]
     for r in rows:
@@ -711,37 +677,6 @@ def _floor_lines(doc: dict) -> list[str]:
             f"  {r['env']:<12}{r['agent']:<8} B={r['num_envs']:<5} tick "
             f"{1e9 / r['train_steps_per_s']:.0f} ns/env-step, floor "
             f"{1e9 / r['floor_steps_per_s']:.0f} ns: {r['train_vs_floor']:.2f}x the floor"
-        )
-    return lines
-
-
-def _threads_lines(doc: dict) -> list[str]:
-    pairs = _thread_pairs(doc)
-    lines = []
-    if pairs:
-        worst = min(pairs, key=lambda p: p[2])
-        lines += [
-            "",
-            f"2 threads / 1 thread (full tick), same run: {len(pairs)} pairs, lowest "
-            f"{worst[2]:.2f}x ({worst[0]} B={worst[1]}), highest {max(p[2] for p in pairs):.2f}x",
-        ]
-        threaded, same = _split_pairs(pairs)
-        if threaded:
-            lines.append(
-                f"  B >= {PARALLEL_MIN_ENVS} (2 threads may run the threaded kernels): lowest "
-                f"{min(threaded):.2f}x, highest {max(threaded):.2f}x"
-            )
-        if same:
-            lines.append(
-                f"  B < {PARALLEL_MIN_ENVS} (both run the same one-thread kernels, so the spread "
-                f"is this run's noise): {min(same):.2f}x to {max(same):.2f}x"
-            )
-    load = doc.get("threads_under_load")
-    if load:
-        lines.append(
-            f"  with another process holding a core: {load['env']} B={load['num_envs']}: "
-            f"1 thread {_si(load['steps_per_s_1'])}/s, 2 threads {_si(load['steps_per_s_2'])}/s "
-            f"({load['two_vs_one']:.2f}x)"
         )
     return lines
 
@@ -755,52 +690,56 @@ def _thread_pairs(doc: dict) -> list[tuple[str, int, float]]:
     ]
 
 
-def _split_pairs(pairs: list[tuple[str, int, float]]) -> tuple[list[float], list[float]]:
-    """The 2-thread/1-thread ratios where 2 threads may run threaded kernels, and where both
-    settings run the same one-thread kernels (`max_threads`: B < `PARALLEL_MIN_ENVS`)."""
-    threaded = [p[2] for p in pairs if p[1] >= PARALLEL_MIN_ENVS]
-    return threaded, [p[2] for p in pairs if p[1] < PARALLEL_MIN_ENVS]
-
-
-def _summary_lines(doc: dict) -> list[str]:
-    """The speed targets' figures in one place (ratios of this run)."""
-    out = []
-    for r in doc["results"]:
-        if r["env"] == "dynamic35" and r["threads"] == 1 and r["num_envs"] in (1, 1024):
-            out.append(
-                f"  dynamic35 {r['agent']} B={r['num_envs']}: full tick "
-                f"{r['train_vs_reference']:.1f}x the reference "
-                f"({1e9 / r['train_steps_per_s']:.0f} ns/env-step), World.step "
-                f"{r['env_vs_reference']:.1f}x"
-                + (
-                    f" ({r['env_read_vs_reference']:.2f}x reading obs.cell, obs.sensors and "
-                    "done as tensors)"
-                    if "env_read_vs_reference" in r
-                    else ""
-                )
-            )
-    floors = [r for r in _floor_rows(doc) if r["env"] == "dynamic35"]
-    if floors:
-        out.append(
-            "  dynamic35 full tick / its floor (1 thread): "
-            + ", ".join(
-                f"B={r['num_envs']} {r['train_vs_floor']:.2f}x ({1e9 / r['train_steps_per_s']:.0f}"
-                f" vs {1e9 / r['floor_steps_per_s']:.0f} ns)"
-                for r in floors
-            )
-        )
-    if doc.get("loops"):
-        worst = min(doc["loops"], key=lambda r: r["loop_vs_tick"])
-        out.append(f"  loop/tick lowest: {worst['loop_vs_tick']:.2f} ({worst['env']})")
+def _threads_lines(doc: dict) -> list[str]:
     pairs = _thread_pairs(doc)
+    lines = []
     if pairs:
-        threaded, same = _split_pairs(pairs)
-        noise = f"; same-kernel rows (noise) {min(same):.2f}-{max(same):.2f}x" if same else ""
-        low = f" (B >= {PARALLEL_MIN_ENVS}: {min(threaded):.2f}x{noise})" if threaded else ""
-        out.append(f"  2 threads / 1 thread lowest: {min(p[2] for p in pairs):.2f}x{low}")
-    if doc.get("threads_under_load"):
-        out.append(f"  ... with a core busy: {doc['threads_under_load']['two_vs_one']:.2f}x")
-    return ["", "summary:", *out] if out else []
+        low, high = min(pairs, key=lambda p: p[2]), max(pairs, key=lambda p: p[2])
+        lines += [
+            "",
+            f"2 threads / 1 thread (full tick), same run: {len(pairs)} pairs, lowest "
+            f"{low[2]:.2f}x ({low[0]} B={low[1]}), highest {high[2]:.2f}x ({high[0]} B={high[1]})",
+        ]
+    load = doc.get("threads_under_load")
+    if load:
+        lines.append(
+            f"  with another process holding a core: {load['env']} B={load['num_envs']}: "
+            f"1 thread {_si(load['steps_per_s_1'])}/s, 2 threads {_si(load['steps_per_s_2'])}/s "
+            f"({load['two_vs_one']:.2f}x)"
+        )
+    return lines
+
+
+def _train_run_lines(doc: dict) -> list[str]:
+    runs = doc.get("train_runs")
+    if not runs:
+        return []
+    names = list(runs["pythons"])
+    plan = "; ".join(f"{k}: {' '.join(v)}" for k, v in runs["plan"].items())
+    la = runs["load_average"]
+    lines = [
+        "",
+        f"train runs (python -m hybridq.train progress_bar=false, a subprocess each; {plan}; "
+        f"{runs['rounds']} round(s), median; load average {la['start'][0]:.2f} at start, "
+        f"{la['end'][0]:.2f} at end):",
+    ]
+    for name in names:
+        lines.append(f"  {name}: {runs['pythons'][name]}")
+    header = "".join(f"{n:>14}" for n in names)
+    ratios = runs.get("ratios")
+    lines.append(f"  {'figure':<40}{header}" + (f"{'new/base':>10}  target" if ratios else ""))
+    for fig, label in FIGURE_LABELS.items():
+        if fig not in runs["median"][names[0]]:
+            continue
+        row = "".join(f"{_figure(fig, runs['median'][n][fig]):>14}" for n in names)
+        if ratios:
+            row += f"{ratios[fig]:>9.3f}x"
+            if fig in TARGETS:
+                op, limit = TARGETS[fig]
+                met = ratios[fig] <= limit if op == "<=" else ratios[fig] >= limit
+                row += f"  {op} {limit:.3g}: {'met' if met else 'NOT met'}"
+        lines.append(f"  {label:<40}{row}")
+    return lines
 
 
 def _int_list(text: str) -> list[int]:
@@ -814,23 +753,62 @@ def _str_list(text: str) -> list[str]:
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m hybridq.bench",
-        description="Throughput of the batched tick against the per-env reference.",
+        description="Wall time, compile time and throughput of train runs (optionally against "
+        "another checkout's interpreter), and the batched tick against the per-env reference.",
     )
     p.add_argument("--json", action="store_true", help="print a JSON document instead")
     p.add_argument(
-        "--quick", action="store_true", help="a smoke run: 2 envs, B 1 and 1024, 1 thread"
+        "--quick",
+        action="store_true",
+        help="a smoke run: 2 envs, B 1 and 1024, 1 thread; a 1000-episode static35 run only",
     )
     p.add_argument("--envs", type=_str_list, default=None, help="comma list of env configs")
     p.add_argument("--agents", type=_str_list, default=None, help="comma list (default: per env)")
     p.add_argument("--batch-sizes", type=_int_list, default=None, help="comma list of B")
     p.add_argument("--threads", type=_int_list, default=None, help="comma list of torch threads")
     p.add_argument("--seconds", type=float, default=0.2, help="timing window (s)")
-    p.add_argument("--repeats", type=int, default=3, help="timing windows per rate")
     p.add_argument(
-        "--episodes", type=int, default=None, help="static35 train runs (0: skip; def. 10000)"
+        "--repeats",
+        type=int,
+        default=3,
+        help="timing windows per rate; with --baseline-python, rounds of the train runs (3)",
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes of the static35 runs (default: the config's; 0: skip them)",
+    )
+    p.add_argument(
+        "--long-run",
+        type=shlex.split,
+        default=shlex.split(LONG_RUN),
+        metavar="OVERRIDES",
+        help=f"train overrides of the long run (default: '{LONG_RUN}')",
+    )
+    p.add_argument(
+        "--long-episodes",
+        type=int,
+        default=None,
+        help=f"episodes of the long run (default {LONG_EPISODES}; 0: skip it)",
+    )
+    p.add_argument(
+        "--no-compile",
+        dest="compile",
+        action="store_false",
+        help="skip the first run with an empty kernel cache",
+    )
+    p.add_argument(
+        "--baseline-python",
+        metavar="PATH",
+        default=None,
+        help="another checkout's python (e.g. ../base/.venv/bin/python): the train runs "
+        "alternate between it and this one; prints each figure's ratio new/baseline",
+    )
+    p.add_argument(
+        "--runs-only", action="store_true", help="only the train runs (no in-process sections)"
     )
     p.add_argument("--progress", action="store_true", help="progress lines on stderr")
-    p.add_argument("--no-loops", dest="loops", action="store_false", help="skip loop vs tick")
     p.add_argument(
         "--no-load", dest="load", action="store_false", help="skip 2 threads with a core busy"
     )
@@ -841,13 +819,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.envs = args.envs or ["static35", "dynamic35"]
         args.batch_sizes = args.batch_sizes or [1, 1024]
         args.threads = args.threads or [1]
-        args.episodes = 1000 if args.episodes is None else args.episodes
+        args.episodes = QUICK_EPISODES if args.episodes is None else args.episodes
+        args.long_episodes = 0 if args.long_episodes is None else args.long_episodes
+        args.compile = False
     args.envs = args.envs or list(SHIPPED_ENVS)
     args.batch_sizes = args.batch_sizes or list(BATCH_SIZES)
     args.threads = args.threads or list(THREADS)
-    args.episodes = 10000 if args.episodes is None else args.episodes
+    args.long_episodes = LONG_EPISODES if args.long_episodes is None else args.long_episodes
     if any(b < 1 for b in args.batch_sizes) or any(t < 1 for t in args.threads):
         p.error("batch sizes and thread counts must be positive")
+    if args.repeats < 1 or (args.episodes or 0) < 0 or args.long_episodes < 0:
+        p.error("--repeats must be positive, --episodes and --long-episodes >= 0")
+    if args.baseline_python and not os.access(args.baseline_python, os.X_OK):
+        p.error(f"--baseline-python: {args.baseline_python} is not an executable")
     return args
 
 
@@ -864,7 +848,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return soak.main(argv)
     args = parse_args(argv)
-    doc = run(args)
+    try:
+        doc = run(args)
+    except RunFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(json.dumps(doc, indent=2) if args.json else format_report(doc))
     return 0
 

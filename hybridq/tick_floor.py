@@ -4,17 +4,16 @@ Per env, what issue 17 names as the unavoidable work of a Q-learning tick on a l
 random reads of an A-float row of a 10 MiB table (the state's row, for the greedy pick, and the
 next state's, for the bootstrap), one write into the first row, and six mover updates (SPEC 2's
 patrol rule). No world, no agent: the bench times it next to the full tick at the same B, in
-turns, so the ratio tick / floor is of one machine at one moment (the absolute ns move 3x with
-this shared machine's load; the ratio much less).
+turns, so the ratio tick / floor compares the two on one machine at one moment (absolute rates
+move with the machine's load; the ratio much less).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
+import numba
 import numpy as np
-
-from hybridq.world.kernels import jit
 
 FLOOR_TABLE_BYTES = 10 * 2**20
 FLOOR_ACTIONS = 5
@@ -22,7 +21,7 @@ FLOOR_MOVERS = 6
 FLOOR_ROUNDS = 64  # pre-drawn index sets, used in turn (a new draw per call would be timed)
 
 
-@jit
+@numba.njit(cache=True, nogil=True)
 def floor_tick(q, states, next_states, lo, hi, along, direction, alpha, gamma):
     """One floor tick of every env (`states[b]`, `next_states[b]`: row numbers of `q`,
     `A` floats each): the row max of both rows, one Q update of the state's first maximum, and

@@ -1,9 +1,15 @@
-"""The bench's report lines (the measurements themselves are the bench's job, not the tests')."""
+"""The bench's harness and report lines (the measurements themselves are the bench's job)."""
 
 from __future__ import annotations
 
+import json
+import math
+import sys
+from collections.abc import Sequence
+
+import pytest
+
 from hybridq import bench
-from hybridq.world.kernels import PARALLEL_MIN_ENVS
 
 
 def _row(num_envs: int, threads: int, rate: float) -> dict:
@@ -11,33 +17,16 @@ def _row(num_envs: int, threads: int, rate: float) -> dict:
             "train_steps_per_s": rate}  # fmt: skip
 
 
-def test_thread_ratios_split_where_both_settings_run_the_same_kernels() -> None:
-    small, large = PARALLEL_MIN_ENVS // 4, PARALLEL_MIN_ENVS
+def test_thread_ratios_name_the_lowest_and_highest_pair() -> None:
     doc = {
-        "results": [_row(small, 1, 100.0), _row(small, 2, 85.0), _row(large, 1, 100.0),
-                    _row(large, 2, 140.0), _row(4 * large, 1, 50.0), _row(4 * large, 2, 60.0)],
+        "results": [_row(64, 1, 100.0), _row(64, 2, 85.0), _row(1024, 1, 100.0),
+                    _row(1024, 2, 140.0), _row(4096, 1, 50.0), _row(4096, 2, 60.0)],
     }  # fmt: skip
     lines = bench._threads_lines(doc)
-    assert lines[1].startswith("2 threads / 1 thread (full tick), same run: 3 pairs, lowest 0.85x")
-    assert lines[2].startswith(f"  B >= {large} ") and "lowest 1.20x, highest 1.40x" in lines[2]
-    assert lines[3].startswith(f"  B < {large} ") and lines[3].endswith(": 0.85x to 0.85x")
-    summary = bench._summary_lines(doc)
-    assert summary[-1] == (
-        f"  2 threads / 1 thread lowest: 0.85x (B >= {large}: 1.20x; same-kernel rows (noise) "
-        "0.85-0.85x)"
+    assert lines[1] == (
+        "2 threads / 1 thread (full tick), same run: 3 pairs, lowest 0.85x (e B=64), "
+        "highest 1.40x (e B=1024)"
     )
-
-
-def test_summary_gives_world_step_with_and_without_reading_its_tensors() -> None:
-    row = {"env": "dynamic35", "agent": "hybrid", "num_envs": 1, "threads": 1,
-           "train_steps_per_s": 25000.0, "train_vs_reference": 2.5, "env_vs_reference": 0.7,
-           "env_read_vs_reference": 0.41}  # fmt: skip
-    assert bench._summary_lines({"results": [row]})[-1] == (
-        "  dynamic35 hybrid B=1: full tick 2.5x the reference (40000 ns/env-step), World.step "
-        "0.7x (0.41x reading obs.cell, obs.sensors and done as tensors)"
-    )
-    del row["env_read_vs_reference"]  # a document without it (an older bench's JSON)
-    assert bench._summary_lines({"results": [row]})[-1].endswith("World.step 0.7x")
 
 
 def test_floor_tick_does_the_work_it_names() -> None:
@@ -73,11 +62,10 @@ def test_floor_tick_does_the_work_it_names() -> None:
     assert np.array_equal(along, want_along) and np.array_equal(direction, want_dir)
 
 
-def test_floor_lines_and_summary_give_the_tick_over_its_floor() -> None:
+def test_floor_lines_give_the_tick_over_its_floor() -> None:
     rows = [
         {"env": "dynamic35", "agent": "hybrid", "num_envs": b, "threads": t,
-         "train_steps_per_s": 4e6, "floor_steps_per_s": 8e6, "train_vs_floor": 2.0,
-         "train_vs_reference": 300.0, "env_vs_reference": 60.0}
+         "train_steps_per_s": 4e6, "floor_steps_per_s": 8e6, "train_vs_floor": 2.0}
         for b in (1024, 4096) for t in (1, 2)
     ]  # fmt: skip
     rows.append({"env": "static8", "agent": "hybrid", "num_envs": 64, "threads": 1,
@@ -87,16 +75,12 @@ def test_floor_lines_and_summary_give_the_tick_over_its_floor() -> None:
     assert lines[2] == (
         "  dynamic35   hybrid   B=1024  tick 250 ns/env-step, floor 125 ns: 2.00x the floor"
     )
-    assert (
-        "  dynamic35 full tick / its floor (1 thread): B=1024 2.00x (250 vs 125 ns), "
-        "B=4096 2.00x (250 vs 125 ns)"
-    ) in bench._summary_lines({"results": rows})
     assert bench._floor_lines({"results": rows[-1:]}) == []
 
 
 def test_one_thread_fns_are_timed_once_a_round_whatever_the_thread_counts() -> None:
     """The floor runs one thread: one window a round under `(name, 1)`, also in a run of
-    `--threads 2` alone (where it used to be looked up under a thread count never timed)."""
+    `--threads 2` alone."""
     import torch
 
     calls = {"tick": 0, "floor": 0}
@@ -117,3 +101,80 @@ def test_one_thread_fns_are_timed_once_a_round_whatever_the_thread_counts() -> N
         torch.set_num_threads(threads)
     assert set(rates) == {("tick", 2), ("floor", 1)}
     assert all(r["best"] > 0 for r in rates.values())
+
+
+def test_train_figures_alternate_the_interpreters_and_take_median_ratios() -> None:
+    """A fake runner: the order of the runs (a warm-up each, then each figure with both
+    interpreters, the order reversed every other round), the compile time as the cold run
+    minus the same round's warm run, and each ratio the median of the rounds' new/baseline."""
+    calls: list[tuple[str, str, bool]] = []
+    # per round (base, new): default wall, cold wall, long env-steps/s
+    walls = {"base": [10.0, 10.0, 12.0], "new": [10.0, 11.0, 6.0]}
+    colds = {"base": [70.0, 60.0, 62.0], "new": [40.0, 41.0, 36.0]}
+    rates = {"base": [100.0, 100.0, 100.0], "new": [90.0, 120.0, 110.0]}
+
+    def fake_run(python: str, overrides: Sequence[str], cold: bool) -> dict:
+        kind = "warm" if tuple(overrides) == bench.WARM_RUN else overrides[0]
+        calls.append((python, kind, cold))
+        r = sum(1 for c in calls if c[:2] == (python, kind) and c[2] == cold) - 1
+        if kind == "env=static35":
+            wall = (colds if cold else walls)[python][r]
+            return {"wall_seconds": wall}
+        if kind == "env=static8":
+            return {"wall_seconds": 1.0, "env_steps_per_s": rates[python][r],
+                    "episodes_per_s": rates[python][r] / 10}  # fmt: skip
+        return {"wall_seconds": 0.5}
+
+    plan = bench.run_plan(None, ["env=static8"], 50, cold=True)
+    out = bench.train_figures({"baseline": "base", "new": "new"}, plan, 3, run=fake_run)
+    assert calls[:2] == [("base", "warm", False), ("new", "warm", False)]
+    round_kinds = [("env=static35", False), ("env=static35", True), ("env=static8", False)]
+    order = [[("base",), ("new",)], [("new",), ("base",)], [("base",), ("new",)]]
+    want = [(py, kind, cold) for r in range(3) for kind, cold in round_kinds
+            for (py,) in order[r]]  # fmt: skip
+    assert calls[2:] == want
+    assert out["samples"]["new"][1]["first_run_compile_seconds"] == 30.0  # 41 - 11
+    ratios = out["ratios"]
+    assert ratios["default_run_seconds"] == 1.0  # median of 1.0, 1.1, 0.5
+    assert ratios["first_run_compile_seconds"] == pytest.approx(0.6)  # 30/60, 30/50, 30/50
+    assert ratios["long_run_env_steps_per_s"] == pytest.approx(1.1)  # 0.9, 1.2, 1.1
+    assert out["median"]["baseline"]["default_run_seconds"] == 10.0
+    lines = bench._train_run_lines({"train_runs": {**out, "load_average": {
+        "start": [1.0], "end": [2.0]}}})  # fmt: skip
+    compile_line = next(x for x in lines if x.startswith("  first run's compile time"))
+    assert compile_line.endswith("0.600x  <= 0.6: met")
+    long_line = next(x for x in lines if x.startswith("  long run, env-steps/s"))
+    assert "100/s" in long_line and "110/s" in long_line and long_line.endswith(": met")
+
+
+def test_bench_compares_this_python_with_itself(capsys: pytest.CaptureFixture[str]) -> None:
+    """End to end, cheaply: this interpreter as its own baseline, one round of a short long run
+    (no static35 runs; no cold-kernel run, which compiles for a minute): the figures read from
+    the runs' eval.json, and ratios positive and finite."""
+    argv = ["--runs-only", "--json", "--baseline-python", sys.executable, "--repeats", "1",
+            "--episodes", "0", "--long-run", "env=static8 num_envs=64 eval_every=0 plots=false",
+            "--long-episodes", "400"]  # fmt: skip
+    assert bench.main(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
+    runs = doc["train_runs"]
+    assert runs["pythons"] == {"baseline": sys.executable, "new": sys.executable}
+    assert runs["plan"] == {"long": ["env=static8", "num_envs=64", "eval_every=0", "plots=false",
+                                     "agent.episodes=400"]}  # fmt: skip
+    figures = {"long_run_env_steps_per_s", "long_run_episodes_per_s", "long_run_seconds"}
+    assert set(runs["ratios"]) == figures
+    assert all(math.isfinite(v) and v > 0 for v in runs["ratios"].values())
+    for name in ("baseline", "new"):
+        (sample,) = runs["samples"][name]
+        assert set(sample) == figures and all(v > 0 for v in sample.values())
+        # static8: 400 episodes of at most 4*8*8 steps each
+        steps_per_episode = sample["long_run_env_steps_per_s"] / sample["long_run_episodes_per_s"]
+        assert 1 <= steps_per_episode <= 256
+    assert doc["results"] == []
+
+
+def test_a_failing_run_is_one_error_line(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--runs-only", "--episodes", "0", "--long-run", "env=nosuchenv",
+            "--long-episodes", "10"]  # fmt: skip
+    assert bench.main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "nosuchenv" in err[0]
