@@ -408,7 +408,8 @@ def train_figures(
     times, the order of the interpreters reversed every other round (so a drift of the
     machine's load weighs on both alike). Before the rounds, one short untimed run per
     interpreter (`WARM_RUN`) fills its bytecode and kernel caches. With two interpreters,
-    `ratios` holds each figure's median over the rounds of second / first (new / baseline)."""
+    `ratios` holds each figure's median over the rounds of second / first (new / baseline),
+    `best_ratios` the ratio of each one's best round (least disturbed by other load)."""
     names = list(pythons)
     for name in names:
         run(pythons[name], WARM_RUN, False)
@@ -442,11 +443,19 @@ def train_figures(
             if rows
         },
     }
+    out["best"] = {
+        name: {f: (max if f.endswith("_per_s") else min)(s[f] for s in rows) for f in rows[0]}
+        for name, rows in samples.items()
+        if rows
+    }
     if len(names) == 2 and rounds > 0:
         base, new = (samples[n] for n in names)
         out["ratios"] = {
             f: float(np.median([n[f] / b[f] for b, n in zip(base, new, strict=True)]))
             for f in base[0]
+        }
+        out["best_ratios"] = {
+            f: out["best"][names[1]][f] / out["best"][names[0]][f] for f in base[0]
         }
     return out
 
@@ -717,23 +726,31 @@ def _train_run_lines(doc: dict) -> list[str]:
     names = list(runs["pythons"])
     plan = "; ".join(f"{k}: {' '.join(v)}" for k, v in runs["plan"].items())
     la = runs["load_average"]
+    ratios = runs.get("ratios")
+    how = (
+        f"{runs['rounds']} round{'s' if runs['rounds'] > 1 else ''}: medians; new/base: the "
+        "median of the rounds' ratios, best: of the best rounds"
+        if ratios
+        else "one run each"
+    )
     lines = [
         "",
         f"train runs (python -m hybridq.train progress_bar=false, a subprocess each; {plan}; "
-        f"{runs['rounds']} round(s), median; load average {la['start'][0]:.2f} at start, "
-        f"{la['end'][0]:.2f} at end):",
+        f"{how}; load average {la['start'][0]:.2f} at start, {la['end'][0]:.2f} at end):",
     ]
     for name in names:
         lines.append(f"  {name}: {runs['pythons'][name]}")
     header = "".join(f"{n:>14}" for n in names)
-    ratios = runs.get("ratios")
-    lines.append(f"  {'figure':<40}{header}" + (f"{'new/base':>10}  target" if ratios else ""))
+    best = runs.get("best_ratios")
+    lines.append(
+        f"  {'figure':<40}{header}" + (f"{'new/base':>10}{'best':>8}  target" if ratios else "")
+    )
     for fig, label in FIGURE_LABELS.items():
         if fig not in runs["median"][names[0]]:
             continue
         row = "".join(f"{_figure(fig, runs['median'][n][fig]):>14}" for n in names)
         if ratios:
-            row += f"{ratios[fig]:>9.3f}x"
+            row += f"{ratios[fig]:>9.3f}x{best[fig]:>7.3f}x"
             if fig in TARGETS:
                 op, limit = TARGETS[fig]
                 met = ratios[fig] <= limit if op == "<=" else ratios[fig] >= limit

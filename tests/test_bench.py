@@ -139,10 +139,13 @@ def test_train_figures_alternate_the_interpreters_and_take_median_ratios() -> No
     assert ratios["first_run_compile_seconds"] == pytest.approx(0.6)  # 30/60, 30/50, 30/50
     assert ratios["long_run_env_steps_per_s"] == pytest.approx(1.1)  # 0.9, 1.2, 1.1
     assert out["median"]["baseline"]["default_run_seconds"] == 10.0
+    best = out["best_ratios"]  # the best rounds: shortest times, highest rates
+    assert best["default_run_seconds"] == 0.6 and best["first_run_compile_seconds"] == 0.6
+    assert best["long_run_env_steps_per_s"] == pytest.approx(1.2)
     lines = bench._train_run_lines({"train_runs": {**out, "load_average": {
         "start": [1.0], "end": [2.0]}}})  # fmt: skip
     compile_line = next(x for x in lines if x.startswith("  first run's compile time"))
-    assert compile_line.endswith("0.600x  <= 0.6: met")
+    assert compile_line.endswith("0.600x  0.600x  <= 0.6: met")
     long_line = next(x for x in lines if x.startswith("  long run, env-steps/s"))
     assert "100/s" in long_line and "110/s" in long_line and long_line.endswith(": met")
 
