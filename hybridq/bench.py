@@ -3,7 +3,7 @@
 The figures a user feels, each from `python -m hybridq.train` run as a subprocess:
 - the wall time of a default `static35` run (progress bar off);
 - the throughput (env-steps/s and episodes/s of the training loop, from its `eval.json`) of a
-  long run, by default the issue's two-million-episode `generated` run (`--long-run`);
+  long run, by default two million episodes of `generated` at 2048 envs (`--long-run`);
 - the first run after the compiled kernels' cache is cleared (the default static35 run with an
   empty `NUMBA_CACHE_DIR`): its compile time is its wall time minus a warm run's.
 With `--baseline-python` (another checkout's interpreter) those runs alternate between that
@@ -62,10 +62,10 @@ FLOOR_BATCH_SIZES = (1024, 4096)  # the tick timed against its floor (`tick_floo
 
 DEFAULT_RUN = ("env=static35",)  # figure (a) and, with an empty kernel cache, (c)
 WARM_RUN = ("env=static35", "agent.episodes=1000", "plots=false")  # fills the caches, untimed
-LONG_RUN = "env=generated num_envs=2048 eval_every=0"  # figure (b), issue 34's long run
+LONG_RUN = "env=generated num_envs=2048 eval_every=0"  # figure (b): a long run, as transfer's
 LONG_EPISODES = 2_000_000
 QUICK_EPISODES = 1000
-# issue 34's targets for new / baseline (seconds: at most; rates: at least)
+# targets for new / baseline (docs/performance.md; seconds: at most, rates: at least)
 TARGETS = {
     "default_run_seconds": ("<=", 1.05),
     "long_run_env_steps_per_s": (">=", 1 / 1.05),

@@ -1,11 +1,11 @@
 """The floor under the training tick: a compiled loop doing only the work no tick can skip.
 
-Per env, what issue 17 names as the unavoidable work of a Q-learning tick on a large table: two
-random reads of an A-float row of a 10 MiB table (the state's row, for the greedy pick, and the
-next state's, for the bootstrap), one write into the first row, and six mover updates (SPEC 2's
-patrol rule). No world, no agent: the bench times it next to the full tick at the same B, in
-turns, so the ratio tick / floor compares the two on one machine at one moment (absolute rates
-move with the machine's load; the ratio much less).
+Per env, the unavoidable work of a Q-learning tick on a large table: two random reads of an
+A-float row of a 10 MiB table (the state's row, for the greedy pick, and the next state's, for
+the bootstrap), one write into the first row, and six mover updates (SPEC 2's patrol rule). No
+world, no agent: the bench times it next to the full tick at the same B, in turns, so the ratio
+tick / floor compares the two on one machine at one moment (absolute rates move with the
+machine's load; the ratio much less).
 """
 
 from __future__ import annotations
