@@ -46,10 +46,7 @@ from hybridq.config.build import build_world
 from hybridq.config.schema import compose_config, validate
 from hybridq.learning.rewards import compute_rewards, reward_table
 from hybridq.world.env_configs import env_names, scenario_from_env_config
-from hybridq.world.frame import PAD
-from hybridq.world.kernels import DirectCalls, jit
 from hybridq.world.outcomes import OUTCOME_NAMES
-from hybridq.world.state import BufferFields, field_array
 
 OBS_FIELDS = (
     "row",
@@ -65,94 +62,6 @@ OBS_FIELDS = (
 )
 RENDER_FPS = 4
 _OUTCOME_NAMES = np.array(OUTCOME_NAMES)
-
-
-# Where a fused step's fields are in its buffers (`_buffer_offsets`): the observation's cell,
-# heading, sensors and previous sensors (in the ints of `obs` or `next_obs`), then the result's
-# outcome and episode steps (its ints) and collided, terminated, truncated and done (its flags).
-_OBS_AT = ("cell", "heading", "sensors", "prev_sensors")
-_RESULT_AT = (
-    ("outcome", 0), ("episode_steps", 0),
-    ("collided", 1), ("terminated", 1), ("truncated", 1), ("done", 1),
-)  # fmt: skip
-
-
-@jit
-def _encode_row(ints, at, b, frame_width, pad, goal_sector, frame_base, obs, j):
-    """Row j of `obs`: `HybridQVectorEnv._encode` of env b's observation, laid out in `ints`
-    at offsets `at`."""
-    cell = ints[at[0] + b]
-    obs[j, 0], obs[j, 1] = cell // frame_width - pad, cell % frame_width - pad
-    obs[j, 2] = ints[at[1] + b]
-    for k in range(3):
-        obs[j, 3 + k] = ints[at[2] + 3 * b + k]
-        obs[j, 6 + k] = ints[at[3] + 3 * b + k]
-    obs[j, 9] = goal_sector[frame_base[b] + cell]
-
-
-@jit
-def _encode_envs(ints, at, envs, frame_width, pad, goal_sector, frame_base, obs):
-    """`obs[j]`: the observation of env `envs[j]` (the finished envs' last ones)."""
-    for j in range(envs.shape[0]):
-        _encode_row(ints, at, envs[j], frame_width, pad, goal_sector, frame_base, obs, j)
-
-
-@jit
-def _step_outputs(
-    now, out, flags, at, frame_width, pad, goal_sector, frame_base, reward_base, reward_of, obs,
-    reward, terminated, truncated,
-):  # fmt: skip
-    """A fused step's observations (from `now`, after the resets), rewards and flags, read from
-    its buffers in one pass (numpy took ~25 us at B=1 for what `HybridQVectorEnv.step` reads);
-    returns how many envs finished."""
-    B = obs.shape[0]
-    n_done = 0
-    for b in range(B):
-        _encode_row(now, at, b, frame_width, pad, goal_sector, frame_base, obs, b)
-        key = reward_base[b] + out[at[4] + b] * 2 + np.int64(flags[at[6] + b])
-        reward[b] = reward_of[key]
-        terminated[b], truncated[b] = flags[at[7] + b], flags[at[8] + b]
-        n_done += np.int64(flags[at[9] + b])
-    return n_done
-
-
-class _StepBuffers:
-    """Where a fused step's fields are in its buffers, worked out from the layouts of its
-    `BufferFields` (shared by every step of a world) when they first come, then kept."""
-
-    def __init__(self) -> None:
-        self._layouts: tuple[dict, dict] | None = None
-        self._at: np.ndarray | None = None
-
-    def __call__(self, res) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """The step's buffers (ints after the resets, ints before, flags) and the offsets of
-        `_OBS_AT` then `_RESULT_AT` in them; None where its fields are not laid out so (the
-        torch backend)."""
-        fields, obs_fields = res.__dict__.get("_arrays"), res.obs.__dict__.get("_arrays")
-        if not (type(fields) is BufferFields and type(obs_fields) is BufferFields):
-            return None
-        kept = self._layouts
-        if kept is None or fields.layout is not kept[0] or obs_fields.layout is not kept[1]:
-            self._layouts = (fields.layout, obs_fields.layout)
-            self._at = _offsets(*self._layouts)
-        if self._at is None:
-            return None
-        return obs_fields.buffers[0], fields.buffers[0], fields.buffers[1], self._at
-
-
-def _offsets(result_layout: dict, obs_layout: dict) -> np.ndarray | None:
-    try:
-        at = [obs_layout[name] for name in _OBS_AT]
-        if any(k != 0 for k, *_ in at):
-            return None
-        for name, buffer in _RESULT_AT:
-            where = result_layout[name]
-            if where[0] != buffer:
-                return None
-            at.append(where)
-    except KeyError:
-        return None
-    return np.array([start for _, start, _, _ in at], dtype=np.int64)
 
 
 def env_id(name: str) -> str:
@@ -196,16 +105,14 @@ class HybridQVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._started = False
         self._renderer: _Renderer | None = None
-        # What a step reads, as numpy (a torch op costs 5-10 us at B=1, more than the numpy
-        # work): each frame cell's goal sector, each env's base in the frame tables, and each
-        # (env's scenario, outcome, collided) reward, made by `compute_rewards` itself
+        # What a step reads, as numpy: each frame cell's goal sector, each env's base in the
+        # frame tables, and each (env's scenario, outcome, collided) reward, made by
+        # `compute_rewards` itself
         w = self.world
         self._goal_sector = w.goal_direction.numpy()
         self._frame_base = w.frame_offset.numpy()
         self._reward_base = w.scenario_of_env.numpy() * (2 * len(OUTCOME_NAMES))
         self._reward_of = self._reward_lut()
-        self._call = DirectCalls()
-        self._buffers = _StepBuffers()
 
     def _reward_lut(self) -> np.ndarray:
         """float64 `[S * outcomes * 2]`: the reward of an unguided tick per (scenario, outcome
@@ -220,18 +127,18 @@ class HybridQVectorEnv(VectorEnv):
 
     def _rewards(self, res) -> np.ndarray:
         """The step's rewards (float64 `[B]`), as `compute_rewards` gives them."""
-        key = self._reward_base + field_array(res, "outcome") * 2 + field_array(res, "collided")
+        key = self._reward_base + res.outcome.numpy() * 2 + res.collided.numpy()
         return self._reward_of[key]
 
     def _encode(self, obs) -> np.ndarray:
         """The observations `[B, 10]` (`OBS_FIELDS`) of a world observation: `World.row_col`
         of the cell and the `goal_direction` feature, read from the same tables in numpy."""
         out = np.empty((self.num_envs, len(OBS_FIELDS)), dtype=np.int64)
-        cell = field_array(obs, "cell")
+        cell = obs.cell.numpy()
         out[:, 0], out[:, 1] = self.world.row_col(cell)
-        out[:, 2] = field_array(obs, "heading")
-        out[:, 3:6] = field_array(obs, "sensors")
-        out[:, 6:9] = field_array(obs, "prev_sensors")
+        out[:, 2] = obs.heading.numpy()
+        out[:, 3:6] = obs.sensors.numpy()
+        out[:, 6:9] = obs.prev_sensors.numpy()
         out[:, 9] = self._goal_sector[self._frame_base + cell]
         return out
 
@@ -254,45 +161,19 @@ class HybridQVectorEnv(VectorEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         res = self.world.step(np.asarray(actions, dtype=np.int64).reshape(self.num_envs))
-        buffers = self._buffers(res)
-        if buffers is not None:  # a fused step: read from its buffers in one compiled pass
-            now, out, flags, at = buffers
-            B = self.num_envs
-            obs = np.empty((B, len(OBS_FIELDS)), dtype=np.int64)
-            reward, terminated, truncated = (
-                np.empty(B, np.float64), np.empty(B, np.bool_), np.empty(B, np.bool_)
-            )  # fmt: skip
-            n_done = self._call(
-                _step_outputs,
-                (
-                    now, out, flags, at, self.world.frame_width, PAD, self._goal_sector,
-                    self._frame_base, self._reward_base, self._reward_of, obs, reward,
-                    terminated, truncated,
-                ),
-            )  # fmt: skip
-        else:
-            reward = self._rewards(res)
-            terminated = field_array(res, "terminated").copy()
-            truncated = field_array(res, "truncated").copy()
-            obs = self._encode(res.obs)
-            n_done = int(np.count_nonzero(terminated | truncated))
+        reward = self._rewards(res)
+        terminated = res.terminated.numpy().copy()
+        truncated = res.truncated.numpy().copy()
+        obs = self._encode(res.obs)
         info: dict[str, Any] = {}
-        if n_done:
-            done = terminated | truncated
+        done = terminated | truncated
+        if done.any():
             ended = np.flatnonzero(done)
-            if buffers is not None:  # only the finished envs' last observations
-                last = np.empty((len(ended), len(OBS_FIELDS)), dtype=np.int64)
-                self._call(
-                    _encode_envs,
-                    (out, at, ended, self.world.frame_width, PAD, self._goal_sector,
-                     self._frame_base, last),
-                )  # fmt: skip
-            else:
-                last = self._encode(res.next_obs)[ended]
+            last = self._encode(res.next_obs)[ended]
             final_obs = np.full(self.num_envs, None, dtype=object)
             for j, i in enumerate(ended.tolist()):
                 final_obs[i] = last[j]
-            outcome = field_array(res, "outcome").copy()
+            outcome = res.outcome.numpy().copy()
             info = {
                 "final_obs": final_obs,
                 "_final_obs": done,
@@ -301,7 +182,7 @@ class HybridQVectorEnv(VectorEnv):
                     "_outcome": done,
                     "outcome_name": _OUTCOME_NAMES[outcome],
                     "_outcome_name": done,
-                    "episode_steps": field_array(res, "episode_steps").copy(),
+                    "episode_steps": res.episode_steps.numpy().copy(),
                     "_episode_steps": done,
                 },
                 "_final_info": done,

@@ -8,12 +8,11 @@ import torch
 
 @pytest.fixture
 def two_threads(monkeypatch):
-    """num_threads=2, and the parallel kernels on them for any batch size (not only B >= 1024),
-    on every tick (no measured choice)."""
+    """num_threads=2, and the kernels on both threads for any batch size (not only
+    B >= `PARALLEL_MIN_ENVS`)."""
     from hybridq.world import kernels
 
     monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)
-    monkeypatch.setattr(kernels, "MEASURED_CHOICE", False)
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     yield

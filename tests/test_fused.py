@@ -21,7 +21,7 @@ from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.loop import TrainLoop
 from hybridq.learning.qtable import QTable
-from hybridq.world.state import STATE_FIELDS, BufferFields, Observation, deferred, field_array
+from hybridq.world.state import STATE_FIELDS
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 
@@ -158,8 +158,7 @@ def tick_together(loops: list[TrainLoop], ticks: int, epsilon: float) -> None:
 
 def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
     """Tick both loops `ticks` times (epsilon 0.9 -> 0.05); returns counts to check coverage."""
-    # ticks whose resets the fused kernel did itself, and ticks that reset in a call of their own
-    seen = {"episodes": 0, "outcomes": set(), "writes": 0, "folded": 0, "separate": 0}
+    seen = {"episodes": 0, "outcomes": set(), "writes": 0}
     for t in range(ticks):
         eps = 0.05 + 0.85 * max(0.0, 1 - 2 * t / ticks)  # the second half is nearly greedy
         before = b.table.values.clone() if t % 50 == 0 else None
@@ -170,7 +169,6 @@ def run_both(a: TrainLoop, b: TrainLoop, ticks: int) -> dict[str, int]:
                 x, y = getattr(fa, field), getattr(fb, field)
                 assert x.dtype == y.dtype and x.tolist() == y.tolist(), (t, field)
             seen["episodes"] += len(fa.returns)
-            seen["folded" if b.fused.resets_in_kernel else "separate"] += 1
             seen["outcomes"].update(fa.outcomes.tolist())
         if before is not None:
             seen["writes"] += int((b.table.values != before).sum())
@@ -187,8 +185,6 @@ def test_fused_tick_is_bit_identical_to_torch(case):
     assert torch_loop.fused is None and fused_loop.fused is not None
     seen = run_both(torch_loop, fused_loop, ticks)
     assert seen["episodes"] > 0
-    if seen["folded"] + seen["separate"] >= 10:  # both ways of resetting ran, identically
-        assert seen["folded"] > 0 and seen["separate"] > 0, seen
     if case != "static35-hybrid-any":
         assert seen["writes"] > 0  # the table really changes under both
 
@@ -333,13 +329,11 @@ def test_fused_loop_observation_is_the_torch_loops():
 
 
 def test_fused_tick_leaves_the_torch_world_consistent():
-    """After fused ticks, the torch World.step sees the state the kernel wrote in place (the
-    kernel bumps the tensors' versions, so the step's caches of the state's codes are not
-    trusted)."""
+    """After fused ticks, the torch World.step sees the state the kernel wrote in place."""
     overrides = ["env=dynamic35", "agent=hybrid"]
     a, b = loop_of(overrides, 16, "torch"), loop_of(overrides, 16, "fused")
     b.world.backend = "torch"  # World.step of both loops' worlds: the torch step
-    for loop in (a, b):  # a torch step first, so that the torch world holds cached codes
+    for loop in (a, b):  # a torch step first
         res = loop.world.step(torch.zeros(16, dtype=torch.int64))
         loop.obs, loop.states = res.obs, loop.agent.encode(res.obs)
     tick_together([a, b], 40, 0.3)
@@ -379,7 +373,7 @@ WORLD_CASES = [
 @pytest.mark.parametrize(
     ("overrides", "threads", "num_envs"),
     [(o, 1, 48) for o in WORLD_CASES]
-    + [(WORLD_CASES[0], 2, 48)]  # 2: the parallel kernel
+    + [(WORLD_CASES[0], 2, 48)]  # 2: the kernel on two threads
     + [(o, 1, 1) for o in WORLD_CASES[:2]],  # one env: most ticks reset none
     ids=lambda v: "-".join(v) if isinstance(v, list) else str(v),
 )
@@ -387,8 +381,7 @@ def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, num_envs
     """`World.step` alone (random actions, auto-resets): every `StepResult` field, each tick."""
     from hybridq.world import kernels
 
-    monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)  # threads=2: the parallel kernel
-    monkeypatch.setattr(kernels, "MEASURED_CHOICE", False)  # on every tick
+    monkeypatch.setattr(kernels, "PARALLEL_MIN_ENVS", 1)  # threads=2: on both threads
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -400,7 +393,7 @@ def test_fused_world_step_is_bit_identical_to_torch(overrides, threads, num_envs
 def _result_fields(res) -> dict:
     out = {k: getattr(res, k) for k in ("terminated", "truncated", "outcome", "collided")}
     out["episode_steps"] = res.episode_steps
-    out["done"] = res.done  # the fused kernel writes it; the torch step ors two fields
+    out["done"] = res.done
     for o in ("obs", "next_obs"):
         for k in ("cell", "heading", "sensors", "prev_sensors", "mover_ahead"):
             out[f"{o}.{k}"] = getattr(getattr(res, o), k)
@@ -422,14 +415,14 @@ def check_world_steps(overrides: list[str], num_envs: int = 48) -> None:
         actions = torch.randint(0, a.num_actions, (num_envs,), generator=g)
         ra, rb = a.step(actions), b.step(actions)
         fa = _result_fields(ra)
-        if t % 41 == 5:  # read only after later steps: a deferred field is still this step's
+        if t % 41 == 5:  # read only after later steps: still this step's
             unread.append((rb, {k: None if v is None else v.clone() for k, v in fa.items()}))
             continue
         fb = _result_fields(rb)
         for k, v in fa.items():
             w = fb[k]
             assert (v is None and w is None) or torch.equal(v, w), (t, k)
-        for k in STATE_FIELDS:  # fields the fused step defers are read (and made) here
+        for k in STATE_FIELDS:
             assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
         assert torch.equal(a.generator.get_state(), b.generator.get_state()), t
         n = int(ra.done.sum())
@@ -465,17 +458,13 @@ def _assert_same_results(ra, rb, t: int) -> None:
         assert (v is None and fb[k] is None) or torch.equal(v, fb[k]), (t, k)
 
 
-def test_fused_world_step_defers_its_tensors_and_follows_a_state_set_by_hand():
-    """The fused step hands out numpy-backed fields made tensors when first read; a state
-    changed by hand (a field set, or written in place) is what the next step starts from."""
+def test_fused_world_step_follows_a_state_set_by_hand():
+    """A state changed by hand (a field set, or written in place) is what the next step starts
+    from."""
     a, b = _torch_and_fused_dynamic35(4)
     actions = np.array([1, 2, 0, 1])  # numpy actions, as the Gymnasium wrapper passes them
     ra, rb = a.step(actions), b.step(torch.from_numpy(actions))
-    assert "outcome" not in rb.__dict__  # not made yet
-    raw = field_array(rb, "outcome")
-    assert isinstance(raw, np.ndarray) and "outcome" not in rb.__dict__
-    assert torch.equal(rb.outcome, ra.outcome) and rb.outcome is rb.outcome
-    assert np.shares_memory(field_array(rb, "outcome"), raw)
+    _assert_same_results(ra, rb, -1)
     assert rb.obs.mover_ahead is None and ra.obs.mover_ahead is None
     for world in (a, b):  # by hand: one field set, one written in place
         world.state.cell = world.state.cell.clone().fill_(int(world.state.cell[0]))
@@ -488,33 +477,14 @@ def test_fused_world_step_defers_its_tensors_and_follows_a_state_set_by_hand():
             assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
 
 
-def test_buffer_fields_cut_views_when_asked_and_hand_each_out_once():
-    """`BufferFields`, the fused step's deferred fields: slices (reshaped) of its buffers, the
-    same memory; a field popped (made a tensor) is no longer among them."""
-    ints, flags = np.arange(10, dtype=np.int64), np.array([True, False])
-    layout = {"a": (0, 2, 8, (2, 3)), "b": (1, 0, 2, None)}
-    fields = BufferFields((ints, flags), layout)
-    assert "a" in fields and "c" not in fields and fields.get("c", 5) == 5
-    assert fields["a"].tolist() == [[2, 3, 4], [5, 6, 7]]
-    assert np.shares_memory(fields["a"], ints) and fields["b"].tolist() == [True, False]
-    obj = deferred(Observation, {}, fields)
-    assert obj.b.dtype == torch.bool and "b" not in fields and fields.taken == {"b"}
-    with pytest.raises(KeyError):
-        fields["b"]
-    with pytest.raises(AttributeError, match="no attribute 'c'"):
-        obj.c  # noqa: B018
-    assert torch.equal(obj.a, torch.tensor([[2, 3, 4], [5, 6, 7]])) and obj.a is obj.a
-
-
 def test_fused_world_step_reads_actions_of_any_layout_as_the_torch_step():
-    """The fused step reads an int64 CPU tensor's memory in its kernel; other dtypes, strided
-    views and numpy arrays are converted first: every form gives the torch step's results."""
+    """Actions of other dtypes, strided views and numpy arrays give the torch step's results."""
     a, b = _torch_and_fused_dynamic35(3)
     for t in range(40):
         plain = torch.tensor([(t * 3 + k) % 5 for k in range(3)])
         form = t % 5
         if form == 0:
-            given = plain  # int64, contiguous: read in place
+            given = plain
         elif form == 1:
             given = torch.stack([plain, plain.flip(0)], 1)[:, 0]  # a strided view
         elif form == 2:

@@ -157,7 +157,7 @@ def test_a_run_loads_the_kernel_its_evaluations_call(monkeypatch):
 
     def kernel_args(*args):
         out = make_args(*args)
-        signatures.append(tuple(fg.numba.typeof(a) for a in out[0]))
+        signatures.append(tuple(fg.numba.typeof(a) for a in out))
         return out
 
     monkeypatch.setattr(fg, "_kernel_args", kernel_args)

@@ -1359,35 +1359,6 @@ def test_property_multi_scenario_equals_single_scenario_worlds(backend, scens, o
                 assert int(feats[name][i]) == int(f1[name][0]), name
 
 
-@pytest.mark.parametrize("name", ["dynamic35", "static8"])
-def test_flat_tables_rebuild_the_world_tables_in_a_kernel(name):
-    """The kernels take the world's tables as one buffer and its layout and rebuild the record
-    (`world_tables`): every field equal, the arrays views of the buffer (the torch step's
-    tensors read the same memory), a static map's empty mover tables too."""
-    from hybridq.world.kernels import numba
-    from hybridq.world.tables import WorldTables, flat_tables, world_tables
-
-    (scen,) = load_env(name)
-    world = World([scen] * 2, 3, backend="torch", scenario_of_env=torch.tensor([1, 0, 1]))
-    flat = world.flat_tables
-    assert flat.tables is world.tables
-    rebuild = numba.njit(lambda buffer, layout: world_tables(buffer, layout))  # compiled
-    rebuilt = rebuild(flat.buffer, flat.layout)
-    for field, mine in zip(WorldTables._fields, world.tables, strict=True):
-        theirs = getattr(rebuilt, field)
-        if isinstance(mine, np.ndarray):
-            assert mine.dtype == theirs.dtype and mine.shape == theirs.shape, field
-            assert np.array_equal(mine, theirs), field
-            assert mine.size == 0 or np.shares_memory(mine, flat.buffer), field
-        else:
-            assert type(theirs) is type(mine) and theirs == mine, field
-    assert world.tables.mover_base.shape[1] == (6 if name == "dynamic35" else 0)
-    assert np.shares_memory(world.frame_offset.numpy(), flat.buffer)
-    odd = world.tables._replace(ray_bits=world.tables.ray_bits.reshape(-1))
-    with pytest.raises(TypeError, match="WorldTables.ray_bits: 1-d int64"):
-        flat_tables(odd)
-
-
 def _sensed_or_met(dr: int, dc: int) -> bool:
     """A mover at (dr, dc) from the robot lies on a sensor ray of some heading (the eight
     compass directions, distance 1..3) or within two steps of it (the cell ahead's prediction

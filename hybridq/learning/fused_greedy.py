@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.autograd.graph import increment_version
 
 from hybridq.learning.agents import Agent
 from hybridq.learning.fused_tick import act_env, next_state, reward_env
@@ -29,12 +28,10 @@ from hybridq.world.fused_step import pack_code, sense_code, step_env
 from hybridq.world.kernels import (
     FusedUnavailable,
     jit_inline,
-    max_threads,
+    jit_parallel,
     numba,
     prange,
-    serial_and_parallel,
-    set_numba_threads,
-    start_numba_threads,
+    use_threads,
 )
 from hybridq.world.outcomes import TIMEOUT
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME
@@ -71,6 +68,7 @@ def _save_state(b, cell, heading, sensors, prev, along, direction, saved, M):
         saved[b, 8 + m], saved[b, 8 + M + m] = along[b, m], direction[b, m]
 
 
+@jit_parallel
 def _greedy_episodes(
     w, g, rw, q, num_actions, cut, ring,
     cell, heading, sensors, prev, steps, along, direction, states,
@@ -99,8 +97,7 @@ def _greedy_episodes(
         _save_state(b, cell, heading, sensors, prev, along, direction, saved, M)
     t = 0
     while n_running > 0:
-        # Envs are independent (no update): prange, whose compiled loop body runs faster than
-        # a plain loop's even on one thread
+        # Envs are independent (no update): prange
         for j in prange(n_running):
             b = running[j]
             alive[j] = False
@@ -169,13 +166,6 @@ def _greedy_episodes(
         t += 1
 
 
-# The parallel compilation only, on `max_threads` threads (one below 1024 envs): its prange
-# loop body compiles into a function of its own, which ran 14x faster here than the serial
-# kernel's loop (125 against 1770 ns an env-step); an evaluation being a single call, no
-# variant is tried that would cost a whole slow evaluation and its compile time.
-_GREEDY = serial_and_parallel(_greedy_episodes)[True]
-
-
 class GreedyEpisodes:
     """What `greedy_episodes` returns: per env `steps`, `outcome`, `returns` (float32), `hit`
     (any tick collided), `loop` (`[B, 2]`: the tick a loop cut the episode after and the
@@ -213,33 +203,31 @@ def greedy_episodes(
     record = -1 if record_env is None else int(record_env)
     rows = int(world.env_max_steps[record]) if record >= 0 else 1
     out = GreedyEpisodes(world.num_envs, rows, world.num_movers)
-    args, state = _kernel_args(world, agent, rewards, states, cut, ring, record, out)
-    set_numba_threads(max_threads(world.num_envs))
-    _GREEDY(*args)  # through numba's dispatcher: the argument types change with the world
-    # written in place behind torch's back: bump the version counters (as the fused tick)
-    increment_version(state)
+    args = _kernel_args(world, agent, rewards, states, cut, ring, record, out)
+    use_threads(world.num_envs)
+    _greedy_episodes(*args)
     return out
 
 
 def load_kernel(world: World, agent: Agent, rewards: Rewards) -> None:
     """Compile (or load from numba's cache) the kernel for the evaluations of a run on
     `world`'s kind of world (reset: its state's types are the kernel's) now, before training:
-    the first run compiles it (~30 s here), and at the first periodic evaluation it stalled
-    the progress bar. Nothing where the compiled tick does not know the agent."""
+    compiling it at the first periodic evaluation would stall the progress bar. Nothing where
+    the compiled tick does not know the agent."""
     if world.state is None:
         raise ValueError("load_kernel needs a world after reset()")
     try:
         out = GreedyEpisodes(1, 1, world.num_movers)
         states = torch.zeros(world.num_envs, dtype=torch.int64)
-        args, _ = _kernel_args(world, agent, rewards, states, True, 1, -1, out)
+        args = _kernel_args(world, agent, rewards, states, True, 1, -1, out)
     except FusedUnavailable:
         return
-    start_numba_threads()  # before loading a parallel kernel: keeps torch's thread count
-    _GREEDY.compile(tuple(numba.typeof(a) for a in args))
+    use_threads(world.num_envs)  # starts numba's threads (keeping torch's count) before the load
+    _greedy_episodes.compile(tuple(numba.typeof(a) for a in args))
 
 
-def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple[tuple, tuple]:
-    """The kernel's arguments, and the world-state tensors it writes."""
+def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple:
+    """The kernel's arguments."""
     if numba is None:
         raise FusedUnavailable("backend=fused needs numba (pip install numba)")
     g = agent.kernel_tables()
@@ -256,7 +244,7 @@ def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple
         bool(cut), int(ring), *(t.numpy() for t in tensors), out.steps, out.outcome,
         out.returns, out.hit, out.loop, record, out.trace, out.end,
     )  # fmt: skip
-    return args, tensors[:7]
+    return args
 
 
 __all__ = ["GreedyEpisodes", "greedy_episodes", "load_kernel"]

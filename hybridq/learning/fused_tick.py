@@ -11,24 +11,18 @@ the rewards' `RewardTables` (`rewards.kernel_tables()`).
 action (epsilon-greedy on the pre-update table, or the baked guidance), the world step of SPEC 2
 (`world/fused_step.py`: `step_env`, `sense_code`), the reward, the Q target and the next state;
 then the batched Q update with duplicate `(s, a)` targets averaged, in env order, as
-`QTable.update` does. `reset_finished` then puts the finished envs at their start: inside the
-kernel when the last tick had finished envs (large B: most ticks do), else in a call of its own
-(B=1: most ticks then need no copy of the world generator's state).
+`QTable.update` does; then `reset_finished` puts the finished envs at their start.
 
 Same semantics, same random stream, same float32 rounding order: `tests/test_fused.py` asserts
 that world states, Q-tables and episode records are bit-identical to the torch tick. Random
 numbers stay torch draws (`torch.rand(B)` and `torch.randint(A, (B,))` per tick), so a run's
-numbers do not depend on the backend. The kernel variant of each tick (serial, parallel on one
-thread, parallel on all) is the fastest measured (`world/kernels.py: KernelChoice`).
+numbers do not depend on the backend. The kernel runs on `kernels.max_threads(B)` threads.
 """
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import torch
-from torch.autograd.graph import increment_version
 
 from hybridq.learning.agents import Agent
 from hybridq.learning.qtable import QTable
@@ -39,21 +33,19 @@ from hybridq.world.fused_step import (
     mover_ahead,
     pack_code,
     reset_finished,
-    reset_finished_flat,
     sense_code,
     step_env,
 )
 from hybridq.world.kernels import (
-    DirectCalls,
     FusedUnavailable,
-    KernelChoice,
     jit_inline,
+    jit_parallel,
     numba,
     prange,
-    serial_and_parallel,
+    use_threads,
 )
 from hybridq.world.outcomes import COLLISION, SUCCESS
-from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, world_tables
+from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
 from hybridq.world.torch_draws import (
     MAX_RANGE,
     GeneratorDraws,
@@ -160,25 +152,24 @@ def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
     return s2
 
 
+@jit_parallel
 def _train_tick(
-    tables_buffer, tables_layout, g, rw, q, acc, num_actions, alpha, gamma, epsilon,
+    w, g, rw, q, acc, num_actions, alpha, gamma, epsilon,
     words, left, nxt, u, r,
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, ep_returns, ep_steps, ep_outcomes, ep_envs, ep_at,
-    resets, reset_words, reset_left, reset_nxt, phases, random_phase,
+    reset_words, reset_left, reset_nxt, phases, random_phase,
 ):  # fmt: skip
     """One training tick of every env; returns (how many envs finished, first env with a
     non-finite written Q-value or -1). The finished envs go to the front of `done_envs`, and
     their episodes (return, steps, outcome, env), in env order, into `ep_returns`, `ep_steps`,
     `ep_outcomes`, `ep_envs` from position `ep_at` on. The epsilon-greedy numbers `u`, `r` are
     drawn first from the generator state `words`, `left`, `nxt` (`world/torch_draws.py`), as
-    `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`. `resets`: the finished envs
-    are reset here too (`reset_finished`, its phases drawn from the world generator's state
-    `reset_words`, ...), else left for the caller's `reset_finished`. The world's tables come
-    as `FlatTables`' buffer and layout."""
-    w = world_tables(tables_buffer, tables_layout)
+    `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`. The finished envs are then
+    reset (`reset_finished`, their mover phases drawn from the world generator's state
+    `reset_words`, ...)."""
     B = cell.shape[0]
     A = num_actions
     fill_uniform(words, left, nxt, u)
@@ -262,7 +253,7 @@ def _train_tick(
             acc[2 * i + 1] = 0
             if bad < 0 and not np.isfinite(new):
                 bad = b
-    if resets and n_done:  # here, not in a call of its own: that call cost ~11 us a tick
+    if n_done:
         reset_finished(
             w, n_done, done_envs, reset_words, reset_left, reset_nxt, phases, random_phase,
             cell, heading, sensors, prev, steps, along, direction,
@@ -271,15 +262,11 @@ def _train_tick(
     return n_done, bad
 
 
-_TRAIN_TICK = serial_and_parallel(_train_tick)
-
-
 class FusedTick:
     """The fused training tick of one world + agent + table, on their own memory.
 
-    `tick` reads and writes `world.state` in place (its tensors keep their identity, their
-    version counters are bumped), and the Q-table storage in place. Outputs of the last tick
-    are the `[B]` tensors `actions`, `reward`, `outcome`, `episode_steps`.
+    `tick` reads and writes `world.state` and the Q-table storage in place. Outputs of the last
+    tick are the `[B]` tensors `actions`, `reward`, `outcome`, `episode_steps`.
     """
 
     def __init__(
@@ -299,8 +286,6 @@ class FusedTick:
             raise FusedUnavailable(f"the fused tick draws for at most {MAX_RANGE} actions")
         check_torch_generator()
         self.world, self.agent, self.table = world, agent, table
-        self.alpha, self.gamma = float(alpha), float(gamma)
-        self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
         g = agent.kernel_tables()
         if g is None:
             raise FusedUnavailable(
@@ -309,8 +294,8 @@ class FusedTick:
             )
         self.g, self.rw = g, rewards.kernel_tables()
         B = world.num_envs
-        dtype = table.dtype
-        self.np_dtype = np.float32 if dtype == torch.float32 else np.float64
+        self.np_dtype = np.float32 if table.dtype == torch.float32 else np.float64
+        self.alpha, self.gamma = self.np_dtype(alpha), self.np_dtype(gamma)
         self.actions = torch.zeros(B, dtype=torch.int64)
         self.reward = torch.zeros(B, dtype=torch.float32)
         self.outcome = torch.zeros(B, dtype=torch.int64)
@@ -328,93 +313,43 @@ class FusedTick:
             np.zeros(B, dtype=np.float64), np.zeros(B, dtype=np.int64),
             np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64),
         )  # fmt: skip
-        self._args_cache: dict[tuple, tuple] = {}
-        self._no_ahead = np.zeros(0, dtype=np.int64)  # the tick keeps no observations
         # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
-        self._u_np, self._r_np = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
+        self._u, self._r = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
         self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's generator
-        self._no_resets = (False, *PhaseDraws.NO_STATE, self._phases.phases, False)
-        self._resets_last = False  # whether the last tick had envs to reset
-        self.resets_in_kernel = False  # whether the last tick's kernel was to reset them too
-        self._outputs = tuple(
-            t.numpy() for t in (self.actions, self.reward, self.outcome, self.episode_steps)
-        )
-        self._alpha, self._gamma = self.np_dtype(alpha), self.np_dtype(gamma)
-        self._epsilon, self._epsilon32 = None, np.float32(0)
-        self._done = (self._done_flag, self._done_envs)
-        self._choice = KernelChoice()
-        self._call = DirectCalls()
-        self._warm_up()
+        self._load_kernel()
 
     def finished(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The `n` episodes that ended on the last `tick` into `episodes` (its own arrays), in
         env order: their returns (float64), steps, outcomes and envs (int64). Views of the
-        kernel's buffers, valid until the next tick: the kernel wrote them, so no gather or
-        copy here (those cost ~10 us a tick with ended episodes, the caches cold after it)."""
+        kernel's buffers, valid until the next tick."""
         returns, steps, outcomes, envs = self.episodes
         return returns[:n], steps[:n], outcomes[:n], envs[:n]
 
-    def _warm_up(self) -> None:
-        """Compile (or load from Numba's cache) the kernels for this run's argument types now,
+    def _load_kernel(self) -> None:
+        """Compile (or load from Numba's cache) the kernel for this run's argument types now,
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
         B = self.world.num_envs
         ints, floats = torch.empty(B, dtype=torch.int64), torch.empty(B, dtype=torch.float32)
-        head, middle, reset = self._views(ints, ints, floats)
         words = TorchDraws(torch.Generator()).arrays
-        draws = self._phases.before()
-        tick_args = self._tick_args(
-            head, middle, np.float32(0), words, self.episodes, 0, (True, *draws)
-        )
-        kernels = [(_TRAIN_TICK[False], tick_args), (_TRAIN_TICK[True], tick_args)]  # either
-        kernels.append((reset_finished_flat, (*self._flat, 0, self._done_envs, *draws, *reset)))
-        for kernel, args in kernels:
-            kernel.compile(tuple(numba.typeof(a) for a in args))
+        args = self._args(0.0, words, ints, ints, floats, self.episodes, 0, self._phases.before())
+        use_threads(B)  # starts numba's threads (keeping torch's count) before the load
+        _train_tick.compile(tuple(numba.typeof(a) for a in args))
 
-    def _numpy(self, t: torch.Tensor) -> np.ndarray:
-        if not t.is_contiguous():
-            raise FusedUnavailable("the fused tick needs contiguous tensors")
-        return t.numpy()
-
-    def _views(self, states, next_states, episode_return) -> tuple[tuple, tuple, tuple]:
-        """The kernels' arguments but for the per-tick ones: the tick's `head` and `middle`
-        around epsilon (`update_index`, `update_before` and the done outputs follow), and the
-        reset's state part. Cached on the identity of the tensors behind them: the loop passes
-        the same few every tick (the world state, the two state buffers it swaps, the returns),
-        and building ~30 numpy views cost 3 us a tick, most of a B=1 kernel call."""
+    def _args(self, epsilon, words, states, next_states, episode_return, episodes, at, resets):
         st, table = self.world.state, self.table
-        tensors = (
-            st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
-            st.mover_dir, states, next_states, episode_return, table.storage, table.scratch(),
-        )  # fmt: skip
-        key = tuple(map(id, tensors))
-        hit = self._args_cache.get(key)
-        if hit is not None:
-            return hit[1]
-        if len(self._args_cache) > 8:  # tensors replaced over time (a restore): start afresh
-            self._args_cache.clear()
-        n = self._numpy
-        state = tuple(n(t) for t in tensors[:7])
-        head = (*self._flat, self.g, self.rw, n(table.storage), self._acc_view(), table.num_actions,
-                self._alpha, self._gamma)  # fmt: skip
-        middle = (
-            self._u_np, self._r_np, *state, n(states), n(next_states), n(episode_return),
-            *self._outputs, self._target,
-        )  # fmt: skip
-        reset = (
-            *state, self.g.state_table, self.g.sensor_mul, n(next_states), self.g.ahead_mul,
-            self._no_ahead,
-        )  # fmt: skip
-        views = head, middle, reset
-        self._args_cache[key] = (tensors, views)  # the tensors kept alive: their ids stay theirs
-        return views
-
-    def _tick_args(
-        self, head: tuple, middle: tuple, epsilon32: np.float32, words: tuple, episodes: tuple,
-        at: int, resets: tuple,
-    ) -> tuple:  # fmt: skip
+        views = []
+        for t in (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
+                  st.mover_dir, states, next_states, episode_return):  # fmt: skip
+            if not t.is_contiguous():
+                raise FusedUnavailable("the fused tick needs contiguous tensors")
+            views.append(t.numpy())
+        acc = torch.view_as_real(table.scratch()).reshape(-1).numpy()  # (sum, count) pairs
+        outputs = (self.actions, self.reward, self.outcome, self.episode_steps)
         return (
-            *head, epsilon32, *words, *middle, self.update_index, self.update_before, *self._done,
-            *episodes, at, *resets,
+            self.world.tables, self.g, self.rw, table.storage.numpy(), acc, table.num_actions,
+            self.alpha, self.gamma, np.float32(epsilon), *words, self._u, self._r, *views,
+            *(t.numpy() for t in outputs), self._target, self.update_index, self.update_before,
+            self._done_flag, self._done_envs, *episodes, at, *resets,
         )  # fmt: skip
 
     def tick(
@@ -433,50 +368,22 @@ class FusedTick:
 
         Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
         does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
-        (`world/torch_draws.py`; its state copied in only if the generator was handed out
-        since the last tick); `next_states` receives every env's next state (after the reset,
-        for finished envs); `episode_return` is updated in place and zeroed for the finished
-        envs.
+        (`world/torch_draws.py`); `next_states` receives every env's next state (after the
+        reset, for finished envs); `episode_return` is updated in place and zeroed for the
+        finished envs.
         """
-        world, B = self.world, self.world.num_envs
-        draws = generator.draws()
-        kernel = _TRAIN_TICK[self._choice.pick(B)]
-        head, middle, reset = self._views(states, next_states, episode_return)
-        if epsilon != self._epsilon:
-            self._epsilon, self._epsilon32 = epsilon, np.float32(epsilon)
         if episodes is None:
             episodes, at = self.episodes, 0
-        # The kernel resets the finished envs itself when the last tick had some (then most
-        # ticks do: large B); else they cost a call of their own, and most ticks (B=1) no
-        # pull and push of the world generator. Either way the same draws, in the same order.
-        fold = self.resets_in_kernel = self._resets_last
-        resets = (True, *self._phases.before()) if fold else self._no_resets
-        args = self._tick_args(head, middle, self._epsilon32, draws.arrays, episodes, at, resets)
-        t0 = time.perf_counter()
-        n_done, bad = self._call(kernel, args)
-        self._choice.record(time.perf_counter() - t0)
-        draws.push()  # where torch's rand(B) and randint(A, (B,)) would have left it
-        if fold:
-            self._phases.after()
-        elif n_done:
-            draws = self._phases.before()
-            self._call(reset_finished_flat, (*self._flat, n_done, self._done_envs, *draws, *reset))
-            self._phases.after()
-        self._resets_last = n_done > 0
-        # written in place behind torch's back: bump the version counters (torch's protocol),
-        # so caches keyed on them (the torch step's, observations' codes) see the change
-        st = world.state
-        increment_version(
-            (st.cell, st.heading, st.sensors, st.prev_sensors, st.mover_along, st.mover_dir)
+        draws = generator.draws()
+        resets = self._phases.before()
+        args = self._args(
+            epsilon, draws.arrays, states, next_states, episode_return, episodes, at, resets
         )
+        use_threads(self.world.num_envs)
+        n_done, bad = _train_tick(*args)
+        draws.push()  # where torch's rand(B) and randint(A, (B,)) would have left it
+        self._phases.after()
         return n_done, int(bad)
-
-    def _acc_view(self) -> np.ndarray:
-        """The Q-table's update accumulator as interleaved (sum, count) pairs."""
-        acc = self.table.scratch()
-        if self.__dict__.get("_acc_of") is not acc:
-            self._acc_of, self._acc = acc, torch.view_as_real(acc).reshape(-1).numpy()
-        return self._acc
 
 
 __all__ = ["FusedTick", "FusedUnavailable", "act_env", "next_state", "reward_env"]

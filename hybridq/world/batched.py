@@ -66,7 +66,7 @@ from hybridq.world.tables import (
     TERMINATED,
     TRUNCATED,
     WorldTables,
-    flat_tables,
+    contiguous_tables,
     mask_codes,
     mover_codes,
     mover_near_masks,
@@ -84,36 +84,6 @@ def _pack(readings: torch.Tensor) -> torch.Tensor:
     """`[B, 3]` readings -> `[B]` codes `forward * 16 + left * 4 + right` (int64)."""
     r = readings if readings.dtype == torch.int64 else readings.long()
     return torch.add(r[:, 2], r[:, 1], alpha=4).add_(r[:, 0], alpha=16)
-
-
-def _version(t: torch.Tensor) -> int | None:
-    """A tensor's in-place modification counter (None for inference tensors, which have none)."""
-    try:
-        return t._version
-    except RuntimeError:
-        return None
-
-
-def _versions(obs) -> tuple | None:
-    versions = tuple(_version(t) for t in (obs.cell, obs.heading, obs.sensors, obs.prev_sensors))
-    return None if None in versions else versions
-
-
-def _attach_codes(obs, key: torch.Tensor, code: torch.Tensor, prev: torch.Tensor) -> None:
-    """Cache an observation's key and sensor codes on it (checked against its tensors' ids and
-    versions before use, so a modified observation is recomputed)."""
-    versions = _versions(obs)
-    if versions is not None:
-        obs._codes = (
-            obs.cell,
-            obs.heading,
-            obs.sensors,
-            obs.prev_sensors,
-            versions,
-            key,
-            code,
-            prev,
-        )
 
 
 def _or_rows_into(out: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -220,9 +190,7 @@ class World:
         self.max_steps = torch.tensor(steps, dtype=torch.int64)
         self.env_goal = self.goal_cell[scen]
 
-        # the record's arrays in one buffer, which the kernels take in its place (`FlatTables`)
-        self.flat_tables = flat_tables(self._world_tables())
-        self.tables = self.flat_tables.tables
+        self.tables = contiguous_tables(self._world_tables())
         t = torch.from_numpy  # the torch step reads the record's memory
         tb = self.tables
         self.frame_offset = t(tb.frame_offset)  # [B] base of each env's scenario in the tables
@@ -310,11 +278,6 @@ class World:
         self._start_cell_one = self._env_start_cell[:1]
         self._start_mask_one = int(self._env_start_mask[0])
         self._start_code_one = self._env_start_code[:1]
-        # The state's codes as the last step left them, kept while the state's tensors are the
-        # same and unmodified (identity and version counter: a kernel writing them in place
-        # bumps their versions, torch's protocol for writes it does not see).
-        self._mc = None  # mover codes: see _mover_codes
-        self._sc = None  # sensor code: see _state_sensor_code
         if not self.num_movers:
             return
         codes = mover_codes(
@@ -332,17 +295,7 @@ class World:
         self._start_context_one = self._env_start_context[:1]
 
     def _mover_codes(self, st: WorldState) -> torch.Tensor:
-        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b),
-        cached while its tensors are unchanged."""
-        c = self._mc
-        if (
-            c is not None
-            and c[0] is st.mover_along
-            and c[1] is st.mover_dir
-            and c[2] == (_version(st.mover_along), _version(st.mover_dir))
-            and c[2][0] is not None
-        ):
-            return c[3]
+        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b)."""
         code = torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir)
         return code.t().reshape(-1).to(torch.int32)
 
@@ -369,13 +322,6 @@ class World:
         v = torch.sub(cx, cell.to(torch.int32)).clamp_(-d1, d1)
         return v.add_(region).add_(context.to(torch.int32))
 
-    def _state_sensor_code(self, st: WorldState) -> torch.Tensor:
-        """Packed code of `st.sensors`, cached while the tensor is unchanged."""
-        c = self._sc
-        if c is not None and c[0] is st.sensors and c[1] == _version(st.sensors) is not None:
-            return c[2]
-        return _pack(st.sensors)
-
     def _sense_code(self, mask: torch.Tensor, mover_index: torch.Tensor) -> torch.Tensor:
         """Sensor codes `[n]` from fresh static hit masks `[n]` (modified) and the movers'
         sensing-table indices `[M, n]`."""
@@ -386,23 +332,10 @@ class World:
         """(key, sensor code, previous-sensor code) `[B]` of an observation.
 
         key = `frame_offset * 4 + cell * 4 + heading` indexes per-(frame cell, heading) tables;
-        codes are `forward * 16 + left * 4 + right`. Observations made by `step` carry them; for
-        any other (or since modified) observation they are computed here.
+        codes are `forward * 16 + left * 4 + right`.
         """
-        f = obs.__dict__.get("_codes")
-        if (
-            f is not None
-            and f[0] is obs.cell
-            and f[1] is obs.heading
-            and f[2] is obs.sensors
-            and f[3] is obs.prev_sensors
-            and f[4] == _versions(obs)
-        ):
-            return f[5], f[6], f[7]
         key = torch.add(self._key_base, obs.cell, alpha=4).add_(obs.heading)
-        codes = (key, _pack(obs.sensors), _pack(obs.prev_sensors))
-        _attach_codes(obs, *codes)
-        return codes
+        return key, _pack(obs.sensors), _pack(obs.prev_sensors)
 
     # -- frame helpers ---------------------------------------------------------------------------
 
@@ -520,10 +453,10 @@ class World:
 
     def observation(self) -> Observation:
         st = self.state
-        obs = Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
+        ahead = None
         if self.predict_ahead:
-            obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
-        return obs
+            ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
+        return Observation(st.cell, st.heading, st.sensors, st.prev_sensors, ahead)
 
     def mover_ahead(
         self,
@@ -564,8 +497,7 @@ class World:
         About 45 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
         gathers from `tables` and `MoverCodes` and elementwise ops on `[B]` / `[B, M]` tensors.
         With `backend="fused"`, compiled loops over the envs (`world/fused_step.py`) give the
-        same result, its fields (and the new state's) made tensors when first read
-        (`state.deferred`; `state.field_array` reads one as numpy).
+        same result.
         """
         st = self.state
         if st is None:
@@ -621,51 +553,39 @@ class World:
         else:
             scode = self._static_code.index_select(0, key)
         sensors = self._code_readings.index_select(0, scode)
-        prev, prev_code = st.sensors, self._state_sensor_code(st)
-        next_obs = Observation(new_cell, new_heading, sensors, prev)
-        _attach_codes(next_obs, key, scode, prev_code)
+        prev = st.sensors
+        next_ahead = None
         if self.predict_ahead:
             if M:  # the movers' new cells, before any reset
                 env_major = mcode.index_select(0, self._m_env_major)
-                next_obs.mover_ahead = self.mover_ahead(
+                next_ahead = self.mover_ahead(
                     new_cell,
                     new_heading,
                     self._m_along.index_select(0, env_major).view(B, M),
                     self._m_dir.index_select(0, env_major).view(B, M),
                 )
             else:
-                next_obs.mover_ahead = torch.zeros_like(new_cell)
+                next_ahead = torch.zeros_like(new_cell)
+        next_obs = Observation(new_cell, new_heading, sensors, prev, next_ahead)
 
         envs = done.nonzero().squeeze(1)
-        n = envs.shape[0]
-        if n:
+        if envs.shape[0]:
             # Auto-reset (SPEC 2) into new tensors, so next_obs keeps the pre-reset values.
             reset_code = self._restart(envs, mcode if M else None)
-            obs_code = scode.index_copy(0, envs, reset_code)
-            obs_prev_code = prev_code.masked_fill(done, 0)  # zeros after a reset
-            obs = Observation(
-                torch.where(done, self._env_start_cell, new_cell),
-                torch.where(done, self._env_start_heading, new_heading),
-                self._code_readings.index_select(0, obs_code),
-                self._code_readings.index_select(0, obs_prev_code),
-            )
-            _attach_codes(obs, torch.where(done, self._env_start_key, key), obs_code, obs_prev_code)
+            st.cell = torch.where(done, self._env_start_cell, new_cell)
+            st.heading = torch.where(done, self._env_start_heading, new_heading)
+            st.sensors = self._code_readings.index_select(0, scode.index_copy(0, envs, reset_code))
+            st.prev_sensors = prev.masked_fill(done.unsqueeze(1), 0)  # zeros after a reset
             st.steps = steps.masked_fill(done, 0)
+            if M:
+                self._set_movers(st, mcode)
+            obs = self.observation()
         else:
-            obs, obs_code = Observation(new_cell, new_heading, sensors, prev), scode
-            obs.__dict__.update(_codes=next_obs.__dict__.get("_codes"))
-            obs.mover_ahead = next_obs.mover_ahead
+            st.cell, st.heading, st.sensors, st.prev_sensors = new_cell, new_heading, sensors, prev
             st.steps = steps
-        st.cell, st.heading, st.sensors, st.prev_sensors = (
-            obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
-        )  # fmt: skip
-        self._sc = (st.sensors, _version(st.sensors), obs_code)
-        if M:
-            self._set_movers(st, mcode)
-            versions = (_version(st.mover_along), _version(st.mover_dir))
-            self._mc = (st.mover_along, st.mover_dir, versions, mcode)
-        if self.predict_ahead and n:
-            obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
+            if M:
+                self._set_movers(st, mcode)
+            obs = next_obs
         return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
 
     # -- features --------------------------------------------------------------------------------

@@ -8,9 +8,8 @@ envs, reading the world's `WorldTables` (`world/tables.py`) and numpy views of i
   `mover_rule` (the mover rule), `step_env` (one env's tick), `reset_finished` (auto-reset, with
   the mover phases drawn from the world's torch generator, `PhaseDraws`: same numbers, same
   order as the torch step) and `mover_ahead` (the one-tick prediction);
-- `WorldStep`: `World.step` of a fused world: new buffers each step, as the torch step makes
-  new tensors, their fields handed out deferred (`state.deferred`, `state.BufferFields`: cut
-  from the buffers and made tensors when first read).
+- `WorldStep`: `World.step` of a fused world, writing each tick into new tensors, as the torch
+  step makes new tensors.
 
 The training tick (`learning/fused_tick.py`) calls the same functions. Same semantics, same
 random stream: `tests/test_fused.py` asserts that results are bit-identical to the torch step.
@@ -20,32 +19,21 @@ This module imports only numpy, numba, torch and the world's lower modules (neve
 
 from __future__ import annotations
 
-import time
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from hybridq.world import kernels
 from hybridq.world.kernels import (
-    DirectCalls,
     FusedUnavailable,
-    KernelChoice,
-    int64_array_at,
     jit,
+    jit_parallel,
     numba,
     prange,
-    serial_and_parallel,
+    use_threads,
 )
-from hybridq.world.state import BufferFields, Observation, StepResult, WorldState, deferred
-from hybridq.world.tables import (
-    COLLIDED,
-    DONE,
-    OUTCOME,
-    TERMINATED,
-    TRUNCATED,
-    world_tables,
-)
+from hybridq.world.state import Observation, StepResult, WorldState
+from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
 from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform
 
 if TYPE_CHECKING:
@@ -181,114 +169,44 @@ def reset_finished(
             next_states[b] = s0 + ahead_mul * pa
 
 
-@jit
-def reset_finished_flat(
-    tables_buffer, tables_layout, n_done, done_envs, words, left, nxt, phases, random_phase,
-    cell, heading, sensors, prev, steps, along, direction,
-    state_table, sensor_mul, next_states, ahead_mul, ahead,
-):  # fmt: skip
-    """`reset_finished` called from Python: the world's tables as `FlatTables`' buffer and
-    layout, not the record (whose 22 arrays numba would unbox one by one)."""
-    reset_finished(
-        world_tables(tables_buffer, tables_layout), n_done, done_envs, words, left, nxt, phases,
-        random_phase, cell, heading, sensors, prev, steps, along, direction,
-        state_table, sensor_mul, next_states, ahead_mul, ahead,
-    )  # fmt: skip
-
-
-# The int64 buffer a fused `World.step` writes a tick into, `STATE_INTS` ints per env in
-# blocks of B: these are the blocks' numbers (sensors and previous sensors take three, env b's
-# reading k at 3 * b + k). Its fields (and the state's) are slices of it (`_layouts`); the next
-# step reads the state from it. The flags buffer: `FLAG_BLOCKS` blocks of B bools.
-IN_CELL, IN_HEADING, IN_STEPS, IN_OUTCOME, IN_SENSORS, IN_PREV, IN_AHEAD = 0, 1, 2, 3, 4, 7, 10
-STATE_INTS = 11
-IN_TERMINATED, IN_TRUNCATED, IN_COLLIDED, IN_DONE = 0, 1, 2, 3
-FLAG_BLOCKS = 4
-
-
+@jit_parallel
 def _world_step(
-    tables_buffer, tables_layout, actions, actions_at, state, movers_before, out, flags, movers,
-    done_envs,
+    w, actions, cell, heading, steps, sensors, along, direction,
+    new_cell, new_heading, new_steps, outcome, new_sensors, ahead,
+    terminated, truncated, collided, done, new_along, new_direction, done_envs,
 ):  # fmt: skip
-    """`World.step` without the resets: reads the state (`state`, laid out as `out`, and
-    `movers_before`), writes the tick into new buffers: `out` (per env: cell, heading, episode
-    steps, outcome, 3 sensors, 3 previous sensors, mover_ahead; each a block of B), `flags`
-    (terminated, truncated, collided, done) and `movers` (along, then direction: the old ones,
-    advanced). Returns the number of finished envs, or -1 - b for the first env b with a bad
-    action. The actions: `actions`, or where `actions_at` is not 0 the B int64s at that address
-    (a tensor's memory). The world's tables come as `FlatTables`' buffer and layout."""
-    w = world_tables(tables_buffer, tables_layout)
-    B = flags.shape[0] // FLAG_BLOCKS
-    if actions_at != 0:
-        actions = int64_array_at(actions_at, B)
+    """`World.step` without the resets: reads the state (`cell` ... `direction`), writes the
+    tick into the `new_*` arrays, `outcome`, `ahead` (mover_ahead) and the flags. Returns the
+    number of finished envs (their indices at the front of `done_envs`), or -1 - b for the
+    first env b with a bad action."""
+    B = cell.shape[0]
     A = w.new_heading.shape[0] // 4
     for b in range(B):
         if not 0 <= actions[b] < A:
             return -1 - b
-    M = movers.size // (2 * B) if B else 0
-    movers[:] = movers_before
-    along, direction = movers[: B * M].reshape((B, M)), movers[B * M :].reshape((B, M))
-    # (offsets into the buffers, not slices of them: numba's parallel compile lost the
-    # writes into slices of `out`)
+    new_along[:] = along
+    new_direction[:] = direction
     for b in prange(B):
-        new_c, new_h, n_steps, status = step_env(
-            w,
-            A,
-            b,
-            actions[b],
-            state[IN_CELL * B + b],
-            state[IN_HEADING * B + b],
-            state[IN_STEPS * B + b],
-            along,
-            direction,
+        c, h, n_steps, status = step_env(
+            w, A, b, actions[b], cell[b], heading[b], steps[b], new_along, new_direction
         )
-        scode = sense_code(w, b, new_c, new_h, along)
-        out[IN_CELL * B + b], out[IN_HEADING * B + b] = new_c, new_h
-        out[IN_STEPS * B + b] = n_steps
-        out[IN_OUTCOME * B + b] = w.status_lut[OUTCOME, status]
-        for k in range(3):
-            out[IN_PREV * B + 3 * b + k] = state[IN_SENSORS * B + 3 * b + k]
-        at = IN_SENSORS * B + 3 * b
-        out[at], out[at + 1], out[at + 2] = scode // 16, scode // 4 % 4, scode % 4
-        ahead = mover_ahead(w, b, new_c, new_h, along, direction) if w.predict_ahead else 0
-        out[IN_AHEAD * B + b] = ahead
-        flags[IN_TERMINATED * B + b] = w.status_lut[TERMINATED, status] != 0
-        flags[IN_TRUNCATED * B + b] = w.status_lut[TRUNCATED, status] != 0
-        flags[IN_COLLIDED * B + b] = w.status_lut[COLLIDED, status] != 0
-        flags[IN_DONE * B + b] = w.status_lut[DONE, status] != 0
+        scode = sense_code(w, b, c, h, new_along)
+        new_cell[b], new_heading[b], new_steps[b] = c, h, n_steps
+        outcome[b] = w.status_lut[OUTCOME, status]
+        new_sensors[b, 0], new_sensors[b, 1], new_sensors[b, 2] = (
+            scode // 16, scode // 4 % 4, scode % 4,
+        )  # fmt: skip
+        ahead[b] = mover_ahead(w, b, c, h, new_along, new_direction) if w.predict_ahead else 0
+        terminated[b] = w.status_lut[TERMINATED, status] != 0
+        truncated[b] = w.status_lut[TRUNCATED, status] != 0
+        collided[b] = w.status_lut[COLLIDED, status] != 0
+        done[b] = w.status_lut[DONE, status] != 0
     n_done = 0
     for b in range(B):
-        if flags[IN_DONE * B + b]:
+        if done[b]:
             done_envs[n_done] = b
             n_done += 1
     return n_done
-
-
-@jit
-def _reset_into(
-    tables_buffer, tables_layout, n_done, done_envs, words, left, nxt, phases, random_phase,
-    now, movers, no_states,
-):  # fmt: skip
-    """`reset_finished` of the finished envs, into `now` (a state laid out as `_world_step`'s
-    `out`) and `movers`."""
-    w = world_tables(tables_buffer, tables_layout)
-    B = now.size // STATE_INTS
-    M = movers.size // (2 * B)
-    along, direction = movers[: B * M].reshape((B, M)), movers[B * M :].reshape((B, M))
-    ahead = now[IN_AHEAD * B : (IN_AHEAD + 1) * B] if w.predict_ahead else now[:0]
-    reset_finished(
-        w, n_done, done_envs, words, left, nxt, phases, random_phase,
-        now[IN_CELL * B : (IN_CELL + 1) * B], now[IN_HEADING * B : (IN_HEADING + 1) * B],
-        now[IN_SENSORS * B : (IN_SENSORS + 3) * B].reshape((B, 3)),
-        now[IN_PREV * B : (IN_PREV + 3) * B].reshape((B, 3)),
-        now[IN_STEPS * B : (IN_STEPS + 1) * B], along, direction, no_states, 0, no_states, 0,
-        ahead,
-    )  # fmt: skip
-
-
-_WORLD_STEP = serial_and_parallel(_world_step)
-# dtype instances: `np.empty(n, np.int64)` converts the type on each call (~0.1-0.3 us here)
-_INT64, _BOOL = np.dtype(np.int64), np.dtype(np.bool_)
 
 
 class PhaseDraws:
@@ -319,146 +237,74 @@ class PhaseDraws:
             self._draws.push()
 
 
-def _layouts(B: int, M: int, predict_ahead: bool) -> tuple[dict, dict, dict]:
-    """`BufferFields` layouts of a step's observations (buffer 0: the ints a tick is written
-    into), its state (and buffer 1: the movers) and its `StepResult` (buffer 1: the flags)."""
-
-    def blocks(buffer: int, first: int, count: int = 1) -> tuple:
-        return buffer, first * B, (first + count) * B, (B, 3) if count == 3 else None
-
-    obs = {
-        "cell": blocks(0, IN_CELL), "heading": blocks(0, IN_HEADING),
-        "sensors": blocks(0, IN_SENSORS, 3), "prev_sensors": blocks(0, IN_PREV, 3),
-    }  # fmt: skip
-    if predict_ahead:
-        obs["mover_ahead"] = blocks(0, IN_AHEAD)
-    state = {
-        **{k: v for k, v in obs.items() if k != "mover_ahead"}, "steps": blocks(0, IN_STEPS),
-        "mover_along": (1, 0, B * M, (B, M)), "mover_dir": (1, B * M, 2 * B * M, (B, M)),
-    }  # fmt: skip
-    result = {
-        "terminated": blocks(1, IN_TERMINATED), "truncated": blocks(1, IN_TRUNCATED),
-        "collided": blocks(1, IN_COLLIDED), "done": blocks(1, IN_DONE),
-        "outcome": blocks(0, IN_OUTCOME), "episode_steps": blocks(0, IN_STEPS),
-    }  # fmt: skip
-    return obs, state, result
+def _int64(*shape: int) -> torch.Tensor:
+    return torch.empty(shape, dtype=torch.int64)
 
 
 class WorldStep:
-    """`World.step` as compiled loops (`World(backend="fused")`): the same `StepResult`, with
-    new arrays for the new state (earlier results stay valid), its fields and the state's
-    deferred (made tensors when first read). A tick is written into three new buffers (ints,
-    flags, movers), its fields slices of them (`BufferFields`), so a step at B=1 makes three
-    arrays, not twenty."""
+    """`World.step` as compiled loops (`World(backend="fused")`): the same `StepResult`, in
+    new tensors (earlier results stay valid)."""
 
     def __init__(self, world: World) -> None:
         if numba is None:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
         check_torch_generator()
         self.world = world
-        self._flat = world.flat_tables.kernel_args  # the world's tables, as the kernels take them
-        B, M = world.num_envs, world.num_movers
-        self._sizes = (STATE_INTS * B, FLAG_BLOCKS * B, 2 * B * M)  # ints, flags, movers
-        self._obs_layout, self._state_layout, self._result_layout = _layouts(
-            B, M, world.predict_ahead
-        )
-        self._no_ahead = {} if world.predict_ahead else {"mover_ahead": None}  # None: not deferred
-        self._done_envs = np.zeros(B, dtype=np.int64)
+        self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
-        self._choice = KernelChoice(one_thread_parallel=False)
-        self._call = DirectCalls()
-        # the state as the last step left it (its fields, its ints and movers), see step
-        self._deferred: tuple[BufferFields | None, tuple] = (None, ())
         self._phases = PhaseDraws(world)
-
-    def _state_buffers(self, st: WorldState) -> tuple[np.ndarray, np.ndarray]:
-        """The state's ints (laid out as a step writes them) and movers: the buffers the last
-        step left, or (a field read or set since, or a reset) packed from its fields."""
-        d = st.__dict__
-        if len(d) == 1 and d["_arrays"] is self._deferred[0]:  # as this step left it
-            return self._deferred[1]
-        cell, heading, sensors, steps, along, direction = _state_arrays(st)
-        B = self.world.num_envs
-        ints = np.empty(self._sizes[0], np.int64)
-        for first, values in ((IN_CELL, cell), (IN_HEADING, heading), (IN_STEPS, steps)):
-            ints[first * B : (first + 1) * B] = values
-        ints[IN_SENSORS * B : (IN_SENSORS + 3) * B] = sensors.reshape(-1)
-        movers = np.concatenate([along.reshape(-1), direction.reshape(-1)], dtype=np.int64)
-        return ints, movers
 
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         world, st = self.world, self.world.state
-        B = world.num_envs
-        if type(actions) is np.ndarray:
-            if actions.dtype != np.int64 or not actions.flags.c_contiguous:
-                actions = np.ascontiguousarray(actions, dtype=np.int64)
-            acts, at = actions, 0
-        else:  # the kernel reads the tensor's memory: `.numpy()` of it costs 1-2 us
-            if actions.dtype != torch.int64 or not actions.is_contiguous() or not actions.is_cpu:
-                actions = actions.to("cpu", torch.int64).contiguous()
-            acts, at = self._no_states, actions.data_ptr()
-        if actions.shape != (B,):
-            raise ValueError(f"actions must have shape ({B},), not {tuple(actions.shape)}")
-        state, movers_before = self._state_buffers(st)
-        n_ints, n_flags, n_movers = self._sizes
-        out, flags = np.empty(n_ints, _INT64), np.empty(n_flags, _BOOL)
-        # (no movers: one empty buffer serves every step)
-        movers = np.empty(n_movers, _INT64) if n_movers else movers_before
-        args = (
-            *self._flat, acts, at, state, movers_before, out, flags, movers, self._done_envs,
+        B, M = world.num_envs, world.num_movers
+        acts = np.ascontiguousarray(
+            actions.numpy(force=True) if isinstance(actions, torch.Tensor) else actions,
+            dtype=np.int64,
+        )
+        if acts.shape != (B,):
+            raise ValueError(f"actions must have shape ({B},), not {tuple(acts.shape)}")
+        cell, heading, steps, outcome, ahead = _int64(B), _int64(B), _int64(B), _int64(B), _int64(B)
+        sensors, along, direction = _int64(B, 3), _int64(B, M), _int64(B, M)
+        flags = torch.empty((4, B), dtype=torch.bool)
+        arrays = [t.numpy() for t in (cell, heading, steps, outcome, sensors, ahead, *flags)]
+        before = [
+            t.contiguous().numpy()
+            for t in (st.cell, st.heading, st.steps, st.sensors, st.mover_along, st.mover_dir)
+        ]
+        use_threads(B)
+        n_done = _world_step(
+            world.tables, acts, *before, *arrays, along.numpy(), direction.numpy(),
+            self._done_envs,
         )  # fmt: skip
-        if B < kernels.PARALLEL_MIN_ENVS:  # one thread (`max_threads`): one kernel, no choice
-            n_done = self._call(_WORLD_STEP[False], args)
-        else:
-            choice = self._choice
-            kernel = _WORLD_STEP[choice.pick(B)]
-            if choice.timed:
-                t0 = time.perf_counter()
-                n_done = self._call(kernel, args)
-                choice.record(time.perf_counter() - t0)
-            else:  # one variant: nothing to time
-                n_done = self._call(kernel, args)
         if n_done < 0:
             b = -1 - n_done
             raise ValueError(
-                f"action {int(actions[b])} of env {b} is out of range 0..{world.num_actions - 1}"
+                f"action {int(acts[b])} of env {b} is out of range 0..{world.num_actions - 1}"
             )
-        if n_done == 0:  # no reset: the new state is the successor (the same buffer)
-            now = out
-        else:  # the finished envs at their start, in a copy
-            now = out.copy()
-            self._call(
-                _reset_into,
-                (
-                    *self._flat, n_done, self._done_envs, *self._phases.before(), now, movers,
-                    self._no_states,
-                ),
+        terminated, truncated, collided, _ = flags
+        prev = st.sensors
+        mover_ahead = ahead if world.predict_ahead else None
+        next_obs = Observation(cell, heading, sensors, prev, mover_ahead)
+        if n_done == 0:  # no reset: the new state is the successor (the same tensors)
+            world.state = WorldState(cell, heading, sensors, prev, steps, along, direction)
+            obs = next_obs
+        else:  # the finished envs at their start, in copies
+            now = WorldState(
+                cell.clone(), heading.clone(), sensors.clone(), prev.clone(), steps.clone(),
+                along, direction,
+            )  # fmt: skip
+            now_ahead = ahead.clone() if world.predict_ahead else None
+            reset_finished(
+                world.tables, n_done, self._done_envs, *self._phases.before(),
+                now.cell.numpy(), now.heading.numpy(), now.sensors.numpy(),
+                now.prev_sensors.numpy(), now.steps.numpy(), along.numpy(), direction.numpy(),
+                self._no_states, 0, self._no_states, 0,
+                self._no_states if now_ahead is None else now_ahead.numpy(),
             )  # fmt: skip
             self._phases.after()
-        fields = BufferFields((now, movers), self._state_layout)
-        st.defer(fields)
-        # the next step reads these unless a field was read (made a tensor) or set meanwhile
-        self._deferred = fields, (now, movers)
-        obs_layout, values = self._obs_layout, self._no_ahead
-        return deferred(
-            StepResult,
-            {
-                "obs": deferred(Observation, values, BufferFields((now,), obs_layout)),
-                "next_obs": deferred(Observation, values, BufferFields((out,), obs_layout)),
-            },
-            BufferFields((out, flags), self._result_layout),
-        )
-
-
-_STATE_READ = ("cell", "heading", "sensors", "steps", "mover_along", "mover_dir")
-
-
-def _state_arrays(st: WorldState) -> tuple[np.ndarray, ...]:
-    """numpy views of the state's cell, heading, sensors, steps and movers: the arrays of its
-    deferred fields, or its tensors' memory."""
-    d = st.__dict__
-    arrays = d.get("_arrays") or {}
-    return tuple(arrays[n] if n not in d else d[n].numpy() for n in _STATE_READ)
+            world.state = now
+            obs = Observation(now.cell, now.heading, now.sensors, now.prev_sensors, now_ahead)
+        return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
 
 
 __all__ = [

@@ -2,7 +2,7 @@
 
 `WorldTables` (in the spirit of gymnax's `EnvParams`) holds every per-cell, per-action and
 per-env table of a `World` as int64 numpy arrays, built once: the torch step reads them through
-`torch.from_numpy` views (the same memory), the compiled kernels (`world/fused_step.py`) read
+`torch.from_numpy` views (the same memory), the compiled kernels (`world/fused_step.py`) take
 the record itself. Keys: `key = (frame_offset + cell) * 4 + heading` indexes the
 per-(frame cell, heading) tables; `status = cell kind + 3 * mover hit + 6 * time up` indexes
 `status_lut`; sensing is a 9-bit hit mask (bit `3 * k + d - 1`: sensor k at distance d),
@@ -23,7 +23,6 @@ import torch
 
 from hybridq.maps.scenario import Scenario, advance_mover
 from hybridq.world.frame import SENSOR_RANGE, frame_cell, ray_offsets, step_offsets
-from hybridq.world.kernels import jit_inline
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
 # Rows of `WorldTables.status_lut`.
@@ -63,79 +62,11 @@ class WorldTables(NamedTuple):
     predict_ahead: bool  # observations carry mover_ahead (World.predict_ahead)
 
 
-_ARRAY_FIELDS = list(WorldTables.__annotations__).index("frame_width")  # before it: arrays
-_MATRICES = (4, 7, 14, 15, 16, 17, 18, 19)  # the two-dimensional ones (`world_tables`)
-
-
-class FlatTables(NamedTuple):
-    """A `WorldTables` whose arrays are views of one int64 buffer, and that buffer's layout:
-    per array field `(offset, rows, columns)` (columns 0: one dimension), then a row
-    `(frame_width, predict_ahead, 0)`. Kernels called from Python take `buffer, layout` and
-    rebuild the record with `world_tables` (a few ns): numba unboxes a record's 22 arrays
-    one by one on every call (a call with the record measured 4.9-6.8 us here, the same call
-    with buffer and layout 1.5-3.6 us: ~3 us of a B=1 step or tick)."""
-
-    tables: WorldTables
-    buffer: np.ndarray
-    layout: np.ndarray
-
-    @property
-    def kernel_args(self) -> tuple[np.ndarray, np.ndarray]:
-        """`(buffer, layout)`: what a kernel takes in the record's place."""
-        return self.buffer, self.layout
-
-
-def flat_tables(w: WorldTables) -> FlatTables:
-    """`w`'s arrays copied into one buffer; the record returned reads that buffer."""
-    fields = list(WorldTables.__annotations__)  # in order (a NamedTuple's fields)
-    names = fields[:_ARRAY_FIELDS]
-    arrays = [getattr(w, name) for name in names]
-    for k, (name, a) in enumerate(zip(names, arrays, strict=True)):
-        if a.dtype != np.int64 or a.ndim != (2 if k in _MATRICES else 1):
-            raise TypeError(
-                f"WorldTables.{name}: {a.ndim}-d {a.dtype}, not what world_tables reads"
-            )
-    layout = np.zeros((_ARRAY_FIELDS + 1, 3), dtype=np.int64)
-    offset = 0
-    for k, a in enumerate(arrays):
-        layout[k] = offset, a.shape[0], a.shape[1] if a.ndim == 2 else 0
-        offset += a.size
-    layout[-1, :2] = w.frame_width, w.predict_ahead
-    buffer = np.empty(offset, dtype=np.int64)
-    views = {}
-    for name, a, (start, _, _) in zip(names, arrays, layout[:-1], strict=True):
-        view = buffer[start : start + a.size].reshape(a.shape)
-        view[...] = a
-        views[name] = view
-    tables = WorldTables(**{name: views.get(name, getattr(w, name)) for name in fields})
-    return FlatTables(tables, buffer, layout)
-
-
-@jit_inline
-def _vector(buffer, layout, k):
-    start = layout[k, 0]
-    return buffer[start : start + layout[k, 1]]
-
-
-@jit_inline
-def _matrix(buffer, layout, k):
-    start, rows, cols = layout[k, 0], layout[k, 1], layout[k, 2]
-    return buffer[start : start + rows * cols].reshape((rows, cols))
-
-
-@jit_inline
-def world_tables(buffer, layout):
-    """The `WorldTables` of a `FlatTables`' buffer and layout, in a kernel (views: no copy)."""
-    v, m = _vector, _matrix  # the fields in WorldTables' order; the last row: the scalars
-    return WorldTables(
-        v(buffer, layout, 0), v(buffer, layout, 1), v(buffer, layout, 2), v(buffer, layout, 3),
-        m(buffer, layout, 4), v(buffer, layout, 5), v(buffer, layout, 6), m(buffer, layout, 7),
-        v(buffer, layout, 8), v(buffer, layout, 9), v(buffer, layout, 10), v(buffer, layout, 11),
-        v(buffer, layout, 12), v(buffer, layout, 13), m(buffer, layout, 14),
-        m(buffer, layout, 15), m(buffer, layout, 16), m(buffer, layout, 17),
-        m(buffer, layout, 18), m(buffer, layout, 19), v(buffer, layout, 20),
-        v(buffer, layout, 21), v(buffer, layout, 22), layout[-1, 0], layout[-1, 1] != 0,
-    )  # fmt: skip
+def contiguous_tables(w: WorldTables) -> WorldTables:
+    """`w` with every array C-contiguous int64, the one layout the kernels are compiled for."""
+    return WorldTables._make(
+        np.ascontiguousarray(v, dtype=np.int64) if isinstance(v, np.ndarray) else v for v in w
+    )
 
 
 def status_table(collision_ends_episode: bool) -> np.ndarray:
@@ -369,6 +300,7 @@ __all__ = [
     "MoverCodes",
     "MoverRows",
     "WorldTables",
+    "contiguous_tables",
     "mask_codes",
     "mover_codes",
     "mover_near_masks",
