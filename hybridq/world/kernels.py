@@ -39,9 +39,8 @@ def jit_inline(fn):
 
 
 def jit_parallel(fn):
-    """`jit` with `prange` loops run on `numba.get_num_threads()` threads. On one thread too
-    it is the faster compilation of the training tick and the greedy evaluation: numba
-    compiles the `prange` body into a function of its own, which it optimises better."""
+    """`jit` with `prange` loops run on `numba.get_num_threads()` threads (set by
+    `use_threads`): one compilation for every thread count."""
     if numba is None:
         return fn
     return numba.njit(cache=True, nogil=True, parallel=True)(fn)
