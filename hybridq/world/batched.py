@@ -273,11 +273,6 @@ class World:
         self._env_start_key = self._key_base + self._env_start_cell * 4 + self._env_start_heading
         self._env_start_mask = self._static_mask.index_select(0, self._env_start_key)
         self._env_start_code = self._static_code.index_select(0, self._env_start_key)
-        self._one_scenario = len(self.scenarios) == 1  # frame offsets all zero: skip adding them
-        self._max_steps_one = int(self.max_steps[0])
-        self._start_cell_one = self._env_start_cell[:1]
-        self._start_mask_one = int(self._env_start_mask[0])
-        self._start_code_one = self._env_start_code[:1]
         if not self.num_movers:
             return
         codes = mover_codes(
@@ -292,7 +287,6 @@ class World:
         self._hit_lut, self._ha_hit_ctx = codes.hit_lut, codes.hit_context
         self._sense_lut, self._sense_ctx = codes.sense_lut, codes.sense_context
         self._env_start_context = self._sense_ctx[self._env_start_heading]
-        self._start_context_one = self._env_start_context[:1]
 
     def _mover_codes(self, st: WorldState) -> torch.Tensor:
         """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b)."""
@@ -395,20 +389,15 @@ class World:
         """Auto-reset (SPEC 2) of `envs` (increasing indices): fresh mover phases written into
         the mover-major codes `mcode` (`[M * B]`, in place); returns the envs' sensor codes at
         their start. Draws `rand(n, M)` twice (phase, then direction) for random phases."""
-        n, M, one = envs.shape[0], self.num_movers, self._one_scenario
+        n, M = envs.shape[0], self.num_movers
         if not M:
-            if one:
-                return self._start_code_one.expand(n)
             return self._env_start_code.index_select(0, envs)
         if self.mover_phase == "random":
             u = torch.rand(n, M, generator=self.generator)
             up = torch.rand(n, M, generator=self.generator) >= 0.5  # direction +1
-            if one:
-                span, span_max, slot = self._m_span, self._m_span_max, self._m_slot
-            else:
-                span = self._m_span.index_select(0, envs)
-                span_max = self._m_span_max.index_select(0, envs)
-                slot = self._m_slot.index_select(0, envs)
+            span = self._m_span.index_select(0, envs)
+            span_max = self._m_span_max.index_select(0, envs)
+            slot = self._m_slot.index_select(0, envs)
             t = torch.mul(u, span).long()
             t = torch.minimum(t, span_max, out=t)
             fresh = torch.add(slot, t, alpha=4).add_(up, alpha=2)
@@ -417,13 +406,9 @@ class World:
         fresh = fresh.to(torch.int32)
         mcode.view(M, self.num_envs).index_copy_(1, envs, fresh.t())
         fresh = fresh.t().reshape(-1)  # mover-major
-        if one:
-            cell0, context0 = self._start_cell_one, self._start_context_one
-            mask = torch.full((n,), self._start_mask_one, dtype=torch.int64)
-        else:
-            cell0 = self._env_start_cell.index_select(0, envs)
-            context0 = self._env_start_context.index_select(0, envs)
-            mask = self._env_start_mask.index_select(0, envs)
+        cell0 = self._env_start_cell.index_select(0, envs)
+        context0 = self._env_start_context.index_select(0, envs)
+        mask = self._env_start_mask.index_select(0, envs)
         return self._sense_code(
             mask, self._mover_lut_index(self._mover_located(fresh), cell0, context0)
         )
@@ -514,23 +499,20 @@ class World:
         if isinstance(actions, np.ndarray):
             actions = torch.from_numpy(np.ascontiguousarray(actions, dtype=np.int64))
         B, M = self.num_envs, self.num_movers
-        one = self._one_scenario
         cell, heading = st.cell, st.heading
         ha = torch.add(actions, heading, alpha=self.num_actions)
         new_heading = self._new_heading.index_select(0, ha)
         candidate = self._move_offset.index_select(0, ha).add_(cell)
         steps = st.steps + 1
-        status = self._kind.index_select(
-            0, candidate if one else torch.add(candidate, self.frame_offset)
-        )
-        status.add_(steps >= (self._max_steps_one if one else self.env_max_steps), alpha=6)
+        status = self._kind.index_select(0, torch.add(candidate, self.frame_offset))
+        status.add_(steps >= self.env_max_steps, alpha=6)
         if M:
             # Movers advance: one gather. Then one gather answers, per mover, whether the
             # robot's move collides with it (candidate cell taken, or a swap).
             mcode = self._m_next.index_select(0, self._mover_codes(st))
             located = self._mover_located(mcode)
             index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
-            # amax over bools = any, and ~4x faster than any(0) here
+            # amax over bools = any
             hit = self._hit_lut.index_select(0, index.view(-1)).view(M, B).amax(0)
             status.add_(hit, alpha=3)
         collided = self._lut_collided.index_select(0, status)
@@ -542,10 +524,7 @@ class World:
         # The robot never enters an obstacle: a collision leaves it on its cell. Readings at
         # the new pose against the movers' new cells.
         new_cell = torch.where(collided, cell, candidate)
-        if one:
-            key = torch.add(new_heading, new_cell, alpha=4)
-        else:
-            key = torch.add(self._key_base, new_cell, alpha=4).add_(new_heading)
+        key = torch.add(self._key_base, new_cell, alpha=4).add_(new_heading)
         if M:
             context = self._sense_ctx.index_select(0, new_heading)
             mask = self._static_mask.index_select(0, key)

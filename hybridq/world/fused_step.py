@@ -102,8 +102,8 @@ def mover_ahead(w, b, cell, heading, along, direction):
 def step_env(w, A, b, a, c, h, steps, along, direction):
     """SPEC 2 for env b taking action a at (cell c, heading h): the movers of row b advance
     in place; returns (new cell, new heading, episode steps, status), where status = cell
-    kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing stays a separate call:
-    folded in here, this function was no longer inlined and the tick ran 3x slower.)"""
+    kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing stays a separate call,
+    which keeps this function small enough for numba to inline.)"""
     ha = h * A + a
     new_h = w.new_heading[ha]
     cand = c + w.move_offset[ha]

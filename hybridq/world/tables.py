@@ -202,9 +202,9 @@ class MoverCodes:
     env_major: torch.Tensor  # int32 [B * M]: mover-major index of env-major position b * M + m
     code_base: torch.Tensor  # int64 [B, M]: code = code_base + 4 * along + dir
     fixed_code: torch.Tensor  # int64 [B, M]: the fixed-phase start codes
-    slot: torch.Tensor  # int64 [B or 1, M]: first code of each env's mover slots
-    span: torch.Tensor  # float32 [B or 1, M]: patrol lengths (rows broadcast for one scenario)
-    span_max: torch.Tensor  # int64 [B or 1, M]: span - 1
+    slot: torch.Tensor  # int64 [B, M]: first code of each env's mover slots
+    span: torch.Tensor  # float32 [B, M]: patrol lengths
+    span_max: torch.Tensor  # int64 [B, M]: span - 1
     hit_lut: torch.Tensor  # bool [5 * 6 * R]
     hit_context: torch.Tensor  # int64 [4 * A]: per (heading, action) its block in hit_lut
     sense_lut: torch.Tensor  # int32 [4 * 6 * R]
@@ -253,8 +253,6 @@ def mover_codes(
         + torch.as_tensor(rows.direction[scenario_of_env])
     )
     span = torch.as_tensor(rows.hi[scenario_of_env]) - lo + 1
-    if S == 1:  # every env alike: broadcast rows instead of per-env gathers at resets
-        slot, span = slot[:1], span[:1]
 
     moves = step_offsets(Wf).tolist()
     hit = torch.zeros(5, 6, R, dtype=torch.bool)
