@@ -64,8 +64,8 @@ class WorldTables(NamedTuple):
 
 def contiguous_tables(w: WorldTables) -> WorldTables:
     """`w` with every array C-contiguous int64, the one layout the kernels are compiled for."""
-    return WorldTables._make(
-        np.ascontiguousarray(v, dtype=np.int64) if isinstance(v, np.ndarray) else v for v in w
+    return WorldTables(
+        *(np.ascontiguousarray(v, dtype=np.int64) if isinstance(v, np.ndarray) else v for v in w)
     )
 
 
