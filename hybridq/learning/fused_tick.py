@@ -316,6 +316,11 @@ class FusedTick:
         # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
         self._u, self._r = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
         self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's generator
+        # numpy views of the table's memory and of this tick's own outputs (theirs for good)
+        self._q = table.storage.numpy()
+        self._acc = torch.view_as_real(table.scratch()).reshape(-1).numpy()  # (sum, count)
+        self._outputs = [t.numpy() for t in (self.actions, self.reward, self.outcome)]
+        self._outputs.append(self.episode_steps.numpy())
         self._load_kernel()
 
     def finished(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -336,19 +341,17 @@ class FusedTick:
         _train_tick.compile(tuple(numba.typeof(a) for a in args))
 
     def _args(self, epsilon, words, states, next_states, episode_return, episodes, at, resets):
-        st, table = self.world.state, self.table
+        st = self.world.state
         views = []
         for t in (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
                   st.mover_dir, states, next_states, episode_return):  # fmt: skip
             if not t.is_contiguous():
                 raise FusedUnavailable("the fused tick needs contiguous tensors")
             views.append(t.numpy())
-        acc = torch.view_as_real(table.scratch()).reshape(-1).numpy()  # (sum, count) pairs
-        outputs = (self.actions, self.reward, self.outcome, self.episode_steps)
         return (
-            self.world.tables, self.g, self.rw, table.storage.numpy(), acc, table.num_actions,
+            self.world.tables, self.g, self.rw, self._q, self._acc, self.table.num_actions,
             self.alpha, self.gamma, np.float32(epsilon), *words, self._u, self._r, *views,
-            *(t.numpy() for t in outputs), self._target, self.update_index, self.update_before,
+            *self._outputs, self._target, self.update_index, self.update_before,
             self._done_flag, self._done_envs, *episodes, at, *resets,
         )  # fmt: skip
 
