@@ -66,7 +66,7 @@ from hybridq.world.tables import (
     TERMINATED,
     TRUNCATED,
     WorldTables,
-    flat_tables,
+    contiguous_tables,
     mask_codes,
     mover_codes,
     mover_near_masks,
@@ -84,36 +84,6 @@ def _pack(readings: torch.Tensor) -> torch.Tensor:
     """`[B, 3]` readings -> `[B]` codes `forward * 16 + left * 4 + right` (int64)."""
     r = readings if readings.dtype == torch.int64 else readings.long()
     return torch.add(r[:, 2], r[:, 1], alpha=4).add_(r[:, 0], alpha=16)
-
-
-def _version(t: torch.Tensor) -> int | None:
-    """A tensor's in-place modification counter (None for inference tensors, which have none)."""
-    try:
-        return t._version
-    except RuntimeError:
-        return None
-
-
-def _versions(obs) -> tuple | None:
-    versions = tuple(_version(t) for t in (obs.cell, obs.heading, obs.sensors, obs.prev_sensors))
-    return None if None in versions else versions
-
-
-def _attach_codes(obs, key: torch.Tensor, code: torch.Tensor, prev: torch.Tensor) -> None:
-    """Cache an observation's key and sensor codes on it (checked against its tensors' ids and
-    versions before use, so a modified observation is recomputed)."""
-    versions = _versions(obs)
-    if versions is not None:
-        obs._codes = (
-            obs.cell,
-            obs.heading,
-            obs.sensors,
-            obs.prev_sensors,
-            versions,
-            key,
-            code,
-            prev,
-        )
 
 
 def _or_rows_into(out: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -220,9 +190,7 @@ class World:
         self.max_steps = torch.tensor(steps, dtype=torch.int64)
         self.env_goal = self.goal_cell[scen]
 
-        # the record's arrays in one buffer, which the kernels take in its place (`FlatTables`)
-        self.flat_tables = flat_tables(self._world_tables())
-        self.tables = self.flat_tables.tables
+        self.tables = contiguous_tables(self._world_tables())
         t = torch.from_numpy  # the torch step reads the record's memory
         tb = self.tables
         self.frame_offset = t(tb.frame_offset)  # [B] base of each env's scenario in the tables
@@ -305,16 +273,6 @@ class World:
         self._env_start_key = self._key_base + self._env_start_cell * 4 + self._env_start_heading
         self._env_start_mask = self._static_mask.index_select(0, self._env_start_key)
         self._env_start_code = self._static_code.index_select(0, self._env_start_key)
-        self._one_scenario = len(self.scenarios) == 1  # frame offsets all zero: skip adding them
-        self._max_steps_one = int(self.max_steps[0])
-        self._start_cell_one = self._env_start_cell[:1]
-        self._start_mask_one = int(self._env_start_mask[0])
-        self._start_code_one = self._env_start_code[:1]
-        # The state's codes as the last step left them, kept while the state's tensors are the
-        # same and unmodified (identity and version counter: a kernel writing them in place
-        # bumps their versions, torch's protocol for writes it does not see).
-        self._mc = None  # mover codes: see _mover_codes
-        self._sc = None  # sensor code: see _state_sensor_code
         if not self.num_movers:
             return
         codes = mover_codes(
@@ -329,20 +287,9 @@ class World:
         self._hit_lut, self._ha_hit_ctx = codes.hit_lut, codes.hit_context
         self._sense_lut, self._sense_ctx = codes.sense_lut, codes.sense_context
         self._env_start_context = self._sense_ctx[self._env_start_heading]
-        self._start_context_one = self._env_start_context[:1]
 
     def _mover_codes(self, st: WorldState) -> torch.Tensor:
-        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b),
-        cached while its tensors are unchanged."""
-        c = self._mc
-        if (
-            c is not None
-            and c[0] is st.mover_along
-            and c[1] is st.mover_dir
-            and c[2] == (_version(st.mover_along), _version(st.mover_dir))
-            and c[2][0] is not None
-        ):
-            return c[3]
+        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b)."""
         code = torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir)
         return code.t().reshape(-1).to(torch.int32)
 
@@ -369,13 +316,6 @@ class World:
         v = torch.sub(cx, cell.to(torch.int32)).clamp_(-d1, d1)
         return v.add_(region).add_(context.to(torch.int32))
 
-    def _state_sensor_code(self, st: WorldState) -> torch.Tensor:
-        """Packed code of `st.sensors`, cached while the tensor is unchanged."""
-        c = self._sc
-        if c is not None and c[0] is st.sensors and c[1] == _version(st.sensors) is not None:
-            return c[2]
-        return _pack(st.sensors)
-
     def _sense_code(self, mask: torch.Tensor, mover_index: torch.Tensor) -> torch.Tensor:
         """Sensor codes `[n]` from fresh static hit masks `[n]` (modified) and the movers'
         sensing-table indices `[M, n]`."""
@@ -386,23 +326,10 @@ class World:
         """(key, sensor code, previous-sensor code) `[B]` of an observation.
 
         key = `frame_offset * 4 + cell * 4 + heading` indexes per-(frame cell, heading) tables;
-        codes are `forward * 16 + left * 4 + right`. Observations made by `step` carry them; for
-        any other (or since modified) observation they are computed here.
+        codes are `forward * 16 + left * 4 + right`.
         """
-        f = obs.__dict__.get("_codes")
-        if (
-            f is not None
-            and f[0] is obs.cell
-            and f[1] is obs.heading
-            and f[2] is obs.sensors
-            and f[3] is obs.prev_sensors
-            and f[4] == _versions(obs)
-        ):
-            return f[5], f[6], f[7]
         key = torch.add(self._key_base, obs.cell, alpha=4).add_(obs.heading)
-        codes = (key, _pack(obs.sensors), _pack(obs.prev_sensors))
-        _attach_codes(obs, *codes)
-        return codes
+        return key, _pack(obs.sensors), _pack(obs.prev_sensors)
 
     # -- frame helpers ---------------------------------------------------------------------------
 
@@ -462,20 +389,15 @@ class World:
         """Auto-reset (SPEC 2) of `envs` (increasing indices): fresh mover phases written into
         the mover-major codes `mcode` (`[M * B]`, in place); returns the envs' sensor codes at
         their start. Draws `rand(n, M)` twice (phase, then direction) for random phases."""
-        n, M, one = envs.shape[0], self.num_movers, self._one_scenario
+        n, M = envs.shape[0], self.num_movers
         if not M:
-            if one:
-                return self._start_code_one.expand(n)
             return self._env_start_code.index_select(0, envs)
         if self.mover_phase == "random":
             u = torch.rand(n, M, generator=self.generator)
             up = torch.rand(n, M, generator=self.generator) >= 0.5  # direction +1
-            if one:
-                span, span_max, slot = self._m_span, self._m_span_max, self._m_slot
-            else:
-                span = self._m_span.index_select(0, envs)
-                span_max = self._m_span_max.index_select(0, envs)
-                slot = self._m_slot.index_select(0, envs)
+            span = self._m_span.index_select(0, envs)
+            span_max = self._m_span_max.index_select(0, envs)
+            slot = self._m_slot.index_select(0, envs)
             t = torch.mul(u, span).long()
             t = torch.minimum(t, span_max, out=t)
             fresh = torch.add(slot, t, alpha=4).add_(up, alpha=2)
@@ -484,13 +406,9 @@ class World:
         fresh = fresh.to(torch.int32)
         mcode.view(M, self.num_envs).index_copy_(1, envs, fresh.t())
         fresh = fresh.t().reshape(-1)  # mover-major
-        if one:
-            cell0, context0 = self._start_cell_one, self._start_context_one
-            mask = torch.full((n,), self._start_mask_one, dtype=torch.int64)
-        else:
-            cell0 = self._env_start_cell.index_select(0, envs)
-            context0 = self._env_start_context.index_select(0, envs)
-            mask = self._env_start_mask.index_select(0, envs)
+        cell0 = self._env_start_cell.index_select(0, envs)
+        context0 = self._env_start_context.index_select(0, envs)
+        mask = self._env_start_mask.index_select(0, envs)
         return self._sense_code(
             mask, self._mover_lut_index(self._mover_located(fresh), cell0, context0)
         )
@@ -520,10 +438,10 @@ class World:
 
     def observation(self) -> Observation:
         st = self.state
-        obs = Observation(st.cell, st.heading, st.sensors, st.prev_sensors)
+        ahead = None
         if self.predict_ahead:
-            obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
-        return obs
+            ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
+        return Observation(st.cell, st.heading, st.sensors, st.prev_sensors, ahead)
 
     def mover_ahead(
         self,
@@ -564,8 +482,7 @@ class World:
         About 45 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
         gathers from `tables` and `MoverCodes` and elementwise ops on `[B]` / `[B, M]` tensors.
         With `backend="fused"`, compiled loops over the envs (`world/fused_step.py`) give the
-        same result, its fields (and the new state's) made tensors when first read
-        (`state.deferred`; `state.field_array` reads one as numpy).
+        same result.
         """
         st = self.state
         if st is None:
@@ -582,23 +499,20 @@ class World:
         if isinstance(actions, np.ndarray):
             actions = torch.from_numpy(np.ascontiguousarray(actions, dtype=np.int64))
         B, M = self.num_envs, self.num_movers
-        one = self._one_scenario
         cell, heading = st.cell, st.heading
         ha = torch.add(actions, heading, alpha=self.num_actions)
         new_heading = self._new_heading.index_select(0, ha)
         candidate = self._move_offset.index_select(0, ha).add_(cell)
         steps = st.steps + 1
-        status = self._kind.index_select(
-            0, candidate if one else torch.add(candidate, self.frame_offset)
-        )
-        status.add_(steps >= (self._max_steps_one if one else self.env_max_steps), alpha=6)
+        status = self._kind.index_select(0, torch.add(candidate, self.frame_offset))
+        status.add_(steps >= self.env_max_steps, alpha=6)
         if M:
             # Movers advance: one gather. Then one gather answers, per mover, whether the
             # robot's move collides with it (candidate cell taken, or a swap).
             mcode = self._m_next.index_select(0, self._mover_codes(st))
             located = self._mover_located(mcode)
             index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
-            # amax over bools = any, and ~4x faster than any(0) here
+            # amax over bools = any
             hit = self._hit_lut.index_select(0, index.view(-1)).view(M, B).amax(0)
             status.add_(hit, alpha=3)
         collided = self._lut_collided.index_select(0, status)
@@ -610,10 +524,7 @@ class World:
         # The robot never enters an obstacle: a collision leaves it on its cell. Readings at
         # the new pose against the movers' new cells.
         new_cell = torch.where(collided, cell, candidate)
-        if one:
-            key = torch.add(new_heading, new_cell, alpha=4)
-        else:
-            key = torch.add(self._key_base, new_cell, alpha=4).add_(new_heading)
+        key = torch.add(self._key_base, new_cell, alpha=4).add_(new_heading)
         if M:
             context = self._sense_ctx.index_select(0, new_heading)
             mask = self._static_mask.index_select(0, key)
@@ -621,51 +532,39 @@ class World:
         else:
             scode = self._static_code.index_select(0, key)
         sensors = self._code_readings.index_select(0, scode)
-        prev, prev_code = st.sensors, self._state_sensor_code(st)
-        next_obs = Observation(new_cell, new_heading, sensors, prev)
-        _attach_codes(next_obs, key, scode, prev_code)
+        prev = st.sensors
+        next_ahead = None
         if self.predict_ahead:
             if M:  # the movers' new cells, before any reset
                 env_major = mcode.index_select(0, self._m_env_major)
-                next_obs.mover_ahead = self.mover_ahead(
+                next_ahead = self.mover_ahead(
                     new_cell,
                     new_heading,
                     self._m_along.index_select(0, env_major).view(B, M),
                     self._m_dir.index_select(0, env_major).view(B, M),
                 )
             else:
-                next_obs.mover_ahead = torch.zeros_like(new_cell)
+                next_ahead = torch.zeros_like(new_cell)
+        next_obs = Observation(new_cell, new_heading, sensors, prev, next_ahead)
 
         envs = done.nonzero().squeeze(1)
-        n = envs.shape[0]
-        if n:
+        if envs.shape[0]:
             # Auto-reset (SPEC 2) into new tensors, so next_obs keeps the pre-reset values.
             reset_code = self._restart(envs, mcode if M else None)
-            obs_code = scode.index_copy(0, envs, reset_code)
-            obs_prev_code = prev_code.masked_fill(done, 0)  # zeros after a reset
-            obs = Observation(
-                torch.where(done, self._env_start_cell, new_cell),
-                torch.where(done, self._env_start_heading, new_heading),
-                self._code_readings.index_select(0, obs_code),
-                self._code_readings.index_select(0, obs_prev_code),
-            )
-            _attach_codes(obs, torch.where(done, self._env_start_key, key), obs_code, obs_prev_code)
+            st.cell = torch.where(done, self._env_start_cell, new_cell)
+            st.heading = torch.where(done, self._env_start_heading, new_heading)
+            st.sensors = self._code_readings.index_select(0, scode.index_copy(0, envs, reset_code))
+            st.prev_sensors = prev.masked_fill(done.unsqueeze(1), 0)  # zeros after a reset
             st.steps = steps.masked_fill(done, 0)
+            if M:
+                self._set_movers(st, mcode)
+            obs = self.observation()
         else:
-            obs, obs_code = Observation(new_cell, new_heading, sensors, prev), scode
-            obs.__dict__.update(_codes=next_obs.__dict__.get("_codes"))
-            obs.mover_ahead = next_obs.mover_ahead
+            st.cell, st.heading, st.sensors, st.prev_sensors = new_cell, new_heading, sensors, prev
             st.steps = steps
-        st.cell, st.heading, st.sensors, st.prev_sensors = (
-            obs.cell, obs.heading, obs.sensors, obs.prev_sensors,
-        )  # fmt: skip
-        self._sc = (st.sensors, _version(st.sensors), obs_code)
-        if M:
-            self._set_movers(st, mcode)
-            versions = (_version(st.mover_along), _version(st.mover_dir))
-            self._mc = (st.mover_along, st.mover_dir, versions, mcode)
-        if self.predict_ahead and n:
-            obs.mover_ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
+            if M:
+                self._set_movers(st, mcode)
+            obs = next_obs
         return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
 
     # -- features --------------------------------------------------------------------------------
