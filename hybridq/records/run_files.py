@@ -23,6 +23,7 @@ from typing import Any, BinaryIO
 
 import torch
 
+from hybridq.records.episode_rows import EpisodeRows
 from hybridq.records.run_folder import (
     CHECKPOINT,
     RUN_RECORDS,
@@ -30,7 +31,6 @@ from hybridq.records.run_folder import (
     CheckpointError,
     lock_run_folder,
 )
-from hybridq.world.outcomes import OUTCOME_NAMES
 
 _log = logging.getLogger("hybridq.records.run_files")
 
@@ -362,24 +362,15 @@ class EpisodeLog:
                 )  # fmt: skip
             atomic_write_bytes(self.path, _csv_bytes(rows))
         new = not self.path.exists() or self.path.stat().st_size == 0
-        self._file = self.path.open("a", newline="")
-        self._writer = csv.writer(self._file)
+        self._file = self.path.open("ab")
+        self._rows = EpisodeRows()
         if new:
-            self._writer.writerow(self.FIELDS)
+            self._file.write(_csv_bytes([self.FIELDS]))
 
     def write(self, first_index: int, returns, steps, outcomes) -> None:
         """The rows of episodes `first_index, ...` (arrays or lists of returns, steps and
-        outcomes): `[index, f"{return:.6g}", steps, outcome name]`."""
-        self._writer.writerows(
-            (i, f"{r:.6g}", s, OUTCOME_NAMES[o])
-            for i, r, s, o in zip(
-                range(first_index, first_index + len(returns)),
-                _as_list(returns),
-                _as_list(steps),
-                _as_list(outcomes),
-                strict=True,
-            )  # fmt: skip
-        )
+        outcomes), as csv.writer writes `[index, f"{return:.6g}", steps, outcome name]`."""
+        self._file.write(self._rows.rows(first_index, returns, steps, outcomes))
 
     def flush(self) -> None:
         if not self._file.closed:
@@ -387,11 +378,6 @@ class EpisodeLog:
 
     def close(self) -> None:
         self._file.close()
-
-
-def _as_list(values) -> list:
-    """Python numbers of an array or a list (numpy's floats format as Python's)."""
-    return values.tolist() if hasattr(values, "tolist") else list(values)
 
 
 class CurveLog:

@@ -31,6 +31,7 @@ from hybridq.records.run_files import (
     write_json,
 )
 from hybridq.records.run_folder import CURVES_CSV, EPISODES_CSV, EVAL_JSON, ROUTE_JSON
+from hybridq.world.kernels import jit
 from hybridq.world.outcomes import COLLISION, SUCCESS
 
 
@@ -60,6 +61,34 @@ class TrainClock:
             yield
         finally:
             self.start()
+
+
+@jit
+def _window_sums(
+    w_return, returns, steps, outcomes, envs, tick_ends, first_tick, ticks, first, ended_once,
+    success, collision,
+):  # fmt: skip
+    """The window's sums over the buffered episodes of ticks `first_tick..ticks` (from episode
+    `first`): the return sum as the loop adds it, tick by tick (each tick's sum, in env order,
+    added to `w_return`), the steps, successes and collisions, and how many envs ended their
+    first episode (marked in `ended_once`). Compiled because it pays on long runs: the same in
+    Python cost a 300k-episode generated run ~8 % of its training time (docs/performance.md)."""
+    steps_sum = n_success = n_collision = newly = 0
+    a = first
+    for t in range(first_tick, ticks):
+        b = tick_ends[t]
+        tick_sum = 0.0
+        for i in range(a, b):
+            tick_sum += returns[i]
+            steps_sum += steps[i]
+            n_success += outcomes[i] == success
+            n_collision += outcomes[i] == collision
+            if not ended_once[envs[i]]:
+                ended_once[envs[i]] = True
+                newly += 1
+        w_return += tick_sum
+        a = b
+    return w_return, steps_sum, n_success, n_collision, newly
 
 
 class EpisodeBuffer:
@@ -131,26 +160,19 @@ class TrainProgress:
         return k
 
     def add(self, episodes: EpisodeBuffer) -> int:
-        """Add the buffer's episodes not yet in the window to it; how many that was. The return
-        sum is added tick by tick (each tick's sum in env order), as the loop ends them."""
+        """Add the buffer's episodes not yet in the window to it; how many that was."""
         w, first, n = self.window, episodes.windowed, episodes.n
-        total = w["return"]
-        returns = episodes.returns[first:n].tolist()
-        a = 0
-        for end in episodes.tick_ends[episodes.ticks_windowed : episodes.ticks].tolist():
-            tick_sum = 0.0
-            for r in returns[a : end - first]:
-                tick_sum += r
-            total += tick_sum
-            a = end - first
-        outcomes = episodes.outcomes[first:n]
+        total, steps, success, collision, newly = _window_sums(
+            float(w["return"]), episodes.returns, episodes.steps, episodes.outcomes,
+            episodes.envs, episodes.tick_ends, episodes.ticks_windowed, episodes.ticks, first,
+            self.ended_once.numpy(), SUCCESS, COLLISION,
+        )  # fmt: skip
         w["return"] = total
-        w["steps"] += int(episodes.steps[first:n].sum())
+        w["steps"] += steps
         w["n"] += n - first
-        w["success"] += int((outcomes == SUCCESS).sum())
-        w["collision"] += int((outcomes == COLLISION).sum())
-        if not self.all_ended_once and n > first:
-            self.ended_once[torch.from_numpy(episodes.envs[first:n])] = True
+        w["success"] += success
+        w["collision"] += collision
+        if newly:
             self.all_ended_once = bool(self.ended_once.all())
         episodes.windowed, episodes.ticks_windowed = n, episodes.ticks
         return n - first
