@@ -17,7 +17,7 @@ from pathlib import Path
 from hybridq.evaluate import evaluation_route
 from hybridq.records.animation import DEFAULT_FPS, DEFAULT_MAX_FRAMES, GIF_NAME, write_route_gif
 from hybridq.records.plots import RouteRecordError, RunRecordsError
-from hybridq.records.run_folder import CheckpointError
+from hybridq.records.run_folder import CheckpointError, RunFolderBusy, finished_run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,16 +53,17 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     try:
-        if args.episodes_seed is not None:
-            out = write(evaluation_route(args.run_dir, episodes=1, seed=args.episodes_seed))
-        else:
-            try:
-                out = write(None)
-            except RouteRecordError as exc:
-                print(f"note: {exc}; recording the route again with the run's evaluation",
-                      file=sys.stderr)  # fmt: skip
-                out = write(evaluation_route(args.run_dir))
-    except (RunRecordsError, CheckpointError, ValueError, KeyError) as exc:
+        with finished_run(args.run_dir, "the GIF"):
+            if args.episodes_seed is not None:
+                out = write(evaluation_route(args.run_dir, episodes=1, seed=args.episodes_seed))
+            else:
+                try:
+                    out = write(None)
+                except RouteRecordError as exc:
+                    print(f"note: {exc}; recording the route again with the run's evaluation",
+                          file=sys.stderr)  # fmt: skip
+                    out = write(evaluation_route(args.run_dir))
+    except (RunRecordsError, CheckpointError, RunFolderBusy, ValueError, KeyError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     print(f"wrote {out}")

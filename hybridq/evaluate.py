@@ -36,7 +36,14 @@ from hybridq.records.run_files import (
     scenario_fingerprint,
     write_json,
 )
-from hybridq.records.run_folder import EVAL_JSON, CheckpointError, run_folder_of, write_error
+from hybridq.records.run_folder import (
+    EVAL_JSON,
+    CheckpointError,
+    RunFolderBusy,
+    finished_run,
+    run_folder_of,
+    write_error,
+)
 
 # EVAL_SEED_OFFSET (hybridq.config.schema): evaluation draws mover phases from its own stream
 # eval.json fields that describe the run the checkpoint came from (kept from the old eval.json
@@ -49,15 +56,22 @@ TRAINING_FIELDS = ("train_seconds", "env_steps", "episodes")
 _PARTS: dict[tuple, tuple[Components, dict]] = {}
 
 
-def _eval_parts(cfg: DictConfig, n: int, seed: int, table: QTable) -> tuple[Components, dict]:
-    """`build(cfg, num_envs=n, seed=seed, table=table)`, reused for the same config, size,
-    seed and table (training's periodic evaluations): the world's generator is seeded again,
-    so the evaluation is the one a fresh build gives. Planning and baking cost 0.1-0.5 s a
-    build; the last two are kept, each with its `run_greedy` optimal-steps memo."""
+def _eval_parts(
+    cfg: DictConfig,
+    n: int,
+    seed: int,
+    table: QTable,
+    planned: Components | None = None,
+    envs_key: str = "eval_episodes",
+) -> tuple[Components, dict]:
+    """`build(cfg, num_envs=n, seed=seed, table=table, planned=planned)`, reused for the same
+    config, size, seed and table (training's periodic evaluations): the world's generator is
+    seeded again, so the evaluation is the one a fresh build gives. Planning and baking cost
+    0.1-0.5 s a build; the last two are kept, each with its `run_greedy` optimal-steps memo."""
     key = (json.dumps(plain_config(cfg), sort_keys=True, default=str), n, seed, id(table))
     kept = _PARTS.get(key)
     if kept is None or kept[0].table is not table:
-        parts = build(cfg, num_envs=n, seed=seed, table=table)
+        parts = build(cfg, num_envs=n, seed=seed, table=table, planned=planned, envs_key=envs_key)
         while len(_PARTS) >= 2:
             _PARTS.pop(next(iter(_PARTS)))
         kept = _PARTS[key] = (parts, {})
@@ -79,17 +93,21 @@ def evaluate(
     seed: int | None = None,
     record_env: int | None = None,
     cut_loops: bool = True,
+    planned: Components | None = None,
+    envs_key: str = "eval_episodes",
 ) -> dict:
     """Run one greedy episode in each of `episodes` envs (default `cfg.eval_episodes`) built
     from `cfg` with `table`; returns the eval.json metrics (`hybridq.learning.greedy`).
 
     `seed` (default `cfg.seed + EVAL_SEED_OFFSET`) seeds the world's mover phases and the
     policy. With `record_env`, the result also holds that env's `route` (for the pictures).
-    `cut_loops`: stop the episodes that loop (same results).
+    `cut_loops`: stop the episodes that loop (same results). `planned`: parts built from the
+    same env config (training's), whose scenarios and plans are reused. `envs_key`: what sets
+    the episodes, for a memory error.
     """
     n = int(episodes or cfg.eval_episodes)
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
-    parts, optimal_memo = _eval_parts(cfg, n, seed, table)
+    parts, optimal_memo = _eval_parts(cfg, n, seed, table, planned, envs_key)
     metrics = run_greedy(
         parts.world, parts.agent, parts.rewards, parts.scenarios,
         seed=seed, record_env=record_env, cut_loops=cut_loops, optimal_memo=optimal_memo,
@@ -231,11 +249,26 @@ def _world_name(env: DictConfig) -> str:
 def _evaluate_run(args: argparse.Namespace) -> int:
     try:
         run_dir = run_folder_of(args.run_dir)
+    except CheckpointError as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    what = "eval-NAME.json" if args.env_overrides else EVAL_JSON
+    try:
+        with finished_run(run_dir, what):
+            return _evaluate_locked(args, run_dir)
+    except RunFolderBusy as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+
+
+def _evaluate_locked(args: argparse.Namespace, run_dir: Path) -> int:
+    try:
         cfg, table = load_run(run_dir)
         if args.env_overrides:
             cfg = on_other_worlds(cfg, list(args.env_overrides), run_dir)
             check_same_encoding(cfg, table, run_dir)
-        result = evaluate(cfg, table, episodes=args.episodes, seed=args.seed)
+        envs_key = "--episodes" if args.episodes else "eval_episodes"
+        result = evaluate(cfg, table, episodes=args.episodes, seed=args.seed, envs_key=envs_key)
     except (CheckpointError, MapError, ConfigError, GoalUnreachable, TableTooLarge) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

@@ -42,10 +42,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from hybridq.config.build import build_world
+from hybridq.config.build import build_scenarios, build_world, check_memory
 from hybridq.config.schema import compose_config, validate
 from hybridq.learning.rewards import compute_rewards, reward_table
-from hybridq.world.env_configs import env_names, scenario_from_env_config
+from hybridq.world.env_configs import env_names
 from hybridq.world.frame import PAD
 from hybridq.world.kernels import DirectCalls, jit
 from hybridq.world.outcomes import OUTCOME_NAMES
@@ -155,6 +155,35 @@ def _offsets(result_layout: dict, obs_layout: dict) -> np.ndarray | None:
     return np.array([start for _, start, _, _ in at], dtype=np.int64)
 
 
+_MAX_SEED = 2**64 - 1  # torch.Generator.manual_seed takes [0, 2**64 - 1] here
+
+
+def _is_int(value: Any) -> bool:
+    """A Python or numpy integer (not a bool, which Gymnasium's spaces would take as 0 or 1)."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def _is_int_scalar_array(value: Any) -> bool:
+    return (
+        isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iu"
+    )  # fmt: skip
+
+
+def _checked_actions(actions: Any, space: spaces.MultiDiscrete) -> np.ndarray:
+    """`actions` as int64 `[num_envs]`; `ValueError` unless they are integers of `space` (its
+    shape, each in 0..n-1), as `space.contains` checks, floats and bools refused."""
+    try:
+        array = np.asarray(actions)
+    except (TypeError, ValueError, OverflowError):
+        array = np.asarray(None)
+    if array.dtype.kind not in "iu" or not space.contains(array):
+        raise ValueError(
+            f"actions must be integers in 0..{int(space.nvec[0]) - 1} of shape {space.shape}, "
+            f"not {actions!r}"
+        )
+    return array.astype(np.int64)
+
+
 def env_id(name: str) -> str:
     """The Gymnasium id of a shipped env config: `static8` -> `hybridq/Static8-v0`,
     `movingai_room32` -> `hybridq/MovingAIRoom32-v0`."""
@@ -178,10 +207,15 @@ class HybridQVectorEnv(VectorEnv):
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
+        if not _is_int(num_envs) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, not {num_envs!r}")
+        if isinstance(overrides, str):  # one override given as a string: its characters
+            raise ValueError(f"overrides must be a list of 'key=value' strings, not {overrides!r}")
         cfg = compose_config([f"env={env}", "agent=q", *overrides])
         validate(cfg)
         self.cfg = cfg
-        self.scenarios = scenario_from_env_config(cfg.env)
+        self.scenarios = build_scenarios(cfg, int(num_envs))
+        check_memory(self.scenarios, int(num_envs))  # before the world allocates anything
         self.world = build_world(cfg, self.scenarios, int(num_envs), int(cfg.seed), None)
         self.reward_table = reward_table(str(cfg.agent.reward), self.scenarios)
         self.num_envs = int(num_envs)
@@ -239,9 +273,18 @@ class HybridQVectorEnv(VectorEnv):
         self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every env; `seed` seeds the one world generator (a list: its first entry, as
-        the envs share that generator)."""
-        if seed is not None and not isinstance(seed, int | np.integer):
-            seed = int(list(seed)[0])
+        the envs share that generator). A seed outside [0, 2**64 - 1] (what the generator
+        takes) is a `gymnasium.error.Error`, as Gymnasium's seeding gives for a negative one."""
+        if seed is not None and not _is_int(seed):
+            seeds = list(seed) if isinstance(seed, Sequence) and not isinstance(seed, str) else []
+            if not seeds or any(s is not None and not _is_int(s) for s in seeds):
+                raise gymnasium.error.Error(
+                    f"seed must be an integer, None or a list of them, not {seed!r}"
+                )
+            seed = seeds[0]
+        if seed is not None and not 0 <= int(seed) <= _MAX_SEED:
+            raise gymnasium.error.Error(f"seed must be in [0, 2**64 - 1], not {seed!r}")
+        seed = None if seed is None else int(seed)
         super().reset(seed=seed)
         if seed is not None:
             self.world.generator.manual_seed(int(seed))
@@ -252,8 +295,8 @@ class HybridQVectorEnv(VectorEnv):
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if not self._started:
-            raise RuntimeError("call reset() before step()")
-        res = self.world.step(np.asarray(actions, dtype=np.int64).reshape(self.num_envs))
+            raise gymnasium.error.ResetNeeded("call reset() before step()")
+        res = self.world.step(_checked_actions(actions, self.action_space))
         buffers = self._buffers(res)
         if buffers is not None:  # a fused step: read from its buffers in one compiled pass
             now, out, flags, at = buffers
@@ -344,11 +387,15 @@ class HybridQEnv(gymnasium.Env):
         self.action_space = self.vector.single_action_space
         self.render_mode = render_mode
         self._next_obs: np.ndarray | None = None  # the auto-reset's first observation
+        self._ended = False  # the last step ended the episode: step() needs a reset() first
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
+        if seed is not None and (not _is_int(seed) or not 0 <= int(seed) <= _MAX_SEED):
+            raise gymnasium.error.Error(f"seed must be an integer in [0, 2**64 - 1], not {seed!r}")
+        super().reset(seed=None if seed is None else int(seed))
+        self._ended = False
         if seed is None and self._next_obs is not None:
             obs, self._next_obs = self._next_obs, None
             return obs, {}
@@ -357,7 +404,20 @@ class HybridQEnv(gymnasium.Env):
         return obs[0], info
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One tick. An action outside `action_space` is a `ValueError`; a step after the
+        episode ended (terminated or truncated) without `reset()` is a
+        `gymnasium.error.ResetNeeded`, as `OrderEnforcing` gives before the first reset."""
+        if self._ended:
+            raise gymnasium.error.ResetNeeded(
+                "step() after the episode ended (terminated or truncated): call reset() first"
+            )
+        space = self.action_space
+        if not (_is_int(action) or _is_int_scalar_array(action)) or not (
+            int(space.start) <= int(action) < int(space.start) + int(space.n)
+        ):
+            raise ValueError(f"action {action!r} is not in the action space {self.action_space}")
         obs, reward, terminated, truncated, info = self.vector.step(np.array([action]))
+        self._ended = bool(terminated[0] or truncated[0])
         info_out: dict[str, Any] = {}
         if terminated[0] or truncated[0]:
             self._next_obs = obs[0]

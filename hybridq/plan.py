@@ -109,7 +109,9 @@ def load_for_planning(args: argparse.Namespace) -> Scenario:
 
         if args.world < 0:
             raise MapError(f"--world {args.world}: must be >= 0")
-        return generate_scenarios(args.world + 1, seed=args.world_seed)[args.world]
+        if args.world_seed < 0:
+            raise MapError(f"--world-seed {args.world_seed}: must be >= 0")
+        return generate_scenarios(1, seed=args.world_seed, worlds=[args.world])[0]
     path = resolve_map_path(args.map)
     if _looks_movingai(path):
         if args.scen:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from hybridq.evaluate import evaluation_route
 from hybridq.records.plots import RouteRecordError, RunRecordsError, write_run_plots
-from hybridq.records.run_folder import CheckpointError
+from hybridq.records.run_folder import CheckpointError, RunFolderBusy, finished_run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,13 +29,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", type=Path, help="a hybridq.train run folder")
     args = parser.parse_args(argv)
     try:
-        try:
-            paths = write_run_plots(args.run_dir)
-        except RouteRecordError as exc:
-            print(f"note: {exc}; recording the route again with the run's evaluation",
-                  file=sys.stderr)  # fmt: skip
-            paths = write_run_plots(args.run_dir, route=evaluation_route(args.run_dir))
-    except (RunRecordsError, CheckpointError, ValueError, KeyError) as exc:
+        with finished_run(args.run_dir, "plots/"):
+            try:
+                paths = write_run_plots(args.run_dir)
+            except RouteRecordError as exc:
+                print(f"note: {exc}; recording the route again with the run's evaluation",
+                      file=sys.stderr)  # fmt: skip
+                paths = write_run_plots(args.run_dir, route=evaluation_route(args.run_dir))
+    except (RunRecordsError, CheckpointError, RunFolderBusy, ValueError, KeyError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     for p in paths:

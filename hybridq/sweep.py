@@ -263,6 +263,11 @@ def load_sweep(root: Path | str, objective_fn=None) -> Sweep:
     root = Path(root)
     if not root.is_dir():
         raise SweepError(f"{root}: not a folder")
+    if (root / ".hydra" / "overrides.yaml").is_file():
+        raise SweepError(
+            f"{root}: a single run's folder, not a multirun's; pass the multirun folder that "
+            "holds the jobs (multirun/DATE/TIME), or a folder of several runs"
+        )
     job_dirs = find_job_dirs(root)
     if not job_dirs:
         raise SweepError(f"{root}: no jobs (no */.hydra/overrides.yaml below it)")

@@ -233,10 +233,11 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     from hybridq.world.kernels import compile_notice
 
     torch.set_num_threads(int(cfg.num_threads))
+    parts = _build(cfg)  # (no kernel runs here: generating, planning and baking log their own)
+    _check_evaluations_fit(cfg, parts)
+    eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
+    check_rising_epsilon(eps_start, eps_end)
     with compile_notice(log.info):
-        parts = _build(cfg)
-        eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
-        check_rising_epsilon(eps_start, eps_end)
         loop = TrainLoop(cfg, parts, track_writes=True)
         if loop.fused is not None:  # the evaluations' kernel too, before the progress bar
             load_kernel(parts.world, parts.agent, parts.rewards)
@@ -275,7 +276,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
                 records.log_point(loop.env_steps, epsilon)
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
-                    records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
+                    result = evaluate(cfg, parts.table, episodes=eval_n, planned=parts)
+                    records.eval_point(loop.env_steps, result)
             if (
                 now // ckpt_every > before // ckpt_every
                 and not done  # (at the end: the final one, just below)
@@ -293,7 +295,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
         log.warning("interrupted after training; checkpoint written to %s", run_dir)
         raise Interrupted(late_signal)
 
-    result = evaluate(cfg, parts.table, record_env=0)
+    result = evaluate(cfg, parts.table, record_env=0, planned=parts)
     forget_eval_parts()  # they hold this run's table
     result.update(
         train_seconds=progress.clock.seconds(), env_steps=loop.env_steps,
@@ -305,6 +307,17 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     if cfg.plots:
         _write_plots(run_dir, cfg, parts)
     return result
+
+
+def _check_evaluations_fit(cfg: DictConfig, parts: Components) -> None:
+    """The evaluations' worlds (`eval_episodes`, `periodic_eval_episodes` envs) checked against
+    the memory before training, not after it."""
+    from hybridq.config.build import check_memory
+
+    check_memory(parts.scenarios, int(cfg.eval_episodes), envs_key="eval_episodes")
+    if cfg.get("eval_every", 0):
+        n = int(cfg.get("periodic_eval_episodes", 1))
+        check_memory(parts.scenarios, n, envs_key="periodic_eval_episodes")
 
 
 def _log_run_size(cfg: DictConfig, parts: Components) -> None:

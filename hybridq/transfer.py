@@ -110,6 +110,27 @@ def write_transfer(rows: list[dict], out: Path, info: str) -> Path:
     return out / "transfer.md"
 
 
+def _seeds(text: str) -> list[int]:
+    """`--seeds` as integers (`0,1,2`); `ValueError` naming the option for anything else."""
+    from hybridq.config.schema import TRAIN_SEED_RANGE, check_seed
+
+    parts = [part for part in text.split(",") if part.strip()]
+    if not parts:
+        raise ValueError(f"--seeds {text!r}: list at least one seed, e.g. 0,1,2")
+    seeds = []
+    for part in parts:
+        try:
+            seeds.append(int(part))
+        except ValueError:
+            raise ValueError(
+                f"--seeds {text!r}: {part.strip()!r} is not an integer (give seeds as 0,1,2)"
+            ) from None
+        check_seed("--seeds", seeds[-1], TRAIN_SEED_RANGE)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r}: a seed is listed twice (each seed trains one run)")
+    return seeds
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.transfer",
@@ -132,8 +153,10 @@ def main(argv: list[str] | None = None) -> int:
 
     out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
     try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-        targets = [t for t in args.targets.split(",") if t.strip()]
+        seeds = _seeds(args.seeds)
+        targets = [t.strip() for t in args.targets.split(",") if t.strip()]
+        if not targets:
+            raise ConfigError(f"--targets {args.targets!r}: name at least one env config")
         t = time.perf_counter()
         rows = transfer(targets, seeds, out=out, overrides=args.overrides)
     except HydraException as exc:

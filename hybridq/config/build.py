@@ -21,6 +21,7 @@ from hybridq.learning.qtable import (
 )
 from hybridq.learning.rewards import Rewards, build_rewards
 from hybridq.maps.scenario import Scenario
+from hybridq.planning.direction_field import DirectionField
 from hybridq.world.batched import World
 from hybridq.world.choices import DEFAULT_BACKEND
 from hybridq.world.env_configs import scenario_from_env_config
@@ -36,6 +37,8 @@ BYTES_PER_ENV = 512
 BYTES_PER_ENV_MOVER = 192
 # Setup (planning, baking) above this many frame cells takes seconds: say so before it starts.
 LARGE_SETUP_CELLS = 250_000
+# Generating this many worlds (env=generated) takes seconds: say so before it starts.
+LARGE_GENERATION = 2_000
 
 
 class RunTooLarge(TableTooLarge):
@@ -64,29 +67,64 @@ def world_bytes(scenarios: list[Scenario], num_envs: int) -> tuple[int, int]:
     return cells * BYTES_PER_FRAME_CELL, num_envs * (BYTES_PER_ENV + BYTES_PER_ENV_MOVER * movers)
 
 
-def check_memory(scenarios: list[Scenario], num_envs: int, table_bytes: int = 0) -> None:
-    """Raise `RunTooLarge` (one line, with the breakdown) unless the world of `num_envs` envs
-    over `scenarios` plus `table_bytes` fits in `available_memory_bytes()`. Allocates nothing."""
-    maps, envs = world_bytes(scenarios, num_envs)
+def _check_fits(
+    maps: int, envs: int, table_bytes: int, num_envs: int, maps_text: str, envs_key: str,
+    maps_advice: str,
+) -> None:  # fmt: skip
     need, budget = maps + envs + table_bytes, available_memory_bytes()
     if need <= budget:
         return
-    biggest = max(scenarios, key=lambda s: s.height * s.width)
-    parts = [
-        f"{num_envs} envs {envs / GIB:.2f} GiB",
-        f"{len(scenarios)} map(s) up to {biggest.height}x{biggest.width} {maps / GIB:.2f} GiB",
-    ]
+    parts = [f"{num_envs} envs {envs / GIB:.2f} GiB", f"{maps_text} {maps / GIB:.2f} GiB"]
     if table_bytes:
         parts.append(f"Q-table {table_bytes / GIB:.2f} GiB")
     advice = max(
-        (envs, "lower num_envs"),
-        (maps, "use a smaller map or fewer scenarios (env.scen_lines)"),
+        (envs, f"lower {envs_key}"),
+        (maps, maps_advice),
         (table_bytes, "use fewer or smaller state features"),
     )[1]  # what to cut: the largest part
     raise RunTooLarge(
         f"this run needs about {need / GIB:.2f} GiB ({', '.join(parts)}), over the "
         f"{budget / GIB:.2f} GiB of memory available; {advice}"
     )
+
+
+def check_memory(
+    scenarios: list[Scenario], num_envs: int, table_bytes: int = 0, envs_key: str = "num_envs"
+) -> None:
+    """Raise `RunTooLarge` (one line, with the breakdown) unless the world of `num_envs` envs
+    over `scenarios` plus `table_bytes` fits in `available_memory_bytes()`. Allocates nothing.
+    `envs_key` names what sets `num_envs` (the advice when the envs take the most)."""
+    maps, envs = world_bytes(scenarios, num_envs)
+    biggest = max(scenarios, key=lambda s: s.height * s.width)
+    _check_fits(
+        maps, envs, table_bytes, num_envs,
+        f"{len(scenarios)} map(s) up to {biggest.height}x{biggest.width}", envs_key,
+        "use a smaller map or fewer scenarios (env.scen_lines)",
+    )  # fmt: skip
+
+
+def check_generated_memory(env: DictConfig, num_envs: int, envs_key: str = "num_envs") -> None:
+    """`check_memory` for env=generated before any world is generated, with every world at
+    its smallest (`env.size[0]` rows and columns, no movers): a run refused here would not fit
+    whatever the worlds drawn."""
+    if env.get("map") != "generated":
+        return
+    side = int(env.size[0]) + 2 * PAD
+    maps = int(env.num_maps) * side * side * BYTES_PER_FRAME_CELL
+    _check_fits(
+        maps, num_envs * BYTES_PER_ENV, 0, num_envs,
+        f"{int(env.num_maps)} generated worlds of at least {int(env.size[0])}x{int(env.size[0])}",
+        envs_key, "lower env.num_maps or env.size",
+    )  # fmt: skip
+
+
+def build_scenarios(cfg: DictConfig, num_envs: int, envs_key: str = "num_envs") -> list[Scenario]:
+    """The config's scenarios (`scenario_from_env_config`), generated worlds checked against
+    the memory first and their generation announced when it takes a while."""
+    check_generated_memory(cfg.env, num_envs, envs_key)
+    if cfg.env.get("map") == "generated" and int(cfg.env.num_maps) >= LARGE_GENERATION:
+        log.info("generating %d worlds (about 2 s per 1,000)...", int(cfg.env.num_maps))
+    return scenario_from_env_config(cfg.env)
 
 
 @dataclass
@@ -101,7 +139,12 @@ class Components:
 
 
 def build_world(
-    cfg: DictConfig, scenarios: list[Scenario], num_envs: int, seed: int, mover_phase: str | None
+    cfg: DictConfig,
+    scenarios: list[Scenario],
+    num_envs: int,
+    seed: int,
+    mover_phase: str | None,
+    fields: list[DirectionField] | None = None,
 ) -> World:
     env, agent = cfg.env, cfg.agent
     return World(
@@ -117,6 +160,7 @@ def build_world(
         seed=seed,
         backend=cfg.get("backend", DEFAULT_BACKEND),
         predict_ahead="mover_ahead" in [str(f) for f in agent.features],
+        fields=fields,
     )
 
 
@@ -132,11 +176,20 @@ def build(
     seed: int | None = None,
     table: QTable | None = None,
     mover_phase: str | None = None,
+    planned: Components | None = None,
+    envs_key: str = "num_envs",
 ) -> Components:
-    """Everything a training or evaluation run needs; the table is new unless given."""
-    scenarios = scenario_from_env_config(cfg.env)
+    """Everything a training or evaluation run needs; the table is new unless given.
+
+    `planned`: parts built from the same env config (training's, for its evaluations), whose
+    scenarios and direction fields are taken as they are instead of loaded and planned again.
+    `envs_key` names what sets `num_envs` in a memory error."""
     num_envs = num_envs or cfg.num_envs
-    check_memory(scenarios, num_envs)  # before planning and baking allocate anything
+    if planned is None:
+        scenarios, fields = build_scenarios(cfg, num_envs, envs_key), None
+    else:
+        scenarios, fields = planned.scenarios, planned.world.fields
+    check_memory(scenarios, num_envs, envs_key=envs_key)  # before planning and baking
     cells = sum(s.height * s.width for s in scenarios)
     started = time.perf_counter()
     if cells > LARGE_SETUP_CELLS:
@@ -144,13 +197,15 @@ def build(
             "planning and baking %d scenario(s), %s cells: large maps take a while "
             "(roughly 1 s per 100,000 cells)...", len(scenarios), f"{cells:,}",
         )  # fmt: skip
-    world = build_world(cfg, scenarios, num_envs, cfg.seed if seed is None else seed, mover_phase)
+    seed = cfg.seed if seed is None else seed
+    world = build_world(cfg, scenarios, num_envs, seed, mover_phase, fields)
     if cells > LARGE_SETUP_CELLS:
         log.info("planned and baked in %.1f s", time.perf_counter() - started)
     encoder = build_encoder(cfg, world)
     if table is None:
         check_table_fits(encoder.num_states, world.num_actions)
-        check_memory(scenarios, num_envs, footprint_bytes(encoder.num_states, world.num_actions))
+        table_bytes = footprint_bytes(encoder.num_states, world.num_actions)
+        check_memory(scenarios, num_envs, table_bytes, envs_key)
         table = QTable(encoder.num_states, world.num_actions)
     agent = make_agent(
         cfg.agent.name,

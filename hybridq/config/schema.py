@@ -22,12 +22,14 @@ one-line message naming the key.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from dataclasses import MISSING as MISSING_FACTORY
 from dataclasses import dataclass, field, fields
+from enum import Enum
 from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
 from hybridq.conf import CONF_DIR
 from hybridq.learning.choices import (
@@ -252,6 +254,88 @@ def check_seed(key: str, value: int, allowed: tuple[int, int] = TORCH_SEED_RANGE
         )
 
 
+# Keys each kind of env config reads (`world/env_configs.py`); a key another kind would ignore
+# is refused when set away from its default, so that it never silently means nothing.
+GENERATED_KEYS = ("num_maps", "size", "styles", "mover_count", "world_seed")
+SCENARIO_KEYS = ("scen", "scen_lines", "start", "goal", "movers", "regions")
+# The smallest rows and columns (`env.size[0]`) each generated style lays out a solvable world
+# in every time (a start and a goal half the map apart, a mover across the route).
+STYLE_MIN_SIZE = {"rooms": 6, "aisles": 5, "scatter": 6, "open": 6, "maze": 7}
+_ENV_DEFAULTS = {
+    f.name: f.default_factory() if f.default_factory is not MISSING_FACTORY else f.default
+    for f in fields(EnvConfig)
+}
+
+
+def _plain_value(value: Any) -> Any:
+    if isinstance(value, DictConfig | ListConfig):
+        return OmegaConf.to_container(value, resolve=True, enum_to_str=True)
+    if isinstance(value, list | tuple):
+        return [_plain_value(v) for v in value]
+    return value.value if isinstance(value, Enum) else value
+
+
+def _set_keys(env: Any, keys: Iterable[str]) -> list[str]:
+    """Those of `keys` that `env` sets away from `EnvConfig`'s defaults (absent keys: unset)."""
+    present = env.keys() if isinstance(env, dict | DictConfig) else [f.name for f in fields(env)]
+    return [
+        k for k in keys if k in present and _plain_value(_get(env, k)) != _ENV_DEFAULTS[k]
+    ]  # fmt: skip
+
+
+def env_config_names() -> list[str]:
+    """The env configs in `conf/env/` (the names env=multi's members may take)."""
+    return sorted(p.stem for p in (CONF_DIR / "env").glob("*.yaml"))
+
+
+def member_env_configs(env: Any, prefix: str = "env") -> list[tuple[str, dict]]:
+    """env=multi's members as (name, the plain mapping of `conf/env/NAME.yaml`); `ConfigError`
+    for a name that is no env config, or multi itself."""
+    names, out = env_config_names(), []
+    for k, name in enumerate(_plain_value(_get(env, "members")) or []):
+        where = f"{prefix}.members[{k}]"
+        if name == "multi":
+            raise ConfigError(f"{where}: env=multi cannot list itself")
+        if not isinstance(name, str) or name not in names:
+            raise ConfigError(
+                f"{where}: {name!r} is no env config; choose from: {', '.join(names)}"
+            )
+        data = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / f"{name}.yaml"))
+        out.append((name, data if isinstance(data, dict) else {}))
+    return out
+
+
+def _check_used_keys(env: Any, prefix: str) -> None:
+    """Refuse keys the env's kind ignores (set away from their defaults)."""
+    kind = _get(env, "map")
+    if kind == "multi":
+        ignored = _set_keys(env, (*SCENARIO_KEYS, "start_heading", *GENERATED_KEYS))
+        if ignored:
+            raise ConfigError(
+                f"{prefix}.{ignored[0]}: not used by env=multi, whose scenarios are each "
+                "member's own (conf/env/NAME.yaml); set it in a member's config, or train "
+                "on that env alone"
+            )
+        return
+    if kind != "generated":
+        ignored = _set_keys(env, GENERATED_KEYS)
+        if ignored:
+            raise ConfigError(
+                f"{prefix}.{ignored[0]}: only used by env=generated (env.map is {kind!r})"
+            )
+    else:
+        ignored = _set_keys(env, SCENARIO_KEYS)
+        if ignored:
+            raise ConfigError(
+                f"{prefix}.{ignored[0]}: not used by env=generated, which lays out its own "
+                "worlds, starts, goals and movers"
+            )
+    if _set_keys(env, ("members",)):
+        raise ConfigError(f"{prefix}.members: only used by env=multi (env.map is {kind!r})")
+    if _get(env, "scen") is None and _set_keys(env, ("scen_lines",)):
+        raise ConfigError(f"{prefix}.scen_lines: only used with env.scen (a Moving AI .scen file)")
+
+
 def validate_env(env: Any, prefix: str = "env") -> None:
     """Check the enumerated and ranged values of an env config (mapping or dataclass)."""
     _choice(f"{prefix}.mover_phase", _get(env, "mover_phase"), MOVER_PHASES)
@@ -276,10 +360,23 @@ def validate_env(env: Any, prefix: str = "env") -> None:
             raise ConfigError(f"{prefix}.styles: list at least one of {', '.join(STYLES)}")
         for k, s in enumerate(styles):
             _choice(f"{prefix}.styles[{k}]", s, STYLES)
-    if _get(env, "map") == "multi" and not list(_get(env, "members")):
-        raise ConfigError(
-            f"{prefix}.members: env=multi needs env configs, e.g. [dynamic35, static8]"
-        )
+        smallest = _get(env, "size")[0]
+        for s in dict.fromkeys(styles):
+            if smallest < STYLE_MIN_SIZE[s]:
+                raise ConfigError(
+                    f"{prefix}.size: {s} worlds need at least {STYLE_MIN_SIZE[s]} rows and "
+                    f"columns, not {smallest} (raise env.size[0], or drop {s} from env.styles)"
+                )
+        world_seed = _get(env, "world_seed")
+        if world_seed is not None and world_seed < 0:
+            raise ConfigError(f"{prefix}.world_seed: {world_seed} is not allowed; must be >= 0")
+    if _get(env, "map") == "multi":
+        if not list(_get(env, "members")):
+            raise ConfigError(
+                f"{prefix}.members: env=multi needs env configs, e.g. [dynamic35, static8]"
+            )
+        member_env_configs(env, prefix)
+    _check_used_keys(env, prefix)
     for k, mv in enumerate(_get(env, "movers")):
         where = f"{prefix}.movers[{k}]"
         _choice(f"{where}.axis", _get(mv, "axis"), MOVER_AXES)
@@ -354,10 +451,18 @@ def validate(cfg: Any) -> None:
     env, agent = _get(cfg, "env"), _get(cfg, "agent")
     validate_env(env)
     validate_agent(agent)
-    if _get(agent, "name") == "regions" and len(_get(env, "regions")) == 0:
-        raise ConfigError(
-            f"agent.name: 'regions' needs env.regions, but env {_get(env, 'name')!r} lists none"
-        )
+    if _get(agent, "name") == "regions":
+        if _get(env, "map") == "multi":
+            members = member_env_configs(env)
+            if not any(data.get("regions") for _, data in members):
+                raise ConfigError(
+                    "agent.name: 'regions' needs env.regions, but none of env=multi's members "
+                    f"({', '.join(name for name, _ in members)}) lists any"
+                )
+        elif len(_get(env, "regions")) == 0:
+            raise ConfigError(
+                f"agent.name: 'regions' needs env.regions, but env {_get(env, 'name')!r} lists none"
+            )
     if _get(agent, "name") == "regions" and _get(agent, "actions") != "absolute6":
         raise ConfigError(
             f"agent.actions: 'regions' takes its regions' up/down/left/right actions, so it "

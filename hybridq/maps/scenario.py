@@ -167,30 +167,34 @@ class Scenario:
 # Reading map files
 
 
-def read_map_text(path: Path) -> str:
+def read_map_text(path: Path, what: str = "map file") -> str:
+    """The text of a map (or, `what=".scen file"`, a scenario) file; `MapError` naming the
+    file and `what` for a missing, empty, oversized, binary or non-UTF-8 one."""
     path = Path(path)
     if not path.exists():
-        raise MapError(f"{path}: map file not found")
+        raise MapError(f"{path}: {what} not found")
     if not path.is_file():
         raise MapError(f"{path}: not a regular file")
     try:
         size = path.stat().st_size
         if size == 0:
-            raise MapError(f"{path}: map file is empty")
+            raise MapError(f"{path}: {what} is empty")
         if size > MAX_MAP_BYTES:
-            raise MapError(f"{path}: map file is {size} bytes, over the {MAX_MAP_BYTES}-byte limit")
+            raise MapError(f"{path}: {what} is {size} bytes, over the {MAX_MAP_BYTES}-byte limit")
         with path.open("rb") as f:
             data = f.read(MAX_MAP_BYTES + 1)  # the file may grow after stat
     except OSError as exc:
-        raise MapError(f"{path}: cannot read the map file ({exc.strerror or exc})") from None
+        raise MapError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
     if len(data) > MAX_MAP_BYTES:
-        raise MapError(f"{path}: map file is over the {MAX_MAP_BYTES}-byte limit")
+        raise MapError(f"{path}: {what} is over the {MAX_MAP_BYTES}-byte limit")
     if b"\x00" in data:
-        raise MapError(f"{path}: not a text map (binary data)")
+        raise MapError(f"{path}: not a text {what} (binary data)")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise MapError(f"{path}: not a UTF-8 text map ({exc.reason} at byte {exc.start})") from None
+        raise MapError(
+            f"{path}: not a UTF-8 text {what} ({exc.reason} at byte {exc.start})"
+        ) from None
 
 
 def resolve_map_path(name_or_path: str | os.PathLike) -> Path:
@@ -352,7 +356,7 @@ class ScenLine:
 def read_scen(path: str | os.PathLike) -> list[ScenLine]:
     """Parse a Moving AI `.scen` file: `version 1`, then tab-separated lines (x = col, y = row)."""
     p = Path(path)
-    text = read_map_text(p)
+    text = read_map_text(p, ".scen file")
     lines = text.splitlines()
     if not lines or not lines[0].lower().startswith("version"):
         raise MapError(f"{p}: not a Moving AI .scen file (first line must be 'version 1')")

@@ -26,6 +26,7 @@ Every figure is drawn on a matplotlib `Figure` with the Agg canvas (no pyplot st
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import sys
@@ -121,12 +122,40 @@ def load_run(run_dir: Path, config: DictConfig | None = None) -> Run:
             f"{run_dir}: no run records (expected {EPISODES_CSV} and {CURVES_CSV}; "
             "is this a hybridq.train run folder?)"
         )
-    episodes = read_episodes(ep_path)
+    episodes = _read_csv(ep_path, read_episodes)
     if not episodes["episode"]:
         raise RunRecordsError(f"{ep_path}: no completed episodes recorded")
     if config is None and (run_dir / CHECKPOINT).is_file():
         config = OmegaConf.create(load_checkpoint(run_dir)["config"])
-    return Run(run_dir, config, episodes, read_curves(cv_path))
+    return Run(run_dir, config, episodes, _read_csv(cv_path, read_curves))
+
+
+def _read_csv(path: Path, reader: Callable[[Path], dict]) -> dict:
+    """`reader(path)`; a file it cannot read is a `RunRecordsError` naming the file and the
+    first line that is not a row of numbers (`outcome` aside) under the header's columns."""
+    try:
+        return reader(path)
+    except (OSError, ValueError, KeyError, TypeError, csv.Error) as exc:
+        problem = f"missing column {exc}" if isinstance(exc, KeyError) else str(exc)
+        raise RunRecordsError(f"{path}{_bad_line(path)}: unreadable ({problem})") from None
+
+
+def _bad_line(path: Path) -> str:
+    """`:N` of the first malformed line of a run's CSV file (`''` if none is found)."""
+    try:
+        with Path(path).open(newline="", errors="replace") as f:
+            rows = csv.DictReader(f)
+            for row in rows:
+                for key, value in row.items():
+                    if key is None or value is None:  # too many or too few cells
+                        return f":{rows.line_num}"
+                    if key != "outcome":
+                        float(value)
+    except ValueError:
+        return f":{rows.line_num}"
+    except (OSError, csv.Error):
+        pass
+    return ""
 
 
 def read_route(path: Path) -> list[dict]:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 CHECKPOINT = "q_table.pt"
@@ -28,7 +30,11 @@ class CheckpointError(RuntimeError):
 
 
 class RunFolderBusy(RuntimeError):
-    """Another live process holds the run folder's lock; the message names its PID."""
+    """Another live process holds the run folder's lock; the message names its PID (`holder`)."""
+
+    def __init__(self, message: str, holder: str = "?") -> None:
+        super().__init__(message)
+        self.holder = holder
 
 
 class RunFolderUnwritable(RuntimeError):
@@ -90,7 +96,8 @@ def lock_run_folder(run_dir: Path) -> None:
         os.close(fd)
         raise RunFolderBusy(
             f"{run_dir}: run folder in use by another run (PID {holder}); wait for it to end "
-            "or choose another folder (hydra.run.dir=...)"
+            "or choose another folder (hydra.run.dir=...)",
+            holder,
         ) from None
     try:
         os.ftruncate(fd, 0)
@@ -105,3 +112,31 @@ def unlock_run_folder(run_dir: Path) -> None:
     fd = _HELD_LOCKS.pop(Path(run_dir).resolve(), None)
     if fd is not None:
         os.close(fd)  # closing the only descriptor releases the flock
+
+
+@contextmanager
+def finished_run(run_dir: Path, writes: str) -> Iterator[None]:
+    """Hold `run_dir`'s lock while a command (evaluate, plot, animate) writes `writes` from
+    the run's checkpoint: while a run trains there, `RunFolderBusy` ("training in progress"),
+    since its checkpoint is a mid-run one and the run ends by writing those files itself. A
+    folder whose lock file cannot be written is read unlocked (no run can train there)."""
+    run_dir = Path(run_dir)
+    held = run_dir.resolve() in _HELD_LOCKS
+    taken = False
+    if run_dir.is_dir() and not held:
+        try:
+            lock_run_folder(run_dir)
+            taken = True
+        except RunFolderBusy as exc:
+            raise RunFolderBusy(
+                f"{run_dir}: training in progress (PID {exc.holder}); {writes} would come from "
+                "a mid-run checkpoint: wait for the run to end (it writes its own)",
+                exc.holder,
+            ) from None
+        except RunFolderUnwritable:
+            pass
+    try:
+        yield
+    finally:
+        if taken:
+            unlock_run_folder(run_dir)

@@ -43,7 +43,7 @@ import torch
 
 from hybridq.maps.scenario import Scenario
 from hybridq.planning.baselines import bfs_distances
-from hybridq.planning.direction_field import direction_field
+from hybridq.planning.direction_field import DirectionField, direction_field
 from hybridq.world.choices import ACTION_SETS, BACKENDS, DEFAULT_BACKEND, MOVER_PHASES
 from hybridq.world.frame import (
     PAD,
@@ -145,6 +145,7 @@ class World:
         scenario_of_env: Sequence[int] | None = None,
         backend: str = DEFAULT_BACKEND,
         predict_ahead: bool = False,
+        fields: Sequence[DirectionField] | None = None,
     ) -> None:
         if not scenarios:
             raise ValueError("World needs at least one scenario")
@@ -187,7 +188,8 @@ class World:
         self.scenario_of_env = scen
 
         # Per-cell tables in the frame.
-        self.fields = [direction_field(s) for s in self.scenarios]
+        # (`fields`: the scenarios' direction fields, planned already by another world)
+        self.fields = list(fields or [direction_field(s) for s in self.scenarios])
         self.blocked = self.frame([s.blocked for s in self.scenarios], fill=True)
         rows, cols = np.mgrid[0 : self.height, 0 : self.width]
         self.goal_direction = self.frame(

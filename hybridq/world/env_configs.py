@@ -171,6 +171,8 @@ def _member(name: str) -> list[Scenario]:
         return load_env(name)
     except FileNotFoundError as exc:
         raise MapError(f"env.members: {exc}") from None
+    except MapError as exc:  # the member's own config: say which member
+        raise MapError(f"env.members: {name}: {exc}") from None
 
 
 def env_names() -> list[str]:

@@ -9,9 +9,11 @@ env-config mover entries (`{cell, axis, direction, patrol}`), as in the `movinga
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
-from hybridq.maps.scenario import Cell
+from hybridq.maps.scenario import Cell, MapError
 from hybridq.planning.astar import astar
 from hybridq.world.choices import STYLES
 
@@ -193,10 +195,13 @@ def generate_scenarios(
     movers: tuple[int, int] = (1, 6),
     seed: int = 0,
     start_heading: int = 0,
+    worlds: Iterable[int] | None = None,
 ) -> list:
     """`num_maps` solvable worlds: map i has a style from `styles` (in turn), a side length drawn
     from `size` (rows and columns separately), a start and a goal at least half the map apart
-    (BFS steps) and `movers` (lo, hi) shuttles across its A* route. Same seed, same worlds."""
+    (BFS steps) and `movers` (lo, hi) shuttles across its A* route. Same seed, same worlds.
+    Each world is drawn from its own seed (`seed`, i): `worlds` picks some of them (default:
+    `range(num_maps)`), the same worlds as in the whole list."""
     from hybridq.maps.scenario import make_scenario
     from hybridq.planning.baselines import bfs_distances
 
@@ -204,7 +209,7 @@ def generate_scenarios(
     if unknown or not styles:
         raise ValueError(f"unknown world style(s) {unknown}; choose from {', '.join(STYLES)}")
     out = []
-    for i in range(int(num_maps)):
+    for i in range(int(num_maps)) if worlds is None else worlds:
         rng = np.random.default_rng([int(seed), i])
         style = styles[i % len(styles)]
         for _attempt in range(50):
@@ -240,5 +245,8 @@ def generate_scenarios(
             )
             break
         else:
-            raise ValueError(f"generated world {i} ({style}): no solvable layout in 50 tries")
+            raise MapError(
+                f"env.size: generated world {i} ({style}) found no solvable layout of "
+                f"{size[0]}-{size[1]} rows and columns in 50 tries; raise env.size[0]"
+            )
     return out
