@@ -56,7 +56,7 @@ from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.conf import CONF_DIR
-from hybridq.config.schema import ConfigError, validate
+from hybridq.config.schema import ConfigError, check_bool_overrides, validate
 from hybridq.records.error_lines import hydra_error_line, one_line
 from hybridq.records.run_folder import (
     CHECKPOINT,
@@ -560,8 +560,10 @@ def prepare_argv(argv: list[str]) -> list[str]:
     rewritten (it keeps the config the run was started with). A single run with a fixed
     `hydra.run.dir` locks that folder here, before Hydra rewrites its `.hydra/` and log: a
     second run on a busy folder is refused before touching it. Raises the errors of
-    `lock_run_folder` (`RunFolderBusy`, `RunFolderUnwritable`).
+    `lock_run_folder` (`RunFolderBusy`, `RunFolderUnwritable`), and `ConfigError` for a number
+    given to a true/false key (`check_bool_overrides`).
     """
+    check_bool_overrides([a for a in argv if not a.startswith("-")])
     if any(a.startswith("-") for a in argv):  # -m, --help, --cfg ...: Hydra decides
         return argv
     run_dir, resume = _override_value(argv, "hydra.run.dir"), _override_value(argv, "resume")
@@ -651,7 +653,7 @@ def cli() -> None:
     signal.signal(signal.SIGTERM, _raise_interrupted)  # training installs its own handler
     try:
         sys.argv[1:] = prepare_argv(sys.argv[1:])
-    except (RunFolderBusy, RunFolderUnwritable) as exc:
+    except (RunFolderBusy, RunFolderUnwritable, ConfigError) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
     if os.environ.get("HYDRA_FULL_ERROR") == "1":

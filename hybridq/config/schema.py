@@ -79,6 +79,14 @@ OBJECTIVES = (
     "optimality_ratio",
 )  # fmt: skip
 
+# Counts (envs, episodes, steps, maps ...) fit the int64 tensors and counters with room to add;
+# torch takes a thread count as a C int, and more threads than this are a slip.
+MAX_COUNT = 2**62
+MAX_THREADS = 1024
+# A generated world's shuttles: at most this many are asked for (each one is placed across the
+# route where it fits, so more than a route's length place no more).
+MAX_MOVERS = 256
+
 # eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
 EPS_START_DEFAULT = 1.0
 EPS_START_HYBRID_DYNAMIC = 0.8
@@ -196,12 +204,45 @@ def plain_config(cfg: Any) -> dict:
     return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
+def _bool_keys() -> list[str]:
+    out = []
+    for prefix, schema in (("", Config), ("env.", EnvConfig), ("agent.", AgentConfig)):
+        out += [prefix + f.name for f in fields(schema) if f.type in ("bool", bool)]
+    return out
+
+
+BOOL_KEYS = tuple(_bool_keys())
+
+
+def check_bool_overrides(overrides: Sequence[str]) -> None:
+    """Refuse a number other than 0 or 1 for a true/false key: OmegaConf would take `-1`, `2`
+    or `'7'` as true without a word. (Overrides Hydra cannot parse are left to Hydra.)"""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    for text in overrides:
+        key = text.split("=", 1)[0].lstrip("+~")
+        if key not in BOOL_KEYS or "=" not in text:
+            continue
+        try:
+            value = parser.parse_override(text).value()
+        except Exception:  # Hydra reports bad syntax when it composes
+            continue
+        number = value if isinstance(value, int | float) and not isinstance(value, bool) else None
+        if isinstance(value, str) and value.strip().lstrip("+-").isdigit():
+            number = int(value)
+        if number is not None and number not in (0, 1):
+            raise ConfigError(f"{key}: {value!r} is not allowed; give true or false")
+
+
 def compose_config(overrides: Sequence[str] = ()) -> DictConfig:
     """Compose `conf/config.yaml` with command-line style overrides, outside a Hydra app.
 
-    For tests, notebooks and tools. Fails with Hydra's error on an unknown key or wrong type.
+    For tests, notebooks and tools. Fails with Hydra's error on an unknown key or wrong type
+    (`ConfigError` for a number other than 0 or 1 given to a true/false key).
     Must not be called while another Hydra instance is initialized (e.g. inside `@hydra.main`).
     """
+    check_bool_overrides(overrides)
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return compose(config_name="config", overrides=list(overrides))
 
@@ -225,6 +266,13 @@ def _choice(key: str, value: Any, allowed: Iterable[Any]) -> None:
 def _pair(key: str, value: Any) -> None:
     if value is not None and len(value) != 2:
         raise ConfigError(f"{key}: expected a pair [a, b], got {list(value)}")
+
+
+def _count(key: str, value: Any, low: int, high: int = MAX_COUNT) -> None:
+    """An integer setting in [low, high] (`high`: what the int64 counters and tensors hold)."""
+    if value is not None and not low <= value <= high:
+        top = "2**62" if high == MAX_COUNT else str(high)
+        raise ConfigError(f"{key}: {value} is not allowed; must be in [{low}, {top}]")
 
 
 def _at_least(key: str, value: Any, low: float) -> None:
@@ -342,19 +390,21 @@ def validate_env(env: Any, prefix: str = "env") -> None:
     _choice(f"{prefix}.start_heading", _get(env, "start_heading"), range(4))
     _pair(f"{prefix}.start", _get(env, "start"))
     _pair(f"{prefix}.goal", _get(env, "goal"))
-    _at_least(f"{prefix}.max_steps", _get(env, "max_steps"), 1)
+    _count(f"{prefix}.max_steps", _get(env, "max_steps"), 1)
     if len(_get(env, "scen_lines")) == 0:
         raise ConfigError(f"{prefix}.scen_lines: must list at least one line index")
     if _get(env, "map") == "generated":
-        _at_least(f"{prefix}.num_maps", _get(env, "num_maps"), 1)
+        _count(f"{prefix}.num_maps", _get(env, "num_maps"), 1)
         _pair(f"{prefix}.size", _get(env, "size"))
         _pair(f"{prefix}.mover_count", _get(env, "mover_count"))
         lo, hi = _get(env, "size")
         if not 5 <= lo <= hi <= 256:
             raise ConfigError(f"{prefix}.size: [{lo}, {hi}] must satisfy 5 <= min <= max <= 256")
         lo, hi = _get(env, "mover_count")
-        if not 0 <= lo <= hi:
-            raise ConfigError(f"{prefix}.mover_count: [{lo}, {hi}] must satisfy 0 <= min <= max")
+        if not 0 <= lo <= hi <= MAX_MOVERS:
+            raise ConfigError(
+                f"{prefix}.mover_count: [{lo}, {hi}] must satisfy 0 <= min <= max <= {MAX_MOVERS}"
+            )
         styles = list(_get(env, "styles"))
         if not styles:
             raise ConfigError(f"{prefix}.styles: list at least one of {', '.join(STYLES)}")
@@ -414,9 +464,9 @@ def validate_agent(agent: Any, prefix: str = "agent") -> None:
     if eps_start is not None:
         _in_range(f"{prefix}.eps_start", eps_start, 0.0, 1.0, low_open=True)
     _in_range(f"{prefix}.eps_end", _get(agent, "eps_end"), 0.0, 1.0)
-    _at_least(f"{prefix}.episodes", _get(agent, "episodes"), 1)
+    _count(f"{prefix}.episodes", _get(agent, "episodes"), 1)
     _choice(f"{prefix}.danger_threshold", _get(agent, "danger_threshold"), range(5))
-    _at_least(f"{prefix}.progress_bins", _get(agent, "progress_bins"), 1)
+    _count(f"{prefix}.progress_bins", _get(agent, "progress_bins"), 1)
 
 
 def _check_keys(node: Any, schema: type, prefix: str) -> None:
@@ -468,12 +518,13 @@ def validate(cfg: Any) -> None:
             f"agent.actions: 'regions' takes its regions' up/down/left/right actions, so it "
             f"needs absolute6, not {_get(agent, 'actions')!r}"
         )
-    for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
-        _at_least(key, _get(cfg, key), 1)
-    _at_least("eval_every", _get(cfg, "eval_every"), 0)
+    for key in ("num_envs", "log_every", "checkpoint_every", "eval_episodes"):
+        _count(key, _get(cfg, key), 1)
+    _count("num_threads", _get(cfg, "num_threads"), 1, MAX_THREADS)
+    _count("eval_every", _get(cfg, "eval_every"), 0)
     # (None: a config saved before the key existed)
     _at_least("checkpoint_min_seconds", _get(cfg, "checkpoint_min_seconds"), 0)
-    _at_least("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
+    _count("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
     check_seed("seed", _get(cfg, "seed"), TRAIN_SEED_RANGE)
     if _get(cfg, "objective") is not None:  # configs saved before the key existed lack it
         _choice("objective", _get(cfg, "objective"), OBJECTIVES)
