@@ -28,6 +28,15 @@ the finished episode is `info["final_obs"][i]` (and `info["final_info"]` holds i
 `outcome_name` and `episode_steps`), with the masks `info["_final_obs"]`, `info["_final_info"]`.
 `reset(seed=s)` seeds the world's generator (movers' random phases); `render()` draws env 0's
 `World.snapshot` as an RGB array with the GIF's drawing (`hybridq.records.animation.SceneView`).
+
+Input is checked as Gymnasium's own envs check it: an action outside `action_space` (a float, a
+bool, a string, out of range or of the wrong shape; Gymnasium's `contains` alone would take a
+bool or an integral float array) is a `ValueError`, a seed outside [0, 2**64 - 1] a
+`gymnasium.error.Error`, `num_envs` not an integer >= 1 a `ValueError` and a world too large for
+the memory `RunTooLarge`. `step()` before the first `reset()`, or on `HybridQEnv` after the
+episode ended without `reset()`, raises `gymnasium.error.ResetNeeded` (what `OrderEnforcing`
+raises before the first reset): raising, not warning, because the world has already started the
+next episode, which the step would silently play.
 """
 
 from __future__ import annotations

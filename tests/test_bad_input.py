@@ -29,7 +29,7 @@ from hybridq.config.build import RunTooLarge, build
 from hybridq.config.schema import STYLE_MIN_SIZE, ConfigError, compose_config
 from hybridq.maps.scenario import MapError, read_scen
 from hybridq.records.run_folder import LOCK_FILE, RUN_RECORDS
-from hybridq.train import train
+from hybridq.train import prepare_argv, train
 from hybridq.world import batched as batched_module
 from hybridq.world import generator as generator_module
 from hybridq.world.choices import STYLES
@@ -98,13 +98,28 @@ def tiny_run(tmp_path_factory) -> Path:
             ["env=multi", "env.members=[dynamic35,static8]", "agent=regions"],
             r"none of env=multi's members \(dynamic35, static8\) lists any",
         ),
+        # found by tests/test_config_fuzz.py: counts past the int64 tensors, threads past a C int
+        (["env.max_steps=9223372036854775808"], r"env\.max_steps: .* must be in \[1, 2\*\*62\]"),
+        (["num_threads=2147483648"], r"num_threads: .* must be in \[1, 1024\]"),
+        (["env=generated", "env.mover_count=[1,1000000000000]"], r"<= min <= max <= 256"),
     ],
 )
 def test_env_keys_the_env_ignores_are_refused_before_records(tmp_path, overrides, message):
     run = tmp_path / "run"
     with pytest.raises(ConfigError, match=message):
-        train(compose_config([*overrides, *FAST, "agent.episodes=10"]), run)
+        train(compose_config([*FAST, "agent.episodes=10", *overrides]), run)
     assert no_records(run)
+
+
+@pytest.mark.parametrize("value", ["-1", "2", "'7'"])
+def test_numbers_for_true_false_keys_are_refused_but_0_and_1_taken(value):
+    for key in ("progress_bar", "env.collision_ends_episode", "agent.learn_guided"):
+        with pytest.raises(ConfigError, match=rf"^{key}: .* is not allowed; give true or false"):
+            compose_config([f"{key}={value}"])
+        with pytest.raises(ConfigError, match=rf"^{key}: "):
+            prepare_argv([f"{key}={value}"])  # the command line, before Hydra composes
+    cfg = compose_config(["progress_bar=0", "plots=1", "agent.learn_guided=yes"])
+    assert (cfg.progress_bar, cfg.plots, cfg.agent.learn_guided) == (False, True, True)
 
 
 def test_multi_member_errors_name_the_member_and_regions_read_the_members():
