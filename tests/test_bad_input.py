@@ -122,6 +122,45 @@ def test_numbers_for_true_false_keys_are_refused_but_0_and_1_taken(value):
     assert (cfg.progress_bar, cfg.plots, cfg.agent.learn_guided) == (False, True, True)
 
 
+def test_evaluate_on_multi_refuses_its_ignored_keys(tmp_path, capsys):
+    run = tmp_path / "run"  # a position-free table, usable on other worlds
+    train(compose_config([*TINY, "agent=hybrid", "agent.episodes=20"]), run)
+    argv = [str(run), "env=multi", "env.members=[static8,generated]", "env.num_maps=3"]
+    assert evaluate_module.main(argv) == 2
+    assert "env.num_maps: not used by env=multi" in one_error_line(capsys.readouterr().err)
+    assert evaluate_module.main([str(run), "env=generated", "env.world_seed=-1"]) == 2
+    assert "env.world_seed: -1 is not allowed" in one_error_line(capsys.readouterr().err)
+    assert not list(run.glob("eval-*.json"))
+
+
+def test_building_is_not_blamed_on_the_kernels(tmp_path, monkeypatch):
+    """The compile notice ("loading the compiled kernels ...") covers loading the kernels only,
+    not generating, planning and baking, which log their own lines."""
+    from contextlib import contextmanager
+
+    from hybridq.world import kernels
+
+    inside, built_inside = [False], []
+    real_build = build_module.build
+
+    @contextmanager
+    def notice(say, after=3.0):
+        inside[0] = True
+        try:
+            yield
+        finally:
+            inside[0] = False
+
+    def build_spy(*args, **kwargs):
+        built_inside.append(inside[0])
+        return real_build(*args, **kwargs)
+
+    monkeypatch.setattr(kernels, "compile_notice", notice)
+    monkeypatch.setattr(build_module, "build", build_spy)
+    train(compose_config(list(TINY)), tmp_path / "run")
+    assert built_inside[0] is False  # training's build (then the evaluation's)
+
+
 def test_multi_member_errors_name_the_member_and_regions_read_the_members():
     with pytest.raises(MapError, match=r"^env\.members: movingai: env\.map: not set"):
         build(compose_config(["env=multi", "env.members=[movingai]"]))
