@@ -51,20 +51,25 @@ def transfer(
     log=print,
 ) -> list[dict]:
     """Train on generated worlds per seed, evaluate on every target; returns one row per
-    (target, seed) with the three evaluations (eval.json metrics)."""
-    from hybridq.config.schema import compose_config
+    (target, seed) with the three evaluations (eval.json metrics). `overrides` apply to every
+    run, except env=generated's own keys (`env.num_maps`, `env.size` ...): to its training."""
+    from hybridq.config.schema import GENERATED_KEYS, compose_config, validate
     from hybridq.evaluate import evaluate, load_run, on_other_worlds
     from hybridq.learning.qtable import QTable
     from hybridq.train import train
 
-    quiet = ["progress_bar=false", "plots=false", *overrides]
-    for target in targets:  # a wrong target or override fails now, not after the training
-        compose_config([f"env={target}", *quiet])
+    generated_only = tuple(f"env.{k}=" for k in GENERATED_KEYS)
+    shared = [o for o in overrides if not o.lstrip("+~").startswith(generated_only)]
+    quiet = ["progress_bar=false", "plots=false", *shared]
+    generated = ["env=generated", *GENERATED_TRAINING, "progress_bar=false", "plots=false"]
+    validate(compose_config([*generated, *overrides]))  # a wrong override fails now, not later
+    for target in targets:  # and a wrong target
+        validate(compose_config([f"env={target}", *quiet]))
     rows = []
     for seed in seeds:
         gen_dir = Path(out) / "generated" / f"seed{seed}"
         t = time.perf_counter()
-        gen_cfg = compose_config(["env=generated", f"seed={seed}", *GENERATED_TRAINING, *quiet])
+        gen_cfg = compose_config([*generated, f"seed={seed}", *overrides])
         own = train(gen_cfg, gen_dir)
         log(
             f"seed {seed}: trained on {own['episodes']} episodes of generated worlds in "
@@ -141,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0", help="seeds, e.g. 0,1,2")
     parser.add_argument("--out", type=Path, default=None, help="default outputs/transfer/DATE/TIME")
     parser.add_argument(
-        "overrides", nargs="*", help="Hydra overrides for every run, e.g. agent.episodes=30000"
-    )
+        "overrides", nargs="*", help="Hydra overrides for every run, e.g. agent.episodes=30000 "
+        "(env=generated's keys, e.g. env.num_maps=64: for the training on generated worlds)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     from hydra.errors import HydraException
 
