@@ -122,15 +122,18 @@ def test_numbers_for_true_false_keys_are_refused_but_0_and_1_taken(value):
     assert (cfg.progress_bar, cfg.plots, cfg.agent.learn_guided) == (False, True, True)
 
 
-def test_evaluate_on_multi_refuses_its_ignored_keys(tmp_path, capsys):
-    run = tmp_path / "run"  # a position-free table, usable on other worlds
-    train(compose_config([*TINY, "agent=hybrid", "agent.episodes=20"]), run)
-    argv = [str(run), "env=multi", "env.members=[static8,generated]", "env.num_maps=3"]
-    assert evaluate_module.main(argv) == 2
-    assert "env.num_maps: not used by env=multi" in one_error_line(capsys.readouterr().err)
-    assert evaluate_module.main([str(run), "env=generated", "env.world_seed=-1"]) == 2
-    assert "env.world_seed: -1 is not allowed" in one_error_line(capsys.readouterr().err)
-    assert not list(run.glob("eval-*.json"))
+def test_evaluate_on_multi_refuses_its_ignored_keys(tmp_path):
+    """`hybridq-evaluate RUN ENV_OVERRIDES`'s worlds (`on_other_worlds`) for a position-free
+    table: the keys env=multi ignores are refused there too."""
+    cfg = compose_config(["env=dynamic35", "agent=hybrid"])
+    for overrides, message in (
+        (["env=multi", "env.members=[static8,generated]", "env.num_maps=3"], "env.num_maps: not"),
+        (["env=generated", "env.world_seed=-1"], "env.world_seed: -1 is not allowed"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            evaluate_module.on_other_worlds(cfg, overrides, tmp_path)
+    other = evaluate_module.on_other_worlds(cfg, ["env=multi", "env.members=[static8]"], tmp_path)
+    assert list(other.env.members) == ["static8"]
 
 
 def test_building_is_not_blamed_on_the_kernels(tmp_path, monkeypatch):

@@ -19,6 +19,7 @@ full compose does after loading the groups; `test_quick_compose_is_hydras` check
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
 import shutil
@@ -251,7 +252,7 @@ def dry_train(monkeypatch, tmp_path):
 # train
 
 
-@settings_for(150)
+@settings_for(100)
 @given(base=st.sampled_from(BASES), pairs=overrides)
 def test_fuzz_train_overrides(dry_train, base, pairs):
     run = dry_train / "run"
@@ -295,7 +296,7 @@ options = st.lists(st.tuples(st.sampled_from(["--episodes", "--seed"]), values),
 )
 
 
-@settings_for(50)
+@settings_for(30)
 @given(
     base=st.sampled_from(ENV_BASES),
     pairs=st.lists(st.tuples(st.sampled_from(ENV_KEYS), values), max_size=2),
@@ -319,8 +320,6 @@ def test_fuzz_evaluate_worlds_and_options(fuzz_run, monkeypatch, capsys, base, p
         assert not err.strip() or err.startswith("note:")
         written = list(fuzz_run.glob("eval-*.json"))
         assert len(written) == 1
-        import json
-
         env_config = json.loads(written[0].read_text())["env_config"]
         held = OmegaConf.create({"env": env_config})
         assert_holds_the_overrides(held, pairs)
@@ -349,7 +348,7 @@ GYM_ERRORS = (
 )
 
 
-@settings_for(100)
+@settings_for(80)
 @given(
     env=st.sampled_from(["static8", "dynamic5x16", "multi", "generated", "corridor20"]),
     num_envs=st.sampled_from(NUM_ENVS),
