@@ -276,7 +276,7 @@ def test_table_too_large_is_refused_before_allocating(tmp_path):
         (("+agent.alpah=0.5",), r"agent.alpah: unknown key; AgentConfig has: name"),
         (("agent.alpha=0",), r"agent.alpha: 0.0 is not allowed; must be in \(0.0, 1.0\]"),
         (("agent=regions", "env=corridor20", "agent.actions=relative5"), r"needs absolute6"),
-        (("eval_episodes=0",), r"eval_episodes: 0 is not allowed; must be >= 1"),
+        (("eval_episodes=0",), r"eval_episodes: 0 is not allowed; must be in \[1, 2\*\*62\]"),
         (("checkpoint_min_seconds=-1",), r"checkpoint_min_seconds: -1.0 is not allowed"),
         (("checkpoint_min_seconds=nan",), r"checkpoint_min_seconds: nan is not allowed"),
     ],

@@ -306,8 +306,9 @@ def check_seed(key: str, value: int, allowed: tuple[int, int] = TORCH_SEED_RANGE
 # is refused when set away from its default, so that it never silently means nothing.
 GENERATED_KEYS = ("num_maps", "size", "styles", "mover_count", "world_seed")
 SCENARIO_KEYS = ("scen", "scen_lines", "start", "goal", "movers", "regions")
-# The smallest rows and columns (`env.size[0]`) each generated style lays out a solvable world
-# in every time (a start and a goal half the map apart, a mover across the route).
+# The smallest rows and columns (`env.size[0]`) at which each generated style laid out every
+# world tried (thousands: a start and a goal half the map apart, a mover across the route); one
+# less fails some (tests/test_bad_input.py keeps one such world per style).
 STYLE_MIN_SIZE = {"rooms": 6, "aisles": 5, "scatter": 6, "open": 6, "maze": 7}
 _ENV_DEFAULTS = {
     f.name: f.default_factory() if f.default_factory is not MISSING_FACTORY else f.default
