@@ -91,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     except (HydraException, OmegaConfBaseException) as exc:  # unknown option, key or type
         print(f"error: {hydra_error_line(exc)}", file=sys.stderr)
         return 2
+    except ConfigError as exc:  # a number for a true/false key
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        return 2
     try:
         validate(cfg)
         torch.set_num_threads(int(cfg.num_threads))

@@ -22,6 +22,7 @@ from hybridq import animate as animate_module
 from hybridq import evaluate as evaluate_module
 from hybridq import plan as plan_module
 from hybridq import plot as plot_module
+from hybridq import soak as soak_module
 from hybridq import sweep as sweep_module
 from hybridq import transfer as transfer_module
 from hybridq.config import build as build_module
@@ -112,12 +113,14 @@ def test_env_keys_the_env_ignores_are_refused_before_records(tmp_path, overrides
 
 
 @pytest.mark.parametrize("value", ["-1", "2", "'7'"])
-def test_numbers_for_true_false_keys_are_refused_but_0_and_1_taken(value):
+def test_numbers_for_true_false_keys_are_refused_but_0_and_1_taken(value, capsys):
     for key in ("progress_bar", "env.collision_ends_episode", "agent.learn_guided"):
         with pytest.raises(ConfigError, match=rf"^{key}: .* is not allowed; give true or false"):
             compose_config([f"{key}={value}"])
         with pytest.raises(ConfigError, match=rf"^{key}: "):
             prepare_argv([f"{key}={value}"])  # the command line, before Hydra composes
+    assert soak_module.main(["--minutes", "0", f"plots={value}"]) == 2
+    assert one_error_line(capsys.readouterr().err).startswith("error: plots: ")
     cfg = compose_config(["progress_bar=0", "plots=1", "agent.learn_guided=yes"])
     assert (cfg.progress_bar, cfg.plots, cfg.agent.learn_guided) == (False, True, True)
 
