@@ -56,7 +56,7 @@ from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.conf import CONF_DIR
-from hybridq.config.schema import ConfigError, validate
+from hybridq.config.schema import ConfigError, check_bool_overrides, validate
 from hybridq.records.error_lines import hydra_error_line, one_line
 from hybridq.records.run_folder import (
     CHECKPOINT,
@@ -228,10 +228,11 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     from hybridq.world.kernels import compile_notice
 
     torch.set_num_threads(int(cfg.num_threads))
+    parts = _build(cfg)  # (no kernel runs here: generating, planning and baking log their own)
+    _check_evaluations_fit(cfg, parts)
+    eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
+    check_rising_epsilon(eps_start, eps_end)
     with compile_notice(log.info):
-        parts = _build(cfg)
-        eps_start, eps_end = float(parts.eps_start), float(cfg.agent.eps_end)
-        check_rising_epsilon(eps_start, eps_end)
         loop = TrainLoop(cfg, parts, track_writes=True)
         if loop.fused is not None:  # the evaluations' kernel too, before the progress bar
             load_kernel(parts.world, parts.agent, parts.rewards)
@@ -269,7 +270,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
                 records.log_point(loop.env_steps, epsilon)
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
-                    records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
+                    result = evaluate(cfg, parts.table, episodes=eval_n, planned=parts)
+                    records.eval_point(loop.env_steps, result)
             if (
                 now // ckpt_every > before // ckpt_every
                 and not done  # (at the end: the final one, just below)
@@ -287,7 +289,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
         log.warning("interrupted after training; checkpoint written to %s", run_dir)
         raise Interrupted(late_signal)
 
-    result = evaluate(cfg, parts.table, record_env=0)
+    result = evaluate(cfg, parts.table, record_env=0, planned=parts)
     forget_eval_parts()  # they hold this run's table
     result.update(
         train_seconds=progress.clock.seconds(), env_steps=loop.env_steps,
@@ -299,6 +301,17 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
     if cfg.plots:
         _write_plots(run_dir, cfg, parts)
     return result
+
+
+def _check_evaluations_fit(cfg: DictConfig, parts: Components) -> None:
+    """The evaluations' worlds (`eval_episodes`, `periodic_eval_episodes` envs) checked against
+    the memory before training, not after it."""
+    from hybridq.config.build import check_memory
+
+    check_memory(parts.scenarios, int(cfg.eval_episodes), envs_key="eval_episodes")
+    if cfg.get("eval_every", 0):
+        n = int(cfg.get("periodic_eval_episodes", 1))
+        check_memory(parts.scenarios, n, envs_key="periodic_eval_episodes")
 
 
 def _log_run_size(cfg: DictConfig, parts: Components) -> None:
@@ -542,8 +555,10 @@ def prepare_argv(argv: list[str]) -> list[str]:
     rewritten (it keeps the config the run was started with). A single run with a fixed
     `hydra.run.dir` locks that folder here, before Hydra rewrites its `.hydra/` and log: a
     second run on a busy folder is refused before touching it. Raises the errors of
-    `lock_run_folder` (`RunFolderBusy`, `RunFolderUnwritable`).
+    `lock_run_folder` (`RunFolderBusy`, `RunFolderUnwritable`), and `ConfigError` for a number
+    given to a true/false key (`check_bool_overrides`).
     """
+    check_bool_overrides([a for a in argv if not a.startswith("-")])
     if any(a.startswith("-") for a in argv):  # -m, --help, --cfg ...: Hydra decides
         return argv
     run_dir, resume = _override_value(argv, "hydra.run.dir"), _override_value(argv, "resume")
@@ -633,7 +648,7 @@ def cli() -> None:
     signal.signal(signal.SIGTERM, _raise_interrupted)  # training installs its own handler
     try:
         sys.argv[1:] = prepare_argv(sys.argv[1:])
-    except (RunFolderBusy, RunFolderUnwritable) as exc:
+    except (RunFolderBusy, RunFolderUnwritable, ConfigError) as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
     if os.environ.get("HYDRA_FULL_ERROR") == "1":

@@ -51,20 +51,25 @@ def transfer(
     log=print,
 ) -> list[dict]:
     """Train on generated worlds per seed, evaluate on every target; returns one row per
-    (target, seed) with the three evaluations (eval.json metrics)."""
-    from hybridq.config.schema import compose_config
+    (target, seed) with the three evaluations (eval.json metrics). `overrides` apply to every
+    run, except env=generated's own keys (`env.num_maps`, `env.size` ...): to its training."""
+    from hybridq.config.schema import GENERATED_KEYS, compose_config, validate
     from hybridq.evaluate import evaluate, load_run, on_other_worlds
     from hybridq.learning.qtable import QTable
     from hybridq.train import train
 
-    quiet = ["progress_bar=false", "plots=false", *overrides]
-    for target in targets:  # a wrong target or override fails now, not after the training
-        compose_config([f"env={target}", *quiet])
+    generated_only = tuple(f"env.{k}=" for k in GENERATED_KEYS)
+    shared = [o for o in overrides if not o.lstrip("+~").startswith(generated_only)]
+    quiet = ["progress_bar=false", "plots=false", *shared]
+    generated = ["env=generated", *GENERATED_TRAINING, "progress_bar=false", "plots=false"]
+    validate(compose_config([*generated, *overrides]))  # a wrong override fails now, not later
+    for target in targets:  # and a wrong target
+        validate(compose_config([f"env={target}", *quiet]))
     rows = []
     for seed in seeds:
         gen_dir = Path(out) / "generated" / f"seed{seed}"
         t = time.perf_counter()
-        gen_cfg = compose_config(["env=generated", f"seed={seed}", *GENERATED_TRAINING, *quiet])
+        gen_cfg = compose_config([*generated, f"seed={seed}", *overrides])
         own = train(gen_cfg, gen_dir)
         log(
             f"seed {seed}: trained on {own['episodes']} episodes of generated worlds in "
@@ -110,6 +115,27 @@ def write_transfer(rows: list[dict], out: Path, info: str) -> Path:
     return out / "transfer.md"
 
 
+def _seeds(text: str) -> list[int]:
+    """`--seeds` as integers (`0,1,2`); `ValueError` naming the option for anything else."""
+    from hybridq.config.schema import TRAIN_SEED_RANGE, check_seed
+
+    parts = [part for part in text.split(",") if part.strip()]
+    if not parts:
+        raise ValueError(f"--seeds {text!r}: list at least one seed, e.g. 0,1,2")
+    seeds = []
+    for part in parts:
+        try:
+            seeds.append(int(part))
+        except ValueError:
+            raise ValueError(
+                f"--seeds {text!r}: {part.strip()!r} is not an integer (give seeds as 0,1,2)"
+            ) from None
+        check_seed("--seeds", seeds[-1], TRAIN_SEED_RANGE)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r}: a seed is listed twice (each seed trains one run)")
+    return seeds
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.transfer",
@@ -120,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0", help="seeds, e.g. 0,1,2")
     parser.add_argument("--out", type=Path, default=None, help="default outputs/transfer/DATE/TIME")
     parser.add_argument(
-        "overrides", nargs="*", help="Hydra overrides for every run, e.g. agent.episodes=30000"
-    )
+        "overrides", nargs="*", help="Hydra overrides for every run, e.g. agent.episodes=30000 "
+        "(env=generated's keys, e.g. env.num_maps=64: for the training on generated worlds)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     from hydra.errors import HydraException
 
@@ -132,8 +159,10 @@ def main(argv: list[str] | None = None) -> int:
 
     out = args.out or Path("outputs/transfer") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
     try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-        targets = [t for t in args.targets.split(",") if t.strip()]
+        seeds = _seeds(args.seeds)
+        targets = [t.strip() for t in args.targets.split(",") if t.strip()]
+        if not targets:
+            raise ConfigError(f"--targets {args.targets!r}: name at least one env config")
         t = time.perf_counter()
         rows = transfer(targets, seeds, out=out, overrides=args.overrides)
     except HydraException as exc:

@@ -22,12 +22,14 @@ one-line message naming the key.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from dataclasses import MISSING as MISSING_FACTORY
 from dataclasses import dataclass, field, fields
+from enum import Enum
 from typing import Any
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
 from hybridq.conf import CONF_DIR
 from hybridq.learning.choices import (
@@ -76,6 +78,14 @@ OBJECTIVES = (
     "success_rate", "collision_rate", "timeout_rate", "mean_steps", "mean_return",
     "optimality_ratio",
 )  # fmt: skip
+
+# Counts (envs, episodes, steps, maps ...) fit the int64 tensors and counters with room to add;
+# torch takes a thread count as a C int, and more threads than this are a slip.
+MAX_COUNT = 2**62
+MAX_THREADS = 1024
+# A generated world's shuttles: at most this many are asked for (each one is placed across the
+# route where it fits, so more than a route's length place no more).
+MAX_MOVERS = 256
 
 # eps_start defaults (SPEC 7): 1.0, except 0.8 for the hybrid on maps with movers (tables 4.6-4.7).
 EPS_START_DEFAULT = 1.0
@@ -194,12 +204,45 @@ def plain_config(cfg: Any) -> dict:
     return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
+def _bool_keys() -> list[str]:
+    out = []
+    for prefix, schema in (("", Config), ("env.", EnvConfig), ("agent.", AgentConfig)):
+        out += [prefix + f.name for f in fields(schema) if f.type in ("bool", bool)]
+    return out
+
+
+BOOL_KEYS = tuple(_bool_keys())
+
+
+def check_bool_overrides(overrides: Sequence[str]) -> None:
+    """Refuse a number other than 0 or 1 for a true/false key: OmegaConf would take `-1`, `2`
+    or `'7'` as true without a word. (Overrides Hydra cannot parse are left to Hydra.)"""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    for text in overrides:
+        key = text.split("=", 1)[0].lstrip("+~")
+        if key not in BOOL_KEYS or "=" not in text:
+            continue
+        try:
+            value = parser.parse_override(text).value()
+        except Exception:  # Hydra reports bad syntax when it composes
+            continue
+        number = value if isinstance(value, int | float) and not isinstance(value, bool) else None
+        if isinstance(value, str) and value.strip().lstrip("+-").isdigit():
+            number = int(value)
+        if number is not None and number not in (0, 1):
+            raise ConfigError(f"{key}: {value!r} is not allowed; give true or false")
+
+
 def compose_config(overrides: Sequence[str] = ()) -> DictConfig:
     """Compose `conf/config.yaml` with command-line style overrides, outside a Hydra app.
 
-    For tests, notebooks and tools. Fails with Hydra's error on an unknown key or wrong type.
+    For tests, notebooks and tools. Fails with Hydra's error on an unknown key or wrong type
+    (`ConfigError` for a number other than 0 or 1 given to a true/false key).
     Must not be called while another Hydra instance is initialized (e.g. inside `@hydra.main`).
     """
+    check_bool_overrides(overrides)
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF_DIR)):
         return compose(config_name="config", overrides=list(overrides))
 
@@ -223,6 +266,13 @@ def _choice(key: str, value: Any, allowed: Iterable[Any]) -> None:
 def _pair(key: str, value: Any) -> None:
     if value is not None and len(value) != 2:
         raise ConfigError(f"{key}: expected a pair [a, b], got {list(value)}")
+
+
+def _count(key: str, value: Any, low: int, high: int = MAX_COUNT) -> None:
+    """An integer setting in [low, high] (`high`: what the int64 counters and tensors hold)."""
+    if value is not None and not low <= value <= high:
+        top = "2**62" if high == MAX_COUNT else str(high)
+        raise ConfigError(f"{key}: {value} is not allowed; must be in [{low}, {top}]")
 
 
 def _at_least(key: str, value: Any, low: float) -> None:
@@ -252,34 +302,132 @@ def check_seed(key: str, value: int, allowed: tuple[int, int] = TORCH_SEED_RANGE
         )
 
 
+# Keys each kind of env config reads (`world/env_configs.py`); a key another kind would ignore
+# is refused when set away from its default, so that it never silently means nothing.
+GENERATED_KEYS = ("num_maps", "size", "styles", "mover_count", "world_seed")
+SCENARIO_KEYS = ("scen", "scen_lines", "start", "goal", "movers", "regions")
+# The smallest rows and columns (`env.size[0]`) at which each generated style laid out every
+# world tried (thousands: a start and a goal half the map apart, a mover across the route); one
+# less fails some (tests/test_bad_input.py keeps one such world per style).
+STYLE_MIN_SIZE = {"rooms": 6, "aisles": 5, "scatter": 6, "open": 6, "maze": 7}
+_ENV_DEFAULTS = {
+    f.name: f.default_factory() if f.default_factory is not MISSING_FACTORY else f.default
+    for f in fields(EnvConfig)
+}
+
+
+def _plain_value(value: Any) -> Any:
+    if isinstance(value, DictConfig | ListConfig):
+        return OmegaConf.to_container(value, resolve=True, enum_to_str=True)
+    if isinstance(value, list | tuple):
+        return [_plain_value(v) for v in value]
+    return value.value if isinstance(value, Enum) else value
+
+
+def _set_keys(env: Any, keys: Iterable[str]) -> list[str]:
+    """Those of `keys` that `env` sets away from `EnvConfig`'s defaults (absent keys: unset)."""
+    present = env.keys() if isinstance(env, dict | DictConfig) else [f.name for f in fields(env)]
+    return [
+        k for k in keys if k in present and _plain_value(_get(env, k)) != _ENV_DEFAULTS[k]
+    ]  # fmt: skip
+
+
+def env_config_names() -> list[str]:
+    """The env configs in `conf/env/` (the names env=multi's members may take)."""
+    return sorted(p.stem for p in (CONF_DIR / "env").glob("*.yaml"))
+
+
+def member_env_configs(env: Any, prefix: str = "env") -> list[tuple[str, dict]]:
+    """env=multi's members as (name, the plain mapping of `conf/env/NAME.yaml`); `ConfigError`
+    for a name that is no env config, or multi itself."""
+    names, out = env_config_names(), []
+    for k, name in enumerate(_plain_value(_get(env, "members")) or []):
+        where = f"{prefix}.members[{k}]"
+        if name == "multi":
+            raise ConfigError(f"{where}: env=multi cannot list itself")
+        if not isinstance(name, str) or name not in names:
+            raise ConfigError(
+                f"{where}: {name!r} is no env config; choose from: {', '.join(names)}"
+            )
+        data = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "env" / f"{name}.yaml"))
+        out.append((name, data if isinstance(data, dict) else {}))
+    return out
+
+
+def _check_used_keys(env: Any, prefix: str) -> None:
+    """Refuse keys the env's kind ignores (set away from their defaults)."""
+    kind = _get(env, "map")
+    if kind == "multi":
+        ignored = _set_keys(env, (*SCENARIO_KEYS, "start_heading", *GENERATED_KEYS))
+        if ignored:
+            raise ConfigError(
+                f"{prefix}.{ignored[0]}: not used by env=multi, whose scenarios are each "
+                "member's own (conf/env/NAME.yaml); set it in a member's config, or train "
+                "on that env alone"
+            )
+        return
+    if kind != "generated":
+        ignored = _set_keys(env, GENERATED_KEYS)
+        if ignored:
+            raise ConfigError(
+                f"{prefix}.{ignored[0]}: only used by env=generated (env.map is {kind!r})"
+            )
+    else:
+        ignored = _set_keys(env, SCENARIO_KEYS)
+        if ignored:
+            raise ConfigError(
+                f"{prefix}.{ignored[0]}: not used by env=generated, which lays out its own "
+                "worlds, starts, goals and movers"
+            )
+    if _set_keys(env, ("members",)):
+        raise ConfigError(f"{prefix}.members: only used by env=multi (env.map is {kind!r})")
+    if _get(env, "scen") is None and _set_keys(env, ("scen_lines",)):
+        raise ConfigError(f"{prefix}.scen_lines: only used with env.scen (a Moving AI .scen file)")
+
+
 def validate_env(env: Any, prefix: str = "env") -> None:
     """Check the enumerated and ranged values of an env config (mapping or dataclass)."""
     _choice(f"{prefix}.mover_phase", _get(env, "mover_phase"), MOVER_PHASES)
     _choice(f"{prefix}.start_heading", _get(env, "start_heading"), range(4))
     _pair(f"{prefix}.start", _get(env, "start"))
     _pair(f"{prefix}.goal", _get(env, "goal"))
-    _at_least(f"{prefix}.max_steps", _get(env, "max_steps"), 1)
+    _count(f"{prefix}.max_steps", _get(env, "max_steps"), 1)
     if len(_get(env, "scen_lines")) == 0:
         raise ConfigError(f"{prefix}.scen_lines: must list at least one line index")
     if _get(env, "map") == "generated":
-        _at_least(f"{prefix}.num_maps", _get(env, "num_maps"), 1)
+        _count(f"{prefix}.num_maps", _get(env, "num_maps"), 1)
         _pair(f"{prefix}.size", _get(env, "size"))
         _pair(f"{prefix}.mover_count", _get(env, "mover_count"))
         lo, hi = _get(env, "size")
         if not 5 <= lo <= hi <= 256:
             raise ConfigError(f"{prefix}.size: [{lo}, {hi}] must satisfy 5 <= min <= max <= 256")
         lo, hi = _get(env, "mover_count")
-        if not 0 <= lo <= hi:
-            raise ConfigError(f"{prefix}.mover_count: [{lo}, {hi}] must satisfy 0 <= min <= max")
+        if not 0 <= lo <= hi <= MAX_MOVERS:
+            raise ConfigError(
+                f"{prefix}.mover_count: [{lo}, {hi}] must satisfy 0 <= min <= max <= {MAX_MOVERS}"
+            )
         styles = list(_get(env, "styles"))
         if not styles:
             raise ConfigError(f"{prefix}.styles: list at least one of {', '.join(STYLES)}")
         for k, s in enumerate(styles):
             _choice(f"{prefix}.styles[{k}]", s, STYLES)
-    if _get(env, "map") == "multi" and not list(_get(env, "members")):
-        raise ConfigError(
-            f"{prefix}.members: env=multi needs env configs, e.g. [dynamic35, static8]"
-        )
+        smallest = _get(env, "size")[0]
+        for s in dict.fromkeys(styles):
+            if smallest < STYLE_MIN_SIZE[s]:
+                raise ConfigError(
+                    f"{prefix}.size: {s} worlds need at least {STYLE_MIN_SIZE[s]} rows and "
+                    f"columns, not {smallest} (raise env.size[0], or drop {s} from env.styles)"
+                )
+        world_seed = _get(env, "world_seed")
+        if world_seed is not None and world_seed < 0:
+            raise ConfigError(f"{prefix}.world_seed: {world_seed} is not allowed; must be >= 0")
+    if _get(env, "map") == "multi":
+        if not list(_get(env, "members")):
+            raise ConfigError(
+                f"{prefix}.members: env=multi needs env configs, e.g. [dynamic35, static8]"
+            )
+        member_env_configs(env, prefix)
+    _check_used_keys(env, prefix)
     for k, mv in enumerate(_get(env, "movers")):
         where = f"{prefix}.movers[{k}]"
         _choice(f"{where}.axis", _get(mv, "axis"), MOVER_AXES)
@@ -317,9 +465,9 @@ def validate_agent(agent: Any, prefix: str = "agent") -> None:
     if eps_start is not None:
         _in_range(f"{prefix}.eps_start", eps_start, 0.0, 1.0, low_open=True)
     _in_range(f"{prefix}.eps_end", _get(agent, "eps_end"), 0.0, 1.0)
-    _at_least(f"{prefix}.episodes", _get(agent, "episodes"), 1)
+    _count(f"{prefix}.episodes", _get(agent, "episodes"), 1)
     _choice(f"{prefix}.danger_threshold", _get(agent, "danger_threshold"), range(5))
-    _at_least(f"{prefix}.progress_bins", _get(agent, "progress_bins"), 1)
+    _count(f"{prefix}.progress_bins", _get(agent, "progress_bins"), 1)
 
 
 def _check_keys(node: Any, schema: type, prefix: str) -> None:
@@ -354,21 +502,30 @@ def validate(cfg: Any) -> None:
     env, agent = _get(cfg, "env"), _get(cfg, "agent")
     validate_env(env)
     validate_agent(agent)
-    if _get(agent, "name") == "regions" and len(_get(env, "regions")) == 0:
-        raise ConfigError(
-            f"agent.name: 'regions' needs env.regions, but env {_get(env, 'name')!r} lists none"
-        )
+    if _get(agent, "name") == "regions":
+        if _get(env, "map") == "multi":
+            members = member_env_configs(env)
+            if not any(data.get("regions") for _, data in members):
+                raise ConfigError(
+                    "agent.name: 'regions' needs env.regions, but none of env=multi's members "
+                    f"({', '.join(name for name, _ in members)}) lists any"
+                )
+        elif len(_get(env, "regions")) == 0:
+            raise ConfigError(
+                f"agent.name: 'regions' needs env.regions, but env {_get(env, 'name')!r} lists none"
+            )
     if _get(agent, "name") == "regions" and _get(agent, "actions") != "absolute6":
         raise ConfigError(
             f"agent.actions: 'regions' takes its regions' up/down/left/right actions, so it "
             f"needs absolute6, not {_get(agent, 'actions')!r}"
         )
-    for key in ("num_envs", "num_threads", "log_every", "checkpoint_every", "eval_episodes"):
-        _at_least(key, _get(cfg, key), 1)
-    _at_least("eval_every", _get(cfg, "eval_every"), 0)
+    for key in ("num_envs", "log_every", "checkpoint_every", "eval_episodes"):
+        _count(key, _get(cfg, key), 1)
+    _count("num_threads", _get(cfg, "num_threads"), 1, MAX_THREADS)
+    _count("eval_every", _get(cfg, "eval_every"), 0)
     # (None: a config saved before the key existed)
     _at_least("checkpoint_min_seconds", _get(cfg, "checkpoint_min_seconds"), 0)
-    _at_least("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
+    _count("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
     check_seed("seed", _get(cfg, "seed"), TRAIN_SEED_RANGE)
     if _get(cfg, "objective") is not None:  # configs saved before the key existed lack it
         _choice("objective", _get(cfg, "objective"), OBJECTIVES)
