@@ -1,5 +1,5 @@
 # `make train` and `make test` create .venv on first use and install hybridq into it
-# with constraints.txt (which pins the CPU torch wheel on this machine).
+# with constraints.txt (the tested versions; it says where the CPU torch wheel comes from).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,joblib,submitit,gym]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev,joblib,submitit,gym,sb3,tune]'
 	touch $(STAMP)
 
 venv: $(STAMP)

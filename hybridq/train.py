@@ -41,7 +41,7 @@ import shlex
 import signal
 import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -105,6 +105,11 @@ EXIT_NON_FINITE = 3
 class JobFailed(RuntimeError):
     """A multirun job that stopped on an error (already printed and logged): raised instead of
     exiting, so that Hydra records the failure and starts the next job."""
+
+
+class StopTraining(Exception):
+    """Raised by `train`'s `on_eval` hook to end training at that evaluation (a pruned tuning
+    trial): a checkpoint of now is written and the records are flushed, as on a signal."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -172,7 +177,12 @@ def check_rising_epsilon(eps_start: float, eps_end: float) -> None:
         )  # fmt: skip
 
 
-def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
+def train(
+    cfg: DictConfig,
+    run_dir: Path,
+    timing: dict | None = None,
+    on_eval: Callable[[int, int, dict], None] | None = None,
+) -> dict:
     """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics.
 
     With `cfg.resume` (a run folder or its `q_table.pt`), continue from its checkpoint; `cfg`
@@ -183,6 +193,8 @@ def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
     `NonFiniteQ` if a Q-value becomes inf/NaN, and `KeyboardInterrupt` (`Interrupted` after a
     clean stop with a checkpoint) on Ctrl-C.
     `timing`, if given, receives `tick_seconds`: the seconds spent in the ticks (the bench).
+    `on_eval`, if given, is called after each periodic evaluation with (episodes done, env steps,
+    its result); raising `StopTraining` there ends training at that point (`hybridq.tune`).
     """
     from hybridq.records.checkpoints import warn_edited_hydra_config
     from hybridq.records.run_files import load_checkpoint
@@ -203,7 +215,7 @@ def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
     if run_dir.is_dir():  # (as from the CLI) lock now: a second run stops before building
         lock_run_folder(run_dir)
     try:
-        return _train_locked(cfg, run_dir, ckpt, timing)
+        return _train_locked(cfg, run_dir, ckpt, timing, on_eval)
     except OSError as exc:
         if exc.errno not in WRITE_ERRNOS:
             raise
@@ -212,7 +224,13 @@ def train(cfg: DictConfig, run_dir: Path, timing: dict | None = None) -> dict:
         unlock_run_folder(run_dir)
 
 
-def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dict | None) -> dict:
+def _train_locked(
+    cfg: DictConfig,
+    run_dir: Path,
+    ckpt: dict | None,
+    timing: dict | None,
+    on_eval: Callable[[int, int, dict], None] | None,
+) -> dict:
     """`train` once the run folder is locked and the checkpoint (if resuming) is loaded: build
     the parts, resume, then the loop (act, step, learn; record; periodic evaluation; checkpoint),
     then the final evaluation and plots."""
@@ -275,7 +293,10 @@ def _train_locked(cfg: DictConfig, run_dir: Path, ckpt: dict | None, timing: dic
                 records.log_point(loop.env_steps, epsilon)
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
-                    records.eval_point(loop.env_steps, evaluate(cfg, parts.table, episodes=eval_n))
+                    point = evaluate(cfg, parts.table, episodes=eval_n)
+                    records.eval_point(loop.env_steps, point)
+                    if on_eval is not None:
+                        on_eval(now, loop.env_steps, point)
             if (
                 now // ckpt_every > before // ckpt_every
                 and not done  # (at the end: the final one, just below)
@@ -325,12 +346,13 @@ def _ending_early(checkpoints: Checkpointer, records: TrainRecords) -> Iterator[
 
     try:
         yield
-    except Interrupted:
+    except (Interrupted, StopTraining) as exc:
         checkpoints.save(records)
         checkpoints.wait()
         records.stop()
         log.warning(
-            "interrupted at episode %d; checkpoint written to %s",
+            "%s at episode %d; checkpoint written to %s",
+            "stopped" if isinstance(exc, StopTraining) else "interrupted",
             records.progress.episodes, records.run_dir,
         )  # fmt: skip
         raise
