@@ -350,10 +350,11 @@ def _ending_early(checkpoints: Checkpointer, records: TrainRecords) -> Iterator[
         checkpoints.save(records)
         checkpoints.wait()
         records.stop()
-        log.warning(
+        stopped = isinstance(exc, StopTraining)  # asked for: not a warning
+        log.log(
+            logging.INFO if stopped else logging.WARNING,
             "%s at episode %d; checkpoint written to %s",
-            "stopped" if isinstance(exc, StopTraining) else "interrupted",
-            records.progress.episodes, records.run_dir,
+            "stopped" if stopped else "interrupted", records.progress.episodes, records.run_dir,
         )  # fmt: skip
         raise
     except (KeyboardInterrupt, NonFiniteQ):

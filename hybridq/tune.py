@@ -1,7 +1,7 @@
 """Hyperparameter search with Optuna (extra `tune`): `hybridq-tune SPACE.yaml [--trials N]`.
 
-    hybridq-tune conf/tune/hybrid.yaml --trials 20
-    hybridq-tune conf/tune/hybrid.yaml --trials 20 agent.episodes=500   # more overrides
+    hybridq-tune hybrid --trials 20       # conf/tune/hybrid.yaml (shipped), or a file's path
+    hybridq-tune hybrid --trials 20 agent.episodes=1000   # more overrides for every trial
     optuna-dashboard sqlite:///outputs/tune/hybrid-dynamic35/study.db   # the live view
 
 A search space (`conf/tune/*.yaml`) names the study, the overrides every trial trains with and
@@ -42,6 +42,7 @@ from typing import Any
 
 import yaml
 
+from hybridq.conf import CONF_DIR
 from hybridq.config.schema import ConfigError
 
 log = logging.getLogger("hybridq.tune")
@@ -106,7 +107,15 @@ class Space:
     pruner: dict[str, Any]
 
 
-def load_space(path: Path) -> Space:
+def space_path(name: str | Path) -> Path:
+    """A search-space file: the path given or, where none is there, a shipped space by name
+    (`hybrid` -> `conf/tune/hybrid.yaml` of the installed package)."""
+    path = Path(name)
+    shipped = CONF_DIR / "tune" / f"{path.name.removesuffix('.yaml')}.yaml"
+    return shipped if not path.exists() and path.parent == Path(".") and shipped.is_file() else path
+
+
+def load_space(path: str | Path) -> Space:
     """Read a search space; raise `SpaceError` naming the file and key on a bad one.
 
     study: NAME                       # outputs/tune/NAME/ (study.db, trial-NNNN/, summary)
@@ -118,7 +127,7 @@ def load_space(path: Path) -> Space:
       agent.danger_threshold: {type: int, low: 1, high: 3}
       agent.learn_guided: {type: categorical, choices: [true, false]}
     """
-    path = Path(path)
+    path = space_path(path)
     try:
         data = yaml.safe_load(path.read_text())
     except OSError as exc:
@@ -411,7 +420,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         "to share it).",
         epilog="Live view: optuna-dashboard sqlite:///outputs/tune/STUDY/study.db",
     )
-    p.add_argument("space", type=Path, help="search space file, e.g. conf/tune/hybrid.yaml")
+    p.add_argument("space", type=Path, help="search space file, or a shipped one's name (hybrid)")
     p.add_argument("overrides", nargs="*", help="more train overrides (key=value) for every trial")
     p.add_argument("--trials", type=int, default=20, help="finished trials the study should hold")
     p.add_argument("--study", help="study name (default: the space's `study`)")

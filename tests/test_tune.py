@@ -58,10 +58,14 @@ def _study(cwd: Path, name: str = "tiny"):
     return optuna.load_study(study_name=name, storage=url)
 
 
-def test_the_shipped_space_loads_and_composes():
+def test_the_shipped_space_loads_and_composes(tmp_path, monkeypatch):
+    from hybridq.conf import CONF_DIR
+
     from hybridq.tune import check_space
 
-    space = load_space(REPO / "conf" / "tune" / "hybrid.yaml")
+    monkeypatch.chdir(tmp_path)  # by name, from any folder: the installed package's file
+    space = load_space("hybrid")
+    assert space.path == CONF_DIR / "tune" / "hybrid.yaml"
     assert space.study == "hybrid-dynamic35" and space.sampler["name"] == "tpe"
     assert {p.key for p in space.params} >= {"agent.alpha", "agent.gamma"}
     assert check_space(space, []) == "success_rate"
@@ -102,49 +106,47 @@ def test_overrides_and_command_write_floats_exactly():
     assert train_command(["a=1", "b=x y"]) == "hybridq-train a=1 'b=x y'"
 
 
-@pytest.mark.slow
-def test_study_runs_and_its_train_command_reproduces_the_best_trial(tmp_path):
-    proc = _tune(tmp_path, str(_space(tmp_path)), "--trials", "3", "--seed", "0")
-    out, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err
+def _tune_here(tmp_path: Path, monkeypatch, space: Path, *args: str) -> list[str]:
+    """hybridq-tune in this process (no start-up per run), from `tmp_path`."""
+    from hybridq.tune import parse_args, tune
+
+    monkeypatch.chdir(tmp_path)
+    return tune(parse_args([str(space), *args]))
+
+
+@pytest.mark.filterwarnings("ignore:Target and region quantiles")  # 3 trials: PED-ANOVA
+def test_study_runs_and_its_train_command_reproduces_the_best_trial(tmp_path, monkeypatch):
+    from hybridq.config.schema import compose_config
+    from hybridq.train import train
+
+    lines = _tune_here(tmp_path, monkeypatch, _space(tmp_path), "--trials", "3", "--seed", "0")
     study = _study(tmp_path)
     assert len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))) == 3
-    (line,) = [x for x in out.splitlines() if x.startswith("train it again: ")]
+    (line,) = [x for x in lines if x.startswith("train it again: ")]
     command = line.removeprefix("train it again: ").split()
     assert command[0] == "hybridq-train"
     assert (tmp_path / "outputs" / "tune" / "tiny" / "importance.png").stat().st_size > 1000
     assert "best trial" in (tmp_path / "outputs" / "tune" / "tiny" / "summary.txt").read_text()
     # the printed command trains the best trial's run again: the same result
-    run = tmp_path / "again"
-    subprocess.run(
-        [sys.executable, "-m", "hybridq.train", *command[1:], f"hydra.run.dir={run}",
-         "progress_bar=false", "plots=false"],
-        cwd=tmp_path, check=True, capture_output=True,
-    )  # fmt: skip
-    again = json.loads((run / "eval.json").read_text())
+    again = train(compose_config([*command[1:], "progress_bar=false"]), tmp_path / "again")
     best = json.loads((Path(study.best_trial.user_attrs["run_dir"]) / "eval.json").read_text())
-    assert again["success_rate"] == best["success_rate"]
-    assert again["mean_steps"] == best["mean_steps"]
-    assert again["env_steps"] == best["env_steps"]
-    # run again: the study already holds 3 finished trials, nothing more is trained
-    proc = _tune(tmp_path, str(_space(tmp_path)), "--trials", "3")
-    out, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0 and len(study.get_trials()) == 3
+    for key in ("success_rate", "mean_steps", "env_steps", "episodes"):
+        assert again[key] == best[key]
+    # the same command again: the study holds its 3 finished trials, nothing more is trained
+    _tune_here(tmp_path, monkeypatch, _space(tmp_path), "--trials", "3")
+    assert len(study.get_trials()) == 3
 
 
-@pytest.mark.slow
-def test_trials_are_pruned_on_the_periodic_evaluations(tmp_path):
+def test_trials_are_pruned_on_the_periodic_evaluations(tmp_path, monkeypatch):
     # median rule, no warm-up: a trial below the median of earlier ones at an evaluation stops
     # (dynamic5x16, where the hybrid has to learn: the guidance alone gives 50%)
-    path = _space(tmp_path, episodes=200, eval_every=20, pruner="median")
+    path = _space(tmp_path, episodes=160, eval_every=20, pruner="median")
     text = path.read_text().replace("{name: median}", "{name: median, n_startup_trials: 1}")
     path.write_text(
         text.replace("env=static8", "env=dynamic5x16")
         + "  agent.eps_start: {type: float, low: 0.01, high: 1.0}\n"
     )
-    proc = _tune(tmp_path, str(path), "--trials", "6", "--seed", "1")
-    _, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err
+    _tune_here(tmp_path, monkeypatch, path, "--trials", "5", "--seed", "1")
     trials = _study(tmp_path).get_trials()
     assert all(len(t.intermediate_values) >= 1 for t in trials)
     for t in trials:  # reported at the eval_every points: one past each multiple of 20 episodes
@@ -152,10 +154,9 @@ def test_trials_are_pruned_on_the_periodic_evaluations(tmp_path):
         assert [s // 20 for s in steps] == list(range(1, len(steps) + 1))
     pruned = [t for t in trials if t.state == optuna.trial.TrialState.PRUNED]
     assert pruned  # (the sampler's seed fixes the trials, and training is deterministic)
-    for t in trials:
-        if t.state == optuna.trial.TrialState.PRUNED:  # stopped early, with its checkpoint
-            episodes = (Path(t.user_attrs["run_dir"]) / "episodes.csv").read_text()
-            assert len(episodes.splitlines()) - 1 < 200
+    for t in pruned:  # stopped at that evaluation, with its records
+        episodes = (Path(t.user_attrs["run_dir"]) / "episodes.csv").read_text()
+        assert len(episodes.splitlines()) - 1 < 160
 
 
 @pytest.mark.slow
@@ -187,7 +188,7 @@ def test_a_killed_study_continues_its_trial_from_the_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_two_processes_share_one_study(tmp_path):
-    path = str(_space(tmp_path, episodes=150))
+    path = str(_space(tmp_path, episodes=100))
     procs = [_tune(tmp_path, path, "--trials", "6", "--seed", str(s)) for s in (0, 1)]
     for proc in procs:
         _, err = proc.communicate(timeout=600)
