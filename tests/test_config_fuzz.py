@@ -239,6 +239,21 @@ class ReachedTraining(Exception):
     """Raised where `train` creates the run's records: everything before it has passed."""
 
 
+@pytest.fixture(scope="module", autouse=True)
+def loaded_kernels(tmp_path_factory):
+    """Compile (or load from numba's cache) every kernel the fuzz reaches before any example is
+    timed: in a fresh clone the first run compiles them (about a minute on 2 cores), which the
+    30 s limit would take for a hang."""
+    root = tmp_path_factory.mktemp("warm")
+    for k, base in enumerate(BASES):
+        extra = ("agent.episodes=8", "eval_every=0")
+        train(quick_compose([*base, *QUICK, *extra]), root / str(k))
+    for env in ("static8", "dynamic5x16"):
+        made = hg.HybridQVectorEnv(env, 2)
+        made.reset(seed=0)
+        made.step(np.zeros(2, dtype=np.int64))
+
+
 @pytest.fixture
 def dry_train(monkeypatch, tmp_path):
     def records(*args, **kwargs):
