@@ -66,8 +66,8 @@ def _eval_parts(
 ) -> tuple[Components, dict]:
     """`build(cfg, num_envs=n, seed=seed, table=table, planned=planned)`, reused for the same
     config, size, seed and table (training's periodic evaluations): the world's generator is
-    seeded again, so the evaluation is the one a fresh build gives. Planning and baking cost
-    0.1-0.5 s a build; the last two are kept, each with its `run_greedy` optimal-steps memo."""
+    seeded again, so the evaluation is the one a fresh build gives. The last two builds are kept
+    (planning and baking are the slow part), each with its `run_greedy` optimal-steps memo."""
     key = (json.dumps(plain_config(cfg), sort_keys=True, default=str), n, seed, id(table))
     kept = _PARTS.get(key)
     if kept is None or kept[0].table is not table:

@@ -471,9 +471,9 @@ def _kept(event, purge_step: int) -> bool:
 class TensorBoardLog:
     """Scalars under `tb/`, one point per logging point (x axis: env steps, as CleanRL and SB3),
     through `torch.utils.tensorboard.SummaryWriter`. The points are kept here and handed to the
-    writer at `flush` (each checkpoint, the end) or once `HANDOFF_SECONDS` have passed. Pays:
-    the writer's thread woken for each point stalls the loop on the GIL, 0.14-0.34 s of a
-    default static35 or dynamic35 run (~4 ms a point). Each point keeps its wall time.
+    writer at `flush` (each checkpoint, the end) or once `HANDOFF_SECONDS` have passed, since
+    waking the writer's thread for each point stalls the loop on the GIL (docs/performance.md).
+    Each point keeps its wall time.
     `purge_step`: a resumed run's first step; the points a killed run logged from it on are
     removed from the files (`trim_events`)."""
 
