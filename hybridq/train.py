@@ -253,7 +253,9 @@ def _train_locked(
     with compile_notice(log.info):
         loop = TrainLoop(cfg, parts, track_writes=True)
         if loop.fused is not None:  # the evaluations' kernel too, before the progress bar
-            load_kernel(parts.world, parts.agent, parts.rewards)
+            periodic = int(cfg.get("periodic_eval_episodes", 1)) if cfg.get("eval_every") else 0
+            sizes = [int(cfg.eval_episodes)] + [periodic] * (periodic > 0)
+            load_kernel(parts.world, parts.agent, parts.rewards, sizes)
         table_writes = TableWatch.fresh(loop.writes, parts.table.values)
     progress = TrainProgress(int(cfg.agent.episodes), loop.world.num_envs, table_writes)
     checkpoints = Checkpointer(run_dir, cfg, parts, loop, progress)

@@ -17,6 +17,8 @@ their episodes ended, and the next evaluation resets it anyway.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
@@ -27,8 +29,8 @@ from hybridq.world.batched import World
 from hybridq.world.fused_step import pack_code, sense_code, step_env
 from hybridq.world.kernels import (
     FusedUnavailable,
+    SerialOrParallel,
     jit_inline,
-    jit_parallel,
     numba,
     prange,
     use_threads,
@@ -68,7 +70,6 @@ def _save_state(b, cell, heading, sensors, prev, along, direction, saved, M):
         saved[b, 8 + m], saved[b, 8 + M + m] = along[b, m], direction[b, m]
 
 
-@jit_parallel
 def _greedy_episodes(
     w, g, rw, q, num_actions, cut, ring,
     cell, heading, sensors, prev, steps, along, direction, states,
@@ -187,6 +188,9 @@ class GreedyEpisodes:
         return t + 1 if t >= 0 else int(self.steps[env])
 
 
+_GREEDY_EPISODES = SerialOrParallel(_greedy_episodes)
+
+
 def greedy_episodes(
     world: World,
     agent: Agent,
@@ -205,15 +209,18 @@ def greedy_episodes(
     out = GreedyEpisodes(world.num_envs, rows, world.num_movers)
     args = _kernel_args(world, agent, rewards, states, cut, ring, record, out)
     use_threads(world.num_envs)
-    _greedy_episodes(*args)
+    _GREEDY_EPISODES.for_envs(world.num_envs)(*args)
     return out
 
 
-def load_kernel(world: World, agent: Agent, rewards: Rewards) -> None:
+def load_kernel(
+    world: World, agent: Agent, rewards: Rewards, eval_sizes: Sequence[int] = ()
+) -> None:
     """Compile (or load from numba's cache) the kernel for the evaluations of a run on
     `world`'s kind of world (reset: its state's types are the kernel's) now, before training:
-    compiling it at the first periodic evaluation would stall the progress bar. Nothing where
-    the compiled tick does not know the agent."""
+    compiling it at the first periodic evaluation would stall the progress bar. `eval_sizes`:
+    the evaluations' numbers of envs (they pick the serial or parallel compilation), default
+    `world`'s. Nothing where the compiled tick does not know the agent."""
     if world.state is None:
         raise ValueError("load_kernel needs a world after reset()")
     try:
@@ -223,7 +230,9 @@ def load_kernel(world: World, agent: Agent, rewards: Rewards) -> None:
     except FusedUnavailable:
         return
     use_threads(world.num_envs)  # starts numba's threads (keeping torch's count) before the load
-    _greedy_episodes.compile(tuple(numba.typeof(a) for a in args))
+    signature = tuple(numba.typeof(a) for a in args)
+    for kernel in {_GREEDY_EPISODES.for_envs(n) for n in eval_sizes or [world.num_envs]}:
+        kernel.compile(signature)
 
 
 def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple:

@@ -5,12 +5,19 @@ A kernel with a per-env loop is compiled once, with that loop as a `prange` (`ji
 and called through numba's dispatcher on `max_threads(B)` threads: torch's count
 (`num_threads`) for batches of at least `PARALLEL_MIN_ENVS` envs, else one. Each env writes
 only its own entries, so the results do not depend on the thread count.
+
+The greedy evaluation's kernel is the one exception (`SerialOrParallel`): it has a serial and a
+parallel compilation, and `max_threads(B)` picks which one a call runs (and so which one a run
+compiles). Its serial form runs as fast on one thread and compiles in a third of the time,
+where the training tick's parallel form runs several times faster than its serial one even on
+one thread (figures in docs/performance.md).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+import types
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -47,6 +54,28 @@ def jit_parallel(fn):
 
 
 prange = numba.prange if numba is not None else range
+
+
+class SerialOrParallel:
+    """`fn` (with a `prange` loop over envs) compiled as `serial` (`jit`) and as `parallel`
+    (`jit_parallel`), each only when first called or loaded: `for_envs(B)` is the one a batch of
+    B envs runs, the parallel one where `max_threads(B) > 1`. Saves the first run after an
+    install 7-8 s of its 30-40 s of compiling (docs/performance.md)."""
+
+    def __init__(self, fn) -> None:
+        if numba is None:
+            self.serial = self.parallel = fn
+            return
+        self.serial = numba.njit(cache=True, nogil=True)(fn)
+        # numba's cache files are named after the function, not its compile flags
+        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel")
+        twin.__qualname__ = fn.__qualname__ + "_parallel"
+        twin.__module__ = fn.__module__
+        self.parallel = numba.njit(cache=True, nogil=True, parallel=True)(twin)
+
+    def for_envs(self, num_envs: int):
+        """The compilation a kernel call over `num_envs` envs runs (`max_threads`)."""
+        return self.parallel if max_threads(num_envs) > 1 else self.serial
 
 
 # Below this many envs a second thread costs more (waking it) than it saves.
@@ -126,6 +155,7 @@ __all__ = [
     "COMPILING",
     "PARALLEL_MIN_ENVS",
     "FusedUnavailable",
+    "SerialOrParallel",
     "compile_notice",
     "jit",
     "jit_inline",
