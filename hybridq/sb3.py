@@ -7,21 +7,22 @@ an SB3 `VecEnv`, so SB3 algorithms step all envs in one `World.step` (no Python 
     venv = hybridq.sb3.make_vec_env("dynamic35", n_envs=64, seed=0)
     PPO("MlpPolicy", venv).learn(100_000)
 
-- Observations: the Gymnasium env's (`hybridq.gym.OBS_FIELDS`: row, column, heading, the three
-  readings, the previous ones, the goal direction), then the `obs_features` asked for (the state
-  features the hybrid reads: `guide_move`, `lane_ahead`, `lane_here`, `mover_ahead`, or
-  `progress`, `path_heading`), as `MultiDiscrete` (`space="multidiscrete"`, what SB3's
+- Observations: the Gymnasium env's (`hybridq.rl_interface.OBS_FIELDS`: row, column, heading,
+  the three readings, the previous ones, the goal direction), then the `obs_features` asked for
+  (the state features the hybrid reads: `guide_move`, `lane_ahead`, `lane_here`, `mover_ahead`,
+  or `progress`, `path_heading`), as `MultiDiscrete` (`space="multidiscrete"`, what SB3's
   `MlpPolicy` one-hot encodes itself), `Box` of the same integers as float32 (`space="box"`,
   for `VecNormalize`) or their one-hot concatenation (`space="one_hot"`).
-- Rewards: training's, exactly: the composed config's `Rewards` (`config.build.build_rewards`:
-  the scheme, shaping and `max_steps` included), with no tick guided.
+- Rewards: training's, exactly (`hybridq.rl_interface.TrainingRewards`: the composed config's
+  `Rewards`, the scheme, shaping and `max_steps` included), with no tick guided.
 - Episodes: an env that finishes is reset in the same step (SB3's convention); its last
   observation is `infos[i]["terminal_observation"]`, with `is_success`, `outcome` and
   `TimeLimit.truncated` (a timeout: SB3 bootstraps it).
 - Seeds: the envs share the world's one generator (mover phases at each reset). `seed=s` (or
   `VecEnv.seed(s)`: seeds s, s+1, ... per env, as SB3 makes them) seeds that generator from the
-  list of per-env seeds at the next reset (`numpy.random.SeedSequence` of the list): same seeds,
-  same episodes. Unseeded, the first reset draws fresh entropy.
+  list of per-env seeds at the next reset (`hybridq.rl_interface.seed_world`: same seeds, same
+  episodes, the same as `hybridq.gym`'s vector env gives them). Unseeded, the first reset draws
+  fresh entropy.
 """
 
 from __future__ import annotations
@@ -31,38 +32,21 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 from gymnasium import spaces
-from omegaconf import open_dict
 from stable_baselines3.common.vec_env import VecEnv
 
-from hybridq.config.build import build_encoder, build_world
+from hybridq.config.build import build_world
 from hybridq.config.schema import compose_config, validate
-from hybridq.gym import OBS_FIELDS
-from hybridq.learning.agents import HybridAgent
-from hybridq.learning.qtable import QTable
-from hybridq.learning.rewards import Rewards, build_rewards
-from hybridq.world.batched import World
+from hybridq.rl_interface import (
+    Observer,
+    TrainingRewards,
+    checked_options,
+    predict_observed_movers,
+    seed_world,
+)
 from hybridq.world.env_configs import scenario_from_env_config
 from hybridq.world.outcomes import OUTCOME_NAMES, SUCCESS
 from hybridq.world.state import Observation
-
-# The state features an SB3 agent may observe beside `OBS_FIELDS` (the others are in them).
-OBS_FEATURES = ("guide_move", "lane_ahead", "lane_here", "mover_ahead", "progress", "path_heading")
-SPACES = ("multidiscrete", "box", "one_hot")
-
-
-def observation_rows(world: World, obs: Observation) -> np.ndarray:
-    """int64 `[B, 10]`: `OBS_FIELDS` of a world observation (row and column of the cell, heading,
-    readings, previous readings, the cell's goal sector), as `hybridq.gym` observes it."""
-    cell = obs.cell.numpy()
-    out = np.empty((cell.shape[0], len(OBS_FIELDS)), dtype=np.int64)
-    out[:, 0], out[:, 1] = world.row_col(cell)
-    out[:, 2] = obs.heading.numpy()
-    out[:, 3:6] = obs.sensors.numpy()
-    out[:, 6:9] = obs.prev_sensors.numpy()
-    out[:, 9] = world.goal_direction.numpy()[world.frame_offset.numpy() + cell]
-    return out
 
 
 class HybridQVecEnv(VecEnv):
@@ -81,51 +65,21 @@ class HybridQVecEnv(VecEnv):
         obs_features: Sequence[str] = (),
         space: str = "multidiscrete",
     ) -> None:
-        obs_features = [str(f) for f in obs_features]
-        unknown = [f for f in obs_features if f not in OBS_FEATURES]
-        if unknown:
-            raise ValueError(
-                f"obs_features: unknown {unknown}; choose from {', '.join(OBS_FEATURES)}"
-            )
-        if space not in SPACES:
-            raise ValueError(f"space must be one of {', '.join(SPACES)}, not {space!r}")
+        obs_features = checked_options(obs_features, space)
         if int(n_envs) < 1:
             raise ValueError(f"n_envs must be >= 1, not {n_envs}")
         cfg = compose_config([f"env={env}", f"agent={agent}", *overrides])
         validate(cfg)
-        if "mover_ahead" in obs_features and "mover_ahead" not in cfg.agent.features:
-            with open_dict(cfg):  # the world predicts it only when a feature asks for it
-                cfg.agent.features = [*cfg.agent.features, "mover_ahead"]
+        predict_observed_movers(cfg, obs_features)
         self.cfg = cfg
         self.scenarios = scenario_from_env_config(cfg.env)
         self.world = world = build_world(cfg, self.scenarios, int(n_envs), int(cfg.seed), None)
-        shapes = [(s.height, s.width, s.occupied) for s in self.scenarios]
-        self.rewards: Rewards = build_rewards(
-            cfg.agent.reward, shapes, world.max_steps.tolist(), world.goal_distance,
-            cfg.agent.gamma,
-        )  # fmt: skip
-        self.obs_features = tuple(obs_features)
-        self.space = space
-        self._guide_move = self._guidance(cfg) if "guide_move" in obs_features else None
-        radices = world.feature_radices()
-        height, width = world.height, world.width
-        self.nvec = np.array(
-            [height, width, 4, 4, 4, 4, 4, 4, 4, 8, *(radices[f] for f in obs_features)],
-            dtype=np.int64,
-        )
-        if space == "multidiscrete":
-            observation_space: spaces.Space = spaces.MultiDiscrete(self.nvec, dtype=np.int64)
-        elif space == "box":
-            high = (self.nvec - 1).astype(np.float32)
-            observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
-        else:
-            size = int(self.nvec.sum())
-            observation_space = spaces.Box(0.0, 1.0, (size,), dtype=np.float32)
-        self._one_hot_base = np.concatenate(([0], np.cumsum(self.nvec)[:-1]))
+        self.training_rewards = TrainingRewards(cfg, self.scenarios, world)
+        self.rewards = self.training_rewards.rewards
+        self.observer = Observer(cfg, world, obs_features, space)
+        self.obs_features, self.space, self.nvec = obs_features, space, self.observer.nvec
         self.render_mode = None
-        super().__init__(int(n_envs), observation_space, spaces.Discrete(world.num_actions))
-        self._at = torch.from_numpy(np.asarray(world.frame_offset))  # cells -> frame indices
-        self._no_guidance = torch.zeros(self.num_envs, dtype=torch.bool)
+        super().__init__(int(n_envs), self.observer.space, spaces.Discrete(world.num_actions))
         self._actions: np.ndarray | None = None
         self._obs: Observation | None = None  # the observation the next actions answer
         # the running episodes' returns, for the ended ones' `episode` info (what SB3's
@@ -136,51 +90,16 @@ class HybridQVecEnv(VecEnv):
         if seed is not None:
             self.seed(int(seed))
 
-    def _guidance(self, cfg) -> torch.Tensor:
-        """`guide_move` per key (frame cell, heading): the hybrid's guidance built with the
-        agent config's rules (its Q-table is never read: a one-entry table stands in)."""
-        a = cfg.agent
-        guide = HybridAgent(
-            self.world,
-            build_encoder(cfg, self.world),
-            QTable(1, self.world.num_actions),
-            danger_threshold=a.danger_threshold,
-            danger_source=a.get("danger_source", "any"),
-            learn_guided=a.learn_guided,
-            blind_moves=a.get("blind_moves", "take"),
-        )
-        return guide.key_features()["guide_move"]
-
-    # -- observations ---------------------------------------------------------------------------
-
     def _observe(self, obs: Observation) -> np.ndarray:
         """The observations `[B, ...]` of a world observation, in this env's space."""
-        rows = observation_rows(self.world, obs)
-        if self.obs_features:
-            world = self.world
-            names = [f for f in self.obs_features if f != "guide_move"]
-            values = world.features(obs, names)
-            if self._guide_move is not None:
-                key = (world.frame_offset + obs.cell) * 4 + obs.heading
-                values["guide_move"] = self._guide_move.index_select(0, key)
-            extra = np.stack([values[f].numpy() for f in self.obs_features], axis=1)
-            rows = np.concatenate((rows, extra), axis=1)
-        if self.space == "multidiscrete":
-            return rows
-        if self.space == "box":
-            return rows.astype(np.float32)
-        out = np.zeros((rows.shape[0], int(self.nvec.sum())), dtype=np.float32)
-        np.put_along_axis(out, rows + self._one_hot_base, 1.0, axis=1)
-        return out
+        return self.observer(obs)
 
     # -- VecEnv ----------------------------------------------------------------------------------
 
     def reset(self) -> np.ndarray:
         seeds = [s for s in self._seeds if s is not None]
-        if seeds or self._fresh_seed:
-            entropy = seeds if seeds else None  # None: fresh entropy (the first reset only)
-            state = np.random.SeedSequence(entropy).generate_state(2, dtype=np.uint32)
-            self.world.generator.manual_seed(int(state[0]) << 32 | int(state[1]))
+        if seeds or self._fresh_seed:  # unseeded: fresh entropy at the first reset only
+            seed_world(self.world, seeds)
             self._fresh_seed = False
         self._reset_seeds()
         self._reset_options()
@@ -197,10 +116,7 @@ class HybridQVecEnv(VecEnv):
             raise RuntimeError("call reset() before step()")
         world, before = self.world, self._obs
         res = world.step(self._actions)
-        reward = self.rewards(
-            world.scenario_of_env, res.outcome, res.collided, self._no_guidance,
-            self._at + before.cell, self._at + res.next_obs.cell,
-        ).numpy()  # fmt: skip
+        reward = self.training_rewards(before, res)
         self._obs = res.obs
         obs = self._observe(res.obs)
         done = res.done.numpy().copy()

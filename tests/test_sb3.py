@@ -178,7 +178,7 @@ def test_box_and_one_hot_spaces_feed_vec_normalize():
     assert one.shape == (4, int(hot.nvec.sum())) and one.dtype == np.float32
     assert one.sum(axis=1).tolist() == [10.0] * 4  # one 1 per field
     first = hs.HybridQVecEnv("dynamic35", 4, seed=0).reset()
-    assert np.flatnonzero(one[0]).tolist() == (first[0] + hot._one_hot_base).tolist()
+    assert np.flatnonzero(one[0]).tolist() == (first[0] + hot.observer.one_hot_base).tolist()
     norm = VecNormalize(box)
     norm.reset()
     obs, reward, _, _ = norm.step(np.zeros(4, dtype=np.int64))
