@@ -10,30 +10,48 @@ batched world's `World.step`, the compiled fused backend by default).
                         vectorization_mode="vector_entry_point")
 
 Each shipped env config (`conf/env/NAME.yaml`) is registered as `hybridq/<Name>-v0`. The config
-is composed as for training (`env=NAME agent=q` plus `overrides`), so the agent config sets the
-action set (`agent.actions`), the reward scheme (`agent.reward`: the `q` agent's by default, e.g.
-`overrides=["agent.reward=unit"]` for step -1, collision -10, goal +20) and the world options;
-nothing is guided, so guided rewards never apply.
+is composed as for training (`env=NAME agent=AGENT` plus `overrides`; `agent="q"` by default), so
+the agent config sets the action set (`agent.actions`), the reward scheme (`agent.reward`: the
+agent's by default, e.g. `overrides=["agent.reward=shaped"]`) and the world options.
 
-Observation (`MultiDiscrete`, int64, 10 entries; `OBS_FIELDS`): row, column, heading (0 east,
+Rewards: training's, exactly (`hybridq.rl_interface.TrainingRewards`: the composed config's
+`Rewards`, the scheme, its shaping and the `env.max_steps` its collision cost reads included);
+no tick is guided, so guided rewards never apply.
+
+Observation (`hybridq.rl_interface`): `OBS_FIELDS`, 10 entries: row, column, heading (0 east,
 1 north, 2 west, 3 south), the three proximity readings (forward, forward-left, forward-right;
 4 - distance of the first blocked cell within 3, 0 if none), the previous tick's readings, and
-the goal direction (8 sectors). Action: `Discrete(num_actions)` (relative5: forward, backward,
+the goal direction (8 sectors); then the state features the hybrid's table reads, on request
+(`obs_features=["guide_move", "lane_ahead", "lane_here", "mover_ahead"]`, or `progress`,
+`path_heading`; `guide_move` under the agent config's guidance rules, e.g. `agent="hybrid"`).
+`space="multidiscrete"` (int64, the default), `"box"` (the same integers as float32, for
+`VecNormalize`) or `"one_hot"` (their one-hot concatenation). The same rows as
+`hybridq.sb3`'s `VecEnv`. Action: `Discrete(num_actions)` (relative5: forward, backward,
 turn_left, turn_right, wait). Episodes end by collision or success (terminated) or at the env's
-`max_steps` (truncated; no TimeLimit wrapper is needed).
+`max_steps` (truncated; no TimeLimit wrapper is needed); the ending step's info holds its
+`outcome` and `is_success`.
 
 The vector env follows Gymnasium 1.x `AutoresetMode.SAME_STEP`: an env that finishes is reset in
 the same `step`, whose observation is then the new episode's first one; the last observation of
 the finished episode is `info["final_obs"][i]` (and `info["final_info"]` holds its `outcome`,
-`outcome_name` and `episode_steps`), with the masks `info["_final_obs"]`, `info["_final_info"]`.
-`reset(seed=s)` seeds the world's generator (movers' random phases); `render()` draws env 0's
-`World.snapshot` as an RGB array with the GIF's drawing (`hybridq.records.animation.SceneView`).
+`outcome_name`, `is_success` and `episode_steps`), with the masks `info["_final_obs"]`,
+`info["_final_info"]`. `render()` draws env 0's `World.snapshot` as an RGB array with the GIF's
+drawing (`hybridq.records.animation.SceneView`), `metadata["render_fps"]` frames a second.
+
+Seeds, as Gymnasium's own envs take them: the envs share the world's one generator (movers'
+random phases at each reset), seeded from one seed per env (`rl_interface.seed_world`, the
+`numpy.random.SeedSequence` of the list: same seeds, same episodes, as `hybridq.sb3` gives
+them). The vector env's `reset(seed=s)` gives env i the seed s + i (as `SyncVectorEnv` does),
+`reset(seed=[s0, s1, ...])` takes one seed per env; `HybridQEnv.reset(seed=s)` is a vector env of
+one reset with `[s]`. Unseeded, the first reset draws fresh entropy (not `cfg.seed`: unseeded
+instances differ) and later ones go on from the generator's state.
 
 Input is checked as Gymnasium's own envs check it: an action outside `action_space` (a float, a
 bool, a string, out of range or of the wrong shape; Gymnasium's `contains` alone would take a
-bool or an integral float array) is a `ValueError`, a seed outside [0, 2**64 - 1] a
-`gymnasium.error.Error`, `num_envs` not an integer >= 1 a `ValueError` and a world too large for
-the memory `RunTooLarge`. `step()` before the first `reset()`, or on `HybridQEnv` after the
+bool or an integral float array) is a `ValueError`, a seed outside [0, 2**64 - 1] (or a seed
+list not of `num_envs` entries) a `gymnasium.error.Error`, `num_envs` not an integer >= 1, an
+unknown `obs_features` entry or `space` a `ValueError` and a world too large for the memory
+`RunTooLarge`. `step()` before the first `reset()`, or on `HybridQEnv` after the
 episode ended without `reset()`, raises `gymnasium.error.ResetNeeded` (what `OrderEnforcing`
 raises before the first reset): raising, not warning, because the world has already started the
 next episode, which the step would silently play.
@@ -46,29 +64,26 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from hybridq.config.build import build_scenarios, build_world, check_memory
 from hybridq.config.schema import compose_config, validate
-from hybridq.learning.rewards import compute_rewards, reward_table
-from hybridq.world.env_configs import env_names
-from hybridq.world.outcomes import OUTCOME_NAMES
-
-OBS_FIELDS = (
-    "row",
-    "col",
-    "heading",
-    "sensor_forward",
-    "sensor_left",
-    "sensor_right",
-    "prev_sensor_forward",
-    "prev_sensor_left",
-    "prev_sensor_right",
-    "goal_direction",
+from hybridq.rl_interface import (
+    OBS_FIELDS,
+    Observer,
+    TrainingRewards,
+    checked_options,
+    predict_observed_movers,
+    seed_world,
 )
+from hybridq.world.env_configs import env_names
+from hybridq.world.outcomes import OUTCOME_NAMES, SUCCESS
+from hybridq.world.state import Observation
+
+__all__ = ["ENV_IDS", "OBS_FIELDS", "HybridQEnv", "HybridQVectorEnv", "env_id", "register_envs"]
+
 RENDER_FPS = 4
 _OUTCOME_NAMES = np.array(OUTCOME_NAMES)
 
@@ -111,16 +126,24 @@ def env_id(name: str) -> str:
 
 
 class HybridQVectorEnv(VectorEnv):
-    """`num_envs` robots on the env config `env`, stepped together by `World.step`."""
+    """`num_envs` robots on the env config `env`, stepped together by `World.step` (module
+    docstring: config, observations, rewards, episodes, seeds)."""
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": ["rgb_array"]}
+    metadata = {
+        "autoreset_mode": AutoresetMode.SAME_STEP,
+        "render_modes": ["rgb_array"],
+        "render_fps": RENDER_FPS,
+    }
 
     def __init__(
         self,
         env: str = "static8",
         num_envs: int = 1,
         *,
+        agent: str = "q",
         overrides: Sequence[str] = (),
+        obs_features: Sequence[str] = (),
+        space: str = "multidiscrete",
         render_mode: str | None = None,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
@@ -129,99 +152,85 @@ class HybridQVectorEnv(VectorEnv):
             raise ValueError(f"num_envs must be an integer >= 1, not {num_envs!r}")
         if isinstance(overrides, str):  # one override given as a string: its characters
             raise ValueError(f"overrides must be a list of 'key=value' strings, not {overrides!r}")
-        cfg = compose_config([f"env={env}", "agent=q", *overrides])
+        obs_features = checked_options(obs_features, space)
+        cfg = compose_config([f"env={env}", f"agent={agent}", *overrides])
         validate(cfg)
+        predict_observed_movers(cfg, obs_features)
         self.cfg = cfg
         self.scenarios = build_scenarios(cfg, int(num_envs))
         check_memory(self.scenarios, int(num_envs))  # before the world allocates anything
         self.world = build_world(cfg, self.scenarios, int(num_envs), int(cfg.seed), None)
-        self.reward_table = reward_table(str(cfg.agent.reward), self.scenarios)
+        self.training_rewards = TrainingRewards(cfg, self.scenarios, self.world)
+        self.rewards = self.training_rewards.rewards
+        self.observer = Observer(cfg, self.world, obs_features, space)
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
-        height = max(s.height for s in self.scenarios)
-        width = max(s.width for s in self.scenarios)
-        self.single_observation_space = spaces.MultiDiscrete(
-            [height, width, 4, 4, 4, 4, 4, 4, 4, 8], dtype=np.int64
-        )
+        self.single_observation_space = self.observer.space
         self.single_action_space = spaces.Discrete(self.world.num_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._started = False
+        self._obs: Observation | None = None  # what the next actions answer (None: no reset yet)
+        self._seeded = False  # the world's generator seeded (by a seed, or fresh entropy)
         self._renderer: _Renderer | None = None
-        # What a step reads, as numpy: each frame cell's goal sector, each env's base in the
-        # frame tables, and each (env's scenario, outcome, collided) reward, made by
-        # `compute_rewards` itself
-        w = self.world
-        self._goal_sector = w.goal_direction.numpy()
-        self._frame_base = w.frame_offset.numpy()
-        self._reward_base = w.scenario_of_env.numpy() * (2 * len(OUTCOME_NAMES))
-        self._reward_of = self._reward_lut()
 
-    def _reward_lut(self) -> np.ndarray:
-        """float64 `[S * outcomes * 2]`: the reward of an unguided tick per (scenario, outcome
-        code, collided), from `compute_rewards` (so its precedence rules live in one place)."""
-        S, O = self.reward_table.shape[0], len(OUTCOME_NAMES)
-        key = torch.arange(S * O * 2)
-        rewards = compute_rewards(
-            self.reward_table, key // (2 * O), key // 2 % O, key % 2 == 1,
-            torch.zeros(S * O * 2, dtype=torch.bool),
-        )  # fmt: skip
-        return rewards.numpy().astype(np.float64)
-
-    def _rewards(self, res) -> np.ndarray:
-        """The step's rewards (float64 `[B]`), as `compute_rewards` gives them."""
-        key = self._reward_base + res.outcome.numpy() * 2 + res.collided.numpy()
-        return self._reward_of[key]
-
-    def _encode(self, obs) -> np.ndarray:
-        """The observations `[B, 10]` (`OBS_FIELDS`) of a world observation: `World.row_col`
-        of the cell and the `goal_direction` feature, read from the same tables in numpy."""
-        out = np.empty((self.num_envs, len(OBS_FIELDS)), dtype=np.int64)
-        cell = obs.cell.numpy()
-        out[:, 0], out[:, 1] = self.world.row_col(cell)
-        out[:, 2] = obs.heading.numpy()
-        out[:, 3:6] = obs.sensors.numpy()
-        out[:, 6:9] = obs.prev_sensors.numpy()
-        out[:, 9] = self._goal_sector[self._frame_base + cell]
-        return out
+    def _seeds(self, seed: Any) -> list[int | None] | None:
+        """One seed per env from `reset`'s `seed`: None, an int s (env i: s + i, as
+        `SyncVectorEnv` gives its envs) or a list of `num_envs` ints or Nones."""
+        if seed is None:
+            return None
+        n = self.num_envs
+        if _is_int(seed):
+            seeds: list[Any] = [int(seed) + i for i in range(n)]
+            given = [int(seed)]
+        elif isinstance(seed, Sequence) and not isinstance(seed, str) and len(seed) == n:
+            seeds = given = list(seed)
+        else:
+            raise gymnasium.error.Error(
+                f"seed must be an integer, None or a list of num_envs={n} of them, not {seed!r}"
+            )
+        for s in given:
+            if s is not None and (not _is_int(s) or not 0 <= int(s) <= _MAX_SEED):
+                raise gymnasium.error.Error(
+                    f"seed must be an integer in [0, 2**64 - 1] or None, not {s!r} in {seed!r}"
+                )
+        return [None if s is None else int(s) for s in seeds]
 
     def reset(
-        self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every env; `seed` seeds the one world generator (a list: its first entry, as
-        the envs share that generator). A seed outside [0, 2**64 - 1] (what the generator
-        takes) is a `gymnasium.error.Error`, as Gymnasium's seeding gives for a negative one."""
-        if seed is not None and not _is_int(seed):
-            seeds = list(seed) if isinstance(seed, Sequence) and not isinstance(seed, str) else []
-            if not seeds or any(s is not None and not _is_int(s) for s in seeds):
-                raise gymnasium.error.Error(
-                    f"seed must be an integer, None or a list of them, not {seed!r}"
-                )
-            seed = seeds[0]
-        if seed is not None and not 0 <= int(seed) <= _MAX_SEED:
-            raise gymnasium.error.Error(f"seed must be in [0, 2**64 - 1], not {seed!r}")
-        seed = None if seed is None else int(seed)
-        super().reset(seed=seed)
-        if seed is not None:
-            self.world.generator.manual_seed(int(seed))
-        self._started = True
-        return self._encode(self.world.reset()), {}
+        """Reset every env. `seed`: None (the first reset draws fresh entropy, later ones go on
+        from the generator's state), an int s (env i gets s + i) or a list of one seed per env;
+        the seeds seed the world's one generator (`rl_interface.seed_world`). A seed outside
+        [0, 2**64 - 1] or a list of another length is a `gymnasium.error.Error`, as
+        Gymnasium's seeding gives for a negative seed."""
+        seeds = self._seeds(seed)
+        if not self._seeded or any(s is not None for s in seeds or ()):
+            # the world's seed is the envs' np_random seed too
+            super().reset(seed=seed_world(self.world, seeds))
+            self._seeded = True
+        self._obs = self.world.reset()
+        return self.observer(self._obs), {}
 
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        if not self._started:
+        if self._obs is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
+        before = self._obs
         res = self.world.step(_checked_actions(actions, self.action_space))
-        reward = self._rewards(res)
+        reward = self.training_rewards(before, res).astype(np.float64)
+        self._obs = res.obs
         terminated = res.terminated.numpy().copy()
         truncated = res.truncated.numpy().copy()
-        obs = self._encode(res.obs)
+        obs = self.observer(res.obs)
         info: dict[str, Any] = {}
         done = terminated | truncated
         if done.any():
             ended = np.flatnonzero(done)
-            last = self._encode(res.next_obs)[ended]
+            last = self.observer(res.next_obs)[ended]
             final_obs = np.full(self.num_envs, None, dtype=object)
             for j, i in enumerate(ended.tolist()):
                 final_obs[i] = last[j]
@@ -234,6 +243,8 @@ class HybridQVectorEnv(VectorEnv):
                     "_outcome": done,
                     "outcome_name": _OUTCOME_NAMES[outcome],
                     "_outcome_name": done,
+                    "is_success": outcome == SUCCESS,
+                    "_is_success": done,
                     "episode_steps": res.episode_steps.numpy().copy(),
                     "_episode_steps": done,
                 },
@@ -270,9 +281,19 @@ class HybridQEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
     def __init__(
-        self, env: str = "static8", *, overrides: Sequence[str] = (), render_mode: str | None = None
+        self,
+        env: str = "static8",
+        *,
+        agent: str = "q",
+        overrides: Sequence[str] = (),
+        obs_features: Sequence[str] = (),
+        space: str = "multidiscrete",
+        render_mode: str | None = None,
     ) -> None:
-        self.vector = HybridQVectorEnv(env, 1, overrides=overrides, render_mode=render_mode)
+        self.vector = HybridQVectorEnv(
+            env, 1, agent=agent, overrides=overrides, obs_features=obs_features, space=space,
+            render_mode=render_mode,
+        )  # fmt: skip
         self.observation_space = self.vector.single_observation_space
         self.action_space = self.vector.single_action_space
         self.render_mode = render_mode
@@ -290,7 +311,7 @@ class HybridQEnv(gymnasium.Env):
             obs, self._next_obs = self._next_obs, None
             return obs, {}
         self._next_obs = None
-        obs, info = self.vector.reset(seed=seed)
+        obs, info = self.vector.reset(seed=None if seed is None else [int(seed)])
         return obs[0], info
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -312,7 +333,11 @@ class HybridQEnv(gymnasium.Env):
         if terminated[0] or truncated[0]:
             self._next_obs = obs[0]
             obs = info["final_obs"]
-            info_out = {"outcome": str(info["final_info"]["outcome_name"][0])}
+            final = info["final_info"]
+            info_out = {
+                "outcome": str(final["outcome_name"][0]),
+                "is_success": bool(final["is_success"][0]),
+            }
         else:
             self._next_obs = None
         return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), info_out

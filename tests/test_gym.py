@@ -158,22 +158,27 @@ def test_tabular_q_learning_through_the_vector_env_learns_static8():
     [("multi", ["agent.reward=area"]), ("dynamic35", []), ("generated", ["env.num_maps=3"])],
 )
 def test_vector_env_obs_and_rewards_are_the_worlds_own(env, overrides):
-    """The numpy observations and rewards equal the world's torch ones (`World.row_col`, the
-    `goal_direction` feature, `compute_rewards`) step by step, resets and collisions included."""
+    """The numpy observations equal the world's torch ones (`World.row_col`, the
+    `goal_direction` feature) and the rewards what the `Rewards` training builds for the same
+    config (`config.build.build`) pays, step by step, resets and collisions included."""
     import torch
 
-    from hybridq.learning.rewards import compute_rewards
+    from hybridq.config.build import build
 
     envs = hg.HybridQVectorEnv(env, 48, overrides=overrides)
     obs, _ = envs.reset(seed=3)
     world, rng = envs.world, np.random.default_rng(3)
+    trained = build(envs.cfg, num_envs=48).rewards
+    at = torch.from_numpy(world.frame_offset.numpy())
     scenarios = set(world.scenario_of_env.tolist())
     outcomes, step = set(), world.step
 
     def checked(actions):
+        before = world.observation()
         res = step(actions)
-        want = compute_rewards(envs.reward_table, world.scenario_of_env, res.outcome,
-                               res.collided, torch.zeros(48, dtype=torch.bool))  # fmt: skip
+        want = trained(world.scenario_of_env, res.outcome, res.collided,
+                       torch.zeros(48, dtype=torch.bool), at + before.cell,
+                       at + res.next_obs.cell)  # fmt: skip
         checked.want = want.numpy().astype(np.float64)
         outcomes.update(res.outcome.tolist())
         return res
