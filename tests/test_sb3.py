@@ -66,22 +66,26 @@ def test_rewards_and_observations_are_the_training_ticks(scheme):
     assert min(ends.values()) > 0  # every kind of end was compared
 
 
-def test_observations_are_the_gym_envs():
+def test_observations_rewards_and_seeds_are_the_gym_envs():
+    """The same seeds give the same episodes (random mover phases), observations (with state
+    features, in the one-hot space) and rewards as the gym vector env's."""
     gym_mod = pytest.importorskip("hybridq.gym")
-    overrides = ["env.mover_phase=fixed"]
+    options = {"overrides": ["agent.reward=shaped"], "obs_features": ["mover_ahead"]}
     n = 8
-    venv = hs.HybridQVecEnv("dynamic35", n, overrides=overrides, seed=0)
-    genv = gym_mod.HybridQVectorEnv("dynamic35", n, overrides=overrides)
-    assert np.array_equal(venv.reset(), genv.reset(seed=0)[0])
+    venv = hs.HybridQVecEnv("dynamic35", n, seed=4, space="one_hot", **options)
+    genv = gym_mod.HybridQVectorEnv("dynamic35", n, space="one_hot", **options)
+    assert np.array_equal(venv.reset(), genv.reset(seed=4)[0])
+    assert np.array_equal(venv.world.state.mover_along, genv.world.state.mover_along)
     rng = np.random.default_rng(2)
     for _ in range(200):
         a = rng.integers(0, 5, n)
-        obs, _, done, infos = venv.step(a)
-        gobs, _, terminated, truncated, ginfo = genv.step(a)
-        assert np.array_equal(obs, gobs)
+        obs, reward, done, infos = venv.step(a)
+        gobs, greward, terminated, truncated, ginfo = genv.step(a)
+        assert np.array_equal(obs, gobs) and np.array_equal(reward, greward.astype(np.float32))
         assert np.array_equal(done, terminated | truncated)
         for i in np.flatnonzero(done):
             assert np.array_equal(infos[i]["terminal_observation"], ginfo["final_obs"][i])
+            assert infos[i]["is_success"] == ginfo["final_info"]["is_success"][i]
 
 
 def test_vec_env_spaces_dtypes_and_terminal_infos():
