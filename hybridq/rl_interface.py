@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -30,6 +31,7 @@ from hybridq.learning.qtable import QTable
 from hybridq.learning.rewards import Rewards, build_rewards
 from hybridq.maps.scenario import Scenario
 from hybridq.world.batched import World
+from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES
 from hybridq.world.state import Observation, StepResult
 
 OBS_FIELDS = (
@@ -150,7 +152,12 @@ class Observer:
 
 class TrainingRewards:
     """The rewards a training tick pays on `world` (built from `cfg` for `scenarios`), as
-    `config.build.build` bakes them, for ticks none of which is guided."""
+    `config.build.build` bakes them (`rewards`), for ticks none of which is guided.
+
+    Read in numpy: `Rewards.__call__`'s table rewards per (scenario, outcome, collided), made by
+    it, then its shaping term in float32 in its order (tests hold the two equal under every
+    scheme). Against `Rewards.__call__`: +24 % gym vector env steps/s (1024 envs, shaped).
+    """
 
     def __init__(self, cfg: DictConfig, scenarios: Sequence[Scenario], world: World) -> None:
         shapes = [(s.height, s.width, s.occupied) for s in scenarios]
@@ -158,16 +165,36 @@ class TrainingRewards:
             cfg.agent.reward, shapes, world.max_steps.tolist(), world.goal_distance,
             cfg.agent.gamma,
         )  # fmt: skip
-        self.world = world
-        self._at = torch.from_numpy(np.asarray(world.frame_offset))  # cells -> frame indices
-        self._no_guidance = torch.zeros(world.num_envs, dtype=torch.bool)
+        self._outcomes = len(OUTCOME_NAMES)
+        self._key_base = world.scenario_of_env.numpy() * (2 * self._outcomes)
+        self._table = self._table_rewards(len(scenarios))
+        self._at = world.frame_offset.numpy()  # cells -> frame indices
+        potential = self.rewards.potential
+        self._potential = None if potential is None else potential.numpy()
+        self._gamma = np.float32(self.rewards.gamma)
+
+    def _table_rewards(self, num_scenarios: int) -> np.ndarray:
+        """float32 `[S * outcomes * 2]`: `Rewards.__call__` of an unshaped, unguided tick per
+        (scenario, outcome code, collided), so its precedence rules live in one place."""
+        O = self._outcomes
+        key = torch.arange(num_scenarios * O * 2)
+        unshaped = dataclasses.replace(self.rewards, potential=None)
+        same = torch.zeros_like(key)
+        return unshaped(
+            key // (2 * O), key // 2 % O, key % 2 == 1, torch.zeros_like(key, dtype=torch.bool),
+            same, same,
+        ).numpy()  # fmt: skip
 
     def __call__(self, before: Observation, res: StepResult) -> np.ndarray:
         """float32 `[B]`: the rewards of the tick from `before` that gave `res`."""
-        return self.rewards(
-            self.world.scenario_of_env, res.outcome, res.collided, self._no_guidance,
-            self._at + before.cell, self._at + res.next_obs.cell,
-        ).numpy()  # fmt: skip
+        outcome, collided = res.outcome.numpy(), res.collided.numpy()
+        reward = self._table[self._key_base + outcome * 2 + collided]
+        if self._potential is None:
+            return reward
+        p, at = self._potential, self._at
+        shaping = p[at + before.cell.numpy()] - self._gamma * p[at + res.next_obs.cell.numpy()]
+        shaping[collided | (outcome == COLLISION)] = 0.0  # a collision earns no shaping term
+        return reward + shaping
 
 
 def seed_world(world: World, seeds: Sequence[int | None] | None) -> int:

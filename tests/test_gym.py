@@ -155,7 +155,12 @@ def test_tabular_q_learning_through_the_vector_env_learns_static8():
 
 @pytest.mark.parametrize(
     ("env", "overrides"),
-    [("multi", ["agent.reward=area"]), ("dynamic35", []), ("generated", ["env.num_maps=3"])],
+    [
+        ("multi", ["agent.reward=area"]),
+        ("dynamic35", []),
+        ("generated", ["env.num_maps=3"]),
+        ("multi", ["agent.reward=shaped", "agent.gamma=0.9", "env.collision_ends_episode=false"]),
+    ],
 )
 def test_vector_env_obs_and_rewards_are_the_worlds_own(env, overrides):
     """The numpy observations equal the world's torch ones (`World.row_col`, the
@@ -181,6 +186,8 @@ def test_vector_env_obs_and_rewards_are_the_worlds_own(env, overrides):
                        at + res.next_obs.cell)  # fmt: skip
         checked.want = want.numpy().astype(np.float64)
         outcomes.update(res.outcome.tolist())
+        if res.collided.any():  # a collision, ended or not (collision_ends_episode=false)
+            outcomes.add(2)
         return res
 
     world.step = checked

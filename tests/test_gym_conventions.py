@@ -41,7 +41,9 @@ def _guided_or_wait(ref_env) -> int:
 def test_vector_env_pays_the_training_ticks_rewards(scheme):
     """Rewards (shaping and the max_steps collision cost included), observations, ends and
     `is_success` equal the reference tick's (tests/test_reference.py holds it to training's)."""
-    overrides = [f"agent.reward={scheme}", "env.mover_phase=fixed", "env.max_steps=30"]
+    # gamma < 1: a collision's missing shaping term shows (it is 0 at gamma 1, the q default)
+    overrides = [f"agent.reward={scheme}", "agent.gamma=0.9", "env.mover_phase=fixed",
+                 "env.max_steps=30"]  # fmt: skip
     n = 4
     envs = hg.HybridQVectorEnv("dynamic5x16", n, overrides=overrides)
     ref = _reference("dynamic5x16", overrides, n)
