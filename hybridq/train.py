@@ -180,7 +180,7 @@ def check_rising_epsilon(eps_start: float, eps_end: float) -> None:
 def train(
     cfg: DictConfig,
     run_dir: Path,
-    timing: dict | None = None,
+    *,
     on_eval: Callable[[int, int, dict], None] | None = None,
 ) -> dict:
     """Train per `cfg`, write the run's records into `run_dir`, return the eval metrics.
@@ -192,7 +192,6 @@ def train(
     `RunFolderUnwritable` if a write into it fails (the last checkpoint stays whole),
     `NonFiniteQ` if a Q-value becomes inf/NaN, and `KeyboardInterrupt` (`Interrupted` after a
     clean stop with a checkpoint) on Ctrl-C.
-    `timing`, if given, receives `tick_seconds`: the seconds spent in the ticks (the bench).
     `on_eval`, if given, is called after each periodic evaluation with (episodes done, env steps,
     its result); raising `StopTraining` there ends training at that point (`hybridq.tune`).
     """
@@ -215,7 +214,7 @@ def train(
     if run_dir.is_dir():  # (as from the CLI) lock now: a second run stops before building
         lock_run_folder(run_dir)
     try:
-        return _train_locked(cfg, run_dir, ckpt, timing, on_eval)
+        return _train_locked(cfg, run_dir, ckpt, on_eval)
     except OSError as exc:
         if exc.errno not in WRITE_ERRNOS:
             raise
@@ -228,7 +227,6 @@ def _train_locked(
     cfg: DictConfig,
     run_dir: Path,
     ckpt: dict | None,
-    timing: dict | None,
     on_eval: Callable[[int, int, dict], None] | None,
 ) -> dict:
     """`train` once the run folder is locked and the checkpoint (if resuming) is loaded: build
@@ -318,8 +316,6 @@ def _train_locked(
         episodes=progress.episodes, agent=cfg.agent.name, env=cfg.env.name, seed=int(cfg.seed),
     )  # fmt: skip
     records.write_results(result, run_hparams(cfg, eps_start))
-    if timing is not None:  # not recorded: timing of this process
-        timing["tick_seconds"] = loop.tick_seconds
     if cfg.plots:
         _write_plots(run_dir, cfg, parts)
     return result

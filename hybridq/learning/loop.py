@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -97,7 +96,6 @@ class TrainLoop:
         self.ticks = 0
         self.env_steps = 0
         self.episodes_ended = 0  # all episodes that ended (train() may count fewer at the end)
-        self.tick_seconds = 0.0
         self.writes: WriteLog | None = None
         numel = self.table.values.numel()
         # A small table is compared whole (`writes` None), in less time than the log's upkeep.
@@ -114,8 +112,8 @@ class TrainLoop:
     @property
     def obs(self) -> Observation:
         """The world's observation of now. The fused tick does not need it (its kernel encodes
-        the next states itself) and with `mover_ahead` it costs tens of microseconds at B=1, so
-        after a fused tick it is built only when something asks for it."""
+        the next states itself), so after a fused tick it is built only when something asks for
+        it."""
         if self._obs is None:
             self._obs = self.world.observation()
         return self._obs
@@ -125,36 +123,26 @@ class TrainLoop:
         self._obs = value
 
     def tick(self, epsilon: float) -> Finished | None:
-        """One tick of every env; the episodes that ended on it (None if none). The seconds
-        spent here add up in `tick_seconds` (the bench compares them with the whole loop)."""
-        t0 = time.perf_counter()
-        try:
-            if self.fused is not None:
-                n = self._fused_tick(epsilon, None, 0)
-                return Finished(*self.fused.finished(n)) if n else None
-            return self._torch_tick(epsilon)
-        finally:
-            self.tick_seconds += time.perf_counter() - t0
+        """One tick of every env; the episodes that ended on it (None if none)."""
+        if self.fused is not None:
+            n = self._fused_tick(epsilon, None, 0)
+            return Finished(*self.fused.finished(n)) if n else None
+        return self._torch_tick(epsilon)
 
     def tick_into(self, epsilon: float, sink: EpisodeSink) -> int:
         """`tick`, the episodes that ended on it written into `sink` from `sink.n` on (which
         stays: the caller counts what it takes); how many ended. The fused kernel writes them
-        there itself: no per-tick arrays and copies (~10 us a tick with ended episodes in a
-        run, most ticks on dynamic5x16)."""
-        t0 = time.perf_counter()
-        try:
-            at = sink.n
-            if at + self.world.num_envs > len(sink.arrays[0]):
-                raise ValueError(f"no room for {self.world.num_envs} episodes after {at}")
-            if self.fused is not None:
-                return self._fused_tick(epsilon, sink.arrays, at)
-            finished = self._torch_tick(epsilon)
-            if finished is None:
-                return 0
-            sink.put(finished)
-            return len(finished.returns)
-        finally:
-            self.tick_seconds += time.perf_counter() - t0
+        there itself, without per-tick arrays and copies."""
+        at = sink.n
+        if at + self.world.num_envs > len(sink.arrays[0]):
+            raise ValueError(f"no room for {self.world.num_envs} episodes after {at}")
+        if self.fused is not None:
+            return self._fused_tick(epsilon, sink.arrays, at)
+        finished = self._torch_tick(epsilon)
+        if finished is None:
+            return 0
+        sink.put(finished)
+        return len(finished.returns)
 
     def _torch_tick(self, epsilon: float) -> Finished | None:
         world, agent, table = self.world, self.agent, self.table
@@ -248,11 +236,9 @@ class TrainLoop:
         """The world state and RNG, the agent RNG, the running returns and the counters.
         `copy` False: the world state and returns are the live tensors (the next tick changes
         them), for a caller that copies them at once."""
-        state = self.world.state
+        state = self.world.state.clone() if copy else self.world.state
         return {
-            "world_state": state.clone().__dict__
-            if copy
-            else {name: getattr(state, name) for name in STATE_FIELDS},
+            "world_state": {name: getattr(state, name) for name in STATE_FIELDS},
             "world_rng": self.world.generator.get_state(),
             "agent_rng": self.generator.get_state(),
             "episode_return": self.episode_return.clone() if copy else self.episode_return,
