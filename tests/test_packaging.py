@@ -6,9 +6,12 @@ Builds with the venv's setuptools (`--no-build-isolation`: nothing is downloaded
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import subprocess
 import sys
 import tarfile
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -29,11 +32,17 @@ def _repo_data_files() -> set[str]:
 
 
 def _pip_wheel(source: Path, out: Path) -> Path:
-    subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-         str(source), "-w", str(out)],
-        check=True, capture_output=True, cwd=out,
-    )  # fmt: skip
+    # setuptools builds in SOURCE/build: two xdist workers building the same source at once
+    # would trip over each other's files, so they take turns
+    key = hashlib.sha256(str(source.resolve()).encode()).hexdigest()[:16]
+    lock = Path(tempfile.gettempdir()) / f"hybridq-wheel-{key}.lock"
+    with open(lock, "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        subprocess.run(
+            [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+             str(source), "-w", str(out)],
+            check=True, capture_output=True, cwd=out,
+        )  # fmt: skip
     (wheel,) = out.glob("hybridq-*.whl")
     return wheel
 
