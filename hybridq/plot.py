@@ -8,15 +8,24 @@ evaluation (`hybridq.evaluate.evaluation_route`: the same greedy episode).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from hybridq.evaluate import evaluation_route
-from hybridq.records.plots import RouteRecordError, RunRecordsError, write_run_plots
-from hybridq.records.run_folder import CheckpointError, RunFolderBusy, finished_run
-
 
 def main(argv: list[str] | None = None) -> int:
+    # numpy's BLAS on one thread (hybridq.train.single_threaded_blas), set before numpy loads:
+    # no thread runs when the figure child forks
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from hybridq.evaluate import evaluation_route
+    from hybridq.records.plots import (
+        FigureChild,
+        RouteRecordError,
+        RunRecordsError,
+        write_run_plots,
+    )
+    from hybridq.records.run_folder import CheckpointError, RunFolderBusy, finished_run
+
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.plot",
         description=(
@@ -28,17 +37,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("run_dir", type=Path, help="a hybridq.train run folder")
     args = parser.parse_args(argv)
+    child = FigureChild.fork()  # now, before anything starts threads
     try:
         with finished_run(args.run_dir, "plots/"):
             try:
-                paths = write_run_plots(args.run_dir)
+                paths = write_run_plots(args.run_dir, child=child)
             except RouteRecordError as exc:
                 print(f"note: {exc}; recording the route again with the run's evaluation",
                       file=sys.stderr)  # fmt: skip
-                paths = write_run_plots(args.run_dir, route=evaluation_route(args.run_dir))
+                route = evaluation_route(args.run_dir)
+                paths = write_run_plots(args.run_dir, route=route, child=child)
     except (RunRecordsError, CheckpointError, RunFolderBusy, ValueError, KeyError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    finally:
+        if child is not None:
+            child.close()
     for p in paths:
         print(f"wrote {p}")
     return 0

@@ -74,6 +74,7 @@ from hybridq.records.run_folder import (
 if TYPE_CHECKING:
     from hybridq.config.build import Components
     from hybridq.records.checkpoints import Checkpointer
+    from hybridq.records.plots import FigureChild
     from hybridq.records.train_records import TrainRecords
 
 log = logging.getLogger("hybridq.train")
@@ -213,13 +214,16 @@ def train(
     run_dir = Path(run_dir)
     if run_dir.is_dir():  # (as from the CLI) lock now: a second run stops before building
         lock_run_folder(run_dir)
+    child = _figure_child(cfg)
     try:
-        return _train_locked(cfg, run_dir, ckpt, on_eval)
+        return _train_locked(cfg, run_dir, ckpt, on_eval, child)
     except OSError as exc:
         if exc.errno not in WRITE_ERRNOS:
             raise
         raise write_error(exc, run_dir) from exc
     finally:
+        if child is not None:
+            child.close()
         unlock_run_folder(run_dir)
 
 
@@ -228,6 +232,7 @@ def _train_locked(
     run_dir: Path,
     ckpt: dict | None,
     on_eval: Callable[[int, int, dict], None] | None,
+    child: FigureChild | None,
 ) -> dict:
     """`train` once the run folder is locked and the checkpoint (if resuming) is loaded: build
     the parts, resume, then the loop (act, step, learn; record; periodic evaluation; checkpoint),
@@ -317,7 +322,7 @@ def _train_locked(
     )  # fmt: skip
     records.write_results(result, run_hparams(cfg, eps_start))
     if cfg.plots:
-        _write_plots(run_dir, cfg, parts)
+        _write_plots(run_dir, cfg, parts, child)
     return result
 
 
@@ -369,11 +374,30 @@ def _ending_early(checkpoints: Checkpointer, records: TrainRecords) -> Iterator[
         checkpoints.wait(raise_error=False)
 
 
-def _write_plots(run_dir: Path, cfg: DictConfig, parts: Components) -> None:
-    from hybridq.records.plots import write_run_plots  # matplotlib is imported only here
+def single_threaded_blas() -> None:
+    """numpy's BLAS on one thread (unless the user set it): hybridq does no BLAS work, and
+    without that pool's thread the process has none when it forks its `FigureChild`. Called by
+    the commands before numpy is imported; later it has no effect."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def _figure_child(cfg: DictConfig) -> FigureChild | None:
+    """The process that draws half the run's figures (`FigureChild`), forked now, before the
+    run starts threads; None without plots (matplotlib is imported only where there are)."""
+    if not cfg.plots:
+        return None
+    from hybridq.records.plots import FigureChild
+
+    return FigureChild.fork()
+
+
+def _write_plots(
+    run_dir: Path, cfg: DictConfig, parts: Components, child: FigureChild | None
+) -> None:
+    from hybridq.records.plots import write_run_plots
 
     try:  # the run's config and map as built: not read from the checkpoint, not built again
-        write_run_plots(run_dir, config=cfg, parts=parts)
+        write_run_plots(run_dir, config=cfg, parts=parts, child=child)
     except Exception as exc:  # pictures must never fail a run whose records are written
         log.warning("plots not written: %s", exc)
 
@@ -666,6 +690,7 @@ def cli() -> None:
     """
     logging.raiseExceptions = False  # a log line an unwritable folder refuses: no traceback
     signal.signal(signal.SIGTERM, _raise_interrupted)  # training installs its own handler
+    single_threaded_blas()
     try:
         sys.argv[1:] = prepare_argv(sys.argv[1:])
     except (RunFolderBusy, RunFolderUnwritable, ConfigError) as exc:

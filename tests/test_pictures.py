@@ -4,6 +4,7 @@ the figures are drawn."""
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 
 import pytest
@@ -74,33 +75,51 @@ def test_comparison_of_two_reward_schemes_has_no_twin_axes_and_no_nan(tmp_path, 
     assert "unit" in labels[0] and "area" in labels[1]
 
 
-def _writer(path, fail_in_child=False, fail=False):
-    """A figure's drawing that writes the pid that drew it."""
-    parent = os.getpid()
+FIGURE_CHILD_SCRIPT = """
+import functools, os, pathlib, sys, threading, time
+from hybridq.records import plots
 
-    def draw():
-        if fail or (fail_in_child and os.getpid() != parent):
-            raise ValueError(f"cannot draw {path.name}")
-        path.write_text(str(os.getpid()))
+plots._cores = lambda: 2  # the split also where CI has one core
+out = pathlib.Path(sys.argv[1])
+parent = os.getpid()
 
-    return draw
+def write_pid(path, fail_in_child=False, fail=False):
+    if fail or (fail_in_child and os.getpid() != parent):
+        raise ValueError(f"cannot draw {path.name}")
+    path.write_text(str(os.getpid()))
+
+def figures(names, **kw):
+    return [functools.partial(write_pid, out / n, **kw) for n in names]
+
+assert plots._threads() == 1, plots._threads()
+plots.draw_figures(figures([f"f{k}" for k in range(5)]), plots.FigureChild.fork())
+# a figure the child cannot draw is drawn here again; one that cannot be drawn raises here
+plots.draw_figures(figures(["g0", "g1", "g2"], fail_in_child=True), plots.FigureChild.fork())
+try:
+    plots.draw_figures(figures(["h0"], fail=True) + figures(["h1"]), plots.FigureChild.fork())
+except ValueError as exc:
+    print("raised:", exc)
+child = plots.FigureChild.fork()
+child.close()  # unused: it ends on its own
+threading.Thread(target=time.sleep, args=(2,), daemon=True).start()
+print("with a thread:", plots.FigureChild.fork())
+print("parent:", parent)
+"""
 
 
-@pytest.mark.skipif(sys.platform != "linux", reason="the figures are split by a fork on Linux")
-def test_figures_are_drawn_on_two_cores_and_a_failed_child_is_drawn_again(tmp_path, monkeypatch):
-    from hybridq.records import plots
-
-    monkeypatch.setattr(plots, "_cores", lambda: 2)  # the split also where CI has one core
-    pngs = [tmp_path / f"f{k}.png" for k in range(5)]
-    plots.draw_figures([_writer(p) for p in pngs])
-    pids = [int(p.read_text()) for p in pngs]
-    assert pids[1::2] == [os.getpid()] * 2 and os.getpid() not in pids[0::2]
-    # a figure the child cannot draw is drawn here again; one that cannot be drawn raises here
-    again = [tmp_path / f"g{k}.png" for k in range(3)]
-    plots.draw_figures([_writer(p, fail_in_child=True) for p in again])
-    assert [int(p.read_text()) for p in again] == [os.getpid()] * 3
-    with pytest.raises(ValueError, match="cannot draw h0.png"):
-        plots.draw_figures([_writer(tmp_path / "h0.png", fail=True), _writer(tmp_path / "h1")])
-    monkeypatch.setattr(plots, "_cores", lambda: 1)  # one core: all drawn here, in order
-    plots.draw_figures([_writer(p) for p in pngs])
-    assert [int(p.read_text()) for p in pngs] == [os.getpid()] * 5
+@pytest.mark.skipif(sys.platform != "linux", reason="the figure child is a fork on Linux")
+def test_figures_are_drawn_on_two_cores_and_a_failed_child_is_drawn_again(tmp_path):
+    # a fresh process: pytest's has threads (and a fork is refused where threads run)
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, "-c", FIGURE_CHILD_SCRIPT, str(tmp_path)],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    lines = dict(line.split(": ", 1) for line in done.stdout.splitlines())
+    parent = int(lines["parent"])
+    pids = [int((tmp_path / f"f{k}").read_text()) for k in range(5)]
+    assert pids[1::2] == [parent] * 2 and parent not in pids[0::2]
+    assert [int((tmp_path / f"g{k}").read_text()) for k in range(3)] == [parent] * 3
+    assert lines["raised"] == "cannot draw h0"
+    assert lines["with a thread"] == "None"

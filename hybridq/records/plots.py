@@ -29,6 +29,8 @@ from __future__ import annotations
 import csv
 import json
 import os
+import pickle
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -493,14 +495,15 @@ def write_run_plots(
     *,
     config: DictConfig | None = None,
     parts: Components | None = None,
+    child: FigureChild | None = None,
 ) -> list[Path]:
     """Write the run's PNGs into `run_dir/plots/`; returns their paths (route.png last).
 
     `route.png` needs the config (the checkpoint's, or `config`) and draws `route` (default:
     the run's `route.json`, read before anything is drawn) on the map of `parts` (the run's
     built `Components`; default: built again from the config). Raises `RunRecordsError` for a
-    folder without records, `RouteRecordError` for a missing or older route.json. The figures
-    are drawn on two cores where there are two (`draw_figures`).
+    folder without records, `RouteRecordError` for a missing or older route.json. With `child`
+    (a `FigureChild`, used up here) half the figures are drawn there (`draw_figures`).
     """
     run = load_run(run_dir, config=config)
     if run.config is not None and route is None:
@@ -523,7 +526,7 @@ def write_run_plots(
         scenario, path = scenario_and_path(parts) if parts is not None else run_scenario(run.config)
         pngs.append(out / "route.png")
         draws.append(partial(plot_route, run.config, route, pngs[-1], scenario, path))
-    draw_figures(draws)
+    draw_figures(draws, child)
     return pngs
 
 
@@ -534,35 +537,86 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def draw_figures(figures: list[Callable[[], object]]) -> None:
-    """Call each figure's drawing.
+def _threads() -> int:
+    """This process's threads (Linux's count: Python's and native ones, e.g. torch's and
+    numba's); 0 where it cannot be read."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("Threads:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        return 0
 
-    A figure takes ~0.3-0.7 s here (matplotlib's layout and text, in Python), 2-4 s for a
-    run's six: on Linux with two cores free to this process, a forked child draws every other
-    figure while this process draws the rest. The child only draws (matplotlib and numpy: the
-    data and the map are made before the fork) and leaves with `os._exit`. If it fails in any
-    way, its figures are drawn here again, so an error is raised here as it would be without
-    the child.
-    """
-    if len(figures) < 2 or sys.platform != "linux" or _cores() < 2:
-        for draw in figures:
-            draw()
-        return
-    theirs, mine = figures[0::2], figures[1::2]
-    pid = os.fork()
-    if pid == 0:  # the child: draw, then leave without running the parent's exit handlers
-        code = 1
+
+class FigureChild:
+    """A child process that draws every other figure of a run's plots while the run's own
+    process draws the rest (`draw_figures`): drawn in one process, a default run's six figures
+    took 1.1-2.1 s (docs/performance.md). It is forked when the run starts, before any thread
+    runs (a fork of a process whose threads may hold locks can hang the child), and waits on a
+    pipe for the figures (pickled drawings) or its end; `fork` gives None where that cannot be
+    safe or useful (not Linux, one core, threads already running)."""
+
+    def __init__(self, pid: int, pipe: int) -> None:
+        self.pid, self.pipe = pid, pipe
+
+    @classmethod
+    def fork(cls) -> FigureChild | None:
+        if sys.platform != "linux" or _cores() < 2 or _threads() != 1:
+            return None
+        read, write = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: draw what comes, then leave without the parent's exit handlers
+            code = 1
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent's Ctrl-C ends it by EOF
+                os.close(write)
+                with os.fdopen(read, "rb") as f:
+                    data = f.read()
+                for draw in pickle.loads(data) if data else []:
+                    draw()
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(read)
+        return cls(pid, write)
+
+    def send(self, figures: list[Callable[[], object]]) -> bool:
+        """Hand `figures` to the child to draw (once); False if they could not be sent."""
         try:
-            for draw in theirs:
-                draw()
-            code = 0
-        finally:
-            os._exit(code)
+            data = pickle.dumps(figures)
+        except Exception:  # e.g. a drawing that does not pickle: the caller draws it
+            return False
+        pipe, self.pipe = self.pipe, -1
+        try:
+            with os.fdopen(pipe, "wb") as f:
+                f.write(data)
+        except OSError:
+            return False
+        return True
+
+    def close(self) -> bool:
+        """Wait for the child to end (it draws what it was sent first); whether it drew all."""
+        if self.pipe >= 0:
+            os.close(self.pipe)
+            self.pipe = -1
+        if self.pid <= 0:
+            return False
+        _, status = os.waitpid(self.pid, 0)
+        self.pid = 0
+        return os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+
+
+def draw_figures(figures: list[Callable[[], object]], child: FigureChild | None = None) -> None:
+    """Call each figure's drawing: with `child` (a `FigureChild`, used up here), every other
+    one there while this process draws the rest. If the child fails in any way, its figures
+    are drawn here again, so an error is raised here as it would be without it."""
+    theirs, mine = figures[0::2], figures[1::2]
+    if child is None or len(figures) < 2 or not child.send(theirs):
+        theirs, mine = [], figures
     try:
         for draw in mine:
             draw()
     finally:
-        _, status = os.waitpid(pid, 0)
-    if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0):
+        drawn = child.close() if child is not None else True
+    if not drawn:
         for draw in theirs:  # raises what the child met
             draw()
