@@ -224,8 +224,11 @@ def _value(v: Any) -> str:
 
 
 def train_command(overrides: Sequence[str]) -> str:
-    """The `hybridq-train` command line of these overrides, quoted for the shell."""
-    return " ".join(["hybridq-train", *(shlex.quote(o) for o in overrides)])
+    """The `hybridq-train` command line of these overrides, quoted for the shell; of a key set
+    twice (the space's value, then the command line's) only the last, the one that applies."""
+    last = {o.split("=", 1)[0]: k for k, o in enumerate(overrides)}
+    kept = [o for k, o in enumerate(overrides) if last[o.split("=", 1)[0]] == k]
+    return " ".join(["hybridq-train", *(shlex.quote(o) for o in kept)])
 
 
 def check_space(space: Space, extra: Sequence[str]) -> str:
@@ -431,7 +434,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument(
         "--heartbeat", type=int, default=10, help="seconds between heartbeats (default 10)"
     )
-    args = p.parse_args(list(argv))
+    args = p.parse_intermixed_args(list(argv))  # overrides before or after the options
     if args.trials < 1:
         p.error("--trials must be >= 1")
     if args.heartbeat < 1:

@@ -104,6 +104,15 @@ def test_overrides_and_command_write_floats_exactly():
     over = trial_overrides(space, {"agent.alpha": 0.1 + 0.2, "agent.learn_guided": False})
     assert over[-2:] == ["agent.alpha=0.30000000000000004", "agent.learn_guided=false"]
     assert train_command(["a=1", "b=x y"]) == "hybridq-train a=1 'b=x y'"
+    # a key the command line sets again: only the value that applies
+    assert train_command(["a=1", "c=2", "a=3"]) == "hybridq-train c=2 a=3"
+
+
+def test_overrides_may_come_after_the_options():
+    from hybridq.tune import parse_args
+
+    args = parse_args(["hybrid", "--trials", "3", "agent.episodes=400", "eval_every=200"])
+    assert args.trials == 3 and args.overrides == ["agent.episodes=400", "eval_every=200"]
 
 
 def _tune_here(tmp_path: Path, monkeypatch, space: Path, *args: str) -> list[str]:
