@@ -256,6 +256,62 @@ def reference_ticks(env: str, agent: str, full: bool) -> Callable[[], int]:
     return run_env
 
 
+SB3_ENVS = 1024  # the adapter's rate is taken at this many envs (issue 37's target: >= 1M/s)
+PPO_ENVS, PPO_STEPS = 64, 16384  # PPO's fps on the adapter and on a DummyVecEnv
+
+
+def sb3_figures(seconds: float, repeats: int) -> dict:
+    """SB3's `VecEnv.step` on the adapter (`hybridq.sb3`, dynamic35) with random actions
+    against `World.step` alone at `SB3_ENVS` envs, their windows in turn; then PPO's total fps
+    (`MlpPolicy`, `PPO_STEPS` steps) on the adapter and on SB3's `DummyVecEnv` of single-robot
+    Gymnasium envs, `PPO_ENVS` envs each, and whether the adapter's PPO run logged a success
+    rate. Empty without stable-baselines3 (extra `sb3`)."""
+    try:
+        import gymnasium  # noqa: F401
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+
+        import hybridq.gym  # noqa: F401  (registers the ids)
+        import hybridq.sb3
+    except ImportError:
+        return {}
+    venv = hybridq.sb3.make_vec_env("dynamic35", SB3_ENVS, seed=0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, venv.action_space.n, (64, SB3_ENVS))
+    ticks = 16
+
+    def adapter() -> int:
+        for k in range(ticks):
+            venv.step(actions[k % 64])
+        return ticks * SB3_ENVS
+
+    world_only = env_only_tick("dynamic35", "q", SB3_ENVS, ticks)
+    fns = {"adapter": adapter, "world": lambda: world_only() * SB3_ENVS}
+    rates = interleaved_rates(fns, [1], seconds, repeats)
+    venv.close()
+
+    def ppo(make) -> tuple[float, bool]:
+        model = PPO("MlpPolicy", make(), n_steps=128, batch_size=1024, seed=0, device="cpu")
+        t0 = time.perf_counter()
+        model.learn(PPO_STEPS)
+        fps = model.num_timesteps / (time.perf_counter() - t0)
+        return fps, len(model.ep_success_buffer) > 0  # SB3 logs rollout/success_rate from it
+
+    adapter_fps, logged = ppo(lambda: hybridq.sb3.make_vec_env("dynamic35", PPO_ENVS, seed=0))
+    dummy_fps, _ = ppo(lambda: sb3_make_vec_env("hybridq/Dynamic35-v0", PPO_ENVS, seed=0))
+    return {
+        "num_envs": SB3_ENVS,
+        "adapter_steps_per_s": rates[("adapter", 1)]["best"],
+        "world_steps_per_s": rates[("world", 1)]["best"],
+        "ppo_envs": PPO_ENVS,
+        "ppo_steps": PPO_STEPS,
+        "ppo_fps_adapter": adapter_fps,
+        "ppo_fps_dummy_vec_env": dummy_fps,
+        "ppo_logged_success_rate": logged,
+    }
+
+
 def _busy_child() -> subprocess.Popen:
     """A process that keeps one core busy (a Python busy loop) until it is killed."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -545,6 +601,7 @@ def run(args: argparse.Namespace) -> dict:
     threads_before = torch.get_num_threads()
     seconds, repeats = (0.1, 2) if args.quick else (args.seconds, args.repeats)
     results, reference, memory, loaded, startup, evaluation = [], [], {}, None, {}, {}
+    sb3: dict = {}
     if not args.runs_only:
         results, reference, memory = tick_rows(args, seconds, repeats)
         if args.load and 2 in args.threads and (os.cpu_count() or 1) > 1:
@@ -554,6 +611,7 @@ def run(args: argparse.Namespace) -> dict:
         torch.set_num_threads(threads_before)
         startup = startup_times() if args.startup else {}
         evaluation = eval_times() if args.eval else {}
+        sb3 = sb3_figures(seconds, repeats) if args.sb3 else {}
         torch.set_num_threads(threads_before)
     plan = run_plan(args.episodes, args.long_run, args.long_episodes, args.compile)
     pythons = {"new": sys.executable}
@@ -584,6 +642,7 @@ def run(args: argparse.Namespace) -> dict:
         "threads_under_load": loaded,
         "startup_seconds": startup,
         "evaluation": evaluation,
+        "sb3": sb3,
         "train_runs": runs,
         "memory": {
             "q_table_bytes": memory,
@@ -659,6 +718,18 @@ def format_report(doc: dict) -> str:
                 f"  backend={backend} ({how}): {cut:.3f} s with the loop cut, {uncut:.3f} s run "
                 f"to max_steps ({uncut / cut:.1f}x)"
             )
+    if doc.get("sb3"):
+        sb = doc["sb3"]
+        lines += [
+            "",
+            f"SB3 (hybridq.sb3, dynamic35, random actions, {sb['num_envs']} envs): VecEnv.step "
+            f"{_si(sb['adapter_steps_per_s'])} env steps/s, World.step alone "
+            f"{_si(sb['world_steps_per_s'])}/s",
+            f"  PPO MlpPolicy, {sb['ppo_envs']} envs, {sb['ppo_steps']} steps: "
+            f"{sb['ppo_fps_adapter']:,.0f} fps on the adapter, {sb['ppo_fps_dummy_vec_env']:,.0f} "
+            f"on a DummyVecEnv; rollout/success_rate logged: "
+            f"{'yes' if sb['ppo_logged_success_rate'] else 'no'}",
+        ]
     lines += _train_run_lines(doc)
     if doc["memory"]["q_table_bytes"]:
         lines += ["", "memory:"]
@@ -831,6 +902,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--no-startup", dest="startup", action="store_false", help="skip start-up")
     p.add_argument("--no-eval", dest="eval", action="store_false", help="skip evaluation times")
+    p.add_argument(
+        "--no-sb3", dest="sb3", action="store_false",
+        help="skip the SB3 adapter's rate and PPO's fps (run only with the extra sb3)",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.quick:
         args.envs = args.envs or ["static35", "dynamic35"]
@@ -839,6 +914,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.episodes = QUICK_EPISODES if args.episodes is None else args.episodes
         args.long_episodes = 0 if args.long_episodes is None else args.long_episodes
         args.compile = False
+        args.sb3 = False
     args.envs = args.envs or list(SHIPPED_ENVS)
     args.batch_sizes = args.batch_sizes or list(BATCH_SIZES)
     args.threads = args.threads or list(THREADS)

@@ -181,3 +181,22 @@ def test_a_failing_run_is_one_error_line(capsys: pytest.CaptureFixture[str]) -> 
     assert bench.main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "nosuchenv" in err[0]
+
+
+def test_sb3_figures_time_the_adapter_and_ppo_on_both_vec_envs(monkeypatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    monkeypatch.setattr(bench, "SB3_ENVS", 64)
+    monkeypatch.setattr(bench, "PPO_ENVS", 8)
+    monkeypatch.setattr(bench, "PPO_STEPS", 1024)  # one rollout of 8 x 128 steps each
+    sb = bench.sb3_figures(0.05, 1)
+    assert sb["num_envs"] == 64 and sb["ppo_envs"] == 8
+    rates = ("adapter_steps_per_s", "world_steps_per_s", "ppo_fps_adapter", "ppo_fps_dummy_vec_env")
+    assert all(math.isfinite(sb[k]) and sb[k] > 0 for k in rates)
+    # 1024 random-action steps on dynamic35 end episodes, whose is_success SB3 collects
+    assert sb["ppo_logged_success_rate"] is True
+    assert "on a DummyVecEnv; rollout/success_rate logged: yes" in bench.format_report(
+        {"machine": {"cpu": "x", "cores": 2, "logical_cpus": 2, "python": "3", "torch": "t",
+                     "numpy": "n", "load_average": [0.0]},
+         "results": [], "sb3": sb, "memory": {"q_table_bytes": {}, "peak_rss_bytes": 0},
+         "seconds": 1.0}
+    )  # fmt: skip
