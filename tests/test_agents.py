@@ -89,8 +89,9 @@ def place(world: World, cells, headings, mover_rows=None) -> Observation:
     st = world.state
     st.cell = torch.tensor([frame_cell(world, r, c) for r, c in cells])
     st.heading = torch.tensor(list(headings), dtype=torch.int64)
-    if mover_rows is not None:
-        st.mover_along = torch.tensor([[r] for r in mover_rows], dtype=torch.int64)
+    if mover_rows is not None:  # the one mover's row: its index is row - lo
+        lo = world.scenarios[0].movers[0].lo
+        st.mover_at = torch.tensor([[r - lo] for r in mover_rows], dtype=torch.int64)
     world.resense()
     return world.observation()
 

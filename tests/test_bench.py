@@ -32,19 +32,18 @@ def test_thread_ratios_name_the_lowest_and_highest_pair() -> None:
 def test_floor_tick_does_the_work_it_names() -> None:
     """The floor kernel against a plain-Python tick: both rows' maxima, the update of the
     state's first maximum (a repeated state sees its earlier write), and SPEC 2's mover rule
-    (`advance_mover`), including a one-cell patrol."""
+    (`advance_mover` on the cell indices), including a one-cell patrol."""
     import numpy as np
 
-    from hybridq.maps.scenario import advance_mover
+    from hybridq.maps.movers import advance_mover
     from hybridq.tick_floor import floor_tick
 
     rng = np.random.default_rng(3)
     q = rng.standard_normal((7, 5)).astype(np.float32)
     q[2, 1] = q[2, 3] = q[2].max() + 1  # a tie: the first maximum is updated
     states, next_states = np.array([2, 4, 2, 0]), np.array([6, 2, 5, 0])  # (2, 1) falls
-    lo = np.array([[0, 3, 2]] * 4)
-    hi = np.array([[4, 3, 5]] * 4)
-    along = np.array([[4, 3, 2], [0, 3, 5], [2, 3, 3], [1, 3, 4]])
+    length = np.array([[5, 1, 4]] * 4)
+    along = np.array([[4, 0, 0], [0, 0, 3], [2, 0, 1], [1, 0, 2]])
     direction = np.array([[1, 1, -1], [-1, -1, 1], [1, 1, -1], [-1, 1, 1]])
     q0, want_q, want_along, want_dir = q.copy(), q.copy(), along.copy(), direction.copy()
     alpha, gamma = np.float32(0.1), np.float32(0.99)
@@ -55,9 +54,9 @@ def test_floor_tick_does_the_work_it_names() -> None:
         want_q[s, a] = best + alpha * (gamma * boot - best)
         for m in range(3):
             want_along[b, m], want_dir[b, m] = advance_mover(
-                int(want_along[b, m]), int(want_dir[b, m]), int(lo[b, m]), int(hi[b, m])
+                int(want_along[b, m]), int(want_dir[b, m]), 0, int(length[b, m]) - 1
             )
-    floor_tick(q, states, next_states, lo, hi, along, direction, alpha, gamma)
+    floor_tick(q, states, next_states, length, along, direction, alpha, gamma)
     assert np.array_equal(q, want_q) and (q != q0).sum() == 4  # 2, 1 then 2, 3; 4; 0
     assert np.array_equal(along, want_along) and np.array_equal(direction, want_dir)
 

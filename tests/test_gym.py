@@ -71,10 +71,10 @@ def test_reset_seed_makes_movers_reproducible():
     def rollout(seed: int) -> np.ndarray:
         envs = hg.HybridQVectorEnv("dynamic35", 8)
         first, _ = envs.reset(seed=seed)
-        out = [envs.world.state.mover_along.numpy().copy()]  # random phases drawn at reset
+        out = [envs.world.state.mover_at.numpy().copy()]  # random phases drawn at reset
         for _ in range(20):
             envs.step(np.full(8, 4))  # wait
-            out.append(envs.world.state.mover_along.numpy().copy())
+            out.append(envs.world.state.mover_at.numpy().copy())
         return np.stack(out)
 
     assert np.array_equal(rollout(5), rollout(5))

@@ -154,7 +154,8 @@ def test_check_holds_escapes_or_goes_by_a_proximity_check():
     cells = [(2, 1), (2, 1), (2, 2)]
     st.cell = torch.tensor([frame_cell(world, r, c) for r, c in cells])
     st.heading = torch.tensor([NORTH, NORTH, NORTH])
-    st.mover_along = torch.tensor([[1, 6], [5, 6], [1, 3]])
+    lo = torch.tensor([mv.lo for mv in world.scenarios[0].movers])
+    st.mover_at = torch.tensor([[1, 6], [5, 6], [1, 3]]) - lo  # along - lo
     world.resense()
     obs = world.observation()
     assert act(agent, obs).actions.tolist() == [WAIT, TURN_RIGHT, TURN_LEFT]
@@ -240,7 +241,8 @@ def _placed(world: World, cells, headings, along, direction) -> World:
     st = world.state
     st.cell = torch.tensor([frame_cell(world, r, c) for r, c in cells])
     st.heading = torch.tensor(list(headings), dtype=torch.int64)
-    st.mover_along = torch.tensor([[a] for a in along], dtype=torch.int64)
+    lo = world.scenarios[0].movers[0].lo
+    st.mover_at = torch.tensor([[a - lo] for a in along], dtype=torch.int64)
     st.mover_dir = torch.tensor([[d] for d in direction], dtype=torch.int64)
     world.resense()
     return world

@@ -15,11 +15,11 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from hybridq.maps.movers import advance_mover
 from hybridq.maps.scenario import (
     HEADING_DELTAS,
     MapError,
     Scenario,
-    advance_mover,
     load_scenario,
     make_scenario,
     parse_movingai_map,
@@ -102,9 +102,19 @@ def dynamic_scenarios(draw, max_side: int = 6, max_movers: int = 3):
 
 
 def random_phases(draw, scenario: Scenario) -> list[tuple[int, int]]:
+    """(along, direction) per mover (the brute force's state)."""
     return [
         (draw(st.integers(mv.lo, mv.hi)), draw(st.sampled_from([1, -1]))) for mv in scenario.movers
     ]
+
+
+def as_states(scenario: Scenario, phases: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """(along, direction) per mover -> the planner's (at, direction): at = along - lo."""
+    return [(a - mv.lo, d) for mv, (a, d) in zip(scenario.movers, phases, strict=True)]
+
+
+def los(scenario: Scenario) -> np.ndarray:
+    return np.array([mv.lo for mv in scenario.movers], dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -354,7 +364,8 @@ def test_cell_time_search_matches_brute_force(data):
     scenario = data.draw(dynamic_scenarios())
     phases = random_phases(data.draw, scenario)
     max_steps = 4 * scenario.height * scenario.width
-    assert optimal_steps(scenario, phases) == brute_force_steps(scenario, phases, max_steps)
+    got = optimal_steps(scenario, as_states(scenario, phases))
+    assert got == brute_force_steps(scenario, phases, max_steps)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -364,14 +375,15 @@ def test_batch_matches_single(data):
     episodes = [random_phases(data.draw, scenario) for _ in range(data.draw(st.integers(1, 8)))]
     m = len(scenario.movers)
     along = np.array([[a for a, _ in ep] for ep in episodes], dtype=np.int64).reshape(-1, m)
+    at = along - los(scenario)
     direction = np.array([[d for _, d in ep] for ep in episodes], dtype=np.int64).reshape(-1, m)
-    batch = optimal_steps_batch(scenario, along, direction)
-    single = [optimal_steps(scenario, ep) for ep in episodes]
+    batch = optimal_steps_batch(scenario, at, direction)
+    single = [optimal_steps(scenario, as_states(scenario, ep)) for ep in episodes]
     assert batch.tolist() == [-1 if s is None else s for s in single]
     # torch inputs work too, and max_steps cuts the same way
     cut = max(0, int(batch.max()) - 1)
     via_torch = optimal_steps_batch(
-        scenario, torch.from_numpy(along), torch.from_numpy(direction), cut
+        scenario, torch.from_numpy(at), torch.from_numpy(direction), cut
     )
     assert via_torch.tolist() == [s if 0 <= s <= cut else -1 for s in batch.tolist()]
 
@@ -387,7 +399,7 @@ def test_batch_on_a_35x35_map_with_six_movers():
     rng = np.random.default_rng(0)
     along = np.stack([rng.integers(mv.lo, mv.hi + 1, 200) for mv in scenario.movers], axis=1)
     direction = rng.choice([-1, 1], size=(200, 6))
-    steps = optimal_steps_batch(scenario, along, direction)
+    steps = optimal_steps_batch(scenario, along - los(scenario), direction)
     assert (steps >= 68).all()  # never below the static BFS distance
     for b in (0, 7, 199):
         phases = list(zip(along[b].tolist(), direction[b].tolist(), strict=True))
@@ -398,7 +410,7 @@ def test_bad_mover_state():
     blocked = np.zeros((2, 4), dtype=bool)
     mover = {"cell": [0, 2], "axis": "h", "direction": -1, "patrol": [1, 2]}
     scenario = make_scenario(blocked, (0, 0), (0, 3), movers=[mover])
-    with pytest.raises(ValueError, match="outside its patrol"):
+    with pytest.raises(ValueError, match="outside its 2 cells"):
         optimal_steps(scenario, [(3, 1)])
     with pytest.raises(ValueError, match="1 movers"):
         optimal_steps(scenario, [])
@@ -552,7 +564,7 @@ def test_optimal_steps_on_configured_envs(config: Path | None):
     along = np.array([rng.integers(mv.lo, mv.hi + 1, 50) for mv in scenario.movers]).T
     along = along.reshape(50, m)
     direction = rng.choice([-1, 1], size=(50, m))
-    steps = optimal_steps_batch(scenario, along, direction)
+    steps = optimal_steps_batch(scenario, along - los(scenario), direction)
     static = len(direction_field(scenario).path) - 1
     assert (steps >= static).all()
     max_steps = 4 * scenario.height * scenario.width

@@ -71,12 +71,12 @@ def check_obs(world, obs, states, ref: RefBatch, when: str) -> None:
     cells = scenario_cells(world, obs.cell)
     heads, sens, prev = obs.heading.tolist(), readings(obs.sensors), readings(obs.prev_sensors)
     st = world.state
-    along, direction = st.mover_along.tolist(), st.mover_dir.tolist()
+    at, direction, wait = st.mover_at.tolist(), st.mover_dir.tolist(), st.mover_wait.tolist()
     s = states.tolist()
     for i, env in enumerate(ref.envs):
         got = (cells[i], heads[i], sens[i], prev[i], s[i])
         assert got == (env.cell, env.heading, env.sensors, env.prev, env.s), (when, i)
-        assert [[a, d] for a, d in zip(along[i], direction[i], strict=True)] == env.phase, (
+        assert list(zip(at[i], direction[i], wait[i], strict=True)) == env.phase, (
             when,
             i,
         )

@@ -773,8 +773,9 @@ def test_fuzz_world_keeps_its_invariants(spec, action_seed):
                 assert bool(((v >= 0) & (v < radices[name])).all()), name
         m = len(scen.movers)
         if m:
-            along = st_.mover_along[:, :m]
-            assert bool(((along >= world.mover_lo[:, :m]) & (along <= world.mover_hi[:, :m])).all())
+            at = st_.mover_at[:, :m]
+            length = torch.tensor([len(mv.cells) for mv in scen.movers])
+            assert bool(((at >= 0) & (at < length)).all())
             mr, mc = world.row_col(world.mover_cells(st_)[:, :m].reshape(-1))
             assert not bool(torch.as_tensor(scen.blocked)[mr, mc].any())  # on their patrols
         assert bool((res.outcome >= 0).all() and (res.outcome < len(OUTCOME_NAMES)).all())

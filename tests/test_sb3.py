@@ -132,7 +132,7 @@ def _rollout(venv, steps: int = 30) -> np.ndarray:
 def test_seeds_per_env_reproduce_and_unseeded_envs_differ():
     def movers(venv) -> np.ndarray:
         _rollout(venv, 1)
-        return venv.world.state.mover_along.numpy().copy()
+        return venv.world.state.mover_at.numpy().copy()
 
     a, b = hs.HybridQVecEnv("dynamic35", 8, seed=3), hs.HybridQVecEnv("dynamic35", 8, seed=3)
     assert np.array_equal(_rollout(a), _rollout(b))

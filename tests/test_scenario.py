@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hybridq.maps.movers import MoverShape, advance_mover
 from hybridq.maps.scenario import (
     HEADING_DELTAS,
     MAPS_DIR,
     MapError,
     Mover,
     Scenario,
-    advance_mover,
     load_movingai_scenarios,
     load_scenario,
     make_scenario,
@@ -508,6 +508,39 @@ def test_mover_patrol_cells():
     assert v.patrol_cells == [(0, 1), (1, 1), (2, 1)]
     assert (h.start_cell, v.start_cell) == ((3, 3), (0, 1))
     assert (h.delta, v.delta) == ((0, 1), (1, 0))
+
+
+def test_shuttle_declares_cells_steps_resets_and_shape():
+    """The shuttle's model (maps/movers.py): its cells lo..hi in route order (index at = along -
+    lo), its step the patrol rule on the indices, the cell it takes next, its resets from the
+    two uniforms, its cycle, lane axes and shape; its repr (which run files fingerprint) is the
+    record's alone, also once `cells` was computed."""
+    h = Mover(axis="h", fixed=3, lo=2, hi=4, start=3, direction=1)
+    v = Mover(axis="v", fixed=1, lo=0, hi=2, start=0, direction=-1)
+    stuck = Mover(axis="v", fixed=0, lo=5, hi=5, start=5, direction=1)
+    assert h.cells == ((3, 2), (3, 3), (3, 4)) and v.cells[2] == (2, 1)
+    assert repr(h) == "Mover(axis='h', fixed=3, lo=2, hi=4, start=3, direction=1)"
+    state, cells = h.start_state(), []
+    assert state == (1, 1, 0)
+    for _ in range(6):
+        assert h.next_cells(state) == (h.cells[h.step(state)[0]],)
+        state = h.step(state)
+        cells.append(h.cells[state[0]])
+    assert cells == [(3, 4), (3, 3), (3, 2), (3, 3), (3, 4), (3, 3)]  # bounces at both ends
+    assert h.step((2, 1, 0)) == (1, -1, 0)  # at an end facing out: reverses and steps
+    assert stuck.step((0, 1, 0)) == (0, -1, 0) and stuck.next_cells((0, -1, 0)) == ((5, 0),)
+    assert (h.cycle_length, stuck.cycle_length) == (4, 1)
+    assert (h.cell_axes, v.cell_axes, stuck.cell_axes) == ((1, 1, 1), (2, 2, 2), (3,))
+    assert h.shape == MoverShape("segment", ((3, 2), (3, 4)))
+    # resets: the index min(int(f32(u * n)), n - 1), direction +1 iff u_flip >= 0.5
+    assert h.reset(0.0, 0.4999) == (0, -1, 0) and h.reset(0.5, 0.5) == (1, 1, 0)
+    below_one = float(np.nextafter(np.float32(1), np.float32(0)))  # the largest u
+    assert h.reset(below_one, 0.9) == (2, 1, 0) and h.reset(float(np.float32(2 / 3)), 0) == (
+        2,
+        -1,
+        0,
+    )
+    assert v.start_state() == (0, -1, 0) and stuck.start_state() == (0, 1, 0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1395,13 +1395,13 @@ def test_mover_near_masks_name_exactly_the_movers_a_cell_can_sense_or_meet():
 def test_world_of_more_than_63_movers_steps_as_the_torch_world():
     """`mover_near` has 63 usable bits: a world of more movers names them all at every cell
     (the kernels then look at each), and its fused step is the torch step's, prediction too."""
-    from hybridq.world.tables import mover_near_masks, mover_rows
+    from hybridq.world.tables import mover_near_masks, mover_slots
 
     movers = [mover((r, 1 + r % 8), "h", 1 if r % 2 else -1, [1, 8]) for r in range(1, 67)]
     scen = scenario(68, 10, (0, 0), (67, 9), movers=movers)
-    rows = mover_rows([scen], 16)
-    assert rows.base.shape == (1, 66)
-    assert (mover_near_masks(rows, 74 * 16, 16) == -1).all()
+    slots = mover_slots([scen], 16)
+    assert slots.first.shape == (1, 66)
+    assert (mover_near_masks(slots, 74 * 16, 16) == -1).all()
     worlds = [World([scen], 8, backend=b, predict_ahead=True, seed=3) for b in ("torch", "fused")]
     for w in worlds:
         w.reset()

@@ -299,14 +299,14 @@ class HybridAgent(Agent):
         into_wall = world.blocked.index_select(0, offset + obs.cell + world.move_offset[ha])
         if not bool(into_wall.any()) and (world.num_movers == 0 or not bool(blind.any())):
             return actions
-        cells = world.mover_base + world.state.mover_along * world.mover_stride  # [B, M]
+        cells = world.mover_cells(world.state)  # [B, M]
         wf = world.frame_width
 
         def threatened(ha: torch.Tensor) -> torch.Tensor:
             cell = obs.cell + world.move_offset.index_select(0, ha)
             dr = (cells // wf - (cell // wf).unsqueeze(1)).abs()
             dc = (cells % wf - (cell % wf).unsqueeze(1)).abs()
-            beside = ((dr + dc <= 1) & (world.mover_base >= 0)).any(1)
+            beside = ((dr + dc <= 1) & (cells >= 0)).any(1)
             return lanes.index_select(0, offset + cell) & beside, cell
 
         hit, _ = threatened(ha)

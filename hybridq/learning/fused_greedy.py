@@ -39,40 +39,55 @@ from hybridq.world.outcomes import TIMEOUT
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME
 
 # The trace of the recorded env, one row per tick: its state before the tick, then the action
-# and whether it was guided (the movers' positions and directions follow: 2 * M columns).
+# and whether it was guided (the movers' states follow: M indices, M directions, M waits).
 T_CELL, T_HEADING, T_SENSORS, T_PREV, T_STEPS = 0, 1, 2, 5, 8
 T_ACTION, T_GUIDED, T_MOVERS = 9, 10, 11
-# The end row: the pose the episode ended in (before any reset), its steps and outcome.
-E_CELL, E_HEADING, E_SENSORS, E_PREV, E_STEPS, E_OUTCOME = 0, 1, 2, 5, 8, 9
+# The end row: the pose the episode ended in (before any reset), its steps and outcome, then
+# the movers' states there (as the trace's).
+E_CELL, E_HEADING, E_SENSORS, E_PREV, E_STEPS, E_OUTCOME, E_MOVERS = 0, 1, 2, 5, 8, 9, 10
 
 
 @jit_inline
-def _same_state(b, cell, heading, sensors, prev, along, direction, saved, M):
+def _same_state(b, cell, heading, sensors, prev, at, direction, wait, saved, M):
     """Env b's world state equals its `saved` one (cell, heading, readings, previous
-    readings, movers' positions and directions: `greedy.LoopCut`'s key)."""
+    readings, movers' states: `greedy.LoopCut`'s key)."""
     if cell[b] != saved[b, 0] or heading[b] != saved[b, 1]:
         return False
     for k in range(3):
         if sensors[b, k] != saved[b, 2 + k] or prev[b, k] != saved[b, 5 + k]:
             return False
     for m in range(M):
-        if along[b, m] != saved[b, 8 + m] or direction[b, m] != saved[b, 8 + M + m]:
+        if (
+            at[b, m] != saved[b, 8 + m]
+            or direction[b, m] != saved[b, 8 + M + m]
+            or wait[b, m] != saved[b, 8 + 2 * M + m]
+        ):
             return False
     return True
 
 
 @jit_inline
-def _save_state(b, cell, heading, sensors, prev, along, direction, saved, M):
+def _save_state(b, cell, heading, sensors, prev, at, direction, wait, saved, M):
     saved[b, 0], saved[b, 1] = cell[b], heading[b]
     for k in range(3):
         saved[b, 2 + k], saved[b, 5 + k] = sensors[b, k], prev[b, k]
     for m in range(M):
-        saved[b, 8 + m], saved[b, 8 + M + m] = along[b, m], direction[b, m]
+        saved[b, 8 + m], saved[b, 8 + M + m] = at[b, m], direction[b, m]
+        saved[b, 8 + 2 * M + m] = wait[b, m]
+
+
+@jit_inline
+def _movers_into(row, first, b, at, direction, wait, M):
+    """Env b's movers' states into `row` from column `first` on (M indices, directions,
+    waits)."""
+    for m in range(M):
+        row[first + m], row[first + M + m] = at[b, m], direction[b, m]
+        row[first + 2 * M + m] = wait[b, m]
 
 
 def _greedy_episodes(
     w, g, rw, q, num_actions, cut, ring,
-    cell, heading, sensors, prev, steps, along, direction, states,
+    cell, heading, sensors, prev, steps, at, direction, wait, states,
     out_steps, out_outcome, out_return, out_hit, out_loop, record, trace, end,
 ):  # fmt: skip
     """One greedy episode of every env from its current state. Per env: steps, outcome,
@@ -83,10 +98,10 @@ def _greedy_episodes(
     all, as `LoopCut` counts it), the envs of a tick in a `prange` loop."""
     B = cell.shape[0]
     A = num_actions
-    M = along.shape[1]
+    M = at.shape[1]
     s = states.copy()
     rewards = np.zeros((B, ring if cut else 1), dtype=np.float32)
-    saved = np.empty((B, 8 + 2 * M), dtype=np.int64)
+    saved = np.empty((B, 8 + 3 * M), dtype=np.int64)
     power = np.ones(B, dtype=np.int64)
     lam = np.zeros(B, dtype=np.int64)
     running = np.arange(B)
@@ -95,7 +110,7 @@ def _greedy_episodes(
     for b in range(B):
         out_return[b], out_hit[b] = 0, False
         out_loop[b, 0], out_loop[b, 1] = -1, 0
-        _save_state(b, cell, heading, sensors, prev, along, direction, saved, M)
+        _save_state(b, cell, heading, sensors, prev, at, direction, wait, saved, M)
     t = 0
     while n_running > 0:
         # Envs are independent (no update): prange
@@ -104,17 +119,18 @@ def _greedy_episodes(
             alive[j] = False
             c, h = cell[b], heading[b]
             code = pack_code(sensors, b)
-            a, guided = act_env(w, g, q, A, b, s[b], code, c, h, along, False, 0)
+            a, guided = act_env(w, g, q, A, b, s[b], code, c, h, at, False, 0)
             if b == record:
                 row = trace[t]
                 row[T_CELL], row[T_HEADING], row[T_STEPS] = c, h, steps[b]
                 for k in range(3):
                     row[T_SENSORS + k], row[T_PREV + k] = sensors[b, k], prev[b, k]
                 row[T_ACTION], row[T_GUIDED] = a, 1 if guided else 0
-                for m in range(M):
-                    row[T_MOVERS + m], row[T_MOVERS + M + m] = along[b, m], direction[b, m]
-            new_c, new_h, n_steps, status = step_env(w, A, b, a, c, h, steps[b], along, direction)
-            scode = sense_code(w, b, new_c, new_h, along)
+                _movers_into(row, T_MOVERS, b, at, direction, wait, M)
+            new_c, new_h, n_steps, status = step_env(
+                w, A, b, a, c, h, steps[b], at, direction, wait
+            )
+            scode = sense_code(w, b, new_c, new_h, at)
             collided = w.status_lut[COLLIDED, status] != 0
             out = w.status_lut[OUTCOME, status]
             rew = reward_env(w, g, rw, b, guided, collided, out, c, new_c)
@@ -132,8 +148,9 @@ def _greedy_episodes(
                     )  # fmt: skip
                     for k in range(3):
                         end[E_PREV + k] = sensors[b, k]
+                    _movers_into(end, E_MOVERS, b, at, direction, wait, M)
                 continue
-            s[b] = next_state(w, g, b, new_c, new_h, scode, code, along, direction)
+            s[b] = next_state(w, g, b, new_c, new_h, scode, code, at, direction, wait)
             cell[b], heading[b], steps[b] = new_c, new_h, n_steps
             for k in range(3):
                 prev[b, k] = sensors[b, k]
@@ -143,7 +160,7 @@ def _greedy_episodes(
                 lam[b] += 1
                 n = lam[b]
                 if n <= ring and _same_state(
-                    b, cell, heading, sensors, prev, along, direction, saved, M
+                    b, cell, heading, sensors, prev, at, direction, wait, saved, M
                 ):
                     out_steps[b], out_outcome[b] = w.max_steps[b], TIMEOUT
                     out_loop[b, 0], out_loop[b, 1] = t, n
@@ -154,7 +171,7 @@ def _greedy_episodes(
                     out_return[b] = ret
                     continue
                 if n == power[b]:
-                    _save_state(b, cell, heading, sensors, prev, along, direction, saved, M)
+                    _save_state(b, cell, heading, sensors, prev, at, direction, wait, saved, M)
                     power[b] *= 2
                     lam[b] = 0
             alive[j] = True
@@ -179,8 +196,8 @@ class GreedyEpisodes:
         self.returns = np.zeros(n, dtype=np.float32)
         self.hit = np.zeros(n, dtype=np.bool_)
         self.loop = np.zeros((n, 2), dtype=np.int64)
-        self.trace = np.zeros((trace_rows, T_MOVERS + 2 * num_movers), dtype=np.int64)
-        self.end = np.zeros(E_OUTCOME + 1, dtype=np.int64)
+        self.trace = np.zeros((trace_rows, T_MOVERS + 3 * num_movers), dtype=np.int64)
+        self.end = np.zeros(E_MOVERS + 3 * num_movers, dtype=np.int64)
 
     def traced_ticks(self, env: int) -> int:
         """How many trace rows env `env`'s episode filled."""
@@ -243,8 +260,8 @@ def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple
     if g is None:
         raise FusedUnavailable(f"the fused tick does not know agent {type(agent).__name__}")
     st = world.state
-    tensors = (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
-               st.mover_dir, states.to(torch.int64).contiguous())  # fmt: skip
+    tensors = (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_at,
+               st.mover_dir, st.mover_wait, states.to(torch.int64).contiguous())  # fmt: skip
     if not all(t.is_contiguous() for t in tensors):
         raise FusedUnavailable("the fused evaluation needs contiguous tensors")
     table = agent.table

@@ -44,6 +44,7 @@ from hybridq.world.kernels import (
     prange,
     use_threads,
 )
+from hybridq.world.movers import mover_cell
 from hybridq.world.outcomes import COLLISION, SUCCESS
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
 from hybridq.world.torch_draws import (
@@ -57,17 +58,16 @@ from hybridq.world.torch_draws import (
 
 
 @jit_inline
-def _mover_beside(w, b, c, target, along):
+def _mover_beside(w, b, c, target, at):
     """A mover of env b stands on frame cell `target` (a step from cell c) or next to it
     (agents.py: `check`); of the movers `mover_near` names for c: no other comes that close."""
     row, col = w.cell_row, w.cell_col
     tr, tc = row[target], col[target]
-    near, m, M = w.mover_near[w.frame_offset[b] + c], 0, along.shape[1]
+    near, m, M = w.mover_near[w.frame_offset[b] + c], 0, at.shape[1]
     while near != 0 and m < M:
-        base = w.mover_base[b, m]
-        if near & 1 and base >= 0:
-            x = base + along[b, m] * w.mover_stride[b, m]
-            if abs(row[x] - tr) + abs(col[x] - tc) <= 1:
+        if near & 1:
+            x = mover_cell(w, b, m, at[b, m])
+            if x >= 0 and abs(row[x] - tr) + abs(col[x] - tc) <= 1:
                 return True
         near >>= 1
         m += 1
@@ -75,33 +75,33 @@ def _mover_beside(w, b, c, target, along):
 
 
 @jit_inline
-def _threatened(w, g, b, c, target, along):
+def _threatened(w, g, b, c, target, at):
     """Frame cell `target` (a step from cell c) of env b is a lane cell with a mover on it or
     next to it."""
-    return w.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(w, b, c, target, along)
+    return w.lanes[w.frame_offset[b] + target] != 0 and _mover_beside(w, b, c, target, at)
 
 
 @jit_inline
-def _shield(w, g, A, b, a, c, h, along):
+def _shield(w, g, A, b, a, c, h, at):
     """agents.py `_hold_blind_moves`: a blind move into a threatened lane cell, or a move into
     a wall, becomes the first of (hold, 0, 1, ...) whose cell is free and not threatened; else
     it stays."""
     ha = h * A + a
     into_wall = w.kind[w.frame_offset[b] + c + w.move_offset[ha]] == 1
     if not into_wall and (
-        g.blind_move[ha] == 0 or not _threatened(w, g, b, c, c + w.move_offset[ha], along)
+        g.blind_move[ha] == 0 or not _threatened(w, g, b, c, c + w.move_offset[ha], at)
     ):
         return a
     for k in range(-1, A):
         cand = g.hold_action[ha] if k < 0 else k
         target = c + w.move_offset[h * A + cand]
-        if w.kind[w.frame_offset[b] + target] != 1 and not _threatened(w, g, b, c, target, along):
+        if w.kind[w.frame_offset[b] + target] != 1 and not _threatened(w, g, b, c, target, at):
             return cand
     return a
 
 
 @jit_inline
-def act_env(w, g, q, A, b, s, code, c, h, along, explore, explore_action):
+def act_env(w, g, q, A, b, s, code, c, h, at, explore, explore_action):
     """agents.py `act` for env b in state s (sensor code `code`) at cell c, heading h: the
     baked guidance where it holds, else the table's first maximum (`explore_action` where
     `explore`, epsilon-greedy's random pick); then the shield. Returns (action, guided)."""
@@ -120,7 +120,7 @@ def act_env(w, g, q, A, b, s, code, c, h, along, explore, explore_action):
                 if q[row + k] > best:
                     a, best = k, q[row + k]
     if g.blind_move.shape[0] > 0:  # agents.py `check`: the shield on blind lane entries
-        a = _shield(w, g, A, b, a, c, h, along)
+        a = _shield(w, g, A, b, a, c, h, at)
     return a, guided
 
 
@@ -143,12 +143,12 @@ def reward_env(w, g, rw, b, guided, collided, out, c, new_c):
 
 
 @jit_inline
-def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
+def next_state(w, g, b, new_c, new_h, scode, code, at, direction, wait):
     """The state code env b reaches (encoding.py): pose, sensor code `scode`, previous code."""
     s2 = g.state_table[(w.frame_offset[b] + new_c) * 4 + new_h]
     s2 += g.sensor_mul * scode + g.prev_mul * code
     if g.ahead_mul != 0:
-        s2 += g.ahead_mul * mover_ahead(w, b, new_c, new_h, along, direction)
+        s2 += g.ahead_mul * mover_ahead(w, b, new_c, new_h, at, direction, wait)
     return s2
 
 
@@ -156,7 +156,7 @@ def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
 def _train_tick(
     w, g, rw, q, acc, num_actions, alpha, gamma, epsilon,
     words, left, nxt, u, r,
-    cell, heading, sensors, prev, steps, along, direction,
+    cell, heading, sensors, prev, steps, at, direction, wait,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, ep_returns, ep_steps, ep_outcomes, ep_envs, ep_at,
@@ -179,16 +179,14 @@ def _train_tick(
         # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
         s = states[b]
         code = pack_code(sensors, b)
-        a, guided = act_env(
-            w, g, q, A, b, s, code, cell[b], heading[b], along, u[b] < epsilon, r[b]
-        )
+        a, guided = act_env(w, g, q, A, b, s, code, cell[b], heading[b], at, u[b] < epsilon, r[b])
         learn = g.learn_guided or not guided
 
         # -- step (world/fused_step.py, SPEC 2)
         new_c, new_h, n_steps, status = step_env(
-            w, A, b, a, cell[b], heading[b], steps[b], along, direction
+            w, A, b, a, cell[b], heading[b], steps[b], at, direction, wait
         )
-        scode = sense_code(w, b, new_c, new_h, along)
+        scode = sense_code(w, b, new_c, new_h, at)
         collided = w.status_lut[COLLIDED, status] != 0
         terminated = w.status_lut[TERMINATED, status] != 0
         done = w.status_lut[DONE, status] != 0
@@ -196,7 +194,7 @@ def _train_tick(
 
         # -- reward (rewards.py) and Q target (qtable.py), against the pre-update table
         rew = reward_env(w, g, rw, b, guided, collided, out, cell[b], new_c)
-        s2 = next_state(w, g, b, new_c, new_h, scode, code, along, direction)
+        s2 = next_state(w, g, b, new_c, new_h, scode, code, at, direction, wait)
         boot = q[s2 * A]
         for k in range(1, A):
             boot = max(boot, q[s2 * A + k])
@@ -256,7 +254,7 @@ def _train_tick(
     if n_done:
         reset_finished(
             w, n_done, done_envs, reset_words, reset_left, reset_nxt, phases, random_phase,
-            cell, heading, sensors, prev, steps, along, direction,
+            cell, heading, sensors, prev, steps, at, direction, wait,
             g.state_table, g.sensor_mul, next_states, g.ahead_mul, done_envs[:0],
         )  # fmt: skip
     return n_done, bad
@@ -343,8 +341,8 @@ class FusedTick:
     def _args(self, epsilon, words, states, next_states, episode_return, episodes, at, resets):
         st = self.world.state
         views = []
-        for t in (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
-                  st.mover_dir, states, next_states, episode_return):  # fmt: skip
+        for t in (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_at,
+                  st.mover_dir, st.mover_wait, states, next_states, episode_return):  # fmt: skip
             if not t.is_contiguous():
                 raise FusedUnavailable("the fused tick needs contiguous tensors")
             views.append(t.numpy())

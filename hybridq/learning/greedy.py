@@ -16,8 +16,9 @@ pictures draw it; nothing re-simulates it). One entry per tick, the state the ti
 (`World.snapshot`: `steps`, `cell`, `heading`, the world's `sensors` and `prev_sensors`, `movers`
 cells and `mover_dir`) and what the policy did (`action`, `guided`, `on_path`, `branch`: one of
 `BRANCHES`); then one end entry: the pose the episode ended in before the world's auto-reset
-(the world's `next_obs`: cell, heading, readings; the movers one tick on), its `steps`, `end`
-(the outcome code) and, for a collision, `collision_at`, the cell the last move went for.
+(the world's `next_obs`: cell, heading, readings; the movers there, `next_movers`), its
+`steps`, `end` (the outcome code) and, for a collision, `collision_at`, the cell the last move
+went for.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import torch
 from hybridq.learning import fused_greedy as fg
 from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.learning.rewards import Rewards
-from hybridq.maps.scenario import Scenario, advance_mover
+from hybridq.maps.scenario import Scenario
 from hybridq.planning.baselines import optimal_steps, optimal_steps_batch
 from hybridq.world.batched import World
 from hybridq.world.kernels import FusedUnavailable
@@ -77,7 +78,7 @@ class LoopCut:
         return torch.cat(
             [
                 st.cell[:, None], st.heading[:, None], st.sensors, st.prev_sensors,
-                st.mover_along, st.mover_dir,
+                st.mover_at, st.mover_dir, st.mover_wait,
             ],
             dim=1,
         )  # fmt: skip
@@ -160,34 +161,30 @@ class RouteRecorder:
         self._target = cell[b : b + 1] + world.move_offset[ha]
 
     def end(self, res: StepResult) -> None:
-        """After the step that ended the episode: its last pose, before the auto-reset."""
+        """After the step that ended the episode: its last pose and movers, before the
+        auto-reset."""
         b, obs = self.env, res.next_obs
+        at, dirs, _ = (t[b].tolist() for t in res.next_movers)
         self._end(
             obs.cell[b : b + 1], int(obs.heading[b]), tuple(int(v) for v in obs.sensors[b]),
             tuple(int(v) for v in obs.prev_sensors[b]), int(res.episode_steps[b]),
-            int(res.outcome[b]),
+            int(res.outcome[b]), at, dirs,
         )  # fmt: skip
 
     def _end(self, cell: torch.Tensor, heading: int, sensors: tuple, prev_sensors: tuple,
-             steps: int, outcome: int) -> None:  # fmt: skip
-        world, b, last = self.world, self.env, self.route[-1]
+             steps: int, outcome: int, at: list[int], dirs: list[int]) -> None:  # fmt: skip
+        world, b = self.world, self.env
         r, c = world.row_col(cell)
         scen = self.scenarios[int(world.scenario_of_env[b])]
-        # The world has already reset the movers: the pose's movers are the last tick's, one
-        # tick on by the mover rule (SPEC 2)
-        movers, dirs = [], []
-        for mv, (mr, mc), d in zip(scen.movers, last["movers"], last["mover_dir"], strict=True):
-            along, d = advance_mover(mc if mv.axis == "h" else mr, int(d), mv.lo, mv.hi)
-            movers.append(mv.cell(along))
-            dirs.append(d)
+        m = len(scen.movers)
         entry = {
             "cell": (int(r), int(c)),
             "heading": heading,
             "sensors": sensors,
             "prev_sensors": prev_sensors,
             "steps": steps,
-            "movers": movers,
-            "mover_dir": dirs,
+            "movers": [mv.cells[a] for mv, a in zip(scen.movers, at[:m], strict=True)],
+            "mover_dir": [int(d) for d in dirs[:m]],
             "end": outcome,
         }
         if entry["end"] == COLLISION:  # the robot stayed where it was
@@ -205,14 +202,13 @@ class RouteRecorder:
         rec = cls(world, scenarios, agent_name, env)
         rows = played.trace[: played.traced_ticks(env)]
         n, M = len(rows), world.num_movers
-        m = len(scenarios[int(world.scenario_of_env[env])].movers)
+        movers = scenarios[int(world.scenario_of_env[env])].movers
+        m = len(movers)
         cells = torch.from_numpy(rows[:, fg.T_CELL].copy())
         r, c = world.row_col(cells)
-        along = torch.from_numpy(rows[:, fg.T_MOVERS : fg.T_MOVERS + m].copy())
-        mr, mc = world.row_col(world.mover_base[env, :m] + along * world.mover_stride[env, :m])
         on_path = world.on_path[world.frame_offset[env] + cells].tolist()
         ints = rows.tolist()
-        mr, mc, r, c = mr.tolist(), mc.tolist(), r.tolist(), c.tolist()
+        r, c = r.tolist(), c.tolist()
         for k in range(n):
             row = ints[k]
             guided = bool(row[fg.T_GUIDED])
@@ -222,7 +218,7 @@ class RouteRecorder:
                 "sensors": tuple(row[fg.T_SENSORS : fg.T_SENSORS + 3]),
                 "prev_sensors": tuple(row[fg.T_PREV : fg.T_PREV + 3]),
                 "steps": row[fg.T_STEPS],
-                "movers": list(zip(mr[k], mc[k], strict=True)),
+                "movers": [mv.cells[a] for mv, a in zip(movers, row[fg.T_MOVERS :], strict=False)],
                 "mover_dir": row[fg.T_MOVERS + M : fg.T_MOVERS + M + m],
                 "action": row[fg.T_ACTION],
                 "guided": guided,
@@ -238,9 +234,10 @@ class RouteRecorder:
         else:
             e = played.end.tolist()
             sensors, prev = e[fg.E_SENSORS : fg.E_SENSORS + 3], e[fg.E_PREV : fg.E_PREV + 3]
+            at, dirs = e[fg.E_MOVERS : fg.E_MOVERS + M], e[fg.E_MOVERS + M : fg.E_MOVERS + 2 * M]
             rec._end(
                 torch.tensor([e[fg.E_CELL]]), e[fg.E_HEADING], tuple(sensors), tuple(prev),
-                e[fg.E_STEPS], e[fg.E_OUTCOME],
+                e[fg.E_STEPS], e[fg.E_OUTCOME], at, dirs,
             )  # fmt: skip
         return rec.route
 
@@ -279,7 +276,7 @@ def run_greedy(
     this world, holding the optimal steps per start (mover phases) it has searched.
     """
     obs = world.reset()
-    along0, dir0 = world.state.mover_along.clone(), world.state.mover_dir.clone()
+    at0, dir0 = world.state.mover_at.clone(), world.state.mover_dir.clone()
     cut = cut_loops and loop_cut_applies(agent)
     played = None
     if world.backend == "fused":
@@ -288,12 +285,12 @@ def run_greedy(
         played = _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut, record_env)
     steps, outcome, returns, hit, cut_envs, route = played
     if optimal_memo is None:
-        optimal = _optimal_steps(world, scenarios, along0, dir0)
+        optimal = _optimal_steps(world, scenarios, at0, dir0)
     else:  # the same starts again (a periodic evaluation): the same search, done once
-        start = (along0.numpy().tobytes(), dir0.numpy().tobytes())
+        start = (at0.numpy().tobytes(), dir0.numpy().tobytes())
         if start not in optimal_memo:
             optimal_memo.clear()
-            optimal_memo[start] = _optimal_steps(world, scenarios, along0, dir0)
+            optimal_memo[start] = _optimal_steps(world, scenarios, at0, dir0)
         optimal = optimal_memo[start]
     success = (outcome == SUCCESS).numpy()
     collided = ((outcome == COLLISION) | hit).numpy()
@@ -406,7 +403,7 @@ def _fused_episodes(world, agent, rewards, scenarios, obs, cut_loops, record_env
 
 
 def _optimal_steps(
-    world: World, scenarios: list[Scenario], along0: torch.Tensor, dir0: torch.Tensor
+    world: World, scenarios: list[Scenario], at0: torch.Tensor, dir0: torch.Tensor
 ) -> np.ndarray:
     """Per env, the fewest steps from its start with its movers' first phases (-1: none)."""
     optimal = np.full(world.num_envs, -1, dtype=np.int64)
@@ -417,7 +414,7 @@ def _optimal_steps(
             optimal[envs.numpy()] = np.asarray(
                 optimal_steps_batch(
                     scen,
-                    along0[envs, :m].numpy(),
+                    at0[envs, :m].numpy(),
                     dir0[envs, :m].numpy(),
                     max_steps=int(world.max_steps[i]),
                 )

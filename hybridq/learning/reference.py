@@ -9,11 +9,11 @@ Two jobs:
   `tests/test_world.py` steps the world alone (`RefBatch.step`) next to every hand-worked
   SPEC example and random small map.
 
-It shares no tick code with `world/batched.py`, `learning/fused_tick.py`, `agents.py`,
-`encoding.py`, `rewards.py` or `qtable.py`: only the scenario with the rules `maps/scenario.py`
-states in plain Python (heading deltas, mover cells, the mover rule `advance_mover`) and the
-direction field of its A* path (`planning/`, built once per scenario, like the world does) are
-common ground.
+It shares no tick code with `world/batched.py`, `world/movers.py`, `learning/fused_tick.py`,
+`agents.py`, `encoding.py`, `rewards.py` or `qtable.py`: only the scenario with the rules
+`maps/` states in plain Python (heading deltas; the mover model of `maps/movers.py`: each
+kind's cells, lane axes, `reset`, `step` and `next_cells`) and the direction field of its A*
+path (`planning/`, built once per scenario, like the world does) are common ground.
 
 Random numbers are injected, never drawn here. Per tick each env consumes one epsilon-greedy
 pair `(u, r)` (u uniform in [0, 1) as float32, r an action index: SPEC 7 draws both for every
@@ -39,7 +39,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
-from hybridq.maps.scenario import HEADING_DELTAS, Scenario, advance_mover
+from hybridq.maps.movers import AXIS_H, AXIS_V
+from hybridq.maps.scenario import HEADING_DELTAS, Scenario
 from hybridq.planning.direction_field import direction_field
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
@@ -140,8 +141,8 @@ class RefMap:
         self.start, self.goal = scenario.start, scenario.goal
         self.start_heading = scenario.start_heading
         self.movers = scenario.movers
-        # each mover's cell per position along its axis (`Mover.cell`, looked up once here)
-        self.mover_cell = [{t: mv.cell(t) for t in range(mv.lo, mv.hi + 1)} for mv in self.movers]
+        # each mover's cells, by index (its kind's `cells`, looked up once here)
+        self.mover_cell = [mv.cells for mv in self.movers]
         self.max_steps = cfg.max_steps or 4 * self.h * self.w
         self.rewards = reward_values(cfg.reward, scenario, self.max_steps)
         # shaped rewards: + d(s) - gamma * d(s') on every tick but a collision
@@ -161,9 +162,9 @@ class RefMap:
         self.lanes = [[False] * self.w for _ in range(self.h)]
         self.lane_axes = [[""] * self.w for _ in range(self.h)]  # "h", "v" or "hv"
         for mv in scenario.movers:
-            for lr, lc in mv.patrol_cells:
+            for (lr, lc), bits in zip(mv.cells, mv.cell_axes, strict=True):
                 self.lanes[lr][lc] = True
-                axes = "hv" if mv.lo == mv.hi else mv.axis  # a mover that never moves: both
+                axes = "h" * bool(bits & AXIS_H) + "v" * bool(bits & AXIS_V)
                 self.lane_axes[lr][lc] = "".join(sorted(set(self.lane_axes[lr][lc] + axes)))
         self.lane_cost: dict = {}
         if scenario.movers and cfg.blind_moves in ("avoid", "check"):
@@ -295,7 +296,7 @@ class RefEnv:
         self.cell = refmap.start
         self.heading = refmap.start_heading
         self.steps = 0
-        self.phase: list[list[int]] = []  # [along, direction] per mover
+        self.phase: list[tuple[int, int, int]] = []  # (at, direction, wait) per mover
         self.sensors = (0, 0, 0)
         self.prev = (0, 0, 0)
         self.s = 0  # state index of the current observation (kept by RefBatch.reset, .tick)
@@ -307,25 +308,19 @@ class RefEnv:
         m = self.map
         self.cell, self.heading, self.steps = m.start, m.start_heading, 0
         self.prev = (0, 0, 0)
-        self.phase = []
-        for k, mv in enumerate(m.movers):
-            if self.cfg.mover_phase == "fixed":
-                self.phase.append([mv.start, mv.direction])
-                continue
-            u_along, u_flip = phase_draws[k]
-            n = mv.hi - mv.lo + 1
-            along = mv.lo + min(int(f32(u_along * n)), n - 1)
-            self.phase.append([along, -1 if u_flip < 0.5 else 1])
+        if self.cfg.mover_phase == "fixed":
+            self.phase = [mv.start_state() for mv in m.movers]
+        else:
+            self.phase = [mv.reset(*phase_draws[k]) for k, mv in enumerate(m.movers)]
         self.sensors = self.sense(self.cell, self.heading, self.mover_cells())
 
     def mover_cells(self) -> list[tuple[int, int]]:
         cells = self.map.mover_cell
-        return [cells[k][along] for k, (along, _) in enumerate(self.phase)]
+        return [cells[k][at] for k, (at, _, _) in enumerate(self.phase)]
 
     def advance_movers(self) -> None:
-        """One tick of every mover: the mover rule of `maps.scenario` (SPEC 2)."""
-        for mv, ph in zip(self.map.movers, self.phase, strict=True):
-            ph[0], ph[1] = advance_mover(ph[0], ph[1], mv.lo, mv.hi)
+        """One tick of every mover: its kind's `step` (`maps/movers.py`, SPEC 2)."""
+        self.phase = [mv.step(ph) for mv, ph in zip(self.map.movers, self.phase, strict=True)]
 
     def sense(
         self, cell: tuple[int, int], heading: int, movers: Sequence[tuple[int, int]]
@@ -398,7 +393,7 @@ class RefEnv:
             "prev_sensors": self.prev,
             "steps": self.steps,
             "movers": self.mover_cells(),
-            "mover_dir": [d for _, d in self.phase],
+            "mover_dir": [d for _, d, _ in self.phase],
         }
 
     # -- observation -> state ------------------------------------------------------------------
@@ -450,11 +445,9 @@ class RefEnv:
         r, c = self.cell
         x = (r + HEADING_DELTAS[self.heading][0], c + HEADING_DELTAS[self.heading][1])
         now = self.mover_cells()
-        saved = [list(ph) for ph in self.phase]
-        self.advance_movers()  # where the mover rule takes them next
-        nxt = self.mover_cells()
-        self.phase = saved
-        if any(n == x or (o == x and n == self.cell) for o, n in zip(now, nxt, strict=True)):
+        # where each kind may take them next
+        nxt = [mv.next_cells(ph) for mv, ph in zip(self.map.movers, self.phase, strict=True)]
+        if any(x in n or (o == x and self.cell in n) for o, n in zip(now, nxt, strict=True)):
             return 1
         near = [o for o in now if o != self.cell and abs(o[0] - x[0]) + abs(o[1] - x[1]) <= 1]
         return 2 if near else 0

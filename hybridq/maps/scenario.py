@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE, MOVER_AXES
+from hybridq.maps.movers import Cell, Mover
 
 _log = logging.getLogger("hybridq.maps.scenario")
 
@@ -45,58 +46,6 @@ MOVINGAI_BLOCKED = "@OTW"
 
 class MapError(ValueError):
     """A map, scenario line, mover or region that cannot be used; the message names the source."""
-
-
-Cell = tuple[int, int]
-
-
-@dataclass(frozen=True)
-class Mover:
-    """A dynamic obstacle patrolling a straight segment (SPEC 2).
-
-    `axis` is "h" (moves along the row, changing column) or "v" (changes row). `lo`..`hi` is the
-    inclusive patrol range of the moving coordinate (column for "h", row for "v"); `fixed` is the
-    other coordinate. `start`/`direction` are used when `mover_phase: fixed`.
-    """
-
-    axis: str
-    fixed: int
-    lo: int
-    hi: int
-    start: int
-    direction: int
-
-    def cell(self, along: int) -> Cell:
-        return (self.fixed, along) if self.axis == "h" else (along, self.fixed)
-
-    @property
-    def start_cell(self) -> Cell:
-        return self.cell(self.start)
-
-    @property
-    def patrol_cells(self) -> list[Cell]:
-        return [self.cell(t) for t in range(self.lo, self.hi + 1)]
-
-    @property
-    def delta(self) -> Cell:
-        """(d_row, d_col) of one step in direction +1."""
-        return (0, 1) if self.axis == "h" else (1, 0)
-
-
-def advance_mover(along: int, direction: int, lo: int, hi: int) -> tuple[int, int]:
-    """One tick of a mover: step; if blocked, reverse and step the other way; else stay (SPEC 2).
-
-    The patrol range `lo..hi` is all free cells, so "blocked" means leaving the range.
-    Returns the new (along, direction).
-    """
-    nxt = along + direction
-    if lo <= nxt <= hi:
-        return nxt, direction
-    direction = -direction
-    nxt = along + direction
-    if lo <= nxt <= hi:
-        return nxt, direction
-    return along, direction
 
 
 @dataclass(frozen=True)
@@ -154,7 +103,7 @@ class Scenario:
         """The grid as text: `#` obstacles, `S`/`G`, `*` path cells, `m` mover patrols."""
         rows = [["#" if b else "." for b in row] for row in self.blocked]
         for mv in self.movers:
-            for r, c in mv.patrol_cells:
+            for r, c in mv.cells:
                 rows[r][c] = "m"
         for r, c in path or []:
             rows[r][c] = "*"
@@ -478,10 +427,10 @@ def make_scenario(
         raise MapError(f"{source}: start_heading must be 0..3, not {start_heading}")
     built = tuple(_build_mover(dict(m), blocked, source, k) for k, m in enumerate(movers))
     for k, mv in enumerate(built):
-        if tuple(start) in mv.patrol_cells:
+        if tuple(start) in mv.cells:
             raise MapError(f"{source}: mover {k} patrol covers the start cell {tuple(start)}")
         # legal but doubtful: one warning line each
-        if tuple(goal) in mv.patrol_cells:
+        if tuple(goal) in mv.cells:
             _log.warning(
                 "%s: mover %d patrol covers the goal %s: the goal is blocked while it is there",
                 source, k, tuple(goal),

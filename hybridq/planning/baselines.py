@@ -3,7 +3,9 @@
 The evaluation divides an agent's steps by these numbers (SPEC 8). With `turn_moves: true` every
 move to a 4-neighbour costs one tick, so on a static map the optimum is the BFS distance. With
 movers the optimum depends on the episode's mover phases: the wavefront below knows the movers'
-deterministic motion (`scenario.advance_mover`) and applies the tick rules of SPEC 2 exactly.
+deterministic motion (each kind's `step` and `cycle_length`, `maps/movers.py`) and applies the
+tick rules of SPEC 2 exactly. A mover's state is `(at, direction)`: the index of its cell in
+its kind's `cells` (a shuttle's: along - lo) and its direction.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from hybridq.maps.scenario import HEADING_DELTAS, Cell, Scenario, advance_mover
+from hybridq.maps.scenario import HEADING_DELTAS, Cell, Mover, Scenario
 
 
 def bfs_distances(blocked: np.ndarray, sources: Iterable[Cell]) -> np.ndarray:
@@ -59,22 +61,21 @@ def _default_max_steps(scenario: Scenario, max_steps: int | None) -> int:
     return int(max_steps)
 
 
-def _check_phases(scenario: Scenario, along: np.ndarray, direction: np.ndarray) -> None:
+def _check_phases(scenario: Scenario, at: np.ndarray, direction: np.ndarray) -> None:
     m = len(scenario.movers)
-    if along.ndim != 2 or along.shape != direction.shape or along.shape[1] != m:
+    if at.ndim != 2 or at.shape != direction.shape or at.shape[1] != m:
         raise ValueError(
-            f"along/direction must both have shape [B, {m}] (one column per mover), "
-            f"got {along.shape} and {direction.shape}"
+            f"at/direction must both have shape [B, {m}] (one column per mover), "
+            f"got {at.shape} and {direction.shape}"
         )
     if m == 0:
         return
-    lo = np.array([mv.lo for mv in scenario.movers])
-    hi = np.array([mv.hi for mv in scenario.movers])
-    bad = (along < lo) | (along > hi)
+    n = np.array([len(mv.cells) for mv in scenario.movers])
+    bad = (at < 0) | (at >= n)
     if bad.any():
         b, k = np.argwhere(bad)[0]
         raise ValueError(
-            f"mover {k} of episode {b}: along={along[b, k]} outside its patrol [{lo[k]}, {hi[k]}]"
+            f"mover {k} of episode {b}: at={at[b, k]} outside its {n[k]} cells [0, {n[k] - 1}]"
         )
     if not np.isin(direction, (-1, 1)).all():
         raise ValueError("mover directions must be +1 or -1")
@@ -82,28 +83,29 @@ def _check_phases(scenario: Scenario, along: np.ndarray, direction: np.ndarray) 
 
 def optimal_steps_batch(
     scenario: Scenario,
-    along: np.ndarray | Sequence,
+    at: np.ndarray | Sequence,
     direction: np.ndarray | Sequence,
     max_steps: int | None = None,
 ) -> np.ndarray:
     """Fewest ticks from start to goal for B episodes at once: int64 `[B]`, -1 if unreachable.
 
-    `along`/`direction` are int arrays `[B, M]`: each mover's position along its axis and its
-    direction at t=0 (the episode's phases). Episodes finishing later than `max_steps` (default
-    `4*H*W`) count as unreachable. Runs one wavefront of bool grids over all episodes: `reach[b]`
-    holds the cells the agent can occupy at tick t without having collided. Each tick dilates it
-    by one 4-step (plus waiting), advances the movers and removes the cells SPEC 2 calls
-    collisions. About 20 ms for 200 episodes on a 35x35 map with 6 movers; episodes the movers
-    make unreachable forever may run all `max_steps` ticks (about 0.3 ms per tick for 200).
+    `at`/`direction` are int arrays `[B, M]`: each mover's state at t=0 (the episode's phases):
+    the index of its cell in its `cells` and its direction. Episodes finishing later than
+    `max_steps` (default `4*H*W`) count as unreachable. Runs one wavefront of bool grids over
+    all episodes: `reach[b]` holds the cells the agent can occupy at tick t without having
+    collided. Each tick dilates it by one 4-step (plus waiting), advances the movers and removes
+    the cells SPEC 2 calls collisions. About 20 ms for 200 episodes on a 35x35 map with 6
+    movers; episodes the movers make unreachable forever may run all `max_steps` ticks (about
+    0.3 ms per tick for 200).
     """
-    along = np.asarray(along, dtype=np.int64)
+    at = np.asarray(at, dtype=np.int64)
     direction = np.asarray(direction, dtype=np.int64)
-    if along.ndim == 1 and len(scenario.movers) == 0:
-        along = along.reshape(-1, 0)
+    if at.ndim == 1 and len(scenario.movers) == 0:
+        at = at.reshape(-1, 0)
         direction = direction.reshape(-1, 0)
-    _check_phases(scenario, along, direction)
+    _check_phases(scenario, at, direction)
     limit = _default_max_steps(scenario, max_steps)
-    batch = along.shape[0]
+    batch = at.shape[0]
     result = np.full(batch, -1, dtype=np.int64)
     if batch == 0:
         return result
@@ -115,27 +117,29 @@ def optimal_steps_batch(
     if not scenario.movers:
         result[:] = static
         return result
-    return _wavefront(scenario, along, direction, limit, result)
+    return _wavefront(scenario, at, direction, limit, result)
 
 
-def _mover_transitions(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The mover rule (`scenario.advance_mover`) as a table: for mover k in state (a, d), code
-    `first[k] + 2 * (a - lo[k]) + (d > 0)` indexes its next along and direction."""
-    sizes = 2 * (hi - lo + 1)
+def _mover_transitions(movers: Sequence[Mover]) -> tuple[np.ndarray, ...]:
+    """The movers' rule (each kind's `step`) as a table: for mover k in state (a, d), code
+    `first[k] + 2 * a + (d > 0)` indexes its next index and direction."""
+    sizes = np.array([2 * len(mv.cells) for mv in movers], dtype=np.int64)
     first = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    next_along = np.zeros(int(sizes.sum()), dtype=np.int64)
+    next_at = np.zeros(int(sizes.sum()), dtype=np.int64)
     next_dir = np.zeros(int(sizes.sum()), dtype=np.int64)
-    for k, (a_lo, a_hi) in enumerate(zip(lo.tolist(), hi.tolist(), strict=True)):
-        for a in range(a_lo, a_hi + 1):
+    for k, mv in enumerate(movers):
+        if not mv.deterministic or mv.period != 1:
+            raise ValueError(f"the (cell, time) search needs movers that move every tick: {mv}")
+        for a in range(len(mv.cells)):
             for d in (-1, 1):
-                code = first[k] + 2 * (a - a_lo) + (d > 0)
-                next_along[code], next_dir[code] = advance_mover(a, d, a_lo, a_hi)
-    return next_along, next_dir, first
+                code = first[k] + 2 * a + (d > 0)
+                next_at[code], next_dir[code], _ = mv.step((a, d, 0))
+    return next_at, next_dir, first
 
 
 def _wavefront(
     scenario: Scenario,
-    along: np.ndarray,
+    at: np.ndarray,
     direction: np.ndarray,
     limit: int,
     result: np.ndarray,
@@ -151,33 +155,33 @@ def _wavefront(
     start = (scenario.start[0] + 1) * pw + scenario.start[1] + 1
 
     movers = scenario.movers
-    lo = np.array([mv.lo for mv in movers], dtype=np.int64)
-    hi = np.array([mv.hi for mv in movers], dtype=np.int64)
-    is_h = np.array([mv.axis == "h" for mv in movers])
-    fixed = np.array([mv.fixed for mv in movers], dtype=np.int64)
-    # padded flat cell of mover k at position a along its axis
-    base = np.where(is_h, (fixed + 1) * pw + 1, pw + fixed + 1)
-    stride = np.where(is_h, 1, pw)
+    # padded flat cells of the movers, mover k's from cell_first[k] on (index `at`)
+    cell_list = np.array(
+        [(r + 1) * pw + c + 1 for mv in movers for r, c in mv.cells], dtype=np.int64
+    )
+    lengths = np.array([len(mv.cells) for mv in movers], dtype=np.int64)
+    cell_first = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
 
-    # After the first tick every mover cycles with period 2*(hi-lo) (its t=0 state may be a
-    # transient one: at an end, facing outward). So the transfer from tick t to t+1 repeats every
-    # `period` ticks for t >= 1, and if the wavefront at 1 + (k+1)*period is a subset of the one at
-    # 1 + k*period it can only shrink from then on: the goal will never be reached.
-    period = math.lcm(*(max(2 * int(b - a), 1) for a, b in zip(lo, hi, strict=True)))
+    # After the first tick every mover cycles with its kind's `cycle_length` (its t=0 state may
+    # be a transient one: a shuttle at an end, facing outward). So the transfer from tick t to
+    # t+1 repeats every `period` ticks for t >= 1, and if the wavefront at 1 + (k+1)*period is a
+    # subset of the one at 1 + k*period it can only shrink from then on: the goal will never be
+    # reached.
+    period = math.lcm(*(mv.cycle_length for mv in movers))
 
-    active = np.arange(along.shape[0])  # episode ids still searching
+    active = np.arange(at.shape[0])  # episode ids still searching
     reach = np.zeros((len(active), size), dtype=bool)
     reach[:, start] = True
     checkpoint: np.ndarray | None = None
-    old_cells = base + along * stride  # [B, M] flat mover cells at tick t
+    old_cells = cell_list[cell_first + at]  # [B, M] flat mover cells at tick t
 
-    next_along, next_dir, first = _mover_transitions(lo, hi)
+    next_at, next_dir, first = _mover_transitions(movers)
 
     for t in range(limit):
-        # movers advance: the mover rule's table, one gather
-        code = first + 2 * (along - lo) + (direction > 0)
-        along, direction = next_along[code], next_dir[code]
-        new_cells = base + along * stride
+        # movers advance: the movers' rule's table, one gather
+        code = first + 2 * at + (direction > 0)
+        at, direction = next_at[code], next_dir[code]
+        new_cells = cell_list[cell_first + at]
         n = len(active)
         row_start = (np.arange(n) * size)[:, None]  # [n, 1] offset of each episode's row
 
@@ -222,10 +226,10 @@ def _wavefront(
             break
         if finished.any():
             keep = ~finished
-            active, reach, along, direction = (
+            active, reach, at, direction = (
                 active[keep],
                 reach[keep],
-                along[keep],
+                at[keep],
                 direction[keep],
             )
             old_cells = old_cells[keep]
@@ -243,17 +247,17 @@ def optimal_steps(
 
     Without movers this is the 4-connected BFS distance. With movers it is a search over
     (cell, time) that knows the movers' motion, allows waiting and obeys SPEC 2's collision rules
-    (see `optimal_steps_batch`). `mover_state` is one `(along, direction)` per mover at t=0;
-    by default each mover's configured `start` and `direction`.
+    (see `optimal_steps_batch`). `mover_state` is one `(at, direction)` per mover at t=0;
+    by default each mover's fixed-phase start (`start_state`).
     """
     if mover_state is None:
-        mover_state = [(mv.start, mv.direction) for mv in scenario.movers]
+        mover_state = [mv.start_state()[:2] for mv in scenario.movers]
     if len(mover_state) != len(scenario.movers):
         raise ValueError(
             f"mover_state has {len(mover_state)} entries, the scenario has "
             f"{len(scenario.movers)} movers"
         )
-    along = np.array([[int(a) for a, _ in mover_state]], dtype=np.int64).reshape(1, -1)
+    at = np.array([[int(a) for a, _ in mover_state]], dtype=np.int64).reshape(1, -1)
     direction = np.array([[int(d) for _, d in mover_state]], dtype=np.int64).reshape(1, -1)
-    steps = int(optimal_steps_batch(scenario, along, direction, max_steps)[0])
+    steps = int(optimal_steps_batch(scenario, at, direction, max_steps)[0])
     return None if steps < 0 else steps

@@ -388,7 +388,8 @@ def route_figsize(scenario: Scenario) -> tuple[float, float]:
 
 
 def draw_map(ax, scenario: Scenario, path=None, patrols: bool = True) -> None:
-    """Obstacles, grid, start/goal, the A* path and the movers' patrol segments on `ax`."""
+    """Obstacles, grid, start/goal, the A* path and the movers' lanes (each kind's declared
+    `shape`) on `ax`."""
     h, w = scenario.shape
     ax.imshow(scenario.blocked, cmap="Greys", vmin=0, vmax=1.25, interpolation="nearest", zorder=0)
     # cell borders as one collection (minor-tick grids make every redraw of an animation slow)
@@ -402,11 +403,10 @@ def draw_map(ax, scenario: Scenario, path=None, patrols: bool = True) -> None:
     ax.set_ylabel("row")
     if patrols:
         for mv in scenario.movers:
-            cells = mv.patrol_cells
-            (r0, c0), (r1, c1) = cells[0], cells[-1]
+            shape = mv.shape  # a segment: a line through its points
             ax.plot(
-                [c0, c1], [r0, r1], color=MOVER_COLOUR, alpha=0.35, linewidth=7,
-                solid_capstyle="round", zorder=1,
+                [c for _, c in shape.points], [r for r, _ in shape.points], color=MOVER_COLOUR,
+                alpha=0.35, linewidth=7, solid_capstyle="round", zorder=1,
             )  # fmt: skip
     if path:
         ax.plot(

@@ -28,9 +28,11 @@ Termination (SPEC 2):
 
 Backends (one implementation of each rule apiece): `fused` (the default) runs `step` as
 compiled loops (`world/fused_step.py`); `torch` as tensor ops here: sensing is `_sense_code`
-over the static hit masks, the mover rule is the `MoverCodes` next-code table, auto-reset is
-`_restart` (also behind `reset`). Both read the same `WorldTables` (`world/tables.py`); frame
-geometry is in `world/frame.py`, the state and result records in `world/state.py`.
+over the static hit masks, auto-reset is `_restart` (also behind `reset`). The movers' rules
+have one home for both, `world/movers.py` (compiled): the torch step calls its
+`advance_movers` / `reset_movers` on numpy views of the state. Both read the same `WorldTables`
+(`world/tables.py`); frame geometry is in `world/frame.py`, the state and result records in
+`world/state.py`.
 """
 
 from __future__ import annotations
@@ -52,12 +54,13 @@ from hybridq.world.frame import (
     frame_cell,
     frame_table,
     goal_sector,
-    patrol_mask,
+    lane_mask,
     ray_offsets,
     step_offsets,
 )
-from hybridq.world.fused_step import WorldStep
+from hybridq.world.fused_step import WorldStep, movers_ahead
 from hybridq.world.kernels import FusedUnavailable
+from hybridq.world.movers import advance_movers, locate_movers, reset_movers
 from hybridq.world.state import Observation, StepResult, WorldState
 from hybridq.world.tables import (
     COLLIDED,
@@ -68,9 +71,9 @@ from hybridq.world.tables import (
     WorldTables,
     contiguous_tables,
     mask_codes,
-    mover_codes,
+    mover_luts,
     mover_near_masks,
-    mover_rows,
+    mover_slots,
     ray_bits,
     static_masks,
     status_table,
@@ -173,12 +176,12 @@ class World:
         )
         self.on_path = self.frame([f.on_path for f in self.fields], fill=False)
         self.wanted_heading = self.frame([f.heading(free_space) for f in self.fields], fill=-1)
-        # Cells a mover can occupy (its patrol), per scenario: where a move the sensors do not
+        # Cells a mover can occupy (its lane), per scenario: where a move the sensors do not
         # cover (a turn, a step back) may meet a mover.
-        self.mover_lanes = self.frame([patrol_mask(s) > 0 for s in self.scenarios], fill=False)
+        self.mover_lanes = self.frame([lane_mask(s) > 0 for s in self.scenarios], fill=False)
         # ... and their axes: bit 0 a horizontal lane, bit 1 a vertical one (the lane_ahead
         # feature: does the cell ahead lie on a lane crossing the heading, or along it?)
-        self.lane_axes = self.frame([patrol_mask(s) for s in self.scenarios], fill=0)
+        self.lane_axes = self.frame([lane_mask(s) for s in self.scenarios], fill=0)
         # BFS steps to the goal (4-connected: the optimal steps on a static map, SPEC 4), float32
         # for the shaped rewards' potential; 0 on obstacles and cells cut off from the goal.
         self.goal_distance = self.frame(
@@ -197,10 +200,9 @@ class World:
         tb = self.tables
         self.frame_offset = t(tb.frame_offset)  # [B] base of each env's scenario in the tables
         self.env_max_steps = t(tb.max_steps)
-        # Movers, padded to M per scenario; a padding mover sits at frame cell -1, never moves.
-        self.num_movers = tb.mover_base.shape[1]
-        self.mover_base, self.mover_stride = t(tb.mover_base), t(tb.mover_stride)
-        self.mover_lo, self.mover_hi = t(tb.mover_lo), t(tb.mover_hi)
+        # Movers, padded to M slots per scenario; a padding slot sits at frame cell -1.
+        self.num_movers = tb.mover_first.shape[1]
+        self._mover_first, self._mover_cell_list = t(tb.mover_first), t(tb.mover_cell_list)
         # Readings the static map alone explains, per (frame cell, heading): [S * F * 4, 3].
         c = torch.arange(SENSOR_CODES)
         self._code_readings = torch.stack((c // 16, c // 4 % 4, c % 4), dim=1)
@@ -220,7 +222,7 @@ class World:
         rays = ray_offsets(Wf)
         kind = self.blocked.numpy().astype(np.int64)
         kind[np.arange(S) * F + self.goal_cell.numpy()] = 2
-        movers = mover_rows(self.scenarios, Wf)
+        movers = mover_slots(self.scenarios, Wf)
         start_cell = self.start_cell.numpy()[scen]
         return WorldTables(
             kind=kind,
@@ -237,12 +239,13 @@ class World:
             max_steps=self.max_steps.numpy()[scen],
             start_cell=start_cell,
             start_heading=self.start_heading.numpy()[scen],
-            mover_base=movers.base[scen],
-            mover_stride=movers.stride[scen],
-            mover_lo=movers.lo[scen],
-            mover_hi=movers.hi[scen],
-            mover_start=movers.start[scen],
-            mover_start_dir=movers.direction[scen],
+            mover_kind=movers.kind[scen],
+            mover_first=movers.first[scen],
+            mover_len=movers.length[scen],
+            mover_period=movers.period[scen],
+            mover_start_at=movers.start_at[scen],
+            mover_start_dir=movers.start_dir[scen],
+            mover_cell_list=movers.cell_list,
             cell_row=np.arange(F, dtype=np.int64) // Wf,
             cell_col=np.arange(F, dtype=np.int64) % Wf,
             mover_near=mover_near_masks(movers, F, Wf),
@@ -257,8 +260,9 @@ class World:
         4 + heading` for the per-(frame cell, heading) tables; `status` = kind + 3 * mover_hit
         + 6 * time_up for the tick's flags (`_lut_*`, one gather each); sensing as 9-bit hit
         masks, the static mask of the pose OR the movers' bits, then mask -> code -> readings;
-        movers as codes (`MoverCodes`): a mover tick is one gather, the collision and sensing
-        tests of all movers one gather each.
+        the movers' tick is one compiled call (`world/movers.py`) that also writes their
+        located cells (`MoverLuts`), so the collision and sensing tests of all movers are one
+        gather each.
         """
         t, tb = torch.from_numpy, self.tables
         self._key_base = self.frame_offset * 4
@@ -277,31 +281,33 @@ class World:
         self._env_start_code = self._static_code.index_select(0, self._env_start_key)
         if not self.num_movers:
             return
-        codes = mover_codes(
-            mover_rows(self.scenarios, self.frame_width), tb.scenario, self.frame_size,
-            self.frame_width, ray_offsets(self.frame_width), tb.move_offset,
-        )  # fmt: skip
-        self._m_clamp, self._m_cellx, self._m_region = codes.clamp, codes.cellx, codes.region
-        self._m_next, self._m_env_major = codes.next, codes.env_major
-        self._m_along, self._m_dir = codes.along, codes.direction
-        self._m_code_base, self._m_fixed_code = codes.code_base, codes.fixed_code
-        self._m_slot, self._m_span, self._m_span_max = codes.slot, codes.span, codes.span_max
-        self._hit_lut, self._ha_hit_ctx = codes.hit_lut, codes.hit_context
-        self._sense_lut, self._sense_ctx = codes.sense_lut, codes.sense_context
+        luts = mover_luts(
+            self.frame_size, self.frame_width, ray_offsets(self.frame_width), tb.move_offset
+        )
+        self._m_clamp, self._m_block, self._m_centre = luts.clamp, luts.block, luts.centre
+        self._hit_lut, self._ha_hit_ctx = luts.hit_lut, luts.hit_context
+        self._sense_lut, self._sense_ctx = luts.sense_lut, luts.sense_context
         self._env_start_context = self._sense_ctx[self._env_start_heading]
 
-    def _mover_codes(self, st: WorldState) -> torch.Tensor:
-        """Mover codes of `st`, flat mover-major (`[M * B]`: mover m of env b at m * B + b)."""
-        code = torch.add(self._m_code_base, st.mover_along, alpha=4).add_(st.mover_dir)
-        return code.t().reshape(-1).to(torch.int32)
-
-    def _mover_located(self, mcode: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Located cells `[M, n]` of mover-major codes (and, for large frames, their blocks)."""
+    def _located_buffers(self, n: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Fresh located-cell tensors `[M * n]` (int32) for `n` envs: cells, and the blocks
+        for large frames."""
         M = self.num_movers
-        cx = self._m_cellx.index_select(0, mcode).view(M, -1)
-        if self._m_clamp is None:
-            return cx, None
-        return cx, self._m_region.index_select(0, mcode).view(M, -1)
+        cx = torch.empty(M * n, dtype=torch.int32)
+        return cx, None if self._m_clamp is None else torch.empty(M * n, dtype=torch.int32)
+
+    def _located(self, located: tuple[torch.Tensor, torch.Tensor | None]) -> tuple:
+        """The located cells as `[M, n]` views (`_mover_lut_index`'s argument)."""
+        M = self.num_movers
+        cx, region = located
+        return cx.view(M, -1), None if region is None else region.view(M, -1)
+
+    def _located_args(self, located: tuple[torch.Tensor, torch.Tensor | None]) -> tuple:
+        """The compiled mover functions' located-cell arguments."""
+        cx, region = located
+        no_region = np.zeros(0, dtype=np.int32)
+        region = no_region if region is None else region.numpy()
+        return cx.numpy(), region, self._m_block, self._m_centre
 
     def _mover_lut_index(
         self,
@@ -347,8 +353,8 @@ class World:
         return cell // self.frame_width - PAD, cell % self.frame_width - PAD
 
     def mover_cells(self, state: WorldState) -> torch.Tensor:
-        """Frame cells `[B, M]` of the movers (-1 for padding movers)."""
-        return self.mover_base + state.mover_along * self.mover_stride
+        """Frame cells `[B, M]` of the movers (-1 for padding slots)."""
+        return self._mover_cell_list[self._mover_first + state.mover_at]
 
     # -- the tick --------------------------------------------------------------------------------
 
@@ -356,19 +362,20 @@ class World:
         """Reset every env (the step's auto-reset, for all of them); returns the first
         observation."""
         B, M = self.num_envs, self.num_movers
-        mcode = torch.zeros(M * B, dtype=torch.int32)
-        code = self._restart(torch.arange(B), mcode)
+        at = torch.zeros(B, M, dtype=torch.int64)
+        direction = torch.ones(B, M, dtype=torch.int64)
+        wait = torch.zeros(B, M, dtype=torch.int64)
+        code = self._restart(torch.arange(B), at, direction, wait)
         self.state = WorldState(
             cell=self._env_start_cell.clone(),
             heading=self._env_start_heading.clone(),
             sensors=self._code_readings.index_select(0, code),
             prev_sensors=torch.zeros(B, 3, dtype=torch.int64),
             steps=torch.zeros(B, dtype=torch.int64),
-            mover_along=torch.zeros(B, M, dtype=torch.int64),
-            mover_dir=torch.ones(B, M, dtype=torch.int64),
+            mover_at=at,
+            mover_dir=direction,
+            mover_wait=wait,
         )
-        if M:
-            self._set_movers(self.state, mcode)
         return self.observation()
 
     def resense(self) -> None:
@@ -377,7 +384,10 @@ class World:
         st = self.state
         key = torch.add(self._key_base, st.cell, alpha=4).add_(st.heading)
         if self.num_movers:
-            located = self._mover_located(self._mover_codes(st))
+            buffers = self._located_buffers(self.num_envs)
+            at = st.mover_at.contiguous().numpy()
+            locate_movers(self.tables, at, *self._located_args(buffers))
+            located = self._located(buffers)
             mask = self._static_mask.index_select(0, key)
             index = self._mover_lut_index(
                 located, st.cell, self._sense_ctx.index_select(0, st.heading)
@@ -387,40 +397,33 @@ class World:
             code = self._static_code.index_select(0, key)
         st.sensors = self._code_readings.index_select(0, code)
 
-    def _restart(self, envs: torch.Tensor, mcode: torch.Tensor) -> torch.Tensor:
-        """Auto-reset (SPEC 2) of `envs` (increasing indices): fresh mover phases written into
-        the mover-major codes `mcode` (`[M * B]`, in place); returns the envs' sensor codes at
-        their start. Draws `rand(n, M)` twice (phase, then direction) for random phases."""
+    def _restart(
+        self, envs: torch.Tensor, at: torch.Tensor, direction: torch.Tensor, wait: torch.Tensor
+    ) -> torch.Tensor:
+        """Auto-reset (SPEC 2) of `envs` (increasing indices): fresh mover states written into
+        `at`, `direction`, `wait` (contiguous `[B, M]`, in place; `world/movers.py`
+        `reset_movers`); returns the envs' sensor codes at their start. Draws `rand(n, M)`
+        twice (phase, then direction) for random phases."""
         n, M = envs.shape[0], self.num_movers
         if not M:
             return self._env_start_code.index_select(0, envs)
-        if self.mover_phase == "random":
-            u = torch.rand(n, M, generator=self.generator)
-            up = torch.rand(n, M, generator=self.generator) >= 0.5  # direction +1
-            span = self._m_span.index_select(0, envs)
-            span_max = self._m_span_max.index_select(0, envs)
-            slot = self._m_slot.index_select(0, envs)
-            t = torch.mul(u, span).long()
-            t = torch.minimum(t, span_max, out=t)
-            fresh = torch.add(slot, t, alpha=4).add_(up, alpha=2)
+        random_phase = self.mover_phase == "random"
+        if random_phase:
+            u_along = torch.rand(n, M, generator=self.generator)
+            u_flip = torch.rand(n, M, generator=self.generator)
         else:
-            fresh = self._m_fixed_code.index_select(0, envs)
-        fresh = fresh.to(torch.int32)
-        mcode.view(M, self.num_envs).index_copy_(1, envs, fresh.t())
-        fresh = fresh.t().reshape(-1)  # mover-major
+            u_along = u_flip = torch.zeros(0, M)
+        buffers = self._located_buffers(n)
+        reset_movers(
+            self.tables, envs.numpy(), u_along.numpy(), u_flip.numpy(), random_phase,
+            at.numpy(), direction.numpy(), wait.numpy(), *self._located_args(buffers),
+        )  # fmt: skip
         cell0 = self._env_start_cell.index_select(0, envs)
         context0 = self._env_start_context.index_select(0, envs)
         mask = self._env_start_mask.index_select(0, envs)
         return self._sense_code(
-            mask, self._mover_lut_index(self._mover_located(fresh), cell0, context0)
+            mask, self._mover_lut_index(self._located(buffers), cell0, context0)
         )
-
-    def _set_movers(self, st: WorldState, mcode: torch.Tensor) -> None:
-        """`st.mover_along` / `mover_dir` (new `[B, M]` tensors) from mover-major codes."""
-        B, M = self.num_envs, self.num_movers
-        env_major = mcode.index_select(0, self._m_env_major)
-        st.mover_along = self._m_along.index_select(0, env_major).view(B, M)
-        st.mover_dir = self._m_dir.index_select(0, env_major).view(B, M)
 
     @property
     def generator(self) -> torch.Generator:
@@ -442,47 +445,42 @@ class World:
         st = self.state
         ahead = None
         if self.predict_ahead:
-            ahead = self.mover_ahead(st.cell, st.heading, st.mover_along, st.mover_dir)
+            ahead = self.mover_ahead(st.cell, st.heading, st.mover_at, st.mover_dir, st.mover_wait)
         return Observation(st.cell, st.heading, st.sensors, st.prev_sensors, ahead)
 
     def mover_ahead(
         self,
         cell: torch.Tensor,
         heading: torch.Tensor,
-        along: torch.Tensor,
+        at: torch.Tensor,
         direction: torch.Tensor,
+        wait: torch.Tensor,
     ) -> torch.Tensor:
-        """The `mover_ahead` feature `[B]` of poses `(cell, heading)` with movers at `(along,
-        direction)` `[B, M]`: a one-tick prediction for the cell ahead X, from the movers on X
-        and on the cells next to it (all four are cells the rays see: X and the one beyond on
-        the forward ray, X's sides the first cells of the diagonal rays), each advanced by the
-        mover rule (SPEC 2), as a tracker that knows the lanes would predict them.
+        """The `mover_ahead` feature `[B]` of poses `(cell, heading)` with movers in state
+        `(at, direction, wait)` `[B, M]`: a one-tick prediction for the cell ahead X, from the
+        movers on X and on the cells next to it (all four are cells the rays see: X and the
+        one beyond on the forward ray, X's sides the first cells of the diagonal rays), each
+        taken to the cells its kind may occupy next tick, as a tracker that knows the lanes
+        would predict them.
 
         1: moving forward collides this tick (a mover's next cell is X, or it stands on X and
         steps onto the robot's cell); 2: a mover is on or next to X but X stays clear; 0: none.
+        (`world/fused_step.py` `mover_ahead`, compiled, for both backends.)
         """
-        ahead = torch.add(cell, self._heading_offset.index_select(0, heading))
+        out = torch.zeros_like(cell)
         if not self.num_movers:
-            return torch.zeros_like(cell)
-        # the mover rule is the step's own table: code -> next code -> its position
-        code = torch.add(self._m_code_base, along, alpha=4).add_(direction).view(-1)
-        nxt = self._m_along.index_select(0, self._m_next.index_select(0, code)).view_as(along)
-        now_c = self.mover_base + along * self.mover_stride
-        next_c = self.mover_base + nxt * self.mover_stride
-        valid = self.mover_base >= 0
-        x, here = ahead.unsqueeze(1), cell.unsqueeze(1)
-        hits = valid & ((next_c == x) | ((now_c == x) & (next_c == here)))
-        Wf = self.frame_width
-        dist = (now_c // Wf - x // Wf).abs() + (now_c % Wf - x % Wf).abs()
-        near = valid & (dist <= 1) & (now_c != here)
-        return torch.where(hits.any(1), 1, torch.where(near.any(1), 2, 0))
+            return out
+        arrays = (t.contiguous().numpy() for t in (cell, heading, at, direction, wait))
+        movers_ahead(self.tables, *arrays, out.numpy())
+        return out
 
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
         """Advance every env one tick (SPEC 2) and auto-reset the ones that finished.
         `actions`: int64 `[B]`, a tensor or a numpy array.
 
-        About 45 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
-        gathers from `tables` and `MoverCodes` and elementwise ops on `[B]` / `[B, M]` tensors.
+        About 40 tensor ops whatever B and M (about 25 more on ticks where envs reset): flat
+        gathers from `tables` and `MoverLuts` and elementwise ops on `[B]` / `[B, M]` tensors,
+        and the movers' tick as one compiled call (`world/movers.py`).
         With `backend="fused"`, compiled loops over the envs (`world/fused_step.py`) give the
         same result.
         """
@@ -508,11 +506,19 @@ class World:
         steps = st.steps + 1
         status = self._kind.index_select(0, torch.add(candidate, self.frame_offset))
         status.add_(steps >= self.env_max_steps, alpha=6)
+        new_at = new_dir = new_wait = st.mover_at  # [B, 0] without movers
         if M:
-            # Movers advance: one gather. Then one gather answers, per mover, whether the
-            # robot's move collides with it (candidate cell taken, or a swap).
-            mcode = self._m_next.index_select(0, self._mover_codes(st))
-            located = self._mover_located(mcode)
+            # Movers advance: one compiled call (their located cells too). Then one gather
+            # answers, per mover, whether the robot's move collides with it (candidate cell
+            # taken, or a swap).
+            new_at, new_dir, new_wait = (torch.empty(B, M, dtype=torch.int64) for _ in range(3))
+            buffers = self._located_buffers(B)
+            old = (t.contiguous().numpy() for t in (st.mover_at, st.mover_dir, st.mover_wait))
+            advance_movers(
+                self.tables, *old, new_at.numpy(), new_dir.numpy(), new_wait.numpy(),
+                *self._located_args(buffers),
+            )  # fmt: skip
+            located = self._located(buffers)
             index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
             # amax over bools = any
             hit = self._hit_lut.index_select(0, index.view(-1)).view(M, B).amax(0)
@@ -536,38 +542,30 @@ class World:
         sensors = self._code_readings.index_select(0, scode)
         prev = st.sensors
         next_ahead = None
-        if self.predict_ahead:
-            if M:  # the movers' new cells, before any reset
-                env_major = mcode.index_select(0, self._m_env_major)
-                next_ahead = self.mover_ahead(
-                    new_cell,
-                    new_heading,
-                    self._m_along.index_select(0, env_major).view(B, M),
-                    self._m_dir.index_select(0, env_major).view(B, M),
-                )
-            else:
-                next_ahead = torch.zeros_like(new_cell)
+        if self.predict_ahead:  # the movers' new states, before any reset
+            next_ahead = self.mover_ahead(new_cell, new_heading, new_at, new_dir, new_wait)
         next_obs = Observation(new_cell, new_heading, sensors, prev, next_ahead)
+        next_movers = (new_at, new_dir, new_wait)
 
         envs = done.nonzero().squeeze(1)
         if envs.shape[0]:
             # Auto-reset (SPEC 2) into new tensors, so next_obs keeps the pre-reset values.
-            reset_code = self._restart(envs, mcode if M else None)
+            st.mover_at, st.mover_dir, st.mover_wait = (t.clone() for t in next_movers)
+            reset_code = self._restart(envs, st.mover_at, st.mover_dir, st.mover_wait)
             st.cell = torch.where(done, self._env_start_cell, new_cell)
             st.heading = torch.where(done, self._env_start_heading, new_heading)
             st.sensors = self._code_readings.index_select(0, scode.index_copy(0, envs, reset_code))
             st.prev_sensors = prev.masked_fill(done.unsqueeze(1), 0)  # zeros after a reset
             st.steps = steps.masked_fill(done, 0)
-            if M:
-                self._set_movers(st, mcode)
             obs = self.observation()
         else:
             st.cell, st.heading, st.sensors, st.prev_sensors = new_cell, new_heading, sensors, prev
             st.steps = steps
-            if M:
-                self._set_movers(st, mcode)
+            st.mover_at, st.mover_dir, st.mover_wait = next_movers
             obs = next_obs
-        return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
+        return StepResult(
+            obs, next_obs, terminated, truncated, outcome, collided, steps, next_movers
+        )
 
     # -- features --------------------------------------------------------------------------------
 

@@ -80,13 +80,14 @@ def ray_offsets(frame_width: int) -> np.ndarray:
     return rays
 
 
-def patrol_mask(scenario: Scenario) -> np.ndarray:
-    """int64 `[H, W]`: the cells of the scenario's mover patrols, bit 0 for a horizontal
-    mover's, bit 1 for a vertical mover's (both for a mover that never moves)."""
+def lane_mask(scenario: Scenario) -> np.ndarray:
+    """int64 `[H, W]`: the cells the scenario's movers can occupy (their lanes), with the axes
+    each mover's kind declares for them (`Mover.cell_axes`: bit 0 horizontal, bit 1
+    vertical)."""
     mask = np.zeros(scenario.shape, dtype=np.int64)
     for mv in scenario.movers:
-        for r, c in mv.patrol_cells:  # a one-cell patrol blocks both ways: both bits
-            mask[r, c] |= 3 if mv.lo == mv.hi else 1 if mv.axis == "h" else 2
+        for (r, c), axes in zip(mv.cells, mv.cell_axes, strict=True):
+            mask[r, c] |= axes
     return mask
 
 

@@ -5,9 +5,10 @@ their fixed dispatch cost is most of the tick. Here the same tick runs as compil
 envs, reading the world's `WorldTables` (`world/tables.py`) and numpy views of its state:
 
 - the rules of SPEC 2, one implementation each for this backend: `sense_code` (sensing),
-  `mover_rule` (the mover rule), `step_env` (one env's tick), `reset_finished` (auto-reset, with
-  the mover phases drawn from the world's torch generator, `PhaseDraws`: same numbers, same
-  order as the torch step) and `mover_ahead` (the one-tick prediction);
+  `step_env` (one env's tick), `reset_finished` (auto-reset, with the mover phases drawn from
+  the world's torch generator, `PhaseDraws`: same numbers, same order as the torch step) and
+  `mover_ahead` (the one-tick prediction); the movers' own rules live in `world/movers.py`
+  (the torch step calls them too);
 - `WorldStep`: `World.step` of a fused world, writing each tick into new tensors, as the torch
   step makes new tensors.
 
@@ -32,6 +33,13 @@ from hybridq.world.kernels import (
     prange,
     use_threads,
 )
+from hybridq.world.movers import (
+    mover_cell,
+    mover_next_cells,
+    mover_reset,
+    mover_start,
+    mover_step,
+)
 from hybridq.world.state import Observation, StepResult, WorldState
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
 from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform
@@ -46,17 +54,17 @@ def pack_code(s, b):
 
 
 @jit
-def sense_code(w, b, cell, heading, along):
-    """Sensor code at (cell, heading) of env b: the static hits OR the movers' cells (of the
-    movers `mover_near` names for the cell: no other can be in a ray)."""
+def sense_code(w, b, cell, heading, at):
+    """Sensor code at (cell, heading) of env b with movers at `at`: the static hits OR the
+    movers' cells (of the movers `mover_near` names for the cell: no other can be in a ray)."""
     mask = w.static_mask[(w.frame_offset[b] + cell) * 4 + heading]
     reach = w.ray_bits.shape[1] // 2
-    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, along.shape[1]
+    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, at.shape[1]
     while near != 0 and m < M:
-        base = w.mover_base[b, m]
-        if near & 1 and base >= 0:
-            d = base + along[b, m] * w.mover_stride[b, m] - cell  # its offset from the robot
-            if -reach <= d <= reach:
+        if near & 1:
+            x = mover_cell(w, b, m, at[b, m])
+            d = x - cell  # its offset from the robot
+            if x >= 0 and -reach <= d <= reach:
                 mask |= w.ray_bits[heading, d + reach]
         near >>= 1
         m += 1
@@ -64,16 +72,7 @@ def sense_code(w, b, cell, heading, along):
 
 
 @jit
-def mover_rule(lo, hi, a, d):
-    """SPEC 2's mover rule: (next position, direction) of a mover at `a` moving `d` in its
-    patrol lo..hi: step; leaving the patrol, reverse and step; a one-cell patrol stays."""
-    if not lo <= a + d <= hi:
-        d = -d
-    return (a + d if lo <= a + d <= hi else a), d
-
-
-@jit
-def mover_ahead(w, b, cell, heading, along, direction):
+def mover_ahead(w, b, cell, heading, at, direction, wait):
     """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
     2 a mover on or next to the cell ahead that stays clear, 0 none (of the movers
     `mover_near` names for the cell, in order: no other comes that close)."""
@@ -81,29 +80,35 @@ def mover_ahead(w, b, cell, heading, along, direction):
     row, col = w.cell_row, w.cell_col
     xr, xc = row[x], col[x]
     out = 0
-    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, along.shape[1]
+    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, at.shape[1]
     while near != 0 and m < M:
-        base = w.mover_base[b, m]
-        if near & 1 and base >= 0:
-            a = along[b, m]
-            nxt, _ = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], a, direction[b, m])
-            stride = w.mover_stride[b, m]
-            now_c, next_c = base + a * stride, base + nxt * stride
-            if next_c == x or (now_c == x and next_c == cell):
-                return 1
-            if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
-                out = 2
+        if near & 1:
+            now_c = mover_cell(w, b, m, at[b, m])
+            if now_c >= 0:
+                n, _, nxt = mover_next_cells(w, b, m, at[b, m], direction[b, m], wait[b, m])
+                for k in range(n):
+                    if nxt[k] == x or (now_c == x and nxt[k] == cell):
+                        return 1
+                if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
+                    out = 2
         near >>= 1
         m += 1
     return out
 
 
 @jit
-def step_env(w, A, b, a, c, h, steps, along, direction):
+def movers_ahead(w, cell, heading, at, direction, wait, out):
+    """`mover_ahead` of every env into `out` `[B]` (World.mover_ahead of the torch step)."""
+    for b in range(cell.shape[0]):
+        out[b] = mover_ahead(w, b, cell[b], heading[b], at, direction, wait)
+
+
+@jit
+def step_env(w, A, b, a, c, h, steps, at, direction, wait):
     """SPEC 2 for env b taking action a at (cell c, heading h): the movers of row b advance
-    in place; returns (new cell, new heading, episode steps, status), where status = cell
-    kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing stays a separate call,
-    which keeps this function small enough for numba to inline.)"""
+    in place (`world/movers.py`); returns (new cell, new heading, episode steps, status),
+    where status = cell kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing
+    stays a separate call, which keeps this function small enough for numba to inline.)"""
     ha = h * A + a
     new_h = w.new_heading[ha]
     cand = c + w.move_offset[ha]
@@ -113,16 +118,15 @@ def step_env(w, A, b, a, c, h, steps, along, direction):
         status += 6
     hit = False
     near = w.mover_near[w.frame_offset[b] + c]  # the movers that can hit: the others only move
-    for m in range(along.shape[1]):
-        old = along[b, m]
-        new, d = mover_rule(w.mover_lo[b, m], w.mover_hi[b, m], old, direction[b, m])
-        along[b, m], direction[b, m] = new, d
-        if near & 1 and w.mover_base[b, m] >= 0:
-            base, stride = w.mover_base[b, m], w.mover_stride[b, m]
-            old_cell, new_cell = base + old * stride, base + new * stride
-            # takes the candidate cell, or swaps cells with the robot
-            if new_cell == cand or (old_cell == cand and new_cell == c):
-                hit = True
+    for m in range(at.shape[1]):
+        old = at[b, m]
+        new, d, wt = mover_step(w, b, m, old, direction[b, m], wait[b, m], 0)
+        at[b, m], direction[b, m], wait[b, m] = new, d, wt
+        old_cell, new_cell = mover_cell(w, b, m, old), mover_cell(w, b, m, new)
+        # takes the candidate cell, or swaps cells with the robot (a padding slot's cell, -1,
+        # is no robot's)
+        if near & 1 and (new_cell == cand or (old_cell == cand and new_cell == c)):
+            hit = True
         near >>= 1
     if hit:
         status += 3
@@ -133,33 +137,31 @@ def step_env(w, A, b, a, c, h, steps, along, direction):
 @jit
 def reset_finished(
     w, n_done, done_envs, words, left, nxt, phases, random_phase,
-    cell, heading, sensors, prev, steps, along, direction,
+    cell, heading, sensors, prev, steps, at, direction, wait,
     state_table, sensor_mul, next_states, ahead_mul, ahead,
 ):  # fmt: skip
     """Put the finished envs at their start with fresh mover phases (and, given a state
     table, write their next state; given `ahead`, their mover_ahead). Random phases are drawn
     first from the world's generator state `words`, `left`, `nxt` (`PhaseDraws`) into
     `phases`: the torch step's `rand(n, M)` twice (phase, then direction), in order."""
-    M = along.shape[1]
+    M = at.shape[1]
     if random_phase and n_done:
         fill_uniform(words, left, nxt, phases[: 2 * n_done * M])
     for j in range(n_done):
         b = done_envs[j]
         for m in range(M):
-            if random_phase:  # as World.step: along = lo + min(int(u * span), span - 1)
-                span = w.mover_hi[b, m] - w.mover_lo[b, m] + 1
-                t = min(int(phases[j * M + m] * np.float32(span)), span - 1)
-                along[b, m] = w.mover_lo[b, m] + t
-                direction[b, m] = 1 if phases[(n_done + j) * M + m] >= 0.5 else -1
+            if random_phase:  # u_along, u_flip: the phase block's, then the direction block's
+                a, d, wt = mover_reset(w, b, m, phases[j * M + m], phases[(n_done + j) * M + m])
             else:
-                along[b, m], direction[b, m] = w.mover_start[b, m], w.mover_start_dir[b, m]
+                a, d, wt = mover_start(w, b, m)
+            at[b, m], direction[b, m], wait[b, m] = a, d, wt
         c, h = w.start_cell[b], w.start_heading[b]
         cell[b], heading[b], steps[b] = c, h, 0
-        scode = sense_code(w, b, c, h, along)
+        scode = sense_code(w, b, c, h, at)
         sensors[b, 0], sensors[b, 1], sensors[b, 2] = scode // 16, scode // 4 % 4, scode % 4
         prev[b, 0], prev[b, 1], prev[b, 2] = 0, 0, 0
         if w.predict_ahead:
-            pa = mover_ahead(w, b, c, h, along, direction)
+            pa = mover_ahead(w, b, c, h, at, direction, wait)
             if ahead.shape[0]:
                 ahead[b] = pa
         else:
@@ -171,9 +173,9 @@ def reset_finished(
 
 @jit_parallel
 def _world_step(
-    w, actions, cell, heading, steps, sensors, along, direction,
+    w, actions, cell, heading, steps, sensors, at, direction, wait,
     new_cell, new_heading, new_steps, outcome, new_sensors, ahead,
-    terminated, truncated, collided, done, new_along, new_direction, done_envs,
+    terminated, truncated, collided, done, new_at, new_direction, new_wait, done_envs,
 ):  # fmt: skip
     """`World.step` without the resets: reads the state (`cell` ... `direction`), writes the
     tick into the `new_*` arrays, `outcome`, `ahead` (mover_ahead) and the flags. Returns the
@@ -184,19 +186,23 @@ def _world_step(
     for b in range(B):
         if not 0 <= actions[b] < A:
             return -1 - b
-    new_along[:] = along
+    new_at[:] = at
     new_direction[:] = direction
+    new_wait[:] = wait
     for b in prange(B):
         c, h, n_steps, status = step_env(
-            w, A, b, actions[b], cell[b], heading[b], steps[b], new_along, new_direction
+            w, A, b, actions[b], cell[b], heading[b], steps[b], new_at, new_direction, new_wait
         )
-        scode = sense_code(w, b, c, h, new_along)
+        scode = sense_code(w, b, c, h, new_at)
         new_cell[b], new_heading[b], new_steps[b] = c, h, n_steps
         outcome[b] = w.status_lut[OUTCOME, status]
         new_sensors[b, 0], new_sensors[b, 1], new_sensors[b, 2] = (
             scode // 16, scode // 4 % 4, scode % 4,
         )  # fmt: skip
-        ahead[b] = mover_ahead(w, b, c, h, new_along, new_direction) if w.predict_ahead else 0
+        if w.predict_ahead:
+            ahead[b] = mover_ahead(w, b, c, h, new_at, new_direction, new_wait)
+        else:
+            ahead[b] = 0
         terminated[b] = w.status_lut[TERMINATED, status] != 0
         truncated[b] = w.status_lut[TRUNCATED, status] != 0
         collided[b] = w.status_lut[COLLIDED, status] != 0
@@ -264,16 +270,19 @@ class WorldStep:
         if acts.shape != (B,):
             raise ValueError(f"actions must have shape ({B},), not {tuple(acts.shape)}")
         cell, heading, steps, outcome, ahead = _int64(B), _int64(B), _int64(B), _int64(B), _int64(B)
-        sensors, along, direction = _int64(B, 3), _int64(B, M), _int64(B, M)
+        sensors, at, direction, wait = _int64(B, 3), _int64(B, M), _int64(B, M), _int64(B, M)
         flags = torch.empty((4, B), dtype=torch.bool)
         arrays = [t.numpy() for t in (cell, heading, steps, outcome, sensors, ahead, *flags)]
         before = [
             t.contiguous().numpy()
-            for t in (st.cell, st.heading, st.steps, st.sensors, st.mover_along, st.mover_dir)
-        ]
+            for t in (
+                st.cell, st.heading, st.steps, st.sensors, st.mover_at, st.mover_dir,
+                st.mover_wait,
+            )
+        ]  # fmt: skip
         use_threads(B)
         n_done = _world_step(
-            world.tables, acts, *before, *arrays, along.numpy(), direction.numpy(),
+            world.tables, acts, *before, *arrays, at.numpy(), direction.numpy(), wait.numpy(),
             self._done_envs,
         )  # fmt: skip
         if n_done < 0:
@@ -285,32 +294,36 @@ class WorldStep:
         prev = st.sensors
         mover_ahead = ahead if world.predict_ahead else None
         next_obs = Observation(cell, heading, sensors, prev, mover_ahead)
+        next_movers = (at, direction, wait)
         if n_done == 0:  # no reset: the new state is the successor (the same tensors)
-            world.state = WorldState(cell, heading, sensors, prev, steps, along, direction)
+            world.state = WorldState(cell, heading, sensors, prev, steps, at, direction, wait)
             obs = next_obs
         else:  # the finished envs at their start, in copies
             now = WorldState(
                 cell.clone(), heading.clone(), sensors.clone(), prev.clone(), steps.clone(),
-                along, direction,
+                at.clone(), direction.clone(), wait.clone(),
             )  # fmt: skip
             now_ahead = ahead.clone() if world.predict_ahead else None
             reset_finished(
                 world.tables, n_done, self._done_envs, *self._phases.before(),
                 now.cell.numpy(), now.heading.numpy(), now.sensors.numpy(),
-                now.prev_sensors.numpy(), now.steps.numpy(), along.numpy(), direction.numpy(),
+                now.prev_sensors.numpy(), now.steps.numpy(), now.mover_at.numpy(),
+                now.mover_dir.numpy(), now.mover_wait.numpy(),
                 self._no_states, 0, self._no_states, 0,
                 self._no_states if now_ahead is None else now_ahead.numpy(),
             )  # fmt: skip
             self._phases.after()
             world.state = now
             obs = Observation(now.cell, now.heading, now.sensors, now.prev_sensors, now_ahead)
-        return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)
+        return StepResult(
+            obs, next_obs, terminated, truncated, outcome, collided, steps, next_movers
+        )
 
 
 __all__ = [
     "WorldStep",
     "mover_ahead",
-    "mover_rule",
+    "movers_ahead",
     "pack_code",
     "PhaseDraws",
     "reset_finished",

@@ -18,8 +18,11 @@ class WorldState:
     sensors: torch.Tensor  # int64 [B, 3] current readings (forward, left, right)
     prev_sensors: torch.Tensor  # int64 [B, 3] readings of the previous tick
     steps: torch.Tensor  # int64 [B] ticks into the episode
-    mover_along: torch.Tensor  # int64 [B, M] position along each mover's axis
+    # The movers' state (`world/movers.py`): per slot the index of its cell in its cell list
+    # (a shuttle's: along - lo), its direction and its period's countdown.
+    mover_at: torch.Tensor  # int64 [B, M]
     mover_dir: torch.Tensor  # int64 [B, M] +1 / -1
+    mover_wait: torch.Tensor  # int64 [B, M] ticks until it moves again (0: this tick)
 
     def clone(self) -> WorldState:
         return WorldState(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
@@ -51,6 +54,8 @@ class StepResult:
     outcome: torch.Tensor  # int64 [B]: RUNNING, SUCCESS, COLLISION, TIMEOUT
     collided: torch.Tensor  # bool [B] (also when collisions do not end the episode)
     episode_steps: torch.Tensor  # int64 [B] ticks of the episode including this one
+    # the movers' (at, direction, wait) `[B, M]` after the tick, before the auto-reset
+    next_movers: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
     @property
     def done(self) -> torch.Tensor:

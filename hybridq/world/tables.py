@@ -8,8 +8,10 @@ per-(frame cell, heading) tables; `status = cell kind + 3 * mover hit + 6 * time
 `status_lut`; sensing is a 9-bit hit mask (bit `3 * k + d - 1`: sensor k at distance d),
 `mask_code[mask]` its sensor code `forward * 16 + left * 4 + right`.
 
-`MoverCodes` holds the torch step's own mover tables (a mover tick as one gather): only the
-torch backend reads them, the kernels apply the mover rule in a loop.
+Movers are baked per slot `[B, M]` from what their kind declares (`maps/movers.py`): kind,
+period, fixed-phase start, and where the slot's cells lie in one flat `mover_cell_list` of frame
+cells; `world/movers.py` is the one home of their rules. `MoverLuts` holds the torch step's
+collision and sensing lookups over the movers' located cells.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from hybridq.maps.scenario import Scenario, advance_mover
+from hybridq.maps.scenario import Scenario
 from hybridq.world.frame import SENSOR_RANGE, frame_cell, ray_offsets, step_offsets
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
 
@@ -49,12 +51,13 @@ class WorldTables(NamedTuple):
     max_steps: np.ndarray  # [B]
     start_cell: np.ndarray  # [B]
     start_heading: np.ndarray  # [B]
-    mover_base: np.ndarray  # [B, M]: frame cell at along = 0 (-1: padding mover)
-    mover_stride: np.ndarray  # [B, M]
-    mover_lo: np.ndarray  # [B, M]
-    mover_hi: np.ndarray  # [B, M]
-    mover_start: np.ndarray  # [B, M]: fixed-phase start
+    mover_kind: np.ndarray  # [B, M]: the slot's kind id (maps/movers.py)
+    mover_first: np.ndarray  # [B, M]: where its cells start in mover_cell_list
+    mover_len: np.ndarray  # [B, M]: how many cells it has (1 for a padding slot)
+    mover_period: np.ndarray  # [B, M]: it moves every period-th tick
+    mover_start_at: np.ndarray  # [B, M]: fixed-phase start (index into its cells)
     mover_start_dir: np.ndarray  # [B, M]
+    mover_cell_list: np.ndarray  # [sum of lengths]: the slots' frame cells (-1: padding)
     cell_row: np.ndarray  # [F]: row of each frame cell (kernels look it up: no division)
     cell_col: np.ndarray  # [F]: its column
     mover_near: np.ndarray  # [S * F]: bit m set if mover m can be sensed or met from the cell
@@ -122,42 +125,46 @@ def ray_bits(rays: np.ndarray) -> np.ndarray:
     return bits
 
 
-class MoverRows(NamedTuple):
-    """Per scenario and mover `[S, M]` (padded: base -1, never moves): the patrol's frame cell
-    at along = 0, its stride, range and fixed-phase start."""
+class MoverSlots(NamedTuple):
+    """Per scenario and mover slot `[S, M]` (padded: a slot of one cell, -1), what its kind
+    declares: kind id, period, fixed-phase start state, and its cells, at `first` ..
+    `first + length - 1` of the flat `cell_list` (frame cells, in route order)."""
 
-    base: np.ndarray
-    stride: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-    start: np.ndarray
-    direction: np.ndarray
+    kind: np.ndarray
+    first: np.ndarray
+    length: np.ndarray
+    period: np.ndarray
+    start_at: np.ndarray
+    start_dir: np.ndarray
+    cell_list: np.ndarray
 
 
-def mover_rows(scenarios: Sequence[Scenario], frame_width: int) -> MoverRows:
+def mover_slots(scenarios: Sequence[Scenario], frame_width: int) -> MoverSlots:
     S, M = len(scenarios), max((len(s.movers) for s in scenarios), default=0)
-    base = np.full((S, M), -1, dtype=np.int64)
-    stride = np.zeros((S, M), dtype=np.int64)
-    lo = np.zeros((S, M), dtype=np.int64)
-    hi = np.zeros((S, M), dtype=np.int64)
-    start = np.zeros((S, M), dtype=np.int64)
-    direction = np.ones((S, M), dtype=np.int64)
+    kind = np.zeros((S, M), dtype=np.int64)
+    first = np.zeros((S, M), dtype=np.int64)  # padding slots share entry 0, cell -1
+    length = np.ones((S, M), dtype=np.int64)
+    period = np.ones((S, M), dtype=np.int64)
+    start_at = np.zeros((S, M), dtype=np.int64)
+    start_dir = np.ones((S, M), dtype=np.int64)
+    cell_list = [-1]
     for i, s in enumerate(scenarios):
         for m, mv in enumerate(s.movers):
-            base[i, m] = frame_cell(*mv.cell(0), frame_width)
-            stride[i, m] = 1 if mv.axis == "h" else frame_width
-            lo[i, m], hi[i, m] = mv.lo, mv.hi
-            start[i, m], direction[i, m] = mv.start, mv.direction
-    return MoverRows(base, stride, lo, hi, start, direction)
+            kind[i, m], period[i, m] = mv.kind_id, mv.period
+            first[i, m], length[i, m] = len(cell_list), len(mv.cells)
+            cell_list += [frame_cell(r, c, frame_width) for r, c in mv.cells]
+            start_at[i, m], start_dir[i, m], _ = mv.start_state()
+    cells = np.array(cell_list, dtype=np.int64)
+    return MoverSlots(kind, first, length, period, start_at, start_dir, cells)
 
 
-def mover_near_masks(rows: MoverRows, frame_size: int, frame_width: int) -> np.ndarray:
-    """int64 `[S * F]`: per frame cell, bit m set where mover m's patrol has a cell at a
+def mover_near_masks(slots: MoverSlots, frame_size: int, frame_width: int) -> np.ndarray:
+    """int64 `[S * F]`: per frame cell, bit m set where mover m has a cell at a
     sensor ray's offset from it (any heading) or within two steps (a row plus a column step:
     what the cell ahead's prediction and the shield look at). The kernels' per-mover passes
     but the movers' own step skip the other movers (a mover elsewhere changes none of
     their answers). Every bit is set in a world of more than 63 movers."""
-    S, M = rows.base.shape
+    S, M = slots.first.shape
     F, Wf = frame_size, frame_width
     if M > 63:
         return np.full(S * F, -1, dtype=np.int64)
@@ -167,10 +174,9 @@ def mover_near_masks(rows: MoverRows, frame_size: int, frame_width: int) -> np.n
     near = np.zeros(S * F, dtype=np.int64)
     for i in range(S):
         for m in range(M):
-            if rows.base[i, m] < 0:  # a padding mover is skipped anyway
-                continue
-            along = np.arange(rows.lo[i, m], rows.hi[i, m] + 1)
-            cells = rows.base[i, m] + along * rows.stride[i, m]
+            first, n = slots.first[i, m], slots.length[i, m]
+            cells = slots.cell_list[first : first + n]
+            cells = cells[cells >= 0]  # a padding slot is skipped anyway
             seen = np.unique((cells[:, None] - offsets[None]).reshape(-1))
             seen = seen[(seen >= 0) & (seen < F)]
             near[i * F + seen] |= 1 << m
@@ -178,82 +184,35 @@ def mover_near_masks(rows: MoverRows, frame_size: int, frame_width: int) -> np.n
 
 
 @dataclass(frozen=True)
-class MoverCodes:
-    """The torch step's mover tables. A mover's code is its patrol slot + 4 * (along - lo) +
-    dir + 1; per code: the next code (the mover rule, baked from `advance_mover`), along,
-    direction and the *located cell* `cellx = region * R + C + cell`, with region 0 for padding
-    movers and 1 + (direction of its last step: 0 E, 1 N, 2 W, 3 S, 4 none) otherwise.
+class MoverLuts:
+    """The torch step's mover lookups over *located cells* `cellx = region * R + C + cell`
+    (`world/movers.py` `advance_movers` writes them), with region 0 for padding slots and 1 +
+    (direction of the mover's last step: 0 E, 1 N, 2 W, 3 S, 4 none) otherwise.
 
     For a robot cell c, v = cellx - c lands in block `region` of width R at C + (mover cell -
     c), so one gather of a table over [context, region, offset] answers a per-mover question:
     with context = the robot's move, "does it collide with this mover (the mover takes the
     candidate cell, or they swap)?" (`hit_lut`); with context = the new heading (and c the new
     cell), "which ray cells does it block?" (`sense_lut`). Small frames use R = 2F (every offset
-    fits, no clamping); large ones clamp offsets to `clamp` and keep region * R + C in
-    `region`. Code tensors are int32: the per-mover tensors of a tick ([M * B]) are the largest.
+    fits, no clamping); large ones clamp offsets to `clamp` and keep region * R + C apart.
     """
 
     clamp: int | None
-    cellx: torch.Tensor  # int32 [codes]
-    region: torch.Tensor | None  # int32 [codes] (clamped frames only)
-    next: torch.Tensor  # int32 [codes]
-    along: torch.Tensor  # int64 [codes]
-    direction: torch.Tensor  # int64 [codes]
-    env_major: torch.Tensor  # int32 [B * M]: mover-major index of env-major position b * M + m
-    code_base: torch.Tensor  # int64 [B, M]: code = code_base + 4 * along + dir
-    fixed_code: torch.Tensor  # int64 [B, M]: the fixed-phase start codes
-    slot: torch.Tensor  # int64 [B, M]: first code of each env's mover slots
-    span: torch.Tensor  # float32 [B, M]: patrol lengths
-    span_max: torch.Tensor  # int64 [B, M]: span - 1
+    block: int  # R
+    centre: int  # C
     hit_lut: torch.Tensor  # bool [5 * 6 * R]
     hit_context: torch.Tensor  # int64 [4 * A]: per (heading, action) its block in hit_lut
     sense_lut: torch.Tensor  # int32 [4 * 6 * R]
     sense_context: torch.Tensor  # int64 [4]: per heading its block in sense_lut
 
 
-def mover_codes(
-    rows: MoverRows, scenario_of_env: np.ndarray, frame_size: int, frame_width: int,
-    rays: np.ndarray, move_offset: np.ndarray,
-) -> MoverCodes:  # fmt: skip
-    """Bake `MoverCodes` for movers `rows` `[S, M]` (M > 0) and the envs' scenarios."""
-    S, M = rows.base.shape
+def mover_luts(
+    frame_size: int, frame_width: int, rays: np.ndarray, move_offset: np.ndarray
+) -> MoverLuts:
+    """Bake `MoverLuts` for a frame and its rays and moves."""
     F, Wf = frame_size, frame_width
     clamp = None if F <= _REGION_MAX_FRAME else 3 * Wf + SENSOR_RANGE + 1
     R, C = (2 * F, F) if clamp is None else (2 * clamp + 1, clamp)
-    sizes = 4 * (rows.hi - rows.lo + 1)
-    first = np.concatenate([[0], np.cumsum(sizes.reshape(-1))[:-1]]).reshape(S, M)
-    n_codes = int(sizes.sum())
-    nxt = np.zeros(n_codes, dtype=np.int64)
-    cell = np.zeros(n_codes, dtype=np.int64)
-    region = np.zeros(n_codes, dtype=np.int64)
-    along = np.zeros(n_codes, dtype=np.int64)
-    dirs = np.ones(n_codes, dtype=np.int64)
-    step_of = {1: 0, -Wf: 1, -1: 2, Wf: 3, 0: 4}  # frame offset of a step -> direction
-    for i in range(S):
-        for m in range(M):
-            a_lo, a_hi = int(rows.lo[i, m]), int(rows.hi[i, m])
-            for a in range(a_lo, a_hi + 1):
-                for d in (-1, 1):
-                    k = first[i, m] + 4 * (a - a_lo) + d + 1
-                    a2, d2 = advance_mover(a, d, a_lo, a_hi)  # a padding mover stays
-                    nxt[k] = first[i, m] + 4 * (a2 - a_lo) + d2 + 1
-                    along[k], dirs[k] = a, d
-                    if rows.base[i, m] >= 0:  # a code reached by a step in direction d
-                        cell[k] = rows.base[i, m] + a * rows.stride[i, m]
-                        region[k] = 1 + step_of[d * int(rows.stride[i, m])]
-    i32 = torch.int32
-    B = len(scenario_of_env)
-    env_major = (torch.arange(B).unsqueeze(1) + torch.arange(M) * B).reshape(-1).to(i32)
-    slot = torch.as_tensor(first[scenario_of_env])
-    lo = torch.as_tensor(rows.lo[scenario_of_env])
-    code_base = slot - 4 * lo + 1
-    fixed_code = (
-        code_base
-        + 4 * torch.as_tensor(rows.start[scenario_of_env])
-        + torch.as_tensor(rows.direction[scenario_of_env])
-    )
-    span = torch.as_tensor(rows.hi[scenario_of_env]) - lo + 1
-
     moves = step_offsets(Wf).tolist()
     hit = torch.zeros(5, 6, R, dtype=torch.bool)
     for o, off in enumerate(moves):
@@ -269,19 +228,10 @@ def mover_codes(
     for h in range(4):
         for b in range(9):
             sense[h, 1:, C + int(rays[h, b])] = 1 << b
-    return MoverCodes(
+    return MoverLuts(
         clamp=clamp,
-        cellx=torch.as_tensor(region * R + C + cell if clamp is None else cell).to(i32),
-        region=None if clamp is None else torch.as_tensor(region * R + C).to(i32),
-        next=torch.as_tensor(nxt).to(i32),
-        along=torch.as_tensor(along),
-        direction=torch.as_tensor(dirs),
-        env_major=env_major,
-        code_base=code_base,
-        fixed_code=fixed_code,
-        slot=slot,
-        span=span.to(torch.float32),
-        span_max=span - 1,
+        block=R,
+        centre=C,
         hit_lut=hit.view(-1),
         hit_context=move_of * (6 * R),
         sense_lut=sense.view(-1),
@@ -295,14 +245,14 @@ __all__ = [
     "OUTCOME",
     "TERMINATED",
     "TRUNCATED",
-    "MoverCodes",
-    "MoverRows",
+    "MoverLuts",
+    "MoverSlots",
     "WorldTables",
     "contiguous_tables",
     "mask_codes",
-    "mover_codes",
+    "mover_luts",
     "mover_near_masks",
-    "mover_rows",
+    "mover_slots",
     "ray_bits",
     "static_masks",
     "status_table",

@@ -1,0 +1,175 @@
+"""The mover rules of the fast path, one home each (Numba, inlined into the kernels).
+
+A mover slot m of env b walks over its cell list: `w.mover_cell_list[w.mover_first[b, m] +
+at]` for `at` in `0 .. w.mover_len[b, m] - 1` (frame cells; a padding slot has one cell, -1).
+Its state is three `[B, M]` int64 arrays: `at` (the index into the list), `direction` (+1 /
+-1) and `wait` (the countdown of its period: it moves on the ticks where `wait` is 0). How it
+walks is its kind, `w.mover_kind[b, m]` (`maps/movers.py`'s kind ids; its plain-Python twin is
+the kind's class there, which the reference steps with):
+
+- `SHUTTLE`: back and forth along the list (`shuttle_step`, SPEC 2's rule).
+
+Every compiled consumer (`world/fused_step.py`: the step, sensing, `mover_ahead`, the resets;
+`learning/fused_tick.py`'s shield; `learning/fused_greedy.py`; the torch step through
+`advance_movers`, `reset_movers`, `locate_movers`) reads a mover through these functions and
+never re-derives a kind. A kind is a branch of `mover_step`, `mover_reset` and
+`mover_next_cells` on its id.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hybridq.maps.movers import SHUTTLE
+from hybridq.world.kernels import jit, jit_inline
+
+# The most cells `mover_next_cells` returns (stay and the four neighbours).
+MAX_NEXT_CELLS = 5
+
+
+@jit_inline
+def shuttle_step(n, at, d):
+    """SPEC 2's shuttle rule on a list of `n` cells: (next index, direction) of a shuttle at
+    index `at` moving `d`: step; leaving the list, reverse and step; a one-cell list stays."""
+    if not 0 <= at + d < n:
+        d = -d
+    return (at + d if 0 <= at + d < n else at), d
+
+
+@jit_inline
+def mover_cell(w, b, m, at):
+    """Frame cell of slot m of env b at index `at` of its list (-1: a padding slot)."""
+    return w.mover_cell_list[w.mover_first[b, m] + at]
+
+
+@jit_inline
+def mover_step(w, b, m, at, d, wait, z):
+    """Slot m of env b one tick on from state (at, d, wait): the new (at, d, wait). `z` is the
+    slot's random draw for the tick (no kind so far uses one)."""
+    # the tables are read before any branch: a record's field read under a branch makes
+    # numba count references on every call (docs/performance.md)
+    return slot_step(w.mover_kind[b, m], w.mover_len[b, m], w.mover_period[b, m], at, d, wait, z)
+
+
+@jit_inline
+def slot_step(kind, n, period, at, d, wait, z):
+    """`mover_step` of a slot of kind `kind` with `n` cells moving every `period` ticks."""
+    if wait > 0:
+        return at, d, wait - 1
+    if kind == SHUTTLE:
+        at, d = shuttle_step(n, at, d)
+    return at, d, period - 1
+
+
+@jit_inline
+def mover_reset(w, b, m, u_along, u_flip):
+    """Slot m's state at a reset with random phases, from the reset's two float32 uniforms:
+    the index `min(int(u_along * len), len - 1)` (a float32 product), direction +1 iff
+    `u_flip >= 0.5`, no wait (`maps/movers.py` `Mover.reset`)."""
+    n = w.mover_len[b, m]
+    return min(int(u_along * np.float32(n)), n - 1), 1 if u_flip >= 0.5 else -1, 0
+
+
+@jit_inline
+def mover_start(w, b, m):
+    """Slot m's state at a reset with fixed phases: the configured start."""
+    return w.mover_start_at[b, m], w.mover_start_dir[b, m], 0
+
+
+@jit_inline
+def mover_next_cells(w, b, m, at, d, wait):
+    """The cells slot m may occupy next tick from state (at, d, wait): (count, certain,
+    cells), the first `count` of the `MAX_NEXT_CELLS` cells valid; `certain`: it will be on
+    the first (a deterministic kind's one cell)."""
+    nat, _, _ = mover_step(w, b, m, at, d, wait, 0)
+    return 1, True, (mover_cell(w, b, m, nat), -1, -1, -1, -1)
+
+
+@jit
+def advance_movers(
+    w, at, direction, wait, new_at, new_dir, new_wait, located, region, block, centre
+):
+    """The torch step's mover tick: every slot of every env one tick on from (`at`,
+    `direction`, `wait`) into the `new_*` arrays, and its *located cell* (`world/tables.py`
+    `MoverLuts`) into `located` `[M * B]` (mover-major, int32): `region_of * block + centre +
+    cell` (small frames) or the cell alone with `region_of * block + centre` in `region` (large
+    frames, `region.shape[0] > 0`), where `region_of` is 0 for a padding slot and 1 + the
+    direction of its step (0 E, 1 N, 2 W, 3 S, 4 none)."""
+    B, M = at.shape
+    Wf = w.frame_width
+    for b in range(B):
+        for m in range(M):
+            a, d, wt = mover_step(w, b, m, at[b, m], direction[b, m], wait[b, m], 0)
+            new_at[b, m], new_dir[b, m], new_wait[b, m] = a, d, wt
+            old_c, new_c = mover_cell(w, b, m, at[b, m]), mover_cell(w, b, m, a)
+            step = new_c - old_c
+            r = 0
+            if new_c >= 0:
+                r = 5  # none
+                if step == 1:
+                    r = 1
+                elif step == -Wf:
+                    r = 2
+                elif step == -1:
+                    r = 3
+                elif step == Wf:
+                    r = 4
+            _locate(located, region, m * B + b, r, new_c, block, centre)
+
+
+@jit
+def reset_movers(
+    w, envs, u_along, u_flip, random_phase, at, direction, wait, located, region, block, centre
+):
+    """The torch step's resets: slots of envs `envs` at their reset state (random phases from
+    the `[n, M]` float32 uniforms, else the fixed start), written into `at`, `direction`,
+    `wait` and their located cells (`advance_movers`'s, region as for a step of none) into
+    `located` `[M * n]` (mover-major over `envs`)."""
+    n = envs.shape[0]
+    M = at.shape[1]
+    for j in range(n):
+        b = envs[j]
+        for m in range(M):
+            if random_phase:
+                a, d, wt = mover_reset(w, b, m, u_along[j, m], u_flip[j, m])
+            else:
+                a, d, wt = mover_start(w, b, m)
+            at[b, m], direction[b, m], wait[b, m] = a, d, wt
+            c = mover_cell(w, b, m, a)
+            _locate(located, region, m * n + j, 5 if c >= 0 else 0, c, block, centre)
+
+
+@jit
+def locate_movers(w, at, located, region, block, centre):
+    """Located cells `[M * B]` of the state's movers (region as for a step of none)."""
+    B, M = at.shape
+    for b in range(B):
+        for m in range(M):
+            c = mover_cell(w, b, m, at[b, m])
+            _locate(located, region, m * B + b, 5 if c >= 0 else 0, c, block, centre)
+
+
+@jit_inline
+def _locate(located, region, k, r, cell, block, centre):
+    """Entry k of the located cells: block `r` (0: a padding slot) of `block` entries, at
+    `centre` + the cell."""
+    if region.shape[0] > 0:
+        located[k] = cell if r > 0 else 0
+        region[k] = r * block + centre
+    else:
+        located[k] = r * block + centre + (cell if r > 0 else 0)
+
+
+__all__ = [
+    "MAX_NEXT_CELLS",
+    "advance_movers",
+    "locate_movers",
+    "mover_cell",
+    "mover_next_cells",
+    "mover_reset",
+    "mover_start",
+    "mover_step",
+    "reset_movers",
+    "shuttle_step",
+    "slot_step",
+]
