@@ -35,10 +35,10 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m hybridq.bench $(ARGS)
 
-# the compiled kernels' cache only (numba checks a kernel against its own file, not the files of
-# the functions it calls: after editing those, clear it); `clean` also removes the venv
+# the compiled kernels' cache only (hybridq drops it itself when a kernel module changes:
+# world/kernels.py drop_stale_kernels); `clean` also removes the venv
 clean-kernels:
-	find hybridq -name '*.nbi' -delete -o -name '*.nbc' -delete
+	find hybridq -name '*.nbi' -delete -o -name '*.nbc' -delete -o -name 'kernel-sources.sha256' -delete
 
 clean: clean-kernels
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -85,3 +85,24 @@ def test_loading_the_kernels_keeps_torchs_thread_count() -> None:
         timeout=600, check=True,
     )  # fmt: skip
     assert out.stdout.split()[-1] == "1", out.stderr[-2000:]
+
+
+def test_cached_kernels_are_dropped_when_a_kernel_module_changes(tmp_path):
+    """numba checks a cached kernel against its own file only: a rule it inlines from another
+    module would stay the old one after an edit, unless the caches go."""
+    from hybridq.world.kernels import drop_stale_kernels
+
+    package = tmp_path / "pkg"
+    (package / "__pycache__").mkdir(parents=True)
+    rule, other = package / "rule.py", package / "other.py"
+    rule.write_text("@jit_inline\ndef step(a):\n    return a + 1\n")
+    other.write_text("def plain():\n    return 1\n")
+    cached = package / "__pycache__" / "kernel.step-1.py311.nbi"
+    cached.write_text("old kernel")
+    assert drop_stale_kernels(package) and not cached.exists()  # no stamp yet
+    cached.write_text("kernel")
+    assert not drop_stale_kernels(package) and cached.exists()  # nothing changed
+    other.write_text("def plain():\n    return 2\n")  # no kernel in it
+    assert not drop_stale_kernels(package) and cached.exists()
+    rule.write_text("@jit_inline\ndef step(a):\n    return a + 2\n")
+    assert drop_stale_kernels(package) and not cached.exists()

@@ -15,11 +15,14 @@ one thread (figures in docs/performance.md).
 
 from __future__ import annotations
 
+import hashlib
+import os
 import threading
 import time
 import types
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 
@@ -27,6 +30,49 @@ try:  # numba is a dependency; without it `backend=torch` still works
     import numba
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
+
+
+PACKAGE = Path(__file__).resolve().parents[1]
+STAMP = PACKAGE / "__pycache__" / "kernel-sources.sha256"
+
+
+def kernel_sources_digest(package: Path = PACKAGE) -> str:
+    """A digest of the package's modules that compile kernels (those that mention `jit`)."""
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        text = path.read_bytes()
+        if b"jit" in text:
+            digest.update(path.relative_to(package).as_posix().encode() + b"\0" + text)
+    return digest.hexdigest()
+
+
+def drop_stale_kernels(package: Path = PACKAGE) -> bool:
+    """Delete numba's cached kernels beside the package's modules when a kernel module changed
+    since they were compiled; whether it did. numba checks a cached kernel against its own
+    file only, so a kernel would otherwise keep an edited rule it inlines from another module
+    (`world/movers.py` into `world/fused_step.py`): after a `git pull` in a checkout, wrong
+    numbers. Nothing where the package folder is read-only (numba then caches elsewhere)."""
+    stamp = package / "__pycache__" / STAMP.name
+    digest = kernel_sources_digest(package)
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    try:
+        for cached in [*package.rglob("*.nbi"), *package.rglob("*.nbc")]:
+            cached.unlink(missing_ok=True)
+        stamp.parent.mkdir(exist_ok=True)
+        fresh = stamp.with_suffix(f".{os.getpid()}")
+        fresh.write_text(digest)
+        fresh.replace(stamp)
+    except OSError:
+        return False
+    return True
+
+
+if numba is not None:
+    drop_stale_kernels()
 
 
 class FusedUnavailable(RuntimeError):
