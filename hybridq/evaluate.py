@@ -76,7 +76,7 @@ def _eval_parts(
             _PARTS.pop(next(iter(_PARTS)))
         kept = _PARTS[key] = (parts, {})
     else:
-        kept[0].world.generator.manual_seed(int(seed))
+        kept[0].world.seed(int(seed))
     return kept
 
 

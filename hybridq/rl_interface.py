@@ -204,5 +204,5 @@ def seed_world(world: World, seeds: Sequence[int | None] | None) -> int:
     given = [int(s) for s in seeds or () if s is not None]
     state = np.random.SeedSequence(given or None).generate_state(2, dtype=np.uint32)
     seed = int(state[0]) << 32 | int(state[1])
-    world.generator.manual_seed(seed)
+    world.seed(seed)  # its MT19937 takes the low 32 bits (state[1]: distinct per seed list)
     return seed

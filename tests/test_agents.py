@@ -26,6 +26,7 @@ from hybridq.learning.encoding import StateEncoder
 from hybridq.learning.qtable import QTable
 from hybridq.maps.scenario import make_scenario
 from hybridq.world.batched import World
+from hybridq.world.draws import MTState
 from hybridq.world.frame import PAD
 from hybridq.world.outcomes import RUNNING, SUCCESS
 from hybridq.world.state import Observation
@@ -97,7 +98,7 @@ def place(world: World, cells, headings, mover_rows=None) -> Observation:
 
 def act(agent, obs, epsilon=0.0, seed=0):
     states = agent.encode(obs)
-    return agent.act(obs, states, epsilon, torch.Generator().manual_seed(seed))
+    return agent.act(obs, states, epsilon, MTState(seed))
 
 
 def left_of(h: int) -> int:
@@ -262,7 +263,7 @@ def test_hybrid_danger_takes_greedy_table_action_and_learns():
     table.values[states[4], BACKWARD] = -1.0  # all others 0: argmax ties -> lowest, FORWARD
     table.values[states[0], WAIT] = 9.0  # consulted only in danger: not here
     table.values[states[1], WAIT] = 9.0
-    d = agent.act(obs, states, 0.0, torch.Generator().manual_seed(0))
+    d = agent.act(obs, states, 0.0, MTState(0))
     # readings below 2 -> the path (east, ahead: forward); 2 or more -> the table
     assert d.actions.tolist() == [FORWARD, FORWARD, WAIT, TURN_LEFT, FORWARD]
     assert d.guided.tolist() == [True, True, False, False, False]
@@ -277,19 +278,18 @@ def test_hybrid_danger_is_epsilon_greedy():
     sensors = [(k % 4, 0, 0) for k in range(n)]  # a quarter safe, the rest in danger
     obs = obs_at(world, [(4, 4)] * n, [EAST] * n, sensors)
     states = agent.encode(obs)
-    g = torch.Generator().manual_seed(123)
-    replay = torch.Generator()
-    replay.set_state(g.get_state())
+    g = MTState(123)
+    replay = g.copy()
     # the draws of QTable.epsilon_greedy (one uniform and one action per env, every tick)
-    torch.rand(n, generator=replay)
-    random_action = torch.randint(0, world.num_actions, (n,), generator=replay)
+    replay.uniform(n)
+    random_action = replay.below(world.num_actions, n)
     d = agent.act(obs, states, 1.0, g)
     danger = torch.tensor([k % 4 >= 1 for k in range(n)])
     assert torch.equal(d.actions[danger], random_action[danger])
     assert (d.actions[~danger] == FORWARD).all()
     assert torch.equal(d.guided, ~danger)
     # the stream advanced exactly as one epsilon_greedy call: same state as the replay
-    assert torch.equal(g.get_state(), replay.get_state())
+    assert np.array_equal(g.key, replay.key) and g.pos[0] == replay.pos[0]
 
 
 def test_hybrid_cell_without_wanted_heading_uses_table():
@@ -408,11 +408,10 @@ def test_regions_danger_is_epsilon_greedy_region_ticks_are_not():
     world, table, agent = regions_world(n)
     sensors = [(2 * (k % 2), 0, 0) for k in range(n)]  # odd envs in danger
     obs = obs_at(world, [(5, 3)] * n, [NORTH] * n, sensors)
-    g = torch.Generator().manual_seed(7)
-    replay = torch.Generator()
-    replay.set_state(g.get_state())
-    torch.rand(n, generator=replay)
-    random_action = torch.randint(0, world.num_actions, (n,), generator=replay)
+    g = MTState(7)
+    replay = g.copy()
+    replay.uniform(n)
+    random_action = replay.below(world.num_actions, n)
     d = agent.act(obs, agent.encode(obs), 1.0, g)
     assert d.actions[0::2].tolist() == [UP] * (n // 2)
     assert torch.equal(d.actions[1::2], random_action[1::2])
@@ -451,7 +450,7 @@ def test_q_agent_always_uses_table_and_learns():
     table.values[states[0], WAIT] = 1.0
     table.values[states[1], TURN_RIGHT] = 1.0
     table.values[states[2], BACKWARD] = 1.0
-    d = agent.act(obs, states, 0.0, torch.Generator().manual_seed(0))
+    d = agent.act(obs, states, 0.0, MTState(0))
     assert d.actions.tolist() == [WAIT, TURN_RIGHT, BACKWARD]
     assert not d.guided.any() and not d.guided_reward.any() and d.learn.all()
 

@@ -4,7 +4,7 @@ torch tick, bit for bit.
 Each case runs `TrainLoop` twice from the same config, once per backend, with a decaying
 epsilon (greedy decisions on a table the run has already changed), and asserts after every
 tick that the episodes that ended agree, and at checkpoints that the world state, both random
-generators, the encoded states, the running returns and the whole Q-table are identical.
+states (`MTState`), the encoded states, the running returns and the whole Q-table are identical.
 The torch tick itself is checked against the plain-Python reference in `test_reference.py`.
 """
 
@@ -21,6 +21,7 @@ from hybridq.config.schema import ConfigError, compose_config, validate
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.loop import TrainLoop
 from hybridq.learning.qtable import QTable
+from hybridq.world.draws import MTState
 from hybridq.world.state import STATE_FIELDS
 
 MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
@@ -139,11 +140,15 @@ def loop_of(overrides: list[str], envs: int, backend: str, table: QTable | None 
     return TrainLoop(cfg, build(cfg, table=table))
 
 
+def same_rng(a: MTState, b: MTState) -> bool:
+    return np.array_equal(a.key, b.key) and int(a.pos[0]) == int(b.pos[0])
+
+
 def assert_same(a: TrainLoop, b: TrainLoop, where: str) -> None:
     for key in STATE_FIELDS:
         assert torch.equal(getattr(a.world.state, key), getattr(b.world.state, key)), (where, key)
-    assert torch.equal(a.world.generator.get_state(), b.world.generator.get_state()), where
-    assert torch.equal(a.generator.get_state(), b.generator.get_state()), where
+    assert same_rng(a.world.rng, b.world.rng), where
+    assert same_rng(a.rng, b.rng), where
     assert torch.equal(a.states, b.states), where
     assert torch.equal(a.episode_return, b.episode_return), where
     assert torch.equal(a.table.values, b.table.values), where
@@ -274,30 +279,29 @@ def test_fused_tick_continues_from_a_restored_state():
     run_both(whole, second, 150)
 
 
-def test_fused_tick_follows_draws_from_its_generators_between_ticks():
-    """The fused tick keeps the generators' states between ticks and takes them in again
-    after they were handed out: draws and seeds through `loop.generator` and
-    `world.generator` between ticks (long stretches of ticks without any) come out as the
-    torch tick's."""
+def test_fused_tick_follows_draws_from_its_random_states_between_ticks():
+    """The fused tick draws from the loop's and the world's `MTState` in place: draws and seeds
+    through `loop.rng` and `world.seed` between ticks (long stretches of ticks without any)
+    come out as the torch tick's."""
     overrides = ["env=dynamic35", "agent=hybrid"]
     a, b = loop_of(overrides, 32, "torch"), loop_of(overrides, 32, "fused")
     for k in range(6):
         tick_together([a, b], 60, 0.5)
         for loop in (a, b):
             if k % 3 == 0:
-                torch.rand(7, generator=loop.generator)
+                loop.rng.uniform(7)
             elif k % 3 == 1:
-                torch.rand(5, generator=loop.world.generator)
+                loop.world.rng.uniform(5)
             else:
-                loop.world.generator.manual_seed(k)
-                loop.generator.manual_seed(100 + k)
+                loop.world.seed(k)
+                loop.rng.seed(100 + k)
     tick_together([a, b], 60, 0.5)
     assert_same(a, b, "end")
 
 
-def test_fused_world_step_follows_draws_from_its_generator_between_steps():
-    """`World.step` (fused) keeps the world generator's state between steps (the resets'
-    random phases) and takes it in again after it was handed out."""
+def test_fused_world_step_follows_draws_from_its_random_state_between_steps():
+    """`World.step` (fused) draws the resets' random phases from the world's `MTState` in
+    place, and so sees draws made between steps."""
     worlds = []
     for backend in ("torch", "fused"):
         cfg = compose_config(["env=dynamic35", "agent=q", "num_envs=8", f"backend={backend}"])
@@ -309,11 +313,11 @@ def test_fused_world_step_follows_draws_from_its_generator_between_steps():
         for w in worlds:
             w.step(actions)
             if t % 75 == 74:
-                torch.rand(3, generator=w.generator)
+                w.rng.uniform(3)
     a, b = worlds
     for k in STATE_FIELDS:
         assert torch.equal(getattr(a.state, k), getattr(b.state, k)), k
-    assert torch.equal(a.generator.get_state(), b.generator.get_state())
+    assert same_rng(a.rng, b.rng)
 
 
 def test_fused_loop_observation_is_the_torch_loops():
@@ -424,7 +428,7 @@ def check_world_steps(overrides: list[str], num_envs: int = 48) -> None:
             assert (v is None and w is None) or torch.equal(v, w), (t, k)
         for k in STATE_FIELDS:
             assert torch.equal(getattr(a.state, k), getattr(b.state, k)), (t, k)
-        assert torch.equal(a.generator.get_state(), b.generator.get_state()), t
+        assert same_rng(a.rng, b.rng), t
         n = int(ra.done.sum())
         resets, quiet = resets + n, quiet + (n == 0)
         if t % 37 == 0:

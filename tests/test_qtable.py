@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -19,6 +20,7 @@ from hybridq.learning.qtable import (
     lazy_zeros,
     table_bytes,
 )
+from hybridq.world.draws import MTState
 
 T, F = True, False
 
@@ -185,26 +187,24 @@ def test_epsilon_greedy_draw_order_and_determinism():
     b = states.numel()
     greedy = q.greedy(states)
     for eps in (0.0, 0.3, 1.0, torch.linspace(0, 1, b)):
-        g1 = torch.Generator().manual_seed(11)
-        g2 = torch.Generator().manual_seed(11)
+        g1, g2 = MTState(11), MTState(11)
         act1 = q.epsilon_greedy(states, eps, g1)
         act2 = q.epsilon_greedy(states, eps, g2)
         assert torch.equal(act1, act2)
-        # An independent replay of the documented draws: u first, then r.
-        ref = torch.Generator().manual_seed(11)
-        u = torch.rand(b, generator=ref)
-        r = torch.randint(0, 5, (b,), generator=ref)
+        # A replay of the documented draws: u first, then r.
+        ref = MTState(11)
+        u, r = ref.uniform(b), ref.below(5, b)
         assert torch.equal(act1, torch.where(u < eps, r, greedy))
-        assert torch.equal(g1.get_state(), ref.get_state())  # nothing else drawn
+        assert np.array_equal(g1.key, ref.key) and g1.pos[0] == ref.pos[0]  # nothing else drawn
         if isinstance(eps, float) and eps == 0.0:
             assert torch.equal(act1, greedy)
         if isinstance(eps, float) and eps == 1.0:
             assert torch.equal(act1, r)
     # The stream advances by the same amount whatever epsilon is.
-    ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    ga, gb = MTState(5), MTState(5)
     q.epsilon_greedy(states, 0.0, ga)
     q.epsilon_greedy(states, 1.0, gb)
-    assert torch.equal(ga.get_state(), gb.get_state())
+    assert np.array_equal(ga.key, gb.key) and ga.pos[0] == gb.pos[0]
 
 
 def test_table_bytes_and_check_table_fits():

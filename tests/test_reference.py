@@ -1,11 +1,11 @@
 """The batched tick (World + agent + rewards + QTable, as in TrainLoop) against the
 plain-Python per-env reference (`hybridq/learning/reference.py`), tick by tick.
 
-Both sides get the same random numbers: before each batched call the harness saves the torch
-generator's state and replays the same draws on a copy (`rand(B)` then `randint(B)` for the
-agent's epsilon-greedy, SPEC 7; `rand(n, M)` twice for the mover phases of the n envs that
-reset in a tick, SPEC 2), and hands them to the reference as plain floats. The copy must end in
-the same generator state as the batched run, so the batched code drew exactly those numbers.
+Both sides get the same random numbers: before each batched call the harness saves the
+`MTState` and replays the same draws on a copy in numpy's `MT19937` (B uniforms then B actions
+for the agent's epsilon-greedy, SPEC 7; n * M uniforms twice for the mover phases of the n envs
+that reset in a tick, SPEC 2), and hands them to the reference as plain floats. The copy must
+end in the same state as the batched run's, so the batched code drew exactly those numbers.
 
 Asserted identical per env per tick: action, guided and learn flags, reward, the successor's
 cell, heading, readings and previous readings, outcome, terminated/truncated/collided, episode
@@ -19,6 +19,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -26,33 +27,43 @@ from hybridq.config.build import build
 from hybridq.config.schema import compose_config
 from hybridq.learning.qtable import epsilon_at
 from hybridq.learning.reference import RefBatch, f32, ref_config
+from hybridq.world.draws import MTState
 from hybridq.world.frame import PAD
 
 
 class Replay:
-    """Draws the same numbers as a torch generator from a saved state (here, and for the
-    reference twins of test_world.py's worlds)."""
+    """Draws the same numbers as an `MTState` from a saved state, through numpy's `MT19937`
+    (not hybridq's kernels): here, and for the reference twins of test_world.py's worlds."""
 
-    def __init__(self, generator: torch.Generator) -> None:
-        self.source = generator
-        self.copy = torch.Generator()
+    def __init__(self, source: MTState) -> None:
+        self.source = source
+        self.copy = np.random.MT19937()
 
     def save(self) -> None:
-        self.copy.set_state(self.source.get_state())
+        state = {"key": self.source.key.copy(), "pos": int(self.source.pos[0])}
+        self.copy.state = {"bit_generator": "MT19937", "state": state}
 
     def check(self) -> None:
-        assert torch.equal(self.copy.get_state(), self.source.get_state()), "draw count differs"
+        state = self.copy.state["state"]
+        same = np.array_equal(state["key"], self.source.key) and state["pos"] == self.source.pos[0]
+        assert same, "draw count differs"
+
+    def uniform(self, n: int) -> list[float]:
+        words = self.copy.random_raw(n)
+        return ((words & 0xFFFFFF) * 2.0**-24).astype(np.float32).tolist()
 
     def act(self, b: int, num_actions: int) -> list[tuple[float, int]]:
-        u = torch.rand(b, generator=self.copy, dtype=torch.float32).tolist()
-        r = torch.randint(0, num_actions, (b,), generator=self.copy).tolist()
+        u = self.uniform(b)
+        r = (self.copy.random_raw(b) % num_actions).tolist()
         return list(zip(u, r, strict=True))
 
     def phases(self, m: int):
         def draw(n: int):
-            u_along = torch.rand(n, m, generator=self.copy).tolist()
-            u_flip = torch.rand(n, m, generator=self.copy).tolist()
-            return [list(zip(a, f, strict=True)) for a, f in zip(u_along, u_flip, strict=True)]
+            u_along, u_flip = self.uniform(n * m), self.uniform(n * m)
+            return [
+                list(zip(u_along[i * m : (i + 1) * m], u_flip[i * m : (i + 1) * m], strict=True))
+                for i in range(n)
+            ]
 
         return draw
 
@@ -101,8 +112,8 @@ def run_pair(overrides: list[str], num_envs: int, ticks: int, backend: str = "to
     world, agent, table = parts.world, parts.agent, parts.table
     a = cfg.agent
     total = int(a.episodes)
-    generator = torch.Generator().manual_seed(int(cfg.seed))
-    act_replay, world_replay = Replay(generator), Replay(world.generator)
+    rng = MTState(int(cfg.seed))
+    act_replay, world_replay = Replay(rng), Replay(world.rng)
     phases = world_replay.phases(world.num_movers)
 
     rcfg = ref_config(cfg)
@@ -120,7 +131,7 @@ def run_pair(overrides: list[str], num_envs: int, ticks: int, backend: str = "to
     for tick in range(ticks):
         epsilon = epsilon_at(done_count, parts.eps_start, a.eps_end, total)
         act_replay.save()
-        decision = agent.act(obs, states, epsilon, generator)
+        decision = agent.act(obs, states, epsilon, rng)
         draws = act_replay.act(num_envs, world.num_actions)
         act_replay.check()
 

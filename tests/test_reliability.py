@@ -329,8 +329,12 @@ def _other_encoder(src: Path, dst: Path) -> None:
     save_checkpoint(dst / CHECKPOINT, without(ckpt, "format"))
 
 
-def _old_format(src: Path, dst: Path) -> None:
-    torch.save({**torch.load(src / CHECKPOINT, weights_only=True), "format": 3}, dst / CHECKPOINT)
+def _old_format(number: int):
+    def spoil(src: Path, dst: Path) -> None:
+        content = torch.load(src / CHECKPOINT, weights_only=True)
+        torch.save({**content, "format": number}, dst / CHECKPOINT)
+
+    return spoil
 
 
 def _foreign_format(src: Path, dst: Path) -> None:
@@ -362,7 +366,9 @@ BAD_CHECKPOINTS = {
     "other-map": (_other_map, r"trained on another map"),
     "other-encoder": (_other_encoder, r"another state encoder"),
     "no-checkpoint": (_no_checkpoint, r"no checkpoint in this run folder"),
-    "old-format": (_old_format, r"checkpoint format 3 \(written by an earlier hybridq\) is no"),
+    "old-format": (_old_format(3), r"checkpoint format 3 \(written by an earlier hybridq\) is no"),
+    # format 4 held torch's generator states
+    "format-4": (_old_format(4), r"checkpoint format 4 \(written by an earlier hybridq\) is no"),
     "foreign-format": (_foreign_format, r"not a hybridq checkpoint \(format 99; this hybridq"),
     "negative-index": (_sparse_index(-1), r"checkpoint's q_table is damaged"),
     "huge-index": (_sparse_index(1 << 40), r"checkpoint's q_table is damaged"),
@@ -383,6 +389,18 @@ def test_bad_checkpoint_refused_by_resume_and_evaluate(tmp_path, small_run, caps
 
     assert evaluate_module.main([str(run)]) == 2
     assert message.split("\\")[0] in one_error_line(capsys.readouterr().err)
+    assert snapshot(run) == before
+
+
+def test_resume_with_a_damaged_random_state_is_refused(tmp_path, small_run):
+    run = copy_run(small_run, tmp_path / "run")
+    ckpt = load_checkpoint(run)
+    ckpt["agent_rng"] = {**ckpt["agent_rng"], "mt_pos": 999}
+    save_checkpoint(run / CHECKPOINT, without(ckpt, "format"))
+    before = snapshot(run)
+    cfg = cfg_of("env=static8", "agent=hybrid", "agent.episodes=50", *FAST, f"resume={run}")
+    with pytest.raises(CheckpointError, match=r"does not fit this run \(MT19937 position 999"):
+        train(cfg, run)
     assert snapshot(run) == before
 
 
@@ -561,7 +579,7 @@ def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(
     assert ckpt["ticks"] == 150  # the tick that got the signal completed, the next did not
     assert not (run / "eval.json").exists()
     stored = torch.load(run / CHECKPOINT, weights_only=True)  # a plain dict of torch.save
-    assert stored["format"] == 4 and stored["config"] == ckpt["config"]
+    assert stored["format"] == 5 and stored["config"] == ckpt["config"]
     assert torch.equal(stored["world_state"]["cell"], ckpt["world_state"]["cell"])
     monkeypatch.undo()
     train(cfg_of(*CRASH_RUN, f"resume={run}"), run)

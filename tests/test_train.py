@@ -713,7 +713,7 @@ def test_checkpoint_round_trip_through_torch_load(tmp_path, nonzero):
     path = tmp_path / "q_table.pt"
     save_checkpoint(path, payload)
     raw = torch.load(path, weights_only=True)
-    assert CHECKPOINT_FORMAT == 4 and raw["format"] == 4
+    assert CHECKPOINT_FORMAT == 5 and raw["format"] == 5
     assert isinstance(raw["q_table"], dict) == (nonzero == 3)  # sparse only where smaller
     assert raw["config"] == payload["config"] and raw["encoder"] == payload["encoder"]
     assert torch.equal(raw["world_state"]["cell"], torch.arange(4))

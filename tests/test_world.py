@@ -82,7 +82,7 @@ def mover(cell, axis, direction, patrol=None) -> dict:
 
 # World options the reference follows too (the rest do not change the world's tick).
 REFERENCE_OPTIONS = ("actions", "turn_moves", "max_steps", "collision_ends_episode", "mover_phase")
-# world -> (its reference twin, the replay of its generator); weak: a test's worlds die with it
+# world -> (its reference twin, the replay of its random numbers); weak: a test's worlds die with it
 TWINS: weakref.WeakKeyDictionary[World, tuple[RefBatch, Replay]] = weakref.WeakKeyDictionary()
 both_backends = pytest.mark.parametrize("backend", ["torch", "fused"])
 
@@ -96,7 +96,7 @@ def make_world(backend: str, scenarios, num_envs=1, **kw) -> tuple[World, Observ
     # features=(): the world alone, no state index
     cfg = RefConfig(features=(), **{k: kw[k] for k in REFERENCE_OPTIONS if k in kw})
     ref = RefBatch.build(scenarios, num_envs, cfg, kw.get("scenario_of_env"))
-    replay = Replay(world.generator)
+    replay = Replay(world.rng)
     replay.save()
     obs = world.reset()
     ref.reset(replay.phases(world.num_movers))

@@ -22,6 +22,7 @@ from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
 from hybridq.maps.scenario import HEADING_DELTAS, Scenario
 from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lane_safe_costs
 from hybridq.world.batched import World
+from hybridq.world.draws import MTState
 from hybridq.world.frame import PAD, SENSOR_CODES, action_tables
 from hybridq.world.state import Observation
 
@@ -180,9 +181,9 @@ class Agent:
         obs: Observation,
         states: torch.Tensor,
         epsilon: float,
-        generator: torch.Generator,
+        rng: MTState,
     ) -> Decision:
-        actions = self.table.epsilon_greedy(states, epsilon, generator)
+        actions = self.table.epsilon_greedy(states, epsilon, rng)
         no = torch.zeros_like(actions, dtype=torch.bool)
         return Decision(actions, no, ~no, no)
 
@@ -337,8 +338,8 @@ class HybridAgent(Agent):
             hold_action=self._hold_action if check else None,
         )  # fmt: skip
 
-    def act(self, obs, states, epsilon, generator) -> Decision:
-        greedy = self.table.epsilon_greedy(states, epsilon, generator)
+    def act(self, obs, states, epsilon, rng) -> Decision:
+        greedy = self.table.epsilon_greedy(states, epsilon, rng)
         key, code, _ = self.world.obs_codes(obs)
         value = self._guide_key.index_select(0, key).add_(code, alpha=self._guide_mul)
         guide = self._guide_lut.index_select(0, value)
@@ -392,8 +393,8 @@ class RegionsAgent(Agent):
             reward_guided=False,
         )  # fmt: skip
 
-    def act(self, obs, states, epsilon, generator) -> Decision:
-        greedy = self.table.epsilon_greedy(states, epsilon, generator)
+    def act(self, obs, states, epsilon, rng) -> Decision:
+        greedy = self.table.epsilon_greedy(states, epsilon, rng)
         key, code, _ = self.world.obs_codes(obs)
         region = self._region_lut.index_select(
             0, self._region_key.index_select(0, key).add_(code, alpha=_REGION_VALUES)

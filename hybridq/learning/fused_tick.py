@@ -14,8 +14,8 @@ then the batched Q update with duplicate `(s, a)` targets averaged, in env order
 `QTable.update` does; then `reset_finished` puts the finished envs at their start.
 
 Same semantics, same random stream, same float32 rounding order: `tests/test_fused.py` asserts
-that world states, Q-tables and episode records are bit-identical to the torch tick. Random
-numbers stay torch draws (`torch.rand(B)` and `torch.randint(A, (B,))` per tick), so a run's
+that world states, Q-tables and episode records are bit-identical to the torch tick. Both draw
+the tick's B uniforms then B actions from the loop's `MTState` (`world/draws.py`), so a run's
 numbers do not depend on the backend. The kernel runs on `kernels.max_threads(B)` threads.
 """
 
@@ -28,6 +28,7 @@ from hybridq.learning.agents import Agent
 from hybridq.learning.qtable import QTable
 from hybridq.learning.rewards import COLLISION_COL, GOAL_COL, GUIDED_COL, STEP_COL, Rewards
 from hybridq.world.batched import World
+from hybridq.world.draws import MAX_RANGE, MTState, fill_below, fill_uniform
 from hybridq.world.fused_step import (
     PhaseDraws,
     mover_ahead,
@@ -46,14 +47,6 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.outcomes import COLLISION, SUCCESS
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED
-from hybridq.world.torch_draws import (
-    MAX_RANGE,
-    GeneratorDraws,
-    TorchDraws,
-    check_torch_generator,
-    fill_below,
-    fill_uniform,
-)
 
 
 @jit_inline
@@ -155,25 +148,25 @@ def next_state(w, g, b, new_c, new_h, scode, code, along, direction):
 @jit_parallel
 def _train_tick(
     w, g, rw, q, acc, num_actions, alpha, gamma, epsilon,
-    words, left, nxt, u, r,
+    mt_key, mt_pos, u, r,
     cell, heading, sensors, prev, steps, along, direction,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, ep_returns, ep_steps, ep_outcomes, ep_envs, ep_at,
-    reset_words, reset_left, reset_nxt, phases, random_phase,
+    reset_key, reset_pos, phases, random_phase,
 ):  # fmt: skip
     """One training tick of every env; returns (how many envs finished, first env with a
     non-finite written Q-value or -1). The finished envs go to the front of `done_envs`, and
     their episodes (return, steps, outcome, env), in env order, into `ep_returns`, `ep_steps`,
     `ep_outcomes`, `ep_envs` from position `ep_at` on. The epsilon-greedy numbers `u`, `r` are
-    drawn first from the generator state `words`, `left`, `nxt` (`world/torch_draws.py`), as
-    `QTable.epsilon_greedy`'s `rand(B)` then `randint(A, (B,))`. The finished envs are then
-    reset (`reset_finished`, their mover phases drawn from the world generator's state
-    `reset_words`, ...)."""
+    drawn first from the loop's MT19937 state `mt_key`, `mt_pos` (`world/draws.py`), as
+    `QTable.epsilon_greedy` draws them (B uniforms, then B actions). The finished envs are then
+    reset (`reset_finished`, their mover phases drawn from the world's state `reset_key`,
+    `reset_pos`)."""
     B = cell.shape[0]
     A = num_actions
-    fill_uniform(words, left, nxt, u)
-    fill_below(words, left, nxt, A, r)
+    fill_uniform(mt_key, mt_pos, u)
+    fill_below(mt_key, mt_pos, A, r)
     # Envs are independent until the update (which reads nothing they write): prange.
     for b in prange(B):
         # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
@@ -255,7 +248,7 @@ def _train_tick(
                 bad = b
     if n_done:
         reset_finished(
-            w, n_done, done_envs, reset_words, reset_left, reset_nxt, phases, random_phase,
+            w, n_done, done_envs, reset_key, reset_pos, phases, random_phase,
             cell, heading, sensors, prev, steps, along, direction,
             g.state_table, g.sensor_mul, next_states, g.ahead_mul, done_envs[:0],
         )  # fmt: skip
@@ -282,9 +275,8 @@ class FusedTick:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
         if table.num_actions != world.num_actions:
             raise ValueError("table and world disagree on the number of actions")
-        if table.num_actions > MAX_RANGE:  # the kernel's draws are torch's up to that
+        if table.num_actions > MAX_RANGE:  # as MTState.below
             raise FusedUnavailable(f"the fused tick draws for at most {MAX_RANGE} actions")
-        check_torch_generator()
         self.world, self.agent, self.table = world, agent, table
         g = agent.kernel_tables()
         if g is None:
@@ -313,9 +305,9 @@ class FusedTick:
             np.zeros(B, dtype=np.float64), np.zeros(B, dtype=np.int64),
             np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64),
         )  # fmt: skip
-        # this tick's epsilon-greedy draws, made by the kernel from the loop's generator
+        # this tick's epsilon-greedy draws, made by the kernel from the loop's MT19937 state
         self._u, self._r = np.empty(B, dtype=np.float32), np.empty(B, dtype=np.int64)
-        self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's generator
+        self._phases = PhaseDraws(world)  # the resets' mover phases, from the world's state
         # numpy views of the table's memory and of this tick's own outputs (theirs for good)
         self._q = table.storage.numpy()
         self._acc = torch.view_as_real(table.scratch()).reshape(-1).numpy()  # (sum, count)
@@ -335,12 +327,12 @@ class FusedTick:
         so the compile time does not land in the first training tick (and in `train_seconds`)."""
         B = self.world.num_envs
         ints, floats = torch.empty(B, dtype=torch.int64), torch.empty(B, dtype=torch.float32)
-        words = TorchDraws(torch.Generator()).arrays
-        args = self._args(0.0, words, ints, ints, floats, self.episodes, 0, self._phases.before())
+        draws = MTState().arrays
+        args = self._args(0.0, draws, ints, ints, floats, self.episodes, 0, self._phases.args())
         use_threads(B)  # starts numba's threads (keeping torch's count) before the load
         _train_tick.compile(tuple(numba.typeof(a) for a in args))
 
-    def _args(self, epsilon, words, states, next_states, episode_return, episodes, at, resets):
+    def _args(self, epsilon, draws, states, next_states, episode_return, episodes, at, resets):
         st = self.world.state
         views = []
         for t in (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_along,
@@ -350,7 +342,7 @@ class FusedTick:
             views.append(t.numpy())
         return (
             self.world.tables, self.g, self.rw, self._q, self._acc, self.table.num_actions,
-            self.alpha, self.gamma, np.float32(epsilon), *words, self._u, self._r, *views,
+            self.alpha, self.gamma, np.float32(epsilon), *draws, self._u, self._r, *views,
             *self._outputs, self._target, self.update_index, self.update_before,
             self._done_flag, self._done_envs, *episodes, at, *resets,
         )  # fmt: skip
@@ -358,7 +350,7 @@ class FusedTick:
     def tick(
         self,
         epsilon: float,
-        generator: GeneratorDraws,
+        rng: MTState,
         states: torch.Tensor,
         next_states: torch.Tensor,
         episode_return: torch.Tensor,
@@ -369,23 +361,20 @@ class FusedTick:
         ended episodes go into `episodes` (return, steps, outcome and env arrays with room for
         `num_envs` more) from position `at` on; None: into `self.episodes` from 0 (`finished`).
 
-        Draws the tick's epsilon-greedy numbers from `generator` as `QTable.epsilon_greedy`
-        does (`rand(B)` then `randint(A, (B,))`, whatever each env then does), in the kernel
-        (`world/torch_draws.py`); `next_states` receives every env's next state (after the
+        Draws the tick's epsilon-greedy numbers from `rng` as `QTable.epsilon_greedy` does (B
+        uniforms then B actions, whatever each env then does), in the kernel
+        (`world/draws.py`); `next_states` receives every env's next state (after the
         reset, for finished envs); `episode_return` is updated in place and zeroed for the
         finished envs.
         """
         if episodes is None:
             episodes, at = self.episodes, 0
-        draws = generator.draws()
-        resets = self._phases.before()
         args = self._args(
-            epsilon, draws.arrays, states, next_states, episode_return, episodes, at, resets
-        )
+            epsilon, rng.arrays, states, next_states, episode_return, episodes, at,
+            self._phases.args(),
+        )  # fmt: skip
         use_threads(self.world.num_envs)
         n_done, bad = _train_tick(*args)
-        draws.push()  # where torch's rand(B) and randint(A, (B,)) would have left it
-        self._phases.after()
         return n_done, int(bad)
 
 

@@ -31,6 +31,7 @@ from hybridq.learning.rewards import Rewards
 from hybridq.maps.scenario import Scenario, advance_mover
 from hybridq.planning.baselines import optimal_steps, optimal_steps_batch
 from hybridq.world.batched import World
+from hybridq.world.draws import MTState
 from hybridq.world.kernels import FusedUnavailable
 from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 from hybridq.world.state import StepResult
@@ -337,7 +338,7 @@ def _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut_loops, reco
     """The greedy episodes tick by tick on tensors: (steps, outcome, returns, hit, cut envs,
     route or None)."""
     n = world.num_envs
-    generator = torch.Generator().manual_seed(seed)
+    rng = MTState(seed)  # epsilon 0: drawn (as in training), not used
     finished = torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n, dtype=torch.int64)
     outcome = torch.zeros(n, dtype=torch.int64)
@@ -351,7 +352,7 @@ def _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut_loops, reco
     t = 0
     while not bool(finished.all()):
         states = agent.encode(obs)
-        decision = agent.act(obs, states, 0.0, generator)
+        decision = agent.act(obs, states, 0.0, rng)
         if recorder is not None and not bool(finished[record_env]):
             recorder.tick(obs.cell, decision.actions, decision.guided)
         res = world.step(decision.actions)

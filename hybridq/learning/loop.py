@@ -21,8 +21,8 @@ from omegaconf import DictConfig
 from hybridq.learning.fused_tick import FusedTick, FusedUnavailable
 from hybridq.learning.qlog import WriteLog
 from hybridq.world.choices import DEFAULT_BACKEND
+from hybridq.world.draws import MTState
 from hybridq.world.state import STATE_FIELDS, Observation
-from hybridq.world.torch_draws import GeneratorDraws
 
 if TYPE_CHECKING:
     from hybridq.config.build import Components
@@ -80,8 +80,8 @@ class TrainLoop:
         self.parts = parts
         self.world, self.agent, self.table = parts.world, parts.agent, parts.table
         self.alpha, self.gamma = float(cfg.agent.alpha), float(cfg.agent.gamma)
-        # the agent's epsilon-greedy draws; the fused kernel draws from its state (`generator`)
-        self._rng = GeneratorDraws(torch.Generator().manual_seed(int(cfg.seed)))
+        # the agent's epsilon-greedy draws (the fused kernel draws from it in place)
+        self.rng = MTState(int(cfg.seed))
         self.obs = self.world.reset()
         self.states = self.agent.encode(self.obs)
         self.episode_return = torch.zeros(self.world.num_envs)
@@ -103,13 +103,6 @@ class TrainLoop:
         # A small table is compared whole (`writes` None), in less time than the log's upkeep.
         if track_writes and numel > SMALL_TABLE:
             self.writes = WriteLog(self.world.num_envs, self.table.dtype)
-
-    @property
-    def generator(self) -> torch.Generator:
-        """The agent's torch generator (epsilon-greedy draws). Read it here each time you draw
-        from it or set it: the fused kernel keeps a copy of its state and takes it in again
-        only after it was handed out (`torch_draws.GeneratorDraws`)."""
-        return self._rng.generator
 
     @property
     def obs(self) -> Observation:
@@ -158,7 +151,7 @@ class TrainLoop:
 
     def _torch_tick(self, epsilon: float) -> Finished | None:
         world, agent, table = self.world, self.agent, self.table
-        decision = agent.act(self.obs, self.states, epsilon, self.generator)
+        decision = agent.act(self.obs, self.states, epsilon, self.rng)
         res = world.step(decision.actions)
         reward = self.parts.rewards(
             world.scenario_of_env, res.outcome, res.collided, decision.guided_reward,
@@ -207,7 +200,7 @@ class TrainLoop:
         if self.writes is not None:  # the kernel writes the tick's entries into the log
             fused.update_index, fused.update_before = self.writes.slot()
         n_done, bad = fused.tick(
-            epsilon, self._rng, self.states, self._next_states, self.episode_return,
+            epsilon, self.rng, self.states, self._next_states, self.episode_return,
             episodes, at,
         )  # fmt: skip
         if bad >= 0:
@@ -253,8 +246,8 @@ class TrainLoop:
             "world_state": state.clone().__dict__
             if copy
             else {name: getattr(state, name) for name in STATE_FIELDS},
-            "world_rng": self.world.generator.get_state(),
-            "agent_rng": self.generator.get_state(),
+            "world_rng": self.world.rng_state(),
+            "agent_rng": self.rng.state_dict(),
             "episode_return": self.episode_return.clone() if copy else self.episode_return,
             "env_steps": self.env_steps,
             "ticks": self.ticks,
@@ -269,10 +262,13 @@ class TrainLoop:
             want = (self.world.num_envs,)
             if tuple(state.cell.shape) != want or tuple(ret.shape) != want:
                 raise ValueError(f"{tuple(state.cell.shape)} envs, this config has {want}")
-            self.world.generator.set_state(ckpt["world_rng"])
-            self.generator.set_state(ckpt["agent_rng"])
+            world_rng, agent_rng = MTState(), MTState()  # both checked before either is set
+            world_rng.load_state_dict(ckpt["world_rng"])
+            agent_rng.load_state_dict(ckpt["agent_rng"])
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
             raise LoopStateMismatch(str(exc)) from None
+        self.world.load_rng_state(world_rng.state_dict())
+        self.rng = agent_rng
         self.world.state = state
         self.episode_return = ret.clone()
         self.env_steps = int(ckpt["env_steps"])

@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import mmap
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from hybridq.world.draws import MTState
 
 GIB = 2**30
 _SUPPORTED_DTYPES = (torch.float32, torch.float64)
@@ -181,21 +184,21 @@ class QTable:
         return self.values.index_select(0, states).argmax(dim=1)  # argmax: first maximum
 
     def epsilon_greedy(
-        self, states: torch.Tensor, epsilon: float | torch.Tensor, generator: torch.Generator
+        self, states: torch.Tensor, epsilon: float | torch.Tensor, rng: MTState
     ) -> torch.Tensor:
         """Epsilon-greedy actions, int64 `[B]`.
 
-        Every call draws, in this order and whatever `epsilon` is:
-            u = torch.rand(B, generator=generator, dtype=torch.float32)
-            r = torch.randint(0, num_actions, (B,), generator=generator)
+        Every call draws from `rng`, in this order and whatever `epsilon` is:
+            u = rng.uniform(B)             (float32, torch.rand's numbers)
+            r = rng.below(num_actions, B)  (torch.randint(0, num_actions)'s numbers)
         and returns `where(u < epsilon, r, greedy(states))`; so an independent reference replays
-        the same actions from the same generator state. `epsilon` is a float or a tensor
-        broadcastable to `[B]` (per-env epsilons). eps 0 gives greedy, eps 1 the `r` draw.
+        the same actions from the same state. `epsilon` is a float or a tensor broadcastable to
+        `[B]` (per-env epsilons). eps 0 gives greedy, eps 1 the `r` draw.
         """
         b = states.shape[0]
-        # Fixed draw count per call: the generator stream never depends on epsilon or the data.
-        u = torch.rand(b, generator=generator, dtype=torch.float32)
-        r = torch.randint(0, self.num_actions, (b,), generator=generator)
+        # Fixed draw count per call: the stream never depends on epsilon or the data.
+        u = rng.uniform(b)
+        r = rng.below(self.num_actions, b)
         if not isinstance(epsilon, torch.Tensor) and epsilon >= 1.0:
             return r  # u < 1 always: the table is not read
         return torch.where(u < epsilon, r, self.greedy(states))

@@ -19,7 +19,7 @@ Random numbers are injected, never drawn here. Per tick each env consumes one ep
 pair `(u, r)` (u uniform in [0, 1) as float32, r an action index: SPEC 7 draws both for every
 env on every tick, whatever branch the agent takes), and every reset with random mover phases
 consumes per mover `(u_along, u_flip)`. `RefBatch.tick` and `RefBatch.step` take them as lists,
-so they can come from a replay of the batched run's torch generators (the tests) or from
+so they can come from a replay of the batched run's MT19937 states (the tests) or from
 `random` (the bench).
 
 Float32. The batched table is float32, so the reference rounds every arithmetic result of the

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,6 +46,7 @@ from hybridq.maps.scenario import Scenario
 from hybridq.planning.baselines import bfs_distances
 from hybridq.planning.direction_field import DirectionField, direction_field
 from hybridq.world.choices import ACTION_SETS, BACKENDS, DEFAULT_BACKEND, MOVER_PHASES
+from hybridq.world.draws import MTState
 from hybridq.world.frame import (
     PAD,
     SENSOR_CODES,
@@ -75,7 +77,6 @@ from hybridq.world.tables import (
     static_masks,
     status_table,
 )
-from hybridq.world.torch_draws import GeneratorDraws, TorchDraws
 
 _log = logging.getLogger(__name__)
 
@@ -139,8 +140,8 @@ class World:
         self.mover_phase = mover_phase
         self.progress_bins = int(progress_bins)
         self.free_space = free_space
-        # the resets' mover phases; the fused kernels draw from its state (`generator_draws`)
-        self._rng = GeneratorDraws(torch.Generator().manual_seed(int(seed)))
+        # the resets' mover phases, drawn in place by the fused kernels too (`seed`, `rng_state`)
+        self.rng = MTState(seed)
 
         S = len(self.scenarios)
         self.height = max(s.height for s in self.scenarios)
@@ -390,13 +391,13 @@ class World:
     def _restart(self, envs: torch.Tensor, mcode: torch.Tensor) -> torch.Tensor:
         """Auto-reset (SPEC 2) of `envs` (increasing indices): fresh mover phases written into
         the mover-major codes `mcode` (`[M * B]`, in place); returns the envs' sensor codes at
-        their start. Draws `rand(n, M)` twice (phase, then direction) for random phases."""
+        their start. Draws `n * M` uniforms twice (phase, then direction) for random phases."""
         n, M = envs.shape[0], self.num_movers
         if not M:
             return self._env_start_code.index_select(0, envs)
         if self.mover_phase == "random":
-            u = torch.rand(n, M, generator=self.generator)
-            up = torch.rand(n, M, generator=self.generator) >= 0.5  # direction +1
+            u = self.rng.uniform(n * M).view(n, M)
+            up = self.rng.uniform(n * M).view(n, M) >= 0.5  # direction +1
             span = self._m_span.index_select(0, envs)
             span_max = self._m_span_max.index_select(0, envs)
             slot = self._m_slot.index_select(0, envs)
@@ -422,16 +423,19 @@ class World:
         st.mover_along = self._m_along.index_select(0, env_major).view(B, M)
         st.mover_dir = self._m_dir.index_select(0, env_major).view(B, M)
 
-    @property
-    def generator(self) -> torch.Generator:
-        """The world's torch generator (the resets' mover phases). Read it here each time you
-        draw from it or set it: the fused kernels keep a copy of its state and take it in
-        again only after it was handed out (`torch_draws.GeneratorDraws`)."""
-        return self._rng.generator
+    def seed(self, seed: int) -> None:
+        """Seed the world's random numbers (the resets' mover phases), as a fresh `World` of
+        that `seed` has them (MT19937 from the seed's low 32 bits, as torch seeds)."""
+        self.rng.seed(seed)
 
-    def generator_draws(self) -> TorchDraws:
-        """The generator's state for compiled draws (`push` it after drawing)."""
-        return self._rng.draws()
+    def rng_state(self) -> dict[str, Any]:
+        """The state of the world's random numbers, for a checkpoint (`MTState.state_dict`)."""
+        return self.rng.state_dict()
+
+    def load_rng_state(self, state: dict[str, Any]) -> None:
+        """Continue the world's random numbers from `rng_state()`'s dict (`ValueError` if it is
+        not one)."""
+        self.rng.load_state_dict(state)
 
     @property
     def move_offset(self) -> torch.Tensor:

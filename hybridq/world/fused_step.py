@@ -6,7 +6,7 @@ envs, reading the world's `WorldTables` (`world/tables.py`) and numpy views of i
 
 - the rules of SPEC 2, one implementation each for this backend: `sense_code` (sensing),
   `mover_rule` (the mover rule), `step_env` (one env's tick), `reset_finished` (auto-reset, with
-  the mover phases drawn from the world's torch generator, `PhaseDraws`: same numbers, same
+  the mover phases drawn from the world's MT19937 state, `PhaseDraws`: same numbers, same
   order as the torch step) and `mover_ahead` (the one-tick prediction);
 - `WorldStep`: `World.step` of a fused world, writing each tick into new tensors, as the torch
   step makes new tensors.
@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from hybridq.world.draws import MT_N, fill_uniform
 from hybridq.world.kernels import (
     FusedUnavailable,
     jit,
@@ -34,7 +35,6 @@ from hybridq.world.kernels import (
 )
 from hybridq.world.state import Observation, StepResult, WorldState
 from hybridq.world.tables import COLLIDED, DONE, OUTCOME, TERMINATED, TRUNCATED
-from hybridq.world.torch_draws import TorchDraws, check_torch_generator, fill_uniform
 
 if TYPE_CHECKING:
     from hybridq.world.batched import World
@@ -132,17 +132,17 @@ def step_env(w, A, b, a, c, h, steps, along, direction):
 
 @jit
 def reset_finished(
-    w, n_done, done_envs, words, left, nxt, phases, random_phase,
+    w, n_done, done_envs, mt_key, mt_pos, phases, random_phase,
     cell, heading, sensors, prev, steps, along, direction,
     state_table, sensor_mul, next_states, ahead_mul, ahead,
 ):  # fmt: skip
     """Put the finished envs at their start with fresh mover phases (and, given a state
     table, write their next state; given `ahead`, their mover_ahead). Random phases are drawn
-    first from the world's generator state `words`, `left`, `nxt` (`PhaseDraws`) into
-    `phases`: the torch step's `rand(n, M)` twice (phase, then direction), in order."""
+    first from the world's MT19937 state `mt_key`, `mt_pos` (`PhaseDraws`) into `phases`: the
+    torch step's two `n * M` uniforms (phase, then direction), in order."""
     M = along.shape[1]
     if random_phase and n_done:
-        fill_uniform(words, left, nxt, phases[: 2 * n_done * M])
+        fill_uniform(mt_key, mt_pos, phases[: 2 * n_done * M])
     for j in range(n_done):
         b = done_envs[j]
         for m in range(M):
@@ -210,31 +210,23 @@ def _world_step(
 
 
 class PhaseDraws:
-    """The arguments `reset_finished` draws the resets' mover phases with: the world
-    generator's state (`World.generator_draws`: copied in only if the generator was handed out
-    since, set back by `after`) and a scratch buffer; nothing to draw without movers or with
-    fixed phases."""
+    """The arguments `reset_finished` draws the resets' mover phases with: the world's
+    MT19937 state (`World.rng`, drawn in place) and a scratch buffer; nothing to draw without
+    movers or with fixed phases."""
 
-    # a generator state for kernels that draw nothing
-    NO_STATE = (np.zeros(624, np.uint64), np.ones(1, np.int32), np.zeros(1, np.uint64))
+    # an MT19937 state for kernels that draw nothing
+    NO_STATE = (np.zeros(MT_N, np.uint32), np.full(1, MT_N, np.int64))
 
     def __init__(self, world: World) -> None:
         self.world = world
         self.random = bool(world.num_movers) and world.mover_phase == "random"
         self.phases = np.zeros(2 * world.num_envs * world.num_movers, dtype=np.float32)
-        self._draws: TorchDraws | None = None
 
-    def before(self) -> tuple:
-        """`words, left, nxt, phases, random_phase` for this tick's resets."""
+    def args(self) -> tuple:
+        """`mt_key, mt_pos, phases, random_phase` for this tick's resets."""
         if not self.random:
             return (*self.NO_STATE, self.phases, False)
-        self._draws = self.world.generator_draws()  # (World.reset draws from it too)
-        return (*self._draws.arrays, self.phases, True)
-
-    def after(self) -> None:
-        """Set the generator where the torch step's draws would have left it."""
-        if self.random:
-            self._draws.push()
+        return (*self.world.rng.arrays, self.phases, True)
 
 
 def _int64(*shape: int) -> torch.Tensor:
@@ -248,7 +240,6 @@ class WorldStep:
     def __init__(self, world: World) -> None:
         if numba is None:
             raise FusedUnavailable("backend=fused needs numba (pip install numba)")
-        check_torch_generator()
         self.world = world
         self._done_envs = np.zeros(world.num_envs, dtype=np.int64)
         self._no_states = np.zeros(0, dtype=np.int64)
@@ -295,13 +286,12 @@ class WorldStep:
             )  # fmt: skip
             now_ahead = ahead.clone() if world.predict_ahead else None
             reset_finished(
-                world.tables, n_done, self._done_envs, *self._phases.before(),
+                world.tables, n_done, self._done_envs, *self._phases.args(),
                 now.cell.numpy(), now.heading.numpy(), now.sensors.numpy(),
                 now.prev_sensors.numpy(), now.steps.numpy(), along.numpy(), direction.numpy(),
                 self._no_states, 0, self._no_states, 0,
                 self._no_states if now_ahead is None else now_ahead.numpy(),
             )  # fmt: skip
-            self._phases.after()
             world.state = now
             obs = Observation(now.cell, now.heading, now.sensors, now.prev_sensors, now_ahead)
         return StepResult(obs, next_obs, terminated, truncated, outcome, collided, steps)

@@ -1,0 +1,175 @@
+"""hybridq's random numbers: the MT19937 stream the world and the training loop draw from.
+
+`MTState` is an MT19937 state hybridq owns (624 words and a position, numpy's public layout),
+seeded as torch seeds its CPU generator: `init_genrand(seed mod 2**64 & 0xFFFFFFFF)`. It draws
+the numbers `torch.rand` and `torch.randint` gave from such a generator, in the same order:
+`(word & 0xFFFFFF) * 2**-24` as float32 (`fill_uniform`) and `word % k` (`fill_below`), one
+32-bit word each. The compiled kernels draw from its arrays in place (a reset's count of draws
+is known only inside the kernel; torch's two draws of a tick took ~7 us of a ~80 us B=1024
+dynamic35 tick here); the torch paths draw from the same arrays through `MTState.uniform` /
+`MTState.below`. `tests/test_draws.py` compares the numbers
+with torch's and with numpy's `MT19937`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from hybridq.world.kernels import jit, jit_inline
+
+MT_N, MT_M = 624, 397
+MAX_RANGE = 2**28 - 1  # the largest k `fill_below` takes (its remainder is tested exact up to it)
+SEED_RANGE = (-(2**63), 2**64 - 1)  # the seeds `MTState.seed` takes (torch.manual_seed's range)
+
+
+@jit
+def _twist(key):
+    """MT19937's next block of 624 words, in place (uint32 `key`)."""
+    upper, lower = np.uint64(0x80000000), np.uint64(0x7FFFFFFF)
+    one, matrix = np.uint64(1), np.uint64(0x9908B0DF)
+    for i in range(MT_N - MT_M):
+        y = (np.uint64(key[i]) & upper) | (np.uint64(key[i + 1]) & lower)
+        key[i] = np.uint64(key[i + MT_M]) ^ (y >> one) ^ (matrix if y & one else np.uint64(0))
+    for i in range(MT_N - MT_M, MT_N - 1):
+        y = (np.uint64(key[i]) & upper) | (np.uint64(key[i + 1]) & lower)
+        key[i] = (
+            np.uint64(key[i + MT_M - MT_N]) ^ (y >> one) ^ (matrix if y & one else np.uint64(0))
+        )
+    y = (np.uint64(key[MT_N - 1]) & upper) | (np.uint64(key[0]) & lower)
+    key[MT_N - 1] = np.uint64(key[MT_M - 1]) ^ (y >> one) ^ (matrix if y & one else np.uint64(0))
+
+
+@jit_inline
+def _temper(word):
+    y = np.uint64(word)
+    y ^= y >> np.uint64(11)
+    y ^= (y << np.uint64(7)) & np.uint64(0x9D2C5680)
+    y ^= (y << np.uint64(15)) & np.uint64(0xEFC60000)
+    y ^= y >> np.uint64(18)
+    return y & np.uint64(0xFFFFFFFF)
+
+
+@jit_inline
+def remainder(w, k, inv):
+    """`w % k` for 0 <= w < 2**32 and 0 < k <= `MAX_RANGE`, `inv` = 1.0 / k: through a float
+    quotient (an integer division took ~10 ns here). The quotient could come out one low where
+    w is a multiple of k (a rounding of the product); no word here showed it, but the checks
+    cost nothing next to the draw."""
+    r = w - np.int64(w * inv) * k
+    if r < 0:
+        r += k
+    elif r >= k:
+        r -= k
+    return r
+
+
+@jit
+def fill_uniform(key, pos, out):
+    """Uniform float32 in [0, 1) into the 1-D `out`, `(word & 0xFFFFFF) * 2**-24` per word
+    (`torch.rand`'s numbers). `key`, `pos`: an `MTState`'s arrays (the position kept in a
+    local meanwhile: through the array a draw took ~80 ns)."""
+    p = np.int64(pos[0])
+    scale = np.float32(2.0**-24)
+    for i in range(out.shape[0]):
+        if p >= MT_N:  # as numpy's mt19937_next: twist when no word is left
+            _twist(key)
+            p = 0
+        out[i] = np.float32(_temper(key[p]) & np.uint64(0xFFFFFF)) * scale
+        p += 1
+    pos[0] = p
+
+
+@jit
+def fill_below(key, pos, k, out):
+    """Integers `word % k` in 0..k-1 into the 1-D int64 `out` (`torch.randint(0, k)`'s numbers),
+    for 0 < k <= `MAX_RANGE`."""
+    p = np.int64(pos[0])
+    inv = 1.0 / k
+    for i in range(out.shape[0]):
+        if p >= MT_N:
+            _twist(key)
+            p = 0
+        out[i] = remainder(np.int64(_temper(key[p])), k, inv)
+        p += 1
+    pos[0] = p
+
+
+class MTState:
+    """An MT19937 state: `key` (uint32 `[624]`) and `pos` (int64 `[1]`, the next word; 624:
+    twist first), numpy's `MT19937.state` layout. The kernels draw from `arrays` in place."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.key = np.zeros(MT_N, dtype=np.uint32)
+        self.pos = np.zeros(1, dtype=np.int64)
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        """Seed as `torch.Generator.manual_seed(seed)` does: MT19937's `init_genrand` of
+        `seed mod 2**64`'s low 32 bits (numpy's legacy seeding is that `init_genrand`)."""
+        seed = int(seed)
+        if not SEED_RANGE[0] <= seed <= SEED_RANGE[1]:
+            raise ValueError(f"seed {seed} is outside [{SEED_RANGE[0]}, {SEED_RANGE[1]}]")
+        _, key, pos, *_ = np.random.RandomState(seed & 0xFFFFFFFF).get_state(legacy=True)
+        self.key[:] = key
+        self.pos[0] = pos
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """`(key, pos)`, the arguments the kernels draw with."""
+        return self.key, self.pos
+
+    def uniform(self, n: int) -> torch.Tensor:
+        """`n` float32 uniforms in [0, 1) (`fill_uniform`), as a tensor."""
+        out = np.empty(int(n), dtype=np.float32)
+        fill_uniform(self.key, self.pos, out)
+        return torch.from_numpy(out)
+
+    def below(self, k: int, n: int) -> torch.Tensor:
+        """`n` int64 integers in 0..k-1 (`fill_below`), as a tensor."""
+        if not 0 < int(k) <= MAX_RANGE:
+            raise ValueError(f"k must be in 1..{MAX_RANGE}, not {k}")
+        out = np.empty(int(n), dtype=np.int64)
+        fill_below(self.key, self.pos, int(k), out)
+        return torch.from_numpy(out)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The state as a checkpoint holds it: `mt_key` (int64 tensor `[624]`), `mt_pos`."""
+        return {"mt_key": torch.from_numpy(self.key.astype(np.int64)), "mt_pos": int(self.pos[0])}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Set the state from `state_dict()`'s dict; `ValueError` if it is not one."""
+        if not isinstance(state, dict):
+            raise ValueError(f"not an MT19937 state: a {type(state).__name__}")
+        try:
+            key, pos = torch.as_tensor(state["mt_key"]), int(state["mt_pos"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"not an MT19937 state ({exc})") from None
+        if key.dtype.is_floating_point or tuple(key.shape) != (MT_N,):
+            raise ValueError(f"MT19937 key of {key.dtype} {tuple(key.shape)}, not {MT_N} integers")
+        words = key.numpy().astype(np.int64)
+        if (words < 0).any() or (words >= 2**32).any() or not words.any():
+            raise ValueError("MT19937 key words outside 0..2**32-1, or all zero")
+        if not 0 <= pos <= MT_N:
+            raise ValueError(f"MT19937 position {pos} outside 0..{MT_N}")
+        self.key[:] = words
+        self.pos[0] = pos
+
+    def copy(self) -> MTState:
+        """An independent state standing where this one stands."""
+        twin = MTState()
+        twin.key[:], twin.pos[:] = self.key, self.pos
+        return twin
+
+
+__all__ = [
+    "MAX_RANGE",
+    "MT_N",
+    "SEED_RANGE",
+    "MTState",
+    "fill_below",
+    "fill_uniform",
+    "remainder",
+]
