@@ -1,4 +1,5 @@
-"""hybridq's random numbers: the MT19937 stream the world and the training loop draw from.
+"""hybridq's random numbers: the MT19937 stream the world and the training loop draw from, and
+the counter-based draws for stochastic movers.
 
 `MTState` is an MT19937 state hybridq owns (624 words and a position, numpy's public layout),
 seeded as torch seeds its CPU generator: `init_genrand(seed mod 2**64 & 0xFFFFFFFF)`. It draws
@@ -9,6 +10,11 @@ is known only inside the kernel; torch's two draws of a tick took ~7 us of a ~80
 dynamic35 tick here); the torch paths draw from the same arrays through `MTState.uniform` /
 `MTState.below`. `tests/test_draws.py` compares the numbers
 with torch's and with numpy's `MT19937`.
+
+`counter_draw` hashes (key, stream, env, episode, step, slot) into 64 bits (splitmix64's
+finaliser chained over the fields): a draw per mover slot per tick that depends on no shared
+state, so on no thread count or order. Nothing draws from it yet (the stochastic movers to come
+will); `maps/counter_draws.py` is its plain-Python twin, for the reference.
 """
 
 from __future__ import annotations
@@ -164,12 +170,56 @@ class MTState:
         return twin
 
 
+# -- counter-based draws ----------------------------------------------------------------------
+
+GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+@jit_inline
+def _mix(z):
+    """splitmix64's finaliser of the uint64 `z`."""
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@jit_inline
+def counter_draw(key, stream, env, episode, step, slot):
+    """64 random bits (uint64) for (key, stream, env, episode, step, slot): per field
+    `x = mix((x ^ field) + GOLDEN)`, from `x = key`, all mod 2**64. `key` is a uint64 (or an
+    int64, taken mod 2**64); the fields are non-negative int64 (not checked here: the Python
+    twin, `maps/counter_draws.py`, refuses negative ones). No caller yet."""
+    x = np.uint64(key)
+    x = _mix((x ^ np.uint64(stream)) + GOLDEN)
+    x = _mix((x ^ np.uint64(env)) + GOLDEN)
+    x = _mix((x ^ np.uint64(episode)) + GOLDEN)
+    x = _mix((x ^ np.uint64(step)) + GOLDEN)
+    return _mix((x ^ np.uint64(slot)) + GOLDEN)
+
+
+@jit_inline
+def uniform_index(z, k):
+    """A uniform index in 0..k-1 (int64) from the draw `z`, for 0 < k < 2**32: the top 32 bits
+    scaled, `((z >> 32) * k) >> 32` (exact: the product stays below 2**64)."""
+    return np.int64(((np.uint64(z) >> np.uint64(32)) * np.uint64(k)) >> np.uint64(32))
+
+
+@jit_inline
+def below_threshold(z, threshold):
+    """True with probability `threshold / 2**24` from the draw `z`: its top 24 bits below the
+    integer `threshold` (0..2**24; `maps.counter_draws.threshold_of(p)` makes one)."""
+    return (np.uint64(z) >> np.uint64(40)) < np.uint64(threshold)
+
+
 __all__ = [
     "MAX_RANGE",
     "MT_N",
     "SEED_RANGE",
     "MTState",
+    "below_threshold",
+    "counter_draw",
     "fill_below",
     "fill_uniform",
     "remainder",
+    "uniform_index",
 ]
