@@ -5,10 +5,10 @@ the counter-based draws for stochastic movers.
 seeded as torch seeds its CPU generator: `init_genrand(seed mod 2**64 & 0xFFFFFFFF)`. It draws
 the numbers `torch.rand` and `torch.randint` gave from such a generator, in the same order:
 `(word & 0xFFFFFF) * 2**-24` as float32 (`fill_uniform`) and `word % k` (`fill_below`), one
-32-bit word each. The compiled kernels draw from its arrays in place (a reset's count of draws
-is known only inside the kernel; torch's two draws of a tick took ~7 us of a ~80 us B=1024
-dynamic35 tick here); the torch paths draw from the same arrays through `MTState.uniform` /
-`MTState.below`. `tests/test_draws.py` compares the numbers
+32-bit word each. The compiled kernels draw from its arrays in place: a reset's count of draws
+is known only inside the kernel, and a B=1024 tick's draws take ~8 us there against ~16 us
+through numpy's `MT19937` (of a ~88 us dynamic35 tick here). The torch paths draw from the same
+arrays through `MTState.uniform` / `MTState.below`. `tests/test_draws.py` compares the numbers
 with torch's and with numpy's `MT19937`.
 
 `counter_draw` hashes (key, stream, env, episode, step, slot) into 64 bits (splitmix64's
