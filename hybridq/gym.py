@@ -88,7 +88,7 @@ RENDER_FPS = 4
 _OUTCOME_NAMES = np.array(OUTCOME_NAMES)
 
 
-_MAX_SEED = 2**64 - 1  # torch.Generator.manual_seed takes [0, 2**64 - 1] here
+_MAX_SEED = 2**64 - 1  # Gymnasium takes seeds >= 0; World.seed takes up to 2**64 - 1
 
 
 def _is_int(value: Any) -> bool:
