@@ -268,7 +268,7 @@ class TrainLoop:
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
             raise LoopStateMismatch(str(exc)) from None
         self.world.load_rng_state(world_rng.state_dict())
-        self.rng = agent_rng
+        self.rng.load_state_dict(agent_rng.state_dict())
         self.world.state = state
         self.episode_return = ret.clone()
         self.env_steps = int(ckpt["env_steps"])
