@@ -101,7 +101,7 @@ def test_single_env_pays_the_training_ticks_rewards(scheme):
 def _movers(envs, seed) -> np.ndarray:
     """The movers' random phases the reset with `seed` drew."""
     envs.reset(seed=seed)
-    return envs.world.state.mover_along.numpy().copy()
+    return envs.world.state.mover_at.numpy().copy()
 
 
 def test_vector_env_seeds_one_per_sub_env_and_unseeded_instances_differ():
@@ -125,7 +125,7 @@ def test_vector_env_seeds_one_per_sub_env_and_unseeded_instances_differ():
 def test_single_env_seeds_and_unseeded_instances_differ():
     def phases(env, seed) -> np.ndarray:
         env.reset(seed=seed)
-        return env.vector.world.state.mover_along.numpy().copy()
+        return env.vector.world.state.mover_at.numpy().copy()
 
     a, b = hg.HybridQEnv("dynamic35"), hg.HybridQEnv("dynamic35")
     assert np.array_equal(phases(a, 5), phases(b, 5)) and a.np_random_seed == 5

@@ -75,7 +75,7 @@ def test_observations_rewards_and_seeds_are_the_gym_envs():
     venv = hs.HybridQVecEnv("dynamic35", n, seed=4, space="one_hot", **options)
     genv = gym_mod.HybridQVectorEnv("dynamic35", n, space="one_hot", **options)
     assert np.array_equal(venv.reset(), genv.reset(seed=4)[0])
-    assert np.array_equal(venv.world.state.mover_along, genv.world.state.mover_along)
+    assert np.array_equal(venv.world.state.mover_at, genv.world.state.mover_at)
     rng = np.random.default_rng(2)
     for _ in range(200):
         a = rng.integers(0, 5, n)
