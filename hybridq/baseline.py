@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from hybridq.config.schema import EVAL_SEED_OFFSET, ConfigError, check_seed, compose_config
+from hybridq.config.schema import EVAL_SEED_OFFSET, compose_config
 from hybridq.rl_interface import OBS_FEATURES
 
 ALGOS = ("ppo", "dqn")
@@ -61,6 +61,7 @@ DQN_EXPLORATION_STEPS = 25_000
 N_ENVS = {"ppo": 64, "dqn": 16}
 HYBRID_EVAL_EVERY = 500  # episodes (hybridq.compare's)
 NOT_REACHED = "not within budget"
+MAX_SEED = 2**32 - 1  # numpy.random.seed's limit (SB3's set_random_seed)
 
 
 def hybrid_features() -> tuple[str, ...]:
@@ -111,6 +112,7 @@ class GreedyEvaluator:
         from hybridq.sb3 import HybridQVecEnv
 
         self.venv = HybridQVecEnv(env, episodes, **kw)
+        self.venv.reset()  # its first reset seeds from fresh entropy; the evaluations' do not
         self.seed = int(seed)
         self.optimal: np.ndarray | None = None  # per env: its start's optimum (-1: none)
 
@@ -429,10 +431,11 @@ def check_args(algos: Sequence[str], maps: Sequence[str], seeds: Sequence[int]) 
     if not seeds:
         raise BaselineError("no seeds given")
     for s in seeds:
-        try:
-            check_seed("--seeds", s)
-        except ConfigError as exc:
-            raise BaselineError(str(exc)) from None
+        if not 0 <= s <= MAX_SEED:
+            raise BaselineError(
+                f"--seeds: {s} is not allowed; must be in [0, {MAX_SEED}] (SB3 seeds numpy with "
+                "it, the hybrid's evaluation with it + EVAL_SEED_OFFSET)"
+            )
 
 
 def run_table(

@@ -630,7 +630,22 @@ def _list(text: str, kind: Callable = str) -> list:
         raise argparse.ArgumentTypeError(f"not a comma-separated list: {text!r}") from None
 
 
+def deep_argv(argv: Sequence[str]) -> list[str] | None:
+    """`hybridq-baseline`'s arguments for `hybridq-compare --deep ALGOS ...` (`--deep` becomes
+    `--algos`), or None without `--deep`."""
+    deep = [a == "--deep" or a.startswith("--deep=") for a in argv]
+    if not any(deep):
+        return None
+    return ["--algos" + a[len("--deep") :] if d else a for a, d in zip(argv, deep, strict=True)]
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    deep = deep_argv(argv)
+    if deep is not None:  # the deep-RL baselines beside the hybrid: hybridq.baseline
+        from hybridq.baseline import main as baseline_main
+
+        return baseline_main(deep, prog="hybridq-compare --deep")
     parser = argparse.ArgumentParser(
         prog="python -m hybridq.compare",
         description=(
@@ -661,6 +676,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "overrides", nargs="*", help="extra Hydra overrides for every run, e.g. eval_episodes=100"
     )
+    parser.add_argument(
+        "--deep", metavar="ALGOS",
+        help="ppo,dqn: the deep-RL baselines beside the hybrid instead (hybridq-baseline, whose "
+        "options follow: hybridq-baseline --help)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 1:
         parser.error("--episodes must be >= 1")
