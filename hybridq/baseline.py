@@ -59,7 +59,7 @@ DEFAULT_EVAL_EPISODES = 200  # the hybrid's eval_episodes
 # DQN's epsilon 1 -> 0.05 without a step budget: ~10 % of what a 100 s run reached here
 DQN_EXPLORATION_STEPS = 25_000
 N_ENVS = {"ppo": 64, "dqn": 16}
-HYBRID_EVAL_EVERY = 500  # episodes (hybridq.compare's)
+HYBRID_EVAL_EVERY = 500  # episodes (hybridq.compare's COMPARE_EVAL_EVERY)
 NOT_REACHED = "not within budget"
 MAX_SEED = 2**32 - 1  # numpy.random.seed's limit (SB3's set_random_seed)
 
@@ -296,12 +296,13 @@ def stop_reason(
 def run_hybrid(env: str, seed: int, out: Path, eval_episodes: int = DEFAULT_EVAL_EPISODES) -> dict:
     """The hybrid trained with its defaults (as `hybridq-compare` runs it, into
     `out/ENV/hybrid/seedS`): its eval.json's numbers and its periodic evaluations."""
-    from hybridq.compare import overrides_for
     from hybridq.train import train
 
-    extra = [f"periodic_eval_episodes={eval_episodes}", f"eval_episodes={eval_episodes}"]
-    cfg = compose_config(overrides_for(env, "hybrid", seed, None, None, extra))
-    cfg.eval_every = HYBRID_EVAL_EVERY
+    cfg = compose_config(
+        [f"env={env}", "agent=hybrid", f"seed={seed}", "progress_bar=false",
+         f"eval_every={HYBRID_EVAL_EVERY}", f"periodic_eval_episodes={eval_episodes}",
+         f"eval_episodes={eval_episodes}"]
+    )  # fmt: skip
     points: list[dict] = []
 
     def on_eval(episodes: int, env_steps: int, result: dict) -> None:
@@ -417,17 +418,19 @@ def runs_table(rows: Sequence[dict]) -> str:
 
 def check_args(algos: Sequence[str], maps: Sequence[str], seeds: Sequence[int]) -> None:
     """`BaselineError` (one line) for an unknown algorithm or map, or a bad seed."""
-    from hybridq.compare import CompareError, check_names
+    from hybridq.conf import CONF_DIR  # the configs installed with the package
 
     if not algos:
         raise BaselineError("no algorithm given (--algos ppo,dqn)")
     for algo in algos:
         if algo not in ALGOS:
             raise BaselineError(f"unknown algorithm {algo!r} (known: {', '.join(ALGOS)})")
-    try:
-        check_names(maps, ["hybrid"])
-    except CompareError as exc:
-        raise BaselineError(str(exc)) from None
+    if not maps:
+        raise BaselineError("no env given (--maps dynamic5x16,dynamic35)")
+    known = sorted(p.stem for p in (CONF_DIR / "env").glob("*.yaml"))
+    for env in maps:
+        if env not in known:
+            raise BaselineError(f"unknown env {env!r} (known: {', '.join(known)})")
     if not seeds:
         raise BaselineError("no seeds given")
     for s in seeds:
