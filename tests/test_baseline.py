@@ -25,8 +25,8 @@ GUIDED_ACTION = np.array([0, 2, 1, 3])
 
 @pytest.fixture(autouse=True)
 def one_torch_thread():
-    """SB3's small networks on one thread (what `hybridq-baseline --threads` defaults to): on
-    a busy 2-core machine two threads made the tiny runs 5x slower."""
+    """SB3's small networks on one thread, as `hybridq-baseline --threads` defaults to (two
+    threads on a busy machine: docs/performance.md)."""
     import torch
 
     before = torch.get_num_threads()
