@@ -352,7 +352,7 @@ def _cell(values: Sequence[Any], spec: str, runs: int) -> str:
 def _reach_cell(steps: Sequence[Any], seconds: Sequence[Any], runs: int) -> str:
     if all(s is None for s in steps):
         return NOT_REACHED
-    return f"{_cell(steps, ',.0f', runs)} steps, {_cell(seconds, '.1f', runs)} s"
+    return f"{_cell(steps, ',.0f', runs)} steps, {_cell(seconds, '.2f', runs)} s"
 
 
 def label(row: dict) -> str:
@@ -381,7 +381,7 @@ def summary_table(rows: Sequence[dict]) -> str:
             _cell([r["success_rate"] for r in rs], ".1%", n),
             _cell([r["collision_rate"] for r in rs], ".1%", n), ratio,
             _cell([r["env_steps"] for r in rs], ",.0f", n),
-            _cell([r["train_seconds"] for r in rs], ".1f", n),
+            _cell([r["train_seconds"] for r in rs], ".2f", n),
             _cell([r["best_success"] for r in rs], ".1%", n),
             _reach_cell([r["steps_to_best"] for r in rs], [r["seconds_to_best"] for r in rs], n),
             _reach_cell(
@@ -403,7 +403,7 @@ def runs_table(rows: Sequence[dict]) -> str:
         cells = [
             r["env"], label(r), str(r["seed"]), f"{r['success_rate']:.1%}",
             f"{r['collision_rate']:.1%}", _cell([r["optimality_ratio"]], ".3f", 1),
-            f"{r['env_steps']:,}", f"{r['train_seconds']:.1f}", r["stopped_by"],
+            f"{r['env_steps']:,}", f"{r['train_seconds']:.2f}", r["stopped_by"],
             f"{r['best_success']:.1%}",
             _reach_cell([r["steps_to_best"]], [r["seconds_to_best"]], 1),
             _reach_cell([r["steps_to_hybrid"]], [r["seconds_to_hybrid"]], 1),
