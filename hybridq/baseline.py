@@ -106,7 +106,7 @@ def learn_steps(budget_steps: int | None) -> int:
 class GreedyEvaluator:
     """The greedy evaluation of a policy on `episodes` envs of `env` (observed as in training),
     the episodes `hybridq.evaluate` plays for seed `seed`: the env is built once and its
-    world's generator seeded again before each evaluation."""
+    world seeded again (`World.seed`) before each evaluation."""
 
     def __init__(self, env: str, episodes: int, seed: int, **kw: Any) -> None:
         from hybridq.sb3 import HybridQVecEnv
@@ -124,7 +124,7 @@ class GreedyEvaluator:
         from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 
         venv, world = self.venv, self.venv.world
-        world.generator.manual_seed(self.seed)
+        world.seed(self.seed)
         obs = venv.reset()
         if self.optimal is None:
             self.optimal = start_optimum(venv)
@@ -160,23 +160,10 @@ class GreedyEvaluator:
 def start_optimum(venv: Any) -> np.ndarray:
     """Per env of a freshly reset `HybridQVecEnv`: the fewest steps from its start with its
     movers' first phases (-1: none), the search `learning/greedy.py` runs for the hybrid."""
-    from hybridq.planning.baselines import optimal_steps, optimal_steps_batch
+    from hybridq.learning.greedy import start_optima
 
     world = venv.world
-    along, direction = world.state.mover_along.numpy(), world.state.mover_dir.numpy()
-    scen_of_env = world.scenario_of_env.numpy()
-    optimal = np.full(venv.num_envs, -1, dtype=np.int64)
-    for i, scen in enumerate(venv.scenarios):
-        envs = np.flatnonzero(scen_of_env == i)
-        if scen.movers:
-            m = len(scen.movers)
-            optimal[envs] = optimal_steps_batch(
-                scen, along[envs, :m], direction[envs, :m], max_steps=int(world.max_steps[i])
-            )
-        else:
-            best = optimal_steps(scen)
-            optimal[envs] = -1 if best is None else best
-    return optimal
+    return start_optima(world, venv.scenarios, world.state.mover_at, world.state.mover_dir)
 
 
 def greedy_eval(model: Any, env: str, episodes: int, seed: int, **kw: Any) -> dict[str, Any]:

@@ -72,12 +72,12 @@ def test_the_evaluation_plays_the_hybrids_evaluation_episodes():
     seed = 2 + EVAL_SEED_OFFSET
     ev = GreedyEvaluator("dynamic5x16", 40, seed, agent="hybrid", obs_features=GUIDANCE)
     first = ev(Guided())
-    ev.venv.world.generator.manual_seed(seed)
+    ev.venv.world.seed(seed)
     ev.venv.reset()
     cfg = compose_config(["env=dynamic5x16", "agent=hybrid", "seed=2", "eval_episodes=40"])
     parts = build(cfg, num_envs=40, seed=seed)
     parts.world.reset()
-    assert np.array_equal(ev.venv.world.state.mover_along, parts.world.state.mover_along)
+    assert np.array_equal(ev.venv.world.state.mover_at, parts.world.state.mover_at)
     assert np.array_equal(ev.venv.world.state.mover_dir, parts.world.state.mover_dir)
     hybrid = evaluate(cfg, parts.table)
     assert ev.optimal.tolist() == hybrid["optimal_steps_per_episode"]

@@ -85,8 +85,8 @@ def test_evaluating_again_reuses_the_parts_and_their_optimal_steps(monkeypatch) 
     from hybridq.learning import greedy
 
     searches = []
-    search = greedy._optimal_steps
-    monkeypatch.setattr(greedy, "_optimal_steps", lambda *a: searches.append(1) or search(*a))
+    search = greedy.start_optima
+    monkeypatch.setattr(greedy, "start_optima", lambda *a: searches.append(1) or search(*a))
     cfg, table = _biased_table(["env=dynamic35", "agent=hybrid", "eval_episodes=12"], 0, 0.3)
     evaluate_module.forget_eval_parts()
     first = evaluate(cfg, table, record_env=0)

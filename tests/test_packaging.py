@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -38,6 +39,9 @@ def _pip_wheel(source: Path, out: Path) -> Path:
     lock = Path(tempfile.gettempdir()) / f"hybridq-wheel-{key}.lock"
     with open(lock, "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX)
+        # setuptools copies into SOURCE/build/lib and packs what is there: a module deleted
+        # since an earlier build would still be in the wheel
+        shutil.rmtree(source / "build", ignore_errors=True)
         subprocess.run(
             [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
              str(source), "-w", str(out)],

@@ -286,12 +286,12 @@ def run_greedy(
         played = _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut, record_env)
     steps, outcome, returns, hit, cut_envs, route = played
     if optimal_memo is None:
-        optimal = _optimal_steps(world, scenarios, at0, dir0)
+        optimal = start_optima(world, scenarios, at0, dir0)
     else:  # the same starts again (a periodic evaluation): the same search, done once
         start = (at0.numpy().tobytes(), dir0.numpy().tobytes())
         if start not in optimal_memo:
             optimal_memo.clear()
-            optimal_memo[start] = _optimal_steps(world, scenarios, at0, dir0)
+            optimal_memo[start] = start_optima(world, scenarios, at0, dir0)
         optimal = optimal_memo[start]
     success = (outcome == SUCCESS).numpy()
     collided = ((outcome == COLLISION) | hit).numpy()
@@ -403,7 +403,7 @@ def _fused_episodes(world, agent, rewards, scenarios, obs, cut_loops, record_env
     )  # fmt: skip
 
 
-def _optimal_steps(
+def start_optima(
     world: World, scenarios: list[Scenario], at0: torch.Tensor, dir0: torch.Tensor
 ) -> np.ndarray:
     """Per env, the fewest steps from its start with its movers' first phases (-1: none)."""
