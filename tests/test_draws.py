@@ -17,8 +17,10 @@ from hybridq.world.draws import (
     SEED_RANGE,
     MTState,
     below_threshold,
-    counter_draw,
+    episode_keys,
+    next_key,
     remainder,
+    tick_draw,
     uniform_index,
 )
 
@@ -128,20 +130,24 @@ def test_state_dict_continues_the_stream_and_bad_states_are_refused():
 
 EDGE_KEYS = [0, 1, 2**63 - 1, 2**63, 2**64 - 1]
 EDGE_FIELDS = [0, 1, 2**31, 2**32 - 1, 2**32, 2**63 - 1]
+# tick_draw(0, 0, 0), next_key(0), env_key(0, 0), env_key(-1, 3)
+PINNED = (0xA706DD2F4D197E6F, 0xB75A82B08AC83885, 0x1282C5CD2DEBCEE8, 0x1FB6528202A9C787)
 
 
 @numba.njit
 def _draws_in_a_kernel(keys, fields, ks, thresholds):
-    """`counter_draw` and its helpers inlined in a caller, on typed arrays (the way a kernel
-    will call them)."""
+    """`tick_draw`, `next_key` and the helpers inlined in a caller, on typed arrays (the way
+    the movers' kernels call them)."""
     n = fields.shape[0]
     z, index, hit = np.empty(n, np.uint64), np.empty(n, np.int64), np.empty(n, np.bool_)
+    nxt = np.empty(n, np.int64)
     for i in range(n):
         f = fields[i]
-        z[i] = counter_draw(keys[i], f[0], f[1], f[2], f[3], f[4])
+        z[i] = tick_draw(keys[i], f[0], f[1])
         index[i] = uniform_index(z[i], ks[i])
         hit[i] = below_threshold(z[i], thresholds[i])
-    return z, index, hit
+        nxt[i] = next_key(keys[i])
+    return z, index, hit, nxt
 
 
 def _cases():
@@ -150,11 +156,11 @@ def _cases():
     cases = []
     for i, key in enumerate(keys):
         if i < len(EDGE_KEYS):
-            fields = [[EDGE_FIELDS[(i + j) % len(EDGE_FIELDS)] for j in range(5)]]
-            fields += [[f] * 5 for f in EDGE_FIELDS]
+            fields = [[EDGE_FIELDS[(i + j) % len(EDGE_FIELDS)] for j in range(2)]]
+            fields += [[f] * 2 for f in EDGE_FIELDS]
         else:
-            fields = [[int(v) for v in rng.integers(0, 2**63, 5, dtype=np.int64)]]
-            fields.append([int(v) for v in rng.integers(0, 1000, 5)])
+            fields = [[int(v) for v in rng.integers(0, 2**63, 2, dtype=np.int64)]]
+            fields.append([int(v) for v in rng.integers(0, 1000, 2)])
         cases += [(key, f) for f in fields]
     return cases
 
@@ -167,38 +173,43 @@ def test_counter_draws_compiled_equal_the_plain_python_twin_bit_for_bit():
     t_of = [thresholds[i % len(thresholds)] for i in range(len(cases))]
     keys = np.array([k for k, _ in cases], dtype=np.uint64)
     fields = np.array([f for _, f in cases], dtype=np.int64)
-    z, index, hit = _draws_in_a_kernel(keys, fields, np.array(k_of), np.array(t_of))
+    z, index, hit, nxt = _draws_in_a_kernel(keys, fields, np.array(k_of), np.array(t_of))
     assert z.dtype == np.uint64
     for i, (key, f) in enumerate(cases):
-        want = twin.counter_draw(key, *f)
+        want = twin.tick_draw(key, *f)
         assert int(z[i]) == want, (key, f)  # exact ints: no float on the way
         assert int(index[i]) == twin.uniform_index(want, k_of[i]) < k_of[i]
         assert bool(hit[i]) == twin.below_threshold(want, t_of[i])
-        assert int(counter_draw(np.uint64(key), *f)) == want  # called from Python too
-    assert len({int(v) for v in z}) == len(cases)  # distinct fields, distinct draws
-    # an int64 key is taken mod 2**64: -1 draws as 2**64 - 1
+        assert int(nxt[i]) == twin.as_signed(twin.next_key(key))
+        assert int(tick_draw(np.uint64(key), *f)) == want  # called from Python too
+    # distinct fields, distinct draws (a key enters as key ^ step: random keys never meet so)
+    distinct = {((k % 2**64) ^ f[0], f[1]) for k, f in cases}
+    assert len({int(v) for v in z}) == len(distinct)
+    # an int64 key (the state tensor's) is taken mod 2**64: -1 draws as 2**64 - 1
     rest = (fields[:2], np.array([5, 5]), np.array([0, 0]))
     signed = _draws_in_a_kernel(np.array([-1, 5], dtype=np.int64), *rest)[0]
     assert np.array_equal(signed, _draws_in_a_kernel(np.array([2**64 - 1, 5], np.uint64), *rest)[0])
-    sig = counter_draw.nopython_signatures
-    assert sig and all(s.return_type == numba.types.uint64 for s in sig)
 
 
 def test_counter_draw_known_values_and_field_order():
     """splitmix64's published first output (seed 0), pinned draws (the hash is part of a run's
-    numbers once movers draw from it), and each field counts on its own."""
+    numbers: the walkers' trajectories), and each field counts on its own."""
     assert twin.mix(twin.GOLDEN) == 0xE220A8397B1DCDAF
-    assert twin.counter_draw(0, 0, 0, 0, 0, 0) == 0x78AE5A9A6B5FD45E
-    assert twin.counter_draw(2**64 - 1, 1, 2, 3, 4, 5) == 0x53C6574E92B13806
-    assert twin.counter_draw(-1, 1, 2, 3, 4, 5) == 0x53C6574E92B13806  # a key mod 2**64
-    one_each = [[1 if j == i else 0 for j in range(5)] for i in range(5)]
-    assert len({twin.counter_draw(0, *f) for f in one_each} | {0x78AE5A9A6B5FD45E}) == 6
+    pinned = (twin.tick_draw(0, 0, 0), twin.next_key(0), twin.env_key(0, 0), twin.env_key(-1, 3))
+    assert pinned == PINNED, [hex(v) for v in pinned]
+    assert twin.env_key(-1, 3) == twin.env_key(2**64 - 1, 3)  # a seed mod 2**64
+    assert len({twin.tick_draw(0, 1, 0), twin.tick_draw(0, 0, 1), twin.tick_draw(2**40, 0, 0)}) == 3
+    keys = episode_keys(5, 4)
+    assert keys.dtype == torch.int64
+    assert keys.tolist() == [twin.as_signed(twin.env_key(5, b)) for b in range(4)]
 
 
 def test_counter_draw_twin_refuses_negative_and_oversized_fields():
     for bad in (-1, 2**63):
+        with pytest.raises(ValueError, match="step"):
+            twin.tick_draw(0, bad, 0)
         with pytest.raises(ValueError, match="env"):
-            twin.counter_draw(0, 0, bad, 0, 0, 0)
+            twin.env_key(0, bad)
     with pytest.raises(ValueError, match="k"):
         twin.uniform_index(5, 0)
     with pytest.raises(ValueError, match="probability"):
@@ -213,8 +224,14 @@ def test_helpers_cover_their_ranges():
     assert twin.below_threshold(top, twin.threshold_of(1.0))  # p 1: always
     assert twin.threshold_of(0.25) == 2**22
     assert below_threshold(top, 2**24) and not below_threshold(0, 0)
-    # uniform over a large sample: each of 5 choices near a fifth, pause 0.25 near a quarter
-    z = [twin.counter_draw(9, 1, 0, 0, t, 0) for t in range(20000)]
+    # uniform over a large sample: each of 5 choices near a fifth, pause 0.25 near a quarter,
+    # and a pause (low bits) independent of the choice (top bits)
+    z = [twin.tick_draw(9, t, 0) for t in range(20000)]
     counts = np.bincount([twin.uniform_index(v, 5) for v in z], minlength=5)
     assert counts.min() > 3700 and counts.max() < 4300
-    assert 4700 < sum(twin.below_threshold(v, 2**22) for v in z) < 5300
+    paused = [twin.below_threshold(v, 2**22) for v in z]
+    assert 4700 < sum(paused) < 5300
+    moved = np.bincount(
+        [twin.uniform_index(v, 5) for v, p in zip(z, paused, strict=True) if not p], minlength=5
+    )
+    assert moved.min() > 2700 and moved.max() < 3300

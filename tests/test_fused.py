@@ -29,6 +29,7 @@ MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 # (overrides, envs, ticks): every agent, static and dynamic maps, the options that change a tick.
 CASES = {
     "static8-q": (["env=static8", "agent=q"], 16, 600),
+    "dynamic35-walkers-hybrid": (["env=dynamic35_walkers", "agent=hybrid"], 64, 500),
     "dynamic35-hybrid-shaped": (
         ["env=dynamic35", "agent=hybrid", "agent.reward=shaped", "agent.learn_guided=true"],
         97,
@@ -194,7 +195,9 @@ def test_fused_tick_is_bit_identical_to_torch(case):
         assert seen["writes"] > 0  # the table really changes under both
 
 
-@pytest.mark.parametrize("case", ["dynamic35-hybrid", "corridor20-regions"])
+@pytest.mark.parametrize(
+    "case", ["dynamic35-hybrid", "corridor20-regions", "dynamic35-walkers-hybrid"]
+)
 def test_parallel_fused_tick_is_bit_identical_to_torch(case, two_threads):
     from hybridq.world import kernels
 

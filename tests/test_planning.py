@@ -15,7 +15,8 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from hybridq.maps.movers import advance_mover
+from hybridq.maps import counter_draws
+from hybridq.maps.movers import Mover, advance_mover
 from hybridq.maps.scenario import (
     HEADING_DELTAS,
     MapError,
@@ -27,7 +28,12 @@ from hybridq.maps.scenario import (
     shipped_maps,
 )
 from hybridq.planning.astar import GoalUnreachable, astar, path_cost
-from hybridq.planning.baselines import bfs_distances, optimal_steps, optimal_steps_batch
+from hybridq.planning.baselines import (
+    bfs_distances,
+    hindsight_optimal_steps,
+    optimal_steps,
+    optimal_steps_batch,
+)
 from hybridq.planning.direction_field import direction_field, stack_fields
 from hybridq.world.env_configs import load_env
 
@@ -559,6 +565,8 @@ def test_optimal_steps_on_configured_envs(config: Path | None):
     if cfg.get("map") == "???":
         pytest.skip(f"{config.name}: takes its map from the command line")
     scenario = max(load_env(config.stem), key=lambda s: len(s.movers))  # the first with most
+    if not all(isinstance(mv, Mover) and mv.deterministic for mv in scenario.movers):
+        pytest.skip(f"{config.name}: movers that draw (the hindsight search: test_hindsight_*)")
     rng = np.random.default_rng(0)
     m = len(scenario.movers)
     along = np.array([rng.integers(mv.lo, mv.hi + 1, 50) for mv in scenario.movers]).T
@@ -649,3 +657,93 @@ def test_plan_cli_errors(tmp_path: Path):
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], out.stderr
         assert "Traceback" not in out.stderr
+
+
+# -- the hindsight yardstick: the wavefront on recorded mover cells --------------------------
+
+
+def _trajectory(scenario, states, ticks, keys=None):
+    """`[B, ticks + 1, M]` flat cells of the movers from `states` (per episode, per mover:
+    (at, direction, wait)), stepped by their kinds' `step` with the episodes' draws."""
+    w = scenario.width
+    out = np.empty((len(states), ticks + 1, len(scenario.movers)), dtype=np.int64)
+    for b, row in enumerate(states):
+        row = list(row)
+        for t in range(ticks + 1):
+            for k, mv in enumerate(scenario.movers):
+                r, c = mv.cells[row[k][0]]
+                out[b, t, k] = r * w + c
+                z = 0 if keys is None else counter_draws.tick_draw(keys[b], t, k)
+                row[k] = mv.step(row[k], z)
+    return out
+
+
+def test_hindsight_equals_the_deterministic_search_on_shuttle_trajectories():
+    """Recorded shuttle cells give the optimum the search that knows their rule gives."""
+    scenario = max(load_env("dynamic35"), key=lambda s: len(s.movers))
+    rng = np.random.default_rng(3)
+    m = len(scenario.movers)
+    at = np.array([rng.integers(0, len(mv.cells), 40) for mv in scenario.movers]).T
+    direction = rng.choice([-1, 1], size=(40, m))
+    want = optimal_steps_batch(scenario, at, direction, max_steps=300)
+    states = [[(int(a), int(d), 0) for a, d in zip(at[b], direction[b], strict=True)]
+              for b in range(40)]  # fmt: skip
+    got = hindsight_optimal_steps(scenario, _trajectory(scenario, states, 300), max_steps=300)
+    assert got.tolist() == want.tolist() and (got > 0).all()
+
+
+def test_hindsight_hand_worked_corridor():
+    """A 1-wide corridor (row 1 of a 3x5 map, walls above and below but one bay at (0, 2)):
+    the robot goes (1, 0) -> (1, 4), 4 steps. A mover on (1, 2) for good: no route. On (1, 2)
+    until it steps into the bay at tick 6: (1, 2) is free from tick 6, the goal reached at 8.
+    No mover (a padding slot, -1): 4. In the bay but on (1, 2) at tick 2 only: the robot
+    waits a tick on (1, 1) and arrives at 5."""
+    blocked = np.array([[1, 1, 0, 1, 1], [0, 0, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=bool)
+    scen = make_scenario(blocked, (1, 0), (1, 4))
+    w, T = 5, 40
+    stays = np.full((1, T + 1, 1), 1 * w + 2)
+    leaves = stays.copy()
+    leaves[0, 6:, 0] = 0 * w + 2  # in the bay from tick 6 on
+    none = np.full((1, T + 1, 1), -1)  # a padding slot: the static optimum
+    swap = np.full((1, T + 1, 1), 0 * w + 2)
+    swap[0, 2, 0] = 1 * w + 2  # steps down onto (1, 2) at tick 2 only, then back up
+    got = [hindsight_optimal_steps(scen, cells, T)[0] for cells in (stays, leaves, none, swap)]
+    assert got == [-1, 8, 4, 5]
+    with pytest.raises(ValueError, match="T >= 40"):
+        hindsight_optimal_steps(scen, stays[:, :10], T)
+
+
+def test_hindsight_on_random_walkers_against_brute_force():
+    """Walkers' replayed trajectories: the wavefront == a plain BFS over (cell, tick)."""
+    scenario = load_env("dynamic35_walkers")[0]
+    rng = np.random.default_rng(5)
+    n, T = 6, 200
+    states = [[(int(rng.integers(len(mv.cells))), 1, 0) for mv in scenario.movers]
+              for _ in range(n)]  # fmt: skip
+    keys = [int(k) for k in rng.integers(0, 2**63, n)]
+    cells = _trajectory(scenario, states, T, keys)
+    got = hindsight_optimal_steps(scenario, cells, T)
+    w = scenario.width
+    for b in range(n):
+        frontier, t = {scenario.start}, 0
+        best = -1
+        while frontier and t < T:
+            new = set(cells[b, t + 1].tolist())
+            moves = {}
+            for r, c in frontier:
+                for dr, dc in ((0, 0), (0, 1), (-1, 0), (0, -1), (1, 0)):
+                    x = (r + dr, c + dc)
+                    if not scenario.is_free(x) or x[0] * w + x[1] in new:
+                        continue
+                    # a swap: a mover went x -> (r, c) while the robot went (r, c) -> x
+                    if (dr or dc) and any(
+                        cells[b, t, k] == x[0] * w + x[1] and cells[b, t + 1, k] == r * w + c
+                        for k in range(cells.shape[2])
+                    ):
+                        continue
+                    moves[x] = True
+            frontier, t = set(moves), t + 1
+            if scenario.goal in frontier:
+                best = t
+                break
+        assert got[b] == best, b

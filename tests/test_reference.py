@@ -118,7 +118,7 @@ def run_pair(overrides: list[str], num_envs: int, ticks: int, backend: str = "to
 
     rcfg = ref_config(cfg)
     rcfg.grid_height, rcfg.grid_width = world.height, world.width
-    ref = RefBatch.build(parts.scenarios, num_envs, rcfg)
+    ref = RefBatch.build(parts.scenarios, num_envs, rcfg, seed=int(cfg.seed))
 
     world_replay.save()
     obs = world.reset()
@@ -203,6 +203,11 @@ CASES = {
     ),
     "dynamic35-hybrid": (["env=dynamic35", "agent=hybrid", "agent.episodes=80"], 32, 900),
     "dynamic35-q": (["env=dynamic35", "agent=q", "agent.episodes=100"], 16, 600),
+    "dynamic35-walkers-hybrid": (
+        ["env=dynamic35_walkers", "agent=hybrid", "agent.episodes=80"],
+        32,
+        900,
+    ),
     "dynamic5x16-hybrid-variants": (
         [
             "env=dynamic5x16",

@@ -579,7 +579,7 @@ def test_sigterm_stops_at_the_tick_boundary_and_resumes_exactly(
     assert ckpt["ticks"] == 150  # the tick that got the signal completed, the next did not
     assert not (run / "eval.json").exists()
     stored = torch.load(run / CHECKPOINT, weights_only=True)  # a plain dict of torch.save
-    assert stored["format"] == 5 and stored["config"] == ckpt["config"]
+    assert stored["format"] == 6 and stored["config"] == ckpt["config"]
     assert torch.equal(stored["world_state"]["cell"], ckpt["world_state"]["cell"])
     monkeypatch.undo()
     train(cfg_of(*CRASH_RUN, f"resume={run}"), run)

@@ -494,8 +494,13 @@ RESUME = (
 )
 
 
-def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
-    """A run killed after its first checkpoint and resumed ends as if never interrupted."""
+@pytest.mark.parametrize(
+    "world", [("env=dynamic5x16", "agent=q"), ("env=dynamic35_walkers", "agent=hybrid")]
+)
+def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch, world):
+    """A run killed after its first checkpoint and resumed ends as if never interrupted: with
+    random walkers too (their draws continue from the checkpoint's keys)."""
+    config = (*world, *RESUME[2:])
     full = tmp_path / "full"
     first: list[Path] = []
     real_save = checkpoints_module.save_checkpoint
@@ -508,7 +513,7 @@ def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
             first.append(keep)
 
     monkeypatch.setattr(checkpoints_module, "save_checkpoint", save_and_keep_first)
-    train(cfg_of(*RESUME), full)
+    train(cfg_of(*config), full)
     monkeypatch.undo()
     ckpt0 = load_checkpoint(first[0])
     assert 200 <= ckpt0["episodes_done"] < 600
@@ -517,7 +522,7 @@ def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch):
     crashed = copy_run(full, tmp_path / "crashed")
     shutil.copy(first[0], crashed / "q_table.pt")
     (crashed / "eval.json").unlink()
-    train(cfg_of(*RESUME, f"resume={crashed}"), crashed)
+    train(cfg_of(*config, f"resume={crashed}"), crashed)
 
     a, b = load_checkpoint(full), load_checkpoint(crashed)
     assert torch.equal(a["q_table"], b["q_table"])
@@ -713,7 +718,7 @@ def test_checkpoint_round_trip_through_torch_load(tmp_path, nonzero):
     path = tmp_path / "q_table.pt"
     save_checkpoint(path, payload)
     raw = torch.load(path, weights_only=True)
-    assert CHECKPOINT_FORMAT == 5 and raw["format"] == 5
+    assert CHECKPOINT_FORMAT == 6 and raw["format"] == 6
     assert isinstance(raw["q_table"], dict) == (nonzero == 3)  # sparse only where smaller
     assert raw["config"] == payload["config"] and raw["encoder"] == payload["encoder"]
     assert torch.equal(raw["world_state"]["cell"], torch.arange(4))

@@ -95,7 +95,7 @@ def make_world(backend: str, scenarios, num_envs=1, **kw) -> tuple[World, Observ
     world = World(scenarios, num_envs, backend=backend, **kw)
     # features=(): the world alone, no state index
     cfg = RefConfig(features=(), **{k: kw[k] for k in REFERENCE_OPTIONS if k in kw})
-    ref = RefBatch.build(scenarios, num_envs, cfg, kw.get("scenario_of_env"))
+    ref = RefBatch.build(scenarios, num_envs, cfg, kw.get("scenario_of_env"), kw.get("seed", 0))
     replay = Replay(world.rng)
     replay.save()
     obs = world.reset()
@@ -150,7 +150,7 @@ def check_invariants(scen: Scenario, snap: dict) -> None:
     r, c = snap["cell"]
     assert scen.in_bounds((r, c)) and not scen.blocked[r, c], snap
     for m, cell in zip(scen.movers, snap["movers"], strict=True):
-        assert cell in m.patrol_cells and scen.is_free(cell), snap
+        assert cell in m.cells and scen.is_free(cell), snap
     assert all(0 <= v <= 3 for v in snap["sensors"] + snap["prev_sensors"]), snap
     assert snap["mover_dir"] == [d for d in snap["mover_dir"] if d in (1, -1)]
 

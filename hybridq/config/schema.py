@@ -48,7 +48,9 @@ from hybridq.maps.choices import (
     ACTION_NAMES_ABSOLUTE,
     MOVER_AXES,
     MOVER_DIRECTIONS,
+    MOVER_KINDS,
     MoverAxis,
+    MoverKindName,
     RegionAction,
 )
 from hybridq.planning.choices import RULES, FreeSpaceRule
@@ -103,10 +105,17 @@ class ConfigError(ValueError):
 
 @dataclass
 class MoverConfig:
+    kind: MoverKindName = MoverKindName.shuttle  # shuttle | pausing | random_walk (maps/movers.py)
     cell: list[int] = MISSING  # [row, col] of the mover's configured start
+    # shuttle, pausing:
     axis: MoverAxis = MoverAxis.h  # h: moves along the row (changes column) | v: changes row
     direction: int = 1  # +1 | -1: initial direction (used by mover_phase: fixed)
     patrol: list[int] | None = None  # [lo, hi] of the moving coordinate; None: maximal free run
+    # random_walk: [row0, col0, row1, col1], the box it walks in (inclusive); None: the grid
+    area: list[int] | None = None
+    # any kind: stays put with this probability each moving tick (None: 0.25 for pausing, else 0)
+    pause: float | None = None
+    period: int = 1  # moves on every period-th tick
 
 
 @dataclass
@@ -434,6 +443,12 @@ def validate_env(env: Any, prefix: str = "env") -> None:
         _choice(f"{where}.direction", _get(mv, "direction"), MOVER_DIRECTIONS)
         _pair(f"{where}.cell", _get(mv, "cell"))
         _pair(f"{where}.patrol", _get(mv, "patrol"))
+        _choice(f"{where}.kind", _get(mv, "kind") or "shuttle", MOVER_KINDS)
+        pause, period = _get(mv, "pause"), _get(mv, "period")
+        if pause is not None and not 0 <= pause < 1:
+            raise ConfigError(f"{where}.pause: {pause} is not a probability in [0, 1)")
+        if period is not None and (isinstance(period, bool) or int(period) != period or period < 1):
+            raise ConfigError(f"{where}.period: {period} is not a positive integer")
     for k, rg in enumerate(_get(env, "regions")):
         where = f"{prefix}.regions[{k}]"
         _choice(f"{where}.action", _get(rg, "action"), ACTION_NAMES_ABSOLUTE)

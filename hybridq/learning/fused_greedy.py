@@ -87,7 +87,7 @@ def _movers_into(row, first, b, at, direction, wait, M):
 
 def _greedy_episodes(
     w, g, rw, q, num_actions, cut, ring,
-    cell, heading, sensors, prev, steps, at, direction, wait, states,
+    cell, heading, sensors, prev, steps, at, direction, wait, keys, states,
     out_steps, out_outcome, out_return, out_hit, out_loop, record, trace, end,
 ):  # fmt: skip
     """One greedy episode of every env from its current state. Per env: steps, outcome,
@@ -128,7 +128,7 @@ def _greedy_episodes(
                 row[T_ACTION], row[T_GUIDED] = a, 1 if guided else 0
                 _movers_into(row, T_MOVERS, b, at, direction, wait, M)
             new_c, new_h, n_steps, status = step_env(
-                w, A, b, a, c, h, steps[b], at, direction, wait
+                w, A, b, a, c, h, steps[b], at, direction, wait, keys[b]
             )
             scode = sense_code(w, b, new_c, new_h, at)
             collided = w.status_lut[COLLIDED, status] != 0
@@ -261,7 +261,8 @@ def _kernel_args(world, agent, rewards, states, cut, ring, record, out) -> tuple
         raise FusedUnavailable(f"the fused tick does not know agent {type(agent).__name__}")
     st = world.state
     tensors = (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_at,
-               st.mover_dir, st.mover_wait, states.to(torch.int64).contiguous())  # fmt: skip
+               st.mover_dir, st.mover_wait, st.draw_key,
+               states.to(torch.int64).contiguous())  # fmt: skip
     if not all(t.is_contiguous() for t in tensors):
         raise FusedUnavailable("the fused evaluation needs contiguous tensors")
     table = agent.table

@@ -149,7 +149,7 @@ def next_state(w, g, b, new_c, new_h, scode, code, at, direction, wait):
 def _train_tick(
     w, g, rw, q, acc, num_actions, alpha, gamma, epsilon,
     mt_key, mt_pos, u, r,
-    cell, heading, sensors, prev, steps, at, direction, wait,
+    cell, heading, sensors, prev, steps, at, direction, wait, keys,
     states, next_states, episode_return,
     actions, reward, outcome, episode_steps, target, update_index, update_before,
     done_flag, done_envs, ep_returns, ep_steps, ep_outcomes, ep_envs, ep_at,
@@ -177,7 +177,7 @@ def _train_tick(
 
         # -- step (world/fused_step.py, SPEC 2)
         new_c, new_h, n_steps, status = step_env(
-            w, A, b, a, cell[b], heading[b], steps[b], at, direction, wait
+            w, A, b, a, cell[b], heading[b], steps[b], at, direction, wait, keys[b]
         )
         scode = sense_code(w, b, new_c, new_h, at)
         collided = w.status_lut[COLLIDED, status] != 0
@@ -247,7 +247,7 @@ def _train_tick(
     if n_done:
         reset_finished(
             w, n_done, done_envs, reset_key, reset_pos, phases, random_phase,
-            cell, heading, sensors, prev, steps, at, direction, wait,
+            cell, heading, sensors, prev, steps, at, direction, wait, keys,
             g.state_table, g.sensor_mul, next_states, g.ahead_mul, done_envs[:0],
         )  # fmt: skip
     return n_done, bad
@@ -334,7 +334,8 @@ class FusedTick:
         st = self.world.state
         views = []
         for t in (st.cell, st.heading, st.sensors, st.prev_sensors, st.steps, st.mover_at,
-                  st.mover_dir, st.mover_wait, states, next_states, episode_return):  # fmt: skip
+                  st.mover_dir, st.mover_wait, st.draw_key, states, next_states,
+                  episode_return):  # fmt: skip
             if not t.is_contiguous():
                 raise FusedUnavailable("the fused tick needs contiguous tensors")
             views.append(t.numpy())

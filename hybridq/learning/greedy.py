@@ -30,10 +30,15 @@ from hybridq.learning import fused_greedy as fg
 from hybridq.learning.agents import Agent, HybridAgent, RegionsAgent
 from hybridq.learning.rewards import Rewards
 from hybridq.maps.scenario import Scenario
-from hybridq.planning.baselines import optimal_steps, optimal_steps_batch
+from hybridq.planning.baselines import (
+    hindsight_optimal_steps,
+    optimal_steps,
+    optimal_steps_batch,
+)
 from hybridq.world.batched import World
 from hybridq.world.draws import MTState
 from hybridq.world.kernels import FusedUnavailable
+from hybridq.world.movers import mover_trajectories
 from hybridq.world.outcomes import COLLISION, OUTCOME_NAMES, SUCCESS, TIMEOUT
 from hybridq.world.state import StepResult
 
@@ -277,8 +282,11 @@ def run_greedy(
     this world, holding the optimal steps per start (mover phases) it has searched.
     """
     obs = world.reset()
-    at0, dir0 = world.state.mover_at.clone(), world.state.mover_dir.clone()
-    cut = cut_loops and loop_cut_applies(agent)
+    st = world.state
+    at0, dir0, wait0 = st.mover_at.clone(), st.mover_dir.clone(), st.mover_wait.clone()
+    keys0 = st.draw_key.clone()
+    # a repeated state is a loop only where the movers' next states follow from their states
+    cut = cut_loops and loop_cut_applies(agent) and not world.stochastic
     played = None
     if world.backend == "fused":
         played = _fused_episodes(world, agent, rewards, scenarios, obs, cut, record_env)
@@ -286,20 +294,25 @@ def run_greedy(
         played = _torch_episodes(world, agent, rewards, scenarios, obs, seed, cut, record_env)
     steps, outcome, returns, hit, cut_envs, route = played
     if optimal_memo is None:
-        optimal = start_optima(world, scenarios, at0, dir0)
+        optimal = start_optima(world, scenarios, at0, dir0, wait0, keys0)
     else:  # the same starts again (a periodic evaluation): the same search, done once
-        start = (at0.numpy().tobytes(), dir0.numpy().tobytes())
+        start = tuple(t.numpy().tobytes() for t in (at0, dir0, wait0, keys0))
         if start not in optimal_memo:
             optimal_memo.clear()
-            optimal_memo[start] = start_optima(world, scenarios, at0, dir0)
+            optimal_memo[start] = start_optima(world, scenarios, at0, dir0, wait0, keys0)
         optimal = optimal_memo[start]
     success = (outcome == SUCCESS).numpy()
     collided = ((outcome == COLLISION) | hit).numpy()
     st = steps.numpy()
     # steps, optimal steps and their ratio over the same episodes: the successful ones
     ok = success & (optimal > 0)
+    # feasible: a collision-free route existed (the optimum, in hindsight where movers draw)
+    feasible = optimal > 0
     result = {
         "success_rate": float(success.mean()),
+        "feasible_rate": float(feasible.mean()),
+        "success_feasible": float(success[feasible].mean()) if feasible.any() else None,
+        "collision_feasible": float(collided[feasible].mean()) if feasible.any() else None,
         # episodes with a collision: the ones it ended, or (collision_ends_episode false) any hit
         "collision_rate": float(collided.mean()),
         "timeout_rate": float((outcome == TIMEOUT).float().mean()),
@@ -404,20 +417,38 @@ def _fused_episodes(world, agent, rewards, scenarios, obs, cut_loops, record_env
 
 
 def start_optima(
-    world: World, scenarios: list[Scenario], at0: torch.Tensor, dir0: torch.Tensor
+    world: World,
+    scenarios: list[Scenario],
+    at0: torch.Tensor,
+    dir0: torch.Tensor,
+    wait0: torch.Tensor | None = None,
+    keys0: torch.Tensor | None = None,
 ) -> np.ndarray:
-    """Per env, the fewest steps from its start with its movers' first phases (-1: none)."""
+    """Per env, the fewest steps from its start with its movers' first states (-1: none).
+    Where a scenario's movers draw or wait (`wait0`, `keys0`: the episodes' first waits and
+    draw keys), the hindsight optimum on the episodes' replayed mover trajectories."""
     optimal = np.full(world.num_envs, -1, dtype=np.int64)
     for i, scen in enumerate(scenarios):
         envs = (world.scenario_of_env == i).nonzero().squeeze(1)
-        if scen.movers:
+        limit = int(world.max_steps[i])
+        if scen.movers and not all(mv.deterministic and mv.period == 1 for mv in scen.movers):
+            if wait0 is None or keys0 is None:
+                raise ValueError(f"{scen.name}: stochastic movers need the episodes' draw keys")
+            m = len(scen.movers)
+            cells = np.empty((len(envs), limit + 1, world.num_movers), dtype=np.int64)
+            mover_trajectories(
+                world.tables, envs.numpy(), *(t.contiguous().numpy() for t in (at0, dir0, wait0)),
+                keys0.contiguous().numpy(), cells,
+            )  # fmt: skip
+            cells = cells[:, :, :m]
+            r, c = world.row_col(cells)
+            flat = np.where(cells >= 0, r * scen.width + c, -1)
+            optimal[envs.numpy()] = hindsight_optimal_steps(scen, flat, limit)
+        elif scen.movers:
             m = len(scen.movers)
             optimal[envs.numpy()] = np.asarray(
                 optimal_steps_batch(
-                    scen,
-                    at0[envs, :m].numpy(),
-                    dir0[envs, :m].numpy(),
-                    max_steps=int(world.max_steps[i]),
+                    scen, at0[envs, :m].numpy(), dir0[envs, :m].numpy(), max_steps=limit
                 )
             )
         else:

@@ -20,7 +20,8 @@ pair `(u, r)` (u uniform in [0, 1) as float32, r an action index: SPEC 7 draws b
 env on every tick, whatever branch the agent takes), and every reset with random mover phases
 consumes per mover `(u_along, u_flip)`. `RefBatch.tick` and `RefBatch.step` take them as lists,
 so they can come from a replay of the batched run's MT19937 states (the tests) or from
-`random` (the bench).
+`random` (the bench). The stochastic movers' draws are counter-based (`maps/counter_draws.py`,
+the twin of the world's): each env keeps its episode key, as the world does.
 
 Float32. The batched table is float32, so the reference rounds every arithmetic result of the
 update to float32 (`f32`) in the same order as `QTable.update`: `target = r + f32(gamma) * boot`
@@ -38,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hybridq.maps import counter_draws
 from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
 from hybridq.maps.movers import AXIS_H, AXIS_V
 from hybridq.maps.scenario import HEADING_DELTAS, Scenario
@@ -285,7 +287,7 @@ class RefEnv:
             "path_heading": 4,
             "lane_ahead": 3,
             "lane_here": 3,
-            "mover_ahead": 3,
+            "mover_ahead": 3 if all(mv.deterministic for mv in refmap.movers) else 4,
             "guide_move": 4,
         }
         for f in cfg.features:
@@ -297,6 +299,8 @@ class RefEnv:
         self.heading = refmap.start_heading
         self.steps = 0
         self.phase: list[tuple[int, int, int]] = []  # (at, direction, wait) per mover
+        self.key = 0  # the episode's draw key (RefBatch sets the seeded one)
+        self.keys_advance = bool(refmap.movers)  # as the world's: only where it has movers
         self.sensors = (0, 0, 0)
         self.prev = (0, 0, 0)
         self.s = 0  # state index of the current observation (kept by RefBatch.reset, .tick)
@@ -308,6 +312,8 @@ class RefEnv:
         m = self.map
         self.cell, self.heading, self.steps = m.start, m.start_heading, 0
         self.prev = (0, 0, 0)
+        if self.keys_advance:
+            self.key = counter_draws.next_key(self.key)
         if self.cfg.mover_phase == "fixed":
             self.phase = [mv.start_state() for mv in m.movers]
         else:
@@ -319,8 +325,12 @@ class RefEnv:
         return [cells[k][at] for k, (at, _, _) in enumerate(self.phase)]
 
     def advance_movers(self) -> None:
-        """One tick of every mover: its kind's `step` (`maps/movers.py`, SPEC 2)."""
-        self.phase = [mv.step(ph) for mv, ph in zip(self.map.movers, self.phase, strict=True)]
+        """One tick of every mover: its kind's `step` (`maps/movers.py`, SPEC 2), with slot k's
+        draw for the tick."""
+        self.phase = [
+            mv.step(ph, 0 if mv.deterministic else counter_draws.tick_draw(self.key, self.steps, k))
+            for k, (mv, ph) in enumerate(zip(self.map.movers, self.phase, strict=True))
+        ]
 
     def sense(
         self, cell: tuple[int, int], heading: int, movers: Sequence[tuple[int, int]]
@@ -439,16 +449,22 @@ class RefEnv:
         return (w - self.heading) % 4 if w >= 0 else 0
 
     def mover_ahead(self) -> int:
-        """1 if moving forward would collide with a mover this tick (its next cell is the cell
-        ahead X, or it stands on X and steps onto the robot's cell); else 2 if a mover stands
-        on X or next to it (not on the robot's cell); else 0."""
+        """1 if moving forward collides with a mover this tick for sure (its one next cell is
+        the cell ahead X, or it stands on X and steps onto the robot's cell); else 3 if it may
+        (one of the cells a mover may take next does that); else 2 if a mover stands on X or
+        next to it (not on the robot's cell); else 0."""
         r, c = self.cell
         x = (r + HEADING_DELTAS[self.heading][0], c + HEADING_DELTAS[self.heading][1])
         now = self.mover_cells()
         # where each kind may take them next
         nxt = [mv.next_cells(ph) for mv, ph in zip(self.map.movers, self.phase, strict=True)]
-        if any(x in n or (o == x and self.cell in n) for o, n in zip(now, nxt, strict=True)):
+        hits = [
+            len(n) for o, n in zip(now, nxt, strict=True) if x in n or (o == x and self.cell in n)
+        ]
+        if 1 in hits:
             return 1
+        if hits:
+            return 3
         near = [o for o in now if o != self.cell and abs(o[0] - x[0]) + abs(o[1] - x[1]) <= 1]
         return 2 if near else 0
 
@@ -633,14 +649,19 @@ class RefBatch:
         num_envs: int,
         cfg: RefConfig,
         scenario_of_env: Sequence[int] | None = None,
+        seed: int = 0,
     ) -> RefBatch:
         """Env i runs scenario `scenario_of_env[i]`, by default i mod len(scenarios) (the
-        world's assignment)."""
+        world's assignment); its draw keys are a `World(seed=seed)`'s."""
         maps = [RefMap(s, cfg) for s in scenarios]
         if scenario_of_env is None:
             scenario_of_env = [i % len(maps) for i in range(num_envs)]
         envs = [RefEnv(maps[k], cfg) for k in scenario_of_env]
-        return cls(envs, num_movers=max(len(s.movers) for s in scenarios))
+        num_movers = max(len(s.movers) for s in scenarios)
+        for i, env in enumerate(envs):
+            env.key = counter_draws.env_key(seed, i)
+            env.keys_advance = num_movers > 0
+        return cls(envs, num_movers=num_movers)
 
     def row(self, state: int) -> list[float]:
         return self.q.get(state) or [0.0] * self.envs[0].num_actions

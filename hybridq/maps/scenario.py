@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE, MOVER_AXES
-from hybridq.maps.movers import Cell, Mover
+from hybridq.maps.choices import ACTION_NAMES_ABSOLUTE
+from hybridq.maps.movers import MOVER_BUILDERS, Cell, Mover, MoverKind  # noqa: F401 (Mover: re-exported)
 
 _log = logging.getLogger("hybridq.maps.scenario")
 
@@ -69,7 +69,7 @@ class Scenario:
     blocked: np.ndarray  # bool [H, W]
     start: Cell
     goal: Cell
-    movers: tuple[Mover, ...] = ()
+    movers: tuple[MoverKind, ...] = ()
     regions: tuple[Region, ...] = ()
     start_heading: int = 0
     source: str = ""
@@ -331,56 +331,26 @@ def read_scen(path: str | os.PathLike) -> list[ScenLine]:
 # Building scenarios
 
 
-def _build_mover(spec: dict, blocked: np.ndarray, source: str, k: int) -> Mover:
-    """A mover from its config: `cell: [r, c]`, `axis: h|v`, `direction: 1|-1`, `patrol: [lo, hi]`.
-
-    Without `patrol`, the mover patrols the maximal free run along its axis through its cell.
-    """
+def _build_mover(spec: dict, blocked: np.ndarray, source: str, k: int) -> MoverKind:
+    """A mover from its config: its `kind` (default shuttle) builds itself from the rest
+    (`maps/movers.py` `MOVER_BUILDERS`); a problem raises MapError naming the mover."""
     where = f"{source}: mover {k}"
-    h, w = blocked.shape
+    kind = str(spec.get("kind") or "shuttle")
+    if kind not in MOVER_BUILDERS:
+        raise MapError(f"{where}: kind must be one of {', '.join(MOVER_BUILDERS)}, not {kind!r}")
     try:
         r, c = (int(v) for v in spec["cell"])
     except (KeyError, TypeError, ValueError):
         raise MapError(f"{where}: 'cell' must be [row, col]") from None
-    axis = str(spec.get("axis", "h"))
-    if axis not in MOVER_AXES:
-        raise MapError(f"{where}: axis must be 'h' or 'v', not {axis!r}")
-    direction = int(spec.get("direction", 1))
-    if direction not in (1, -1):
-        raise MapError(f"{where}: direction must be 1 or -1, not {direction}")
+    h, w = blocked.shape
     if not (0 <= r < h and 0 <= c < w):
         raise MapError(f"{where}: cell {(r, c)} is outside the {h}x{w} grid")
     if blocked[r, c]:
         raise MapError(f"{where}: cell {(r, c)} is on a static obstacle")
-    fixed, along, n = (r, c, w) if axis == "h" else (c, r, h)
-
-    def free(t: int) -> bool:
-        return 0 <= t < n and not (blocked[fixed, t] if axis == "h" else blocked[t, fixed])
-
-    patrol = spec.get("patrol")
-    if patrol is None:
-        lo = along
-        while free(lo - 1):
-            lo -= 1
-        hi = along
-        while free(hi + 1):
-            hi += 1
-    else:
-        try:
-            lo, hi = (int(v) for v in patrol)
-        except (TypeError, ValueError):
-            raise MapError(f"{where}: 'patrol' must be [lo, hi]") from None
-        if lo > hi:
-            lo, hi = hi, lo
-        if not (lo <= along <= hi):
-            raise MapError(f"{where}: cell {(r, c)} is outside its patrol [{lo}, {hi}]")
-        for t in range(lo, hi + 1):
-            if not free(t):
-                cell = (fixed, t) if axis == "h" else (t, fixed)
-                raise MapError(f"{where}: patrol crosses a wall or obstacle at {cell}")
-    if lo == hi:
-        raise MapError(f"{where}: at {(r, c)} it can never move (no free cell along axis {axis})")
-    return Mover(axis=axis, fixed=fixed, lo=lo, hi=hi, start=along, direction=direction)
+    try:
+        return MOVER_BUILDERS[kind](spec, (r, c), blocked)
+    except ValueError as exc:
+        raise MapError(f"{where}: {exc}") from None
 
 
 def _build_region(spec: dict, shape: tuple[int, int], source: str, k: int) -> Region:

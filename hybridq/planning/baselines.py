@@ -4,7 +4,10 @@ The evaluation divides an agent's steps by these numbers (SPEC 8). With `turn_mo
 move to a 4-neighbour costs one tick, so on a static map the optimum is the BFS distance. With
 movers the optimum depends on the episode's mover phases: the wavefront below knows the movers'
 deterministic motion (each kind's `step` and `cycle_length`, `maps/movers.py`) and applies the
-tick rules of SPEC 2 exactly. A mover's state is `(at, direction)`: the index of its cell in
+tick rules of SPEC 2 exactly. Stochastic movers ignore the robot too, so an episode's mover
+trajectory is fixed by its draws: `hindsight_optimal_steps` runs the same wavefront on the
+recorded cells, for the hindsight optimum and whether any collision-free route existed.
+A mover's state is `(at, direction)`: the index of its cell in
 its kind's `cells` (a shuttle's: along - lo) and its direction.
 """
 
@@ -92,9 +95,7 @@ def optimal_steps_batch(
     `at`/`direction` are int arrays `[B, M]`: each mover's state at t=0 (the episode's phases):
     the index of its cell in its `cells` and its direction. Episodes finishing later than
     `max_steps` (default `4*H*W`) count as unreachable. Runs one wavefront of bool grids over
-    all episodes: `reach[b]` holds the cells the agent can occupy at tick t without having
-    collided. Each tick dilates it by one 4-step (plus waiting), advances the movers and removes
-    the cells SPEC 2 calls collisions. About 20 ms for 200 episodes on a 35x35 map with 6
+    all episodes (`_search`). About 20 ms for 200 episodes on a 35x35 map with 6
     movers; episodes the movers make unreachable forever may run all `max_steps` ticks (about
     0.3 ms per tick for 200).
     """
@@ -137,6 +138,19 @@ def _mover_transitions(movers: Sequence[Mover]) -> tuple[np.ndarray, ...]:
     return next_at, next_dir, first
 
 
+def _padded_cells(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Padded flat cells (a blocked border around the grid, `(r + 1) * (W + 2) + c + 1`) of
+    every mover's cells, mover k's from `first[k]` on (index `at`)."""
+    pw = scenario.width + 2
+    movers = scenario.movers
+    cell_list = np.array(
+        [(r + 1) * pw + c + 1 for mv in movers for r, c in mv.cells], dtype=np.int64
+    )
+    lengths = np.array([len(mv.cells) for mv in movers], dtype=np.int64)
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    return cell_list, first
+
+
 def _wavefront(
     scenario: Scenario,
     at: np.ndarray,
@@ -144,6 +158,34 @@ def _wavefront(
     limit: int,
     result: np.ndarray,
 ) -> np.ndarray:
+    """The deterministic movers' wavefront: their states advance by their kinds' rule (one
+    gather of its table per tick); dead ends are found by the movers' period."""
+    cell_list, cell_first = _padded_cells(scenario)
+    next_at, next_dir, first = _mover_transitions(scenario.movers)
+    # After the first tick every mover cycles with its kind's `cycle_length` (its t=0 state may
+    # be a transient one: a shuttle at an end, facing outward). So the transfer from tick t to
+    # t+1 repeats every `period` ticks for t >= 1, and if the wavefront at 1 + (k+1)*period is a
+    # subset of the one at 1 + k*period it can only shrink from then on: the goal will never be
+    # reached.
+    period = math.lcm(*(mv.cycle_length for mv in scenario.movers))
+    state = {"at": at, "dir": direction, "t": 0}
+
+    def cells_at(t: int, active: np.ndarray) -> np.ndarray:
+        while state["t"] < t:  # every episode's movers, in lock step with the ticks
+            code = first + 2 * state["at"] + (state["dir"] > 0)
+            state["at"], state["dir"] = next_at[code], next_dir[code]
+            state["t"] += 1
+        return cell_list[cell_first + state["at"][active]]
+
+    return _search(scenario, cells_at, limit, result, period)
+
+
+def _search(scenario, cells_at, limit: int, result: np.ndarray, period: int | None) -> np.ndarray:
+    """The (cell, time) wavefront of all episodes at once: `reach[b]` holds the cells the
+    agent can occupy at tick t without having collided. Each tick dilates it by one 4-step
+    (plus waiting), takes the movers to their cells of the tick (`cells_at(t, active)`: padded
+    flat cells `[n, M]` of the active episodes) and removes the cells SPEC 2 calls collisions.
+    `period`: the ticks after which the movers' motion repeats (None: it need not)."""
     h, w = scenario.shape
     # Cells live in the grid padded by a blocked border, flattened: a 4-step is a flat offset and
     # the border (blocked in `free`) absorbs steps that would leave the grid or wrap a row.
@@ -154,34 +196,14 @@ def _wavefront(
     goal = (scenario.goal[0] + 1) * pw + scenario.goal[1] + 1
     start = (scenario.start[0] + 1) * pw + scenario.start[1] + 1
 
-    movers = scenario.movers
-    # padded flat cells of the movers, mover k's from cell_first[k] on (index `at`)
-    cell_list = np.array(
-        [(r + 1) * pw + c + 1 for mv in movers for r, c in mv.cells], dtype=np.int64
-    )
-    lengths = np.array([len(mv.cells) for mv in movers], dtype=np.int64)
-    cell_first = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-
-    # After the first tick every mover cycles with its kind's `cycle_length` (its t=0 state may
-    # be a transient one: a shuttle at an end, facing outward). So the transfer from tick t to
-    # t+1 repeats every `period` ticks for t >= 1, and if the wavefront at 1 + (k+1)*period is a
-    # subset of the one at 1 + k*period it can only shrink from then on: the goal will never be
-    # reached.
-    period = math.lcm(*(mv.cycle_length for mv in movers))
-
-    active = np.arange(at.shape[0])  # episode ids still searching
+    active = np.arange(result.shape[0])  # episode ids still searching
     reach = np.zeros((len(active), size), dtype=bool)
     reach[:, start] = True
     checkpoint: np.ndarray | None = None
-    old_cells = cell_list[cell_first + at]  # [B, M] flat mover cells at tick t
-
-    next_at, next_dir, first = _mover_transitions(movers)
+    old_cells = cells_at(0, active)  # [n, M] flat mover cells at tick t (-1: none)
 
     for t in range(limit):
-        # movers advance: the movers' rule's table, one gather
-        code = first + 2 * at + (direction > 0)
-        at, direction = next_at[code], next_dir[code]
-        new_cells = cell_list[cell_first + at]
+        new_cells = cells_at(t + 1, active)
         n = len(active)
         row_start = (np.arange(n) * size)[:, None]  # [n, 1] offset of each episode's row
 
@@ -195,7 +217,7 @@ def _wavefront(
 
         # Swaps are collisions: a mover going y -> x forbids the agent's step x -> y. Only the
         # movers' old cells y are affected, so recompute reach there from the allowed neighbours.
-        swapped = new_cells != old_cells
+        swapped = (new_cells != old_cells) & (new_cells >= 0) & (old_cells >= 0)
         if swapped.any():
             flat = reach.reshape(-1)
             y = (row_start + old_cells)[swapped]
@@ -209,13 +231,14 @@ def _wavefront(
 
         # collisions: walls/obstacles, and the movers' new cells
         nxt &= free
-        nxt.reshape(-1)[(row_start + new_cells).ravel()] = False
+        taken = new_cells >= 0
+        nxt.reshape(-1)[(row_start + new_cells)[taken]] = False
         reach = nxt
         old_cells = new_cells
 
         done = reach[:, goal]
         dead = ~reach.any(axis=1)
-        if t % period == 0:  # reach now holds tick t + 1 = 1 + k * period
+        if period is not None and t % period == 0:  # reach now holds tick 1 + k * period
             if checkpoint is not None:
                 dead |= ~(reach & ~checkpoint).any(axis=1)
             checkpoint = reach.copy()
@@ -226,16 +249,38 @@ def _wavefront(
             break
         if finished.any():
             keep = ~finished
-            active, reach, at, direction = (
-                active[keep],
-                reach[keep],
-                at[keep],
-                direction[keep],
-            )
-            old_cells = old_cells[keep]
+            active, reach, old_cells = active[keep], reach[keep], old_cells[keep]
             if checkpoint is not None:
                 checkpoint = checkpoint[keep]
     return result
+
+
+def hindsight_optimal_steps(
+    scenario: Scenario, mover_cells: np.ndarray, max_steps: int | None = None
+) -> np.ndarray:
+    """Fewest ticks from start to goal for B episodes whose movers' cells are known at every
+    tick (recorded, or replayed from the episodes' draws: movers ignore the robot): int64
+    `[B]`, -1 where no collision-free route within `max_steps` existed.
+
+    `mover_cells` is int `[B, T + 1, M]`: mover k's `(row * W + col)` cell at tick t of
+    episode b (-1: none), for t = 0 .. T with T >= the limit (default `4*H*W`). The same
+    wavefront and collision rules as `optimal_steps_batch` (SPEC 2), on these cells."""
+    cells = np.asarray(mover_cells, dtype=np.int64)
+    limit = _default_max_steps(scenario, max_steps)
+    if cells.ndim != 3 or cells.shape[1] < limit + 1:
+        raise ValueError(f"mover_cells must be [B, T + 1, M] with T >= {limit}, got {cells.shape}")
+    result = np.full(cells.shape[0], -1, dtype=np.int64)
+    if cells.shape[0] == 0:
+        return result
+    static = int(bfs_distances(scenario.blocked, [scenario.start])[scenario.goal])
+    if static < 0 or static > limit:
+        return result
+    if cells.shape[2] == 0:
+        result[:] = static
+        return result
+    w = scenario.width
+    padded = np.where(cells >= 0, (cells // w + 1) * (w + 2) + cells % w + 1, -1)
+    return _search(scenario, lambda t, active: padded[active, t], limit, result, None)
 
 
 def optimal_steps(

@@ -42,6 +42,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
 from omegaconf import DictConfig, OmegaConf
 
 from hybridq.config.build import Components, build
@@ -405,7 +406,16 @@ def draw_map(ax, scenario: Scenario, path=None, patrols: bool = True) -> None:
     ax.set_ylabel("row")
     if patrols:
         for mv in scenario.movers:
-            shape = mv.shape  # a segment: a line through its points
+            shape = mv.shape  # an area: a box between its corners; else a line through them
+            if shape.kind == "area":
+                (r0, c0), (r1, c1) = shape.points
+                ax.add_patch(
+                    Rectangle(
+                        (c0 - 0.5, r0 - 0.5), c1 - c0 + 1, r1 - r0 + 1, color=MOVER_COLOUR,
+                        alpha=0.15, linewidth=0, zorder=1,
+                    )
+                )  # fmt: skip
+                continue
             ax.plot(
                 [c for _, c in shape.points], [r for r, _ in shape.points], color=MOVER_COLOUR,
                 alpha=0.35, linewidth=7, solid_capstyle="round", zorder=1,

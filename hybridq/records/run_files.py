@@ -37,8 +37,8 @@ _log = logging.getLogger("hybridq.records.run_files")
 # 5: a plain dict written by torch.save, its RNG states hybridq's own (`MTState.state_dict`).
 # 1-4 (a hand-written torch file, small tensors bundled, JSON text, torch's generator states)
 # are refused with what to do.
-CHECKPOINT_FORMAT = 5
-OLD_FORMATS = (1, 2, 3, 4)
+CHECKPOINT_FORMAT = 6  # 6: the world state holds each env's draw key (stochastic movers)
+OLD_FORMATS = (1, 2, 3, 4, 5)
 TEMP_SUFFIX = ".tmp"
 # What every checkpoint holds (older or foreign files lacking one are refused by load_checkpoint).
 CHECKPOINT_KEYS = ("q_table", "encoder", "config", "fingerprint", "episodes_done")

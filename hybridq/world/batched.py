@@ -44,11 +44,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from hybridq.maps.movers import RANDOM_WALK
 from hybridq.maps.scenario import Scenario
 from hybridq.planning.baselines import bfs_distances
 from hybridq.planning.direction_field import DirectionField, direction_field
 from hybridq.world.choices import ACTION_SETS, BACKENDS, DEFAULT_BACKEND, MOVER_PHASES
-from hybridq.world.draws import MTState
+from hybridq.world.draws import MTState, episode_keys
 from hybridq.world.frame import (
     PAD,
     SENSOR_CODES,
@@ -145,6 +146,7 @@ class World:
         self.free_space = free_space
         # the resets' mover phases, drawn in place by the fused kernels too (`seed`, `rng_state`)
         self.rng = MTState(seed)
+        self._seeded_keys = episode_keys(seed, B)  # the envs' draw keys before their first reset
 
         S = len(self.scenarios)
         self.height = max(s.height for s in self.scenarios)
@@ -244,9 +246,11 @@ class World:
             mover_first=movers.first[scen],
             mover_len=movers.length[scen],
             mover_period=movers.period[scen],
+            mover_pause=movers.pause[scen],
             mover_start_at=movers.start_at[scen],
             mover_start_dir=movers.start_dir[scen],
             mover_cell_list=movers.cell_list,
+            mover_nbr=movers.nbr,
             cell_row=np.arange(F, dtype=np.int64) // Wf,
             cell_col=np.arange(F, dtype=np.int64) % Wf,
             mover_near=mover_near_masks(movers, F, Wf),
@@ -366,7 +370,8 @@ class World:
         at = torch.zeros(B, M, dtype=torch.int64)
         direction = torch.ones(B, M, dtype=torch.int64)
         wait = torch.zeros(B, M, dtype=torch.int64)
-        code = self._restart(torch.arange(B), at, direction, wait)
+        keys = self._seeded_keys.clone() if self.state is None else self.state.draw_key.clone()
+        code = self._restart(torch.arange(B), at, direction, wait, keys)
         self.state = WorldState(
             cell=self._env_start_cell.clone(),
             heading=self._env_start_heading.clone(),
@@ -376,6 +381,7 @@ class World:
             mover_at=at,
             mover_dir=direction,
             mover_wait=wait,
+            draw_key=keys,
         )
         return self.observation()
 
@@ -399,14 +405,19 @@ class World:
         st.sensors = self._code_readings.index_select(0, code)
 
     def _restart(
-        self, envs: torch.Tensor, at: torch.Tensor, direction: torch.Tensor, wait: torch.Tensor
+        self,
+        envs: torch.Tensor,
+        at: torch.Tensor,
+        direction: torch.Tensor,
+        wait: torch.Tensor,
+        keys: torch.Tensor,
     ) -> torch.Tensor:
-        """Auto-reset (SPEC 2) of `envs` (increasing indices): fresh mover states written into
-        `at`, `direction`, `wait` (contiguous `[B, M]`, in place; `world/movers.py`
-        `reset_movers`); returns the envs' sensor codes at their start. Draws `n * M`
-        uniforms twice (phase, then direction) for random phases."""
+        """Auto-reset (SPEC 2) of `envs` (increasing indices): their next draw keys into `keys`
+        `[B]`, fresh mover states into `at`, `direction`, `wait` (contiguous `[B, M]`, in
+        place; `world/movers.py` `reset_movers`); returns the envs' sensor codes at their
+        start. Draws `n * M` uniforms twice (phase, then direction) for random phases."""
         n, M = envs.shape[0], self.num_movers
-        if not M:
+        if not M:  # nothing draws: the keys stay
             return self._env_start_code.index_select(0, envs)
         random_phase = self.mover_phase == "random"
         if random_phase:
@@ -417,7 +428,8 @@ class World:
         buffers = self._located_buffers(n)
         reset_movers(
             self.tables, envs.numpy(), u_along.numpy(), u_flip.numpy(), random_phase,
-            at.numpy(), direction.numpy(), wait.numpy(), *self._located_args(buffers),
+            at.numpy(), direction.numpy(), wait.numpy(), keys.numpy(),
+            *self._located_args(buffers),
         )  # fmt: skip
         cell0 = self._env_start_cell.index_select(0, envs)
         context0 = self._env_start_context.index_select(0, envs)
@@ -427,12 +439,23 @@ class World:
         )
 
     def seed(self, seed: int) -> None:
-        """Seed the world's random numbers (the resets' mover phases), as a fresh `World` of
-        that `seed` has them (MT19937 from the seed's low 32 bits, as torch seeds)."""
+        """Seed the world's random numbers as a fresh `World` of that `seed` has them: the
+        resets' mover phases (MT19937 from the seed's low 32 bits, as torch seeds) and the
+        envs' draw keys (the next reset takes each env's first episode key)."""
         self.rng.seed(seed)
+        self._seeded_keys = episode_keys(seed, self.num_envs)
+        if self.state is not None:
+            self.state.draw_key = self._seeded_keys.clone()
+
+    @property
+    def stochastic(self) -> bool:
+        """Some mover pauses or walks: its motion is a draw, not a function of its state."""
+        tb = self.tables
+        return bool((tb.mover_pause > 0).any() or (tb.mover_kind == RANDOM_WALK).any())
 
     def rng_state(self) -> dict[str, Any]:
-        """The state of the world's random numbers, for a checkpoint (`MTState.state_dict`)."""
+        """The state of the world's random numbers, for a checkpoint (`MTState.state_dict`; the
+        draw keys are in the state)."""
         return self.rng.state_dict()
 
     def load_rng_state(self, state: dict[str, Any]) -> None:
@@ -519,8 +542,8 @@ class World:
             buffers = self._located_buffers(B)
             old = (t.contiguous().numpy() for t in (st.mover_at, st.mover_dir, st.mover_wait))
             advance_movers(
-                self.tables, *old, new_at.numpy(), new_dir.numpy(), new_wait.numpy(),
-                *self._located_args(buffers),
+                self.tables, *old, st.draw_key.numpy(), st.steps.numpy(), new_at.numpy(),
+                new_dir.numpy(), new_wait.numpy(), *self._located_args(buffers),
             )  # fmt: skip
             located = self._located(buffers)
             index = self._mover_lut_index(located, cell, self._ha_hit_ctx.index_select(0, ha))
@@ -555,7 +578,8 @@ class World:
         if envs.shape[0]:
             # Auto-reset (SPEC 2) into new tensors, so next_obs keeps the pre-reset values.
             st.mover_at, st.mover_dir, st.mover_wait = (t.clone() for t in next_movers)
-            reset_code = self._restart(envs, st.mover_at, st.mover_dir, st.mover_wait)
+            st.draw_key = st.draw_key.clone()
+            reset_code = self._restart(envs, st.mover_at, st.mover_dir, st.mover_wait, st.draw_key)
             st.cell = torch.where(done, self._env_start_cell, new_cell)
             st.heading = torch.where(done, self._env_start_heading, new_heading)
             st.sensors = self._code_readings.index_select(0, scode.index_copy(0, envs, reset_code))
@@ -584,7 +608,8 @@ class World:
             "path_heading": 4,
             "lane_ahead": 3,
             "lane_here": 3,
-            "mover_ahead": 3,
+            # 3 "may collide" only where a mover's next cell is a draw (`mover_ahead`)
+            "mover_ahead": 4 if self.stochastic else 3,
             "guide_move": 4,  # the agent's (HybridAgent.key_features)
         }
 

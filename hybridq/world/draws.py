@@ -11,10 +11,11 @@ through numpy's `MT19937` (of a ~88 us dynamic35 tick here). The torch paths dra
 arrays through `MTState.uniform` / `MTState.below`. `tests/test_draws.py` compares the numbers
 with torch's and with numpy's `MT19937`.
 
-`counter_draw` hashes (key, stream, env, episode, step, slot) into 64 bits (splitmix64's
-finaliser chained over the fields): a draw per mover slot per tick that depends on no shared
-state, so on no thread count or order. Nothing draws from it yet (the stochastic movers to come
-will); `maps/counter_draws.py` is its plain-Python twin, for the reference.
+The stochastic movers draw counter-based numbers instead: each env's episode key
+(`WorldState.draw_key`: set by `World.seed`, `next_key` at each reset) hashed with the
+tick and the mover slot (`tick_draw`, splitmix64's finaliser chained over the fields): a draw
+that depends on no shared state, so on no thread count or order, and a checkpoint holds the
+keys. `maps/counter_draws.py` is the plain-Python twin, for the reference.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hybridq.maps.counter_draws import as_signed, env_key
 from hybridq.world.kernels import jit, jit_inline
 
 MT_N, MT_M = 624, 397
@@ -170,7 +172,7 @@ class MTState:
         return twin
 
 
-# -- counter-based draws ----------------------------------------------------------------------
+# -- counter-based draws (stochastic movers) -----------------------------------------------
 
 GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
@@ -184,17 +186,20 @@ def _mix(z):
 
 
 @jit_inline
-def counter_draw(key, stream, env, episode, step, slot):
-    """64 random bits (uint64) for (key, stream, env, episode, step, slot): per field
-    `x = mix((x ^ field) + GOLDEN)`, from `x = key`, all mod 2**64. `key` is a uint64 (or an
-    int64, taken mod 2**64); the fields are non-negative int64 (not checked here: the Python
-    twin, `maps/counter_draws.py`, refuses negative ones). No caller yet."""
-    x = np.uint64(key)
-    x = _mix((x ^ np.uint64(stream)) + GOLDEN)
-    x = _mix((x ^ np.uint64(env)) + GOLDEN)
-    x = _mix((x ^ np.uint64(episode)) + GOLDEN)
-    x = _mix((x ^ np.uint64(step)) + GOLDEN)
-    return _mix((x ^ np.uint64(slot)) + GOLDEN)
+def _absorb(x, field):
+    return _mix((x ^ np.uint64(field)) + GOLDEN)
+
+
+@jit_inline
+def next_key(key):
+    """The key of an env's next episode, as an int64 (the state tensor's dtype)."""
+    return np.int64(_absorb(np.uint64(key), 0xE915))
+
+
+@jit_inline
+def tick_draw(key, step, slot):
+    """64 random bits (uint64) for mover `slot` at tick `step` of the episode of key `key`."""
+    return _absorb(_absorb(np.uint64(key), step), slot)
 
 
 @jit_inline
@@ -206,9 +211,15 @@ def uniform_index(z, k):
 
 @jit_inline
 def below_threshold(z, threshold):
-    """True with probability `threshold / 2**24` from the draw `z`: its top 24 bits below the
+    """True with probability `threshold / 2**24` from the draw `z`: its low 24 bits below the
     integer `threshold` (0..2**24; `maps.counter_draws.threshold_of(p)` makes one)."""
-    return (np.uint64(z) >> np.uint64(40)) < np.uint64(threshold)
+    return (np.uint64(z) & np.uint64(0xFFFFFF)) < np.uint64(threshold)
+
+
+def episode_keys(seed: int, n: int) -> torch.Tensor:
+    """The draw keys `[n]` (int64) of envs 0..n-1 after `World.seed(seed)`
+    (`maps/counter_draws.py` `env_key`, once per seeding: no kernel needed)."""
+    return torch.tensor([as_signed(env_key(seed, b)) for b in range(n)], dtype=torch.int64)
 
 
 __all__ = [
@@ -217,9 +228,11 @@ __all__ = [
     "SEED_RANGE",
     "MTState",
     "below_threshold",
-    "counter_draw",
+    "episode_keys",
     "fill_below",
     "fill_uniform",
+    "next_key",
     "remainder",
+    "tick_draw",
     "uniform_index",
 ]

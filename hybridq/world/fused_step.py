@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from hybridq.world.draws import MT_N, fill_uniform
+from hybridq.world.draws import MT_N, fill_uniform, next_key
 from hybridq.world.kernels import (
     FusedUnavailable,
     jit,
@@ -73,27 +73,31 @@ def sense_code(w, b, cell, heading, at):
 
 @jit
 def mover_ahead(w, b, cell, heading, at, direction, wait):
-    """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick,
-    2 a mover on or next to the cell ahead that stays clear, 0 none (of the movers
-    `mover_near` names for the cell, in order: no other comes that close)."""
+    """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick
+    (a mover certain to take the cell ahead, or to swap with the robot), 3 it may (a mover
+    whose draw could take it there), 2 a mover on or next to the cell ahead that stays
+    clear, 0 none (of the movers `mover_near` names for the cell, in order: no other comes
+    that close)."""
     x = cell + w.ahead_offset[heading]
     row, col = w.cell_row, w.cell_col
     xr, xc = row[x], col[x]
-    out = 0
+    out, may = 0, False
     near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, at.shape[1]
     while near != 0 and m < M:
         if near & 1:
             now_c = mover_cell(w, b, m, at[b, m])
             if now_c >= 0:
-                n, _, nxt = mover_next_cells(w, b, m, at[b, m], direction[b, m], wait[b, m])
+                n, certain, nxt = mover_next_cells(w, b, m, at[b, m], direction[b, m], wait[b, m])
                 for k in range(n):
                     if nxt[k] == x or (now_c == x and nxt[k] == cell):
-                        return 1
+                        if certain:
+                            return 1
+                        may = True
                 if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
                     out = 2
         near >>= 1
         m += 1
-    return out
+    return 3 if may else out
 
 
 @jit
@@ -104,11 +108,12 @@ def movers_ahead(w, cell, heading, at, direction, wait, out):
 
 
 @jit
-def step_env(w, A, b, a, c, h, steps, at, direction, wait):
-    """SPEC 2 for env b taking action a at (cell c, heading h): the movers of row b advance
-    in place (`world/movers.py`); returns (new cell, new heading, episode steps, status),
-    where status = cell kind + 3 * mover hit + 6 * time up indexes `status_lut`. (Sensing
-    stays a separate call, which keeps this function small enough for numba to inline.)"""
+def step_env(w, A, b, a, c, h, steps, at, direction, wait, key):
+    """SPEC 2 for env b taking action a at (cell c, heading h) at tick `steps` of the episode
+    of draw key `key`: the movers of row b advance in place (`world/movers.py`); returns
+    (new cell, new heading, episode steps, status), where status = cell kind + 3 * mover hit
+    + 6 * time up indexes `status_lut`. (Sensing stays a separate call, which keeps this
+    function small enough for numba to inline.)"""
     ha = h * A + a
     new_h = w.new_heading[ha]
     cand = c + w.move_offset[ha]
@@ -120,7 +125,7 @@ def step_env(w, A, b, a, c, h, steps, at, direction, wait):
     near = w.mover_near[w.frame_offset[b] + c]  # the movers that can hit: the others only move
     for m in range(at.shape[1]):
         old = at[b, m]
-        new, d, wt = mover_step(w, b, m, old, direction[b, m], wait[b, m], 0)
+        new, d, wt = mover_step(w, b, m, old, direction[b, m], wait[b, m], key, steps)
         at[b, m], direction[b, m], wait[b, m] = new, d, wt
         old_cell, new_cell = mover_cell(w, b, m, old), mover_cell(w, b, m, new)
         # takes the candidate cell, or swaps cells with the robot (a padding slot's cell, -1,
@@ -137,18 +142,21 @@ def step_env(w, A, b, a, c, h, steps, at, direction, wait):
 @jit
 def reset_finished(
     w, n_done, done_envs, mt_key, mt_pos, phases, random_phase,
-    cell, heading, sensors, prev, steps, at, direction, wait,
+    cell, heading, sensors, prev, steps, at, direction, wait, keys,
     state_table, sensor_mul, next_states, ahead_mul, ahead,
 ):  # fmt: skip
-    """Put the finished envs at their start with fresh mover phases (and, given a state
-    table, write their next state; given `ahead`, their mover_ahead). Random phases are drawn
-    first from the world's MT19937 state `mt_key`, `mt_pos` (`PhaseDraws`) into `phases`: the
-    torch step's two `n * M` uniforms (phase, then direction), in order."""
+    """Put the finished envs at their start with their next draw key and fresh mover phases
+    (and, given a state table, write their next state; given `ahead`, their mover_ahead).
+    Random phases are drawn first from the world's MT19937 state `mt_key`, `mt_pos`
+    (`PhaseDraws`) into `phases`: the torch step's two `n * M` uniforms (phase, then
+    direction), in order."""
     M = at.shape[1]
     if random_phase and n_done:
         fill_uniform(mt_key, mt_pos, phases[: 2 * n_done * M])
     for j in range(n_done):
         b = done_envs[j]
+        if M:  # without movers nothing draws: the keys stay
+            keys[b] = next_key(keys[b])
         for m in range(M):
             if random_phase:  # u_along, u_flip: the phase block's, then the direction block's
                 a, d, wt = mover_reset(w, b, m, phases[j * M + m], phases[(n_done + j) * M + m])
@@ -173,7 +181,7 @@ def reset_finished(
 
 @jit_parallel
 def _world_step(
-    w, actions, cell, heading, steps, sensors, at, direction, wait,
+    w, actions, cell, heading, steps, sensors, at, direction, wait, keys,
     new_cell, new_heading, new_steps, outcome, new_sensors, ahead,
     terminated, truncated, collided, done, new_at, new_direction, new_wait, done_envs,
 ):  # fmt: skip
@@ -191,7 +199,17 @@ def _world_step(
     new_wait[:] = wait
     for b in prange(B):
         c, h, n_steps, status = step_env(
-            w, A, b, actions[b], cell[b], heading[b], steps[b], new_at, new_direction, new_wait
+            w,
+            A,
+            b,
+            actions[b],
+            cell[b],
+            heading[b],
+            steps[b],
+            new_at,
+            new_direction,
+            new_wait,
+            keys[b],
         )
         scode = sense_code(w, b, c, h, new_at)
         new_cell[b], new_heading[b], new_steps[b] = c, h, n_steps
@@ -268,7 +286,7 @@ class WorldStep:
             t.contiguous().numpy()
             for t in (
                 st.cell, st.heading, st.steps, st.sensors, st.mover_at, st.mover_dir,
-                st.mover_wait,
+                st.mover_wait, st.draw_key,
             )
         ]  # fmt: skip
         use_threads(B)
@@ -287,19 +305,21 @@ class WorldStep:
         next_obs = Observation(cell, heading, sensors, prev, mover_ahead)
         next_movers = (at, direction, wait)
         if n_done == 0:  # no reset: the new state is the successor (the same tensors)
-            world.state = WorldState(cell, heading, sensors, prev, steps, at, direction, wait)
+            world.state = WorldState(
+                cell, heading, sensors, prev, steps, at, direction, wait, st.draw_key
+            )
             obs = next_obs
         else:  # the finished envs at their start, in copies
             now = WorldState(
                 cell.clone(), heading.clone(), sensors.clone(), prev.clone(), steps.clone(),
-                at.clone(), direction.clone(), wait.clone(),
+                at.clone(), direction.clone(), wait.clone(), st.draw_key.clone(),
             )  # fmt: skip
             now_ahead = ahead.clone() if world.predict_ahead else None
             reset_finished(
                 world.tables, n_done, self._done_envs, *self._phases.args(),
                 now.cell.numpy(), now.heading.numpy(), now.sensors.numpy(),
                 now.prev_sensors.numpy(), now.steps.numpy(), now.mover_at.numpy(),
-                now.mover_dir.numpy(), now.mover_wait.numpy(),
+                now.mover_dir.numpy(), now.mover_wait.numpy(), now.draw_key.numpy(),
                 self._no_states, 0, self._no_states, 0,
                 self._no_states if now_ahead is None else now_ahead.numpy(),
             )  # fmt: skip

@@ -7,7 +7,14 @@ Its state is three `[B, M]` int64 arrays: `at` (the index into the list), `direc
 walks is its kind, `w.mover_kind[b, m]` (`maps/movers.py`'s kind ids; its plain-Python twin is
 the kind's class there, which the reference steps with):
 
-- `SHUTTLE`: back and forth along the list (`shuttle_step`, SPEC 2's rule).
+- `SHUTTLE`: back and forth along the list (`shuttle_step`, SPEC 2's rule);
+- `RANDOM_WALK`: to a uniformly random one of (stay, the free neighbours in its area:
+  `w.mover_nbr[(first + at) * 4 + k]`, an index into its list or -1) (`walk_step`).
+
+Any kind may pause (`w.mover_pause[b, m]`, a threshold of 2**24: each moving tick it stays with
+that probability) and have a period (`w.mover_period`). A slot that pauses or walks draws
+`tick_draw(key, step, m)` (`world/draws.py`) on its moving ticks, from its env's episode key and
+the tick: the same numbers in every path and at any thread count.
 
 Every compiled consumer (`world/fused_step.py`: the step, sensing, `mover_ahead`, the resets;
 `learning/fused_tick.py`'s shield; `learning/fused_greedy.py`; the torch step through
@@ -20,7 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybridq.maps.movers import SHUTTLE
+from hybridq.maps.movers import RANDOM_WALK, SHUTTLE
+from hybridq.world.draws import below_threshold, next_key, tick_draw, uniform_index
 from hybridq.world.kernels import jit, jit_inline
 
 # The most cells `mover_next_cells` returns (stay and the four neighbours).
@@ -43,21 +51,53 @@ def mover_cell(w, b, m, at):
 
 
 @jit_inline
-def mover_step(w, b, m, at, d, wait, z):
-    """Slot m of env b one tick on from state (at, d, wait): the new (at, d, wait). `z` is the
-    slot's random draw for the tick (no kind so far uses one)."""
-    # the tables are read before any branch: a record's field read under a branch makes
-    # numba count references on every call (docs/performance.md)
-    return slot_step(w.mover_kind[b, m], w.mover_len[b, m], w.mover_period[b, m], at, d, wait, z)
+def walk_step(nbr, first, at, z):
+    """A random walker's move from index `at`: choice `uniform_index(z, 1 + free neighbours)`
+    of (stay, its neighbours in E, N, W, S order), as `maps/movers.py` `RandomWalker.step`."""
+    base = (first + at) * 4
+    count = 1
+    for k in range(4):
+        if nbr[base + k] >= 0:
+            count += 1
+    pick = uniform_index(z, count)
+    if pick == 0:
+        return at
+    for k in range(4):
+        j = nbr[base + k]
+        if j >= 0:
+            pick -= 1
+            if pick == 0:
+                return j
+    return at
 
 
 @jit_inline
-def slot_step(kind, n, period, at, d, wait, z):
-    """`mover_step` of a slot of kind `kind` with `n` cells moving every `period` ticks."""
+def mover_step(w, b, m, at, d, wait, key, step):
+    """Slot m of env b one tick on from state (at, d, wait) at tick `step` of the episode of
+    key `key` (its draw, where it pauses or walks): the new (at, d, wait)."""
+    # the tables are read before any branch: a record's field read under a branch makes
+    # numba count references on every call (docs/performance.md)
+    return slot_step(
+        w.mover_kind[b, m], w.mover_len[b, m], w.mover_period[b, m], w.mover_pause[b, m],
+        w.mover_first[b, m], w.mover_nbr, at, d, wait, key, step, m,
+    )  # fmt: skip
+
+
+@jit_inline
+def slot_step(kind, n, period, pause, first, nbr, at, d, wait, key, step, m):
+    """`mover_step` of slot `m` of kind `kind` with `n` cells, moving every `period` ticks and
+    pausing below the threshold `pause`."""
     if wait > 0:
         return at, d, wait - 1
+    z = np.uint64(0)
+    if pause > 0 or kind == RANDOM_WALK:
+        z = tick_draw(key, step, m)
+    if pause > 0 and below_threshold(z, pause):
+        return at, d, period - 1
     if kind == SHUTTLE:
         at, d = shuttle_step(n, at, d)
+    elif kind == RANDOM_WALK:
+        at = walk_step(nbr, first, at, z)
     return at, d, period - 1
 
 
@@ -80,17 +120,43 @@ def mover_start(w, b, m):
 def mover_next_cells(w, b, m, at, d, wait):
     """The cells slot m may occupy next tick from state (at, d, wait): (count, certain,
     cells), the first `count` of the `MAX_NEXT_CELLS` cells valid; `certain`: it will be on
-    the first (a deterministic kind's one cell)."""
-    nat, _, _ = mover_step(w, b, m, at, d, wait, 0)
-    return 1, True, (mover_cell(w, b, m, nat), -1, -1, -1, -1)
+    the first (no draw can change where it goes)."""
+    kind, n, pause = w.mover_kind[b, m], w.mover_len[b, m], w.mover_pause[b, m]
+    first = w.mover_first[b, m]
+    cells, nbr = w.mover_cell_list, w.mover_nbr
+    here = cells[first + at]
+    if wait > 0:
+        return 1, True, (here, -1, -1, -1, -1)
+    if kind == RANDOM_WALK:
+        out1, out2, out3, out4, count = -1, -1, -1, -1, 1
+        for k in range(4):
+            j = nbr[(first + at) * 4 + k]
+            if j >= 0:
+                c = cells[first + j]
+                if count == 1:
+                    out1 = c
+                elif count == 2:
+                    out2 = c
+                elif count == 3:
+                    out3 = c
+                else:
+                    out4 = c
+                count += 1
+        return count, count == 1, (here, out1, out2, out3, out4)
+    nat, _ = shuttle_step(n, at, d)
+    moved = cells[first + nat]
+    if pause > 0 and moved != here:
+        return 2, False, (moved, here, -1, -1, -1)
+    return 1, True, (moved, -1, -1, -1, -1)
 
 
 @jit
 def advance_movers(
-    w, at, direction, wait, new_at, new_dir, new_wait, located, region, block, centre
+    w, at, direction, wait, keys, steps, new_at, new_dir, new_wait, located, region, block, centre
 ):
     """The torch step's mover tick: every slot of every env one tick on from (`at`,
-    `direction`, `wait`) into the `new_*` arrays, and its *located cell* (`world/tables.py`
+    `direction`, `wait`) at tick `steps[b]` of the episode of key `keys[b]` into the `new_*`
+    arrays, and its *located cell* (`world/tables.py`
     `MoverLuts`) into `located` `[M * B]` (mover-major, int32): `region_of * block + centre +
     cell` (small frames) or the cell alone with `region_of * block + centre` in `region` (large
     frames, `region.shape[0] > 0`), where `region_of` is 0 for a padding slot and 1 + the
@@ -99,7 +165,7 @@ def advance_movers(
     Wf = w.frame_width
     for b in range(B):
         for m in range(M):
-            a, d, wt = mover_step(w, b, m, at[b, m], direction[b, m], wait[b, m], 0)
+            a, d, wt = mover_step(w, b, m, at[b, m], direction[b, m], wait[b, m], keys[b], steps[b])
             new_at[b, m], new_dir[b, m], new_wait[b, m] = a, d, wt
             old_c, new_c = mover_cell(w, b, m, at[b, m]), mover_cell(w, b, m, a)
             step = new_c - old_c
@@ -119,16 +185,18 @@ def advance_movers(
 
 @jit
 def reset_movers(
-    w, envs, u_along, u_flip, random_phase, at, direction, wait, located, region, block, centre
-):
-    """The torch step's resets: slots of envs `envs` at their reset state (random phases from
-    the `[n, M]` float32 uniforms, else the fixed start), written into `at`, `direction`,
-    `wait` and their located cells (`advance_movers`'s, region as for a step of none) into
-    `located` `[M * n]` (mover-major over `envs`)."""
+    w, envs, u_along, u_flip, random_phase, at, direction, wait, keys, located, region, block,
+    centre,
+):  # fmt: skip
+    """The torch step's resets: the envs `envs` get their next episode key in `keys`, their
+    slots their reset state (random phases from the `[n, M]` float32 uniforms, else the fixed
+    start), written into `at`, `direction`, `wait` and their located cells (`advance_movers`'s,
+    region as for a step of none) into `located` `[M * n]` (mover-major over `envs`)."""
     n = envs.shape[0]
     M = at.shape[1]
     for j in range(n):
         b = envs[j]
+        keys[b] = next_key(keys[b])
         for m in range(M):
             if random_phase:
                 a, d, wt = mover_reset(w, b, m, u_along[j, m], u_flip[j, m])
@@ -147,6 +215,23 @@ def locate_movers(w, at, located, region, block, centre):
         for m in range(M):
             c = mover_cell(w, b, m, at[b, m])
             _locate(located, region, m * B + b, 5 if c >= 0 else 0, c, block, centre)
+
+
+@jit
+def mover_trajectories(w, envs, at, direction, wait, keys, out):
+    """The cells `out` `[n, T + 1, M]` (frame cells, -1 padding) of the movers of envs `envs`
+    from their state (`at`, `direction`, `wait` `[B, M]`, draw keys `keys` `[B]`) at tick 0
+    through tick T, as the step moves them (movers ignore the robot: this is the episode's
+    trajectory, the hindsight yardstick's input)."""
+    n, T1, M = out.shape
+    for j in range(n):
+        b = envs[j]
+        for m in range(M):
+            a, d, wt = at[b, m], direction[b, m], wait[b, m]
+            out[j, 0, m] = mover_cell(w, b, m, a)
+            for t in range(T1 - 1):
+                a, d, wt = mover_step(w, b, m, a, d, wt, keys[b], t)
+                out[j, t + 1, m] = mover_cell(w, b, m, a)
 
 
 @jit_inline
@@ -169,7 +254,9 @@ __all__ = [
     "mover_reset",
     "mover_start",
     "mover_step",
+    "mover_trajectories",
     "reset_movers",
     "shuttle_step",
     "slot_step",
+    "walk_step",
 ]

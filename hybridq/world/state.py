@@ -23,6 +23,9 @@ class WorldState:
     mover_at: torch.Tensor  # int64 [B, M]
     mover_dir: torch.Tensor  # int64 [B, M] +1 / -1
     mover_wait: torch.Tensor  # int64 [B, M] ticks until it moves again (0: this tick)
+    # int64 [B] the key of the env's episode: its stochastic movers' draws are hashes of it,
+    # the tick and the slot (`world/draws.py` `tick_draw`); each reset takes the next one
+    draw_key: torch.Tensor
 
     def clone(self) -> WorldState:
         return WorldState(**{f.name: getattr(self, f.name).clone() for f in fields(self)})

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from hybridq.maps.movers import RANDOM_WALK
 from hybridq.maps.scenario import Scenario
 from hybridq.world.frame import SENSOR_RANGE, frame_cell, ray_offsets, step_offsets
 from hybridq.world.outcomes import COLLISION, RUNNING, SUCCESS, TIMEOUT
@@ -55,9 +56,11 @@ class WorldTables(NamedTuple):
     mover_first: np.ndarray  # [B, M]: where its cells start in mover_cell_list
     mover_len: np.ndarray  # [B, M]: how many cells it has (1 for a padding slot)
     mover_period: np.ndarray  # [B, M]: it moves every period-th tick
+    mover_pause: np.ndarray  # [B, M]: its pause probability as a threshold of 2**24 (0: none)
     mover_start_at: np.ndarray  # [B, M]: fixed-phase start (index into its cells)
     mover_start_dir: np.ndarray  # [B, M]
     mover_cell_list: np.ndarray  # [sum of lengths]: the slots' frame cells (-1: padding)
+    mover_nbr: np.ndarray  # [4 * sum of lengths]: a random walker's neighbour indices (-1 none)
     cell_row: np.ndarray  # [F]: row of each frame cell (kernels look it up: no division)
     cell_col: np.ndarray  # [F]: its column
     mover_near: np.ndarray  # [S * F]: bit m set if mover m can be sensed or met from the cell
@@ -127,16 +130,24 @@ def ray_bits(rays: np.ndarray) -> np.ndarray:
 
 class MoverSlots(NamedTuple):
     """Per scenario and mover slot `[S, M]` (padded: a slot of one cell, -1), what its kind
-    declares: kind id, period, fixed-phase start state, and its cells, at `first` ..
-    `first + length - 1` of the flat `cell_list` (frame cells, in route order)."""
+    declares: kind id, period, pause threshold, fixed-phase start state, and its cells, at
+    `first` .. `first + length - 1` of the flat `cell_list` (frame cells, in route order), and
+    for a random walker each cell's neighbour indices at `4 * (first + at)` of `nbr`."""
 
     kind: np.ndarray
     first: np.ndarray
     length: np.ndarray
     period: np.ndarray
+    pause: np.ndarray
     start_at: np.ndarray
     start_dir: np.ndarray
     cell_list: np.ndarray
+    nbr: np.ndarray
+
+    @property
+    def stochastic(self) -> bool:
+        """Some slot draws (it pauses or walks): its motion is not a function of its state."""
+        return bool((self.pause > 0).any() or (self.kind == RANDOM_WALK).any())
 
 
 def mover_slots(scenarios: Sequence[Scenario], frame_width: int) -> MoverSlots:
@@ -145,17 +156,24 @@ def mover_slots(scenarios: Sequence[Scenario], frame_width: int) -> MoverSlots:
     first = np.zeros((S, M), dtype=np.int64)  # padding slots share entry 0, cell -1
     length = np.ones((S, M), dtype=np.int64)
     period = np.ones((S, M), dtype=np.int64)
+    pause = np.zeros((S, M), dtype=np.int64)
     start_at = np.zeros((S, M), dtype=np.int64)
     start_dir = np.ones((S, M), dtype=np.int64)
-    cell_list = [-1]
+    cell_list, nbr = [-1], [-1] * 4
     for i, s in enumerate(scenarios):
         for m, mv in enumerate(s.movers):
-            kind[i, m], period[i, m] = mv.kind_id, mv.period
+            kind[i, m], period[i, m], pause[i, m] = mv.kind_id, mv.period, mv.pause_threshold
             first[i, m], length[i, m] = len(cell_list), len(mv.cells)
             cell_list += [frame_cell(r, c, frame_width) for r, c in mv.cells]
+            if mv.walks:
+                nbr += [j for row in mv.neighbours for j in row]
+            else:
+                nbr += [-1] * (4 * len(mv.cells))
             start_at[i, m], start_dir[i, m], _ = mv.start_state()
     cells = np.array(cell_list, dtype=np.int64)
-    return MoverSlots(kind, first, length, period, start_at, start_dir, cells)
+    return MoverSlots(
+        kind, first, length, period, pause, start_at, start_dir, cells, np.array(nbr, np.int64)
+    )
 
 
 def mover_near_masks(slots: MoverSlots, frame_size: int, frame_width: int) -> np.ndarray:
