@@ -195,3 +195,54 @@ def test_walkers_run_reports_the_hindsight_yardstick(tmp_path):
                           strict=True) if v > 0
     ]  # fmt: skip
     assert result["success_feasible"] == feasible.count("success") / len(feasible)
+
+
+LOOP_ROUND = {"kind": "loop", "cell": [1, 1], "waypoints": [[1, 1], [1, 5], [4, 5], [4, 1]]}
+LOOP_BACK = {**LOOP_ROUND, "cell": [4, 3], "direction": -1, "pause": 0.3, "period": 2}
+
+
+def test_loop_walks_its_closed_route():
+    """Round the 4x5 ring of corners (1, 1), (1, 5), (4, 5), (4, 1): 14 cells in order, one a
+    tick, back where it started after 14 ticks; the other way round against the order."""
+    scen = make_scenario(grid(6, 7), (5, 6), (0, 0), movers=[LOOP_ROUND])
+    loop = scen.movers[0]
+    assert len(loop.cells) == 14 and loop.cells[:6] == (
+        (1, 1),
+        (1, 2),
+        (1, 3),
+        (1, 4),
+        (1, 5),
+        (2, 5),
+    )
+    assert loop.deterministic and loop.cycle_length == 14 and loop.shape.kind == "path"
+    state, seen = loop.start_state(), []
+    for _ in range(14):
+        state = loop.step(state)
+        seen.append(loop.cells[state[0]])
+    assert seen[-1] == (1, 1) and len(set(seen)) == 14
+    assert loop.step((0, -1, 0)) == (13, -1, 0) and loop.cells[13] == (2, 1)
+    assert loop.cell_axes[0] == 3 and loop.cell_axes[1] == 1 and loop.cell_axes[6] == 2
+
+
+@both_backends
+def test_loops_match_their_plain_python_twin_tick_by_tick(backend):
+    scen = make_scenario(
+        grid(6, 7, [(2, 2), (3, 3)]), (5, 6), (0, 0), movers=[LOOP_ROUND, LOOP_BACK, WALKER]
+    )
+    for phase in ("random", "fixed"):
+        world, _ = make_world(backend, scen, 8, mover_phase=phase, seed=2, max_steps=15)
+        for acts in random_actions(150, 8, seed=3):
+            step(world, *acts)
+
+
+def test_bad_loop_configs_are_one_line_errors():
+    for spec, words in (
+        ({**LOOP_ROUND, "waypoints": [[1, 1], [2, 5]]}, "not on one row or column"),
+        ({**LOOP_ROUND, "waypoints": [[1, 1]]}, "at least two corners"),
+        ({**LOOP_ROUND, "cell": [3, 3]}, "not on its route"),
+        ({**LOOP_ROUND, "waypoints": [[1, 1], [1, 5], [1, 3]]}, "visits a cell twice"),
+    ):
+        with pytest.raises(MapError, match=words):
+            make_scenario(grid(6, 7), (5, 6), (0, 0), movers=[spec])
+    with pytest.raises(MapError, match="wall or obstacle at"):
+        make_scenario(grid(6, 7, [(1, 3)]), (5, 6), (0, 0), movers=[LOOP_ROUND])

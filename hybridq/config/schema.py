@@ -105,7 +105,8 @@ class ConfigError(ValueError):
 
 @dataclass
 class MoverConfig:
-    kind: MoverKindName = MoverKindName.shuttle  # shuttle | pausing | random_walk (maps/movers.py)
+    # shuttle | pausing | random_walk | loop (maps/movers.py)
+    kind: MoverKindName = MoverKindName.shuttle
     cell: list[int] = MISSING  # [row, col] of the mover's configured start
     # shuttle, pausing:
     axis: MoverAxis = MoverAxis.h  # h: moves along the row (changes column) | v: changes row
@@ -113,6 +114,8 @@ class MoverConfig:
     patrol: list[int] | None = None  # [lo, hi] of the moving coordinate; None: maximal free run
     # random_walk: [row0, col0, row1, col1], the box it walks in (inclusive); None: the grid
     area: list[int] | None = None
+    # loop: [[r, c], ...] the corners of its closed route (`direction` 1: in this order)
+    waypoints: list[list[int]] | None = None
     # any kind: stays put with this probability each moving tick (None: 0.25 for pausing, else 0)
     pause: float | None = None
     period: int = 1  # moves on every period-th tick

@@ -13,8 +13,8 @@ MOVER_AXES = ("h", "v")  # h: a mover changes column | v: changes row
 MOVER_DIRECTIONS = (1, -1)  # a mover's initial step along its axis
 MoverAxis = StrEnum("MoverAxis", {a: a for a in MOVER_AXES})  # typed config key
 # A mover's kind (`maps/movers.py`): shuttle back and forth | a shuttle that pauses at random |
-# a random walk inside an area
-MOVER_KINDS = ("shuttle", "pausing", "random_walk")
+# a random walk inside an area | round a closed route of waypoints
+MOVER_KINDS = ("shuttle", "pausing", "random_walk", "loop")
 MoverKindName = StrEnum("MoverKindName", {k: k for k in MOVER_KINDS})  # typed config key
 DEFAULT_PAUSE = 0.25  # a pausing mover's `pause` when the config gives none
 

@@ -10,7 +10,8 @@ path's twin of each rule is `world/movers.py`), the plain-Python reference steps
 
 The kinds (SPEC 2): `Mover`, the shuttle, patrols a straight segment back and forth (with a
 `pause` probability it is the `pausing` kind); `RandomWalker` steps to a uniformly random one of
-stay and its free 4-neighbours inside its area each tick (MiniGrid's Dynamic-Obstacles). Any
+stay and its free 4-neighbours inside its area each tick (MiniGrid's Dynamic-Obstacles);
+`LoopMover` walks a closed route of waypoints round and round (a person walking round a block). Any
 kind may have a `period` (it moves every k-th tick) and a `pause` (each moving tick it stays
 with that probability). A stochastic kind's `step` takes the tick's draw `z`
 (`maps/counter_draws.py`: a pause reads its low 24 bits, a choice among cells its top 32).
@@ -33,7 +34,7 @@ Cell = tuple[int, int]
 MoverState = tuple[int, int, int]  # (at: index into `cells`, direction +1 / -1, wait)
 
 # Kind ids: the fast path's switch (`world/movers.py`) and the baked `mover_kind` table.
-SHUTTLE, RANDOM_WALK = 0, 1
+SHUTTLE, RANDOM_WALK, LOOP = 0, 1, 2
 
 # Neighbour order of a random walker's moves (E, N, W, S: `maps.scenario.HEADING_DELTAS`).
 NEIGHBOUR_DELTAS: tuple[Cell, ...] = ((0, 1), (-1, 0), (0, -1), (1, 0))
@@ -44,7 +45,8 @@ AXIS_H, AXIS_V = 1, 2
 
 class MoverShape(NamedTuple):
     """How the pictures draw a mover's cells: `kind` "segment" (a line from `points[0]` to
-    `points[1]`) or "area" (the box from corner `points[0]` to corner `points[1]`)."""
+    `points[1]`), "area" (the box from corner `points[0]` to corner `points[1]`) or "path" (a
+    line through all its points)."""
 
     kind: str
     points: tuple[Cell, ...]
@@ -294,7 +296,77 @@ class RandomWalker(Pacing):
         return tuple(self.free[j] for j in self.choices(at))
 
 
-MoverKind = Mover | RandomWalker
+@dataclass(frozen=True)
+class LoopMover(Pacing):
+    """A mover on a closed route (`route`: its cells in walking order, each a 4-neighbour of
+    the next and the last of the first), one cell a tick in its `direction` (+1 along the
+    route, -1 against it), round and round. `waypoints` are the route's corners as
+    configured; `start` its cell with `mover_phase: fixed`."""
+
+    route: tuple[Cell, ...]
+    waypoints: tuple[Cell, ...]
+    start: Cell
+    direction: int = 1
+    pause: float = 0.0
+    period: int = 1
+
+    kind_id: ClassVar[int] = LOOP
+    kind: ClassVar[str] = "loop"
+
+    def __post_init__(self) -> None:
+        self._check_pacing()
+
+    @property
+    def start_cell(self) -> Cell:
+        return self.start
+
+    @property
+    def cells(self) -> tuple[Cell, ...]:
+        return self.route
+
+    @property
+    def cell_axes(self) -> tuple[int, ...]:
+        """Per cell, the axes of its steps in (from the previous cell) and out (to the next)."""
+        n, out = len(self.route), []
+        for i, (r, _c) in enumerate(self.route):
+            bits = 0
+            for nr, _ in (self.route[i - 1], self.route[(i + 1) % n]):
+                bits |= AXIS_H if nr == r else AXIS_V
+            out.append(bits)
+        return tuple(out)
+
+    @property
+    def cycle_length(self) -> int | None:
+        return len(self.route) * self.period if self.deterministic else None
+
+    @property
+    def shape(self) -> MoverShape:
+        return MoverShape("path", (*self.waypoints, self.waypoints[0]))
+
+    def start_state(self) -> MoverState:
+        return self.route.index(self.start), self.direction, 0
+
+    def reset(self, u_along: float, u_flip: float) -> MoverState:
+        """A random cell of its route, walked either way (a shuttle's two uniforms)."""
+        return phase_index(u_along, len(self.route)), 1 if u_flip >= 0.5 else -1, 0
+
+    def step(self, state: MoverState, z: int = 0) -> MoverState:
+        paced = self.paced_step(state, z)
+        if paced is not None:
+            return paced
+        at, d, _ = state
+        return (at + d) % len(self.route), d, self.period - 1
+
+    def next_cells(self, state: MoverState) -> tuple[Cell, ...]:
+        at, d, wait = state
+        here = self.route[at]
+        if wait > 0:
+            return (here,)
+        moved = self.route[(at + d) % len(self.route)]
+        return (moved, here) if self.pause else (moved,)
+
+
+MoverKind = Mover | RandomWalker | LoopMover
 
 
 def _pacing(spec: dict, kind: str) -> tuple[float, int]:
@@ -385,17 +457,53 @@ def walker_from_config(spec: dict, cell: Cell, blocked: np.ndarray) -> RandomWal
     return RandomWalker((r0, c0, r1, c1), free, cell, pause=pause, period=period)
 
 
+def loop_from_config(spec: dict, cell: Cell, blocked: np.ndarray) -> LoopMover:
+    """A loop from its config: `waypoints: [[r, c], ...]`, the corners of a closed route
+    (each straight segment to the next, the last back to the first; free cells, no cell
+    twice), walked in `direction` (1: in the waypoints' order), starting (with
+    `mover_phase: fixed`) at `cell`, a cell of the route."""
+    try:
+        corners = [(int(p[0]), int(p[1])) for p in spec.get("waypoints") or ()]
+    except (TypeError, ValueError, IndexError):
+        raise ValueError("'waypoints' must be a list of [row, col]") from None
+    if len(corners) < 2:
+        raise ValueError("a loop needs 'waypoints': at least two corners of a closed route")
+    route: list[Cell] = []
+    for (r0, c0), (r1, c1) in zip(corners, corners[1:] + corners[:1], strict=True):
+        if r0 != r1 and c0 != c1:
+            raise ValueError(f"waypoints {(r0, c0)} -> {(r1, c1)} are not on one row or column")
+        n = abs(r1 - r0) + abs(c1 - c0)
+        for t in range(n):  # the segment's cells, its end left to the next segment
+            x = (r0 + (r1 > r0) * t - (r1 < r0) * t, c0 + (c1 > c0) * t - (c1 < c0) * t)
+            h, w = blocked.shape
+            if not (0 <= x[0] < h and 0 <= x[1] < w) or blocked[x]:
+                raise ValueError(f"the route crosses a wall or obstacle at {x}")
+            route.append(x)
+    if len(set(route)) != len(route) or len(route) < 2:
+        raise ValueError("the route visits a cell twice: waypoints must trace a simple loop")
+    if cell not in route:
+        raise ValueError(f"cell {cell} is not on its route")
+    direction = int(spec.get("direction", 1))
+    if direction not in (1, -1):
+        raise ValueError(f"direction must be 1 or -1, not {direction}")
+    pause, period = _pacing(spec, "loop")
+    return LoopMover(tuple(route), tuple(corners), cell, direction, pause=pause, period=period)
+
+
 # How each configured `kind` builds its mover (`maps/scenario.py` calls these).
 MOVER_BUILDERS = {
     "shuttle": shuttle_from_config,
     "pausing": shuttle_from_config,
     "random_walk": walker_from_config,
+    "loop": loop_from_config,
 }
 
 
 __all__ = [
     "AXIS_H",
     "AXIS_V",
+    "LOOP",
+    "LoopMover",
     "MOVER_BUILDERS",
     "NEIGHBOUR_DELTAS",
     "RANDOM_WALK",

@@ -9,7 +9,8 @@ the kind's class there, which the reference steps with):
 
 - `SHUTTLE`: back and forth along the list (`shuttle_step`, SPEC 2's rule);
 - `RANDOM_WALK`: to a uniformly random one of (stay, the free neighbours in its area:
-  `w.mover_nbr[(first + at) * 4 + k]`, an index into its list or -1) (`walk_step`).
+  `w.mover_nbr[(first + at) * 4 + k]`, an index into its list or -1) (`walk_step`);
+- `LOOP`: round its closed list, one index a tick in its direction (`loop_step`).
 
 Any kind may pause (`w.mover_pause[b, m]`, a threshold of 2**24: each moving tick it stays with
 that probability) and have a period (`w.mover_period`). A slot that pauses or walks draws
@@ -27,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybridq.maps.movers import RANDOM_WALK, SHUTTLE
+from hybridq.maps.movers import LOOP, RANDOM_WALK, SHUTTLE
 from hybridq.world.draws import below_threshold, next_key, tick_draw, uniform_index
 from hybridq.world.kernels import jit, jit_inline
 
@@ -48,6 +49,17 @@ def shuttle_step(n, at, d):
 def mover_cell(w, b, m, at):
     """Frame cell of slot m of env b at index `at` of its list (-1: a padding slot)."""
     return w.mover_cell_list[w.mover_first[b, m] + at]
+
+
+@jit_inline
+def loop_step(n, at, d):
+    """A loop's next index on its closed list of `n` cells."""
+    at += d
+    if at < 0:
+        at += n
+    elif at >= n:
+        at -= n
+    return at
 
 
 @jit_inline
@@ -98,6 +110,8 @@ def slot_step(kind, n, period, pause, first, nbr, at, d, wait, key, step, m):
         at, d = shuttle_step(n, at, d)
     elif kind == RANDOM_WALK:
         at = walk_step(nbr, first, at, z)
+    elif kind == LOOP:
+        at = loop_step(n, at, d)
     return at, d, period - 1
 
 
@@ -143,7 +157,10 @@ def mover_next_cells(w, b, m, at, d, wait):
                     out4 = c
                 count += 1
         return count, count == 1, (here, out1, out2, out3, out4)
-    nat, _ = shuttle_step(n, at, d)
+    if kind == LOOP:
+        nat = loop_step(n, at, d)
+    else:
+        nat, _ = shuttle_step(n, at, d)
     moved = cells[first + nat]
     if pause > 0 and moved != here:
         return 2, False, (moved, here, -1, -1, -1)
@@ -254,6 +271,7 @@ __all__ = [
     "mover_reset",
     "mover_start",
     "mover_step",
+    "loop_step",
     "mover_trajectories",
     "reset_movers",
     "shuttle_step",
