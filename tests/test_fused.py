@@ -30,6 +30,7 @@ MOVINGAI = Path(__file__).resolve().parents[1] / "hybridq" / "maps" / "movingai"
 CASES = {
     "static8-q": (["env=static8", "agent=q"], 16, 600),
     "dynamic35-walkers-hybrid": (["env=dynamic35_walkers", "agent=hybrid"], 64, 500),
+    "hospital-hybrid": (["env=hospital", "agent=hybrid"], 64, 500),
     "dynamic35-hybrid-shaped": (
         ["env=dynamic35", "agent=hybrid", "agent.reward=shaped", "agent.learn_guided=true"],
         97,

@@ -208,6 +208,7 @@ CASES = {
         32,
         900,
     ),
+    "hospital-hybrid": (["env=hospital", "agent=hybrid", "agent.episodes=80"], 32, 900),
     "dynamic5x16-hybrid-variants": (
         [
             "env=dynamic5x16",

@@ -24,6 +24,7 @@ from hybridq.planning.lane_safe import ALONG_LANE_COST, blind_entry_penalty, lan
 from hybridq.world.batched import World
 from hybridq.world.draws import MTState
 from hybridq.world.frame import PAD, SENSOR_CODES, action_tables
+from hybridq.world.fused_step import movers_may_meet
 from hybridq.world.state import Observation
 
 # relative5 action that moves toward a wanted heading, indexed by (wanted - heading) mod 4:
@@ -52,6 +53,9 @@ class AgentTables(NamedTuple):
     hold_action: np.ndarray  # [4 * A]: the action instead, while a mover is beside it
     learn_guided: bool  # guided ticks update the table
     reward_guided: bool  # guided ticks earn the `guided` reward column (if the scheme has one)
+    # a guided step forward hands over to the table where the state's mover_ahead (its digit:
+    # state // ahead_mul % ahead_radix) says it collides (1) or may (3); 0: never
+    ahead_radix: int = 0
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
@@ -143,6 +147,7 @@ class Agent:
         reward_guided: bool,
         blind_move: torch.Tensor | None = None,
         hold_action: torch.Tensor | None = None,
+        ahead_guard: bool = False,
     ) -> AgentTables | None:
         fast = self._fast_encoder()
         if fast is None:
@@ -161,7 +166,12 @@ class Agent:
             hold_action=_numpy(none if hold_action is None else hold_action),
             learn_guided=bool(learn_guided),
             reward_guided=bool(reward_guided),
+            ahead_radix=self._ahead_radix() if ahead_guard and m_ahead else 0,
         )
+
+    def _ahead_radix(self) -> int:
+        enc = self.encoder
+        return int(enc.radices[enc.features.index("mover_ahead")])
 
     def _fast_encoder(self) -> tuple[torch.Tensor, int, int, int] | None:
         """(table, sensors, prev_sensors and mover_ahead multipliers), built once per
@@ -289,9 +299,11 @@ class HybridAgent(Agent):
         lane cell that no sensor covers while a mover stands on that cell or next to it (so
         it may enter it this tick) is replaced by the first of (the hold action, then the
         actions in order) whose cell is free and not such a threatened lane cell (the robot's
-        own cell for wait). A proximity check of the blind cell; where no action is safe, the
-        action stays. A move into a known wall or obstacle (the map is known: the sensors do not
-        cover the robot's sides) is replaced the same way."""
+        own cell for wait). A proximity check of the blind cell; where no action passes it, the
+        first whose cell no mover can meet this tick (the cells each may take next, as its kind
+        declares them, and swaps); where none, the action stays. A move into a known wall or
+        obstacle (the map is known: the sensors do not cover the robot's sides) is replaced the
+        same way."""
         world = self.world
         A = world.num_actions
         ha = obs.heading * A + actions
@@ -322,6 +334,24 @@ class HybridAgent(Agent):
             ok = ~hit & ~world.blocked.index_select(0, offset + cell)
             out = torch.where(todo & ok, cand, out)
             todo &= ~ok
+        if bool(todo.any()):  # nowhere clear: the first move no mover can meet this tick
+            envs = todo.nonzero().squeeze(1)
+            st, robot = world.state, obs.cell.index_select(0, envs)
+            movers = (t.contiguous().numpy() for t in (st.mover_at, st.mover_dir, st.mover_wait))
+            at, direction, wait = movers
+            meets = torch.empty(envs.shape[0], dtype=torch.bool)
+            for k in range(-1, A):
+                cand = self._hold_action.index_select(0, ha) if k < 0 else torch.full_like(ha, k)
+                cell = obs.cell + world.move_offset.index_select(0, obs.heading * A + cand)
+                target = cell.index_select(0, envs)
+                movers_may_meet(
+                    world.tables, envs.numpy(), robot.numpy(), target.numpy(), at, direction,
+                    wait, meets.numpy(),
+                )  # fmt: skip
+                ok = ~meets & ~world.blocked.index_select(0, offset.index_select(0, envs) + target)
+                ok_all = torch.zeros_like(todo).index_copy_(0, envs, ok)
+                out = torch.where(todo & ok_all, cand, out)
+                todo &= ~ok_all
         return out
 
     def key_features(self) -> dict[str, torch.Tensor]:
@@ -336,7 +366,18 @@ class HybridAgent(Agent):
             learn_guided=self.learn_guided, reward_guided=True,
             blind_move=self._blind_move if check else None,
             hold_action=self._hold_action if check else None,
+            ahead_guard=self._ahead_guard,
         )  # fmt: skip
+
+    @property
+    def _ahead_guard(self) -> bool:
+        """A guided step forward is in danger where the prediction says it collides or may
+        (`mover_ahead` 1 or 3): with the threats rule and the prediction in the state."""
+        return (
+            self.danger_source == "threats"
+            and self.world.actions == "relative5"
+            and "mover_ahead" in self.encoder.features
+        )
 
     def act(self, obs, states, epsilon, rng) -> Decision:
         greedy = self.table.epsilon_greedy(states, epsilon, rng)
@@ -344,6 +385,9 @@ class HybridAgent(Agent):
         value = self._guide_key.index_select(0, key).add_(code, alpha=self._guide_mul)
         guide = self._guide_lut.index_select(0, value)
         guided = guide >= 0
+        if self._ahead_guard and obs.mover_ahead is not None:
+            ahead = obs.mover_ahead
+            guided &= (guide != 0) | ((ahead != 1) & (ahead != 3))
         actions = torch.where(guided, guide, greedy)
         if self.blind_moves == "check":
             actions = self._hold_blind_moves(obs, actions)

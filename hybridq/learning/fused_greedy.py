@@ -119,7 +119,7 @@ def _greedy_episodes(
             alive[j] = False
             c, h = cell[b], heading[b]
             code = pack_code(sensors, b)
-            a, guided = act_env(w, g, q, A, b, s[b], code, c, h, at, False, 0)
+            a, guided = act_env(w, g, q, A, b, s[b], code, c, h, at, direction, wait, False, 0)
             if b == record:
                 row = trace[t]
                 row[T_CELL], row[T_HEADING], row[T_STEPS] = c, h, steps[b]

@@ -32,6 +32,7 @@ from hybridq.world.draws import MAX_RANGE, MTState, fill_below, fill_uniform
 from hybridq.world.fused_step import (
     PhaseDraws,
     mover_ahead,
+    mover_may_meet,
     pack_code,
     reset_finished,
     sense_code,
@@ -75,10 +76,10 @@ def _threatened(w, g, b, c, target, at):
 
 
 @jit_inline
-def _shield(w, g, A, b, a, c, h, at):
+def _shield(w, g, A, b, a, c, h, at, direction, wait):
     """agents.py `_hold_blind_moves`: a blind move into a threatened lane cell, or a move into
     a wall, becomes the first of (hold, 0, 1, ...) whose cell is free and not threatened; else
-    it stays."""
+    the first whose cell no mover can meet this tick; else it stays."""
     ha = h * A + a
     into_wall = w.kind[w.frame_offset[b] + c + w.move_offset[ha]] == 1
     if not into_wall and (
@@ -90,19 +91,30 @@ def _shield(w, g, A, b, a, c, h, at):
         target = c + w.move_offset[h * A + cand]
         if w.kind[w.frame_offset[b] + target] != 1 and not _threatened(w, g, b, c, target, at):
             return cand
+    for k in range(-1, A):
+        cand = g.hold_action[ha] if k < 0 else k
+        target = c + w.move_offset[h * A + cand]
+        if w.kind[w.frame_offset[b] + target] != 1 and not mover_may_meet(
+            w, b, c, target, at, direction, wait
+        ):
+            return cand
     return a
 
 
 @jit_inline
-def act_env(w, g, q, A, b, s, code, c, h, at, explore, explore_action):
+def act_env(w, g, q, A, b, s, code, c, h, at, direction, wait, explore, explore_action):
     """agents.py `act` for env b in state s (sensor code `code`) at cell c, heading h: the
     baked guidance where it holds, else the table's first maximum (`explore_action` where
     `explore`, epsilon-greedy's random pick); then the shield. Returns (action, guided)."""
     guided = False
     a = -1
+    radix, ahead_mul = g.ahead_radix, g.ahead_mul  # read before the branches (numba)
     if g.guide_key.shape[0] > 0:
         a = g.guide_lut[g.guide_key[(w.frame_offset[b] + c) * 4 + h] + g.guide_mul * code]
         guided = a >= 0
+        if guided and a == 0 and radix > 0:  # agents.py `_ahead_guard`
+            pa = s // ahead_mul % radix
+            guided = pa != 1 and pa != 3
     if not guided:
         if explore:
             a = explore_action
@@ -113,7 +125,7 @@ def act_env(w, g, q, A, b, s, code, c, h, at, explore, explore_action):
                 if q[row + k] > best:
                     a, best = k, q[row + k]
     if g.blind_move.shape[0] > 0:  # agents.py `check`: the shield on blind lane entries
-        a = _shield(w, g, A, b, a, c, h, at)
+        a = _shield(w, g, A, b, a, c, h, at, direction, wait)
     return a, guided
 
 
@@ -172,7 +184,9 @@ def _train_tick(
         # -- act (agents.py): epsilon-greedy on the pre-update table, or the guidance
         s = states[b]
         code = pack_code(sensors, b)
-        a, guided = act_env(w, g, q, A, b, s, code, cell[b], heading[b], at, u[b] < epsilon, r[b])
+        a, guided = act_env(
+            w, g, q, A, b, s, code, cell[b], heading[b], at, direction, wait, u[b] < epsilon, r[b]
+        )
         learn = g.learn_guided or not guided
 
         # -- step (world/fused_step.py, SPEC 2)

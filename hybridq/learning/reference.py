@@ -520,6 +520,13 @@ class RefEnv:
                     and 0 <= tc < self.map.w
                     and (self.map.lanes[tr][tc])
                 )
+            if (
+                guide == 0
+                and cfg.danger_source == "threats"
+                and cfg.actions == "relative5"
+                and "mover_ahead" in cfg.features
+            ):  # the prediction says a step forward collides, or may
+                danger = danger or self.mover_ahead() in (1, 3)
             if not danger and guide is not None:
                 return self.shield(guide), True, cfg.learn_guided
         return self.shield(r if u < eps32 else argmax_first(row())), False, True
@@ -549,19 +556,34 @@ class RefEnv:
     def shield(self, a: int) -> int:
         """`blind_moves: check` (hybrid): a blind move into a lane cell with a mover on it or
         beside it, or a move into a wall, becomes the first of (hold, 0, 1, ...) whose cell is
-        free and not such a threatened lane cell (the own cell for a move in place); else it
-        stays."""
+        free and not such a threatened lane cell (the own cell for a move in place); else the
+        first no mover can meet this tick (`may_meet`); else it stays."""
         cfg = self.cfg
         if cfg.agent != "hybrid" or cfg.blind_moves != "check":
             return a
         blind_risk = self.blind_lane_entry(a) is not None and self.threatened(self.target(a))
         if not blind_risk and not self.map.wall(*self.target(a)):
             return a
-        for cand in (self.hold_action(a), *range(self.num_actions)):
+        candidates = (self.hold_action(a), *range(self.num_actions))
+        for cand in candidates:
             cell = self.target(cand)
             if not self.map.wall(*cell) and not self.threatened(cell):
                 return cand
+        # nowhere clear of movers: the first move no mover can meet this tick (the cells each
+        # may take, as its kind declares them, and swaps); else it stays
+        for cand in candidates:
+            cell = self.target(cand)
+            if not self.map.wall(*cell) and not self.may_meet(cell):
+                return cand
         return a
+
+    def may_meet(self, cell: tuple[int, int]) -> bool:
+        """A mover may take `cell` this tick, or swap with the robot from it."""
+        now = self.mover_cells()
+        nxt = [mv.next_cells(ph) for mv, ph in zip(self.map.movers, self.phase, strict=True)]
+        return any(
+            cell in n or (o == cell and self.cell in n) for o, n in zip(now, nxt, strict=True)
+        )
 
     def target(self, a: int) -> tuple[int, int]:
         """The cell action `a` moves into (the robot's own cell for a move in place)."""

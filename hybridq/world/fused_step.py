@@ -101,6 +101,33 @@ def mover_ahead(w, b, cell, heading, at, direction, wait):
 
 
 @jit
+def mover_may_meet(w, b, cell, target, at, direction, wait):
+    """A mover of env b may take frame cell `target` (a step from the robot's `cell`, or the
+    cell itself) this tick, or swap with the robot from it: the cells each may occupy next
+    (`mover_next_cells`), of the movers `mover_near` names for the cell."""
+    near, m, M = w.mover_near[w.frame_offset[b] + cell], 0, at.shape[1]
+    while near != 0 and m < M:
+        if near & 1:
+            now_c = mover_cell(w, b, m, at[b, m])
+            if now_c >= 0:
+                n, _, nxt = mover_next_cells(w, b, m, at[b, m], direction[b, m], wait[b, m])
+                for k in range(n):
+                    if nxt[k] == target or (now_c == target and nxt[k] == cell):
+                        return True
+        near >>= 1
+        m += 1
+    return False
+
+
+@jit
+def movers_may_meet(w, envs, cell, target, at, direction, wait, out):
+    """`mover_may_meet` of envs `envs` (robot cells `cell`, targets `target`, `[n]`) into
+    `out` `[n]` (the torch shield's)."""
+    for j in range(envs.shape[0]):
+        out[j] = mover_may_meet(w, envs[j], cell[j], target[j], at, direction, wait)
+
+
+@jit
 def movers_ahead(w, cell, heading, at, direction, wait, out):
     """`mover_ahead` of every env into `out` `[B]` (World.mover_ahead of the torch step)."""
     for b in range(cell.shape[0]):
@@ -332,6 +359,8 @@ class WorldStep:
 
 __all__ = [
     "WorldStep",
+    "mover_may_meet",
+    "movers_may_meet",
     "mover_ahead",
     "movers_ahead",
     "pack_code",
