@@ -52,7 +52,15 @@ from hybridq.learning.reference import RefBatch, ref_config
 from hybridq.tick_floor import FLOOR_TABLE_BYTES, floor_ticks
 from hybridq.world.env_configs import scenario_from_env_config
 
-SHIPPED_ENVS = ("static8", "static35", "dynamic5x16", "dynamic35", "corridor20")
+SHIPPED_ENVS = (
+    "static8",
+    "static35",
+    "dynamic5x16",
+    "dynamic35",
+    "corridor20",
+    "dynamic35_walkers",
+    "hospital",
+)
 DEFAULT_AGENT = {"corridor20": "regions"}  # the rest: hybrid
 BATCH_SIZES = (1, 64, 256, 1024, 4096)
 THREADS = (1, 2)

@@ -19,6 +19,8 @@ from pathlib import Path
 
 DEFAULT_TARGETS = (
     "dynamic35",
+    "dynamic35_walkers",
+    "hospital",
     "dynamic5x16",
     "movingai_empty8",
     "movingai_maze32",

@@ -246,3 +246,55 @@ def test_bad_loop_configs_are_one_line_errors():
             make_scenario(grid(6, 7), (5, 6), (0, 0), movers=[spec])
     with pytest.raises(MapError, match="wall or obstacle at"):
         make_scenario(grid(6, 7, [(1, 3)]), (5, 6), (0, 0), movers=[LOOP_ROUND])
+
+
+def test_generated_worlds_mix_the_kinds_and_keep_shuttle_worlds_as_they_were():
+    """`mover_kinds` weights: shuttle-only worlds are the worlds of before (the kinds draw from
+    a stream of their own); a mix turns placed shuttles into every kind, each a valid mover
+    (make_scenario checks it) that keeps off the start and the goal."""
+    from collections import Counter
+
+    from hybridq.world.generator import generate_scenarios
+
+    plain = generate_scenarios(40, seed=3)
+    only = generate_scenarios(40, seed=3, mover_kinds={"shuttle": 1.0, "loop": 0.0})
+    assert [repr(s.movers) for s in plain] == [repr(s.movers) for s in only]
+    mixed = generate_scenarios(
+        40, seed=3, mover_kinds={"shuttle": 1, "pausing": 1, "random_walk": 1, "loop": 1}
+    )
+    assert [s.blocked.tolist() for s in mixed] == [s.blocked.tolist() for s in plain]
+    kinds = Counter(mv.kind for s in mixed for mv in s.movers)
+    assert set(kinds) == {"shuttle", "pausing", "random_walk", "loop"} and min(kinds.values()) > 5
+    for s in mixed:
+        for mv in s.movers:
+            assert s.start not in mv.cells and all(s.is_free(c) for c in mv.cells)
+
+
+def test_mover_kinds_weights_are_checked():
+    from hybridq.config.schema import ConfigError, compose_config, validate
+
+    with pytest.raises(ConfigError, match="env.mover_kinds.loop: -1"):
+        validate(compose_config(["env=generated", "env.mover_kinds.loop=-1"]))
+    none = [f"env.mover_kinds.{k}=0" for k in ("shuttle", "pausing", "random_walk", "loop")]
+    with pytest.raises(ConfigError, match="env.mover_kinds: give one kind a weight"):
+        validate(compose_config(["env=generated", *none]))
+
+
+def test_generated_movers_turned_along_the_route_run_along_it():
+    """`mover_along`: a turned mover patrols along the A* route through its cell (the route
+    runs that way there; at a corner of the route, along one of its legs), off the start and
+    the goal."""
+    from hybridq.planning.astar import astar
+    from hybridq.world.generator import generate_scenarios
+
+    plain = generate_scenarios(30, seed=4)
+    turned = generate_scenarios(30, seed=4, mover_along=1.0)
+    changed, along = 0, 0
+    for a, b in zip(plain, turned, strict=True):
+        path = set(astar(b.blocked, b.start, b.goal))
+        for m0, m1 in zip(a.movers, b.movers, strict=True):
+            assert b.start not in m1.cells and b.goal not in m1.cells
+            if m1.axis != m0.axis:
+                changed += 1
+                along += len(set(m1.cells) & path) >= 2  # it runs along the route
+    assert changed > 20 and along >= 0.8 * changed

@@ -564,9 +564,14 @@ def test_optimal_steps_on_configured_envs(config: Path | None):
     cfg = yaml.safe_load(config.read_text())
     if cfg.get("map") == "???":
         pytest.skip(f"{config.name}: takes its map from the command line")
-    scenario = max(load_env(config.stem), key=lambda s: len(s.movers))  # the first with most
-    if not all(isinstance(mv, Mover) and mv.deterministic for mv in scenario.movers):
+
+    def shuttles_only(s) -> bool:
+        return all(isinstance(mv, Mover) and mv.deterministic for mv in s.movers)
+
+    scenarios = [s for s in load_env(config.stem) if shuttles_only(s)]
+    if not scenarios:
         pytest.skip(f"{config.name}: movers that draw (the hindsight search: test_hindsight_*)")
+    scenario = max(scenarios, key=lambda s: len(s.movers))  # the first with most
     rng = np.random.default_rng(0)
     m = len(scenario.movers)
     along = np.array([rng.integers(mv.lo, mv.hi + 1, 50) for mv in scenario.movers]).T

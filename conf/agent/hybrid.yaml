@@ -2,13 +2,15 @@
 # Algorithm 3; results 4.3), with measured changes. spec §1, 5, 7.
 # Decision per tick: if a mover is in sensor range (max(sensors) >= danger_threshold, mover
 #          readings only) where it can reach the cell the guidance moves into (danger_source:
-#          threats), epsilon-greedy on the Q-table; else the guidance: on the A* path the
+#          threats; for a step ahead also where mover_ahead says it collides or may),
+#          epsilon-greedy on the Q-table; else the guidance: on the A* path the
 #          action toward the next node, off it the free_space rule; on maps with movers, never a
 #          blind move (blind_moves). Every tick, guided or not, updates the table.
 # State:   sensors x guide_move (the guidance's move, relative) x lane_ahead x lane_here (the
 #          cell ahead / the robot's cell on a lane: none, across, along) x mover_ahead (a
-#          one-tick prediction: moving forward collides / movers near but clear / none):
-#          6,912 states, position-free and heading-free (spec §5), so one table serves any map.
+#          one-tick prediction: moving forward collides / movers near but clear / none / may
+#          collide, the last only where movers draw): 6,912 states (9,216 where movers draw),
+#          position-free and heading-free (spec §5), so one table serves any map.
 #          The report's state (heading x sensors x prev_sensors x goal_direction x progress)
 #          stays in experiment=report_*_hybrid.
 # Actions: relative5: forward, backward, turn_left, turn_right (turn and move), wait (spec §4).

@@ -164,9 +164,19 @@ def build_world(
     )
 
 
-def build_encoder(cfg: DictConfig, world: World) -> StateEncoder:
+def build_encoder(cfg: DictConfig, world: World, table: QTable | None = None) -> StateEncoder:
+    """The config's state encoder on `world`. Given a trained `table`, `mover_ahead` takes
+    the table's radix: 4 ("may collide" too) from worlds whose movers draw, 3 from the others;
+    a table trained with either reads any world (the value 3 never comes up without draws)."""
     # str: the feature names go into checkpoints, which hold plain types only
-    return StateEncoder([str(f) for f in cfg.agent.features], world.feature_radices())
+    features = [str(f) for f in cfg.agent.features]
+    radices = world.feature_radices()
+    encoder = StateEncoder(features, radices)
+    if table is not None and "mover_ahead" in features and encoder.num_states != table.num_states:
+        other = StateEncoder(features, {**radices, "mover_ahead": 7 - radices["mover_ahead"]})
+        if other.num_states == table.num_states:
+            return other
+    return encoder
 
 
 def build(
@@ -201,7 +211,7 @@ def build(
     world = build_world(cfg, scenarios, num_envs, seed, mover_phase, fields)
     if cells > LARGE_SETUP_CELLS:
         log.info("planned and baked in %.1f s", time.perf_counter() - started)
-    encoder = build_encoder(cfg, world)
+    encoder = build_encoder(cfg, world, table)
     if table is None:
         check_table_fits(encoder.num_states, world.num_actions)
         table_bytes = footprint_bytes(encoder.num_states, world.num_actions)

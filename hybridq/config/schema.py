@@ -147,6 +147,11 @@ class EnvConfig:
     size: list[int] = field(default_factory=lambda: [8, 48])  # [min, max] rows and columns
     styles: list[str] = field(default_factory=lambda: list(STYLES))  # in turn, per world
     mover_count: list[int] = field(default_factory=lambda: [1, 6])  # [min, max] per world
+    # each placed mover's kind, drawn with these weights (maps/choices.py MOVER_KINDS)
+    mover_kinds: dict[str, float] = field(
+        default_factory=lambda: {k: float(k == "shuttle") for k in MOVER_KINDS}
+    )
+    mover_along: float = 0.0  # the share of them turned to run along the route (head-on)
     world_seed: int = 0  # the worlds' seed (the run's `seed` leaves them as they are)
     # map: multi (env=multi): the scenarios of several env configs, trained together
     members: list[str] = field(default_factory=list)
@@ -316,7 +321,9 @@ def check_seed(key: str, value: int, allowed: tuple[int, int] = TORCH_SEED_RANGE
 
 # Keys each kind of env config reads (`world/env_configs.py`); a key another kind would ignore
 # is refused when set away from its default, so that it never silently means nothing.
-GENERATED_KEYS = ("num_maps", "size", "styles", "mover_count", "world_seed")
+GENERATED_KEYS = (
+    "num_maps", "size", "styles", "mover_count", "mover_kinds", "mover_along", "world_seed",
+)  # fmt: skip
 SCENARIO_KEYS = ("scen", "scen_lines", "start", "goal", "movers", "regions")
 # The smallest rows and columns (`env.size[0]`) at which each generated style laid out every
 # world tried (thousands: a start and a goal half the map apart, a mover across the route); one
@@ -430,6 +437,18 @@ def validate_env(env: Any, prefix: str = "env") -> None:
                     f"{prefix}.size: {s} worlds need at least {STYLE_MIN_SIZE[s]} rows and "
                     f"columns, not {smallest} (raise env.size[0], or drop {s} from env.styles)"
                 )
+        kinds = dict(_get(env, "mover_kinds") or {})
+        for k, weight in kinds.items():
+            _choice(f"{prefix}.mover_kinds", k, MOVER_KINDS)
+            if not isinstance(weight, int | float) or weight < 0:
+                raise ConfigError(f"{prefix}.mover_kinds.{k}: {weight!r} is not a weight >= 0")
+        if not kinds or sum(kinds.values()) <= 0:
+            raise ConfigError(
+                f"{prefix}.mover_kinds: give one kind a weight > 0, e.g. {{shuttle: 1}}"
+            )
+        along = _get(env, "mover_along")
+        if along is not None and not 0 <= along <= 1:
+            raise ConfigError(f"{prefix}.mover_along: {along} is not a share in [0, 1]")
         world_seed = _get(env, "world_seed")
         if world_seed is not None and world_seed < 0:
             raise ConfigError(f"{prefix}.world_seed: {world_seed} is not allowed; must be >= 0")

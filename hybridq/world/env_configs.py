@@ -90,6 +90,8 @@ def scenario_from_env_config(cfg: Any) -> list[Scenario]:
             size=tuple(env.get("size", (12, 40))),
             styles=tuple(env.get("styles", STYLES)),
             movers=tuple(env.get("mover_count", (1, 4))),
+            mover_kinds=dict(env.get("mover_kinds") or {"shuttle": 1.0}),
+            mover_along=float(env.get("mover_along") or 0.0),
             seed=int(env.get("world_seed", 0)),
             start_heading=start_heading,
         )

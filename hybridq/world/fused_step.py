@@ -29,6 +29,7 @@ from hybridq.world.draws import MT_N, fill_uniform, next_key
 from hybridq.world.kernels import (
     FusedUnavailable,
     jit,
+    jit_inline,
     jit_parallel,
     numba,
     prange,
@@ -71,13 +72,13 @@ def sense_code(w, b, cell, heading, at):
     return w.mask_code[mask]
 
 
-@jit
+@jit_inline
 def mover_ahead(w, b, cell, heading, at, direction, wait):
     """World.mover_ahead for env b at (cell, heading): 1 moving forward collides this tick
     (a mover certain to take the cell ahead, or to swap with the robot), 3 it may (a mover
     whose draw could take it there), 2 a mover on or next to the cell ahead that stays
     clear, 0 none (of the movers `mover_near` names for the cell, in order: no other comes
-    that close)."""
+    that close). Inlined, as `step_env`."""
     x = cell + w.ahead_offset[heading]
     row, col = w.cell_row, w.cell_col
     xr, xc = row[x], col[x]
@@ -134,13 +135,14 @@ def movers_ahead(w, cell, heading, at, direction, wait, out):
         out[b] = mover_ahead(w, b, cell[b], heading[b], at, direction, wait)
 
 
-@jit
+@jit_inline
 def step_env(w, A, b, a, c, h, steps, at, direction, wait, key):
     """SPEC 2 for env b taking action a at (cell c, heading h) at tick `steps` of the episode
     of draw key `key`: the movers of row b advance in place (`world/movers.py`); returns
     (new cell, new heading, episode steps, status), where status = cell kind + 3 * mover hit
-    + 6 * time up indexes `status_lut`. (Sensing stays a separate call, which keeps this
-    function small enough for numba to inline.)"""
+    + 6 * time up indexes `status_lut`. Inlined into the kernels by numba: with the mover
+    kinds it grew past what LLVM inlines, and the call (the tables record passed by value)
+    made the training tick 2.5x slower (docs/performance.md)."""
     ha = h * A + a
     new_h = w.new_heading[ha]
     cand = c + w.move_offset[ha]

@@ -187,19 +187,91 @@ def _scatter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return rng.random((h, w)) < rng.uniform(0.08, 0.2)
 
 
+def _lane(mv: dict, off: int) -> list[Cell]:
+    """The cells of a shuttle dict's patrol moved `off` cells across its axis."""
+    (r, c), (lo, hi) = mv["cell"], mv["patrol"]
+    return [(r + off, t) if mv["axis"] == "h" else (t, c + off) for t in range(lo, hi + 1)]
+
+
+def _clear(cells: list[Cell], blocked: np.ndarray, avoid: tuple[Cell, Cell]) -> bool:
+    h, w = blocked.shape
+    return all(
+        0 <= x < h and 0 <= y < w and not blocked[x, y] and (x, y) not in avoid for x, y in cells
+    )
+
+
+def _along(mv: dict, blocked: np.ndarray, avoid: tuple[Cell, Cell]) -> dict:
+    """A shuttle dict placed across the route turned to patrol along it (its axis flipped:
+    the route runs that way through its cell, so it meets the robot head-on or follows it),
+    up to 3 cells each way and off the start and the goal; unchanged where that run is a
+    single cell or would cover them."""
+    axis = "h" if mv["axis"] == "v" else "v"
+    lo, hi = _free_run(blocked, tuple(mv["cell"]), axis, 3)
+    turned = {**mv, "axis": axis, "patrol": [int(lo), int(hi)]}
+    cells = _lane(turned, 0)
+    return turned if hi > lo and not set(cells) & set(avoid) else mv
+
+
+def with_kinds(
+    movers: list[dict],
+    blocked: np.ndarray,
+    avoid: tuple[Cell, Cell],
+    weights: dict[str, float],
+    rng: np.random.Generator,
+    along: float = 0.0,
+) -> list[dict]:
+    """The placed shuttles (env-config dicts), each turned along the route with probability
+    `along` (`_along`), then into a kind drawn with `weights`: `pausing` (pause 0.1-0.4),
+    `random_walk` (in its patrol's box, one cell wider on each side across it where no wall,
+    start or goal is there), `loop` (round its patrol and the free lane beside it, where
+    there is one); else it stays a shuttle."""
+    kinds = [k for k, v in weights.items() if v > 0]
+    if kinds == ["shuttle"] and along == 0:
+        return movers
+    p = np.array([weights[k] for k in kinds], dtype=float)
+    out = []
+    for mv in movers:
+        if along and rng.random() < along:
+            mv = _along(mv, blocked, avoid)
+        kind = kinds[int(rng.choice(len(kinds), p=p / p.sum()))]
+        (r, c), (lo, hi) = mv["cell"], mv["patrol"]
+        beside = [off for off in (1, -1) if _clear(_lane(mv, off), blocked, avoid)]
+        if kind == "pausing":
+            out.append({**mv, "kind": "pausing", "pause": round(float(rng.uniform(0.1, 0.4)), 2)})
+        elif kind == "random_walk":
+            grow = 1 if len(beside) == 2 else 0
+            r0, r1 = (r - grow, r + grow) if mv["axis"] == "h" else (lo, hi)
+            c0, c1 = (lo, hi) if mv["axis"] == "h" else (c - grow, c + grow)
+            out.append({"kind": "random_walk", "cell": [r, c], "area": [r0, c0, r1, c1]})
+        elif kind == "loop" and beside:
+            here, side = _lane(mv, 0), _lane(mv, beside[0])
+            corners = [here[0], here[-1], side[-1], side[0]]
+            out.append({
+                "kind": "loop", "cell": [r, c], "direction": mv["direction"],
+                "waypoints": [list(x) for x in corners],
+            })  # fmt: skip
+        else:
+            out.append(mv)
+    return out
+
+
 def generate_scenarios(
     num_maps: int,
     *,
     size: tuple[int, int] = (8, 48),
     styles: tuple[str, ...] = STYLES,
     movers: tuple[int, int] = (1, 6),
+    mover_kinds: dict[str, float] | None = None,
+    mover_along: float = 0.0,
     seed: int = 0,
     start_heading: int = 0,
     worlds: Iterable[int] | None = None,
 ) -> list:
     """`num_maps` solvable worlds: map i has a style from `styles` (in turn), a side length drawn
     from `size` (rows and columns separately), a start and a goal at least half the map apart
-    (BFS steps) and `movers` (lo, hi) shuttles across its A* route. Same seed, same worlds.
+    (BFS steps) and `movers` (lo, hi) shuttles across its A* route, each then of a kind drawn
+    from `mover_kinds` (weights; default shuttles only: `with_kinds`), a `mover_along` share of
+    them turned to run along the route. Same seed, same worlds.
     Each world is drawn from its own seed (`seed`, i): `worlds` picks some of them (default:
     `range(num_maps)`), the same worlds as in the whole list."""
     from hybridq.maps.scenario import make_scenario
@@ -232,6 +304,12 @@ def generate_scenarios(
             )  # fmt: skip
             if len(shuttles) < min(count, 1):
                 continue
+            # the kinds from a stream of their own: shuttle-only worlds stay as they were
+            kind_rng = np.random.default_rng([int(seed), i, 1])
+            shuttles = with_kinds(
+                shuttles, blocked, (start, goal), mover_kinds or {"shuttle": 1.0}, kind_rng,
+                mover_along,
+            )  # fmt: skip
             out.append(
                 make_scenario(
                     blocked,

@@ -63,19 +63,15 @@ def loop_step(n, at, d):
 
 
 @jit_inline
-def walk_step(nbr, first, at, z):
-    """A random walker's move from index `at`: choice `uniform_index(z, 1 + free neighbours)`
-    of (stay, its neighbours in E, N, W, S order), as `maps/movers.py` `RandomWalker.step`."""
-    base = (first + at) * 4
-    count = 1
-    for k in range(4):
-        if nbr[base + k] >= 0:
-            count += 1
+def walk_step(at, n0, n1, n2, n3, z):
+    """A random walker's move from index `at` with neighbour indices `n0`..`n3` (E, N, W, S;
+    -1: none): choice `uniform_index(z, 1 + free neighbours)` of (stay, the neighbours in
+    that order), as `maps/movers.py` `RandomWalker.step`."""
+    count = 1 + (n0 >= 0) + (n1 >= 0) + (n2 >= 0) + (n3 >= 0)
     pick = uniform_index(z, count)
-    if pick == 0:
-        return at
-    for k in range(4):
-        j = nbr[base + k]
+    for j in (n0, n1, n2, n3):
+        if pick == 0:
+            break
         if j >= 0:
             pick -= 1
             if pick == 0:
@@ -84,21 +80,32 @@ def walk_step(nbr, first, at, z):
 
 
 @jit_inline
+def _neighbours(w, b, m, at):
+    """Slot m's neighbour indices at index `at` (`w.mover_nbr`; -1 for every kind but the
+    walker's)."""
+    base = (w.mover_first[b, m] + at) * 4
+    nbr = w.mover_nbr
+    return nbr[base], nbr[base + 1], nbr[base + 2], nbr[base + 3]
+
+
+@jit_inline
 def mover_step(w, b, m, at, d, wait, key, step):
     """Slot m of env b one tick on from state (at, d, wait) at tick `step` of the episode of
     key `key` (its draw, where it pauses or walks): the new (at, d, wait)."""
-    # the tables are read before any branch: a record's field read under a branch makes
-    # numba count references on every call (docs/performance.md)
+    # every table is read before the first branch, element by element: a record's field read
+    # under a branch, or an array taken out of it, makes numba count references on every
+    # call (docs/performance.md)
+    n0, n1, n2, n3 = _neighbours(w, b, m, at)
     return slot_step(
         w.mover_kind[b, m], w.mover_len[b, m], w.mover_period[b, m], w.mover_pause[b, m],
-        w.mover_first[b, m], w.mover_nbr, at, d, wait, key, step, m,
+        n0, n1, n2, n3, at, d, wait, key, step, m,
     )  # fmt: skip
 
 
 @jit_inline
-def slot_step(kind, n, period, pause, first, nbr, at, d, wait, key, step, m):
-    """`mover_step` of slot `m` of kind `kind` with `n` cells, moving every `period` ticks and
-    pausing below the threshold `pause`."""
+def slot_step(kind, n, period, pause, n0, n1, n2, n3, at, d, wait, key, step, m):
+    """`mover_step` of slot `m` of kind `kind` with `n` cells (a walker's neighbours at `at`:
+    `n0`..`n3`), moving every `period` ticks and pausing below the threshold `pause`."""
     if wait > 0:
         return at, d, wait - 1
     z = np.uint64(0)
@@ -109,7 +116,7 @@ def slot_step(kind, n, period, pause, first, nbr, at, d, wait, key, step, m):
     if kind == SHUTTLE:
         at, d = shuttle_step(n, at, d)
     elif kind == RANDOM_WALK:
-        at = walk_step(nbr, first, at, z)
+        at = walk_step(at, n0, n1, n2, n3, z)
     elif kind == LOOP:
         at = loop_step(n, at, d)
     return at, d, period - 1
@@ -137,31 +144,33 @@ def mover_next_cells(w, b, m, at, d, wait):
     the first (no draw can change where it goes)."""
     kind, n, pause = w.mover_kind[b, m], w.mover_len[b, m], w.mover_pause[b, m]
     first = w.mover_first[b, m]
-    cells, nbr = w.mover_cell_list, w.mover_nbr
-    here = cells[first + at]
+    n0, n1, n2, n3 = _neighbours(w, b, m, at)
+    nat = at  # the index its move takes it to (a walker: stays, as one of its choices)
+    if kind == LOOP:
+        nat = loop_step(n, at, d)
+    elif kind == SHUTTLE:
+        nat, _ = shuttle_step(n, at, d)
+    cells = w.mover_cell_list
+    here, moved = cells[first + at], cells[first + nat]
+    # the walker's neighbours' cells (read for every kind: no table read under a branch)
+    c0, c1 = cells[first + max(n0, 0)], cells[first + max(n1, 0)]
+    c2, c3 = cells[first + max(n2, 0)], cells[first + max(n3, 0)]
     if wait > 0:
         return 1, True, (here, -1, -1, -1, -1)
     if kind == RANDOM_WALK:
-        out1, out2, out3, out4, count = -1, -1, -1, -1, 1
-        for k in range(4):
-            j = nbr[(first + at) * 4 + k]
+        o1, o2, o3, o4, count = -1, -1, -1, -1, 1
+        for j, c in ((n0, c0), (n1, c1), (n2, c2), (n3, c3)):
             if j >= 0:
-                c = cells[first + j]
                 if count == 1:
-                    out1 = c
+                    o1 = c
                 elif count == 2:
-                    out2 = c
+                    o2 = c
                 elif count == 3:
-                    out3 = c
+                    o3 = c
                 else:
-                    out4 = c
+                    o4 = c
                 count += 1
-        return count, count == 1, (here, out1, out2, out3, out4)
-    if kind == LOOP:
-        nat = loop_step(n, at, d)
-    else:
-        nat, _ = shuttle_step(n, at, d)
-    moved = cells[first + nat]
+        return count, count == 1, (here, o1, o2, o3, o4)
     if pause > 0 and moved != here:
         return 2, False, (moved, here, -1, -1, -1)
     return 1, True, (moved, -1, -1, -1, -1)
