@@ -113,7 +113,9 @@ def act_env(w, g, q, A, b, s, code, c, h, at, direction, wait, explore, explore_
         a = g.guide_lut[g.guide_key[(w.frame_offset[b] + c) * 4 + h] + g.guide_mul * code]
         guided = a >= 0
         if guided and a == 0 and radix > 0:  # agents.py `_ahead_guard`
-            pa = s // ahead_mul % radix
+            # the state's mover_ahead digit; the hybrid's is its last (ahead_mul 1): no division
+            top = s if ahead_mul == 1 else s // ahead_mul
+            pa = top & 3 if radix == 4 else top % 3
             guided = pa != 1 and pa != 3
     if not guided:
         if explore:
