@@ -95,9 +95,8 @@ def optimal_steps_batch(
     `at`/`direction` are int arrays `[B, M]`: each mover's state at t=0 (the episode's phases):
     the index of its cell in its `cells` and its direction. Episodes finishing later than
     `max_steps` (default `4*H*W`) count as unreachable. Runs one wavefront of bool grids over
-    all episodes (`_search`). About 20 ms for 200 episodes on a 35x35 map with 6
-    movers; episodes the movers make unreachable forever may run all `max_steps` ticks (about
-    0.3 ms per tick for 200).
+    all episodes (`_search`); episodes the movers make unreachable forever may run all
+    `max_steps` ticks.
     """
     at = np.asarray(at, dtype=np.int64)
     direction = np.asarray(direction, dtype=np.int64)

@@ -559,8 +559,8 @@ def _threads() -> int:
 
 class FigureChild:
     """A child process that draws every other figure of a run's plots while the run's own
-    process draws the rest (`draw_figures`): drawn in one process, a default run's six figures
-    took 1.1-2.1 s (docs/performance.md). It is forked when the run starts, before any thread
+    process draws the rest (`draw_figures`; what it saves: docs/performance.md). It is
+    forked when the run starts, before any thread
     runs (a fork of a process whose threads may hold locks can hang the child), and waits on a
     pipe for the figures (pickled drawings) or its end; `fork` gives None where that cannot be
     safe or useful (not Linux, one core, threads already running)."""

@@ -6,8 +6,8 @@ seeded as torch seeds its CPU generator: `init_genrand(seed mod 2**64 & 0xFFFFFF
 the numbers `torch.rand` and `torch.randint` gave from such a generator, in the same order:
 `(word & 0xFFFFFF) * 2**-24` as float32 (`fill_uniform`) and `word % k` (`fill_below`), one
 32-bit word each. The compiled kernels draw from its arrays in place: a reset's count of draws
-is known only inside the kernel, and a B=1024 tick's draws take ~8 us there against ~16 us
-through numpy's `MT19937` (of a ~88 us dynamic35 tick here). The torch paths draw from the same
+is known only inside the kernel, and drawing there is faster than through numpy's `MT19937`
+(docs/performance.md). The torch paths draw from the same
 arrays through `MTState.uniform` / `MTState.below`. `tests/test_draws.py` compares the numbers
 with torch's and with numpy's `MT19937`.
 
@@ -63,7 +63,7 @@ def _temper(word):
 @jit_inline
 def remainder(w, k, inv):
     """`w % k` for 0 <= w < 2**32 and 0 < k <= `MAX_RANGE`, `inv` = 1.0 / k: through a float
-    quotient (an integer division took ~10 ns here). The quotient could come out one low where
+    quotient (cheaper than an integer division). The quotient could come out one low where
     w is a multiple of k (a rounding of the product); no word here showed it, but the checks
     cost nothing next to the draw."""
     r = w - np.int64(w * inv) * k
@@ -78,7 +78,7 @@ def remainder(w, k, inv):
 def fill_uniform(key, pos, out):
     """Uniform float32 in [0, 1) into the 1-D `out`, `(word & 0xFFFFFF) * 2**-24` per word
     (`torch.rand`'s numbers). `key`, `pos`: an `MTState`'s arrays (the position kept in a
-    local meanwhile: through the array a draw took ~80 ns)."""
+    local meanwhile: through the array each draw is a memory round trip)."""
     p = np.int64(pos[0])
     scale = np.float32(2.0**-24)
     for i in range(out.shape[0]):

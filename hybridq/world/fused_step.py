@@ -142,7 +142,7 @@ def step_env(w, A, b, a, c, h, steps, at, direction, wait, key):
     (new cell, new heading, episode steps, status), where status = cell kind + 3 * mover hit
     + 6 * time up indexes `status_lut`. Inlined into the kernels by numba: with the mover
     kinds it grew past what LLVM inlines, and the call (the tables record passed by value)
-    made the training tick 2.5x slower (docs/performance.md)."""
+    cost the training tick most of its time (docs/performance.md)."""
     ha = h * A + a
     new_h = w.new_heading[ha]
     cand = c + w.move_offset[ha]
