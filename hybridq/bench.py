@@ -682,18 +682,19 @@ def format_report(doc: dict) -> str:
         f"load average {m['load_average'][0]:.2f} at start, "
         f"{m.get('load_average_end', [math.nan])[0]:.2f} at end",
     ]
+    ew = _env_width(doc)
     if doc["results"]:
         lines += [
             f"rates: best of {doc['settings']['windows']} windows of "
             f"{doc['settings']['window_seconds']} s; train = the full training tick "
             "(TrainLoop.tick, backend fused); env = World.step alone",
             "",
-            f"{'env':<12}{'agent':<8}{'B':>6}{'T':>3}{'env steps/s':>13}{'train steps/s':>15}"
+            f"{'env':<{ew}}{'agent':<8}{'B':>6}{'T':>3}{'env steps/s':>13}{'train steps/s':>15}"
             f"{'ns/step':>9}{'x ref env':>11}{'x ref train':>12}",
         ]
         for r in doc["results"]:
             lines.append(
-                f"{r['env']:<12}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
+                f"{r['env']:<{ew}}{r['agent']:<8}{r['num_envs']:>6}{r['threads']:>3}"
                 f"{_si(r['env_steps_per_s']):>13}{_si(r['train_steps_per_s']):>15}"
                 f"{1e9 / r['train_steps_per_s']:>9.0f}"
                 f"{r['env_vs_reference']:>10.1f}x{r['train_vs_reference']:>11.1f}x"
@@ -702,7 +703,7 @@ def format_report(doc: dict) -> str:
         lines += ["", "reference (plain Python, one env at a time; best of before and after):"]
         for r in doc["reference"]:
             lines.append(
-                f"  {r['env']:<12}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
+                f"  {r['env']:<{ew}}{r['agent']:<8} env-only {_si(r['env_only_steps_per_s']):>8}/s"
                 f"   full tick {_si(r['train_steps_per_s']):>8}/s"
             )
     lines += _threads_lines(doc)
@@ -750,6 +751,12 @@ def format_report(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def _env_width(doc: dict) -> int:
+    """The env column's width: the longest env name of the report and a space (at least 12)."""
+    names = [r["env"] for r in doc["results"] + doc.get("reference", [])]
+    return max([12] + [len(n) + 1 for n in names])
+
+
 def _floor_lines(doc: dict) -> list[str]:
     rows = [r for r in doc["results"] if r["threads"] == 1 and "train_vs_floor" in r]
     if not rows:
@@ -762,7 +769,7 @@ def _floor_lines(doc: dict) -> list[str]:
     ]
     for r in rows:
         lines.append(
-            f"  {r['env']:<12}{r['agent']:<8} B={r['num_envs']:<5} tick "
+            f"  {r['env']:<{_env_width(doc)}}{r['agent']:<8} B={r['num_envs']:<5} tick "
             f"{1e9 / r['train_steps_per_s']:.0f} ns/env-step, floor "
             f"{1e9 / r['floor_steps_per_s']:.0f} ns: {r['train_vs_floor']:.2f}x the floor"
         )

@@ -89,11 +89,13 @@ def mover_ahead(w, b, cell, heading, at, direction, wait):
             now_c = mover_cell(w, b, m, at[b, m])
             if now_c >= 0:
                 n, certain, nxt = mover_next_cells(w, b, m, at[b, m], direction[b, m], wait[b, m])
+                meets = False  # (an OR over the cells, then one branch: fewer instructions)
                 for k in range(n):
-                    if nxt[k] == x or (now_c == x and nxt[k] == cell):
-                        if certain:
-                            return 1
-                        may = True
+                    meets |= nxt[k] == x or (now_c == x and nxt[k] == cell)
+                if meets:
+                    if certain:
+                        return 1
+                    may = True
                 if now_c != cell and abs(row[now_c] - xr) + abs(col[now_c] - xc) <= 1:
                     out = 2
         near >>= 1

@@ -92,30 +92,20 @@ def _neighbours(w, b, m, at):
 def mover_step(w, b, m, at, d, wait, key, step):
     """Slot m of env b one tick on from state (at, d, wait) at tick `step` of the episode of
     key `key` (its draw, where it pauses or walks): the new (at, d, wait)."""
-    # every table is read before the first branch, element by element: a record's field read
-    # under a branch, or an array taken out of it, makes numba count references on every
-    # call (docs/performance.md)
-    n0, n1, n2, n3 = _neighbours(w, b, m, at)
-    return slot_step(
-        w.mover_kind[b, m], w.mover_len[b, m], w.mover_period[b, m], w.mover_pause[b, m],
-        n0, n1, n2, n3, at, d, wait, key, step, m,
-    )  # fmt: skip
-
-
-@jit_inline
-def slot_step(kind, n, period, pause, n0, n1, n2, n3, at, d, wait, key, step, m):
-    """`mover_step` of slot `m` of kind `kind` with `n` cells (a walker's neighbours at `at`:
-    `n0`..`n3`), moving every `period` ticks and pausing below the threshold `pause`."""
+    kind, n, period = w.mover_kind[b, m], w.mover_len[b, m], w.mover_period[b, m]
+    pause = w.mover_pause[b, m]
     if wait > 0:
         return at, d, wait - 1
-    z = np.uint64(0)
-    if pause > 0 or kind == RANDOM_WALK:
-        z = tick_draw(key, step, m)
+    if kind == SHUTTLE and pause == 0:  # the plain shuttle first: no draw, no neighbours
+        at, d = shuttle_step(n, at, d)
+        return at, d, period - 1
+    z = tick_draw(key, step, m) if pause > 0 or kind == RANDOM_WALK else np.uint64(0)
     if pause > 0 and below_threshold(z, pause):
         return at, d, period - 1
     if kind == SHUTTLE:
         at, d = shuttle_step(n, at, d)
     elif kind == RANDOM_WALK:
+        n0, n1, n2, n3 = _neighbours(w, b, m, at)
         at = walk_step(at, n0, n1, n2, n3, z)
     elif kind == LOOP:
         at = loop_step(n, at, d)
@@ -144,20 +134,17 @@ def mover_next_cells(w, b, m, at, d, wait):
     the first (no draw can change where it goes)."""
     kind, n, pause = w.mover_kind[b, m], w.mover_len[b, m], w.mover_pause[b, m]
     first = w.mover_first[b, m]
-    n0, n1, n2, n3 = _neighbours(w, b, m, at)
-    nat = at  # the index its move takes it to (a walker: stays, as one of its choices)
-    if kind == LOOP:
-        nat = loop_step(n, at, d)
-    elif kind == SHUTTLE:
-        nat, _ = shuttle_step(n, at, d)
     cells = w.mover_cell_list
-    here, moved = cells[first + at], cells[first + nat]
-    # the walker's neighbours' cells (read for every kind: no table read under a branch)
-    c0, c1 = cells[first + max(n0, 0)], cells[first + max(n1, 0)]
-    c2, c3 = cells[first + max(n2, 0)], cells[first + max(n3, 0)]
     if wait > 0:
-        return 1, True, (here, -1, -1, -1, -1)
-    if kind == RANDOM_WALK:
+        return 1, True, (cells[first + at], -1, -1, -1, -1)
+    if kind == SHUTTLE and pause == 0:
+        nat, _ = shuttle_step(n, at, d)
+        return 1, True, (cells[first + nat], -1, -1, -1, -1)
+    here = cells[first + at]
+    if kind == RANDOM_WALK:  # stays, or one of its free neighbours
+        n0, n1, n2, n3 = _neighbours(w, b, m, at)
+        c0, c1 = cells[first + max(n0, 0)], cells[first + max(n1, 0)]
+        c2, c3 = cells[first + max(n2, 0)], cells[first + max(n3, 0)]
         o1, o2, o3, o4, count = -1, -1, -1, -1, 1
         for j, c in ((n0, c0), (n1, c1), (n2, c2), (n3, c3)):
             if j >= 0:
@@ -171,6 +158,8 @@ def mover_next_cells(w, b, m, at, d, wait):
                     o4 = c
                 count += 1
         return count, count == 1, (here, o1, o2, o3, o4)
+    nat = loop_step(n, at, d) if kind == LOOP else shuttle_step(n, at, d)[0]
+    moved = cells[first + nat]
     if pause > 0 and moved != here:
         return 2, False, (moved, here, -1, -1, -1)
     return 1, True, (moved, -1, -1, -1, -1)
@@ -284,6 +273,5 @@ __all__ = [
     "mover_trajectories",
     "reset_movers",
     "shuttle_step",
-    "slot_step",
     "walk_step",
 ]
