@@ -27,9 +27,10 @@ DEFAULT_TARGETS = (
     "movingai_room32",
     "movingai_arena",
 )
-# the training on generated worlds (overrides come after, so they win): 2M episodes over the
-# 512 worlds, 2-3 minutes here (1M: seed 1 circled in maze32, 59%); no periodic evaluation
-GENERATED_TRAINING = ("agent.episodes=2000000", "num_envs=2048", "eval_every=0")
+# the training on generated worlds (overrides come after, so they win): 3M episodes over the
+# 512 worlds, 1-2 minutes here (1M: seed 1 circled in maze32, 59%; 2M: the hospital 94.5-97.5%,
+# 3M: 95-98%, every other map the same 100%); no periodic evaluation
+GENERATED_TRAINING = ("agent.episodes=3000000", "num_envs=2048", "eval_every=0")
 COLUMNS = ("generated", "own", "zero")  # the table trained on generated worlds, on the map, none
 TITLES = {
     "generated": "trained on generated worlds only",

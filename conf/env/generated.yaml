@@ -11,7 +11,8 @@
 #   stopping with probability 0.1-0.4 a tick); random_walk (in its patrol's box, one cell
 #   wider on each side where free); loop (round its patrol and the free lane beside it).
 #   `world_seed` fixes the worlds: the run's `seed` does not change them.
-# Mix measured with `python -m hybridq.transfer` (2M episodes; seeds 0 and 2, then 0-2): the
+# Mix measured with `python -m hybridq.transfer` (2M episodes; seeds 0 and 2, then 0-2; the
+#   training then set to 3M, which took the hospital from 94.5-97.5 % to 95-98 %): the
 #   shuttle-only worlds gave hospital 84 % and dynamic35_walkers 89 %; shuttle 0.4 with more
 #   walkers: hospital 93-94.5 %, but empty8 96.5-99.5 % with collisions; shuttle 0.6 as here:
 #   along 0 hospital 89-93.5 %, along 0.25 hospital 98-99 % but empty8 98.5-99 % with
@@ -20,8 +21,8 @@
 # Termination: collision or goal -> terminated; max_steps (null: 4*H*W of each world) ->
 #   truncated.
 # Agents: hybrid (its state is position-free, so the table can be used on other maps:
-#   `python -m hybridq.evaluate RUN_DIR env=dynamic35`). Two million episodes over the 512
-#   worlds (`agent.episodes=2000000 num_envs=2048 eval_every=0`, 2-3 minutes here) is what
+#   `python -m hybridq.evaluate RUN_DIR env=dynamic35`). Three million episodes over the 512
+#   worlds (`agent.episodes=3000000 num_envs=2048 eval_every=0`, 1-2 minutes here) is what
 #   `python -m hybridq.transfer` trains.
 name: generated
 map: generated
