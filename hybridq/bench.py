@@ -767,9 +767,10 @@ def _floor_lines(doc: dict) -> list[str]:
         f"{FLOOR_TABLE_BYTES // 2**20} MiB-table row reads, one write, six mover updates; "
         "timed in turn with the tick):",
     ]
+    ew = _env_width(doc)
     for r in rows:
         lines.append(
-            f"  {r['env']:<{_env_width(doc)}}{r['agent']:<8} B={r['num_envs']:<5} tick "
+            f"  {r['env']:<{ew}}{r['agent']:<8} B={r['num_envs']:<5} tick "
             f"{1e9 / r['train_steps_per_s']:.0f} ns/env-step, floor "
             f"{1e9 / r['floor_steps_per_s']:.0f} ns: {r['train_vs_floor']:.2f}x the floor"
         )

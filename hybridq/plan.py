@@ -105,23 +105,17 @@ def load_for_planning(args: argparse.Namespace) -> Scenario:
     start = parse_cell(args.start, "--start") if args.start else None
     goal = parse_cell(args.goal, "--goal") if args.goal else None
     if args.map == "generated":
-        from hybridq.world.generator import generate_scenarios
-
         if args.world < 0:
             raise MapError(f"--world {args.world}: must be >= 0")
         if args.world_seed < 0:
             raise MapError(f"--world-seed {args.world_seed}: must be >= 0")
         from omegaconf import OmegaConf
 
-        from hybridq.world.env_configs import ENV_CONF_DIR
+        from hybridq.world.env_configs import ENV_CONF_DIR, generated_scenarios
 
         env = OmegaConf.load(ENV_CONF_DIR / "generated.yaml")  # the worlds env=generated trains on
-        return generate_scenarios(
-            1, size=tuple(env.size), styles=tuple(env.styles), movers=tuple(env.mover_count),
-            mover_kinds=dict(env.get("mover_kinds") or {"shuttle": 1.0}),
-            mover_along=float(env.get("mover_along") or 0.0), seed=args.world_seed,
-            worlds=[args.world],
-        )[0]  # fmt: skip
+        env.world_seed = args.world_seed
+        return generated_scenarios(env, worlds=[args.world])[0]
     path = resolve_map_path(args.map)
     if _looks_movingai(path):
         if args.scen:

@@ -71,6 +71,24 @@ def _cell(value: Any, key: str) -> tuple[int, int] | None:
     return r, c
 
 
+def generated_scenarios(cfg: Any, worlds: list[int] | None = None) -> list[Scenario]:
+    """The worlds of an env=generated config (all, or those numbered `worlds`)."""
+    env = dict(_DEFAULTS)
+    env.update(_plain(cfg))
+    kinds = env.get("mover_kinds")
+    return generate_scenarios(
+        int(env.get("num_maps", 64)),
+        size=tuple(env.get("size", (12, 40))),
+        styles=tuple(env.get("styles", STYLES)),
+        movers=tuple(env.get("mover_count", (1, 4))),
+        mover_kinds=dict(kinds) if kinds else None,
+        mover_along=float(env.get("mover_along") or 0.0),
+        seed=int(env.get("world_seed", 0)),
+        start_heading=int(env["start_heading"]),
+        worlds=worlds,
+    )
+
+
 def scenario_from_env_config(cfg: Any) -> list[Scenario]:
     """The scenarios of an env config (keys of `hybridq.config.schema.EnvConfig`)."""
     env = dict(_DEFAULTS)
@@ -85,16 +103,7 @@ def scenario_from_env_config(cfg: Any) -> list[Scenario]:
     goal = _cell(env["goal"], "env.goal")
 
     if map_name == "generated":
-        return generate_scenarios(
-            int(env.get("num_maps", 64)),
-            size=tuple(env.get("size", (12, 40))),
-            styles=tuple(env.get("styles", STYLES)),
-            movers=tuple(env.get("mover_count", (1, 4))),
-            mover_kinds=dict(env.get("mover_kinds") or {"shuttle": 1.0}),
-            mover_along=float(env.get("mover_along") or 0.0),
-            seed=int(env.get("world_seed", 0)),
-            start_heading=start_heading,
-        )
+        return generated_scenarios(env)
     if map_name == "multi":
         members = list(env.get("members") or [])
         if not members:

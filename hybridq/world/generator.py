@@ -235,7 +235,9 @@ def with_kinds(
             mv = _along(mv, blocked, avoid)
         kind = kinds[int(rng.choice(len(kinds), p=p / p.sum()))]
         (r, c), (lo, hi) = mv["cell"], mv["patrol"]
-        beside = [off for off in (1, -1) if _clear(_lane(mv, off), blocked, avoid)]
+        beside = []  # the free lanes beside its patrol (a walker's wider box, a loop's way back)
+        if kind in ("random_walk", "loop"):
+            beside = [off for off in (1, -1) if _clear(_lane(mv, off), blocked, avoid)]
         if kind == "pausing":
             out.append({**mv, "kind": "pausing", "pause": round(float(rng.uniform(0.1, 0.4)), 2)})
         elif kind == "random_walk":

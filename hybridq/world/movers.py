@@ -142,12 +142,10 @@ def mover_next_cells(w, b, m, at, d, wait):
         return 1, True, (cells[first + nat], -1, -1, -1, -1)
     here = cells[first + at]
     if kind == RANDOM_WALK:  # stays, or one of its free neighbours
-        n0, n1, n2, n3 = _neighbours(w, b, m, at)
-        c0, c1 = cells[first + max(n0, 0)], cells[first + max(n1, 0)]
-        c2, c3 = cells[first + max(n2, 0)], cells[first + max(n3, 0)]
         o1, o2, o3, o4, count = -1, -1, -1, -1, 1
-        for j, c in ((n0, c0), (n1, c1), (n2, c2), (n3, c3)):
+        for j in _neighbours(w, b, m, at):
             if j >= 0:
+                c = cells[first + j]
                 if count == 1:
                     o1 = c
                 elif count == 2:
