@@ -17,8 +17,15 @@ log_every: 100           # episodes between logging points (TensorBoard, q_delta
 checkpoint_every: 1000   # episodes between checkpoints
 checkpoint_min_seconds: 1.0  # and at least this much training time between two of them (0: none skipped)
 eval_episodes: 200       # greedy evaluation episodes after training
-eval_every: 2000         # episodes between greedy evaluations during training (eval/* in TensorBoard); 0: none
-periodic_eval_episodes: 50  # greedy episodes of each evaluation during training
+eval_every: 1000         # episodes between greedy evaluations during training (eval/* in TensorBoard); 0: none
+periodic_eval_episodes: 200  # greedy episodes of each evaluation during training (own mover phases)
+# The greedy policy of a position-free table swings as it trains (README, Crowds: one run's
+# evaluations went 0.94, 0.94, 0.24): the run keeps the table of its best periodic evaluation
+# (success, then collisions, then steps), and stops once that one was perfect (every episode a
+# success) and `settle_evals` of them in a row since beat it not; eval.json says how many
+# episodes ran, why it stopped, and which table it kept.
+keep_best: true
+settle_evals: 3          # 0: always run agent.episodes
 resume: null             # a run folder (or its q_table.pt) to continue from, in that folder
 progress_bar: true       # tqdm bar on the terminal
 plots: true              # write plots/ (reward, steps, Q-change, epsilon, outcomes, route) at the end

@@ -288,7 +288,7 @@ def run_hybrid(env: str, seed: int, out: Path, eval_episodes: int = DEFAULT_EVAL
     cfg = compose_config(
         [f"env={env}", "agent=hybrid", f"seed={seed}", "progress_bar=false",
          f"eval_every={HYBRID_EVAL_EVERY}", f"periodic_eval_episodes={eval_episodes}",
-         f"eval_episodes={eval_episodes}"]
+         f"eval_episodes={eval_episodes}", "keep_best=false", "settle_evals=0"]
     )  # fmt: skip
     points: list[dict] = []
 

@@ -56,8 +56,11 @@ SETTLE_NOISE_SIGMAS = 4.0
 Q_SETTLE_FRACTION = 0.10
 Q_TAIL_FRACTION = 0.10
 GREEDY_LEVEL = 0.9  # "greedy success >= 90% from ep": the learning speed, in any reward units
-# periodic greedy evaluations of every compared run (train's eval_every, 50 episodes each)
+# periodic greedy evaluations of every compared run (train's eval_every, 50 episodes each);
+# the runs go all their episodes and end with their last table (the learning curves compared;
+# not train's kept table and settled stop)
 COMPARE_EVAL_EVERY = 500
+COMPARE_RUNS = ("periodic_eval_episodes=50", "keep_best=false", "settle_evals=0")
 
 # (key in the run metrics, column title in comparison.md, format)
 METRICS = (
@@ -538,7 +541,7 @@ def overrides_for(
 ) -> list[str]:
     ov = [
         f"env={env}", f"agent={agent}", f"seed={seed}", "progress_bar=false",
-        f"eval_every={COMPARE_EVAL_EVERY}",
+        f"eval_every={COMPARE_EVAL_EVERY}", *COMPARE_RUNS,
     ]  # fmt: skip
     if episodes is not None:
         ov.append(f"agent.episodes={episodes}")

@@ -56,7 +56,12 @@ from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
 from hybridq.conf import CONF_DIR
-from hybridq.config.schema import ConfigError, check_bool_overrides, validate
+from hybridq.config.schema import (
+    PERIODIC_EVAL_SEED_OFFSET,
+    ConfigError,
+    check_bool_overrides,
+    validate,
+)
 from hybridq.records.error_lines import hydra_error_line, one_line
 from hybridq.records.run_folder import (
     CHECKPOINT,
@@ -75,7 +80,7 @@ if TYPE_CHECKING:
     from hybridq.config.build import Components
     from hybridq.records.checkpoints import Checkpointer
     from hybridq.records.plots import FigureChild
-    from hybridq.records.train_records import TrainRecords
+    from hybridq.records.train_records import TrainProgress, TrainRecords
 
 log = logging.getLogger("hybridq.train")
 
@@ -273,6 +278,10 @@ def _train_locked(
     # plain Python values: a DictConfig attribute is too slow to read on every tick
     total, log_every, ckpt_every = progress.total, int(cfg.log_every), int(cfg.checkpoint_every)
     eval_every, eval_n = int(cfg.get("eval_every", 0)), int(cfg.get("periodic_eval_episodes", 1))
+    # the periodic evaluations pick the kept table: their mover phases are not the final one's
+    periodic_seed = int(cfg.seed) + PERIODIC_EVAL_SEED_OFFSET
+    keep_best, settle = bool(cfg.get("keep_best", False)), int(cfg.get("settle_evals", 0))
+    best = progress.best
     sink, done = records.episode_sink, progress.done
     # epsilon follows the episodes done, which change only on a tick where some ended
     epsilon = epsilon_at(progress.episodes, eps_start, eps_end, total)
@@ -293,10 +302,20 @@ def _train_locked(
                 records.log_point(loop.env_steps, epsilon)
             if eval_every and now // eval_every > before // eval_every:
                 with progress.clock.paused():  # own world and RNG: training's stream untouched
-                    point = evaluate(cfg, parts.table, episodes=eval_n, planned=parts)
+                    point = evaluate(
+                        cfg, parts.table, episodes=eval_n, seed=periodic_seed, planned=parts
+                    )
                     records.eval_point(loop.env_steps, point)
+                    if keep_best or settle:
+                        best.offer(point, parts.table.values, now)
                     if on_eval is not None:
                         on_eval(now, loop.env_steps, point)
+                if not done and best.settled(settle):
+                    progress.stopped = (
+                        f"settled: {settle} periodic evaluations in a row did not beat the "
+                        f"perfect one after episode {best.episode}"
+                    )
+                    done = True
             if (
                 now // ckpt_every > before // ckpt_every
                 and not done  # (at the end: the final one, just below)
@@ -305,6 +324,7 @@ def _train_locked(
                 checkpoints.save(records)
             epsilon = epsilon_at(now, eps_start, eps_end, total)
         progress.clock.stop()
+        kept = _keep_best(parts, progress) if keep_best else None
         checkpoints.save(records)
         checkpoints.wait()
         records.end_training()
@@ -318,12 +338,34 @@ def _train_locked(
     forget_eval_parts()  # they hold this run's table
     result.update(
         train_seconds=progress.clock.seconds(), env_steps=loop.env_steps,
-        episodes=progress.episodes, agent=cfg.agent.name, env=cfg.env.name, seed=int(cfg.seed),
+        episodes=progress.episodes, episodes_planned=progress.total,
+        stopped=progress.stopped or "planned: agent.episodes were run",
+        kept_episode=kept, agent=cfg.agent.name, env=cfg.env.name, seed=int(cfg.seed),
     )  # fmt: skip
     records.write_results(result, run_hparams(cfg, eps_start))
     if cfg.plots:
         _write_plots(run_dir, cfg, parts, child)
     return result
+
+
+def _keep_best(parts: Components, progress: TrainProgress) -> int | None:
+    """Put the best periodic evaluation's table back as the run's (`keep_best`); the episode
+    it was taken at (None: no periodic evaluation). Says so in the log, with why training
+    ended."""
+    best = progress.best
+    ended = progress.stopped or f"planned: all {progress.total} episodes"
+    if best.values is None:
+        log.info("trained %d episodes (%s); no periodic evaluation", progress.episodes, ended)
+        return None
+    parts.table.values.copy_(best.values)
+    progress.table_writes.replaced()
+    success, collisions, _steps = best.score
+    log.info(
+        "trained %d episodes (%s); kept the table of episode %d (periodic evaluation: "
+        "success %.1f%%, collisions %.1f%%)",
+        progress.episodes, ended, best.episode, 100 * success, -100 * collisions,
+    )  # fmt: skip
+    return best.episode
 
 
 def _check_evaluations_fit(cfg: DictConfig, parts: Components) -> None:

@@ -26,6 +26,14 @@ DEFAULT_TARGETS = (
     "movingai_maze32",
     "movingai_room32",
     "movingai_arena",
+    # the held-out crowd cases (hybridq/crowds.py: formations on maps no training contains)
+    "crowd_maze32",
+    "crowd_maze4",
+    "crowd_room32",
+    "crowd_rooms64",
+    "crowd_arena",
+    "crowd_maze128",
+    "crowd_city256",
 )
 # the training on generated worlds (overrides come after, so they win): 3M episodes over the
 # 512 worlds, 1-2 minutes here (1M: seed 1 circled in maze32, 59%; 2M: the hospital 94.5-97.5%,

@@ -86,6 +86,6 @@ def test_help_lists_what_plain_hydra_lists(tmp_path):
         assert fast.returncode == plain.returncode == 0, (fast.stderr, plain.stderr)
         assert fast.stdout == plain.stdout
         shown[args[0]] = fast.stdout
-    assert "env: corridor20, dynamic35," in shown["--help"]
+    assert "env: corridor20, crowd_arena," in shown["--help"] and " dynamic35," in shown["--help"]
     assert "launcher: basic" in shown["--hydra-help"]
     assert "name: static8" in shown["env=static8"]

@@ -70,6 +70,7 @@ CRASH_RUN = (
     "checkpoint_min_seconds=0",
     "log_every=50",
     "eval_episodes=16",
+    "settle_evals=0",  # all CRASH_EPISODES (the run would settle sooner)
     "progress_bar=false",
 )
 FAST = ("num_envs=8", "num_threads=1", "eval_episodes=4", "progress_bar=false")

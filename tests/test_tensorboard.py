@@ -26,7 +26,9 @@ def _scalars(run: Path) -> dict[str, list[tuple[int, float]]]:
 def test_periodic_eval_is_logged_and_leaves_training_unchanged(tmp_path):
     common = (*FAST, "agent.episodes=400", "log_every=50", "eval_episodes=8", "backend=fused")
     with_eval, without = tmp_path / "with", tmp_path / "without"
-    train(compose_config([*common, "eval_every=100", "periodic_eval_episodes=8"]), with_eval)
+    # (the last table: keep_best would end the run with the best evaluation's instead)
+    periodic = ["eval_every=100", "periodic_eval_episodes=8", "keep_best=false", "settle_evals=0"]
+    train(compose_config([*common, *periodic]), with_eval)
     train(compose_config([*common, "eval_every=0"]), without)
 
     a, b = load_checkpoint(with_eval), load_checkpoint(without)

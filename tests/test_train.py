@@ -495,11 +495,24 @@ RESUME = (
 
 
 @pytest.mark.parametrize(
-    "world", [("env=dynamic5x16", "agent=q"), ("env=dynamic35_walkers", "agent=hybrid")]
+    "world",
+    [
+        ("env=dynamic5x16", "agent=q"),
+        ("env=dynamic35_walkers", "agent=hybrid"),
+        # the kept table and the settled stop (after episode 500) continue from the checkpoint
+        (
+            "env=crowd_maze4",
+            "agent=hybrid",
+            "eval_every=100",
+            "periodic_eval_episodes=16",
+            "settle_evals=2",
+        ),
+    ],  # fmt: skip
 )
 def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch, world):
     """A run killed after its first checkpoint and resumed ends as if never interrupted: with
-    random walkers too (their draws continue from the checkpoint's keys)."""
+    random walkers too (their draws continue from the checkpoint's keys), and with the table
+    the periodic evaluations keep."""
     config = (*world, *RESUME[2:])
     full = tmp_path / "full"
     first: list[Path] = []
@@ -526,7 +539,10 @@ def test_resume_from_mid_run_checkpoint_ends_identical(tmp_path, monkeypatch, wo
 
     a, b = load_checkpoint(full), load_checkpoint(crashed)
     assert torch.equal(a["q_table"], b["q_table"])
-    assert a["env_steps"] == b["env_steps"] and a["episodes_done"] == b["episodes_done"] == 600
+    settles = "settle_evals=2" in world
+    assert a["env_steps"] == b["env_steps"] and a["episodes_done"] == b["episodes_done"]
+    assert (a["episodes_done"] < 600) if settles else (a["episodes_done"] == 600)
+    assert a["stopped"] == b["stopped"] and bool(a["stopped"]) == settles
     assert without(read_json(full / "eval.json"), "train_seconds") == without(
         read_json(crashed / "eval.json"), "train_seconds"
     )

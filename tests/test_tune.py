@@ -32,6 +32,7 @@ overrides:
   - eval_episodes=8
   - checkpoint_every=20
   - checkpoint_min_seconds=0
+  - settle_evals=0
 sampler: {{name: random}}
 pruner: {{name: {pruner}}}
 params:
@@ -155,7 +156,7 @@ def test_trials_are_pruned_on_the_periodic_evaluations(tmp_path, monkeypatch):
         text.replace("env=static8", "env=dynamic5x16")
         + "  agent.eps_start: {type: float, low: 0.01, high: 1.0}\n"
     )
-    _tune_here(tmp_path, monkeypatch, path, "--trials", "5", "--seed", "1")
+    _tune_here(tmp_path, monkeypatch, path, "--trials", "5", "--seed", "0")
     trials = _study(tmp_path).get_trials()
     assert all(len(t.intermediate_values) >= 1 for t in trials)
     for t in trials:  # reported at the eval_every points: one past each multiple of 20 episodes

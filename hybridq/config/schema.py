@@ -74,6 +74,8 @@ from hybridq.world.choices import (
 # seed + EVAL_SEED_OFFSET, so a training seed must leave room for that.
 TORCH_SEED_RANGE = (-(2**63), 2**64 - 1)
 EVAL_SEED_OFFSET = 1_000_003
+# the periodic evaluations' (they pick the kept table: not on the final evaluation's phases)
+PERIODIC_EVAL_SEED_OFFSET = EVAL_SEED_OFFSET - 1
 TRAIN_SEED_RANGE = (TORCH_SEED_RANGE[0], TORCH_SEED_RANGE[1] - EVAL_SEED_OFFSET)
 # What `objective` may name: the eval.json metrics main() can return to a sweeper.
 OBJECTIVES = (
@@ -152,6 +154,9 @@ class EnvConfig:
         default_factory=lambda: {k: float(k == "shuttle") for k in MOVER_KINDS}
     )
     mover_along: float = 0.0  # the share of them turned to run along the route (head-on)
+    # the share of worlds whose movers are formations instead (world/formations.py: packs,
+    # head-on stretches, long crossings), `mover_count` of them
+    formations: float = 0.0
     world_seed: int = 0  # the worlds' seed (the run's `seed` leaves them as they are)
     # map: multi (env=multi): the scenarios of several env configs, trained together
     members: list[str] = field(default_factory=list)
@@ -196,8 +201,10 @@ class Config:
     # and at least this much training time between two periodic ones (0: every checkpoint_every)
     checkpoint_min_seconds: float = 1.0
     eval_episodes: int = 200
-    eval_every: int = 2000  # episodes between greedy evaluations during training (0: none)
-    periodic_eval_episodes: int = 50  # greedy episodes of each of those evaluations
+    eval_every: int = 1000  # episodes between greedy evaluations during training (0: none)
+    periodic_eval_episodes: int = 200  # greedy episodes of each of those evaluations
+    keep_best: bool = True  # the run's table: that of the best periodic evaluation
+    settle_evals: int = 3  # stop once this many periodic evaluations in a row beat none (0: off)
     resume: str | None = None  # a run folder to continue from
     progress_bar: bool = True
     plots: bool = True  # write plots/ (curves, route picture) at the end of training
@@ -322,7 +329,8 @@ def check_seed(key: str, value: int, allowed: tuple[int, int] = TORCH_SEED_RANGE
 # Keys each kind of env config reads (`world/env_configs.py`); a key another kind would ignore
 # is refused when set away from its default, so that it never silently means nothing.
 GENERATED_KEYS = (
-    "num_maps", "size", "styles", "mover_count", "mover_kinds", "mover_along", "world_seed",
+    "num_maps", "size", "styles", "mover_count", "mover_kinds", "mover_along", "formations",
+    "world_seed",
 )  # fmt: skip
 SCENARIO_KEYS = ("scen", "scen_lines", "start", "goal", "movers", "regions")
 # The smallest rows and columns (`env.size[0]`) at which each generated style laid out every
@@ -449,6 +457,9 @@ def validate_env(env: Any, prefix: str = "env") -> None:
         along = _get(env, "mover_along")
         if along is not None and not 0 <= along <= 1:
             raise ConfigError(f"{prefix}.mover_along: {along} is not a share in [0, 1]")
+        share = _get(env, "formations")
+        if share is not None and not 0 <= share <= 1:
+            raise ConfigError(f"{prefix}.formations: {share} is not a share in [0, 1]")
         world_seed = _get(env, "world_seed")
         if world_seed is not None and world_seed < 0:
             raise ConfigError(f"{prefix}.world_seed: {world_seed} is not allowed; must be >= 0")
@@ -563,6 +574,7 @@ def validate(cfg: Any) -> None:
     # (None: a config saved before the key existed)
     _at_least("checkpoint_min_seconds", _get(cfg, "checkpoint_min_seconds"), 0)
     _count("periodic_eval_episodes", _get(cfg, "periodic_eval_episodes"), 1)
+    _count("settle_evals", _get(cfg, "settle_evals"), 0)
     check_seed("seed", _get(cfg, "seed"), TRAIN_SEED_RANGE)
     if _get(cfg, "objective") is not None:  # configs saved before the key existed lack it
         _choice("objective", _get(cfg, "objective"), OBJECTIVES)

@@ -517,5 +517,11 @@ class TableWatch:
         """For a checkpoint: `QChange.state` (the packed table is rebuilt from the table)."""
         return self.q_change.state()
 
+    def replaced(self) -> None:
+        """The table was overwritten whole after training (the kept table put back,
+        `learning/best_table.py`): the next pack scans it."""
+        self._drain()
+        self.packed.add(None)
+
 
 __all__ = ["PackedTable", "QChange", "TableWatch", "WriteLog", "Written", "drain", "pack_table"]

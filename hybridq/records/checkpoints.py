@@ -180,6 +180,10 @@ class Checkpointer:
             raise CheckpointError(f"{where}: checkpoint's q_before_entries is damaged") from None
         self.progress.table_writes = writes
         self.progress.load_state_dict(ckpt)
+        try:
+            self.progress.best.load_state_dict(ckpt, parts.table.values)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"{where}: checkpoint's best_table is damaged ({exc})") from None
         log.info("resumed from %s at episode %d", self.cfg.resume, self.progress.episodes)
 
     def save(self, records: TrainRecords) -> None:

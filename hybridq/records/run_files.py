@@ -278,6 +278,9 @@ def load_checkpoint(path: Path) -> dict:
     if missing:
         raise CheckpointError(f"{path}: incomplete checkpoint (lacks {', '.join(missing)})")
     payload["q_table"] = _unpack(payload["q_table"], path, "q_table")
+    best = payload.get("best_table")  # (learning/best_table.py; none in older checkpoints)
+    if isinstance(best, dict) and "values" in best:
+        best["values"] = _unpack(best["values"], path, "best_table")
     q = payload["q_table"]
     if not (q.dim() == 2 and q.is_floating_point()):
         raise CheckpointError(f"{path}: checkpoint's q_table is not a 2-D float tensor")

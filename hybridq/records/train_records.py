@@ -21,6 +21,7 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from hybridq.learning.best_table import BestTable
 from hybridq.learning.loop import Finished
 from hybridq.learning.qlog import TableWatch
 from hybridq.records.run_files import (
@@ -148,10 +149,12 @@ class TrainProgress:
         self.all_ended_once = False
         self.clock = TrainClock()
         self.table_writes = table_writes  # the Q-change curve and the checkpoint's table
+        self.best = BestTable()  # the best periodic evaluation's table (keep_best, settle_evals)
+        self.stopped = ""  # why training ended before `total` episodes ("" : it did not)
 
     @property
     def done(self) -> bool:
-        return self.episodes >= self.total
+        return self.episodes >= self.total or bool(self.stopped)
 
     def count(self, n: int) -> int:
         """Count `n` episodes that ended on a tick, up to `total`: how many of them count."""
@@ -185,6 +188,8 @@ class TrainProgress:
             **self.table_writes.state(),
             "window": dict(self.window),
             "ended_once": self.ended_once,
+            "stopped": self.stopped,
+            **self.best.state_dict(),
         }
 
     def load_state_dict(self, ckpt: dict[str, Any]) -> None:
@@ -194,6 +199,7 @@ class TrainProgress:
         self.window.update(ckpt.get("window", {}))
         self.ended_once = ckpt.get("ended_once", torch.ones_like(self.ended_once))
         self.all_ended_once = bool(self.ended_once.all())
+        self.stopped = str(ckpt.get("stopped", ""))
 
 
 def eval_point(result: dict) -> dict[str, float]:

@@ -83,6 +83,7 @@ def generated_scenarios(cfg: Any, worlds: list[int] | None = None) -> list[Scena
         movers=tuple(env.get("mover_count", (1, 4))),
         mover_kinds=dict(kinds) if kinds else None,
         mover_along=float(env.get("mover_along") or 0.0),
+        formations=float(env.get("formations") or 0.0),
         seed=int(env.get("world_seed", 0)),
         start_heading=int(env["start_heading"]),
         worlds=worlds,

@@ -16,6 +16,7 @@ import numpy as np
 from hybridq.maps.scenario import Cell, MapError
 from hybridq.planning.astar import astar
 from hybridq.world.choices import STYLES
+from hybridq.world.formations import DESIGNS, formation_movers
 
 
 def _free_run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> tuple[int, int]:
@@ -132,31 +133,44 @@ def _rooms(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return blocked
 
 
-def _aisles(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """Rectangular machine blocks (2-4 x 3-6 cells) in rows and columns, aisles 1-3 wide."""
+def blocks(
+    rng: np.random.Generator,
+    h: int,
+    w: int,
+    *,
+    edge: tuple[int, int] = (1, 3),
+    rows: tuple[int, int] = (2, 5),
+    cols: tuple[int, int] = (3, 7),
+    gap: tuple[int, int] = (1, 4),
+    margin: int = 1,
+) -> np.ndarray:
+    """Rectangular blocks in rows and columns (each range a `rng.integers` low, high): the
+    aisles style's machines by default (2-4 x 3-6 cells, aisles 1-3 wide); `margin` free
+    cells kept at the bottom and right edges."""
     blocked = np.zeros((h, w), dtype=bool)
-    r = int(rng.integers(1, 3))
-    while r < h - 2:
-        bh = int(rng.integers(2, 5))
-        c = int(rng.integers(1, 3))
-        while c < w - 2:
-            bw = int(rng.integers(3, 7))
-            blocked[r : min(r + bh, h - 1), c : min(c + bw, w - 1)] = True
-            c += bw + int(rng.integers(1, 4))
-        r += bh + int(rng.integers(1, 4))
+    r = int(rng.integers(*edge))
+    while r < h - margin - 1:
+        bh = int(rng.integers(*rows))
+        c = int(rng.integers(*edge))
+        while c < w - margin - 1:
+            bw = int(rng.integers(*cols))
+            blocked[r : min(r + bh, h - margin), c : min(c + bw, w - margin)] = True
+            c += bw + int(rng.integers(*gap))
+        r += bh + int(rng.integers(*gap))
     return blocked
 
 
-def _maze(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """A maze of corridors 2 cells wide between walls 1 cell thick (a spanning tree of 3x3
+def _maze(rng: np.random.Generator, h: int, w: int, corridor: int = 2) -> np.ndarray:
+    """A maze of corridors `corridor` cells wide between walls 1 cell thick (a spanning tree of
     blocks carved depth first), with a few extra openings so that it has loops."""
     blocked = np.ones((h, w), dtype=bool)
-    rows, cols = (h - 1) // 3, (w - 1) // 3
+    s = corridor + 1
+    rows, cols = (h - 1) // s, (w - 1) // s
     if rows < 1 or cols < 1:
         return np.zeros((h, w), dtype=bool)
 
     def carve(r: int, c: int) -> None:
-        blocked[3 * r + 1 : 3 * r + 3, 3 * c + 1 : 3 * c + 3] = False
+        blocked[s * r + 1 : s * r + s, s * c + 1 : s * c + s] = False
 
     seen = {(0, 0)}
     stack = [(0, 0)]
@@ -173,8 +187,8 @@ def _maze(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
             continue
         nr, nc = nxt[int(rng.integers(len(nxt)))]
         carve(nr, nc)  # and the wall between the two blocks
-        blocked[min(3 * r, 3 * nr) + 1 : max(3 * r, 3 * nr) + 3,
-                min(3 * c, 3 * nc) + 1 : max(3 * c, 3 * nc) + 3] = False  # fmt: skip
+        blocked[min(s * r, s * nr) + 1 : max(s * r, s * nr) + s,
+                min(s * c, s * nc) + 1 : max(s * c, s * nc) + s] = False  # fmt: skip
         seen.add((nr, nc))
         stack.append((nr, nc))
     walls = np.argwhere(blocked[1:-1, 1:-1]) + 1
@@ -185,6 +199,17 @@ def _maze(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 
 def _scatter(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return rng.random((h, w)) < rng.uniform(0.08, 0.2)
+
+
+def draw_layout(
+    style: str, rng: np.random.Generator, h: int, w: int, *, corridor: int = 2
+) -> np.ndarray:
+    """An `h` x `w` grid (True = blocked) of one of the `STYLES`; `corridor`: a maze's width."""
+    if style == "maze":
+        return _maze(rng, h, w, corridor)
+    if style == "open":
+        return np.zeros((h, w), dtype=bool)
+    return {"rooms": _rooms, "aisles": blocks, "scatter": _scatter}[style](rng, h, w)
 
 
 def _lane(mv: dict, off: int) -> list[Cell]:
@@ -257,6 +282,18 @@ def with_kinds(
     return out
 
 
+def passable(scenario, episodes: int = 32, seed: int = 0) -> float:
+    """The share of `episodes` random mover phases (seeded) in which the goal can be reached:
+    lanes of one pack keep their relative phase, and some phases make a wall for good."""
+    from hybridq.planning.baselines import optimal_steps_batch
+
+    rng = np.random.default_rng(seed)
+    at = np.stack([rng.integers(0, len(m.cells), episodes) for m in scenario.movers], 1)
+    direction = np.stack([rng.choice([-1, 1], episodes) for _ in scenario.movers], 1)
+    limit = 4 * sum(scenario.blocked.shape)
+    return float((optimal_steps_batch(scenario, at, direction, limit) >= 0).mean())
+
+
 def generate_scenarios(
     num_maps: int,
     *,
@@ -265,6 +302,7 @@ def generate_scenarios(
     movers: tuple[int, int] = (1, 6),
     mover_kinds: dict[str, float] | None = None,
     mover_along: float = 0.0,
+    formations: float = 0.0,
     seed: int = 0,
     start_heading: int = 0,
     worlds: Iterable[int] | None = None,
@@ -273,7 +311,10 @@ def generate_scenarios(
     from `size` (rows and columns separately), a start and a goal at least half the map apart
     (BFS steps) and `movers` (lo, hi) shuttles across its A* route, each then of a kind drawn
     from `mover_kinds` (weights; default shuttles only: `with_kinds`), a `mover_along` share of
-    them turned to run along the route. Same seed, same worlds.
+    them turned to run along the route. A `formations` share of the worlds (drawn from a stream
+    of their own) get `movers` formations instead (`world/formations.py`: packs, head-on
+    stretches, long crossings; shuttles), placed where every sampled mover phase leaves the goal
+    reachable. Same seed, same worlds.
     Each world is drawn from its own seed (`seed`, i): `worlds` picks some of them (default:
     `range(num_maps)`), the same worlds as in the whole list."""
     from hybridq.maps.scenario import make_scenario
@@ -288,10 +329,7 @@ def generate_scenarios(
         style = styles[i % len(styles)]
         for _attempt in range(50):
             h, w = (int(rng.integers(size[0], size[1] + 1)) for _ in range(2))
-            blocked = {
-                "rooms": _rooms, "aisles": _aisles, "scatter": _scatter, "maze": _maze,
-                "open": lambda _r, a, b: np.zeros((a, b), dtype=bool),
-            }[style](rng, h, w)  # fmt: skip
+            blocked = draw_layout(style, rng, h, w)
             free = np.argwhere(~blocked)
             start = tuple(int(v) for v in free[rng.integers(len(free))])
             dist = bfs_distances(blocked, [start])
@@ -306,12 +344,22 @@ def generate_scenarios(
             )  # fmt: skip
             if len(shuttles) < min(count, 1):
                 continue
+            form_rng, placed = np.random.default_rng([int(seed), i, 2]), None
+            if formations and form_rng.random() < formations:
+                designs = [DESIGNS[int(k)] for k in form_rng.integers(0, len(DESIGNS), count)]
+                placed = formation_movers(
+                    blocked, start, goal, designs, seed=int(form_rng.integers(1 << 30))
+                )
+                world = make_scenario(blocked, start, goal, movers=placed or [])
+                if placed and passable(world, seed=int(form_rng.integers(1 << 30))) == 1.0:
+                    shuttles = placed
             # the kinds from a stream of their own: shuttle-only worlds stay as they were
             kind_rng = np.random.default_rng([int(seed), i, 1])
-            shuttles = with_kinds(
-                shuttles, blocked, (start, goal), mover_kinds or {"shuttle": 1.0}, kind_rng,
-                mover_along,
-            )  # fmt: skip
+            if shuttles is not placed:
+                shuttles = with_kinds(
+                    shuttles, blocked, (start, goal), mover_kinds or {"shuttle": 1.0}, kind_rng,
+                    mover_along,
+                )  # fmt: skip
             out.append(
                 make_scenario(
                     blocked,
