@@ -32,6 +32,11 @@ styles: [rooms, aisles, scatter, open, maze]
 mover_count: [1, 6]
 mover_kinds: {shuttle: 0.6, pausing: 0.15, random_walk: 0.15, loop: 0.1}
 mover_along: 0.5
+# formations: a share of the worlds whose movers are packs, head-on stretches and long
+# crossings instead (hybridq/world/formations.py). 0.5 (seed 0) took the crowd cases up
+# (crowd_arena 62 -> 91.5 %, crowd_maze4 44 -> 59 %) and the shipped maps down
+# (movingai_maze32 91 % with 9 % collisions, hospital 91 %); 0.2: movingai_room32 61.5 %.
+formations: 0.0
 world_seed: 0
 start_heading: 0
 max_steps: null          # null -> 4*H*W per world
