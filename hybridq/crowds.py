@@ -119,10 +119,9 @@ def movingai_text(blocked: np.ndarray) -> str:
     return f"type octile\nheight {h}\nwidth {w}\nmap\n" + "\n".join(rows) + "\n"
 
 
-def config_text(case: Case, env: dict) -> str:
+def config_text(case: Case, env: dict, blocked: np.ndarray) -> str:
     from hybridq.planning.astar import astar
 
-    blocked = case_map(case)
     steps = len(astar(blocked, tuple(env["start"]), tuple(env["goal"]))) - 1
     designs = ", ".join(f"{case.designs.count(d)} {d}" for d in dict.fromkeys(case.designs))
     movers = "\n".join(f"  - {_flow(m)}" for m in env["movers"])
@@ -161,7 +160,7 @@ def _flow(m: dict) -> str:
 def case_files(case: Case) -> dict[Path, str]:
     """The files of a case: its env config and (a drawn map) its `.map`."""
     env, blocked = case_config(case)
-    files = {CONF_DIR / "env" / f"crowd_{case.name}.yaml": config_text(case, env)}
+    files = {CONF_DIR / "env" / f"crowd_{case.name}.yaml": config_text(case, env, blocked)}
     if not case.movingai:
         files[CROWD_MAPS / f"{case.name}.map"] = movingai_text(blocked)
     return files

@@ -324,7 +324,7 @@ def _train_locked(
                 checkpoints.save(records)
             epsilon = epsilon_at(now, eps_start, eps_end, total)
         progress.clock.stop()
-        kept = _keep_best(parts, progress) if keep_best else None
+        kept = _keep_best(parts, progress, keep_best)
         checkpoints.save(records)
         checkpoints.wait()
         records.end_training()
@@ -348,14 +348,14 @@ def _train_locked(
     return result
 
 
-def _keep_best(parts: Components, progress: TrainProgress) -> int | None:
-    """Put the best periodic evaluation's table back as the run's (`keep_best`); the episode
-    it was taken at (None: no periodic evaluation). Says so in the log, with why training
-    ended."""
+def _keep_best(parts: Components, progress: TrainProgress, keep: bool) -> int | None:
+    """With `keep` (`keep_best`), put the best periodic evaluation's table back as the run's;
+    the episode it was taken at (None: the last table). The log says why training ended and
+    which table the run kept."""
     best = progress.best
     ended = progress.stopped or f"planned: all {progress.total} episodes"
-    if best.values is None:
-        log.info("trained %d episodes (%s); no periodic evaluation", progress.episodes, ended)
+    if not keep or best.values is None:
+        log.info("trained %d episodes (%s); kept the last table", progress.episodes, ended)
         return None
     parts.table.values.copy_(best.values)
     progress.table_writes.replaced()

@@ -27,23 +27,29 @@ from hybridq.planning.astar import astar
 DESIGNS = ("pack", "head_on", "long")
 
 
-def _run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> list[Cell]:
-    """The free cells through `cell` along `axis` ("h": a row, "v": a column), at most `reach`
-    each way, in order."""
+def free_run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> tuple[int, int]:
+    """The free run through `cell` along `axis` ("h": columns, "v": rows), at most `reach`
+    cells each way: (lo, hi) of the moving coordinate."""
     h, w = blocked.shape
     r, c = cell
-    dr, dc = (0, 1) if axis == "h" else (1, 0)
-    lo = hi = 0
-    while lo > -reach and _free(blocked, r + (lo - 1) * dr, c + (lo - 1) * dc):
+    along, limit = (c, w) if axis == "h" else (r, h)
+
+    def free(t: int) -> bool:
+        return 0 <= t < limit and not (blocked[r, t] if axis == "h" else blocked[t, c])
+
+    lo = hi = along
+    while lo - 1 >= along - reach and free(lo - 1):
         lo -= 1
-    while hi < reach and _free(blocked, r + (hi + 1) * dr, c + (hi + 1) * dc):
+    while hi + 1 <= along + reach and free(hi + 1):
         hi += 1
-    return [(r + t * dr, c + t * dc) for t in range(lo, hi + 1)]
+    return lo, hi
 
 
-def _free(blocked: np.ndarray, r: int, c: int) -> bool:
-    h, w = blocked.shape
-    return 0 <= r < h and 0 <= c < w and not blocked[r, c]
+def _run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> list[Cell]:
+    """The cells of `free_run`, in order."""
+    lo, hi = free_run(blocked, cell, axis, reach)
+    r, c = cell
+    return [(r, t) if axis == "h" else (t, c) for t in range(lo, hi + 1)]
 
 
 def _lane(cells: list[Cell], axis: str, rng: np.random.Generator) -> dict:

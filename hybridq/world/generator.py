@@ -16,25 +16,7 @@ import numpy as np
 from hybridq.maps.scenario import Cell, MapError
 from hybridq.planning.astar import astar
 from hybridq.world.choices import STYLES
-from hybridq.world.formations import DESIGNS, formation_movers
-
-
-def _free_run(blocked: np.ndarray, cell: Cell, axis: str, reach: int) -> tuple[int, int]:
-    """The free run through `cell` along `axis` ("h": columns, "v": rows), at most `reach`
-    cells each way: (lo, hi) of the moving coordinate."""
-    h, w = blocked.shape
-    r, c = cell
-    along, limit = (c, w) if axis == "h" else (r, h)
-
-    def free(t: int) -> bool:
-        return 0 <= t < limit and not (blocked[r, t] if axis == "h" else blocked[t, c])
-
-    lo = hi = along
-    while lo - 1 >= along - reach and free(lo - 1):
-        lo -= 1
-    while hi + 1 <= along + reach and free(hi + 1):
-        hi += 1
-    return lo, hi
+from hybridq.world.formations import DESIGNS, formation_movers, free_run
 
 
 def _shuttle(cell: Cell, axis: str, lo: int, hi: int, rng: np.random.Generator) -> dict:
@@ -84,7 +66,7 @@ def movers_across_route(
             break
         (r0, c0), (r1, c1) = path[i - 1], path[i + 1]
         axis = "v" if r0 == r1 else "h" if c0 == c1 else ("v" if rng.random() < 0.5 else "h")
-        lo, hi = _free_run(blocked, path[i], axis, reach)
+        lo, hi = free_run(blocked, path[i], axis, reach)
         cells = [(t, path[i][1]) if axis == "v" else (path[i][0], t) for t in range(lo, hi + 1)]
         if hi - lo < 1 or start in cells or goal in cells or used & set(cells):
             continue
@@ -92,7 +74,7 @@ def movers_across_route(
         movers.append(_shuttle(path[i], axis, lo, hi, rng))
         if junctions and len(movers) < count:
             other, nxt = ("h" if axis == "v" else "v"), path[i + 1]
-            lo, hi = _free_run(blocked, nxt, other, reach)
+            lo, hi = free_run(blocked, nxt, other, reach)
             k = 1 if other == "h" else 0  # the moving coordinate; keep off the first lane's cell
             if path[i][k] < nxt[k]:
                 lo = max(lo, path[i][k] + 1)
@@ -231,7 +213,7 @@ def _along(mv: dict, blocked: np.ndarray, avoid: tuple[Cell, Cell]) -> dict:
     up to 3 cells each way and off the start and the goal; unchanged where that run is a
     single cell or would cover them."""
     axis = "h" if mv["axis"] == "v" else "v"
-    lo, hi = _free_run(blocked, tuple(mv["cell"]), axis, 3)
+    lo, hi = free_run(blocked, tuple(mv["cell"]), axis, 3)
     turned = {**mv, "axis": axis, "patrol": [int(lo), int(hi)]}
     cells = _lane(turned, 0)
     return turned if hi > lo and not set(cells) & set(avoid) else mv
